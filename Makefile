@@ -1,0 +1,38 @@
+# One-command set-up: `make demo` and `make test` both install into .venv first.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+STAMP  := $(VENV)/.install-stamp
+
+.PHONY: install demo test test-fast lint policies references bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade pip
+	$(PIP) install --quiet -c constraints.txt -e '.[offline,viz,test]'
+	touch $(STAMP)
+
+demo: install
+	$(PY) -m rtmpc.demo
+
+test: install
+	$(PY) -m pytest -q
+
+test-fast: install
+	$(PY) -m pytest -q -m "not integration and not slow"
+
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
+
+references: install
+	$(VENV)/bin/rtmpc plan --all --out references
+
+policies: install
+	$(VENV)/bin/rtmpc train --all --out policies
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,258 @@
+"""Reference and policy artifacts: `.npz` files (no pickles) with a JSON metadata record.
+
+Reference artifact (written by `rtmpc plan`, one per library trajectory, in references/):
+  meta: {"kind": "reference", "version": 1, "name", "dt", "plane", "flips", "segments",
+         "provenance"}
+  t (T,) s from the start; x (T, 13) reference states; u (T, 3) reference inputs.
+  segments: list of [t_start, t_end] (s) of the maneuver (metrics are taken over them).
+
+Policy artifact (written by `rtmpc train`, in policies/):
+  meta: {"kind": "policy", "version": 1, "name", "hidden", "activation", "dt",
+         "duration", "provenance"}
+  w1 (n, 14), b1 (n,), w2 (n, n), b2 (n,), w3 (3, n), b3 (3,)
+  in_mean, in_std (14,): input x = [p, v, q, omega, t] normalised as (x - mean) / std;
+  out_mean, out_std (3,): output u = out_mean + out_std * y, u = [F, tau_x, tau_y];
+  t (T,) s; x_mpc (T, 13), u_mpc (T, 3): the expert's nominal trajectory;
+  xp_mpc (T, 12): tube centre in x' = [p, v, theta, omega_nn]; dxp (12,): tube half-width;
+  r1_mpc (T, 3): body x-axis of x_mpc in the world frame (frame alignment).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.errors import DecodeError
+
+VERSION = 1
+MAX_FILE_BYTES = 64 * 1024 * 1024
+MAX_SAMPLES = 2_000_000
+ACTIVATIONS = ("tanh", "relu")
+
+
+@dataclass(frozen=True)
+class ReferenceArtifact:
+    name: str
+    dt: float
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    segments: tuple[tuple[float, float], ...]
+    plane: str = "xz"
+    flips: int = 0
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+
+@dataclass(frozen=True)
+class PolicyArtifact:
+    name: str
+    hidden: int
+    activation: str
+    weights: tuple[np.ndarray, ...]  # w1, b1, w2, b2, w3, b3
+    in_mean: np.ndarray
+    in_std: np.ndarray
+    out_mean: np.ndarray
+    out_std: np.ndarray
+    dt: float
+    t: np.ndarray
+    x_mpc: np.ndarray
+    u_mpc: np.ndarray
+    xp_mpc: np.ndarray
+    dxp: np.ndarray
+    r1_mpc: np.ndarray
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+
+def _save(path: str | Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    buf = io.BytesIO()
+    blob = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
+    np.savez_compressed(buf, __meta__=blob, **{k: np.asarray(v, dtype=np.float64)
+                                               for k, v in arrays.items()})
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(p)
+
+
+def _load(data: bytes, kind: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    if len(data) > MAX_FILE_BYTES:
+        raise DecodeError("oversized", f"{len(data)} bytes")
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            total = sum(i.file_size for i in zf.infolist())
+            if total > 4 * MAX_FILE_BYTES:
+                raise DecodeError("oversized", f"{total} bytes uncompressed")
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except DecodeError:
+        raise
+    except Exception as exc:  # zipfile / numpy raise many types on corrupt input
+        raise DecodeError("malformed", f"not an npz artifact: {type(exc).__name__}") from exc
+    if "__meta__" not in arrays:
+        raise DecodeError("malformed", "no metadata record")
+    try:
+        meta = json.loads(arrays.pop("__meta__").astype(np.uint8).tobytes().decode())
+    except Exception as exc:
+        raise DecodeError("malformed", "metadata is not JSON") from exc
+    if not isinstance(meta, dict):
+        raise DecodeError("malformed", "metadata must be an object")
+    if meta.get("kind") != kind:
+        raise DecodeError("wrong_type", f"expected a {kind} artifact, got {meta.get('kind')!r}")
+    if meta.get("version") != VERSION:
+        raise DecodeError("wrong_version", f"version {meta.get('version')!r}")
+    for k, a in arrays.items():
+        if a.dtype.kind not in "fiu":
+            raise DecodeError("bad_field", f"array {k} has dtype {a.dtype}")
+        if not np.all(np.isfinite(a)):
+            raise DecodeError("non_finite", f"array {k}")
+    return meta, {k: a.astype(np.float64) for k, a in arrays.items()}
+
+
+def _arr(arrays: dict[str, np.ndarray], key: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    if key not in arrays:
+        raise DecodeError("missing_field", f"array {key}")
+    a = arrays[key]
+    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape,
+                                                                            strict=True)):
+        raise DecodeError("bad_shape", f"array {key} has shape {a.shape}, expected {shape}")
+    return a
+
+
+def _meta_str(meta: dict[str, Any], key: str, maxlen: int = 64) -> str:
+    v = meta.get(key)
+    if not isinstance(v, str) or not v or len(v) > maxlen:
+        raise DecodeError("bad_field", f"meta.{key} must be a non-empty string")
+    return v
+
+
+def _meta_float(meta: dict[str, Any], key: str, lo: float, hi: float) -> float:
+    v = meta.get(key)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not lo <= float(v) <= hi:
+        raise DecodeError("out_of_range", f"meta.{key}={v!r} outside [{lo}, {hi}]")
+    return float(v)
+
+
+def _check_time(t: np.ndarray, dt: float) -> None:
+    if t.size < 2 or t.size > MAX_SAMPLES:
+        raise DecodeError("bad_shape", f"{t.size} samples")
+    if abs(t[0]) > 1e-9 or np.any(np.abs(np.diff(t) - dt) > 1e-6):
+        raise DecodeError("bad_field", "t must start at 0 and advance by dt")
+
+
+def _check_quats(x: np.ndarray) -> None:
+    n = np.linalg.norm(x[:, 6:10], axis=1)
+    if np.any(np.abs(n - 1.0) > 1e-6):
+        raise DecodeError("bad_field", "state quaternions are not unit")
+
+
+def save_reference(path: str | Path, ref: ReferenceArtifact) -> None:
+    meta = {"kind": "reference", "version": VERSION, "name": ref.name, "dt": ref.dt,
+            "plane": ref.plane, "flips": ref.flips,
+            "segments": [list(s) for s in ref.segments], "provenance": ref.provenance}
+    _save(path, meta, {"t": ref.t, "x": ref.x, "u": ref.u})
+
+
+def decode_reference(data: bytes) -> ReferenceArtifact:
+    meta, arrays = _load(data, "reference")
+    name = _meta_str(meta, "name")
+    dt = _meta_float(meta, "dt", 1e-5, 1.0)
+    t = _arr(arrays, "t", (None,))
+    _check_time(t, dt)
+    x = _arr(arrays, "x", (t.size, 13))
+    u = _arr(arrays, "u", (t.size, 3))
+    _check_quats(x)
+    segs = meta.get("segments")
+    if not isinstance(segs, list) or not segs:
+        raise DecodeError("bad_field", "meta.segments must be a non-empty list")
+    segments = []
+    for s in segs:
+        if (not isinstance(s, list) or len(s) != 2
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in s)
+                or not 0.0 <= s[0] < s[1] <= t[-1] + 1e-9):
+            raise DecodeError("bad_field", f"segment {s!r} not within [0, {t[-1]}]")
+        segments.append((float(s[0]), float(s[1])))
+    plane = meta.get("plane", "xz")
+    if plane not in ("xy", "xz", "yz", "xyz"):
+        raise DecodeError("bad_field", f"plane {plane!r}")
+    flips = meta.get("flips", 0)
+    if isinstance(flips, bool) or not isinstance(flips, int) or not 0 <= flips <= 100:
+        raise DecodeError("bad_field", f"flips {flips!r}")
+    prov = meta.get("provenance", {})
+    return ReferenceArtifact(name, dt, t, x, u, tuple(segments), plane, flips,
+                             prov if isinstance(prov, dict) else {})
+
+
+def load_reference(path: str | Path) -> ReferenceArtifact:
+    return decode_reference(Path(path).read_bytes())
+
+
+def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
+    meta = {"kind": "policy", "version": VERSION, "name": pol.name, "hidden": pol.hidden,
+            "activation": pol.activation, "dt": pol.dt, "duration": pol.duration,
+            "provenance": pol.provenance}
+    w1, b1, w2, b2, w3, b3 = pol.weights
+    _save(path, meta, {"w1": w1, "b1": b1, "w2": w2, "b2": b2, "w3": w3, "b3": b3,
+                       "in_mean": pol.in_mean, "in_std": pol.in_std,
+                       "out_mean": pol.out_mean, "out_std": pol.out_std, "t": pol.t,
+                       "x_mpc": pol.x_mpc, "u_mpc": pol.u_mpc, "xp_mpc": pol.xp_mpc,
+                       "dxp": pol.dxp, "r1_mpc": pol.r1_mpc})
+
+
+def decode_policy(data: bytes) -> PolicyArtifact:
+    meta, arrays = _load(data, "policy")
+    name = _meta_str(meta, "name")
+    hidden = meta.get("hidden")
+    if isinstance(hidden, bool) or not isinstance(hidden, int) or not 1 <= hidden <= 4096:
+        raise DecodeError("bad_field", f"meta.hidden={hidden!r}")
+    act = meta.get("activation")
+    if act not in ACTIVATIONS:
+        raise DecodeError("bad_field", f"meta.activation={act!r}")
+    dt = _meta_float(meta, "dt", 1e-5, 1.0)
+    n = hidden
+    weights = (
+        _arr(arrays, "w1", (n, 14)), _arr(arrays, "b1", (n,)),
+        _arr(arrays, "w2", (n, n)), _arr(arrays, "b2", (n,)),
+        _arr(arrays, "w3", (3, n)), _arr(arrays, "b3", (3,)),
+    )
+    in_std = _arr(arrays, "in_std", (14,))
+    out_std = _arr(arrays, "out_std", (3,))
+    if np.any(in_std <= 0) or np.any(out_std <= 0):
+        raise DecodeError("bad_field", "normalisation std must be > 0")
+    t = _arr(arrays, "t", (None,))
+    _check_time(t, dt)
+    x_mpc = _arr(arrays, "x_mpc", (t.size, 13))
+    _check_quats(x_mpc)
+    dxp = _arr(arrays, "dxp", (12,))
+    if np.any(dxp <= 0):
+        raise DecodeError("bad_field", "tube half-widths must be > 0")
+    r1 = _arr(arrays, "r1_mpc", (t.size, 3))
+    if np.any(np.abs(np.linalg.norm(r1, axis=1) - 1.0) > 1e-6):
+        raise DecodeError("bad_field", "r1_mpc rows must be unit vectors")
+    prov = meta.get("provenance", {})
+    return PolicyArtifact(
+        name=name, hidden=n, activation=act, weights=weights,
+        in_mean=_arr(arrays, "in_mean", (14,)), in_std=in_std,
+        out_mean=_arr(arrays, "out_mean", (3,)), out_std=out_std, dt=dt, t=t,
+        x_mpc=x_mpc, u_mpc=_arr(arrays, "u_mpc", (t.size, 3)),
+        xp_mpc=_arr(arrays, "xp_mpc", (t.size, 12)), dxp=dxp, r1_mpc=r1,
+        provenance=prov if isinstance(prov, dict) else {},
+    )
+
+
+def load_policy(path: str | Path) -> PolicyArtifact:
+    return decode_policy(Path(path).read_bytes())

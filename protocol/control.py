@@ -1,0 +1,192 @@
+"""Control requests and replies (JSON over UDP or TCP), authenticated with HMAC-SHA256.
+
+Request: {"v": 1, "cmd": str, "args": {...}, "ts": unix time (s), "nonce": 32 hex chars,
+          "mac": hex HMAC-SHA256(secret, canonical(v, cmd, args, ts, nonce))}
+Reply:   {"v": 1, "ok": true, "cmd": str, "nonce": str, "result": {...}}
+      or {"v": 1, "ok": false, "cmd": str, "nonce": str, "error": str}
+
+`canonical` is JSON with sorted keys and no spaces. Freshness (ts window) and replay
+(nonce memory) are checked by `ReplayGuard`; the MAC by `verify_request` in constant time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import math
+import os
+import re
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocol.errors import DecodeError
+
+VERSION = 1
+MAX_REQUEST = 4096
+MAX_REPLY = 65000
+COMMANDS = ("status", "list", "arm", "disarm", "takeoff", "hover", "fly", "land", "abort",
+            "kill", "reset")
+_NONCE = re.compile(r"^[0-9a-f]{16,64}$")
+_MAC = re.compile(r"^[0-9a-f]{64}$")
+
+
+@dataclass(frozen=True)
+class ControlRequest:
+    cmd: str
+    args: dict[str, Any] = field(default_factory=dict)
+    ts: float = 0.0
+    nonce: str = ""
+    mac: str = ""
+
+
+@dataclass(frozen=True)
+class ControlReply:
+    ok: bool
+    cmd: str
+    nonce: str = ""
+    result: dict[str, Any] | None = None
+    error: str | None = None
+
+
+def _canonical(cmd: str, args: dict[str, Any], ts: float, nonce: str) -> bytes:
+    return json.dumps({"v": VERSION, "cmd": cmd, "args": args, "ts": ts, "nonce": nonce},
+                      sort_keys=True, separators=(",", ":")).encode()
+
+
+def compute_mac(secret: bytes, cmd: str, args: dict[str, Any], ts: float, nonce: str) -> str:
+    return hmac.new(secret, _canonical(cmd, args, ts, nonce), hashlib.sha256).hexdigest()
+
+
+def make_request(secret: bytes, cmd: str, args: dict[str, Any] | None = None,
+                 ts: float | None = None, nonce: str | None = None) -> ControlRequest:
+    """A signed request (ts defaults to the caller's wall clock, nonce to 16 random bytes)."""
+    import time
+
+    a = dict(args or {})
+    t = time.time() if ts is None else ts
+    n = os.urandom(16).hex() if nonce is None else nonce
+    return ControlRequest(cmd, a, t, n, compute_mac(secret, cmd, a, t, n))
+
+
+def encode_request(req: ControlRequest) -> bytes:
+    return json.dumps({"v": VERSION, "cmd": req.cmd, "args": req.args, "ts": req.ts,
+                       "nonce": req.nonce, "mac": req.mac}, separators=(",", ":")).encode()
+
+
+def decode_request(data: bytes) -> ControlRequest:
+    """Parse and type-check a request (the MAC is checked separately by `verify_request`)."""
+    if len(data) > MAX_REQUEST:
+        raise DecodeError("oversized", f"{len(data)} bytes > {MAX_REQUEST}")
+    if not data:
+        raise DecodeError("short", "empty request")
+    try:
+        obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
+    except DecodeError:
+        raise
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise DecodeError("malformed", f"not JSON: {type(exc).__name__}") from exc
+    if not isinstance(obj, dict):
+        raise DecodeError("malformed", "request must be a JSON object")
+    extra = set(obj) - {"v", "cmd", "args", "ts", "nonce", "mac"}
+    if extra:
+        raise DecodeError("malformed", f"unknown field(s) {sorted(extra)}")
+    if obj.get("v") != VERSION:
+        raise DecodeError("wrong_version", f"version {obj.get('v')!r}, expected {VERSION}")
+    cmd = obj.get("cmd")
+    if not isinstance(cmd, str) or cmd not in COMMANDS:
+        raise DecodeError("unknown_command", f"{cmd!r}; known: {', '.join(COMMANDS)}")
+    args = obj.get("args", {})
+    if not isinstance(args, dict) or not all(isinstance(k, str) for k in args):
+        raise DecodeError("bad_field", "args must be an object")
+    for k, v in args.items():
+        if not isinstance(v, str | int | float | bool) or (
+            isinstance(v, float) and not math.isfinite(v)
+        ) or (isinstance(v, str) and len(v) > 128):
+            raise DecodeError("bad_field", f"args.{k} must be a short string or finite number")
+    ts = obj.get("ts")
+    if isinstance(ts, bool) or not isinstance(ts, int | float) or not math.isfinite(ts):
+        raise DecodeError("bad_field", "ts must be a finite number (unix time, s)")
+    nonce = obj.get("nonce")
+    if not isinstance(nonce, str) or not _NONCE.match(nonce):
+        raise DecodeError("bad_field", "nonce must be 16-64 lowercase hex characters")
+    mac = obj.get("mac")
+    if not isinstance(mac, str) or not _MAC.match(mac):
+        raise DecodeError("unauthenticated", "mac missing or not 64 lowercase hex characters")
+    return ControlRequest(cmd, args, ts, nonce, mac)
+
+
+def _reject_constant(name: str) -> None:
+    raise DecodeError("non_finite", f"JSON constant {name} not allowed")
+
+
+def verify_request(secret: bytes, req: ControlRequest) -> bool:
+    """Constant-time MAC check."""
+    expected = compute_mac(secret, req.cmd, req.args, req.ts, req.nonce)
+    return hmac.compare_digest(expected, req.mac)
+
+
+class ReplayGuard:
+    """Refuses stale and replayed requests: |ts - now| <= window, each nonce once.
+
+    Nonces are remembered for `window` seconds (bounded by `capacity`), so a replay inside
+    the window is caught by the nonce and one outside it by the timestamp.
+    """
+
+    def __init__(self, window: float = 5.0, capacity: int = 100_000) -> None:
+        self.window = window
+        self.capacity = capacity
+        self._seen: OrderedDict[str, float] = OrderedDict()
+
+    def check(self, req: ControlRequest, now: float) -> str | None:
+        """None if fresh, else the reason it is refused. Records the nonce when fresh."""
+        while self._seen:
+            nonce, t = next(iter(self._seen.items()))
+            if t < now - self.window or len(self._seen) > self.capacity:
+                self._seen.popitem(last=False)
+            else:
+                break
+        if abs(req.ts - now) > self.window:
+            return f"stale request: timestamp {req.ts - now:+.1f} s from server clock " \
+                   f"(window {self.window:.0f} s)"
+        if req.nonce in self._seen:
+            return "replayed request: nonce already used"
+        self._seen[req.nonce] = now
+        return None
+
+
+def encode_reply(rep: ControlReply) -> bytes:
+    obj: dict[str, Any] = {"v": VERSION, "ok": rep.ok, "cmd": rep.cmd, "nonce": rep.nonce}
+    if rep.ok:
+        obj["result"] = rep.result or {}
+    else:
+        obj["error"] = rep.error or "error"
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def decode_reply(data: bytes) -> ControlReply:
+    if len(data) > MAX_REPLY:
+        raise DecodeError("oversized", f"{len(data)} bytes")
+    try:
+        obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
+    except DecodeError:
+        raise
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise DecodeError("malformed", f"not JSON: {type(exc).__name__}") from exc
+    if not isinstance(obj, dict) or obj.get("v") != VERSION:
+        raise DecodeError("wrong_version", "reply is not a version-1 object")
+    ok = obj.get("ok")
+    cmd = obj.get("cmd")
+    nonce = obj.get("nonce", "")
+    if not isinstance(ok, bool) or not isinstance(cmd, str) or not isinstance(nonce, str):
+        raise DecodeError("bad_field", "reply needs ok (bool), cmd and nonce (strings)")
+    if ok:
+        result = obj.get("result", {})
+        if not isinstance(result, dict):
+            raise DecodeError("bad_field", "result must be an object")
+        return ControlReply(True, cmd, nonce, result=result)
+    err = obj.get("error")
+    if not isinstance(err, str):
+        raise DecodeError("bad_field", "error must be a string")
+    return ControlReply(False, cmd, nonce, error=err)
