@@ -80,8 +80,8 @@ class PolicyArtifact:
 def _save(path: str | Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
     buf = io.BytesIO()
     blob = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
-    np.savez_compressed(buf, __meta__=blob, **{k: np.asarray(v, dtype=np.float64)
-                                               for k, v in arrays.items()})
+    payload: dict[str, Any] = {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}
+    np.savez_compressed(buf, __meta__=blob, **payload)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_suffix(p.suffix + ".tmp")
@@ -113,7 +113,7 @@ def _load(data: bytes, kind: str) -> tuple[dict[str, Any], dict[str, np.ndarray]
         raise DecodeError("malformed", "metadata must be an object")
     if meta.get("kind") != kind:
         raise DecodeError("wrong_type", f"expected a {kind} artifact, got {meta.get('kind')!r}")
-    if meta.get("version") != VERSION:
+    if type(meta.get("version")) is not int or meta.get("version") != VERSION:
         raise DecodeError("wrong_version", f"version {meta.get('version')!r}")
     for k, a in arrays.items():
         if a.dtype.kind not in "fiu":
@@ -142,7 +142,7 @@ def _meta_str(meta: dict[str, Any], key: str, maxlen: int = 64) -> str:
 
 def _meta_float(meta: dict[str, Any], key: str, lo: float, hi: float) -> float:
     v = meta.get(key)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not lo <= float(v) <= hi:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not lo <= v <= hi:
         raise DecodeError("out_of_range", f"meta.{key}={v!r} outside [{lo}, {hi}]")
     return float(v)
 
@@ -180,11 +180,12 @@ def decode_reference(data: bytes) -> ReferenceArtifact:
     if not isinstance(segs, list) or not segs:
         raise DecodeError("bad_field", "meta.segments must be a non-empty list")
     segments = []
+    t_end = float(t[-1])  # a Python float: compares exactly with any JSON integer
     for s in segs:
         if (not isinstance(s, list) or len(s) != 2
                 or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in s)
-                or not 0.0 <= s[0] < s[1] <= t[-1] + 1e-9):
-            raise DecodeError("bad_field", f"segment {s!r} not within [0, {t[-1]}]")
+                or not 0.0 <= s[0] < s[1] <= t_end + 1e-9):
+            raise DecodeError("bad_field", f"segment {s!r} not within [0, {t_end}]")
         segments.append((float(s[0]), float(s[1])))
     plane = meta.get("plane", "xz")
     if plane not in ("xy", "xz", "yz", "xyz"):

@@ -85,14 +85,14 @@ def decode_request(data: bytes) -> ControlRequest:
         obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
     except DecodeError:
         raise
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, ...
         raise DecodeError("malformed", f"not JSON: {type(exc).__name__}") from exc
     if not isinstance(obj, dict):
         raise DecodeError("malformed", "request must be a JSON object")
     extra = set(obj) - {"v", "cmd", "args", "ts", "nonce", "mac"}
     if extra:
         raise DecodeError("malformed", f"unknown field(s) {sorted(extra)}")
-    if obj.get("v") != VERSION:
+    if not _is_version(obj.get("v")):
         raise DecodeError("wrong_version", f"version {obj.get('v')!r}, expected {VERSION}")
     cmd = obj.get("cmd")
     if not isinstance(cmd, str) or cmd not in COMMANDS:
@@ -106,15 +106,27 @@ def decode_request(data: bytes) -> ControlRequest:
         ) or (isinstance(v, str) and len(v) > 128):
             raise DecodeError("bad_field", f"args.{k} must be a short string or finite number")
     ts = obj.get("ts")
-    if isinstance(ts, bool) or not isinstance(ts, int | float) or not math.isfinite(ts):
+    if isinstance(ts, bool) or not isinstance(ts, int | float) or not _finite(ts):
         raise DecodeError("bad_field", "ts must be a finite number (unix time, s)")
     nonce = obj.get("nonce")
-    if not isinstance(nonce, str) or not _NONCE.match(nonce):
+    if not isinstance(nonce, str) or not _NONCE.fullmatch(nonce):
         raise DecodeError("bad_field", "nonce must be 16-64 lowercase hex characters")
     mac = obj.get("mac")
-    if not isinstance(mac, str) or not _MAC.match(mac):
+    if not isinstance(mac, str) or not _MAC.fullmatch(mac):
         raise DecodeError("unauthenticated", "mac missing or not 64 lowercase hex characters")
     return ControlRequest(cmd, args, ts, nonce, mac)
+
+
+def _is_version(v: object) -> bool:
+    return type(v) is int and v == VERSION
+
+
+def _finite(v: int | float) -> bool:
+    """Finite as a double (an integer too large for a double is not)."""
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
 
 
 def _reject_constant(name: str) -> None:
@@ -130,8 +142,9 @@ def verify_request(secret: bytes, req: ControlRequest) -> bool:
 class ReplayGuard:
     """Refuses stale and replayed requests: |ts - now| <= window, each nonce once.
 
-    Nonces are remembered for `window` seconds (bounded by `capacity`), so a replay inside
-    the window is caught by the nonce and one outside it by the timestamp.
+    A nonce is remembered until its request's timestamp leaves the window (max(now, ts) +
+    `window`; bounded by `capacity`), so a replay is caught by the nonce while the timestamp
+    is still acceptable and by the timestamp afterwards.
     """
 
     def __init__(self, window: float = 5.0, capacity: int = 100_000) -> None:
@@ -142,7 +155,7 @@ class ReplayGuard:
     def check(self, req: ControlRequest, now: float) -> str | None:
         """None if fresh, else the reason it is refused. Records the nonce when fresh."""
         while self._seen:
-            nonce, t = next(iter(self._seen.items()))
+            _nonce, t = next(iter(self._seen.items()))
             if t < now - self.window or len(self._seen) > self.capacity:
                 self._seen.popitem(last=False)
             else:
@@ -152,7 +165,8 @@ class ReplayGuard:
                    f"(window {self.window:.0f} s)"
         if req.nonce in self._seen:
             return "replayed request: nonce already used"
-        self._seen[req.nonce] = now
+        # a request stamped ahead of the server clock stays acceptable until ts + window
+        self._seen[req.nonce] = max(now, float(req.ts))
         return None
 
 
@@ -172,9 +186,9 @@ def decode_reply(data: bytes) -> ControlReply:
         obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
     except DecodeError:
         raise
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, ...
         raise DecodeError("malformed", f"not JSON: {type(exc).__name__}") from exc
-    if not isinstance(obj, dict) or obj.get("v") != VERSION:
+    if not isinstance(obj, dict) or not _is_version(obj.get("v")):
         raise DecodeError("wrong_version", "reply is not a version-1 object")
     ok = obj.get("ok")
     cmd = obj.get("cmd")

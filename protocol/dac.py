@@ -82,7 +82,7 @@ def _unpack(data: bytes, tag: str, n: int) -> list:
         raise DecodeError("malformed", "expected a msgpack array")
     if obj[0] != tag:
         raise DecodeError("wrong_type", f"expected message type {tag!r}, got {obj[0]!r}")
-    if obj[1] != VERSION:
+    if type(obj[1]) is not int or obj[1] != VERSION:
         raise DecodeError("wrong_version", f"version {obj[1]!r}, expected {VERSION}")
     if len(obj) != n:
         raise DecodeError("malformed", f"{len(obj)} fields, expected {n}")

@@ -52,12 +52,19 @@ class ForceVoltageMap:
             if np.any(np.diff(ft) < 0) or ft[0] < 0:
                 raise ConfigError(f"table f2v forces must be >= 0 and non-decreasing, got "
                                   f"{self.forces}")
-            # cap where the force stops increasing (derivative vanishes)
+            # cap where the force stops increasing (derivative vanishes), or at v_max when
+            # that comes first; a cap between two points gets its interpolated point
             inc = np.nonzero(np.diff(ft) > 0)[0]
             last = int(inc[-1]) + 1 if inc.size else 0
-            cap = min(self.v_max, float(vt[last]))
+            cap = min(float(self.v_max), float(vt[last]))
             keep = vt <= cap
+            f_cap = float(np.interp(cap, vt, ft))
             vt, ft = vt[keep], ft[keep]
+            if vt.size and vt[-1] < cap:
+                vt, ft = np.append(vt, cap), np.append(ft, f_cap)
+            if vt.size < 2 or ft[-1] <= 0.0:
+                raise ConfigError(f"table f2v produces no lift below v_max={self.v_max} V "
+                                  f"(volts {self.volts}, forces {self.forces})")
             object.__setattr__(self, "v_max", cap)
             object.__setattr__(self, "_vt", vt)
             object.__setattr__(self, "_ft", ft)
@@ -89,10 +96,14 @@ class ForceVoltageMap:
         if self.kind == "quadratic":
             v = self.v0 + np.sqrt(np.maximum(f, 0.0) / self.gain)
             return np.where(f <= 0.0, 0.0, np.minimum(v, self.v_max))
-        fmax = self._ft[-1]
-        fc = np.clip(f, 0.0, fmax)
-        # invert the monotone table; flat segments map to their lowest voltage
-        v = np.interp(fc, self._ft, self._vt)
+        ft, vt = self._ft, self._vt
+        fc = np.clip(f, 0.0, ft[-1])
+        # segment j: the last table point with ft[j] <= f, so a flat run maps to its highest
+        # voltage and a force just above it continues on the next, increasing segment
+        j = np.clip(np.searchsorted(ft, fc, side="right") - 1, 0, ft.size - 2)
+        df = ft[j + 1] - ft[j]
+        frac = np.where(df > 0.0, (fc - ft[j]) / np.where(df > 0.0, df, 1.0), 0.0)
+        v = vt[j] + frac * (vt[j + 1] - vt[j])
         return np.where(f <= 0.0, 0.0, v)
 
     def scaled(self, factor: float) -> ForceVoltageMap:
@@ -170,8 +181,8 @@ def _map_from_table(sec: Section) -> ForceVoltageMap:
     sec.unknown_keys(["kind", "volts", "forces", "v_max"])
     volts = sec.floats("volts", lo=0.0)
     forces = sec.floats("forces", lo=0.0)
-    if len(volts) != len(forces):
-        raise ConfigError(f"{sec.where}: volts and forces differ in length "
+    if len(volts) != len(forces) or len(volts) < 2:
+        raise ConfigError(f"{sec.where}: volts and forces need the same length >= 2 "
                           f"({len(volts)} vs {len(forces)})")
     return ForceVoltageMap("table", volts=volts, forces=forces,
                            v_max=sec.float("v_max", max(volts), lo=0.0, lo_open=True))

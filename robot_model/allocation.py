@@ -1,7 +1,10 @@
 """Force allocation between [F, tau_x, tau_y] and the four unit forces f_1..f_4 (Supplement).
 
-Module layout (body frame, looking down z): module 1 at (-l_x, -l_y)... as given by the
-standard map A = [[1, 1, 1, 1], [-l_x, l_x, l_x, -l_x], [-l_y, -l_y, l_y, l_y]].
+Standard map A = [[1, 1, 1, 1], [-l_x, l_x, l_x, -l_x], [-l_y, -l_y, l_y, l_y]]. A lift f_i
+along body z at body position (x_i, y_i) gives tau = (y_i f_i, -x_i f_i), so l_x is the
+distance from the body x-axis (|y_i|) and l_y the distance from the body y-axis (|x_i|), and
+the modules sit at (x, y) = 1: (+l_y, -l_x), 2: (+l_y, +l_x), 3: (-l_y, +l_x), 4: (-l_y, -l_x),
+counter-clockwise seen from above, starting front-right. See docs/conventions.md.
 """
 
 from __future__ import annotations

@@ -74,7 +74,7 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
-    r = np.empty(q.shape[:-1] + (3, 3))
+    r = np.empty((*q.shape[:-1], 3, 3))
     r[..., 0, 0] = 1 - 2 * (yy + zz)
     r[..., 0, 1] = 2 * (xy - wz)
     r[..., 0, 2] = 2 * (xz + wy)
@@ -94,7 +94,7 @@ def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
     tr = m00 + m11 + m22
     cand = np.stack((tr, m00, m11, m22), axis=-1)
     k = np.argmax(cand, axis=-1)
-    q = np.empty(r.shape[:-2] + (4,))
+    q = np.empty((*r.shape[:-2], 4))
     # case 0: w largest
     s0 = np.sqrt(np.maximum(1.0 + tr, _EPS)) * 2.0
     c0 = np.stack((0.25 * s0, (r[..., 2, 1] - r[..., 1, 2]) / s0,
@@ -189,14 +189,16 @@ def quat_to_euler_xyz(q: np.ndarray) -> np.ndarray:
     """Vicon Euler XYZ angles (rad) of a quaternion: inverse of `euler_xyz_to_quat`.
 
     b in [-pi/2, pi/2]; at gimbal lock (|b| = pi/2) c is set to 0. (..., 4) -> (..., 3).
+    cos b is taken as hypot(R00, R01), not cos(arcsin R02), which loses half the digits near
+    the lock; below 1e-8 (where a and c alone are lost in rounding) the lock branch is used,
+    so the rotation is reproduced to ~1e-7 everywhere.
     """
     r = quat_to_rotmat(q)
     # R = Rx(a) Ry(b) Rz(c): R[0,2] = sin b, R[1,2] = -sin a cos b, R[2,2] = cos a cos b,
     # R[0,0] = cos b cos c, R[0,1] = -cos b sin c.
-    sb = np.clip(r[..., 0, 2], -1.0, 1.0)
-    b = np.arcsin(sb)
-    cb = np.cos(b)
-    lock = cb < 1e-9
+    cb = np.hypot(r[..., 0, 0], r[..., 0, 1])
+    b = np.arctan2(r[..., 0, 2], cb)
+    lock = cb < 1e-8
     a = np.where(lock, np.arctan2(r[..., 2, 1], r[..., 1, 1]),
                  np.arctan2(-r[..., 1, 2], r[..., 2, 2]))
     c = np.where(lock, 0.0, np.arctan2(-r[..., 0, 1], r[..., 0, 0]))

@@ -5,6 +5,7 @@ Every error names the file, the dotted key and the bad value.
 
 from __future__ import annotations
 
+import builtins
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -24,6 +25,10 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError as exc:
         raise ConfigError(f"{p}: file not found") from exc
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
 
@@ -69,7 +74,7 @@ class Section:
         value = self._raw(key, _REQUIRED if default is None else default)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{self.where}.{key}: expected a number, got {value!r}")
-        x = float(value)
+        x = _as_float(value)
         if not math.isfinite(x):
             raise ConfigError(f"{self.where}.{key}: must be finite, got {value!r}")
         if lo is not None and (x < lo or (lo_open and x == lo)):
@@ -106,8 +111,9 @@ class Section:
             )
         return value
 
-    def floats(self, key: str, n: int | None = None, default: Any = None, *,
-               lo: float | None = None, hi: float | None = None) -> tuple[float, ...]:
+    def floats(self, key: builtins.str, n: builtins.int | None = None, default: Any = None, *,
+               lo: builtins.float | None = None,
+               hi: builtins.float | None = None) -> tuple[builtins.float, ...]:
         value = self._raw(key, _REQUIRED if default is None else default)
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{self.where}.{key}: expected a list of numbers, got {value!r}")
@@ -117,7 +123,8 @@ class Section:
             )
         out = []
         for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            if (isinstance(v, bool) or not isinstance(v, int | float)
+                    or not math.isfinite(_as_float(v))):
                 raise ConfigError(f"{self.where}.{key}[{i}]: expected a finite number, got {v!r}")
             if lo is not None and v < lo:
                 raise ConfigError(f"{self.where}.{key}[{i}]: must be >= {lo}, got {v!r}")
@@ -126,13 +133,21 @@ class Section:
             out.append(float(v))
         return tuple(out)
 
-    def unknown_keys(self, allowed: Sequence[str]) -> None:
+    def unknown_keys(self, allowed: Sequence[builtins.str]) -> None:
         """Refuse keys not in `allowed` (typos must not pass silently)."""
         extra = sorted(set(self.table) - set(allowed))
         if extra:
             raise ConfigError(
                 f"{self.where}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(allowed)}"
             )
+
+
+def _as_float(v: int | float) -> float:
+    """float(v); an integer too large for a double becomes inf (then refused as non-finite)."""
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf
 
 
 class _Required:

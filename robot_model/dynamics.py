@@ -28,7 +28,10 @@ def dynamics(
     """
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    shape = np.broadcast_shapes(
+        x.shape[:-1], u.shape[:-1],
+        *(np.shape(d)[:-1] for d in (f_ext, tau_ext, v_air) if d is not None),
+    )
     v = x[..., 3:6]
     q = x[..., 6:10]
     w = x[..., 10:13]
@@ -36,7 +39,7 @@ def dynamics(
     thrust = u[..., 0]
     m = params.mass
 
-    xd = np.empty(shape + (NX,))
+    xd = np.empty((*shape, NX))
     xd[..., 0:3] = v
     # R [0, 0, F] = F * body z
     bz0 = 2.0 * (qx * qz + qw * qy)

@@ -1,0 +1,342 @@
+"""DAC phase lock (sans-I/O): the DAC's cycle clock on the host clock, and when to send.
+
+Each DacSync (protocol.dac) is stamped on arrival with host monotonic time. The host time at
+which the sync for cycle k arrives is modelled as a line t_k = a + b k: offset and period,
+drift included (the period differs from 1/330 s by the DAC's clock error; 100 ppm is
+330 ns per cycle). The line is fitted by least squares over a sliding window of the most
+recent syncs, with outliers (arrival jitter, e.g. a sync queued behind other traffic)
+rejected by a median-absolute-deviation gate and the fit repeated without them; a sync far
+off the current line is gated before it enters the window.
+
+The amplitudes for cycle k must leave the host `lead` seconds before t_k, where
+lead = transit (sync path + command path) + margin. `due(now, tick_period)` returns k at
+the last tick before t_k - lead, so the command carries the newest amplitudes, and returns
+each cycle at most once; when a tick was late and the ideal moment has passed but the cycle
+is still more than `transit` ahead, it is sent late (counted) rather than skipped.
+
+Phase error: the arrival of each sync minus the line's prediction made before it arrived.
+Late and missed cycles come from the DAC's own counters (deltas since the lock started).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flight_server.scheduler import RingStats
+from protocol.dac import DacSync
+from robot_model.configio import Section
+
+MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class PhaseLockConfig:
+    """Phase-lock settings ([server.phaselock]); times in seconds.
+
+    nominal_period: 1/f_flap. window: syncs in the fit. min_syncs: syncs before `due` may
+    return a cycle. transit: sync one-way + command one-way delay budget. margin: extra
+    time before the cycle start. reject_sigmas / reject_floor: residuals beyond
+    max(reject_sigmas * sigma, reject_floor) are outliers. gate: a sync further than this
+    from the locked line is not admitted; `relock_after` such syncs in a row restart the lock
+    (the DAC restarted or its clock stepped). A sync up to `max_reorder` cycles behind the
+    newest is out of order (ignored); further back, the DAC restarted. lost_timeout: no
+    sync for this long -> lost. max_drift_ppm: a fitted period further than this from
+    nominal is refused (a burst of syncs released together after a stall of the sender
+    must not pass for a fast clock).
+    """
+
+    nominal_period: float = 1.0 / 330.0
+    window: int = 256
+    min_syncs: int = 16
+    transit: float = 0.4e-3
+    margin: float = 0.3e-3
+    reject_sigmas: float = 4.0
+    reject_floor: float = 20e-6
+    gate: float = 0.5e-3
+    relock_after: int = 8
+    max_reorder: int = 8
+    max_drift_ppm: float = 2000.0
+    lost_timeout: float = 0.05
+    stats_window: int = 4096
+
+    @property
+    def lead(self) -> float:
+        return self.transit + self.margin
+
+    @classmethod
+    def from_section(cls, s: Section, flap_frequency: float = 330.0) -> PhaseLockConfig:
+        """From [server.phaselock]; flap_frequency from the actuator config (Hz)."""
+        s.unknown_keys(["window", "min_syncs", "transit_us", "margin_us", "reject_sigmas",
+                        "reject_floor_us", "gate_us", "relock_after", "max_reorder",
+                        "max_drift_ppm", "lost_timeout_ms"])
+        return cls(
+            nominal_period=1.0 / flap_frequency,
+            window=s.int("window", 256, lo=8, hi=4096),
+            min_syncs=s.int("min_syncs", 16, lo=3, hi=4096),
+            transit=s.float("transit_us", 400.0, lo=0.0, hi=1e5) * 1e-6,
+            margin=s.float("margin_us", 300.0, lo=0.0, hi=1e5) * 1e-6,
+            reject_sigmas=s.float("reject_sigmas", 4.0, lo=1.0),
+            reject_floor=s.float("reject_floor_us", 20.0, lo=0.0) * 1e-6,
+            gate=s.float("gate_us", 500.0, lo=1.0) * 1e-6,
+            relock_after=s.int("relock_after", 8, lo=1),
+            max_reorder=s.int("max_reorder", 8, lo=0),
+            max_drift_ppm=s.float("max_drift_ppm", 2000.0, lo=1.0, hi=1e5),
+            lost_timeout=s.float("lost_timeout_ms", 50.0, lo=1.0) * 1e-3,
+        )
+
+
+def robust_line(k: np.ndarray, t: np.ndarray, reject_sigmas: float, reject_floor: float,
+                iterations: int = 2) -> tuple[float, float, np.ndarray]:
+    """Least-squares t = a + b k with MAD outlier rejection.
+
+    k, t: (n,) float arrays (k relative to some reference cycle, t relative to a reference
+    time, for precision). Returns (a, b, inlier mask).
+    """
+    mask = np.ones(k.shape, dtype=bool)
+    a = b = 0.0
+    for it in range(iterations + 1):
+        kk, tt = k[mask], t[mask]
+        km, tm = kk.mean(), tt.mean()
+        dk = kk - km
+        sxx = float(dk @ dk)
+        b = float(dk @ (tt - tm)) / sxx if sxx > 0 else 0.0
+        a = float(tm - b * km)
+        if it == iterations:
+            break
+        r = t - (a + b * k)
+        med = float(np.median(r[mask]))
+        mad = float(np.median(np.abs(r[mask] - med)))
+        thr = max(reject_sigmas * MAD_TO_SIGMA * mad, reject_floor)
+        new = np.abs(r - med) <= thr
+        if new.sum() < 3 or np.array_equal(new, mask):
+            break
+        mask = new
+    return a, b, mask
+
+
+class PhaseLock:
+    """Tracks the DAC cycle clock from syncs and decides which cycle to command when."""
+
+    def __init__(self, cfg: PhaseLockConfig) -> None:
+        self.cfg = cfg
+        n = cfg.window
+        self._k = np.zeros(n, dtype=np.int64)
+        self._t = np.zeros(n)
+        self._n = 0  # samples in the window
+        self._i = 0  # next slot
+        self.phase_err = RingStats(_pow2(cfg.stats_window))
+        self.send_margin = RingStats(_pow2(cfg.stats_window))
+        self.reset_counters()
+        self._restart()
+
+    # -- state ---------------------------------------------------------------------------
+    def reset_counters(self) -> None:
+        self.syncs = 0
+        self.window_outliers = 0
+        self.gated = 0
+        self.duplicates = 0
+        self.out_of_order = 0
+        self.relocks = 0
+        self.refused_fits = 0
+        self.sent = 0
+        self.sent_late = 0
+        self.phase_err.reset()
+        self.send_margin.reset()
+        self._dac_base: DacSync | None = None
+        self._dac_last: DacSync | None = None
+        self._dac_carry: dict[str, int] = {}
+
+    def _restart(self) -> None:
+        self._n = 0
+        self._i = 0
+        self._a = 0.0  # host time of cycle _kref (s)
+        self._b = self.cfg.nominal_period  # period (s)
+        self._kref = 0
+        self._fitted = False
+        self._last_cycle = -1
+        self._last_arrival: float | None = None
+        self._last_sent = -1
+        self._dac_carry = self.dac_counters()  # carry + this lock's deltas
+        self._dac_base = None
+        self._bad: list[float] = []
+        self._gated_run = 0
+        self._refused_run = 0
+
+    @property
+    def locked(self) -> bool:
+        """Enough syncs in the window for `due` to schedule commands."""
+        return self._fitted and self._n >= self.cfg.min_syncs
+
+    @property
+    def period(self) -> float:
+        return self._b
+
+    @property
+    def drift_ppm(self) -> float:
+        """DAC clock rate error seen from the host (ppm, positive: the DAC runs fast)."""
+        return (self.cfg.nominal_period / self._b - 1.0) * 1e6
+
+    def cycle_time(self, k: int) -> float:
+        """Host time (s) at which the sync of cycle k arrives (cycle start + sync transit)."""
+        return self._a + self._b * (k - self._kref)
+
+    def lost(self, now: float) -> bool:
+        """Syncs have been seen and none arrived for `lost_timeout`."""
+        return self._last_arrival is not None and now - self._last_arrival > self.cfg.lost_timeout
+
+    # -- input ---------------------------------------------------------------------------
+    def on_sync(self, sync: DacSync, t_arrival: float) -> None:
+        """Feed one decoded sync, stamped on arrival (host monotonic s)."""
+        self.syncs += 1
+        k = sync.cycle
+        if k == self._last_cycle:
+            self.duplicates += 1
+            return
+        if k < self._last_cycle:
+            if self._last_cycle - k <= self.cfg.max_reorder:
+                self.out_of_order += 1
+                return
+            self.relocks += 1  # the DAC restarted: its cycle count went back
+            self._restart()
+        if self.locked:
+            err = t_arrival - self.cycle_time(k)
+            if abs(err) > self.cfg.gate:
+                self.gated += 1
+                self._bad.append(err)
+                self._gated_run += 1
+                if len(self._bad) > self.cfg.relock_after:
+                    del self._bad[0]
+                if (len(self._bad) >= self.cfg.relock_after and self._is_step()) \
+                        or self._gated_run >= 4 * self.cfg.relock_after:
+                    self.relocks += 1
+                    self._restart()
+                else:
+                    return
+            else:
+                self._bad.clear()
+                self._gated_run = 0
+                self.phase_err.add(abs(err))
+        self._last_arrival = t_arrival
+        self._last_cycle = k
+        if self._dac_base is None:
+            self._dac_base = sync
+        self._dac_last = sync
+        self._k[self._i] = k
+        self._t[self._i] = t_arrival
+        self._i = (self._i + 1) % self.cfg.window
+        self._n = min(self._n + 1, self.cfg.window)
+        if self._n >= 3:
+            self._fit()
+
+    def _is_step(self) -> bool:
+        """The last gated syncs agree on one new offset (a clock step), rather than
+        drifting through the gate as a burst of delayed syncs does."""
+        bad = self._bad
+        return max(bad) - min(bad) <= self.cfg.gate / 2
+
+    def _fit(self) -> None:
+        n = self._n
+        k = self._k[:n] if n < self.cfg.window else self._k
+        t = self._t[:n] if n < self.cfg.window else self._t
+        kref = int(self._last_cycle)
+        tref = float(self._t[(self._i - 1) % self.cfg.window])
+        a, b, mask = robust_line((k - kref).astype(float), t - tref,
+                                 self.cfg.reject_sigmas, self.cfg.reject_floor)
+        self.window_outliers = int(n - mask.sum())
+        nominal = self.cfg.nominal_period
+        if not math.isfinite(b) or abs(b / nominal - 1.0) > self.cfg.max_drift_ppm * 1e-6:
+            self.refused_fits += 1
+            self._refused_run += 1
+            if not self._fitted:
+                self._b = nominal
+            if self._refused_run >= self.cfg.window // 2:  # the window is polluted: start over
+                self.relocks += 1
+                self._restart()
+            return
+        self._refused_run = 0
+        self._kref = kref
+        self._a = tref + a
+        self._b = b
+        self._fitted = True
+
+    # -- output --------------------------------------------------------------------------
+    def due(self, now: float, tick_period: float) -> int | None:
+        """The cycle whose command must be sent at this tick, or None.
+
+        On time: the next cycle whose send moment t_k - lead falls before the next tick.
+        Late: the previous cycle, not yet sent, whose start is still `transit` ahead.
+        A returned cycle is taken as sent (each cycle is returned at most once).
+        """
+        if not self.locked or self.lost(now):
+            return None
+        lead = self.cfg.lead
+        # smallest k with t_k - lead >= now
+        k = self._kref + math.ceil((now + lead - self._a) / self._b)
+        prev = k - 1
+        if (0 <= self._last_sent < prev
+                and self.cycle_time(prev) - now > self.cfg.transit):
+            self._last_sent = prev
+            self.sent += 1
+            self.sent_late += 1
+            self.send_margin.add(self.cycle_time(prev) - now)
+            return prev
+        if k > self._last_sent and self.cycle_time(k) - lead < now + tick_period:
+            self._last_sent = k
+            self.sent += 1
+            self.send_margin.add(self.cycle_time(k) - now)
+            return k
+        return None
+
+    # -- report --------------------------------------------------------------------------
+    def dac_counters(self) -> dict[str, int]:
+        """DAC-side counters since the first sync (summed over DAC restarts)."""
+        c = self._dac_carry
+        out = {key: c.get(key, 0) for key in ("applied", "late", "missed", "watchdog")}
+        if self._dac_base is not None and self._dac_last is not None:
+            b, s = self._dac_base, self._dac_last
+            out["applied"] += s.applied - b.applied
+            out["late"] += s.late - b.late
+            out["missed"] += s.missed - b.missed
+            out["watchdog"] += s.watchdog - b.watchdog
+        return out
+
+    def status(self, now: float) -> dict[str, Any]:
+        """The `dac` block of the status reply (microseconds where named _us)."""
+        p50, p99 = self.phase_err.percentiles((50.0, 99.0))
+        m50, m01 = self.send_margin.percentiles((50.0, 1.0))
+        c = self.dac_counters()
+        return {
+            "locked": self.locked,
+            "lost": self.lost(now),
+            "sent": self.sent,
+            "sent_late": self.sent_late,
+            "late": c["late"],
+            "missed": c["missed"],
+            "applied": c["applied"],
+            "watchdog": c["watchdog"],
+            "phase_err_p50_us": _us(p50),
+            "phase_err_p99_us": _us(p99),
+            "lead_p50_us": _us(m50),
+            "lead_p1_us": _us(m01),
+            "period_us": round(self._b * 1e6, 4),
+            "drift_ppm": round(self.drift_ppm, 2),
+            "syncs": self.syncs,
+            "window_outliers": self.window_outliers,
+            "gated": self.gated,
+            "duplicates": self.duplicates,
+            "out_of_order": self.out_of_order,
+            "relocks": self.relocks,
+            "refused_fits": self.refused_fits,
+        }
+
+
+def _us(x: float) -> float | None:
+    return round(x * 1e6, 1) if math.isfinite(x) else None
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(0, (n - 1).bit_length())

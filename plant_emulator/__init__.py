@@ -1,0 +1,1 @@
+"""The simulated rig: physics, actuators, amplifiers, DAC, disturbances and Vicon feed."""

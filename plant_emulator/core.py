@@ -1,0 +1,441 @@
+"""The plant emulator's sans-I/O core: robot, actuators, DAC, disturbances, ground, Vicon.
+
+Time is host time in seconds, always an argument; randomness comes from the Generator given
+at construction (split into independent streams for Vicon, DAC, disturbances). The rigid body
+is integrated on a fixed grid t0 + n h (h = scenario.substep) with RK4 over
+`robot_model.dynamics`, the stage inputs taken from the exactly propagated actuator filters.
+Discrete events (DAC cycle starts, command arrivals, Vicon captures) are processed at their
+exact times; a capture between grid points interpolates the state. The grid may run up to one
+substep ahead of the core clock `t`: this is causal because every command acts on the forces
+only t_d later (when t_d < h, a change lands at most one substep late).
+
+Actuator chain per module (Supplement, Simulation): the DAC latches V_amp at a cycle start;
+V_sat = min(V_amp, V_max,i); f_sat = f2v_true,i^-1(V_sat) with f2v_true,i the server's
+calibration scaled by (1 + err_i); f_sat enters the Butterworth filter t_d later; the filtered
+forces give [F, tau_x, tau_y] through the standard allocation with the true arms.
+
+Ground: z = 0 is the floor, a unilateral constraint. In contact the robot is held (p_z = 0,
+v_z = 0) while the free vertical acceleration is not upward; Coulomb friction holds it
+horizontally while the horizontal force is within mu N, and the legs hold its attitude while
+|tau| <= N * foot_radius. Touchdown is perfectly inelastic (no bounce). A crash freezes the
+robot where it is.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant_emulator.actuators import ActuatorFilterBank
+from plant_emulator.dac import DacModel
+from plant_emulator.disturbance import DisturbanceProcess
+from plant_emulator.scenario import Scenario
+from plant_emulator.vicon import ViconModel
+from protocol.dac import FLAG_KILL, decode_dac_command, encode_dac_sync
+from protocol.errors import DecodeError
+from robot_model.actuators import ActuatorBank, DacParams
+from robot_model.allocation import standard_map
+from robot_model.attitude import quat_exp, quat_mul
+from robot_model.dynamics import dynamics
+from robot_model.params import RobotParams
+from robot_model.state import make_state
+
+_EPS_T = 1e-12
+
+
+def _tilt_deg(x: np.ndarray) -> float:
+    """Angle (deg) between body z and world z of state x (13,)."""
+    qx, qy = float(x[7]), float(x[8])
+    r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    return math.degrees(math.acos(max(-1.0, min(1.0, r33))))
+
+
+@dataclass(frozen=True)
+class MocapDelivery:
+    """An encoded Vicon datagram due at host time deliver_at (s), with its frame number."""
+
+    deliver_at: float
+    data: bytes
+    frame: int
+
+
+@dataclass(frozen=True)
+class SyncDelivery:
+    """An encoded protocol.dac.DacSync due at host time deliver_at (s)."""
+
+    deliver_at: float
+    data: bytes
+
+
+@dataclass(frozen=True)
+class CrashInfo:
+    """When (host time, s) and why the robot crashed, and its state then (m, m/s, deg)."""
+
+    t: float
+    reason: str  # "hard_impact", "tilted_impact", "tipped_over" or "left_arena"
+    position: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    tilt_deg: float
+    detail: str
+
+    def as_dict(self) -> dict[str, object]:
+        return {"t": self.t, "reason": self.reason, "position": list(self.position),
+                "velocity": list(self.velocity), "tilt_deg": self.tilt_deg,
+                "detail": self.detail}
+
+
+class PlantCore:
+    """The simulated rig. See the module docstring for the model.
+
+    bank: the server's calibration; the true maps are bank.scaled(1 + err_i) from the scenario.
+    x0: initial state (13,), default resting on the floor at the origin. t0: host time (s).
+    """
+
+    def __init__(self, robot: RobotParams, bank: ActuatorBank, dac: DacParams,
+                 scenario: Scenario, rng: np.random.Generator, x0: np.ndarray | None = None,
+                 t0: float = 0.0) -> None:
+        self.scenario = scenario
+        pl = scenario.plant
+        self.params = robot.perturbed(pl.mass_scale, pl.inertia_scale, pl.arm_scale)
+        self.calibration = bank
+        self.true_bank = bank.scaled(tuple(1.0 + e for e in scenario.actuator.mapping_error))
+        self.v_max = bank.v_max
+        self.dac_params = dac
+        self.h = scenario.substep
+        self.delay = scenario.actuator.delay
+        self._alloc = standard_map(self.params.arm_x, self.params.arm_y)
+        g = scenario.ground
+        self._arena = (g.arena_min, g.arena_max)
+        r_vicon, r_dac, r_dist = rng.spawn(3)
+        self._rng_vicon = r_vicon
+        self._rng_dac = r_dac
+        self.t0 = float(t0)
+        self.t = float(t0)
+        self.dac = DacModel(scenario.dac, dac.period, dac.v_limit, t0)
+        self.vicon = ViconModel(scenario.vicon, t0, r_vicon)
+        self.disturbance = DisturbanceProcess(scenario.disturbance, scenario.wind, r_dist)
+        self.filters = ActuatorFilterBank(scenario.actuator.omega_c, t0)
+        self.filters.precompute(0.5 * self.h)
+        # split a step at input changes when the filter settles within a fraction of a step
+        self._split = scenario.actuator.omega_c * self.h > 1.0
+        x = make_state() if x0 is None else np.array(x0, dtype=float)
+        x[6:10] /= np.linalg.norm(x[6:10])
+        self._x = x
+        self._x_prev = x.copy()
+        self._tp = float(t0)
+        self._tp_prev = float(t0)
+        self._n = 0
+        self.contact = bool(x[2] <= 1e-9 and x[5] <= 0.0)
+        if self.contact:
+            self._x[2] = 0.0
+            self._x[5] = 0.0
+        self.forces = np.zeros(4)  # filtered (and delayed) lift per module, N
+        self.f_sat = np.zeros(4)  # saturated lift per module at the latest latch, N
+        self.wrench = np.zeros(3)  # applied [F, tau_x, tau_y], N and N m
+        self.crash: CrashInfo | None = None
+        self._heap: list[tuple[float, int, MocapDelivery | SyncDelivery]] = []
+        self._seq = 0
+        self._inbox: deque[tuple[float, bytes]] = deque()
+        self.bad_commands: dict[str, int] = {}
+        self.events: list[dict[str, object]] = []
+        self.takeoffs = 0
+        self.touchdowns = 0
+        self._n_trips = 0
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def x(self) -> np.ndarray:
+        """True state (13,) at the core time t."""
+        return self.state_at(self.t)
+
+    @property
+    def amplitudes(self) -> np.ndarray:
+        """Amplitudes (V) the DAC drives now, (4,)."""
+        return self.dac.amplitudes
+
+    @property
+    def f_ext(self) -> np.ndarray:
+        return self.disturbance.f_ext
+
+    @property
+    def tau_ext(self) -> np.ndarray:
+        return self.disturbance.tau_ext
+
+    @property
+    def v_air(self) -> np.ndarray:
+        return self.disturbance.v_air
+
+    @property
+    def substeps(self) -> int:
+        return self._n
+
+    def next_event_time(self) -> float:
+        """Earliest host time (s) at which an output can become due."""
+        return min(self.next_source_time(), self.next_output_time())
+
+    def next_source_time(self) -> float:
+        """Host time (s) of the next event that creates outputs (cycle start or capture)."""
+        return min(self.dac.next_cycle_time, self.vicon.next_capture_time)
+
+    def next_output_time(self) -> float:
+        """deliver_at (s) of the earliest output already created, inf if none."""
+        return self._heap[0][0] if self._heap else math.inf
+
+    # ---------------------------------------------------------------- inputs
+    def receive_command(self, data: bytes, now: float) -> None:
+        """A DAC command datagram arrives at host time now (s). Bad ones are counted."""
+        self._inbox.append((max(float(now), self.t), data))
+
+    def _process_command(self, t: float, data: bytes) -> None:
+        try:
+            cmd = decode_dac_command(data)
+        except DecodeError as exc:
+            self.bad_commands[exc.reason] = self.bad_commands.get(exc.reason, 0) + 1
+            return
+        changed = self.dac.on_command(cmd, t)
+        if cmd.flags & FLAG_KILL and self.dac.state == "killed":
+            self.events.append({"t": t, "kind": "kill", "seq": cmd.seq})
+        if changed:
+            self._latch(t)
+
+    def _latch(self, t: float) -> None:
+        v = np.minimum(self.dac.amplitudes, self.v_max)
+        self.f_sat = self.true_bank.forces(v)
+        self.filters.schedule(t + self.delay, self.f_sat)
+
+    # ---------------------------------------------------------------- time
+    def advance(self, until: float) -> list[MocapDelivery | SyncDelivery]:
+        """Integrate to host time `until` (s); return outputs due in (previous until, until]."""
+        until = float(until)
+        if until <= self.t:
+            return []
+        dac = self.dac
+        vicon = self.vicon
+        inbox = self._inbox
+        while True:
+            t_cyc = dac.next_cycle_time
+            t_cap = vicon.next_capture_time
+            t_in = inbox[0][0] if inbox else math.inf
+            if t_in <= t_cyc and t_in <= t_cap and t_in <= until:
+                self._physics_to(t_in)
+                _, data = inbox.popleft()
+                self._process_command(t_in, data)
+            elif t_cyc <= t_cap and t_cyc <= until:
+                self._physics_to(t_cyc)
+                self._cycle()
+            elif t_cap <= until:
+                self._physics_to(t_cap)
+                xc = self.state_at(t_cap)
+                for when, data, frame in vicon.capture(xc[0:3], xc[6:10], self._rng_vicon):
+                    self._push(MocapDelivery(when, data, frame))
+            else:
+                break
+        self._physics_to(until)
+        self.t = until
+        out: list[MocapDelivery | SyncDelivery] = []
+        heap = self._heap
+        while heap and heap[0][0] <= until:
+            out.append(heapq.heappop(heap)[2])
+        return out
+
+    def _push(self, item: MocapDelivery | SyncDelivery) -> None:
+        self._seq += 1
+        heapq.heappush(self._heap, (item.deliver_at, self._seq, item))
+
+    def _cycle(self) -> None:
+        dac = self.dac
+        k, t_k, changed = dac.start_cycle()
+        if changed:
+            self._latch(t_k)
+        if len(dac.trips) != self._n_trips:
+            self._n_trips = len(dac.trips)
+            self.events.append({"t": t_k, "kind": "watchdog_trip", "cycle": k})
+        sc = self.scenario.dac
+        lat = sc.sync_latency
+        if sc.sync_jitter > 0.0:
+            lat = max(0.0, lat + sc.sync_jitter * float(self._rng_dac.standard_normal()))
+        self._push(SyncDelivery(t_k + lat, encode_dac_sync(dac.sync_message(k))))
+
+    def state_at(self, t: float) -> np.ndarray:
+        """True state (13,) at host time t within the last substep (interpolated)."""
+        if t >= self._tp - _EPS_T or self._tp <= self._tp_prev:
+            return self._x.copy()
+        h = self._tp - self._tp_prev
+        s = (t - self._tp_prev) / h
+        if s <= 0.0:
+            return self._x_prev.copy()
+        a, b = self._x_prev, self._x
+        out = a + s * (b - a)
+        # cubic Hermite for position (uses the velocities as end slopes)
+        s2, s3 = s * s, s * s * s
+        h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
+        h01, h11 = -2 * s3 + 3 * s2, s3 - s2
+        out[0:3] = h00 * a[0:3] + h10 * h * a[3:6] + h01 * b[0:3] + h11 * h * b[3:6]
+        # attitude: integrate the linearly interpolated body rate from the start of the step
+        tau = s * h
+        w0, w1 = a[10:13], b[10:13]
+        rot = w0 * tau + (w1 - w0) * (tau * tau / (2.0 * h))
+        out[6:10] = quat_mul(a[6:10], quat_exp(rot))
+        return out
+
+    def _physics_to(self, t: float) -> None:
+        while self._tp < t - _EPS_T:
+            self._substep()
+
+    def _substep(self) -> None:
+        t = self._tp
+        t1 = self.t0 + (self._n + 1) * self.h
+        x = self._x
+        if self.crash is None:
+            xn = x
+            ts = self.filters.next_change_time()
+            if self._split and t < ts < t1:
+                # a filter much faster than the step is a near-discontinuity: step to it
+                xn = self._rk4(xn, t, ts)
+                t = ts
+            xn = self._rk4(xn, t, t1)
+        else:
+            self.forces = self.filters.advance_to(t1).copy()
+            self.wrench = self._alloc @ self.forces
+            xn = x
+        self.disturbance.step(t1 - self._tp)
+        self._x_prev = x
+        self._tp_prev = self._tp
+        self._x = xn
+        self._tp = t1
+        self._n += 1
+
+    def _rk4(self, x: np.ndarray, t: float, t1: float) -> np.ndarray:
+        """One RK4 step from t to t1 with the stage inputs from the exact filter."""
+        h = t1 - t
+        filt = self.filters
+        alloc = self._alloc
+        u0 = alloc @ self.forces
+        um = alloc @ filt.advance_to(t + 0.5 * h)
+        f1 = filt.advance_to(t1).copy()
+        u1 = alloc @ f1
+        dist = self.disturbance
+        fe, te, va = dist.f_ext, dist.tau_ext, dist.v_air
+        p = self.params
+        k1 = dynamics(x, u0, p, fe, te, va)
+        k2 = dynamics(x + (0.5 * h) * k1, um, p, fe, te, va)
+        k3 = dynamics(x + (0.5 * h) * k2, um, p, fe, te, va)
+        k4 = dynamics(x + h * k3, u1, p, fe, te, va)
+        xn = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        xn[6:10] /= math.sqrt(float(xn[6:10] @ xn[6:10]))
+        self.forces = f1
+        self.wrench = u1
+        xn = self._ground(x, xn, k1, u0, te, t1, h)
+        self._check_arena(xn, t1)
+        return xn
+
+    # ---------------------------------------------------------------- ground and crashes
+    def _ground(self, x: np.ndarray, xn: np.ndarray, k1: np.ndarray, u0: np.ndarray,
+                te: np.ndarray, t1: float, h: float) -> np.ndarray:
+        g = self.scenario.ground
+        m = self.params.mass
+        if self.contact:
+            acc = k1[3:6]
+            if acc[2] > 0.0:
+                self.contact = False
+                self.takeoffs += 1
+                self.events.append({"t": t1, "kind": "takeoff"})
+                if xn[2] < 0.0:
+                    xn[2] = 0.0
+                return xn
+            normal = -m * float(acc[2])
+            xn[2] = 0.0
+            xn[5] = 0.0
+            vh = x[3:5]
+            fh = m * acc[0:2]
+            speed = math.hypot(float(vh[0]), float(vh[1]))
+            fmag = math.hypot(float(fh[0]), float(fh[1]))
+            fric = g.friction * normal
+            if speed < 1e-6 and fmag <= fric:
+                xn[0:2] = x[0:2]
+                xn[3:5] = 0.0
+            else:
+                d = vh / speed if speed >= 1e-6 else fh / fmag
+                vnew = vh + (fh - fric * d) * (h / m)
+                if float(vnew @ d) < 0.0 and fmag <= fric:
+                    vnew = np.zeros(2)
+                xn[3:5] = vnew
+                xn[0:2] = x[0:2] + 0.5 * (vh + vnew) * h
+            tau = u0[1:3] + te[0:2]
+            if math.hypot(float(tau[0]), float(tau[1])) <= normal * g.foot_radius:
+                xn[6:10] = x[6:10]
+                xn[10:13] = 0.0
+            tilt = _tilt_deg(xn)
+            if tilt > g.crash_tilt_deg:
+                self._crash(t1, "tipped_over", xn, tilt, "tipped over while on the floor")
+            return xn
+        if xn[2] < 0.0:
+            vz = float(xn[5])
+            tilt = _tilt_deg(xn)
+            speed = max(0.0, -vz)
+            xn[2] = 0.0
+            self.contact = True
+            self.touchdowns += 1
+            self.events.append({"t": t1, "kind": "touchdown", "speed": speed, "tilt_deg": tilt})
+            if speed > g.crash_speed:
+                self._crash(t1, "hard_impact", xn, tilt,
+                            f"touchdown at {speed:.2f} m/s > {g.crash_speed} m/s")
+            elif tilt > g.crash_tilt_deg:
+                self._crash(t1, "tilted_impact", xn, tilt,
+                            f"touchdown tilted {tilt:.1f} deg > {g.crash_tilt_deg} deg")
+            xn[5] = 0.0
+            xn[10:13] = 0.0
+        return xn
+
+    def _check_arena(self, xn: np.ndarray, t1: float) -> None:
+        if self.crash is not None:
+            return
+        lo, hi = self._arena
+        x, y, z = float(xn[0]), float(xn[1]), float(xn[2])
+        if (lo[0] <= x <= hi[0]) and (lo[1] <= y <= hi[1]) and (lo[2] <= z <= hi[2]):
+            return
+        p = xn[0:3]
+        self._crash(t1, "left_arena", xn, _tilt_deg(xn),
+                    f"position {np.round(p, 3).tolist()} m outside the arena")
+        np.clip(p, np.asarray(lo), np.asarray(hi), out=p)
+
+    def _crash(self, t: float, reason: str, xn: np.ndarray, tilt: float, detail: str) -> None:
+        if self.crash is not None:
+            return
+        self.crash = CrashInfo(t, reason, (float(xn[0]), float(xn[1]), float(xn[2])),
+                               (float(xn[3]), float(xn[4]), float(xn[5])), tilt, detail)
+        self.events.append({"t": t, "kind": "crash", "reason": reason, "detail": detail})
+        xn[3:6] = 0.0
+        xn[10:13] = 0.0
+
+    # ---------------------------------------------------------------- reporting
+    def drain_events(self) -> list[dict[str, object]]:
+        """Events since the last call (takeoff, touchdown, watchdog_trip, kill, crash)."""
+        ev, self.events = self.events, []
+        return ev
+
+    def summary(self) -> dict[str, object]:
+        """Counters for the summary JSON."""
+        v = self.vicon.counters
+        d = self.dac.counters
+        return {
+            "scenario": self.scenario.name,
+            "sim_time": self.t - self.t0,
+            "substeps": self._n,
+            "vicon": {"frames": v.frames, "sent": v.sent, "dropped": v.dropped,
+                      "duplicated": v.duplicated, "reordered": v.reordered,
+                      "stalls": v.stalls, "stalled_frames": v.stalled_frames},
+            "dac": {"cycles": d.cycles, "commands": d.commands, "applied": d.applied,
+                    "late": d.late, "missed": d.missed, "too_early": d.too_early,
+                    "superseded": d.superseded, "ignored_killed": d.ignored_killed,
+                    "kills": d.kills, "bad": dict(self.bad_commands), "state": self.dac.state},
+            "watchdog": {"trips": len(self.dac.trips),
+                         "events": [tr.as_dict() for tr in self.dac.trips]},
+            "takeoffs": self.takeoffs,
+            "touchdowns": self.touchdowns,
+            "crash": None if self.crash is None else self.crash.as_dict(),
+        }

@@ -1,0 +1,318 @@
+"""Scenarios: every imperfection of the simulated rig, one TOML file each (configs/scenarios/).
+
+A scenario file may start with `extends = "nominal"` (a name in the same folder or a path
+relative to the file); its tables are merged key by key over the parent's. After merging every
+key below is required, so each value of a flown scenario stands in a file with its reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from robot_model.configio import ConfigError, Section, load_toml
+
+DEFAULT_SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+
+
+@dataclass(frozen=True)
+class ActuatorScenario:
+    """Per-module actuator chain after the DAC (Supplement, Simulation).
+
+    cutoff_hz: Butterworth cut-off f_c (Hz), omega_c = 2 pi f_c.
+    delay: transport delay t_d (s) between the DAC latch and the filtered lift.
+    mapping_error: err_i (dimensionless); the true lift map is (1 + err_i) x the calibration.
+    """
+
+    cutoff_hz: float
+    delay: float
+    mapping_error: tuple[float, float, float, float]
+
+    @property
+    def omega_c(self) -> float:
+        """rad/s."""
+        return 2.0 * math.pi * self.cutoff_hz
+
+
+@dataclass(frozen=True)
+class DacScenario:
+    """The DAC: its clock and its command handling.
+
+    DAC time = clock_offset + (1 + drift_ppm 1e-6) * host time (s). sync_latency and
+    sync_jitter (s, mean and standard deviation) delay each sync message. watchdog_timeout (s):
+    no valid command for this long trips the watchdog; watchdog_ramp (s): amplitudes then fall
+    linearly to zero over this time. max_lead_cycles: commands for cycles further ahead are
+    refused.
+    """
+
+    clock_offset: float
+    drift_ppm: float
+    sync_latency: float
+    sync_jitter: float
+    watchdog_timeout: float
+    watchdog_ramp: float
+    max_lead_cycles: int
+
+
+@dataclass(frozen=True)
+class ViconScenario:
+    """The motion-capture feed.
+
+    rate_hz: camera frame rate. latency (s): capture to datagram departure; jitter (s, std)
+    added per frame. burst_rate (1/s): rate of communication stalls; burst_duration (s, mean of
+    an exponential): frames captured during a stall leave together at its end, burst_spacing
+    (s) apart. drop, duplicate, reorder: per-frame probabilities; a duplicate follows its
+    original after duplicate_delay (s); a reordered frame is held back by reorder_delay (s).
+    position_noise (m) and attitude_noise (rad): white Gaussian, per axis. object_name: the
+    robot's rigid body. second_body: name of a second, static rigid body ("" for none) at
+    second_body_position (m), placed before the robot in the packet if second_body_first.
+    frame_start: first frame number.
+    """
+
+    rate_hz: float
+    latency: float
+    jitter: float
+    burst_rate: float
+    burst_duration: float
+    burst_spacing: float
+    drop: float
+    duplicate: float
+    duplicate_delay: float
+    reorder: float
+    reorder_delay: float
+    position_noise: float
+    attitude_noise: float
+    object_name: str
+    second_body: str
+    second_body_position: tuple[float, float, float]
+    second_body_first: bool
+    frame_start: int
+
+
+@dataclass(frozen=True)
+class DisturbanceScenario:
+    """Bounded random walks (reflected at +-max), per axis.
+
+    force_sigma (N/sqrt(s)), force_max (N): F_ext in the world frame.
+    torque_sigma (N m/sqrt(s)), torque_max (N m): tau_ext in the body frame.
+    """
+
+    force_sigma: tuple[float, float, float]
+    force_max: tuple[float, float, float]
+    torque_sigma: tuple[float, float, float]
+    torque_max: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class WindScenario:
+    """Air velocity v_air (world frame) acting through the translational drag.
+
+    speed (m/s) from azimuth_deg (direction the air moves to, from world x towards y) and
+    elevation_deg; gusts: Ornstein-Uhlenbeck per axis with std gust_std (m/s) and correlation
+    time gust_tau (s).
+    """
+
+    speed: float
+    azimuth_deg: float
+    elevation_deg: float
+    gust_std: float
+    gust_tau: float
+
+
+@dataclass(frozen=True)
+class PlantScenario:
+    """Perturbation of the true plant against Table S1 (scale factors)."""
+
+    mass_scale: float
+    inertia_scale: float
+    arm_scale: float
+
+
+@dataclass(frozen=True)
+class GroundScenario:
+    """Floor (z = 0) and arena.
+
+    friction: Coulomb coefficient. foot_radius (m): lever of the legs; the legs hold the
+    attitude while |tau| <= N * foot_radius. crash_speed (m/s): touchdown speed above which the
+    impact is a crash; crash_tilt_deg: touchdown tilt above which it is a crash. arena_min,
+    arena_max (m): leaving this box is a crash.
+    """
+
+    friction: float
+    foot_radius: float
+    crash_speed: float
+    crash_tilt_deg: float
+    arena_min: tuple[float, float, float]
+    arena_max: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Every imperfection of one scenario. substep: physics step (s)."""
+
+    name: str
+    description: str
+    substep: float
+    actuator: ActuatorScenario
+    dac: DacScenario
+    vicon: ViconScenario
+    disturbance: DisturbanceScenario
+    wind: WindScenario
+    plant: PlantScenario
+    ground: GroundScenario
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _resolve(name_or_path: str, base_dir: Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or "/" in name_or_path:
+        return p if p.is_absolute() else (base_dir / p)
+    return base_dir / f"{name_or_path}.toml"
+
+
+def _load_merged(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    path = path.resolve()
+    if path in seen:
+        chain = " -> ".join(str(s.name) for s in (*seen, path))
+        raise ConfigError(f"{path}: circular extends: {chain}")
+    data = load_toml(path)
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}.extends: expected a scenario name, got {parent!r}")
+    base = _load_merged(_resolve(parent, path.parent), (*seen, path))
+    base.pop("name", None)
+    base.pop("description", None)
+    return _merge(base, data)
+
+
+def _probability(sec: Section, key: str) -> float:
+    return sec.float(key, lo=0.0, hi=1.0)
+
+
+def _three(sec: Section, key: str, lo: float | None = None) -> tuple[float, float, float]:
+    v = sec.floats(key, 3, lo=lo)
+    return (v[0], v[1], v[2])
+
+
+def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
+    """Validate a merged scenario table; errors name the key and value."""
+    root = Section(data, where)
+    root.unknown_keys(["name", "description", "sim", "actuator", "dac", "vicon", "disturbance",
+                       "wind", "plant", "ground"])
+    sim = root.sub("sim")
+    sim.unknown_keys(["substep"])
+    a = root.sub("actuator")
+    a.unknown_keys(["cutoff_hz", "delay", "mapping_error"])
+    me = a.floats("mapping_error", 4, lo=-0.9, hi=2.0)
+    d = root.sub("dac")
+    d.unknown_keys(["clock_offset", "drift_ppm", "sync_latency", "sync_jitter",
+                    "watchdog_timeout", "watchdog_ramp", "max_lead_cycles"])
+    v = root.sub("vicon")
+    v.unknown_keys(["rate_hz", "latency", "jitter", "burst_rate", "burst_duration",
+                    "burst_spacing", "drop", "duplicate", "duplicate_delay", "reorder",
+                    "reorder_delay", "position_noise", "attitude_noise", "object_name",
+                    "second_body", "second_body_position", "second_body_first", "frame_start"])
+    di = root.sub("disturbance")
+    di.unknown_keys(["force_sigma", "force_max", "torque_sigma", "torque_max"])
+    w = root.sub("wind")
+    w.unknown_keys(["speed", "azimuth_deg", "elevation_deg", "gust_std", "gust_tau"])
+    pl = root.sub("plant")
+    pl.unknown_keys(["mass_scale", "inertia_scale", "arm_scale"])
+    g = root.sub("ground")
+    g.unknown_keys(["friction", "foot_radius", "crash_speed", "crash_tilt_deg", "arena_min",
+                    "arena_max"])
+    sc = Scenario(
+        name=root.str("name"),
+        description=root.str("description", ""),
+        substep=sim.float("substep", lo=1e-5, hi=0.002),
+        actuator=ActuatorScenario(
+            cutoff_hz=a.float("cutoff_hz", lo=1.0, hi=1.0e4),
+            delay=a.float("delay", lo=0.0, hi=0.1),
+            mapping_error=(me[0], me[1], me[2], me[3]),
+        ),
+        dac=DacScenario(
+            clock_offset=d.float("clock_offset", lo=0.0),
+            drift_ppm=d.float("drift_ppm", lo=-1000.0, hi=1000.0),
+            sync_latency=d.float("sync_latency", lo=0.0, hi=0.1),
+            sync_jitter=d.float("sync_jitter", lo=0.0, hi=0.01),
+            watchdog_timeout=d.float("watchdog_timeout", lo=0.001, lo_open=False, hi=10.0),
+            watchdog_ramp=d.float("watchdog_ramp", lo=0.0, hi=10.0),
+            max_lead_cycles=d.int("max_lead_cycles", lo=1, hi=100000),
+        ),
+        vicon=ViconScenario(
+            rate_hz=v.float("rate_hz", lo=1.0, hi=5000.0),
+            latency=v.float("latency", lo=0.0, hi=1.0),
+            jitter=v.float("jitter", lo=0.0, hi=0.01),
+            burst_rate=v.float("burst_rate", lo=0.0, hi=100.0),
+            burst_duration=v.float("burst_duration", lo=0.0, hi=1.0),
+            burst_spacing=v.float("burst_spacing", lo=0.0, hi=0.01),
+            drop=_probability(v, "drop"),
+            duplicate=_probability(v, "duplicate"),
+            duplicate_delay=v.float("duplicate_delay", lo=0.0, hi=0.1),
+            reorder=_probability(v, "reorder"),
+            reorder_delay=v.float("reorder_delay", lo=0.0, hi=0.1),
+            position_noise=v.float("position_noise", lo=0.0, hi=0.1),
+            attitude_noise=v.float("attitude_noise", lo=0.0, hi=0.5),
+            object_name=v.str("object_name"),
+            second_body=v.str("second_body"),
+            second_body_position=_three(v, "second_body_position"),
+            second_body_first=v.bool("second_body_first"),
+            frame_start=v.int("frame_start", lo=0, hi=2**31),
+        ),
+        disturbance=DisturbanceScenario(
+            force_sigma=_three(di, "force_sigma", lo=0.0),
+            force_max=_three(di, "force_max", lo=0.0),
+            torque_sigma=_three(di, "torque_sigma", lo=0.0),
+            torque_max=_three(di, "torque_max", lo=0.0),
+        ),
+        wind=WindScenario(
+            speed=w.float("speed", lo=0.0, hi=20.0),
+            azimuth_deg=w.float("azimuth_deg", lo=-360.0, hi=360.0),
+            elevation_deg=w.float("elevation_deg", lo=-90.0, hi=90.0),
+            gust_std=w.float("gust_std", lo=0.0, hi=10.0),
+            gust_tau=w.float("gust_tau", lo=1e-3, hi=100.0),
+        ),
+        plant=PlantScenario(
+            mass_scale=pl.float("mass_scale", lo=0.5, hi=2.0),
+            inertia_scale=pl.float("inertia_scale", lo=0.5, hi=2.0),
+            arm_scale=pl.float("arm_scale", lo=0.5, hi=2.0),
+        ),
+        ground=GroundScenario(
+            friction=g.float("friction", lo=0.0, hi=5.0),
+            foot_radius=g.float("foot_radius", lo=0.0, hi=0.1),
+            crash_speed=g.float("crash_speed", lo=0.0, lo_open=True, hi=100.0),
+            crash_tilt_deg=g.float("crash_tilt_deg", lo=0.0, lo_open=True, hi=180.0),
+            arena_min=_three(g, "arena_min"),
+            arena_max=_three(g, "arena_max"),
+        ),
+    )
+    if any(lo >= hi for lo, hi in zip(sc.ground.arena_min, sc.ground.arena_max, strict=True)):
+        raise ConfigError(f"{where}.ground: arena_min must be below arena_max, got "
+                          f"{sc.ground.arena_min} / {sc.ground.arena_max}")
+    if sc.ground.arena_min[2] > 0.0:
+        raise ConfigError(f"{where}.ground.arena_min: z must be <= 0 (the floor), got "
+                          f"{sc.ground.arena_min[2]}")
+    if sc.vicon.latency < 4.0 * sc.vicon.jitter:
+        raise ConfigError(f"{where}.vicon: latency {sc.vicon.latency} must be at least 4 x "
+                          f"jitter {sc.vicon.jitter} (frames cannot leave before capture)")
+    return sc
+
+
+def load_scenario(name_or_path: str, scenarios_dir: Path = DEFAULT_SCENARIOS_DIR) -> Scenario:
+    """Load a scenario by name (a file in `scenarios_dir`) or by path, resolving `extends`."""
+    path = _resolve(name_or_path, Path(scenarios_dir))
+    data = _load_merged(path)
+    return scenario_from_dict(data, str(path))

@@ -1,0 +1,276 @@
+"""Real-time shell: runs a PlantCore against the wall clock and speaks UDP.
+
+Every output of the core has an absolute host time (CLOCK_MONOTONIC); the shell sleeps until
+the earliest one with a timerfd armed `timer_lead` early (uvloop's own timers round to
+milliseconds), spins the rest, advances the core to the current time and sends what is due.
+Deadlines come from the core, never from accumulated sleeps, so the schedule cannot drift.
+DAC commands are stamped with the monotonic clock when read and handed to the core.
+"""
+
+from __future__ import annotations
+
+import array
+import asyncio
+import ctypes
+import ctypes.util
+import gc
+import json
+import os
+import signal
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant_emulator.config import ShellConfig
+from plant_emulator.core import MocapDelivery, PlantCore
+from plant_emulator.truth import TruthWriter
+
+_CLOCK_MONOTONIC = 1
+_TFD_NONBLOCK = 0o4000
+_TFD_CLOEXEC = 0o2000000
+_TFD_TIMER_ABSTIME = 1
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+class TimerFd:
+    """An absolute CLOCK_MONOTONIC timerfd (Linux), or None where unavailable."""
+
+    def __init__(self) -> None:
+        name = ctypes.util.find_library("c") or "libc.so.6"
+        self._libc = ctypes.CDLL(name, use_errno=True)
+        fd = self._libc.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
+        if fd < 0:
+            raise OSError(ctypes.get_errno(), "timerfd_create failed")
+        self.fd = int(fd)
+        self._spec = _Itimerspec()
+
+    def arm(self, t: float) -> None:
+        """Fire at monotonic time t (s)."""
+        sec = int(t)
+        self._spec.it_value.tv_sec = sec
+        self._spec.it_value.tv_nsec = max(1, int((t - sec) * 1e9))
+        if self._libc.timerfd_settime(self.fd, _TFD_TIMER_ABSTIME, ctypes.byref(self._spec),
+                                      None) != 0:
+            raise OSError(ctypes.get_errno(), "timerfd_settime failed")
+
+    def clear(self) -> None:
+        try:
+            os.read(self.fd, 8)
+        except BlockingIOError:
+            pass
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+@dataclass
+class ShellStats:
+    mocap_sent: int = 0
+    sync_sent: int = 0
+    send_errors: int = 0
+    commands_received: int = 0
+    wakeups: int = 0
+
+
+def _percentiles_us(a: array.array) -> dict[str, float | None]:
+    if len(a) == 0:
+        return {"p50": None, "p99": None, "p999": None, "max": None}
+    x = np.frombuffer(a, dtype=float) * 1e6
+    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
+            "p999": float(np.percentile(x, 99.9)), "max": float(np.max(x))}
+
+
+class EmulatorShell:
+    """Owns the sockets, the timer and the truth log around one PlantCore."""
+
+    def __init__(self, core: PlantCore, cfg: ShellConfig, mocap: tuple[str, int],
+                 dac_command: tuple[str, int], dac_sync: tuple[str, int],
+                 truth: TruthWriter | None = None, summary_path: Path | None = None,
+                 extra_summary: dict[str, Any] | None = None) -> None:
+        self.core = core
+        self.cfg = cfg
+        self.mocap_addr = mocap
+        self.sync_addr = dac_sync
+        self.truth = truth
+        self.summary_path = summary_path
+        self.extra = dict(extra_summary or {})
+        self.stats = ShellStats()
+        self.lateness = array.array("d")
+        self.busy = 0.0
+        self._stop = False
+        self.out_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.out_sock.setblocking(False)
+        self.in_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.in_sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.in_sock.bind(dac_command)
+        self.in_sock.setblocking(False)
+        try:
+            self.timer: TimerFd | None = TimerFd()
+        except (OSError, AttributeError):
+            self.timer = None
+        self._wake: asyncio.Future[None] | None = None
+
+    def stop(self) -> None:
+        self._stop = True
+        if self._wake is not None and not self._wake.done():
+            self._wake.set_result(None)
+
+    def _on_command(self) -> None:
+        sock = self.in_sock
+        while True:
+            try:
+                data = sock.recv(2048)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self.stats.commands_received += 1
+            self.core.receive_command(data, time.monotonic())
+
+    def _on_timer(self) -> None:
+        assert self.timer is not None
+        self.timer.clear()
+        if self._wake is not None and not self._wake.done():
+            self._wake.set_result(None)
+
+    async def _sleep_until(self, loop: asyncio.AbstractEventLoop, deadline: float,
+                           precise: bool) -> None:
+        """Sleep to deadline; spin the last `timer_lead` only when `precise`."""
+        lead = self.cfg.timer_lead if precise else 0.0
+        if deadline - time.monotonic() > lead:
+            if self.timer is not None:
+                self._wake = loop.create_future()
+                self.timer.arm(deadline - lead)
+                await self._wake
+                self._wake = None
+            else:
+                await asyncio.sleep(max(0.0, deadline - lead - time.monotonic()))
+        if precise:
+            self._on_command()  # read what arrived before spinning
+            while not self._stop and time.monotonic() < deadline:
+                pass
+
+    def _send(self, outs: list[Any]) -> None:
+        sock = self.out_sock
+        for o in outs:
+            dest = self.mocap_addr if isinstance(o, MocapDelivery) else self.sync_addr
+            try:
+                sock.sendto(o.data, dest)
+            except OSError:
+                self.stats.send_errors += 1
+                continue
+            if isinstance(o, MocapDelivery):
+                self.stats.mocap_sent += 1
+            else:
+                self.stats.sync_sent += 1
+            self.lateness.append(time.monotonic() - o.deliver_at)
+
+    async def run(self, duration: float | None = None) -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        loop.add_reader(self.in_sock.fileno(), self._on_command)
+        if self.timer is not None:
+            loop.add_reader(self.timer.fd, self._on_timer)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self.stop)
+            except (NotImplementedError, RuntimeError):
+                pass
+        if self.cfg.gc_freeze:
+            gc.collect()
+            gc.freeze()
+        core = self.core
+        wall0 = time.monotonic()
+        cpu0 = time.process_time()
+        sim0 = core.t
+        truth_dt = 1.0 / self.cfg.truth_rate_hz
+        next_truth = core.t
+        next_flush = wall0 + self.cfg.truth_flush_interval
+        end = None if duration is None else wall0 + duration
+        try:
+            while not self._stop:
+                now = time.monotonic()
+                # outputs already created are sent on time (timer + spin); events that create
+                # outputs (cycle starts, captures) only need a timer wake: their outputs leave
+                # later (latency) and get their own precise wake
+                t_out = core.next_output_time()
+                t_src = min(core.next_source_time(), now + self.cfg.max_wake_interval)
+                if end is not None:
+                    t_src = min(t_src, end)
+                if t_out <= t_src:
+                    await self._sleep_until(loop, t_out, precise=True)
+                else:
+                    await self._sleep_until(loop, t_src, precise=False)
+                if self._stop:
+                    break
+                b0 = time.perf_counter()
+                now = time.monotonic()
+                self.stats.wakeups += 1
+                truth = self.truth
+                while truth is not None and next_truth <= now:
+                    if next_truth > core.t:
+                        self._send(core.advance(next_truth))
+                    truth.sample(core)
+                    next_truth += truth_dt
+                self._send(core.advance(now))
+                if truth is not None:
+                    for ev in core.drain_events():
+                        truth.event(ev)
+                    if now >= next_flush:
+                        truth.flush()
+                        next_flush = now + self.cfg.truth_flush_interval
+                else:
+                    core.drain_events()
+                self.busy += time.perf_counter() - b0
+                if end is not None and now >= end:
+                    break
+        finally:
+            loop.remove_reader(self.in_sock.fileno())
+            if self.timer is not None:
+                loop.remove_reader(self.timer.fd)
+        wall = time.monotonic() - wall0
+        cpu = time.process_time() - cpu0
+        summary = self.summary(wall, cpu, core.t - sim0)
+        self.close()
+        if self.summary_path is not None:
+            self.summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    def summary(self, wall: float, cpu: float, sim: float) -> dict[str, Any]:
+        s: dict[str, Any] = dict(self.extra)
+        s.update(self.core.summary())
+        v = s["vicon"]
+        s["packets"] = {"sent": self.stats.mocap_sent, "dropped": v["dropped"],
+                        "duplicated": v["duplicated"], "reordered": v["reordered"],
+                        "sync_sent": self.stats.sync_sent, "send_errors": self.stats.send_errors}
+        s["commands_received"] = self.stats.commands_received
+        s["wall_time"] = wall
+        s["real_time_factor"] = sim / wall if wall > 0 else None
+        s["cpu_fraction"] = cpu / wall if wall > 0 else None
+        s["busy_fraction"] = self.busy / wall if wall > 0 else None
+        s["max_real_time_factor"] = sim / self.busy if self.busy > 0 else None
+        s["send_lateness_us"] = _percentiles_us(self.lateness)
+        s["wakeups"] = self.stats.wakeups
+        s["truth_samples"] = 0 if self.truth is None else self.truth.samples
+        return s
+
+    def close(self) -> None:
+        if self.truth is not None:
+            for ev in self.core.drain_events():
+                self.truth.event(ev)
+            self.truth.close()
+        self.in_sock.close()
+        self.out_sock.close()
+        if self.timer is not None:
+            self.timer.close()
+            self.timer = None

@@ -1,0 +1,114 @@
+"""The Vicon feed: frame timing, stalls, loss, duplicates, reordering, noise and encoding.
+
+Frame n is captured at t_start + n / rate_hz (the cameras' own steady clock). It leaves at
+capture + latency + N(0, jitter), never before capture. A stall (Poisson, `burst_rate` per
+second, exponential duration) holds back every frame captured during it; they leave together
+at its end, `burst_spacing` apart. Each frame is then dropped, or duplicated, or held back by
+`reorder_delay` (so its successor overtakes it), with the configured probabilities. The
+measured pose is the true pose at capture plus white Gaussian noise (position per axis in m,
+attitude as a small body-frame rotation per axis in rad), sent in mm and Euler XYZ (rad).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant_emulator.scenario import ViconScenario
+from protocol.vicon import ViconObject, ViconPacket, encode_vicon
+from robot_model.attitude import quat_exp, quat_mul, quat_to_euler_xyz
+
+
+@dataclass
+class ViconCounters:
+    frames: int = 0  # captured
+    sent: int = 0  # datagrams scheduled (duplicates included)
+    dropped: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    stalls: int = 0
+    stalled_frames: int = 0
+
+
+class ViconModel:
+    """Frame schedule and packet generation. `capture` is called at each capture time."""
+
+    def __init__(self, sc: ViconScenario, t0: float, rng: np.random.Generator) -> None:
+        self.sc = sc
+        self.period = 1.0 / sc.rate_hz
+        self.t_start = t0 + rng.uniform(0.0, self.period)
+        self.n = 0
+        self.frame = sc.frame_start
+        self.counters = ViconCounters()
+        self.stall_until = -np.inf
+        self.stall_count = 0
+        self._next_stall = self._draw_next_stall(self.t_start, rng)
+        self._second: ViconObject | None = None
+        if sc.second_body:
+            p = sc.second_body_position
+            self._second = ViconObject(sc.second_body, (p[0] * 1e3, p[1] * 1e3, p[2] * 1e3),
+                                       (0.0, 0.0, 0.0))
+
+    def _draw_next_stall(self, after: float, rng: np.random.Generator) -> float:
+        if self.sc.burst_rate <= 0.0 or self.sc.burst_duration <= 0.0:
+            return np.inf
+        return after + float(rng.exponential(1.0 / self.sc.burst_rate))
+
+    @property
+    def next_capture_time(self) -> float:
+        return self.t_start + self.n * self.period
+
+    def encode(self, frame: int, p: np.ndarray, q: np.ndarray) -> bytes:
+        """One datagram for the robot at position p (m) and attitude q (already noisy)."""
+        eul = quat_to_euler_xyz(q)
+        robot = ViconObject(self.sc.object_name,
+                            (float(p[0]) * 1e3, float(p[1]) * 1e3, float(p[2]) * 1e3),
+                            (float(eul[0]), float(eul[1]), float(eul[2])))
+        objs: tuple[ViconObject, ...] = (robot,)
+        if self._second is not None:
+            objs = (self._second, robot) if self.sc.second_body_first else (robot, self._second)
+        return encode_vicon(ViconPacket(frame, objs))
+
+    def capture(self, p: np.ndarray, q: np.ndarray,
+                rng: np.random.Generator) -> list[tuple[float, bytes, int]]:
+        """Capture the current frame of the true pose (p m, q); returns (deliver_at, data, frame)."""
+        sc = self.sc
+        t_c = self.next_capture_time
+        self.n += 1
+        frame = self.frame
+        self.frame = (self.frame + 1) & 0xFFFFFFFF
+        c = self.counters
+        c.frames += 1
+        # stalls of the camera-to-Tracker link
+        while t_c >= self._next_stall:
+            start = self._next_stall
+            self.stall_until = max(self.stall_until,
+                                   start + float(rng.exponential(sc.burst_duration)))
+            c.stalls += 1
+            self.stall_count = 0
+            self._next_stall = self._draw_next_stall(start, rng)
+        u = rng.random(3)
+        noise = rng.standard_normal(7)  # jitter, position (3), attitude (3)
+        depart = max(t_c + sc.latency + sc.jitter * float(noise[0]), t_c)
+        if t_c < self.stall_until:
+            c.stalled_frames += 1
+            depart = max(depart, self.stall_until + sc.latency
+                         + self.stall_count * sc.burst_spacing)
+            self.stall_count += 1
+        if u[0] < sc.drop:
+            c.dropped += 1
+            return []
+        p_meas = p + sc.position_noise * noise[1:4]
+        q_meas = quat_mul(q, quat_exp(sc.attitude_noise * noise[4:7]))
+        data = self.encode(frame, p_meas, q_meas)
+        out = []
+        if u[1] < sc.reorder:
+            c.reordered += 1
+            depart += sc.reorder_delay
+        out.append((depart, data, frame))
+        if u[2] < sc.duplicate:
+            c.duplicated += 1
+            out.append((depart + sc.duplicate_delay, data, frame))
+        c.sent += len(out)
+        return out

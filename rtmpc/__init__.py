@@ -1,0 +1,1 @@
+"""Offline expert: references, CasADi NMPC, tube, sensitivities, imitation learning."""

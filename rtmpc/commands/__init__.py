@@ -1,0 +1,1 @@
+"""Subcommands of `rtmpc`: each module here defines `register(subparsers)` (see rtmpc.cli)."""

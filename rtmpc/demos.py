@@ -1,0 +1,263 @@
+"""NMPC demonstrations: closed-loop lockstep rollouts of the ancillary NMPC (Methods).
+
+At every control step (0.005 s, the paper's) the NMPC is solved from the plant's true state,
+u*_0 is applied for one step, and the step records x_mpc, u_mpc, the sensitivity K_t and the
+solve statistics. The plant is pluggable (`Plant`): `ModelPlant` is the tube setting of the
+paper (the nominal model with bounded random-walk disturbances w in W); `EmulatorPlant`
+(rtmpc.emulator_plant, when the emulator core is available) runs the emulator's physics.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from protocol.artifacts import ReferenceArtifact
+from robot_model.dynamics import rk4_step
+from robot_model.params import RobotParams
+from robot_model.state import NU, NX
+from rtmpc.nmpc import Nmpc, NmpcSolution
+from rtmpc.sensitivity import KktSensitivity, SensitivityError
+
+CONTROL_DT = 0.005  # s, the paper's control / simulation step
+
+
+class Plant(Protocol):
+    """A simulated robot advanced in lockstep with the controller."""
+
+    def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Start at x0 (13,) with randomness from rng; returns the true state."""
+        ...
+
+    def step(self, u: np.ndarray, dt: float) -> np.ndarray:
+        """Hold u = [F, tau_x, tau_y] for dt (s); returns the true state (13,)."""
+        ...
+
+
+@dataclass(frozen=True)
+class DisturbanceSet:
+    """W: bounded random walks of F_ext (world, N) and tau_ext (body, N m), per axis.
+
+    Each component walks with std sigma (per sqrt(s)) and is reflected at +-max, as the
+    emulator's disturbances (plant_emulator.scenario.DisturbanceScenario).
+    """
+
+    force_max: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    force_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_max: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def is_zero(self) -> bool:
+        return not any(self.force_max) and not any(self.torque_max)
+
+    def sample_start(self, rng: np.random.Generator) -> np.ndarray:
+        """Initial [F_ext, tau_ext] (6,), uniform in the box."""
+        hi = np.concatenate((self.force_max, self.torque_max))
+        return rng.uniform(-1.0, 1.0, 6) * hi
+
+    def walk(self, w: np.ndarray, dt: float, rng: np.random.Generator) -> np.ndarray:
+        """One random-walk step of [F_ext, tau_ext] (6,), reflected into the box."""
+        hi = np.concatenate((self.force_max, self.torque_max))
+        sig = np.concatenate((self.force_sigma, self.torque_sigma))
+        w = w + sig * np.sqrt(dt) * rng.standard_normal(6)
+        # reflect at +-hi (zero-width components stay at zero)
+        span = np.where(hi > 0, 4.0 * hi, 1.0)
+        y = np.mod(w + hi, span)
+        return np.where(hi > 0, np.where(y > 2 * hi, 4 * hi - y, y) - hi, 0.0)
+
+
+class ModelPlant:
+    """The nominal model (robot_model RK4) with disturbances w in W and a flat floor at z = 0.
+
+    The floor: a step that would end below z = 0 ends on it, at rest (v = 0, omega = 0,
+    attitude kept): a resting robot on its legs. `substeps` RK4 steps per control step.
+    """
+
+    def __init__(self, params: RobotParams, disturbance: DisturbanceSet | None = None,
+                 substeps: int = 1, ground: bool = True) -> None:
+        self.params = params
+        self.disturbance = disturbance or DisturbanceSet()
+        self.substeps = substeps
+        self.ground = ground
+        self.x = np.zeros(NX)
+        self.w = np.zeros(6)
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        self.x = np.asarray(x0, dtype=float).copy()
+        self._rng = rng
+        self.w = self.disturbance.sample_start(rng)
+        return self.x.copy()
+
+    @property
+    def wrench(self) -> np.ndarray:
+        """Current [F_ext (world, N), tau_ext (body, N m)] (6,)."""
+        return self.w.copy()
+
+    def step(self, u: np.ndarray, dt: float) -> np.ndarray:
+        h = dt / self.substeps
+        x = self.x
+        for _ in range(self.substeps):
+            x = rk4_step(x, u, h, self.params, f_ext=self.w[:3], tau_ext=self.w[3:])
+            if not self.disturbance.is_zero:
+                self.w = self.disturbance.walk(self.w, h, self._rng)
+        if self.ground and x[2] < 0.0:
+            x = x.copy()
+            x[2] = 0.0
+            x[3:6] = 0.0
+            x[10:13] = 0.0
+        self.x = x
+        return x.copy()
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """One closed-loop rollout. T steps of dt (s).
+
+    t (T,); x_mpc (T, 13) the true state at each step; u_mpc (T, 3) the applied u*_0;
+    K (T, 3, 13) sensitivities (NaN where not computed); iterations (T,), solve_time (T,) s,
+    success (T,) bool; x_final (13,); wrench (T, 6) the plant's [F_ext, tau_ext] if known.
+    """
+
+    name: str
+    dt: float
+    t: np.ndarray
+    x_mpc: np.ndarray
+    u_mpc: np.ndarray
+    K: np.ndarray
+    iterations: np.ndarray
+    solve_time: np.ndarray
+    success: np.ndarray
+    x_final: np.ndarray
+    wrench: np.ndarray
+    notes: tuple[str, ...] = field(default=())
+
+    @property
+    def failures(self) -> int:
+        return int(np.sum(~self.success))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Everything as named arrays (for .npz files)."""
+        return {"t": self.t, "x_mpc": self.x_mpc, "u_mpc": self.u_mpc, "K": self.K,
+                "iterations": self.iterations, "solve_time": self.solve_time,
+                "success": self.success.astype(np.float64), "x_final": self.x_final,
+                "wrench": self.wrench}
+
+
+def _fallback_input(prev: NmpcSolution | None, t: float, ref: ReferenceArtifact,
+                    step: float) -> np.ndarray:
+    """The previous plan's input at t, else the reference input (when a solve fails)."""
+    if prev is not None:
+        k = min(int((t - prev.t) / step), prev.U.shape[0] - 1)
+        return prev.U[max(k, 0)].copy()
+    i = min(round(t / ref.dt), ref.t.size - 1)
+    return ref.u[i].copy()
+
+
+def run_demonstration(nmpc: Nmpc, ref: ReferenceArtifact, plant: Plant,
+                      rng: np.random.Generator, *, x0: np.ndarray | None = None,
+                      sensitivity: KktSensitivity | None = None, dt: float = CONTROL_DT,
+                      duration: float | None = None,
+                      progress: Callable[[int], None] | None = None) -> Demonstration:
+    """Fly `ref` with the NMPC on `plant` in lockstep for `duration` s (default: the whole ref).
+
+    x0 defaults to the reference's first state. `progress(k)` is called after every step.
+    A failed solve applies the previous plan's input (recorded as a failure).
+    """
+    nmpc.reset()
+    total = ref.duration if duration is None else duration
+    steps = int(np.floor(total / dt + 1e-9))
+    x = plant.reset(ref.x[0] if x0 is None else np.asarray(x0, dtype=float), rng)
+    t_arr = dt * np.arange(steps)
+    xs = np.empty((steps, NX))
+    us = np.empty((steps, NU))
+    ks = np.full((steps, NU, NX), np.nan)
+    its = np.zeros(steps, dtype=np.int64)
+    tms = np.zeros(steps)
+    ok = np.zeros(steps, dtype=bool)
+    wr = np.full((steps, 6), np.nan)
+    notes: list[str] = []
+    last_good: NmpcSolution | None = None
+    for k in range(steps):
+        t = float(t_arr[k])
+        xs[k] = x
+        if isinstance(plant, ModelPlant):
+            wr[k] = plant.wrench
+        sol = nmpc.solve(x, t, ref)
+        its[k] = sol.stats.iterations
+        tms[k] = sol.stats.time
+        ok[k] = sol.stats.success
+        if sol.stats.success:
+            u = sol.u0
+            last_good = sol
+            if sensitivity is not None:
+                try:
+                    ks[k] = sensitivity(sol).K
+                except SensitivityError as exc:
+                    notes.append(str(exc))
+        else:
+            u = _fallback_input(last_good, t, ref, nmpc.cfg.step)
+            notes.append(f"t={t:.3f} s: {sol.stats.status}")
+        us[k] = u
+        x = plant.step(u, dt)
+        if progress is not None:
+            progress(k)
+    return Demonstration(name=ref.name, dt=dt, t=t_arr, x_mpc=xs, u_mpc=us, K=ks,
+                         iterations=its, solve_time=tms, success=ok, x_final=x, wrench=wr,
+                         notes=tuple(notes))
+
+
+class EmulatorPlant:
+    """The emulator's sans-I/O core (plant_emulator.core.PlantCore) as a lockstep plant.
+
+    Each step turns u into four amplitudes with the flight server's allocator
+    (flight_server.amplitudes.AmplitudeAllocator, the server's calibration), sends one DAC
+    command for the next flapping cycle and advances the emulator by dt. The state returned is
+    the emulator's true state; actuator filter, delay, saturation, mapping error,
+    disturbances and the floor are the scenario's.
+    """
+
+    def __init__(self, params: RobotParams, scenario: str = "nominal",
+                 actuators: str | None = None) -> None:
+        from plant_emulator.scenario import load_scenario
+        from robot_model.actuators import DEFAULT_ACTUATORS_TOML, load_actuators
+
+        self.params = params
+        self.scenario = load_scenario(scenario)
+        self.bank, self.dac = load_actuators(actuators or DEFAULT_ACTUATORS_TOML)
+        self.core: object | None = None
+        self.t = 0.0
+        self.seq = 0
+
+    def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        from flight_server.amplitudes import AmplitudeAllocator
+        from plant_emulator.core import PlantCore
+
+        self.core = PlantCore(self.params, self.bank, self.dac, self.scenario, rng,
+                              x0=np.asarray(x0, dtype=float), t0=0.0)
+        self._alloc = AmplitudeAllocator(self.bank, self.params)
+        self.t = 0.0
+        self.seq = 0
+        return np.asarray(self.core.x, dtype=float).copy()
+
+    def step(self, u: np.ndarray, dt: float) -> np.ndarray:
+        from plant_emulator.core import PlantCore
+        from protocol.dac import FLAG_ENABLE, DacCommand, encode_dac_command
+
+        core = self.core
+        if not isinstance(core, PlantCore):
+            raise RuntimeError("EmulatorPlant.step before reset")
+        amps = self._alloc(np.asarray(u, dtype=float))
+        self.seq += 1
+        cmd = DacCommand(seq=self.seq, cycle=core.dac.k_next,
+                         amplitudes=(float(amps[0]), float(amps[1]), float(amps[2]),
+                                     float(amps[3])),
+                         flags=FLAG_ENABLE, sent_at=self.t)
+        core.receive_command(encode_dac_command(cmd), self.t)
+        self.t += dt
+        core.advance(self.t)
+        return np.asarray(core.x, dtype=float).copy()

@@ -1,0 +1,276 @@
+"""Control port: authentication, replay, freshness, malformed input, rate limit, flood."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from flight_server.controlport import ControlConfig, ControlPort, ControlServer, TokenBucket
+from protocol.control import decode_reply, encode_request, make_request
+from robot_model.configio import ConfigError
+
+SECRET = b"test-secret-0123456789abcdef"
+WALL = 1_700_000_000.0
+SRC = ("127.0.0.1", 40000)
+
+
+class FakeCore:
+    """Stands in for the core's request(): a tiny mode machine with refusals."""
+
+    def __init__(self) -> None:
+        self.mode = "IDLE"
+        self.calls: list[tuple[str, dict]] = []
+
+    def __call__(self, cmd: str, args: dict[str, Any], now: float) -> tuple[bool, Any]:
+        self.calls.append((cmd, args))
+        if cmd == "status":
+            return True, {"mode": self.mode, "nan": float("nan")}
+        if cmd == "arm":
+            if self.mode != "IDLE":
+                return False, f"cannot arm in mode {self.mode}"
+            self.mode = "ARMED"
+            return True, {"mode": self.mode}
+        if cmd == "takeoff":
+            if self.mode != "ARMED":
+                return False, f"cannot take off in mode {self.mode} (arm first)"
+            self.mode = "TAKEOFF"
+            return True, {"mode": self.mode}
+        if cmd == "reset":
+            raise RuntimeError("boom")
+        return False, f"unsupported: {cmd}"
+
+
+def cfg(**kw: Any) -> ControlConfig:
+    base: dict[str, Any] = {"address": ("127.0.0.1", 0), "bind": ("127.0.0.1", 0),
+                            "secret": SECRET}
+    base.update(kw)
+    return ControlConfig(**base)
+
+
+def make_port(**kw: Any) -> tuple[ControlPort, FakeCore, list[tuple[bytes, Any]]]:
+    sent: list[tuple[bytes, Any]] = []
+    core = FakeCore()
+    port = ControlPort(cfg(**kw), core, lambda d, a: sent.append((d, a)))
+    return port, core, sent
+
+
+def req(cmd: str, args: dict | None = None, *, secret: bytes = SECRET, ts: float = WALL,
+        nonce: str | None = None) -> bytes:
+    return encode_request(make_request(secret, cmd, args, ts=ts, nonce=nonce))
+
+
+def roundtrip(port: ControlPort, sent: list, data: bytes, now: float = 1.0,
+              wall: float = WALL, src: Any = SRC) -> Any:
+    n = len(sent)
+    port.on_datagram(data, src, now)
+    port.process(now, wall, max_n=100)
+    assert len(sent) == n + 1, "every request is answered exactly once"
+    return decode_reply(sent[-1][0])
+
+
+def test_ok_and_refused_transition_names_mode() -> None:
+    port, _core, sent = make_port()
+    r = roundtrip(port, sent, req("status", nonce="a" * 32))
+    assert r.ok and r.cmd == "status" and r.nonce == "a" * 32
+    assert r.result == {"mode": "IDLE", "nan": None}
+    r = roundtrip(port, sent, req("takeoff"))
+    assert not r.ok and "IDLE" in (r.error or "")
+    assert roundtrip(port, sent, req("arm")).ok
+    r = roundtrip(port, sent, req("arm"))
+    assert not r.ok and "ARMED" in (r.error or "")
+
+
+def test_wrong_key_refused() -> None:
+    port, core, sent = make_port()
+    r = roundtrip(port, sent, req("arm", secret=b"another-secret-0123456789"))
+    assert not r.ok and r.error is not None and r.error.startswith("unauthenticated")
+    assert core.calls == []
+    assert port.stats.refused["unauthenticated"] == 1
+
+
+def test_no_key_refused() -> None:
+    port, core, sent = make_port()
+    obj = json.loads(req("arm"))
+    del obj["mac"]
+    r = roundtrip(port, sent, json.dumps(obj).encode())
+    assert not r.ok and "unauthenticated" in (r.error or "")
+    assert r.nonce == obj["nonce"] and r.cmd == "arm"
+    obj["mac"] = ""
+    r = roundtrip(port, sent, json.dumps(obj).encode())
+    assert not r.ok and "unauthenticated" in (r.error or "")
+    assert core.calls == []
+
+
+def test_tampered_args_refused() -> None:
+    port, _core, sent = make_port()
+    obj = json.loads(req("arm", {"name": "hover"}))
+    obj["args"]["name"] = "flip"
+    r = roundtrip(port, sent, json.dumps(obj).encode())
+    assert not r.ok and "unauthenticated" in (r.error or "")
+
+
+def test_replay_refused() -> None:
+    port, core, sent = make_port()
+    data = req("arm")
+    assert roundtrip(port, sent, data).ok
+    r = roundtrip(port, sent, data, now=1.5, wall=WALL + 0.5)
+    assert not r.ok and "replayed" in (r.error or "")
+    assert len(core.calls) == 1
+
+
+def test_stale_timestamp_refused() -> None:
+    port, _core, sent = make_port(replay_window=5.0)
+    r = roundtrip(port, sent, req("arm", ts=WALL - 6.0))
+    assert not r.ok and "stale" in (r.error or "")
+    r = roundtrip(port, sent, req("arm", ts=WALL + 6.0))
+    assert not r.ok and "stale" in (r.error or "")
+    assert roundtrip(port, sent, req("arm", ts=WALL - 4.0)).ok
+
+
+@pytest.mark.parametrize("data", [
+    b"", b"not json", b"[1,2]", b'{"v":1}', b"\xff\xfe", b'{"v":2,"cmd":"arm"}',
+    b'{"v":1,"cmd":"arm","args":{},"ts":NaN,"nonce":"' + b"a" * 32 + b'","mac":"' +
+    b"0" * 64 + b'"}',
+    b"{" * 5000,
+])
+def test_malformed_answered(data: bytes) -> None:
+    port, core, sent = make_port()
+    r = roundtrip(port, sent, data)
+    assert not r.ok and r.error
+    assert core.calls == []
+
+
+def test_unknown_command() -> None:
+    port, _core, sent = make_port()
+    obj = json.loads(req("arm"))
+    obj["cmd"] = "selfdestruct"
+    r = roundtrip(port, sent, json.dumps(obj).encode())
+    assert not r.ok and "unknown_command" in (r.error or "")
+
+
+def test_handler_exception_answered() -> None:
+    port, _core, sent = make_port()
+    r = roundtrip(port, sent, req("reset"))
+    assert not r.ok and "internal error" in (r.error or "") and "boom" in (r.error or "")
+
+
+def test_rate_limit_per_source() -> None:
+    port, _core, sent = make_port(rate_per_s=10.0, burst=5, error_replies_per_s=2.0,
+                                 queue=100)
+    for _ in range(20):
+        port.on_datagram(req("status"), SRC, 1.0)
+    port.process(1.0, WALL, max_n=100)
+    replies = [decode_reply(d) for d, _ in sent]
+    ok = [r for r in replies if r.ok]
+    limited = [r for r in replies if not r.ok]
+    assert len(ok) == 5
+    assert len(limited) == 2 and all("rate limited" in (r.error or "") for r in limited)
+    assert all(r.nonce for r in limited)  # the client can match them
+    assert port.stats.rate_limited == 15 and port.stats.dropped == 13
+    # another source is not affected
+    assert roundtrip(port, sent, req("status"), src=("127.0.0.1", 40001)).ok
+    # tokens come back with time
+    assert roundtrip(port, sent, req("status"), now=1.2).ok
+
+
+def test_flood_bounded_work_and_legit_request_served() -> None:
+    port, _core, sent = make_port(max_per_tick=4, queue=64)
+    junk = req("status")
+    flood_src = ("127.0.0.1", 50000)
+    handled = 0
+    legit_reply = None
+    # 10,000 datagrams/s for 1 s of virtual time, 10 per 1 ms tick, plus one operator
+    for tick in range(1000):
+        now = 1.0 + tick * 1e-3
+        for _ in range(10):
+            port.on_datagram(junk, flood_src, now)
+        if tick == 500:
+            port.on_datagram(req("arm", ts=WALL + 0.5), SRC, now)
+        n = port.process(now, WALL + tick * 1e-3)
+        assert n <= 4
+        handled += n
+        assert port.pending <= 64
+    for d, a in sent:
+        if a == SRC:
+            legit_reply = decode_reply(d)
+    assert legit_reply is not None and legit_reply.ok
+    assert port.stats.received == 10001
+    # the flooder got what its bucket allows (burst + rate x 1 s), not 10,000
+    assert handled <= 40 + 20 + 2
+    assert len(sent) < 200
+
+
+def test_token_bucket() -> None:
+    b = TokenBucket(rate=2.0, burst=3, now=0.0)
+    assert [b.take(0.0) for _ in range(4)] == [True, True, True, False]
+    assert b.take(0.5) and not b.take(0.5)
+    assert b.take(10.0) and b.tokens == 2.0
+
+
+def test_over_udp_every_reply_decodes() -> None:
+    core = FakeCore()
+    port = ControlPort(cfg(), core, lambda d, a: None)
+    server = ControlServer(port, clock=lambda: 1.0)
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.settimeout(2.0)
+    try:
+        addr = server.sock.getsockname()
+        import time
+
+        cases = [req("status", ts=time.time()), b"garbage", req("arm", secret=b"x" * 20,
+                                                                ts=time.time())]
+        for data in cases:
+            client.sendto(data, addr)
+        server.sock.setblocking(True)
+        server.sock.settimeout(2.0)
+        for _ in cases:
+            data, a = server.sock.recvfrom(8192)
+            port.on_datagram(data, a, 1.0)
+        port.process(1.0, time.time(), max_n=10)
+        replies = [decode_reply(client.recvfrom(65536)[0]) for _ in cases]
+        assert [r.ok for r in replies] == [True, False, False]
+    finally:
+        client.close()
+        server.close()
+
+
+def write_config(tmp_path: Path, control: str, network: str = "127.0.0.1:53999") -> Path:
+    p = tmp_path / "c.toml"
+    p.write_text(f'[network]\ncontrol = "{network}"\n[control]\n{control}\n')
+    return p
+
+
+def test_config_secret_sources(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    c = ControlConfig.load(write_config(tmp_path, 'secret = "0123456789abcdef0123"'))
+    assert c.secret == b"0123456789abcdef0123" and c.bind == ("127.0.0.1", 53999)
+    assert "0123456789abcdef0123" not in repr(c)
+    (tmp_path / "key").write_text("fedcba9876543210fedc\n")
+    c = ControlConfig.load(write_config(tmp_path, 'secret_file = "key"'))
+    assert c.secret == b"fedcba9876543210fedc"
+    monkeypatch.setenv("FLIGHT_SECRET_TEST", "envsecret-0123456789")
+    c = ControlConfig.load(write_config(tmp_path, 'secret_env = "FLIGHT_SECRET_TEST"'))
+    assert c.secret == b"envsecret-0123456789"
+
+
+@pytest.mark.parametrize("control,network,match", [
+    ("", "127.0.0.1:53999", "exactly one"),
+    ('secret = "tiny-key"', "127.0.0.1:53999", "too short"),
+    ('secret_env = "NO_SUCH_VARIABLE_FOR_TEST"', "127.0.0.1:53999", "not set"),
+    ('secret_file = "missing"', "127.0.0.1:53999", "cannot read"),
+    ('secret = "0123456789abcdef0123"', "10.0.0.5:53000", "not loopback"),
+    ('secret = "0123456789abcdef0123"\nport = 5', "127.0.0.1:53999", "unknown key"),
+])
+def test_config_errors(tmp_path: Path, control: str, network: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match) as e:
+        ControlConfig.load(write_config(tmp_path, control, network))
+    assert "tiny-key" not in str(e.value) and "0123456789abcdef0123" not in str(e.value)
+
+
+def test_explicit_bind_allows_other_interface(tmp_path: Path) -> None:
+    c = ControlConfig.load(write_config(
+        tmp_path, 'secret = "0123456789abcdef0123"\nbind = "0.0.0.0:53000"', "10.0.0.5:53000"))
+    assert c.bind == ("0.0.0.0", 53000) and c.address == ("10.0.0.5", 53000)

@@ -1,0 +1,87 @@
+"""Scenario files: loading, inheritance, validation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from plant_emulator.scenario import DEFAULT_SCENARIOS_DIR, load_scenario
+from robot_model.configio import ConfigError
+
+SHIPPED = ["nominal", "mapping_error_33", "wind_160", "mapping_error_33_wind_160", "ideal",
+           "model_error"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_scenarios_load(name: str) -> None:
+    sc = load_scenario(name)
+    assert sc.name == name
+    assert sc.substep <= sc.actuator.delay or sc.actuator.delay == 0.0
+
+
+def test_nominal_carries_the_imperfections_of_the_issue() -> None:
+    sc = load_scenario("nominal")
+    assert sc.vicon.position_noise == pytest.approx(0.0002)
+    assert sc.vicon.attitude_noise == pytest.approx(0.3 * 3.141592653589793 / 180, rel=1e-3)
+    assert sc.vicon.latency == pytest.approx(0.003)
+    assert sc.vicon.rate_hz == 400.0 and sc.vicon.jitter > 0.0
+    assert 0.002 <= sc.actuator.delay <= 0.005
+    assert 80.0 <= sc.actuator.cutoff_hz <= 100.0
+    assert max(abs(e) for e in sc.actuator.mapping_error) <= 0.05
+    assert len(set(sc.actuator.mapping_error)) == 4
+    assert max(sc.disturbance.force_max) > 0.0 and max(sc.disturbance.torque_max) > 0.0
+
+
+def test_paper_scenarios() -> None:
+    me = load_scenario("mapping_error_33")
+    assert max(abs(e) for e in me.actuator.mapping_error) == pytest.approx(0.33)
+    assert len(set(me.actuator.mapping_error)) == 4
+    w = load_scenario("wind_160")
+    assert w.wind.speed == pytest.approx(1.6) and w.wind.azimuth_deg == pytest.approx(45.0)
+    both = load_scenario("mapping_error_33_wind_160")
+    assert both.actuator == me.actuator and both.wind == w.wind
+    # inherited tables untouched
+    assert w.vicon == load_scenario("nominal").vicon
+
+
+def _write(tmp: Path, name: str, text: str) -> Path:
+    p = tmp / f"{name}.toml"
+    p.write_text(text)
+    return p
+
+
+def test_extends_by_path_and_override(tmp_path: Path) -> None:
+    nominal = DEFAULT_SCENARIOS_DIR / "nominal.toml"
+    p = _write(tmp_path, "mine", f'extends = "{nominal}"\nname = "mine"\n'
+               "[vicon]\ndrop = 0.1\n")
+    sc = load_scenario(str(p))
+    assert sc.vicon.drop == pytest.approx(0.1)
+    assert sc.vicon.duplicate == load_scenario("nominal").vicon.duplicate
+
+
+def test_unknown_key_is_refused(tmp_path: Path) -> None:
+    nominal = DEFAULT_SCENARIOS_DIR / "nominal.toml"
+    p = _write(tmp_path, "typo", f'extends = "{nominal}"\nname = "typo"\n[vicon]\ndorp = 0.1\n')
+    with pytest.raises(ConfigError, match="dorp"):
+        load_scenario(str(p))
+
+
+def test_bad_value_names_key(tmp_path: Path) -> None:
+    nominal = DEFAULT_SCENARIOS_DIR / "nominal.toml"
+    p = _write(tmp_path, "bad", f'extends = "{nominal}"\nname = "bad"\n[vicon]\ndrop = 1.5\n')
+    with pytest.raises(ConfigError, match=r"vicon\.drop"):
+        load_scenario(str(p))
+
+
+def test_missing_key_is_refused(tmp_path: Path) -> None:
+    p = _write(tmp_path, "bare", 'name = "bare"\n[sim]\nsubstep = 0.001\n')
+    with pytest.raises(ConfigError, match="missing"):
+        load_scenario(str(p))
+
+
+def test_circular_extends(tmp_path: Path) -> None:
+    _write(tmp_path, "a", 'extends = "b"\nname = "a"\n')
+    _write(tmp_path, "b", 'extends = "a"\nname = "b"\n')
+    with pytest.raises(ConfigError, match="circular"):
+        load_scenario("a", tmp_path)

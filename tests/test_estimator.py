@@ -1,0 +1,605 @@
+"""UKF of the flight server: unscented transform against filterpy, the sigma-point integrator
+against RK4, and closed-loop tracking of a simulated truth with asynchronous, jittered, noisy,
+late Vicon poses (gaps, outliers, reordering, fast flips)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from flight_server.estimator import (
+    EE,
+    N_ERR,
+    N_SIGMA,
+    SigmaPropagator,
+    Ukf,
+    UkfConfig,
+    joseph_update,
+    load_ukf_config,
+    merwe_weights,
+    sigma_points,
+    weighted_mean_cov,
+)
+from robot_model.attitude import (
+    apply_mrp,
+    mrp_error,
+    quat_conj,
+    quat_exp,
+    quat_log,
+    quat_mul,
+    quat_normalize,
+)
+from robot_model.configio import ConfigError
+from robot_model.dynamics import rk4_step
+from robot_model.params import RobotParams, load_robot_params
+
+ROBOT = load_robot_params()
+CFG = load_ukf_config()
+
+
+def assert_cov_close(a: np.ndarray, b: np.ndarray, tol: float) -> None:
+    """Covariances equal entry-wise relative to sqrt(P_ii P_jj) (scale-aware)."""
+    d = np.sqrt(np.outer(np.diag(b), np.diag(b)))
+    assert np.max(np.abs(a - b) / d) < tol
+
+
+def angle_between(q1: np.ndarray, q2: np.ndarray) -> float:
+    return float(np.linalg.norm(quat_log(quat_mul(quat_conj(q1), q2))))
+
+
+# ----------------------------------------------------------------------------- filterpy
+@pytest.mark.parametrize("alpha,beta,kappa", [(1.0, 2.0, 0.0), (0.3, 2.0, 1.0), (1e-3, 2.0, 0.0)])
+def test_weights_and_sigma_points_match_filterpy(alpha: float, beta: float, kappa: float,
+                                                 rng: np.random.Generator) -> None:
+    n = N_ERR
+    ref = MerweScaledSigmaPoints(n, alpha=alpha, beta=beta, kappa=kappa)
+    lam, wm, wc = merwe_weights(n, alpha, beta, kappa)
+    np.testing.assert_allclose(wm, ref.Wm, rtol=1e-12)
+    np.testing.assert_allclose(wc, ref.Wc, rtol=1e-12)
+    a = rng.normal(size=(n, n))
+    p = a @ a.T + n * np.eye(n)
+    x = rng.normal(size=n)
+    out = np.empty((n, 2 * n + 1))
+    sigma_points(x, p, n + lam, out)
+    np.testing.assert_allclose(out.T, ref.sigma_points(x, p), rtol=1e-11, atol=1e-12)
+
+
+def _additive_fx(x: np.ndarray, dt: float) -> np.ndarray:
+    """A nonlinear, additive (no quaternion) model over columns or one vector."""
+    y = np.array(x, dtype=float, copy=True)
+    y[0:3] = x[0:3] + dt * x[6:9] + 0.1 * dt * np.sin(x[3:6])
+    y[3:6] = x[3:6] + dt * x[9:12] * np.cos(x[0:3])
+    y[6:9] = x[6:9] + dt * (np.tanh(x[12:15]) - 0.5 * x[6:9] * np.abs(x[6:9]))
+    y[9:12] = x[9:12] + dt * (x[12:15] - x[9:12] ** 3)
+    return y
+
+
+def test_additive_ukf_agrees_with_filterpy(rng: np.random.Generator) -> None:
+    """Predict (vectorized sigma points + weighted mean/cov + Q) and the Joseph-form linear
+    update agree with filterpy's UKF on an additive model over many steps."""
+    n, dt = N_ERR, 0.01
+    alpha, beta, kappa = 0.5, 2.0, 0.0
+    lam, wm, wc = merwe_weights(n, alpha, beta, kappa)
+    q = np.diag(rng.uniform(1e-4, 1e-2, n))
+    r = np.diag(rng.uniform(1e-3, 1e-2, 6))
+    fp = UnscentedKalmanFilter(n, 6, dt, hx=lambda s: s[:6], fx=_additive_fx,
+                               points=MerweScaledSigmaPoints(n, alpha, beta, kappa))
+    x0 = rng.normal(size=n) * 0.3
+    p0 = np.diag(rng.uniform(0.01, 0.1, n))
+    fp.x, fp.P, fp.Q, fp.R = x0.copy(), p0.copy(), q, r
+    x, p = x0.copy(), p0.copy()
+    sig = np.empty((n, 2 * n + 1))
+    truth = x0.copy()
+    for _ in range(30):
+        truth = _additive_fx(truth, dt)
+        z = truth[:6] + rng.normal(size=6) * 0.05
+        fp.predict()
+        sigma_points(x, p, n + lam, sig)
+        x, p = weighted_mean_cov(_additive_fx(sig, dt), wm, wc, q)
+        np.testing.assert_allclose(x, fp.x, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(p, fp.P, rtol=1e-9, atol=1e-13)
+        # filterpy's update reuses the predicted points (no Q); regenerate them from P-
+        fp.sigmas_f = fp.points_fn.sigma_points(fp.x, fp.P)
+        fp.update(z)
+        x, p, nis = joseph_update(x, p, z - x[:6], r)
+        np.testing.assert_allclose(x, fp.x, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(p, fp.P, rtol=1e-8, atol=1e-13)
+        assert nis == pytest.approx(float(fp.y @ fp.SI @ fp.y), rel=1e-9)
+
+
+def _random_state_ukf(rng: np.random.Generator, cfg: UkfConfig = CFG) -> Ukf:
+    f = Ukf(cfg, ROBOT)
+    a = rng.normal(size=(N_ERR, N_ERR)) * 0.02
+    p = a @ a.T + np.diag(cfg.p0_diag())
+    f.set_state(0.0, np.array([0.1, -0.2, 0.3]), quat_normalize(rng.normal(size=4)),
+                np.array([0.5, -0.3, 0.2]), np.array([12.0, -20.0, 3.0]),
+                np.array([2e-6, -1e-6, 3e-7]), p)
+    return f
+
+
+def test_quaternion_ukf_agrees_with_filterpy_in_the_mrp_chart(rng: np.random.Generator) -> None:
+    """The full filter equals filterpy's UKF run on the 15-dim error state whose fx is:
+    sigma point -> quaternion w.r.t. the prior mean -> dynamics -> MRP w.r.t. the propagated
+    central point; and the update equals filterpy's in the chart of the prediction."""
+    dt = 0.001
+    u = np.array([1.3 * ROBOT.weight, 3e-5, -2e-5])
+    f = _random_state_ukf(rng)
+    prop = SigmaPropagator(ROBOT, 2)
+
+    def make_fx(x_prior: np.ndarray, q_prior: np.ndarray) -> Callable[..., np.ndarray]:
+        def fx(x: np.ndarray, dt_: float) -> np.ndarray:
+            prop.run(np.stack((x_prior, x), axis=1), q_prior, u, dt_)
+            return prop.out[:, 1].copy()
+        return fx
+
+    fp = UnscentedKalmanFilter(N_ERR, 6, dt, hx=lambda s: s[:6], fx=lambda x, dt: x,
+                               points=MerweScaledSigmaPoints(N_ERR, CFG.alpha, CFG.beta,
+                                                             CFG.kappa))
+    fp.Q = np.diag(CFG.q_density() * dt)
+    fp.R = CFG.r_matrix()
+    fp.x, fp.P = f.x.copy(), f.P.copy()
+    for k in range(5):
+        q_prior = f.q.copy()
+        x_prior = fp.x.copy()
+        # central point propagated alone gives the chart's reference quaternion
+        prop1 = SigmaPropagator(ROBOT, 1)
+        q0 = prop1.run(x_prior[:, None], q_prior, u, dt)
+        fp.predict(fx=make_fx(x_prior, q_prior))
+        f.predict(dt, u)
+        assert_cov_close(f.P, fp.P, 1e-10)
+        np.testing.assert_allclose(np.delete(f.x, EE), np.delete(fp.x, EE), rtol=1e-10,
+                                   atol=1e-14)
+        assert angle_between(f.q, apply_mrp(q0, fp.x[EE])) < 1e-11
+        # measurement near the prediction; the chart moves to the predicted quaternion
+        p_m = f.x[:3] + rng.normal(size=3) * 2e-4
+        q_m = quat_mul(f.q, quat_exp(rng.normal(size=3) * 5e-3))
+        fp.x[EE] = 0.0
+        fp.sigmas_f = fp.points_fn.sigma_points(fp.x, fp.P)
+        fp.update(np.concatenate((p_m, mrp_error(q_m, f.q))))
+        q_pred = f.q.copy()
+        res = f.update(p_m, q_m)
+        assert res.accepted, k
+        assert_cov_close(f.P, fp.P, 1e-10)
+        np.testing.assert_allclose(np.delete(f.x, EE), np.delete(fp.x, EE), rtol=1e-9,
+                                   atol=1e-14)
+        assert angle_between(f.q, apply_mrp(q_pred, fp.x[EE])) < 1e-11
+        fp.x[EE] = 0.0
+
+
+# ----------------------------------------------------------------------------- integrator
+@pytest.mark.parametrize("omega", [(35.0, 0.0, 0.0), (20.0, 20.0, 5.0), (0.0, 0.0, 0.0)])
+def test_sigma_integrator_against_fine_rk4(omega: tuple[float, float, float]) -> None:
+    """One 1 ms step of the sigma-point integrator against RK4 at 10 us, in a 2000 deg/s flip
+    at 1.6 m g with near-full torque: the bounds quoted in the module docstring."""
+    dt = 1e-3
+    x = np.zeros(13)
+    x[3:6] = [1.0, 0.5, -0.2]
+    x[6:10] = quat_normalize(np.array([math.cos(1.0), math.sin(1.0), 0.2, -0.1]))
+    x[10:13] = omega
+    u = np.array([1.6 * ROBOT.weight, 8e-5, -5e-5])
+    te = np.array([2e-6, -1e-6, 1e-7])
+    xt = x.copy()
+    for _ in range(100):
+        xt = rk4_step(xt, u, dt / 100, ROBOT, tau_ext=te)
+    sig = np.concatenate((x[0:3], np.zeros(3), x[3:6], x[10:13], te))[:, None]
+    prop = SigmaPropagator(ROBOT, 1)
+    q1 = prop.run(sig, x[6:10], u, dt)
+    out = prop.out[:, 0]
+    assert np.max(np.abs(out[0:3] - xt[0:3])) < 1e-7
+    assert np.max(np.abs(out[6:9] - xt[3:6])) < 5e-6
+    assert angle_between(q1, xt[6:10]) < 1e-5
+    assert np.max(np.abs(out[9:12] - xt[10:13])) < 2e-4
+    assert np.allclose(out[EE], 0.0, atol=1e-15)   # the central point is the new reference
+
+
+def test_ground_support_holds_a_resting_robot() -> None:
+    f = Ukf(CFG, ROBOT)
+    f.set_state(0.0, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3),
+                np.zeros(3))
+    for _ in range(100):
+        f.predict(1e-3, np.zeros(3))
+    assert abs(f.x[2]) < 1e-12 and abs(f.x[8]) < 1e-12
+    f2 = Ukf(dataclasses.replace(CFG, ground_contact=False), ROBOT)
+    f2.set_state(0.0, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3),
+                 np.zeros(3))
+    for _ in range(100):
+        f2.predict(1e-3, np.zeros(3))
+    c = ROBOT.drag_translational / ROBOT.mass    # free fall with linear drag
+    assert f2.x[8] == pytest.approx(-ROBOT.gravity / c * (1.0 - math.exp(-0.1 * c)), rel=1e-3)
+
+
+# ----------------------------------------------------------------------------- simulation
+@dataclass
+class SimLog:
+    t: list[float] = field(default_factory=list)
+    truth: list[np.ndarray] = field(default_factory=list)
+    est: list[np.ndarray] = field(default_factory=list)
+    est_q: list[np.ndarray] = field(default_factory=list)
+    tau: list[np.ndarray] = field(default_factory=list)
+    p_diag: list[np.ndarray] = field(default_factory=list)
+    healthy: list[bool] = field(default_factory=list)
+    reasons: list[str | None] = field(default_factory=list)
+    lagged_p: list[np.ndarray] = field(default_factory=list)
+
+    def arr(self, name: str) -> np.ndarray:
+        return np.asarray(getattr(self, name))
+
+
+def hover_controller(ref: Callable[[float], np.ndarray], robot: RobotParams
+                     ) -> Callable[[np.ndarray, float], np.ndarray]:
+    """A truth-state controller: position PD with feedforward -> desired body z -> attitude
+    PD. The reference's velocity and acceleration come from central differences."""
+
+    def ctrl(x: np.ndarray, t: float) -> np.ndarray:
+        p, v, q, w = x[0:3], x[3:6], x[6:10], x[10:13]
+        h = 1e-3
+        r0, rp, rm = ref(t), ref(t + h), ref(t - h)
+        v_ref = (rp - rm) / (2 * h)
+        a_ref = (rp - 2 * r0 + rm) / (h * h)
+        a_des = a_ref + 25.0 * (r0 - p) + 10.0 * (v_ref - v) + np.array([0, 0, robot.gravity])
+        z_des = a_des / np.linalg.norm(a_des)
+        axis = np.cross([0.0, 0.0, 1.0], z_des)
+        s = np.linalg.norm(axis)
+        ang = math.atan2(s, z_des[2])
+        q_des = quat_exp(axis / s * ang) if s > 1e-12 else np.array([1.0, 0, 0, 0])
+        err = 4.0 * mrp_error(q_des, q)       # rotation from q to q_des, body frame
+        tau = np.asarray(robot.inertia) * (900.0 * err - 60.0 * w)
+        r33 = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)
+        thrust = robot.mass * float(np.linalg.norm(a_des)) * max(r33, 0.3)
+        return np.array([thrust, tau[0], tau[1]])
+
+    return ctrl
+
+
+def simulate(cfg: UkfConfig, rng: np.random.Generator, duration: float, *,
+             x0: np.ndarray, controller: Callable[[np.ndarray, float], np.ndarray],
+             tau_ext: np.ndarray | None = None, f_ext: np.ndarray | None = None,
+             gap: tuple[float, float] | None = None,
+             outlier_at: float | None = None, outlier: np.ndarray | None = None,
+             rate_hz: float = 400.0, latency: float = 0.003, sigma_p: float = 2e-4,
+             sigma_att_deg: float = 0.3, init_truth: bool = False,
+             filt: Ukf | None = None) -> tuple[Ukf, SimLog]:
+    """Truth by RK4 at 0.25 ms; the filter ticks at 1 kHz; poses at ~rate_hz with +-20%
+    jitter, Gaussian noise, `latency` +- 0.2 ms; the controller acts on the truth."""
+    sub = 4
+    dt_tick = 1e-3
+    f = filt if filt is not None else Ukf(cfg, ROBOT)
+    te = np.zeros(3) if tau_ext is None else np.asarray(tau_ext, dtype=float)
+    x = x0.copy()
+    if init_truth:
+        f.set_state(0.0, x[0:3], x[6:10], x[3:6], x[10:13], np.zeros(3))
+    next_meas = 0.0
+    pending: list[tuple[float, np.ndarray, np.ndarray]] = []
+    log = SimLog()
+    n_ticks = round(duration / dt_tick)
+    u = np.zeros(3)
+    for k in range(n_ticks):
+        now = k * dt_tick
+        # deliver poses that have arrived by now
+        while pending and pending[0][0] <= now:
+            t_arr, pm, qm = pending.pop(0)
+            log.reasons.append(f.add_measurement(pm, qm, t_arr))
+        est = f.estimate(now)
+        log.t.append(now)
+        log.truth.append(x.copy())
+        log.est.append(est.x)
+        log.est_q.append(est.q)
+        log.tau.append(est.tau_ext)
+        log.p_diag.append(est.P_diag)
+        log.healthy.append(est.healthy)
+        log.lagged_p.append(f.x[0:3].copy())
+        u = controller(x, now)
+        f.step(u, now)
+        # truth over [now, now + 1 ms], poses sampled on the substep grid
+        for j in range(sub):
+            ts = now + j * dt_tick / sub
+            if ts >= next_meas - 1e-12:
+                in_gap = gap is not None and gap[0] <= ts < gap[1]
+                if not in_gap:
+                    pm = x[0:3] + rng.normal(size=3) * sigma_p
+                    if outlier_at is not None and outlier is not None and ts >= outlier_at:
+                        pm = pm + outlier
+                        outlier_at = None
+                    dth = rng.normal(size=3) * math.radians(sigma_att_deg)
+                    qm = quat_mul(x[6:10], quat_exp(dth))
+                    t_arr = ts + latency + rng.uniform(-2e-4, 2e-4)
+                    pending.append((t_arr, pm, qm))
+                    pending.sort(key=lambda m: m[0])
+                next_meas = ts + rng.uniform(0.8, 1.2) / rate_hz
+            x = rk4_step(x, u, dt_tick / sub, ROBOT, tau_ext=te, f_ext=f_ext)
+    return f, log
+
+
+def circle(t: float) -> np.ndarray:
+    """10 cm radius at 1 Hz (63 cm/s, 4 m/s^2) with a slow altitude wave."""
+    w = 2.0 * math.pi * 1.0
+    return np.array([0.1 * math.sin(w * t), 0.1 * (1.0 - math.cos(w * t)),
+                     0.1 + 0.02 * math.sin(0.5 * w * t)])
+
+
+def hover_x0(z: float = 0.1) -> np.ndarray:
+    x = np.zeros(13)
+    x[2] = z
+    x[6] = 1.0
+    return x
+
+
+def rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(a * a, axis=-1))))
+
+
+def test_tracks_a_moving_robot_with_jittered_late_poses(rng: np.random.Generator) -> None:
+    """Circle at 1 Hz (63 cm/s, 4 m/s^2), 400 Hz jittered poses, 0.2 mm / 0.3 deg noise,
+    3 ms latency: velocity and rate errors of the estimate handed to the controller."""
+    f, log = simulate(CFG, rng, 2.5, x0=hover_x0(), controller=hover_controller(circle, ROBOT))
+    t = log.arr("t")
+    sel = t > 0.5
+    truth, est = log.arr("truth")[sel], log.arr("est")[sel]
+    e_p = rms(est[:, 0:3] - truth[:, 0:3])
+    e_v = rms(est[:, 3:6] - truth[:, 3:6])
+    e_w = rms(est[:, 10:13] - truth[:, 10:13])
+    e_q = max(angle_between(a, b) for a, b in zip(est[:, 6:10], truth[:, 6:10], strict=True))
+    speed = rms(truth[:, 3:6])
+    rate = rms(truth[:, 10:13])
+    print(f"\nrms errors: p {e_p * 1e3:.3f} mm, v {e_v * 100:.2f} cm/s (speed {speed:.2f} m/s),"
+          f" omega {e_w:.3f} rad/s (rate {rate:.2f} rad/s), max att {math.degrees(e_q):.2f}"
+          f" deg; counters {f.counters}")
+    assert speed > 0.5 and rate > 0.5          # the trajectory does excite the filter
+    assert e_p < 3e-4
+    assert e_v < 0.02
+    assert e_w < 0.5
+    assert math.degrees(e_q) < 1.0
+    assert all(log.healthy[600:])
+    assert f.counters["gated"] <= 2 and f.counters["accepted"] > 900
+    assert f.counters["stale"] == 0 and f.counters["reinit_gated"] == 0
+
+
+def test_constant_external_torque_is_estimated(rng: np.random.Generator) -> None:
+    tau = np.array([3e-6, -2e-6, 0.0])      # ~2.5% and 1.7% of the hover torque authority
+    _, log = simulate(CFG, rng, 1.3, x0=hover_x0(),
+                      controller=hover_controller(lambda t: np.array([0, 0, 0.1]), ROBOT),
+                      tau_ext=tau, init_truth=True)
+    t = log.arr("t")
+    est = log.arr("tau")[t >= 1.0]
+    print(f"\ntau_ext estimate after 1 s: {est.mean(axis=0)} (truth {tau})")
+    for i in range(2):
+        assert np.all(np.abs(est[:, i] - tau[i]) < 0.2 * abs(tau[i])), i
+    assert np.all(np.abs(est[:, 2]) < 0.2 * 3e-6)
+
+
+def test_gap_of_200ms_coasts_and_recovers(rng: np.random.Generator) -> None:
+    f, log = simulate(CFG, rng, 1.6, x0=hover_x0(), controller=hover_controller(circle, ROBOT),
+                      gap=(0.8, 1.0))
+    t = log.arr("t")
+    pd = log.arr("p_diag")
+    in_gap = (t > 0.81) & (t < 1.0)
+    pos_var = pd[in_gap, 0]
+    assert np.all(np.diff(pos_var) > 0)                # covariance grows while coasting
+    assert pos_var[-1] > 20 * pos_var[0]
+    assert all(np.asarray(log.healthy)[in_gap])       # 200 ms < max_coast_s
+    truth, est = log.arr("truth"), log.arr("est")
+    err = np.linalg.norm(est[:, 0:3] - truth[:, 0:3], axis=1)
+    print(f"\nposition error at the end of the gap {err[t < 1.0][-1] * 1e3:.2f} mm")
+    after = t > 1.05
+    assert np.max(err[after]) < 1e-3
+    assert np.max(np.linalg.norm(est[after, 3:6] - truth[after, 3:6], axis=1)) < 0.1
+    assert f.counters["gated"] == 0 and f.counters["coast_lost"] == 0
+    assert f.counters["reinit_lost"] == 0
+
+
+def test_long_gap_loses_and_reinitializes(rng: np.random.Generator) -> None:
+    f, log = simulate(CFG, rng, 1.4, x0=hover_x0(),
+                      controller=hover_controller(lambda t: np.array([0, 0, 0.1]), ROBOT),
+                      gap=(0.5, 0.5 + CFG.max_coast_s + 0.1))
+    t = log.arr("t")
+    healthy = np.asarray(log.healthy)
+    assert not np.any(healthy[(t > 0.5 + CFG.max_coast_s + 0.01) & (t < 0.9)])
+    assert f.counters["coast_lost"] == 1 and f.counters["reinit_lost"] == 1
+    assert healthy[-1]
+    err = np.linalg.norm(log.arr("est")[-1, 0:3] - log.arr("truth")[-1, 0:3])
+    assert err < 1e-3
+
+
+def test_innovation_gate_rejects_a_5cm_outlier(rng: np.random.Generator) -> None:
+    f, log = simulate(CFG, rng, 0.8, x0=hover_x0(), controller=hover_controller(circle, ROBOT),
+                      outlier_at=0.5, outlier=np.array([0.05, 0.0, 0.0]))
+    assert f.counters["gated"] == 1
+    assert f.last_reason == "gated"
+    t = log.arr("t")
+    err = np.linalg.norm(log.arr("est")[:, 0:3] - log.arr("truth")[:, 0:3], axis=1)
+    assert np.max(err[t > 0.3]) < 1e-3                 # the outlier never reached the state
+
+
+def test_persistent_jump_reinitializes_after_consecutive_gates() -> None:
+    f = Ukf(CFG, ROBOT)
+    q = np.array([1.0, 0, 0, 0])
+    p = np.array([0.0, 0.0, 0.0])
+    t = 0.0
+    for k in range(400):
+        now = k * 1e-3
+        if k % 3 == 0:
+            t = now
+            pk = p if now < 0.2 else p + np.array([0.2, 0, 0])   # the body is re-assigned
+            assert f.add_measurement(pk + 1e-5 * (k % 7), q, t) is None
+        f.step(np.zeros(3), now)
+    assert f.counters["reinit_gated"] == 1
+    assert f.counters["gated"] == CFG.max_consecutive_gated
+    est = f.estimate(0.4)
+    assert est.p[0] == pytest.approx(0.2, abs=1e-3)
+
+
+def test_fast_flip_is_tracked_through_180_degrees(rng: np.random.Generator) -> None:
+    """2000 deg/s about body x (several full turns): no blow-up near 180 deg."""
+    rate = math.radians(2000.0)
+    x0 = hover_x0(1.5)                # falls ~1.2 m with the thrust off: stays above ground
+    x0[10] = rate
+
+    def spin(x: np.ndarray, t: float) -> np.ndarray:
+        w = x[10:13]
+        # hold the rate against drag; damp the other axes; thrust off as in a flip
+        tau = np.asarray(ROBOT.inertia) * (20.0 * (np.array([rate, 0.0, 0.0]) - w))
+        tau += ROBOT.drag_rotational * w * np.abs(w)
+        return np.array([0.0, tau[0], tau[1]])
+
+    f, log = simulate(CFG, rng, 0.5, x0=x0, controller=spin, init_truth=True)
+    truth, est_q = log.arr("truth"), log.arr("est_q")
+    turns = (truth[-1, 10] * 0.5) / (2 * math.pi)
+    assert turns > 2.5
+    t = log.arr("t")
+    sel = t > 0.05
+    att = np.array([angle_between(a, b) for a, b in zip(est_q[sel], truth[sel, 6:10],
+                                                        strict=True)])
+    e_w = np.abs(log.arr("est")[sel, 10:13] - truth[sel, 10:13])
+    # the attitude passes 180 deg several times
+    tilt = np.array([2 * math.acos(min(1.0, abs(q[0]))) for q in truth[:, 6:10]])
+    assert np.max(tilt) > math.radians(179.0)
+    print(f"\nflip: max attitude error {math.degrees(att.max()):.2f} deg, max rate error "
+          f"{e_w.max():.2f} rad/s")
+    assert math.degrees(np.max(att)) < 1.5
+    assert np.max(e_w) < 2.0
+    assert f.counters["gated"] <= 1 and f.counters["reinit_gated"] == 0
+    assert f.counters["diverged"] == 0 and all(log.healthy[30:])
+    assert np.all(np.isfinite(log.arr("p_diag")))
+
+
+# ----------------------------------------------------------------------------- API behaviour
+def _started() -> Ukf:
+    f = Ukf(CFG, ROBOT)
+    f.step(np.zeros(3), 0.0)
+    assert f.add_measurement(np.zeros(3), np.array([1.0, 0, 0, 0]), 0.0005) is None
+    f.step(np.zeros(3), 0.004)
+    assert f.initialized
+    return f
+
+
+def test_rejections_are_reasoned_and_counted() -> None:
+    f = _started()                        # last tick at 0.004, filter time 0.001
+    q = np.array([1.0, 0, 0, 0])
+    assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0042) is None
+    assert f.add_measurement(np.array([2e-4, 0, 0]), q, 0.0042) == "duplicate"  # same stamp
+    assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0045) == "duplicate"  # same pose
+    assert f.add_measurement(np.array([3e-4, 0, 0]), q, 0.0041) == "out_of_order"
+    assert f.add_measurement(np.array([np.nan, 0, 0]), q, 0.005) == "invalid"
+    assert f.add_measurement(np.zeros(3), np.array([1.0, 0.1, 0, 0]), 0.005) == "invalid"
+    assert f.add_measurement(np.zeros(2), q, 0.005) == "invalid"
+    assert f.add_measurement(np.zeros(3), q, math.inf) == "invalid"
+    assert f.add_measurement(np.array([50.0, 0, 0]), q, 0.005) == "implausible"
+    assert f.add_measurement(np.zeros(3), q, 0.004 + 0.5) == "future"
+    assert f.counters["duplicate"] == 2 and f.counters["invalid"] == 4
+    assert f.counters["out_of_order"] == 1 and f.counters["implausible"] == 1
+    assert f.counters["future"] == 1 and f.counters["queued"] == 2
+    assert f.last_reason == "future"
+
+
+def test_stale_measurement_is_rejected() -> None:
+    """A pose handed over after the filter has passed its stamp is stale: at once when the
+    filter is already there, or at the tick when a re-initialization moved it."""
+    f = _started()
+    f.step(np.zeros(3), 0.010)            # filter time 0.007
+    q = np.array([1.0, 0, 0, 0])
+    assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0102) is None
+    assert f.add_measurement(np.array([2e-4, 0, 0]), q, 0.0099) == "out_of_order"
+    f2 = _started()
+    f2.step(np.zeros(3), 0.010)
+    assert f2.add_measurement(np.array([1e-4, 0, 0]), q, 0.0095) == "stale"
+    assert f2.counters["stale"] == 1
+
+
+def test_queue_is_bounded() -> None:
+    f = _started()
+    q = np.array([1.0, 0, 0, 0])
+    reasons = [f.add_measurement(np.array([1e-5 * k, 0, 0]), q, 0.0041 + 1e-5 * k)
+               for k in range(CFG.max_queue + 3)]
+    assert reasons.count(None) == CFG.max_queue
+    assert reasons[-1] == "queue_full"
+
+
+def test_uninitialized_estimate_is_unhealthy_and_first_pose_initializes() -> None:
+    f = Ukf(CFG, ROBOT)
+    est = f.estimate(0.0)
+    assert not est.healthy and math.isinf(est.age_s)
+    f.step(np.zeros(3), 0.0)
+    q = quat_exp(np.array([0.0, 0.0, 1.0]))
+    assert f.add_measurement(np.array([0.1, 0.2, 0.0]), q, 0.0012) is None   # stamp -0.0018
+    f.step(np.zeros(3), 0.001)           # filter target -0.002: not due yet
+    assert not f.initialized
+    f.step(np.zeros(3), 0.002)           # target -0.001: due
+    assert f.initialized and f.counters["init"] == 1
+    est = f.estimate(0.002)
+    np.testing.assert_allclose(est.p, [0.1, 0.2, 0.0], atol=1e-9)
+    assert angle_between(est.q, q) < 1e-9
+    assert not est.healthy                   # still warming up
+    assert est.age_s == pytest.approx(0.002 - (0.0012 - CFG.latency_s))
+    f.reset()
+    assert not f.initialized and not f.estimate(0.003).healthy
+
+
+def test_one_prediction_per_tick_and_the_filter_lags_by_the_latency() -> None:
+    f = _started()
+    calls = 0
+    orig = f.predict
+
+    def counting(dt: float, u: np.ndarray) -> None:
+        nonlocal calls
+        calls += 1
+        orig(dt, u)
+
+    f.predict = counting  # type: ignore[method-assign]
+    q = np.array([1.0, 0, 0, 0])
+    for k in range(5, 105):
+        now = k * 1e-3
+        if k % 2 == 0:
+            assert f.add_measurement(np.array([1e-6 * k, 0, 0]), q, now - 3e-4) is None
+        f.step(np.zeros(3), now)
+        assert f.t <= now - CFG.latency_s + 1e-12
+    assert calls == 100
+    assert f.t > 0.104 - CFG.latency_s - 1.01e-3
+
+
+def test_input_log_is_time_averaged() -> None:
+    f = Ukf(CFG, ROBOT)
+    f.step(np.array([1.0, 0.0, 0.0]), 0.000)
+    f.step(np.array([3.0, 0.0, 0.0]), 0.001)
+    f.step(np.array([5.0, 1.0, 0.0]), 0.002)
+    np.testing.assert_allclose(f._avg_input(0.0005, 0.0015), [2.0, 0.0, 0.0])
+    np.testing.assert_allclose(f._avg_input(0.0010, 0.0020), [3.0, 0.0, 0.0])
+    np.testing.assert_allclose(f._avg_input(0.0015, 0.0035), [4.5, 0.75, 0.0])
+    np.testing.assert_allclose(f._avg_input(-0.001, 0.001), [0.5, 0.0, 0.0])
+
+
+def test_forward_prediction_compensates_the_latency(rng: np.random.Generator) -> None:
+    """The estimate handed over at `now` is much closer to the truth at `now` than the lagged
+    filter mean is (the robot moves ~1-2 mm in the 3-4 ms between them)."""
+    _, log = simulate(CFG, rng, 1.2, x0=hover_x0(), controller=hover_controller(circle, ROBOT))
+    t = log.arr("t")
+    sel = t > 0.5
+    truth = log.arr("truth")[sel, 0:3]
+    err_now = rms(log.arr("est")[sel, 0:3] - truth)
+    err_lagged = rms(log.arr("lagged_p")[sel] - truth)
+    print(f"\nposition error: handed over {err_now * 1e3:.3f} mm, lagged mean "
+          f"{err_lagged * 1e3:.3f} mm")
+    assert err_lagged > 1e-3
+    assert err_now < 0.25 * err_lagged
+
+
+def test_config_loads_and_rejects_bad_values(tmp_path: Path) -> None:
+    cfg = load_ukf_config()
+    assert cfg.latency_s == pytest.approx(0.003) and cfg.nis_threshold > 12.59
+    assert N_SIGMA == 31 and cfg.r_matrix().shape == (6, 6)
+    from flight_server.estimator import DEFAULT_ESTIMATOR_TOML
+
+    text = DEFAULT_ESTIMATOR_TOML.read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("latency_s = 0.003", "latency_s = -1.0"))
+    with pytest.raises(ConfigError, match="latency_s"):
+        load_ukf_config(bad)
+    bad.write_text(text.replace("velocity = 0.02", "velocty = 0.02"))
+    with pytest.raises(ConfigError, match="velocty"):
+        load_ukf_config(bad)

@@ -1,0 +1,115 @@
+"""Tube monitor: x' = [p, v, theta, omega_nn] against x'_mpc(t) +/- dx'."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flight_server.tube import COMPONENTS, TubeConfig, TubeMonitor, tube_coordinates
+from robot_model.attitude import quat_exp, quat_mul, quat_normalize, tilt_angles
+
+T = 51
+DT = 0.02
+
+
+def _upright_xp() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.arange(T) * DT
+    xp = np.zeros((T, 12))
+    xp[:, 0] = 0.3 * t  # moving along x
+    xp[:, 3] = 0.3
+    xp[:, 6:9] = tilt_angles(np.array([1.0, 0.0, 0.0, 0.0]))  # [pi/2, pi/2, 0]
+    dxp = np.array([0.01, 0.01, 0.01, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 2.0, 2.0, 2.0])
+    return t, xp, dxp
+
+
+def _monitor(exit_after: float = 0.02) -> TubeMonitor:
+    t, xp, dxp = _upright_xp()
+    return TubeMonitor(TubeConfig(exit_after_s=exit_after), t, xp, dxp)
+
+
+Q0 = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def test_inside_at_the_centre() -> None:
+    mon = _monitor()
+    for k in range(20):
+        tt = 0.013 * k
+        st = mon.update(tt, np.array([0.3 * tt, 0, 0]), np.array([0.3, 0, 0]), Q0, np.zeros(3),
+                        now=tt)
+        assert st.inside and not st.exit and st.violated == ()
+        assert st.margin == pytest.approx(1.0, abs=1e-9)
+    assert mon.excursions == 0 and mon.exits == 0
+
+
+def test_centre_interpolates_and_clamps() -> None:
+    mon = _monitor()
+    np.testing.assert_allclose(mon.centre(0.5 * DT)[0], 0.3 * 0.5 * DT)
+    np.testing.assert_allclose(mon.centre(-1.0)[0], 0.0)
+    np.testing.assert_allclose(mon.centre(99.0)[0], 0.3 * (T - 1) * DT)
+
+
+def test_exit_after_configured_time_once_per_excursion() -> None:
+    mon = _monitor(exit_after=0.02)
+    p_out = np.array([0.0, 0.02, 0.0])  # 2 cm off in y (half-width 1 cm)
+    v = np.array([0.3, 0.0, 0.0])
+    fired = []
+    for k in range(40):  # 40 ms outside, 1 kHz
+        st = mon.update(0.0, p_out, v, Q0, np.zeros(3), k * 0.001)
+        assert not st.inside and st.violated == ("py",)
+        assert st.margin == pytest.approx(-1.0)
+        assert st.outside_s == pytest.approx(k * 0.001)
+        fired.append(st.exit)
+    now = 0.04
+    # fires once, on the tick where 20 ms have passed
+    assert sum(fired) == 1 and fired.index(True) == 20
+    assert mon.excursions == 1 and mon.exits == 1
+    st = mon.update(0.0, np.zeros(3), v, Q0, np.zeros(3), now)
+    assert st.inside and st.outside_s == 0.0
+    # a short excursion (10 ms) counts but does not exit
+    for _ in range(10):
+        now += 0.001
+        st = mon.update(0.0, p_out, v, Q0, np.zeros(3), now)
+        assert not st.exit
+    now += 0.001
+    mon.update(0.0, np.zeros(3), v, Q0, np.zeros(3), now)
+    assert mon.excursions == 2 and mon.exits == 1
+    mon.reset()
+    assert mon.excursions == 0 and mon.exits == 0
+
+
+def test_reports_each_violated_component() -> None:
+    mon = _monitor(exit_after=0.0)
+    q_tilt = quat_exp(np.array([0.3, 0.0, 0.0]))  # 0.3 rad roll: theta_y, theta_z move
+    st = mon.update(0.0, np.array([0.0, 0.0, -0.05]), np.array([0.3, 0.5, 0.0]), q_tilt,
+                    np.array([0.0, 0.0, 3.0]), now=0.0)
+    assert st.exit  # zero dwell time: exits at once
+    assert set(st.violated) == {"pz", "vy", "theta_y", "theta_z", "wz_nn"}
+    assert all(c in COMPONENTS for c in st.violated)
+
+
+def test_theta_is_yaw_free() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = quat_normalize(rng.normal(size=4))
+        yaw = quat_exp(np.array([0.0, 0.0, rng.uniform(-3, 3)]))
+        a = tube_coordinates(np.zeros(3), np.zeros(3), q, np.zeros(3))
+        b = tube_coordinates(np.zeros(3), np.zeros(3), quat_mul(q, yaw), np.zeros(3))
+        np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_monitor_uses_the_same_coordinates_as_the_batched_map() -> None:
+    rng = np.random.default_rng(4)
+    t, _, dxp = _upright_xp()
+    n = 30
+    p = rng.normal(scale=0.1, size=(n, 3))
+    v = rng.normal(size=(n, 3))
+    q = quat_normalize(rng.normal(size=(n, 4)))
+    w = rng.normal(size=(n, 3))
+    xp_states = tube_coordinates(p, v, q, w)
+    # a tube whose centre is exactly the states at the sample times: every check is inside
+    xs = np.zeros((T, 12))
+    xs[:n] = xp_states
+    mon = TubeMonitor(TubeConfig(0.02), t, xs, dxp * 1e-6)
+    for k in range(n):
+        st = mon.update(float(t[k]), p[k], v[k], q[k], w[k], now=float(t[k]))
+        assert st.inside, st.violated

@@ -1,0 +1,159 @@
+"""Demonstrations and the Monte-Carlo tube: plant, recording, seeding, executors, violations."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from robot_model.dynamics import rk4_step
+from robot_model.params import load_robot_params
+from rtmpc.demos import DisturbanceSet, ModelPlant, run_demonstration
+from rtmpc.executor import SerialExecutor, get_executor
+from rtmpc.nmpc import Nmpc, hover_reference, lateral_move_reference, load_nmpc_config
+from rtmpc.sensitivity import KktSensitivity
+from rtmpc.sets import StateSet, default_sets
+from rtmpc.tube import build_tube, deviations, load_tube_config
+
+PARAMS = load_robot_params()
+W = DisturbanceSet(force_max=(4e-4, 4e-4, 4e-4), force_sigma=(2e-3, 2e-3, 2e-3),
+                   torque_max=(7e-6, 7e-6, 4e-9), torque_sigma=(3.5e-5, 3.5e-5, 2e-8))
+
+
+@pytest.fixture(scope="module")
+def nmpc() -> Nmpc:
+    return Nmpc(load_nmpc_config(), PARAMS)
+
+
+def test_random_walk_stays_in_w_and_moves() -> None:
+    rng = np.random.default_rng(0)
+    w = W.sample_start(rng)
+    hi = np.concatenate((W.force_max, W.torque_max))
+    seen = []
+    for _ in range(4000):
+        w = W.walk(w, 0.005, rng)
+        assert np.all(np.abs(w) <= hi * (1 + 1e-12))
+        seen.append(w)
+    span = np.ptp(np.array(seen), axis=0)
+    assert np.all(span > 0.5 * hi)  # explores the box, not stuck at a wall
+    zero = DisturbanceSet()
+    assert zero.is_zero
+    np.testing.assert_array_equal(zero.walk(np.zeros(6), 0.005, rng), np.zeros(6))
+
+
+def test_model_plant_is_the_nominal_model_and_has_a_floor() -> None:
+    plant = ModelPlant(PARAMS)
+    x0 = hover_reference(PARAMS, 0.1).x[0]
+    x = plant.reset(x0, np.random.default_rng(1))
+    u = np.array([1.1 * PARAMS.weight, 1e-6, -2e-6])
+    np.testing.assert_array_equal(plant.step(u, 0.005), rk4_step(x, u, 0.005, PARAMS))
+    ground = x0.copy()
+    ground[2] = 0.0
+    plant.reset(ground, np.random.default_rng(1))
+    xs = plant.step(np.zeros(3), 0.005)  # no thrust: it stays on the floor, at rest
+    assert xs[2] == 0.0 and np.all(xs[3:6] == 0.0)
+
+
+def test_demonstration_records_states_inputs_and_sensitivities(nmpc: Nmpc) -> None:
+    ref = hover_reference(PARAMS, 0.2)
+    x0 = ref.x[0].copy()
+    x0[0] += 0.01
+    plant = ModelPlant(PARAMS)
+    sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
+    demo = run_demonstration(nmpc, ref, plant, np.random.default_rng(0), x0=x0,
+                             sensitivity=sens, duration=0.1)
+    assert demo.x_mpc.shape == (20, 13) and demo.u_mpc.shape == (20, 3)
+    assert demo.K.shape == (20, 3, 13) and np.all(np.isfinite(demo.K))
+    assert demo.failures == 0 and np.all(demo.iterations > 0)
+    # lockstep: each recorded state is the plant's response to the previous input
+    for k in range(19):
+        np.testing.assert_allclose(demo.x_mpc[k + 1],
+                                   rk4_step(demo.x_mpc[k], demo.u_mpc[k], 0.005, PARAMS),
+                                   atol=1e-15)
+    # the recorded K predicts the next solve's input change to first order
+    du_pred = demo.K[0] @ (demo.x_mpc[1] - demo.x_mpc[0])
+    du = demo.u_mpc[1] - demo.u_mpc[0]
+    assert np.linalg.norm(du - du_pred) < 0.2 * np.linalg.norm(du)
+    assert abs(demo.x_mpc[-1, 0] - ref.x[0, 0]) < abs(x0[0] - ref.x[0, 0])
+
+
+def _tube_cfg(seed: int = 3):
+    return replace(load_tube_config(), disturbance=W, seed=seed)
+
+
+def test_tube_is_reproducible_and_executor_independent() -> None:
+    ref = lateral_move_reference(PARAMS, hold=0.1, move=0.3)
+    cfg = load_nmpc_config()
+    sets = default_sets(PARAMS)
+    a = build_tube(cfg, _tube_cfg(), PARAMS, ref, SerialExecutor(), sets=sets, duration=0.2,
+                   rollouts=2)
+    with get_executor("process:2") as ex:
+        b = build_tube(cfg, _tube_cfg(), PARAMS, ref, ex, sets=sets, duration=0.2, rollouts=2)
+    np.testing.assert_array_equal(a.per_rollout_dx, b.per_rollout_dx)
+    np.testing.assert_array_equal(a.du, b.du)
+    c = build_tube(cfg, _tube_cfg(seed=4), PARAMS, ref, SerialExecutor(), sets=sets,
+                   duration=0.2, rollouts=2, nominal=a.nominal)
+    assert not np.array_equal(a.per_rollout_dx, c.per_rollout_dx)
+    # the tube bounds every rollout, is positive where W acts and holds no violations here
+    assert np.all(a.per_rollout_dxp <= a.dxp) and np.all(a.dxp[:6] > 0)
+    assert not a.violations and not a.nominal_violations and a.solver_failures == 0
+    assert a.dxp.shape == (12,) and a.dx.shape == (13,) and a.du.shape == (3,)
+
+
+def test_no_disturbance_no_spread_gives_a_zero_tube() -> None:
+    ref = hover_reference(PARAMS, 0.2)
+    cfg = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
+                  x0_tilt=0.0)
+    r = build_tube(load_nmpc_config(), cfg, PARAMS, ref, SerialExecutor(), duration=0.05,
+                   rollouts=1)
+    np.testing.assert_allclose(r.dxp, 0.0, atol=1e-12)
+
+
+def test_violations_of_x_mpc_are_reported() -> None:
+    ref = lateral_move_reference(PARAMS, hold=0.05, move=0.3)
+    sets = default_sets(PARAMS)
+    slow = replace(sets, x_mpc=StateSet("X_mpc", (-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), 0.2,
+                                        50.0))
+    r = build_tube(load_nmpc_config(), _tube_cfg(), PARAMS, ref, SerialExecutor(), sets=slow,
+                   duration=0.25, rollouts=1)
+    assert any("speed" in m for m in r.nominal_violations)
+    assert any("speed" in m and i == 0 for i, m in r.violations)
+
+
+def test_deviations_ignore_the_quaternion_sign() -> None:
+    x = np.tile(hover_reference(PARAMS, 0.01).x[0], (3, 1))
+    xf = x.copy()
+    xf[:, 6:10] *= -1.0
+    dx, dxp, _ = deviations(xf, np.zeros((3, 3)), x, np.zeros((3, 3)))
+    np.testing.assert_allclose(dx, 0.0, atol=1e-15)
+    np.testing.assert_allclose(dxp, 0.0, atol=1e-7)
+
+
+def test_expert_and_tube_commands_write_run_folders(tmp_path) -> None:
+    import argparse
+    import json
+
+    from protocol.artifacts import save_reference
+    from rtmpc.commands import expert, tube
+
+    ref_path = tmp_path / "hover_point.npz"
+    save_reference(ref_path, hover_reference(PARAMS, 0.2))
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(required=True)
+    expert.register(sub)
+    tube.register(sub)
+    a = ap.parse_args(["expert", str(ref_path), "--duration", "0.05", "--seed", "7",
+                       "--out", str(tmp_path / "runs")])
+    assert a.func(a) == 0
+    (run,) = (tmp_path / "runs").glob("expert-hover_point-*-s7")
+    s = json.loads((run / "summary.json").read_text())
+    assert s["steps"] == 10 and s["solver_failures"] == 0 and s["k_missing"] == 0
+    with np.load(run / "demo.npz") as z:
+        assert z["K"].shape == (10, 3, 13)
+    a = ap.parse_args(["tube", str(ref_path), "--duration", "0.05", "--rollouts", "1",
+                       "--executor", "serial", "--out", str(tmp_path / "runs")])
+    assert a.func(a) == 0
+    (run,) = (tmp_path / "runs").glob("tube-hover_point-*-s0")
+    t = json.loads((run / "tube.json").read_text())
+    assert t["rollouts"] == 1 and not t["violations"]
