@@ -98,7 +98,7 @@ def bench_shell(scenario: str, seconds: float) -> dict[str, object]:
              "--duration", str(seconds)], cwd=ROOT, stderr=subprocess.DEVNULL)
         seq = 0
         while proc.poll() is None:
-            ready, _, _ = select.select([sync, mocap], [], [], 0.05)
+            select.select([sync, mocap], [], [], 0.05)
             latest = None
             while True:
                 try:

@@ -191,7 +191,7 @@ def load_ukf_config(path: str | Path = DEFAULT_ESTIMATOR_TOML) -> UkfConfig:
 
 
 # ----------------------------------------------------------------------------- outputs
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Estimate:
     """The state handed to the controller, propagated to time t (s).
 
@@ -505,6 +505,7 @@ class Ukf:
         self._qd = cfg.q_density()
         self._r = cfg.r_matrix()
         self._p0 = np.diag(cfg.p0_diag())
+        self._max_pos_var = cfg.max_position_std**2
         self._prop = SigmaPropagator(robot)
         self._sig = np.empty((N_ERR, N_SIGMA))
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
@@ -523,7 +524,6 @@ class Ukf:
         self._queue: deque[_Meas] = deque()
         self._inputs: deque[tuple[float, np.ndarray]] = deque()
         self._last_stamp = -math.inf    # newest stamp queued (s)
-        self._last_pose: tuple[bytes, bytes] | None = None
         self._last_update_t = -math.inf  # stamp of the last accepted pose (s)
         self._updates_since_init = 0
         self._consecutive_gated = 0
@@ -604,8 +604,10 @@ class Ukf:
             return self._reject("invalid")
         if float(np.max(np.abs(pa))) > self.cfg.max_abs_position:
             return self._reject("implausible")
-        key = (pa.tobytes(), qa.tobytes())
-        if t_s == self._last_stamp or key == self._last_pose:
+        # frame-level duplicates are caught by flight_server.mocap; here a duplicate is a
+        # second pose for the same instant (identical poses at new instants are legitimate:
+        # a robot at rest in a noise-free feed)
+        if t_s == self._last_stamp:
             return self._reject("duplicate")
         if t_s < self._last_stamp:
             return self._reject("out_of_order")
@@ -617,7 +619,6 @@ class Ukf:
             return self._reject("queue_full")
         self._queue.append(_Meas(t_s, pa, qa / qn))
         self._last_stamp = t_s
-        self._last_pose = key
         self.counters["queued"] += 1
         return None
 
@@ -627,8 +628,12 @@ class Ukf:
         Poses due by then are applied in time order at their stamps; after the first update
         of a tick the filter stays at its stamp (one prediction per tick).
         """
-        ua = np.array(u, dtype=float).reshape(3)
-        if not np.all(np.isfinite(ua)):
+        try:
+            ua = np.array(u, dtype=float).reshape(3)
+            ok = math.isfinite(float(ua.sum()))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:   # a broken command must not stop the filter: hold the last one
             ua = self._inputs[-1][1] if self._inputs else np.zeros(3)
         inputs = self._inputs
         if inputs and now <= inputs[-1][0]:
@@ -664,10 +669,9 @@ class Ukf:
         if not self.initialized:
             return Estimate(float(now), np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]),
                             np.zeros(3), np.zeros(3), np.diag(self.P).copy(), False, math.inf)
-        x = self.x
-        s = [float(v) for v in x[EP]] + [float(v) for v in self.q] + \
-            [float(v) for v in x[EV]] + [float(v) for v in x[EW]]
-        te = (float(x[12]), float(x[13]), float(x[14]))
+        xl = self.x.tolist()
+        s = xl[0:3] + self.q.tolist() + xl[6:12]
+        te = (xl[12], xl[13], xl[14])
         t = self.t
         horizon = now - t
         if horizon > 0.0:
@@ -723,10 +727,11 @@ class Ukf:
             self.set_state(m.t, m.p, m.q, np.zeros(3), np.zeros(3), np.zeros(3))
 
     def _sane(self) -> bool:
-        d = np.diag(self.P)
-        return bool(np.all(np.isfinite(self.x)) and np.all(np.isfinite(d))
-                    and np.all(d >= 0.0)
-                    and float(np.max(d[EP])) <= self.cfg.max_position_std**2)
+        """Finite mean and covariance, non-negative variances, position std in bounds."""
+        d = self.P.ravel()[:: N_ERR + 1]
+        total = float(self.x.sum()) + float(d.sum())   # NaN/inf anywhere propagates
+        return (math.isfinite(total) and float(d.min()) >= 0.0
+                and max(float(d[0]), float(d[1]), float(d[2])) <= self._max_pos_var)
 
     def _advance(self, t_to: float) -> bool:
         """Predict from self.t to t_to in equal steps <= max_dt_s; False if it failed."""

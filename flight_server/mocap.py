@@ -39,7 +39,7 @@ OUTCOMES = ("accepted", "duplicate", "out_of_order", "body_missing", "occluded",
 INFO = ("datagrams", "gap", "frames_missed", "resync", "relock", "other_bodies")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MocapSample:
     """One accepted pose: Vicon frame number, arrival time (s), p (3,) m world, q (4,)
     unit quaternion body-to-world, gap = frames missing just before this one."""

@@ -9,10 +9,10 @@ reason that names the current mode, and the state is left unchanged.
 
 Policy decisions written down here (the paper leaves them open):
 - `kill` is accepted in every mode, KILLED included (an operator's kill is never refused).
-- `mocap lost` while flying goes to KILLED: the robot has no onboard sensing, so without
-  motion capture the estimate drifts within a fraction of a second and neither recovery nor
-  landing can be flown; cutting the drive is the safe outcome for a sub-gram robot near the
-  ground. The core raises the event only after a configured outage, so short gaps are coasted.
+- `mocap lost` while flying (raised by the core after a configured outage; shorter gaps are
+  coasted on the UKF) goes to RECOVERY: damp rotation and restore upright on the coasting
+  estimate, then land; if poses stay away the core descends blind and finally kills (the
+  robot has no onboard sensing, so the estimate is worthless after a second or two).
   On the ground (ARMED, LANDED) it disarms (-> IDLE).
 - `dac lost` likewise: KILLED when flying (commands no longer reach the actuators; the DAC
   watchdog ramps them down), IDLE on the ground.
@@ -21,7 +21,11 @@ Policy decisions written down here (the paper leaves them open):
   already the fallback) -> RECOVERY.
 - RECOVERY ends by itself (`recovered` -> LANDING); operator hover / land / fly requests are
   refused until then, since position control is not yet safe.
-- `trajectory done` -> HOVER at the trajectory's end point; `landed` ends any flight (LANDED).
+- `fly NAME` starts on the ground (ARMED or LANDED): every library trajectory, as the paper
+  flies them, begins and ends resting on the ground, takeoff and landing included, and the
+  policy was trained on exactly that; the core also checks the robot rests at the
+  trajectory's start. `trajectory done` (a trajectory that ends in the air) -> HOVER at its
+  end point; `landed` ends any flight (LANDED).
 - LANDED is still armed: `takeoff` flies again, `disarm` -> IDLE. `reset` leaves KILLED only.
 """
 
@@ -157,7 +161,7 @@ _add(_GROUND_ARMED, Event.DAC_LOST, Mode.IDLE)
 _add(Mode.TAKEOFF, Event.TAKEOFF_DONE, Mode.HOVER)
 _add((Mode.TAKEOFF, Mode.TRACKING), Event.HOVER, Mode.HOVER)
 _add(Mode.LANDING, Event.HOVER, Mode.HOVER, _healthy)
-_add(Mode.HOVER, Event.FLY, Mode.TRACKING, _fly)
+_add(_GROUND_ARMED, Event.FLY, Mode.TRACKING, _fly)
 _add(Mode.TRACKING, Event.TRAJECTORY_DONE, Mode.HOVER)
 _add(Mode.TRACKING, Event.TUBE_EXIT, Mode.RECOVERY)
 _add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING), Event.LAND, Mode.LANDING)
@@ -165,7 +169,7 @@ _add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.LANDING), Event.ABORT, Mode.
 _add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.LANDING), Event.GEOFENCE, Mode.RECOVERY)
 _add(Mode.RECOVERY, Event.RECOVERED, Mode.LANDING)
 _add((Mode.TRACKING, Mode.RECOVERY, Mode.LANDING), Event.LANDED, Mode.LANDED)
-_add(_AIR, Event.MOCAP_LOST, Mode.KILLED)
+_add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.LANDING), Event.MOCAP_LOST, Mode.RECOVERY)
 _add(_AIR, Event.DAC_LOST, Mode.KILLED)
 
 
@@ -178,8 +182,8 @@ def _refusal(state: ModeState, event: Event) -> str:
     if mode is Mode.RECOVERY and event in (Event.HOVER, Event.LAND, Event.FLY, Event.ABORT,
                                            Event.GEOFENCE):
         return f"{event.value} refused in mode {state}: recovery in progress, it lands by itself"
-    if event is Event.FLY and mode is not Mode.HOVER:
-        return f"fly refused in mode {state}: fly starts from HOVER"
+    if event is Event.FLY and mode not in _GROUND_ARMED:
+        return f"fly refused in mode {state}: fly starts on the ground from ARMED or LANDED"
     return f"{event.value} not allowed in mode {state}"
 
 

@@ -264,6 +264,13 @@ class PhaseLock:
         self._fitted = True
 
     # -- output --------------------------------------------------------------------------
+    def next_cycle(self, now: float) -> int | None:
+        """The first cycle whose send moment t_k - lead is still ahead of `now`, or None when
+        not locked (for sending on every tick: the DAC keeps the newest command per cycle)."""
+        if not self.locked or self.lost(now):
+            return None
+        return self._kref + math.ceil((now + self.cfg.lead - self._a) / self._b)
+
     def due(self, now: float, tick_period: float) -> int | None:
         """The cycle whose command must be sent at this tick, or None.
 

@@ -2,8 +2,9 @@
 
 Time is host time in seconds, always an argument; randomness comes from the Generator given
 at construction (split into independent streams for Vicon, DAC, disturbances). The rigid body
-is integrated on a fixed grid t0 + n h (h = scenario.substep) with RK4 over
-`robot_model.dynamics`, the stage inputs taken from the exactly propagated actuator filters.
+is integrated on a fixed grid t0 + n h (h = scenario.substep) with RK4 over the equations of
+`robot_model.dynamics` (in the scalar form of plant_emulator.fastdyn), the stage inputs
+taken from the exactly propagated actuator filters.
 Discrete events (DAC cycle starts, command arrivals, Vicon captures) are processed at their
 exact times; a capture between grid points interpolates the state. The grid may run up to one
 substep ahead of the core clock `t`: this is causal because every command acts on the forces
@@ -33,6 +34,7 @@ import numpy as np
 from plant_emulator.actuators import ActuatorFilterBank
 from plant_emulator.dac import DacModel
 from plant_emulator.disturbance import DisturbanceProcess
+from plant_emulator.fastdyn import ScalarDynamics
 from plant_emulator.scenario import Scenario
 from plant_emulator.vicon import ViconModel
 from protocol.dac import FLAG_KILL, decode_dac_command, encode_dac_sync
@@ -40,7 +42,6 @@ from protocol.errors import DecodeError
 from robot_model.actuators import ActuatorBank, DacParams
 from robot_model.allocation import standard_map
 from robot_model.attitude import quat_exp, quat_mul
-from robot_model.dynamics import dynamics
 from robot_model.params import RobotParams
 from robot_model.state import make_state
 
@@ -108,6 +109,8 @@ class PlantCore:
         self.h = scenario.substep
         self.delay = scenario.actuator.delay
         self._alloc = standard_map(self.params.arm_x, self.params.arm_y)
+        self._lx, self._ly = self.params.arm_x, self.params.arm_y
+        self._dyn = ScalarDynamics(self.params)
         g = scenario.ground
         self._arena = (g.arena_min, g.arena_max)
         r_vicon, r_dac, r_dist = rng.spawn(3)
@@ -309,27 +312,28 @@ class PlantCore:
         self._tp = t1
         self._n += 1
 
+    def _wrench(self, f: np.ndarray) -> list[float]:
+        """[F, tau_x, tau_y] of unit forces f (4,) by the standard allocation, true arms."""
+        f0, f1, f2, f3 = f.tolist()
+        return [f0 + f1 + f2 + f3, self._lx * (-f0 + f1 + f2 - f3),
+                self._ly * (-f0 - f1 + f2 + f3)]
+
     def _rk4(self, x: np.ndarray, t: float, t1: float) -> np.ndarray:
         """One RK4 step from t to t1 with the stage inputs from the exact filter."""
         h = t1 - t
         filt = self.filters
-        alloc = self._alloc
-        u0 = alloc @ self.forces
-        um = alloc @ filt.advance_to(t + 0.5 * h)
+        u0 = self._wrench(self.forces)
+        um = self._wrench(filt.advance_to(t + 0.5 * h))
         f1 = filt.advance_to(t1).copy()
-        u1 = alloc @ f1
+        u1 = self._wrench(f1)
         dist = self.disturbance
-        fe, te, va = dist.f_ext, dist.tau_ext, dist.v_air
-        p = self.params
-        k1 = dynamics(x, u0, p, fe, te, va)
-        k2 = dynamics(x + (0.5 * h) * k1, um, p, fe, te, va)
-        k3 = dynamics(x + (0.5 * h) * k2, um, p, fe, te, va)
-        k4 = dynamics(x + h * k3, u1, p, fe, te, va)
-        xn = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        xn[6:10] /= math.sqrt(float(xn[6:10] @ xn[6:10]))
+        te = dist.tau_ext
+        xl, k1l = self._dyn.rk4(x.tolist(), u0, um, u1, h, dist.f_ext.tolist(), te.tolist(),
+                                dist.v_air.tolist())
+        xn = np.array(xl)
         self.forces = f1
-        self.wrench = u1
-        xn = self._ground(x, xn, k1, u0, te, t1, h)
+        self.wrench = np.array(u1)
+        xn = self._ground(x, xn, np.array(k1l), np.array(u0), te, t1, h)
         self._check_arena(xn, t1)
         return xn
 

@@ -80,7 +80,7 @@ class TruthWriter:
         self.samples += 1
 
     def event(self, ev: dict[str, Any]) -> None:
-        ns = int(float(ev["t"]) * 1e9)  # type: ignore[arg-type]
+        ns = int(float(ev["t"]) * 1e9)
         self._w.add_message(self._c_event, ns, json.dumps(ev, default=float).encode(), ns)
 
     def flush(self) -> None:

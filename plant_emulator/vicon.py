@@ -72,7 +72,9 @@ class ViconModel:
 
     def capture(self, p: np.ndarray, q: np.ndarray,
                 rng: np.random.Generator) -> list[tuple[float, bytes, int]]:
-        """Capture the current frame of the true pose (p m, q); returns (deliver_at, data, frame)."""
+        """Capture the current frame of the true pose (p in m, q).
+
+        Returns (deliver_at, data, frame) for each datagram it causes (none if dropped)."""
         sc = self.sc
         t_c = self.next_capture_time
         self.n += 1

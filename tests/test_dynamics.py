@@ -204,14 +204,18 @@ def test_torque_free_tumble_conserves_norm_energy_and_momentum() -> None:
     assert e1 == pytest.approx(e0, rel=1e-9)
 
 
-def test_rk4_is_fourth_order(rng: np.random.Generator) -> None:
-    x0 = _random_states(rng, 1)[0]
+@pytest.mark.parametrize("seed", range(4))
+def test_rk4_is_fourth_order(seed: int) -> None:
+    # the rotational drag omega |omega| is only C1 where a rate crosses zero, which lowers
+    # the observed order there; the order is checked on the smooth remainder of the model
+    params = replace(PARAMS, drag_rotational=0.0)
+    x0 = _random_states(np.random.default_rng(seed), 1)[0]
     u = np.array([0.01, 1e-7, -1e-7])
 
     def run(dt: float, t_end: float = 0.2) -> np.ndarray:
         x = x0
         for _ in range(round(t_end / dt)):
-            x = rk4_step(x, u, dt, PARAMS, normalize=False)
+            x = rk4_step(x, u, dt, params, normalize=False)
         return x
 
     ref = run(1e-4)

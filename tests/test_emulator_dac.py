@@ -12,7 +12,7 @@ from tests.test_emulator_helpers import Driver, airborne, make_core, scenario
 A = np.array([1400.0, 1410.0, 1420.0, 1430.0])
 
 
-def _syncs(outs: list) -> list:  # type: ignore[type-arg]
+def _syncs(outs: list) -> list:
     return [(o.deliver_at, decode_dac_sync(o.data)) for o in outs if isinstance(o, SyncDelivery)]
 
 

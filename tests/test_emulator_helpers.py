@@ -17,7 +17,7 @@ ROBOT = load_robot_params()
 BANK, DACP = load_actuators()
 
 
-def scenario(base: str = "ideal", **tables: dict[str, Any]) -> Scenario:
+def scenario(base: str = "ideal", **tables: Any) -> Scenario:
     """A shipped scenario with some fields of its sub-tables replaced, e.g.
     scenario("ideal", actuator={"delay": 0.003}, substep=1e-4)."""
     sc = load_scenario(base)

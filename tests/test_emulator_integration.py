@@ -37,7 +37,8 @@ def test_emulator_process_streams_and_watchdog_zeroes(tmp_path: Path) -> None:
     p_mocap, p_cmd, p_sync, p_ctl = _free_udp_ports(4)
     cfg = tmp_path / "emulator.toml"
     cfg.write_text(
-        f'[paths]\nrobot = "{ROOT}/configs/robot.toml"\nactuators = "{ROOT}/configs/actuators.toml"\n'
+        f'[paths]\nrobot = "{ROOT}/configs/robot.toml"\n'
+        f'actuators = "{ROOT}/configs/actuators.toml"\n'
         f'scenarios = "{ROOT}/configs/scenarios"\n'
         f'[network]\nmocap = "127.0.0.1:{p_mocap}"\ndac_command = "127.0.0.1:{p_cmd}"\n'
         f'dac_sync = "127.0.0.1:{p_sync}"\ncontrol = "127.0.0.1:{p_ctl}"\n'
@@ -88,7 +89,7 @@ def test_emulator_process_streams_and_watchdog_zeroes(tmp_path: Path) -> None:
                                                          FLAG_ENABLE)), ("127.0.0.1", p_cmd))
             if phase_end is not None and now > phase_end + 1.0:
                 break
-        assert t_first is not None, proc.stderr.read1().decode() if proc.stderr else ""
+        assert t_first is not None, "no DAC sync received from the emulator"
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=15)

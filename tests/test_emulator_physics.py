@@ -45,7 +45,7 @@ LAG = {"cutoff_hz": 100.0, "delay": 0.0025}  # the nominal actuator chain
 REL = 1e-5
 
 
-def _reference(rhs, y0: float, t0: float, t1: float, n: int = 20000) -> float:  # type: ignore[no-untyped-def]
+def _reference(rhs, y0: float, t0: float, t1: float, n: int = 20000) -> float:
     """Fine scalar RK4 of y' = rhs(t, y)."""
     h = (t1 - t0) / n
     y, t = y0, t0
@@ -157,7 +157,7 @@ def test_takes_off_when_thrust_exceeds_weight() -> None:
     assert core.takeoffs == 1 and not core.contact
     ev = [e for e in core.drain_events() if e["kind"] == "takeoff"]
     # lift-off when F passes m g: step at t_latch, 10 kHz filter -> within two substeps
-    assert t_latch <= ev[0]["t"] <= t_latch + 2 * core.h
+    assert t_latch <= float(ev[0]["t"]) <= t_latch + 2 * core.h  # type: ignore[arg-type]
     assert core.x[2] > 0.05
 
 
@@ -173,8 +173,9 @@ def test_drop_lands_without_tunnelling_or_bouncing() -> None:
     touch = [e for e in core.events if e["kind"] == "touchdown"]
     assert len(touch) == 1 and core.crash is None
     # detected at the end of the substep in which it happens
-    assert 0.0 <= touch[0]["t"] - _fall_time(0.05) <= core.h  # type: ignore[operator]
-    after = np.arange(1, 401) * 1e-3 > touch[0]["t"]  # type: ignore[operator]
+    t_touch = float(touch[0]["t"])  # type: ignore[arg-type]
+    assert 0.0 <= t_touch - _fall_time(0.05) <= core.h
+    after = np.arange(1, 401) * 1e-3 > t_touch
     assert np.all(z[after] == 0.0) and np.all(np.array(vz)[after] == 0.0)
 
 
@@ -238,3 +239,23 @@ def test_random_walks_are_bounded_with_configured_diffusion() -> None:
     inc = np.diff(ta, axis=0)  # torque walk never reaches its wide bound: pure diffusion
     assert np.std(inc) == pytest.approx(1e-6 * math.sqrt(1e-3), rel=0.03)
     assert np.std(ga) == pytest.approx(0.1, rel=0.15)
+
+
+def test_scalar_dynamics_equals_robot_model() -> None:
+    from plant_emulator.fastdyn import ScalarDynamics
+    from robot_model.dynamics import dynamics
+    from tests.test_emulator_helpers import ROBOT
+
+    p = ROBOT.perturbed(1.05, 1.1, 0.97)
+    fast = ScalarDynamics(p)
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        x = rng.standard_normal(13)
+        x[6:10] /= np.linalg.norm(x[6:10])
+        x[10:13] *= 20.0
+        u = np.array([1e-2, 1e-4, -1e-4]) * rng.standard_normal(3)
+        fe, te, va = 1e-3 * rng.standard_normal(3), 1e-6 * rng.standard_normal(3), \
+            rng.standard_normal(3)
+        ref = dynamics(x, u, p, fe, te, va)
+        got = fast.deriv(x.tolist(), u.tolist(), fe.tolist(), te.tolist(), va.tolist())
+        assert np.allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())

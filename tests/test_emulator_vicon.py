@@ -19,7 +19,7 @@ Q_TRUE = np.array([math.cos(0.2), math.sin(0.2), 0.0, 0.0])  # 23 deg about x
 
 
 @pytest.fixture(scope="module")
-def stream() -> tuple:  # type: ignore[type-arg]
+def stream() -> tuple:
     sc = scenario("nominal").vicon
     rng = np.random.default_rng(2024)
     model = ViconModel(sc, 0.0, rng)
@@ -30,11 +30,11 @@ def stream() -> tuple:  # type: ignore[type-arg]
     return sc, model, out, n_frames
 
 
-def _sorted(out: list) -> list:  # type: ignore[type-arg]
+def _sorted(out: list) -> list:
     return sorted(out, key=lambda o: o[0])
 
 
-def test_every_packet_decodes_with_both_bodies(stream: tuple) -> None:  # type: ignore[type-arg]
+def test_every_packet_decodes_with_both_bodies(stream: tuple) -> None:
     sc, _, out, _ = stream
     for _, data, frame in out[::8]:
         assert len(data) == 1024
@@ -43,7 +43,7 @@ def test_every_packet_decodes_with_both_bodies(stream: tuple) -> None:  # type: 
         assert [o.name for o in pkt.objects] == [sc.second_body, sc.object_name]
 
 
-def test_rate_drop_duplicate_reorder(stream: tuple) -> None:  # type: ignore[type-arg]
+def test_rate_drop_duplicate_reorder(stream: tuple) -> None:
     sc, model, out, n = stream
     arrivals = _sorted(out)
     frames = np.array([f for _, _, f in arrivals])
@@ -73,9 +73,9 @@ def test_rate_drop_duplicate_reorder(stream: tuple) -> None:  # type: ignore[typ
     assert model.counters.duplicated == dup
 
 
-def test_jitter_latency_and_stalls(stream: tuple) -> None:  # type: ignore[type-arg]
+def test_jitter_latency_and_stalls(stream: tuple) -> None:
     sc, model, out, n = stream
-    first = {}
+    first: dict[int, float] = {}
     for t, _, f in out:
         first.setdefault(f, t)
     frames = np.array(sorted(first))
@@ -98,7 +98,7 @@ def test_jitter_latency_and_stalls(stream: tuple) -> None:  # type: ignore[type-
     assert resid.max() < 10 * sc.burst_duration
 
 
-def test_pose_noise_matches_config(stream: tuple) -> None:  # type: ignore[type-arg]
+def test_pose_noise_matches_config(stream: tuple) -> None:
     sc, _, out, _ = stream
     pos, rot = [], []
     for _, data, _ in out[:6000]:

@@ -484,17 +484,20 @@ def test_rejections_are_reasoned_and_counted() -> None:
     q = np.array([1.0, 0, 0, 0])
     assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0042) is None
     assert f.add_measurement(np.array([2e-4, 0, 0]), q, 0.0042) == "duplicate"  # same stamp
-    assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0045) == "duplicate"  # same pose
+    assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0045) is None   # same pose, new time
     assert f.add_measurement(np.array([3e-4, 0, 0]), q, 0.0041) == "out_of_order"
+    f.step(np.array([np.nan, 0.0, 0.0]), 0.005)        # a broken command holds the last one
+    f.step(np.zeros(2), 0.006)
+    assert f.initialized and np.all(np.isfinite(f.x))
     assert f.add_measurement(np.array([np.nan, 0, 0]), q, 0.005) == "invalid"
     assert f.add_measurement(np.zeros(3), np.array([1.0, 0.1, 0, 0]), 0.005) == "invalid"
     assert f.add_measurement(np.zeros(2), q, 0.005) == "invalid"
     assert f.add_measurement(np.zeros(3), q, math.inf) == "invalid"
     assert f.add_measurement(np.array([50.0, 0, 0]), q, 0.005) == "implausible"
     assert f.add_measurement(np.zeros(3), q, 0.004 + 0.5) == "future"
-    assert f.counters["duplicate"] == 2 and f.counters["invalid"] == 4
+    assert f.counters["duplicate"] == 1 and f.counters["invalid"] == 4
     assert f.counters["out_of_order"] == 1 and f.counters["implausible"] == 1
-    assert f.counters["future"] == 1 and f.counters["queued"] == 2
+    assert f.counters["future"] == 1 and f.counters["queued"] == 3
     assert f.last_reason == "future"
 
 

@@ -222,7 +222,7 @@ def test_every_datagram_has_exactly_one_outcome() -> None:
     assert total == m.counters["datagrams"] == len(frames) + 1
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(st.binary(max_size=300), st.floats(allow_nan=True, allow_infinity=True))
 def test_arbitrary_bytes_never_raise(data: bytes, t: float) -> None:
     m = MocapIngest()

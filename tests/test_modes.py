@@ -33,7 +33,7 @@ EXPECTED: dict[tuple[Mode, Event], Mode] = {
     (M.TAKEOFF, E.TAKEOFF_DONE): M.HOVER,
     (M.TAKEOFF, E.HOVER): M.HOVER, (M.TRACKING, E.HOVER): M.HOVER,
     (M.LANDING, E.HOVER): M.HOVER,
-    (M.HOVER, E.FLY): M.TRACKING,
+    (M.ARMED, E.FLY): M.TRACKING, (M.LANDED, E.FLY): M.TRACKING,
     (M.TRACKING, E.TRAJECTORY_DONE): M.HOVER,
     (M.TRACKING, E.TUBE_EXIT): M.RECOVERY,
     (M.TAKEOFF, E.LAND): M.LANDING, (M.HOVER, E.LAND): M.LANDING,
@@ -43,7 +43,7 @@ EXPECTED: dict[tuple[Mode, Event], Mode] = {
     (M.RECOVERY, E.RECOVERED): M.LANDING,
     (M.TRACKING, E.LANDED): M.LANDED, (M.RECOVERY, E.LANDED): M.LANDED,
     (M.LANDING, E.LANDED): M.LANDED,
-    **{(m, E.MOCAP_LOST): M.KILLED for m in AIR},
+    **{(m, E.MOCAP_LOST): M.RECOVERY for m in (M.TAKEOFF, M.HOVER, M.TRACKING, M.LANDING)},
     **{(m, E.DAC_LOST): M.KILLED for m in AIR},
 }
 
@@ -79,7 +79,7 @@ def test_every_pair(mode: Mode, event: Event) -> None:
 
 
 GUARDED = [(M.IDLE, E.ARM), (M.ARMED, E.TAKEOFF), (M.LANDED, E.TAKEOFF),
-           (M.LANDING, E.HOVER), (M.HOVER, E.FLY)]
+           (M.LANDING, E.HOVER), (M.ARMED, E.FLY), (M.LANDED, E.FLY)]
 
 
 @pytest.mark.parametrize(("mode", "event"), GUARDED, ids=lambda x: x.value)
@@ -99,12 +99,12 @@ def test_unguarded_transitions_ignore_the_estimate() -> None:
 
 
 def test_fly_needs_a_loaded_trajectory_and_a_name() -> None:
-    st = _state(M.HOVER)
+    st = _state(M.ARMED)
     tr = transition(st, E.FLY, GOOD, 0.0, trajectory="circle")
-    assert not tr.accepted and "circle" in tr.reason and "HOVER" in tr.reason
+    assert not tr.accepted and "circle" in tr.reason and "ARMED" in tr.reason
     assert "flip, saccade" in tr.reason
     tr = transition(st, E.FLY, GOOD, 0.0, trajectory=None)
-    assert not tr.accepted and "name" in tr.reason and "HOVER" in tr.reason
+    assert not tr.accepted and "name" in tr.reason and "ARMED" in tr.reason
     tr = transition(st, E.FLY, GOOD, 0.0, trajectory="flip")
     assert tr.accepted and tr.after.trajectory == "flip"
     assert str(tr.after) == "TRACKING(flip)" and tr.changed
@@ -117,22 +117,23 @@ def test_refusal_reasons_name_the_mode_and_explain() -> None:
     assert "RECOVERY" in tr.reason and "recovery in progress" in tr.reason
     tr = transition(_state(M.KILLED), E.ARM, GOOD, 0.0)
     assert "KILLED" in tr.reason and "reset" in tr.reason
-    tr = transition(_state(M.TAKEOFF), E.FLY, GOOD, 0.0, trajectory="saccade")
-    assert "TAKEOFF" in tr.reason and "HOVER" in tr.reason
+    tr = transition(_state(M.HOVER), E.FLY, GOOD, 0.0, trajectory="saccade")
+    assert "HOVER" in tr.reason and "on the ground" in tr.reason
 
 
 def test_machine_flies_a_whole_mission_and_keeps_state_on_refusal() -> None:
     mm = ModeMachine(now=0.0)
     steps = [(E.ARM, M.ARMED), (E.TAKEOFF, M.TAKEOFF), (E.TAKEOFF_DONE, M.HOVER),
+             (E.LAND, M.LANDING), (E.LANDED, M.LANDED),
              (E.FLY, M.TRACKING), (E.TUBE_EXIT, M.RECOVERY), (E.RECOVERED, M.LANDING),
              (E.LANDED, M.LANDED), (E.DISARM, M.IDLE)]
     for k, (ev, target) in enumerate(steps):
         tr = mm.handle(ev, GOOD, now=float(k), trajectory="saccade")
         assert tr.accepted and mm.mode is target
-    tr = mm.handle(E.LAND, GOOD, now=9.0)
-    assert not tr.accepted and mm.mode is M.IDLE and mm.state.since == 7.0
-    assert mm.handle(E.KILL, GOOD, 10.0).accepted and mm.mode is M.KILLED
-    assert mm.handle(E.RESET, GOOD, 11.0).accepted and mm.mode is M.IDLE
+    tr = mm.handle(E.LAND, GOOD, now=11.0)
+    assert not tr.accepted and mm.mode is M.IDLE and mm.state.since == 9.0
+    assert mm.handle(E.KILL, GOOD, 12.0).accepted and mm.mode is M.KILLED
+    assert mm.handle(E.RESET, GOOD, 13.0).accepted and mm.mode is M.IDLE
 
 
 def test_flying_set() -> None:

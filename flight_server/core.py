@@ -1,0 +1,610 @@
+"""The flight server's sans-I/O core: everything that happens in one 1 kHz tick.
+
+Inputs arrive as bytes with their arrival time (`on_mocap`, `on_dac_sync`), operator requests
+as (cmd, args) (`request`), and `tick(now)` advances the whole pipeline by one tick:
+
+1. the UKF predicts to `now` with the wrench the actuators are believed to apply (the
+   commanded wrench, delayed to the DAC cycle it was sent for plus the actuation delay) and
+   applies the mocap poses that are due;
+2. watchdogs: mocap age, DAC sync lost, geofence, tube exit; they raise mode events;
+3. the mode decides who commands: nothing on the ground, the geometric controller for
+   takeoff, hover, landing, recovery and the baseline, the MLP policy (frame-aligned, tube
+   monitored) for TRACKING with controller "nn"; the controller runs at the feedback rate
+   (zero-order hold between updates) while the estimator runs every tick;
+4. the wrench is allocated to four amplitudes (non-negative unit forces, tau_ext
+   compensation, f2v, V_max clamp);
+5. a DAC command for the next cycle whose send moment is still ahead (phase lock) is encoded.
+
+The core never reads a clock or touches a socket: the same object runs in the real-time
+service, in lockstep tests and in offline evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flight_server.amplitudes import AmplitudeAllocator
+from flight_server.controller import (
+    ControllerFileConfig,
+    GeometricController,
+    RateDivider,
+    load_controller_config,
+)
+from flight_server.estimator import Estimate, Ukf, UkfConfig, load_ukf_config
+from flight_server.mocap import MocapIngest
+from flight_server.modes import FLYING, Conditions, Event, Mode, ModeMachine, Transition
+from flight_server.phaselock import PhaseLock, PhaseLockConfig
+from flight_server.policy import PolicyRuntime
+from flight_server.reference import (
+    ReferenceTrack,
+    hover_reference,
+    landing_reference,
+    takeoff_reference,
+)
+from flight_server.scheduler import RingStats
+from flight_server.tube import TubeMonitor, TubeStatus
+from protocol.artifacts import PolicyArtifact, ReferenceArtifact, load_policy, load_reference
+from protocol.dac import (
+    FLAG_ENABLE,
+    FLAG_KILL,
+    FLAG_LAND,
+    DacCommand,
+    decode_dac_sync,
+    encode_dac_command,
+)
+from protocol.errors import DecodeError
+from robot_model.actuators import ActuatorBank, DacParams, load_actuators
+from robot_model.allocation import forces_to_wrench
+from robot_model.configio import ConfigError, Section, load_toml
+from robot_model.params import RobotParams, load_robot_params
+
+CONTROLLERS = ("nn", "baseline")
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """Settings of the core ([core] and [watchdogs] of the server config; times in s).
+
+    tick_hz: base rate. body: Vicon object name. actuation_delay: s from a DAC cycle start
+    until its amplitude acts (amplifier + actuator response), used for the wrench the UKF
+    is told. send_every_tick: send a command for the upcoming cycle on every tick (the DAC
+    keeps the newest per cycle), else once per cycle at the last tick before its deadline.
+    mocap_timeout: no accepted pose this long while flying -> RECOVERY; mocap_land_after:
+    still none -> blind descent; mocap_kill_after: still none -> KILLED.
+    geofence_min/max: m, world box. start_tolerance: m, how far from a trajectory's start
+    the robot may rest for `fly` to be accepted. landed_height (m) and landed_speed (m/s):
+    touchdown detection, held for landed_hold. default_controller: "nn" or "baseline".
+    settle_timeout: s after a trajectory that ends on the ground without touchdown -> LAND.
+    hover_hold: s of hover reference generated at a time (renewed).
+    """
+
+    tick_hz: float = 1000.0
+    body: str = "robot"
+    actuation_delay: float = 0.003
+    send_every_tick: bool = True
+    mocap_timeout: float = 0.1
+    mocap_land_after: float = 0.5
+    mocap_kill_after: float = 2.0
+    geofence_min: tuple[float, float, float] = (-1.0, -1.0, -0.05)
+    geofence_max: tuple[float, float, float] = (1.0, 1.0, 1.5)
+    start_tolerance: float = 0.03
+    landed_height: float = 0.01
+    landed_speed: float = 0.08
+    landed_hold: float = 0.15
+    default_controller: str = "nn"
+    feedback_rate_hz: int = 1000
+    settle_timeout: float = 2.0
+
+    @property
+    def tick_period(self) -> float:
+        return 1.0 / self.tick_hz
+
+
+def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
+    """[core] and [watchdogs] of a server config file."""
+    core = root.sub("core", default_empty=True)
+    core.unknown_keys(["body", "actuation_delay_ms", "send_every_tick", "start_tolerance_m",
+                       "landed_height_m", "landed_speed_ms", "landed_hold_s",
+                       "default_controller", "mocap_kill_after_ms"])
+    wd = root.sub("watchdogs", default_empty=True)
+    wd.unknown_keys(["mocap_timeout_ms", "mocap_land_after_ms", "geofence_min",
+                     "geofence_max"])
+    srv = root.sub("server", default_empty=True)
+    gmin = wd.floats("geofence_min", 3, [-1.0, -1.0, -0.05])
+    gmax = wd.floats("geofence_max", 3, [1.0, 1.0, 1.5])
+    if any(a >= b for a, b in zip(gmin, gmax, strict=True)):
+        raise ConfigError(f"{wd.where}: geofence_min must be below geofence_max, got "
+                          f"{gmin} and {gmax}")
+    cfg = CoreConfig(
+        tick_hz=srv.float("tick_hz", 1000.0, lo=100.0, hi=10000.0),
+        body=core.str("body", "robot"),
+        actuation_delay=core.float("actuation_delay_ms", 3.0, lo=0.0, hi=100.0) * 1e-3,
+        send_every_tick=core.bool("send_every_tick", True),
+        mocap_timeout=wd.float("mocap_timeout_ms", 100.0, lo=1.0) * 1e-3,
+        mocap_land_after=wd.float("mocap_land_after_ms", 500.0, lo=1.0) * 1e-3,
+        mocap_kill_after=core.float("mocap_kill_after_ms", 2000.0, lo=1.0) * 1e-3,
+        geofence_min=(gmin[0], gmin[1], gmin[2]),
+        geofence_max=(gmax[0], gmax[1], gmax[2]),
+        start_tolerance=core.float("start_tolerance_m", 0.03, lo=0.0, hi=1.0),
+        landed_height=core.float("landed_height_m", 0.01, lo=0.0, hi=0.2),
+        landed_speed=core.float("landed_speed_ms", 0.08, lo=0.0, hi=1.0),
+        landed_hold=core.float("landed_hold_s", 0.15, lo=0.0, hi=5.0),
+        default_controller=core.str("default_controller", "nn", choices=CONTROLLERS),
+        feedback_rate_hz=feedback_rate_hz,
+    )
+    if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
+        raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "
+                          f"mocap_kill_after, got {cfg.mocap_timeout}, "
+                          f"{cfg.mocap_land_after}, {cfg.mocap_kill_after} s")
+    return cfg
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """What one tick produced: `dac` the encoded DAC command to send now (or None), and
+    `record` one flight-log row (flat dict of numbers, short strings and lists)."""
+
+    dac: bytes | None
+    record: dict[str, Any]
+
+
+@dataclass
+class _Flight:
+    """What the current mode is following: a reference track and, for TRACKING with the
+    policy, its runtime and tube monitor. t0: core time at which the track's t = 0 is."""
+
+    track: ReferenceTrack | None = None
+    t0: float = 0.0
+    policy: PolicyRuntime | None = None
+    tube: TubeMonitor | None = None
+    controller: str = "baseline"
+    hold: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class FlightCore:
+    """The 1 kHz core. Build it with `build_core(config_path)` or directly for lockstep."""
+
+    def __init__(
+        self,
+        cfg: CoreConfig,
+        robot: RobotParams,
+        bank: ActuatorBank,
+        dac: DacParams,
+        ukf_cfg: UkfConfig,
+        ctrl_cfg: ControllerFileConfig,
+        phase_cfg: PhaseLockConfig,
+        references: dict[str, ReferenceArtifact] | None = None,
+        policies: dict[str, PolicyArtifact] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.robot = robot
+        self.bank = bank
+        self.dac_params = dac
+        self.ctrl_cfg = ctrl_cfg
+        self.references = dict(references or {})
+        self.policies = dict(policies or {})
+        self.ukf = Ukf(ukf_cfg, robot)
+        self.mocap = MocapIngest(cfg.body)
+        self.phase = PhaseLock(phase_cfg)
+        self.modes = ModeMachine(0.0)
+        self.geo = GeometricController(ctrl_cfg.geometric, robot, bank.f_max)
+        self.alloc = AmplitudeAllocator(bank, robot, torque_priority=ctrl_cfg.torque_priority)
+        self.rate = RateDivider(cfg.feedback_rate_hz, round(cfg.tick_hz))
+        self.flight = _Flight()
+        self.u = np.zeros(3)  # commanded wrench (held between controller updates)
+        self.amps = np.zeros(4)
+        self._applied: deque[tuple[float, np.ndarray]] = deque()
+        self._u_applied = np.zeros(3)
+        self._seq = 0
+        self._last_sample_arrival: float | None = None
+        self._sample_pending_send = False
+        self.latency = RingStats(4096)
+        self.events: list[dict[str, Any]] = []
+        self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
+                         "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
+                         "refused": 0, "ticks": 0}
+        self._landed_since: float | None = None
+        self._last_tick: float | None = None
+        self._last_est: Estimate | None = None
+        self._tube_status: TubeStatus | None = None
+        self._mocap_lost_at: float | None = None
+
+    # ------------------------------------------------------------------ inputs
+    def on_mocap(self, data: bytes, t_arrival: float) -> None:
+        """A Vicon datagram received at t_arrival (s, host monotonic)."""
+        s = self.mocap.ingest(data, t_arrival)
+        if s is None:
+            return
+        reason = self.ukf.add_measurement(s.p, s.q, s.t_arrival)
+        if reason is None:
+            self._last_sample_arrival = s.t_arrival
+            self._sample_pending_send = True
+
+    def on_dac_sync(self, data: bytes, t_arrival: float) -> None:
+        """A DacSync datagram received at t_arrival (s, host monotonic)."""
+        try:
+            sync = decode_dac_sync(data)
+        except DecodeError:
+            self.counters["dac_decode_errors"] += 1
+            return
+        self.phase.on_sync(sync, t_arrival)
+
+    # ------------------------------------------------------------------ operator
+    def flyable(self, controller: str) -> frozenset[str]:
+        """Trajectory names that can be flown now with `controller`."""
+        if controller == "nn":
+            return frozenset(n for n in self.policies if n in self.references)
+        return frozenset(self.references)
+
+    def _conditions(self, est: Estimate, controller: str) -> Conditions:
+        return Conditions(estimate_healthy=est.healthy, flyable=self.flyable(controller))
+
+    def request(self, cmd: str, args: dict[str, Any], now: float) -> tuple[bool, dict | str]:
+        """An operator request. Returns (True, result) or (False, reason)."""
+        if cmd == "status":
+            return True, self.status(now)
+        if cmd == "list":
+            return True, {"trajectories": [
+                {"name": n, "duration_s": round(r.duration, 3), "policy": n in self.policies,
+                 "segments": [list(s) for s in r.segments], "flips": r.flips}
+                for n, r in sorted(self.references.items())]}
+        est = self._estimate(now)
+        try:
+            event = Event(cmd)
+        except ValueError:
+            return False, f"unknown command {cmd!r}"
+        name: str | None = None
+        controller = self.cfg.default_controller
+        if event is Event.FLY:
+            name = args.get("name") or args.get("trajectory")
+            controller = str(args.get("controller", controller))
+            if controller not in CONTROLLERS:
+                return False, f"controller must be one of {', '.join(CONTROLLERS)}, " \
+                              f"got {controller!r}"
+            if isinstance(name, str) and name in self.references and est.healthy:
+                start = self.references[name].x[0, 0:3]
+                dist = float(np.linalg.norm(est.p - start))
+                if self.modes.mode in (Mode.ARMED, Mode.LANDED) \
+                        and dist > self.cfg.start_tolerance:
+                    self.counters["refused"] += 1
+                    return False, (f"fly refused in mode {self.modes.state}: robot is "
+                                   f"{100 * dist:.1f} cm from the start of {name!r} "
+                                   f"(tolerance {100 * self.cfg.start_tolerance:.1f} cm)")
+        tr = self.modes.handle(event, self._conditions(est, controller), now, name)
+        if not tr.accepted:
+            self.counters["refused"] += 1
+            return False, tr.reason
+        self._enter(tr, est, now, controller)
+        return True, {"mode": str(self.modes.state), "from": str(tr.before)}
+
+    # ------------------------------------------------------------------ mode entry
+    def _event(self, event: Event, est: Estimate, now: float, why: str = "") -> bool:
+        tr = self.modes.handle(event, self._conditions(est, self.flight.controller), now,
+                               self.modes.state.trajectory)
+        if tr.accepted:
+            self._enter(tr, est, now, self.flight.controller, why)
+        return tr.accepted
+
+    def _enter(self, tr: Transition, est: Estimate, now: float, controller: str,
+               why: str = "") -> None:
+        mode = tr.after.mode
+        self.events.append({"t": now, "event": tr.event.value, "from": str(tr.before),
+                            "to": str(tr.after), "why": why})
+        if not tr.changed:
+            return
+        self.geo.reset()
+        self.rate.reset()
+        fl = _Flight(controller=controller)
+        p = est.p.copy() if est.healthy else np.zeros(3)
+        rc = self.ctrl_cfg.reference
+        if mode is Mode.TAKEOFF:
+            fl.track = ReferenceTrack(takeoff_reference(p, self.robot, rc), self.robot)
+        elif mode is Mode.HOVER:
+            prev = self.flight
+            hold = p
+            if prev.track is not None and tr.before.mode in (Mode.TAKEOFF, Mode.TRACKING):
+                hold = prev.track.x_end[0:3]
+            fl.hold = np.asarray(hold, dtype=float).copy()
+            fl.track = ReferenceTrack(hover_reference(fl.hold, 3600.0, self.robot, rc.dt),
+                                      self.robot)
+        elif mode is Mode.TRACKING:
+            name = tr.after.trajectory or ""
+            fl.track = ReferenceTrack(self.references[name], self.robot)
+            if controller == "nn":
+                art = self.policies[name]
+                fl.policy = PolicyRuntime(art)
+                fl.tube = TubeMonitor.from_artifact(self.ctrl_cfg.tube, art)
+        elif mode is Mode.LANDING:
+            fl.track = ReferenceTrack(landing_reference(p, 0.0, self.robot, rc), self.robot)
+        elif mode is Mode.RECOVERY and tr.event is Event.TUBE_EXIT:
+            self.counters["fallback_engaged"] += 1
+        fl.t0 = now
+        self.flight = fl
+        self._landed_since = None
+
+    # ------------------------------------------------------------------ tick
+    def _estimate(self, now: float) -> Estimate:
+        if self._last_est is not None and self._last_est.t == now:
+            return self._last_est
+        return self.ukf.estimate(now)
+
+    def tick(self, now: float) -> TickOutput:
+        """Advance one tick at time `now` (s)."""
+        self.counters["ticks"] += 1
+        cfg = self.cfg
+        dt = cfg.tick_period if self._last_tick is None else max(now - self._last_tick, 0.0)
+        self._last_tick = now
+        # the wrench that reaches the robot now: commanded for a cycle, acting after it starts
+        applied = self._applied
+        while applied and applied[0][0] <= now:
+            self._u_applied = applied.popleft()[1]
+        self.ukf.step(self._u_applied, now)
+        est = self.ukf.estimate(now)
+        self._last_est = est
+        self._watchdogs(est, now)
+        mode = self.modes.mode
+        tube: TubeStatus | None = None
+        if mode in FLYING:
+            if self.rate.tick():
+                tube = self._control(est, now, dt)
+            else:
+                tube = self._tube_status
+        else:
+            self.u[:] = 0.0
+        mode = self.modes.mode  # the controller may have raised an event
+        if mode in FLYING:
+            self.alloc(self.u, est.tau_ext if est.healthy else None, out=self.amps)
+        else:
+            self.alloc.zero(out=self.amps)
+        dac = self._dac_command(now, mode)
+        return TickOutput(dac, self._record(now, est, tube))
+
+    def _watchdogs(self, est: Estimate, now: float) -> None:
+        mode = self.modes.mode
+        cfg = self.cfg
+        if self.phase.lost(now) and mode not in (Mode.IDLE, Mode.KILLED):
+            self._event(Event.DAC_LOST, est, now, "DAC sync lost")
+            return
+        if mode not in FLYING:
+            self._mocap_lost_at = None
+            return
+        age = self.mocap.age_s(now)
+        if age > cfg.mocap_kill_after:
+            self._event(Event.KILL, est, now, f"no mocap for {age:.2f} s")
+            return
+        if age > cfg.mocap_timeout:
+            if self._mocap_lost_at is None:
+                self._mocap_lost_at = now
+                self.counters["mocap_lost"] += 1
+                self._event(Event.MOCAP_LOST, est, now, f"no mocap for {1000 * age:.0f} ms")
+            return
+        self._mocap_lost_at = None
+        if est.healthy:
+            p = est.p
+            lo, hi = cfg.geofence_min, cfg.geofence_max
+            if not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]):
+                if self._event(Event.GEOFENCE, est, now, f"left the geofence at {p.round(3)}"):
+                    self.counters["geofence"] += 1
+
+    def _blind(self) -> bool:
+        """Mocap has been silent past mocap_land_after: fly without an estimate."""
+        return self._mocap_lost_at is not None and \
+            self.mocap.age_s(self._last_tick or 0.0) > self.cfg.mocap_land_after
+
+    def _control(self, est: Estimate, now: float, dt: float) -> TubeStatus | None:
+        """Compute self.u for the current flying mode; may raise mode events."""
+        mode = self.modes.mode
+        fl = self.flight
+        dt_ctrl = dt * self.rate.base_hz / self.rate.rate_hz
+        if self._blind():
+            # no pose for too long: the estimate cannot be trusted; sink gently upright
+            self.u[:] = (0.85 * self.robot.weight, 0.0, 0.0)
+            return None
+        if mode is Mode.RECOVERY:
+            self.u[:] = self.geo.recover(est, dt_ctrl)
+            if est.healthy and self.geo.is_recovered(est):
+                self._event(Event.RECOVERED, est, now, "upright and rates damped")
+            return None
+        track = fl.track
+        if track is None:
+            self.u[:] = self.geo.recover(est, dt_ctrl)
+            return None
+        t_traj = now - fl.t0
+        tube: TubeStatus | None = None
+        if mode is Mode.TRACKING and fl.policy is not None:
+            fl.policy(est.p, est.v, est.q, est.omega, t_traj, out=self.u)
+            if fl.tube is not None:
+                tube = fl.tube.update(t_traj, est.p, est.v, est.q, fl.policy.omega_nn, now)
+                self._tube_status = tube
+                if tube.exit:
+                    self.counters["tube_exits"] += 1
+                    self._event(Event.TUBE_EXIT, est, now,
+                                "outside the tube: " + ",".join(tube.violated))
+                    self.u[:] = self.geo.recover(est, dt_ctrl)
+                    return tube
+        else:
+            x_ref, u_ref, _ = track.sample(t_traj)
+            self.u[:] = self.geo.track(est, x_ref, u_ref, dt_ctrl)
+        if mode is Mode.TAKEOFF and t_traj >= track.duration:
+            self._event(Event.TAKEOFF_DONE, est, now, "takeoff reference complete")
+        elif mode is Mode.TRACKING and t_traj >= track.duration:
+            end = track.x_end
+            if t_traj >= track.duration + self.cfg.settle_timeout:
+                self._event(Event.LAND, est, now, "trajectory over without touchdown")
+            elif end[2] <= self.cfg.landed_height:
+                self._check_landed(est, now, force=True)
+            else:
+                self._event(Event.TRAJECTORY_DONE, est, now, "trajectory complete")
+        elif mode in (Mode.LANDING, Mode.TRACKING):
+            self._check_landed(est, now)
+        return tube
+
+    def _check_landed(self, est: Estimate, now: float, force: bool = False) -> None:
+        """Touchdown: low and slow for landed_hold (TRACKING only near its end)."""
+        cfg = self.cfg
+        fl = self.flight
+        if self.modes.mode is Mode.TRACKING and fl.track is not None and not force:
+            if now - fl.t0 < fl.track.duration - 0.5:
+                return
+        low = est.p[2] <= cfg.landed_height and float(np.linalg.norm(est.v)) <= cfg.landed_speed
+        if not low:
+            self._landed_since = None
+            return
+        if self._landed_since is None:
+            self._landed_since = now
+        if now - self._landed_since >= cfg.landed_hold:
+            self._event(Event.LANDED, est, now, "touchdown")
+
+    # ------------------------------------------------------------------ DAC
+    def _dac_command(self, now: float, mode: Mode) -> bytes | None:
+        if self.cfg.send_every_tick:
+            k = self.phase.next_cycle(now)
+        else:
+            k = self.phase.due(now, self.cfg.tick_period)
+        if k is None:
+            return None
+        flags = 0
+        if mode is Mode.KILLED:
+            flags = FLAG_KILL
+        elif mode not in (Mode.IDLE,):
+            flags = FLAG_ENABLE
+            if mode is Mode.LANDING:
+                flags |= FLAG_LAND
+        amps = self.amps
+        cmd = DacCommand(self._seq & 0xFFFFFFFF, k,
+                         (float(amps[0]), float(amps[1]), float(amps[2]), float(amps[3])),
+                         flags, now)
+        self._seq += 1
+        self.counters["dac_sent"] += 1
+        # what the actuators will produce, from the calibration, once the cycle has started
+        if mode in FLYING:
+            wrench = forces_to_wrench(self.bank.forces(amps), self.robot.arm_x,
+                                      self.robot.arm_y)
+        else:
+            wrench = np.zeros(3)
+        t_act = self.phase.cycle_time(k) + self.cfg.actuation_delay
+        applied = self._applied
+        while applied and applied[-1][0] >= t_act:
+            applied.pop()  # a newer command for the same (or an earlier) cycle replaces it
+        applied.append((t_act, wrench))
+        if self._sample_pending_send and self._last_sample_arrival is not None:
+            self.latency.add(now - self._last_sample_arrival)
+            self._sample_pending_send = False
+        return encode_dac_command(cmd)
+
+    # ------------------------------------------------------------------ reports
+    def _record(self, now: float, est: Estimate, tube: TubeStatus | None) -> dict[str, Any]:
+        fl = self.flight
+        st = self.modes.state
+        return {
+            "t": now,
+            "mode": str(st),
+            "t_traj": (now - fl.t0) if st.mode is Mode.TRACKING else -1.0,
+            "est_p": est.p.tolist(), "est_v": est.v.tolist(), "est_q": est.q.tolist(),
+            "est_omega": est.omega.tolist(), "est_tau_ext": est.tau_ext.tolist(),
+            "est_healthy": est.healthy,
+            "u": self.u.tolist(),
+            "amps": self.amps.tolist(),
+            "saturated": self.alloc.saturated,
+            "tube_inside": None if tube is None else tube.inside,
+            "tube_margin": None if tube is None else tube.margin,
+            "mocap_age": min(self.mocap.age_s(now), 1e3),
+        }
+
+    def status(self, now: float) -> dict[str, Any]:
+        """Status for the control port (the service adds tick and compute timing)."""
+        est = self._estimate(now)
+        c = self.mocap.counters
+        rejected = sum(v for k, v in c.items() if k not in ("accepted", "datagrams", "gap",
+                                                            "frames_missed", "resync",
+                                                            "relock", "other_bodies"))
+        lat50, lat99 = self.latency.percentiles((50.0, 99.0))
+        st = self.modes.state
+        return {
+            "mode": str(st),
+            "trajectory": st.trajectory,
+            "controller": self.flight.controller if st.mode is Mode.TRACKING else None,
+            "mocap": {"received": c.get("datagrams", 0), "accepted": c.get("accepted", 0),
+                      "rejected": rejected, "duplicates": c.get("duplicate", 0),
+                      "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
+                      "rate_hz": round(self.mocap.rate_hz(now), 1),
+                      "age_ms": _ms(self.mocap.age_s(now))},
+            "dac": self.phase.status(now),
+            "latency_us": {"mocap_to_dac_p50": _us(lat50), "mocap_to_dac_p99": _us(lat99)},
+            "estimate": {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),
+                         "q": est.q.round(5).tolist(), "omega": est.omega.round(3).tolist(),
+                         "tau_ext": est.tau_ext.tolist(), "healthy": est.healthy},
+            "ukf": dict(self.ukf.counters),
+            "counters": dict(self.counters),
+            "events": self.events[-5:],
+        }
+
+
+def _us(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(1e6 * x, 1)
+
+
+def _ms(x: float) -> float | None:
+    return None if not math.isfinite(x) else round(1e3 * x, 1)
+
+
+def load_artifacts(ref_dir: Path, pol_dir: Path) -> tuple[dict[str, ReferenceArtifact],
+                                                          dict[str, PolicyArtifact]]:
+    """Every references/NAME.npz and policies/NAME.npz (a file that fails to decode is an
+    error naming it: the operator must know what cannot be flown)."""
+    refs: dict[str, ReferenceArtifact] = {}
+    pols: dict[str, PolicyArtifact] = {}
+    for path in sorted(ref_dir.glob("*.npz")) if ref_dir.is_dir() else []:
+        try:
+            art = load_reference(path)
+        except DecodeError as exc:
+            raise ConfigError(f"{path}: not a valid reference artifact: {exc}") from exc
+        refs[art.name] = art
+    for path in sorted(pol_dir.glob("*.npz")) if pol_dir.is_dir() else []:
+        try:
+            pol = load_policy(path)
+        except DecodeError as exc:
+            raise ConfigError(f"{path}: not a valid policy artifact: {exc}") from exc
+        pols[pol.name] = pol
+    return refs, pols
+
+
+def build_core(config_path: str | Path, *, policy_override: str | Path | None = None,
+               feedback_rate_hz: int | None = None) -> FlightCore:
+    """Load every file a server config names and build the core.
+
+    policy_override: a policy artifact to fly for its trajectory instead of the shipped one.
+    feedback_rate_hz: overrides configs/controller.toml's [feedback].rate_hz.
+    """
+    path = Path(config_path)
+    root = Section(load_toml(path), str(path))
+    paths = root.sub("paths")
+    base = path.resolve().parent
+
+    def rel(key: str, default: str) -> Path:
+        return (base / paths.str(key, default)).resolve()
+
+    robot = load_robot_params(rel("robot", "robot.toml"))
+    bank, dac = load_actuators(rel("actuators", "actuators.toml"))
+    ukf_cfg = load_ukf_config(rel("estimator", "estimator.toml"))
+    ctrl = load_controller_config(rel("controller", "controller.toml"))
+    rate = feedback_rate_hz if feedback_rate_hz is not None else ctrl.feedback_rate_hz
+    cfg = core_config_from(root, rate)
+    srv = root.sub("server", default_empty=True)
+    phase = PhaseLockConfig.from_section(srv.sub("phaselock", default_empty=True),
+                                         dac.flap_frequency)
+    refs, pols = load_artifacts(rel("references", "../references"),
+                                rel("policies", "../policies"))
+    if policy_override is not None:
+        try:
+            pol = load_policy(policy_override)
+        except DecodeError as exc:
+            raise ConfigError(f"{policy_override}: not a valid policy artifact: {exc}") from exc
+        pols[pol.name] = pol
+    return FlightCore(cfg, robot, bank, dac, ukf_cfg, ctrl, phase, refs, pols)

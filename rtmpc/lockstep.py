@@ -1,0 +1,122 @@
+"""Lockstep closed loop: the flight server's core against the emulator's core, virtual clock.
+
+No sockets, no wall clock: the plant is advanced to each 1 kHz tick, its Vicon and DAC-sync
+deliveries are handed to the server core at their delivery times, the server's DAC command
+reaches the plant after a configured transit. The same code paths as the real processes run,
+so a lockstep flight and a `hil run` flight differ only by the operating system's timing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flight_server.core import FlightCore, build_core
+from plant_emulator.core import MocapDelivery, PlantCore, SyncDelivery
+from plant_emulator.scenario import load_scenario
+from robot_model.actuators import load_actuators
+from robot_model.params import load_robot_params
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = REPO / "configs" / "emulator.toml"
+
+
+@dataclass(frozen=True)
+class Step:
+    """An operator request at core time t (s): cmd with args; `when_mode` delays it until the
+    server is in that mode (then it is sent at the first tick at or after t)."""
+
+    t: float
+    cmd: str
+    args: dict[str, Any] = field(default_factory=dict)
+    when_mode: str | None = None
+
+
+@dataclass
+class LockstepResult:
+    """t (N,) s, truth x (N, 13), server rows (one per tick), replies, plant summary."""
+
+    t: np.ndarray
+    x: np.ndarray
+    rows: list[dict[str, Any]]
+    replies: list[tuple[float, str, bool, Any]]
+    plant: PlantCore
+    core: FlightCore
+
+    def column(self, key: str) -> np.ndarray:
+        return np.asarray([r[key] for r in self.rows])
+
+    def modes(self) -> list[str]:
+        return [r["mode"] for r in self.rows]
+
+    def t_mode_start(self, prefix: str) -> float | None:
+        """Core time of the first tick in a mode whose name starts with prefix."""
+        for r in self.rows:
+            if r["mode"].startswith(prefix):
+                return float(r["t"])
+        return None
+
+
+def make_pair(scenario: str = "nominal", seed: int = 0, *,
+              config: Path = DEFAULT_CONFIG, x0: np.ndarray | None = None,
+              policy_override: Path | None = None,
+              feedback_rate_hz: int | None = None,
+              core: FlightCore | None = None) -> tuple[FlightCore, PlantCore]:
+    """A server core (from the config) and a plant core (scenario, seeded)."""
+    if core is None:
+        core = build_core(config, policy_override=policy_override,
+                          feedback_rate_hz=feedback_rate_hz)
+    robot = load_robot_params(REPO / "configs" / "robot.toml")
+    bank, dac = load_actuators(REPO / "configs" / "actuators.toml")
+    sc = load_scenario(scenario)
+    plant = PlantCore(robot, bank, dac, sc, np.random.default_rng(seed), x0=x0)
+    return core, plant
+
+
+def run_lockstep(core: FlightCore, plant: PlantCore, steps: Sequence[Step], duration: float,
+                 *, tick: float = 1e-3, command_transit: float = 1.5e-4,
+                 stop: Callable[[FlightCore, PlantCore], bool] | None = None,
+                 progress: Callable[[float], None] | None = None) -> LockstepResult:
+    """Fly for `duration` s of virtual time (or until `stop` returns True)."""
+    pending = sorted(steps, key=lambda s: s.t)
+    n = int(round(duration / tick))
+    ts = np.empty(n + 1)
+    xs = np.empty((n + 1, 13))
+    rows: list[dict[str, Any]] = []
+    replies: list[tuple[float, str, bool, Any]] = []
+    in_flight: list[tuple[float, bytes]] = []
+    last = 0
+    for k in range(n + 1):
+        now = k * tick
+        # commands in transit arrive before the plant reaches `now`
+        for t_arr, data in in_flight:
+            plant.advance(t_arr) and None  # outputs are collected below
+            plant.receive_command(data, t_arr)
+        in_flight.clear()
+        for d in plant.advance(now):
+            if isinstance(d, MocapDelivery):
+                core.on_mocap(d.data, d.deliver_at)
+            elif isinstance(d, SyncDelivery):
+                core.on_dac_sync(d.data, d.deliver_at)
+        ts[k] = now
+        xs[k] = plant.x
+        while pending and pending[0].t <= now and (
+                pending[0].when_mode is None
+                or str(core.modes.state).startswith(pending[0].when_mode)):
+            s = pending.pop(0)
+            ok, res = core.request(s.cmd, dict(s.args), now)
+            replies.append((now, s.cmd, ok, res))
+        out = core.tick(now)
+        rows.append(out.record)
+        if out.dac is not None:
+            in_flight.append((now + command_transit, out.dac))
+        last = k
+        if progress is not None and k % 1000 == 0:
+            progress(now)
+        if stop is not None and stop(core, plant):
+            break
+    return LockstepResult(ts[: last + 1], xs[: last + 1], rows, replies, plant, core)
