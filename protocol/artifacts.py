@@ -105,6 +105,9 @@ def _load(data: bytes, kind: str) -> tuple[dict[str, Any], dict[str, np.ndarray]
         raise DecodeError("malformed", f"not an npz artifact: {type(exc).__name__}") from exc
     if "__meta__" not in arrays:
         raise DecodeError("malformed", "no metadata record")
+    for k, a in arrays.items():
+        if not isinstance(a, np.ndarray):  # np.load returns a member that is not .npy as bytes
+            raise DecodeError("malformed", f"member {k} is not an .npy array")
     try:
         meta = json.loads(arrays.pop("__meta__").astype(np.uint8).tobytes().decode())
     except Exception as exc:

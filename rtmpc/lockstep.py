@@ -92,12 +92,15 @@ def run_lockstep(core: FlightCore, plant: PlantCore, steps: Sequence[Step], dura
     last = 0
     for k in range(n + 1):
         now = k * tick
-        # commands in transit arrive before the plant reaches `now`
+        # commands in transit arrive before the plant reaches `now`; the outputs that fall
+        # due on the way are kept (advance returns each output once)
+        due: list[MocapDelivery | SyncDelivery] = []
         for t_arr, data in in_flight:
-            plant.advance(t_arr) and None  # outputs are collected below
+            due.extend(plant.advance(t_arr))
             plant.receive_command(data, t_arr)
         in_flight.clear()
-        for d in plant.advance(now):
+        due.extend(plant.advance(now))
+        for d in due:
             if isinstance(d, MocapDelivery):
                 core.on_mocap(d.data, d.deliver_at)
             elif isinstance(d, SyncDelivery):

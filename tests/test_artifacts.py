@@ -252,6 +252,17 @@ def test_reference_array_problems(tmp_path: Path, rng: np.random.Generator) -> N
         assert exc.value.reason == reason, (reason, exc.value)
 
 
+def test_member_that_is_not_an_array(tmp_path: Path, rng: np.random.Generator) -> None:
+    """np.load hands back a zip member without the .npy header as raw bytes."""
+    data = _bytes_of(save_reference, _reference(rng), tmp_path)
+    buf = io.BytesIO(data)
+    with zipfile.ZipFile(buf, "a") as zf:
+        zf.writestr("notes.npy", b"plain text, not an array")
+    with pytest.raises(DecodeError) as exc:
+        decode_reference(buf.getvalue())
+    assert exc.value.reason == "malformed"
+
+
 def test_pickled_arrays_are_refused(tmp_path: Path, rng: np.random.Generator) -> None:
     meta, arrays = _parts(_bytes_of(save_reference, _reference(rng), tmp_path))
     buf = io.BytesIO()
