@@ -214,6 +214,16 @@ class FlightCore:
         self._last_est: Estimate | None = None
         self._tube_status: TubeStatus | None = None
         self._mocap_lost_at: float | None = None
+        self._outside_fence = False
+
+    @property
+    def u_applied(self) -> np.ndarray:
+        """[F, tau_x, tau_y] (3,) the UKF was told acts now (a copy)."""
+        return self._u_applied.copy()
+
+    def applied_queue(self) -> list[tuple[float, np.ndarray]]:
+        """Commanded wrenches not yet acting: (host time from which it acts, wrench (3,))."""
+        return [(t, w.copy()) for t, w in self._applied]
 
     # ------------------------------------------------------------------ inputs
     def on_mocap(self, data: bytes, t_arrival: float) -> None:
@@ -311,7 +321,7 @@ class FlightCore:
             if prev.track is not None and tr.before.mode in (Mode.TAKEOFF, Mode.TRACKING):
                 hold = prev.track.x_end[0:3]
             fl.hold = np.asarray(hold, dtype=float).copy()
-            fl.track = ReferenceTrack(hover_reference(fl.hold, 3600.0, self.robot, rc.dt),
+            fl.track = ReferenceTrack(hover_reference(fl.hold, 1.0, self.robot, rc.dt),
                                       self.robot)
         elif mode is Mode.TRACKING:
             name = tr.after.trajectory or ""
@@ -373,6 +383,7 @@ class FlightCore:
             return
         if mode not in FLYING:
             self._mocap_lost_at = None
+            self._outside_fence = False
             return
         age = self.mocap.age_s(now)
         if age > cfg.mocap_kill_after:
@@ -388,9 +399,15 @@ class FlightCore:
         if est.healthy:
             p = est.p
             lo, hi = cfg.geofence_min, cfg.geofence_max
-            if not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]):
+            inside = lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
+            # raised once per excursion: the fallback's landing must not be re-aborted on
+            # every tick while it brings the robot back inside
+            if not inside and not self._outside_fence:
+                self._outside_fence = True
                 if self._event(Event.GEOFENCE, est, now, f"left the geofence at {p.round(3)}"):
                     self.counters["geofence"] += 1
+            elif inside:
+                self._outside_fence = False
 
     def _blind(self) -> bool:
         """Mocap has been silent past mocap_land_after: fly without an estimate."""
@@ -452,7 +469,9 @@ class FlightCore:
         if self.modes.mode is Mode.TRACKING and fl.track is not None and not force:
             if now - fl.t0 < fl.track.duration - 0.5:
                 return
-        low = est.p[2] <= cfg.landed_height and float(np.linalg.norm(est.v)) <= cfg.landed_speed
+        # an unhealthy estimate (no pose for too long: zeros) says nothing about touchdown
+        low = est.healthy and est.p[2] <= cfg.landed_height \
+            and float(np.linalg.norm(est.v)) <= cfg.landed_speed
         if not low:
             self._landed_since = None
             return
@@ -526,6 +545,10 @@ class FlightCore:
                                                             "relock", "other_bodies"))
         lat50, lat99 = self.latency.percentiles((50.0, 99.0))
         st = self.modes.state
+        dac = self.phase.status(now)
+        dac["lost"] = bool(dac["lost"])
+        if self.cfg.send_every_tick:  # the phase lock counts only the sends it scheduled
+            dac["sent"] = self.counters["dac_sent"]
         return {
             "mode": str(st),
             "trajectory": st.trajectory,
@@ -535,7 +558,7 @@ class FlightCore:
                       "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
                       "rate_hz": round(self.mocap.rate_hz(now), 1),
                       "age_ms": _ms(self.mocap.age_s(now))},
-            "dac": self.phase.status(now),
+            "dac": dac,
             "latency_us": {"mocap_to_dac_p50": _us(lat50), "mocap_to_dac_p99": _us(lat99)},
             "estimate": {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),
                          "q": est.q.round(5).tolist(), "omega": est.omega.round(3).tolist(),

@@ -62,6 +62,8 @@ class PhaseLockConfig:
     max_drift_ppm: float = 2000.0
     lost_timeout: float = 0.05
     stats_window: int = 4096
+    fit_every: int = 4  # once locked, refit every this many syncs (a fit costs ~70-150 us;
+    # the line changes by ppm per second, so 12 ms between fits loses nothing)
 
     @property
     def lead(self) -> float:
@@ -130,6 +132,7 @@ class PhaseLock:
         self._i = 0  # next slot
         self.phase_err = RingStats(_pow2(cfg.stats_window))
         self.send_margin = RingStats(_pow2(cfg.stats_window))
+        self._last_seen: float | None = None  # newest sync of a new cycle, admitted or not
         self.reset_counters()
         self._restart()
 
@@ -157,6 +160,7 @@ class PhaseLock:
         self._b = self.cfg.nominal_period  # period (s)
         self._kref = 0
         self._fitted = False
+        self._since_fit = 0
         self._last_cycle = -1
         self._last_arrival: float | None = None
         self._last_sent = -1
@@ -185,8 +189,10 @@ class PhaseLock:
         return self._a + self._b * (k - self._kref)
 
     def lost(self, now: float) -> bool:
-        """Syncs have been seen and none arrived for `lost_timeout`."""
-        return self._last_arrival is not None and now - self._last_arrival > self.cfg.lost_timeout
+        """Syncs have been seen and none of a new cycle arrived for `lost_timeout`. A sync
+        gated off the line still counts: the DAC is alive, only the lock is off (it
+        relocks after `relock_after` of them)."""
+        return self._last_seen is not None and now - self._last_seen > self.cfg.lost_timeout
 
     # -- input ---------------------------------------------------------------------------
     def on_sync(self, sync: DacSync, t_arrival: float) -> None:
@@ -202,6 +208,7 @@ class PhaseLock:
                 return
             self.relocks += 1  # the DAC restarted: its cycle count went back
             self._restart()
+        self._last_seen = t_arrival
         if self.locked:
             err = t_arrival - self.cycle_time(k)
             if abs(err) > self.cfg.gate:
@@ -229,7 +236,9 @@ class PhaseLock:
         self._t[self._i] = t_arrival
         self._i = (self._i + 1) % self.cfg.window
         self._n = min(self._n + 1, self.cfg.window)
-        if self._n >= 3:
+        self._since_fit += 1
+        if self._n >= 3 and (not self.locked or self._since_fit >= self.cfg.fit_every):
+            self._since_fit = 0
             self._fit()
 
     def _is_step(self) -> bool:

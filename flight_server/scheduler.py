@@ -312,12 +312,15 @@ class Scheduler:
 
     `slack(deadline_of_next_arm)` is called after each tick with the monotonic time by
     which it must return (the next timer arm); use it for bounded background work.
+    `pre_tick(deadline)` is called when the timer fires, before the spin to the deadline
+    (when there is time left): for input reads that should return before `deadline`.
     """
 
     cfg: SchedulerConfig
     on_tick: Callable[[float], None]
     slack: Callable[[float], None] | None = None
     clock: Callable[[], float] = time.monotonic
+    pre_tick: Callable[[float], None] | None = None
     stats: TickStats = field(init=False)
     rt_status: dict[str, Any] = field(default_factory=dict)
     _timer: TimerFd | None = field(default=None, init=False)
@@ -326,6 +329,7 @@ class Scheduler:
     _loop: asyncio.AbstractEventLoop | None = field(default=None, init=False)
     _handle: asyncio.TimerHandle | None = field(default=None, init=False)
     _ticks_since_gc: int = field(default=0, init=False)
+    wake_late: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
         self.stats = TickStats.create(self.cfg.stats_window)
@@ -391,6 +395,14 @@ class Scheduler:
         clock = self.clock
         deadline = self._deadline
         now = clock()
+        self.wake_late = now - (deadline - self.cfg.arm_early)  # OS wake-up + loop delay
+        if self.pre_tick is not None:
+            try:
+                self.pre_tick(deadline)
+            except BaseException as exc:
+                self.stop(exc)
+                return
+            now = clock()
         while now < deadline:
             now = clock()
         try:

@@ -2,8 +2,9 @@
 
 Everything that decides is in the sans-I/O core (`flight_server.core.FlightCore`); this
 shell only moves bytes and time:
-- mocap and DAC-sync datagrams are read as they arrive (`loop.add_reader`), stamped with
-  the monotonic clock on arrival and handed to `core.on_mocap` / `core.on_dac_sync`;
+- mocap and DAC-sync datagrams are read in the scheduler's spin just before each tick
+  (time that is otherwise burnt), stamped with their kernel receive time (SO_TIMESTAMPNS,
+  mapped to the monotonic clock) and handed to `core.on_mocap` / `core.on_dac_sync`;
 - every tick calls `core.tick(now)`, sends the DAC command it returns, and queues the
   flight-log row (with the tick's lateness and compute time added);
 - in the slack after the tick: a bounded number of control requests, log encoding within
@@ -17,8 +18,11 @@ from __future__ import annotations
 import asyncio
 import datetime as _dt
 import logging
+import math
 import signal
 import socket
+import struct
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +43,10 @@ from robot_model.configio import Section, load_toml
 
 log = logging.getLogger(__name__)
 
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux asm-generic value
+SCM_TIMESTAMPNS = SO_TIMESTAMPNS
+_TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux
+INPUT_GUARD = 20e-6  # s; input reads stop this long before the tick deadline
 FLYING = frozenset({"TAKEOFF", "HOVER", "TRACKING", "RECOVERY", "LANDING"})
 SERVER_KEYS = ("tick_hz", "timer_arm_early_us", "cpus", "sched_fifo_priority", "lock_memory",
                "stats_window", "gc_slack_us", "gc_every_ticks", "log_dir", "log_chunk_kb",
@@ -145,7 +153,9 @@ class FlightService:
         self.core = core
         self.clock = clock
         self.wall = wall
-        self.scheduler = Scheduler(cfg.scheduler, self._on_tick, self._slack, clock=clock)
+        self.scheduler = Scheduler(cfg.scheduler, self._on_tick, self._slack, clock=clock,
+                                   pre_tick=self._pre_tick)
+        self._inputs: list[Callable[[float], None]] = []
         self.compute = RingStats(cfg.scheduler.stats_window)
         self.control = ControlPort(cfg.control, self.handle_request, lambda d, a: None)
         self.control_server: ControlServer | None = None
@@ -153,7 +163,13 @@ class FlightService:
         self.flightlog: FlightLogWriter | None = None
         self.live: LiveView | None = None
         self.counters = {"mocap_datagrams": 0, "sync_datagrams": 0, "dac_sent": 0,
-                         "dac_send_errors": 0, "recv_errors": 0}
+                         "dac_send_errors": 0, "recv_errors": 0, "kernel_stamps": 0}
+        # kernel receive time stamps only make sense on the real monotonic clock
+        self._kernel_stamps = clock is time.monotonic and sys.platform.startswith("linux")
+        self._stamped: set[socket.socket] = set()
+        self._rt_offset = 0.0
+        self._slack_time = 0.0
+        self._next_rt_refresh = 0.0
         self._socks: list[socket.socket] = []
         self._dac_sock: socket.socket | None = None
         self._started = 0.0
@@ -198,24 +214,71 @@ class FlightService:
 
     # -- I/O callbacks -----------------------------------------------------------------------
     def _reader(self, sock: socket.socket, deliver: Callable[[bytes, float], None],
-                counter: str) -> Callable[[], None]:
+                counter: str) -> Callable[[float], None]:
+        """A function that reads the queued datagrams (at most 64, none once the clock
+        passes `until` unless `force`: then one at least) and hands each to `deliver` with its arrival time: the kernel
+        receive time when the socket has SO_TIMESTAMPNS (the true arrival, whenever the
+        loop gets to it), else the time of the read."""
         clock = self.clock
         counters = self.counters
+        kernel = self._kernel_stamps and sock in self._stamped
+        anc = socket.CMSG_SPACE(_TIMESPEC.size)
+        unpack = _TIMESPEC.unpack_from
 
-        def readable() -> None:
-            for _ in range(64):
+        def readable(until: float = math.inf, force: bool = False) -> None:
+            for i in range(64):
+                if clock() >= until and not (force and i == 0):
+                    return
                 try:
-                    data = sock.recv(65535)
+                    if kernel:
+                        data, cmsgs, _flags, _addr = sock.recvmsg(65535, anc)
+                    else:
+                        data = sock.recv(65535)
+                        cmsgs = ()
                 except (BlockingIOError, InterruptedError):
                     return
                 except OSError:
                     counters["recv_errors"] += 1
                     continue
                 t = clock()
+                for level, kind, raw in cmsgs:
+                    if level == socket.SOL_SOCKET and kind == SCM_TIMESTAMPNS \
+                            and len(raw) >= _TIMESPEC.size:
+                        sec, nsec = unpack(raw)
+                        tk = sec + nsec * 1e-9 - self._rt_offset
+                        if tk < t:  # never in the future (offset refresh rounding)
+                            t = tk
+                        counters["kernel_stamps"] += 1
+                        break
                 counters[counter] += 1
                 deliver(data, t)
 
         return readable
+
+    def _refresh_rt_offset(self) -> None:
+        """CLOCK_REALTIME - CLOCK_MONOTONIC (kernel stamps are realtime), the tightest of a
+        few back-to-back readings."""
+        best = None
+        for _ in range(3):
+            m0 = time.monotonic()
+            r = time.clock_gettime(time.CLOCK_REALTIME)
+            m1 = time.monotonic()
+            if best is None or m1 - m0 < best[0]:
+                best = (m1 - m0, r - 0.5 * (m0 + m1))
+        assert best is not None
+        self._rt_offset = best[1]
+
+    def _pre_tick(self, deadline: float) -> None:
+        """In the spin before a tick: read mocap and sync until shortly before it."""
+        until = deadline - INPUT_GUARD
+        for read in self._inputs:
+            read(until)
+
+    def _read_inputs_in_slack(self, until: float) -> None:
+        """After a tick: read what arrived during it, one datagram per stream at least
+        (progress when every tick overruns), more while time is left before `until`."""
+        for read in self._inputs:
+            read(until, True)
 
     def _on_tick(self, now: float) -> None:
         out = self.core.tick(now)
@@ -236,6 +299,8 @@ class FlightService:
             row["t"] = now
             row["tick_late_us"] = (now - self.scheduler.deadline) * 1e6
             row["tick_compute_us"] = compute * 1e6
+            row["tick_wake_us"] = self.scheduler.wake_late * 1e6
+            row["slack_prev_us"] = self._slack_time * 1e6
             if fl is not None:
                 fl.log_tick(now, row)
             if self.live is not None:
@@ -249,7 +314,12 @@ class FlightService:
                 self._mode = m
 
     def _slack(self, until: float) -> None:
+        t_start = self.clock()
+        self._read_inputs_in_slack(until - INPUT_GUARD)
         now = self.clock()
+        if self._stamped and now >= self._next_rt_refresh:
+            self._next_rt_refresh = now + 1.0
+            self._refresh_rt_offset()
         self.control.process(now, self.wall())
         fl = self.flightlog
         if fl is not None:
@@ -262,7 +332,9 @@ class FlightService:
                 fl.log_status(now, st)
                 if self.live is not None:
                     self.live.publish_status(st)
-        self._shutdown_step(self.clock())
+        end = self.clock()
+        self._shutdown_step(end)
+        self._slack_time = end - t_start
 
     # -- signals and shutdown ---------------------------------------------------------------
     def _current_mode(self, now: float) -> str:
@@ -317,14 +389,23 @@ class FlightService:
         cfg = self.cfg
         mocap = _udp(cfg.mocap, cfg.rcvbuf)
         sync = _udp(cfg.dac_sync, cfg.rcvbuf)
+        if self._kernel_stamps:
+            self._refresh_rt_offset()
+            for s in (mocap, sync):
+                try:
+                    s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                    self._stamped.add(s)
+                except OSError as exc:
+                    log.info("SO_TIMESTAMPNS not available (%s): stamping on read", exc)
         dac = _udp(None, cfg.rcvbuf)
         dac.connect(cfg.dac_command)
         self._dac_sock = dac
         self._socks = [mocap, sync, dac]
-        loop.add_reader(mocap.fileno(), self._reader(mocap, self.core.on_mocap,
-                                                      "mocap_datagrams"))
-        loop.add_reader(sync.fileno(), self._reader(sync, self.core.on_dac_sync,
-                                                     "sync_datagrams"))
+        # mocap and sync are read in the scheduler's spin before each tick (pre_tick), not
+        # by loop readers: their processing (UKF queueing, phase-lock fit) then never delays
+        # a timer wake-up, and the tick sees the newest data
+        self._inputs = [self._reader(mocap, self.core.on_mocap, "mocap_datagrams"),
+                        self._reader(sync, self.core.on_dac_sync, "sync_datagrams")]
         loop.add_reader(dac.fileno(), self._drain(dac))
         self.control_server = ControlServer(self.control, clock=self.clock)
         loop.add_reader(self.control_server.sock.fileno(), self.control_server.readable)

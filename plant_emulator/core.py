@@ -24,20 +24,28 @@ robot where it is.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from plant_emulator.actuators import ActuatorFilterBank
+from plant_emulator.aero import AeroModel
+from plant_emulator.amplifier import AmplifierChain
 from plant_emulator.dac import DacModel
 from plant_emulator.disturbance import DisturbanceProcess
+from plant_emulator.faults import MOCAP_KINDS, Fault, FaultSchedule
 from plant_emulator.fastdyn import ScalarDynamics
+from plant_emulator.ripple import RippleModel
 from plant_emulator.scenario import Scenario
+from plant_emulator.tether import TetherModel
 from plant_emulator.vicon import ViconModel
-from protocol.dac import FLAG_KILL, decode_dac_command, encode_dac_sync
+from protocol.dac import FLAG_ENABLE, FLAG_KILL, decode_dac_command, encode_dac_sync
+from protocol.vicon import ViconObject
 from protocol.errors import DecodeError
 from robot_model.actuators import ActuatorBank, DacParams
 from robot_model.allocation import standard_map
@@ -110,12 +118,36 @@ class PlantCore:
         self.delay = scenario.actuator.delay
         self._alloc = standard_map(self.params.arm_x, self.params.arm_y)
         self._lx, self._ly = self.params.arm_x, self.params.arm_y
-        self._dyn = ScalarDynamics(self.params)
+        self._dyn = ScalarDynamics(self.params, scenario.aero.rate_damping)
         g = scenario.ground
         self._arena = (g.arena_min, g.arena_max)
-        r_vicon, r_dac, r_dist = rng.spawn(3)
+        # independent streams; the first three are those of earlier versions (spawn order)
+        r_vicon, r_dac, r_dist, r_tether, r_fault, r_ripple = rng.spawn(6)
         self._rng_vicon = r_vicon
         self._rng_dac = r_dac
+        self._rng_fault = r_fault
+        self.amplifier = AmplifierChain(scenario.amplifier, dac.amplifier_gain,
+                                        dac.dac_full_scale)
+        self.aero = AeroModel(scenario.aero)
+        self.tether = (TetherModel(scenario.tether, self.params.gravity, r_tether, t0)
+                       if scenario.tether.enabled else None)
+        self.ripple = RippleModel(scenario.ripple, self.params.mass, self.params.inertia,
+                                  self._lx, self._ly, dac.flap_frequency, r_ripple)
+        self.faults = FaultSchedule(scenario.faults, t0)
+        self.fault_counters: dict[str, int] = {}
+        self._impulse_f = [0.0, 0.0, 0.0]
+        self._impulse_t = [0.0, 0.0, 0.0]
+        self._down_until = -math.inf
+        self._last_mocap_depart = -math.inf
+        self.restarts: list[dict[str, object]] = []
+        self._actions: list[tuple[float, int, str, Fault]] = []
+        self._started([a for ws in self.faults.windows.values() for a in ws])
+        self.thrust_factor = 1.0
+        self._scale = [1.0, 1.0, 1.0, 1.0]
+        self._uniform = True
+        self._fe: list[float] = [0.0, 0.0, 0.0]
+        self._te: list[float] = [0.0, 0.0, 0.0]
+        self._va: list[float] = [0.0, 0.0, 0.0]
         self.t0 = float(t0)
         self.t = float(t0)
         self.dac = DacModel(scenario.dac, dac.period, dac.v_limit, t0)
@@ -148,12 +180,18 @@ class PlantCore:
         self.takeoffs = 0
         self.touchdowns = 0
         self._n_trips = 0
+        self._vicon_frame_start = scenario.vicon.frame_start
 
     # ---------------------------------------------------------------- properties
     @property
     def x(self) -> np.ndarray:
-        """True state (13,) at the core time t."""
+        """True state (13,) at the core time t (flapping vibration included)."""
         return self.state_at(self.t)
+
+    @property
+    def x_mean(self) -> np.ndarray:
+        """Integrated, cycle-averaged state (13,) at the end of the last substep."""
+        return self._x.copy()
 
     @property
     def amplitudes(self) -> np.ndarray:
@@ -162,11 +200,15 @@ class PlantCore:
 
     @property
     def f_ext(self) -> np.ndarray:
-        return self.disturbance.f_ext
+        """External force (N, world) now: random walk + tether + impulse faults."""
+        f = self.disturbance.f_ext + np.asarray(self._impulse_f)
+        return f + self.tether.force if self.tether is not None else f
 
     @property
     def tau_ext(self) -> np.ndarray:
-        return self.disturbance.tau_ext
+        """External torque (N m, body) now: random walk + tether + impulse faults."""
+        tq = self.disturbance.tau_ext + np.asarray(self._impulse_t)
+        return tq + self.tether.torque if self.tether is not None else tq
 
     @property
     def v_air(self) -> np.ndarray:
@@ -194,11 +236,16 @@ class PlantCore:
         self._inbox.append((max(float(now), self.t), data))
 
     def _process_command(self, t: float, data: bytes) -> None:
+        if t < self._down_until:
+            self._count("commands_lost_down")
+            return
         try:
             cmd = decode_dac_command(data)
         except DecodeError as exc:
             self.bad_commands[exc.reason] = self.bad_commands.get(exc.reason, 0) + 1
             return
+        if cmd.flags & FLAG_ENABLE and self.faults.enable_time is None:
+            self._started(self.faults.on_enable(t))
         changed = self.dac.on_command(cmd, t)
         if cmd.flags & FLAG_KILL and self.dac.state == "killed":
             self.events.append({"t": t, "kind": "kill", "seq": cmd.seq})
@@ -206,7 +253,7 @@ class PlantCore:
             self._latch(t)
 
     def _latch(self, t: float) -> None:
-        v = np.minimum(self.dac.amplitudes, self.v_max)
+        v = np.minimum(self.amplifier.output(self.dac.amplitudes), self.v_max)
         self.f_sat = self.true_bank.forces(v)
         self.filters.schedule(t + self.delay, self.f_sat)
 
@@ -220,10 +267,16 @@ class PlantCore:
         vicon = self.vicon
         inbox = self._inbox
         while True:
+            dac = self.dac
             t_cyc = dac.next_cycle_time
             t_cap = vicon.next_capture_time
             t_in = inbox[0][0] if inbox else math.inf
-            if t_in <= t_cyc and t_in <= t_cap and t_in <= until:
+            t_act = self._actions[0][0] if self._actions else math.inf
+            if t_act <= t_cyc and t_act <= t_cap and t_act <= t_in and t_act <= until:
+                self._physics_to(t_act)
+                _, _, what, fault = heapq.heappop(self._actions)
+                self._action(t_act, what, fault)
+            elif t_in <= t_cyc and t_in <= t_cap and t_in <= until:
                 self._physics_to(t_in)
                 _, data = inbox.popleft()
                 self._process_command(t_in, data)
@@ -232,9 +285,7 @@ class PlantCore:
                 self._cycle()
             elif t_cap <= until:
                 self._physics_to(t_cap)
-                xc = self.state_at(t_cap)
-                for when, data, frame in vicon.capture(xc[0:3], xc[6:10], self._rng_vicon):
-                    self._push(MocapDelivery(when, data, frame))
+                self._capture(t_cap)
             else:
                 break
         self._physics_to(until)
@@ -245,18 +296,130 @@ class PlantCore:
             out.append(heapq.heappop(heap)[2])
         return out
 
+    # ---------------------------------------------------------------- faults
+    def inject(self, fault: Fault, now: float) -> None:
+        """Start `fault` at host time now + fault.at (s), whatever its trigger."""
+        self._started([self.faults.start(fault, max(float(now), self.t) + fault.at)])
+
+    def fire(self, name: str, now: float) -> int:
+        """Fire the scenario's waiting manual faults called name ("" = all); returns how many."""
+        act = self.faults.fire(name, max(float(now), self.t))
+        self._started(act)
+        return len(act)
+
+    def _started(self, actives: list[Any]) -> None:
+        for a in actives:
+            self.events.append({"t": a.start, "kind": "fault", "fault": a.fault.kind,
+                                "name": a.fault.name, "end": a.end})
+            if a.fault.kind == "emulator_restart":
+                self._seq += 1
+                heapq.heappush(self._actions, (a.start, self._seq, "down", a.fault))
+                self._seq += 1
+                heapq.heappush(self._actions, (a.end, self._seq, "up", a.fault))
+
+    def _action(self, t: float, what: str, fault: Fault) -> None:
+        if what == "down":
+            self._down_until = max(self._down_until, t + fault.duration)
+            self._inbox.clear()
+            self.dac.amplitudes = np.zeros(4)
+            self.dac.pending.clear()
+            self._latch(t)
+            self.events.append({"t": t, "kind": "emulator_down", "until": self._down_until})
+            return
+        if t < self._down_until - _EPS_T:
+            return  # a later restart extended the downtime
+        self.restart(t)
+
+    def restart(self, t: float) -> None:
+        """The emulator comes back at host time t (s): a fresh DAC (cycle counter from 0 at
+        t, idle, zero amplitudes), Vicon frame numbers from frame_start; the robot goes on."""
+        old = self.dac
+        d = old.counters
+        self.restarts.append({"t": t, "dac_cycles": d.cycles, "dac_applied": d.applied,
+                              "dac_late": d.late, "dac_missed": d.missed,
+                              "watchdog_trips": len(old.trips)})
+        sc = dataclasses.replace(self.scenario.dac, clock_offset=-old.rate * t)
+        self.dac = DacModel(sc, old.period, old.v_limit, t)
+        self._latch(t)
+        self.vicon.frame = self._vicon_frame_start
+        self._n_trips = 0
+        self.events.append({"t": t, "kind": "emulator_restart", "cycle": self.dac.k_next})
+
+    def _count(self, key: str, n: int = 1) -> None:
+        self.fault_counters[key] = self.fault_counters.get(key, 0) + n
+
+    def _capture(self, t_cap: float) -> None:
+        """One Vicon frame at its capture time, through the mocap faults."""
+        vicon = self.vicon
+        xc = self.state_at(t_cap)
+        fs = self.faults
+        if not fs.windows or (not fs.any_started(MOCAP_KINDS) and t_cap >= self._down_until):
+            for when, data, frame in vicon.capture(xc[0:3], xc[6:10], self._rng_vicon):
+                self._push(MocapDelivery(when, data, frame))
+            return
+        sb = fs.active("second_body", t_cap)
+        if sb:
+            f = sb[0]
+            p = f.body_position
+            vicon.extra = ViconObject(f.body_name, (p[0] * 1e3, p[1] * 1e3, p[2] * 1e3),
+                                      (0.0, 0.0, 0.0))
+        else:
+            vicon.extra = None
+        outs = vicon.capture(xc[0:3], xc[6:10], self._rng_vicon)
+        if t_cap < self._down_until:
+            self._count("mocap_down", len(outs))
+            return
+        if fs.active("mocap_outage", t_cap):
+            self._count("mocap_outage", len(outs))
+            return
+        rng = self._rng_fault
+        for f in fs.active("mocap_loss", t_cap):
+            if outs and float(rng.random()) < f.probability:
+                self._count("mocap_loss", len(outs))
+                return
+        extra = sum(f.delay for f in fs.active("mocap_delay", t_cap))
+        if extra > 0.0:
+            self._count("mocap_delayed")
+        reo = 0.0
+        for f in fs.active("mocap_reorder", t_cap):
+            if float(rng.random()) < f.probability:
+                reo += f.delay
+        if reo > 0.0:
+            self._count("mocap_reordered")
+        dups = fs.active("mocap_duplicate", t_cap)
+        for when, data, frame in outs:
+            when += extra
+            if extra > 0.0 or fs.last_end("mocap_delay") > t_cap - 1.0:
+                when = max(when, self._last_mocap_depart)  # a delay spike keeps the order
+            self._last_mocap_depart = max(self._last_mocap_depart, when)
+            self._push(MocapDelivery(when + reo, data, frame))
+            for f in dups:
+                if float(rng.random()) < f.probability:
+                    for j in range(f.count):
+                        self._push(MocapDelivery(when + reo + (j + 1) * f.delay, data, frame))
+                    self._count("mocap_duplicates", f.count)
+
     def _push(self, item: MocapDelivery | SyncDelivery) -> None:
         self._seq += 1
         heapq.heappush(self._heap, (item.deliver_at, self._seq, item))
 
     def _cycle(self) -> None:
         dac = self.dac
+        down = dac.next_cycle_time < self._down_until
         k, t_k, changed = dac.start_cycle()
+        if down:
+            dac.amplitudes = np.zeros(4)
+            changed = True
         if changed:
             self._latch(t_k)
         if len(dac.trips) != self._n_trips:
             self._n_trips = len(dac.trips)
             self.events.append({"t": t_k, "kind": "watchdog_trip", "cycle": k})
+        if down:
+            return
+        if self.faults.windows and self.faults.active("dac_sync_lost", t_k):
+            self._count("syncs_suppressed")
+            return
         sc = self.scenario.dac
         lat = sc.sync_latency
         if sc.sync_jitter > 0.0:
@@ -264,7 +427,29 @@ class PlantCore:
         self._push(SyncDelivery(t_k + lat, encode_dac_sync(dac.sync_message(k))))
 
     def state_at(self, t: float) -> np.ndarray:
-        """True state (13,) at host time t within the last substep (interpolated)."""
+        """True state (13,) at host time t within the last substep: the interpolated mean
+        motion plus, while airborne, the flapping-cycle vibration (plant_emulator.ripple)."""
+        x = self._mean_state_at(t)
+        rp = self.ripple
+        if not rp.active or self.contact or self.crash is not None:
+            return x
+        phase = 2.0 * math.pi * self.dac_params.flap_frequency * self.dac.dac_time(t)
+        dp, dv, dth, dom = rp.offsets(phase, self.forces)
+        qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+        rot = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz),
+                         2 * (qx * qz + qw * qy)],
+                        [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz),
+                         2 * (qy * qz - qw * qx)],
+                        [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx),
+                         1 - 2 * (qx * qx + qy * qy)]])
+        x[0:3] += rot @ dp
+        x[3:6] += rot @ dv
+        x[6:10] = quat_mul(x[6:10], quat_exp(dth))
+        x[10:13] += dom
+        return x
+
+    def _mean_state_at(self, t: float) -> np.ndarray:
+        """Cycle-averaged state (13,) at host time t within the last substep (interpolated)."""
         if t >= self._tp - _EPS_T or self._tp <= self._tp_prev:
             return self._x.copy()
         h = self._tp - self._tp_prev
@@ -295,6 +480,7 @@ class PlantCore:
         x = self._x
         if self.crash is None:
             xn = x
+            self._external(x, t, t1 - t)
             ts = self.filters.next_change_time()
             if self._split and t < ts < t1:
                 # a filter much faster than the step is a near-discontinuity: step to it
@@ -312,9 +498,68 @@ class PlantCore:
         self._tp = t1
         self._n += 1
 
+    def _external(self, x: np.ndarray, t: float, h: float) -> None:
+        """Inputs held over the substep [t, t + h] from its start state x: the thrust factor
+        (downwash, ground effect), a wrapped tether's lift loss, and the external force
+        (world) and torque (body) of the random walks, the tether and impulse faults."""
+        dist = self.disturbance
+        xl = x.tolist()
+        va = dist.v_air.tolist()
+        fe = dist.f_ext.tolist()
+        te = dist.tau_ext.tolist()
+        k = self.aero.thrust_factor(xl, va, h) if self.aero.active else 1.0
+        scale = [k, k, k, k]
+        tether = self.tether
+        if tether is not None:
+            tether.update(xl, t)
+            if tether.events:
+                self.events.extend(tether.events)
+                tether.events.clear()
+            i, lf = tether.lift_scale(t)
+            if i >= 0:
+                scale[i] *= lf
+            tf, tt = tether.wrench(xl, t, va)
+            fe = [fe[0] + tf[0], fe[1] + tf[1], fe[2] + tf[2]]
+            te = [te[0] + tt[0], te[1] + tt[1], te[2] + tt[2]]
+        if self.faults.windows and "impulse" in self.faults.windows:
+            imp_f = [0.0, 0.0, 0.0]
+            imp_t = [0.0, 0.0, 0.0]
+            for fl in self.faults.active("impulse", t):
+                for j in range(3):
+                    imp_f[j] += fl.force[j]
+                    imp_t[j] += fl.torque[j]
+            self._impulse_f, self._impulse_t = imp_f, imp_t
+            fe = [fe[j] + imp_f[j] for j in range(3)]
+            te = [te[j] + imp_t[j] for j in range(3)]
+        kap = self.scenario.aero.rate_lift_sensitivity
+        if kap > 0.0:
+            f = self.forces.tolist()
+            fs = [max(0.0, f[i]) * scale[i] for i in range(4)]
+            lx, ly = self._lx, self._ly
+            a = (-lx, lx, lx, -lx)
+            b = (-ly, -ly, ly, ly)
+            dyn = self._dyn
+            dyn.mxx = kap * sum(a[i] * a[i] * fs[i] for i in range(4))
+            dyn.mxy = dyn.myx = kap * sum(a[i] * b[i] * fs[i] for i in range(4))
+            dyn.myy = kap * sum(b[i] * b[i] * fs[i] for i in range(4))
+            dyn.cfx = kap * sum(a[i] * fs[i] for i in range(4))
+            dyn.cfy = kap * sum(b[i] * fs[i] for i in range(4))
+        self.thrust_factor = k
+        self._scale = scale
+        self._uniform = scale[0] == scale[1] == scale[2] == scale[3]
+        self._fe, self._te, self._va = fe, te, va
+
     def _wrench(self, f: np.ndarray) -> list[float]:
-        """[F, tau_x, tau_y] of unit forces f (4,) by the standard allocation, true arms."""
+        """[F, tau_x, tau_y] of unit forces f (4,) by the standard allocation, true arms,
+        each module's lift scaled by the substep's thrust factors."""
         f0, f1, f2, f3 = f.tolist()
+        sc = self._scale
+        if self._uniform:
+            k = sc[0]
+            if k != 1.0:
+                f0, f1, f2, f3 = k * f0, k * f1, k * f2, k * f3
+        else:
+            f0, f1, f2, f3 = sc[0] * f0, sc[1] * f1, sc[2] * f2, sc[3] * f3
         return [f0 + f1 + f2 + f3, self._lx * (-f0 + f1 + f2 - f3),
                 self._ly * (-f0 - f1 + f2 + f3)]
 
@@ -326,14 +571,12 @@ class PlantCore:
         um = self._wrench(filt.advance_to(t + 0.5 * h))
         f1 = filt.advance_to(t1).copy()
         u1 = self._wrench(f1)
-        dist = self.disturbance
-        te = dist.tau_ext
-        xl, k1l = self._dyn.rk4(x.tolist(), u0, um, u1, h, dist.f_ext.tolist(), te.tolist(),
-                                dist.v_air.tolist())
+        te = self._te
+        xl, k1l = self._dyn.rk4(x.tolist(), u0, um, u1, h, self._fe, te, self._va)
         xn = np.array(xl)
         self.forces = f1
         self.wrench = np.array(u1)
-        xn = self._ground(x, xn, np.array(k1l), np.array(u0), te, t1, h)
+        xn = self._ground(x, xn, np.array(k1l), np.array(u0), np.array(te), t1, h)
         self._check_arena(xn, t1)
         return xn
 
@@ -348,6 +591,8 @@ class PlantCore:
                 self.contact = False
                 self.takeoffs += 1
                 self.events.append({"t": t1, "kind": "takeoff"})
+                if self.faults.takeoff_time is None:
+                    self._started(self.faults.on_takeoff(t1))
                 if xn[2] < 0.0:
                     xn[2] = 0.0
                 return xn
@@ -442,4 +687,10 @@ class PlantCore:
             "takeoffs": self.takeoffs,
             "touchdowns": self.touchdowns,
             "crash": None if self.crash is None else self.crash.as_dict(),
+            "tether": None if self.tether is None else {
+                "flips": self.tether.flips, "wraps": self.tether.wraps,
+                "snags": self.tether.snags},
+            "faults": {"started": list(self.faults.log), "counters": dict(self.fault_counters),
+                       "waiting": [f.name for f in self.faults.waiting]},
+            "restarts": list(self.restarts),
         }

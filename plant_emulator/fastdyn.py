@@ -18,27 +18,35 @@ from robot_model.params import RobotParams
 class ScalarDynamics:
     """Derivative and RK4 of the rigid body for fixed parameters (SI units)."""
 
-    def __init__(self, params: RobotParams) -> None:
+    def __init__(self, params: RobotParams,
+                 rate_damping: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        """rate_damping: linear body-rate damping (N m s/rad, body x, y, z) added to the
+        model's quadratic drag (the emulator's flapping counter-torque; 0 = the model)."""
         self.m = params.mass
         self.g = params.gravity
         self.ctra_m = params.drag_translational / params.mass
         self.crot = params.drag_rotational
         self.ixx, self.iyy, self.izz = params.inertia
+        self.dx, self.dy, self.dz = (float(c) for c in rate_damping)
+        # rate-dependent lift (set per substep by the emulator): torque -= M [wx, wy],
+        # thrust -= cf . [wx, wy]; zero = the model
+        self.mxx = self.mxy = self.myx = self.myy = 0.0
+        self.cfx = self.cfy = 0.0
 
     def deriv(self, x: Sequence[float], u: Sequence[float], fe: Sequence[float],
               te: Sequence[float], va: Sequence[float]) -> list[float]:
         """x_dot (13 floats) for state x (13), u = [F, tau_x, tau_y]."""
         _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = x
-        f = u[0] / self.m
+        f = (u[0] - self.cfx * wx - self.cfy * wy) / self.m
         k = self.ctra_m
         m = self.m
         ax = f * 2.0 * (qx * qz + qw * qy) - k * (vx - va[0]) + fe[0] / m
         ay = f * 2.0 * (qy * qz - qw * qx) - k * (vy - va[1]) + fe[1] / m
         az = f * (1.0 - 2.0 * (qx * qx + qy * qy)) - self.g - k * (vz - va[2]) + fe[2] / m
         c = self.crot
-        tx = u[1] - c * wx * abs(wx) + te[0]
-        ty = u[2] - c * wy * abs(wy) + te[1]
-        tz = -c * wz * abs(wz) + te[2]
+        tx = u[1] - (c * abs(wx) + self.dx) * wx - self.mxx * wx - self.mxy * wy + te[0]
+        ty = u[2] - (c * abs(wy) + self.dy) * wy - self.myx * wx - self.myy * wy + te[1]
+        tz = -(c * abs(wz) + self.dz) * wz + te[2]
         ixx, iyy, izz = self.ixx, self.iyy, self.izz
         return [
             vx, vy, vz, ax, ay, az,

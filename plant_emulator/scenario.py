@@ -12,6 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from plant_emulator.aero import AeroScenario
+from plant_emulator.amplifier import AmplifierScenario
+from plant_emulator.faults import Fault, fault_from_dict
+from plant_emulator.ripple import RippleScenario
+from plant_emulator.tether import TetherScenario
 from robot_model.configio import ConfigError, Section, load_toml
 
 DEFAULT_SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
@@ -150,7 +155,8 @@ class GroundScenario:
 
 @dataclass(frozen=True)
 class Scenario:
-    """Every imperfection of one scenario. substep: physics step (s)."""
+    """Every imperfection of one scenario. substep: physics step (s). faults: the schedule
+    of [[fault]] tables (plant_emulator.faults)."""
 
     name: str
     description: str
@@ -162,6 +168,11 @@ class Scenario:
     wind: WindScenario
     plant: PlantScenario
     ground: GroundScenario
+    tether: TetherScenario
+    aero: AeroScenario
+    ripple: RippleScenario
+    amplifier: AmplifierScenario
+    faults: tuple[Fault, ...] = ()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -211,7 +222,8 @@ def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
     """Validate a merged scenario table; errors name the key and value."""
     root = Section(data, where)
     root.unknown_keys(["name", "description", "sim", "actuator", "dac", "vicon", "disturbance",
-                       "wind", "plant", "ground"])
+                       "wind", "plant", "ground", "tether", "aero", "ripple", "amplifier",
+                       "fault"])
     sim = root.sub("sim")
     sim.unknown_keys(["substep"])
     a = root.sub("actuator")
@@ -234,6 +246,26 @@ def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
     g = root.sub("ground")
     g.unknown_keys(["friction", "foot_radius", "crash_speed", "crash_tilt_deg", "arena_min",
                     "arena_max"])
+    te = root.sub("tether")
+    te.unknown_keys(["enabled", "anchor", "length", "linear_density", "attach",
+                     "bend_stiffness", "taut_stiffness", "drag", "snag_rate", "snag_force",
+                     "snag_duration", "wrap_probability", "wrap_duration", "wrap_lever",
+                     "wrap_lift_loss"])
+    ae = root.sub("aero")
+    ae.unknown_keys(["downwash_loss", "downwash_speed", "downwash_tau", "ground_radius",
+                     "wing_height", "ground_max_gain", "rate_damping",
+                     "rate_lift_sensitivity"])
+    ri = root.sub("ripple")
+    ri.unknown_keys(["lift_2f", "lateral_1f", "wing_height"])
+    am = root.sub("amplifier")
+    am.unknown_keys(["dac_bits", "gain_error", "offset"])
+    ge = am.floats("gain_error", 4, lo=-0.5, hi=0.5)
+    go = am.floats("offset", 4, lo=-100.0, hi=100.0)
+    raw_faults = data.get("fault", [])
+    if not isinstance(raw_faults, list):
+        raise ConfigError(f"{where}.fault: expected an array of tables [[fault]], got "
+                          f"{raw_faults!r}")
+    faults = tuple(fault_from_dict(f, f"{where}.fault[{i}]") for i, f in enumerate(raw_faults))
     sc = Scenario(
         name=root.str("name"),
         description=root.str("description", ""),
@@ -298,6 +330,44 @@ def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
             arena_min=_three(g, "arena_min"),
             arena_max=_three(g, "arena_max"),
         ),
+        tether=TetherScenario(
+            enabled=te.bool("enabled"),
+            anchor=_three(te, "anchor"),
+            length=te.float("length", lo=0.01, hi=20.0),
+            linear_density=te.float("linear_density", lo=0.0, hi=1e-3),
+            attach=_three(te, "attach"),
+            bend_stiffness=te.float("bend_stiffness", lo=0.0, hi=1e-3),
+            taut_stiffness=te.float("taut_stiffness", lo=0.0, hi=1e4),
+            drag=te.float("drag", lo=0.0, hi=0.1),
+            snag_rate=te.float("snag_rate", lo=0.0, hi=100.0),
+            snag_force=te.float("snag_force", lo=0.0, hi=0.1),
+            snag_duration=te.float("snag_duration", lo=0.0, hi=10.0),
+            wrap_probability=_probability(te, "wrap_probability"),
+            wrap_duration=te.float("wrap_duration", lo=0.0, hi=100.0),
+            wrap_lever=te.float("wrap_lever", lo=0.0, hi=0.1),
+            wrap_lift_loss=_probability(te, "wrap_lift_loss"),
+        ),
+        aero=AeroScenario(
+            downwash_loss=ae.float("downwash_loss", lo=0.0, hi=0.5),
+            downwash_speed=ae.float("downwash_speed", lo=0.0, lo_open=True, hi=20.0),
+            downwash_tau=ae.float("downwash_tau", lo=0.0, hi=10.0),
+            ground_radius=ae.float("ground_radius", lo=0.0, hi=0.5),
+            wing_height=ae.float("wing_height", lo=0.001, hi=0.5),
+            ground_max_gain=ae.float("ground_max_gain", lo=1.0, hi=2.0),
+            rate_damping=_three(ae, "rate_damping", lo=0.0),
+            rate_lift_sensitivity=ae.float("rate_lift_sensitivity", lo=0.0, hi=10.0),
+        ),
+        ripple=RippleScenario(
+            lift_2f=ri.float("lift_2f", lo=0.0, hi=5.0),
+            lateral_1f=ri.float("lateral_1f", lo=0.0, hi=50.0),
+            wing_height=ri.float("wing_height", lo=-0.1, hi=0.1),
+        ),
+        amplifier=AmplifierScenario(
+            dac_bits=am.int("dac_bits", lo=0, hi=32),
+            gain_error=(ge[0], ge[1], ge[2], ge[3]),
+            offset=(go[0], go[1], go[2], go[3]),
+        ),
+        faults=faults,
     )
     if any(lo >= hi for lo, hi in zip(sc.ground.arena_min, sc.ground.arena_max, strict=True)):
         raise ConfigError(f"{where}.ground: arena_min must be below arena_max, got "

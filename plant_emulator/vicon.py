@@ -49,6 +49,7 @@ class ViconModel:
             p = sc.second_body_position
             self._second = ViconObject(sc.second_body, (p[0] * 1e3, p[1] * 1e3, p[2] * 1e3),
                                        (0.0, 0.0, 0.0))
+        self.extra: ViconObject | None = None  # a body added by a fault, listed first
 
     def _draw_next_stall(self, after: float, rng: np.random.Generator) -> float:
         if self.sc.burst_rate <= 0.0 or self.sc.burst_duration <= 0.0:
@@ -68,6 +69,8 @@ class ViconModel:
         objs: tuple[ViconObject, ...] = (robot,)
         if self._second is not None:
             objs = (self._second, robot) if self.sc.second_body_first else (robot, self._second)
+        if self.extra is not None:
+            objs = (self.extra, *objs)
         return encode_vicon(ViconPacket(frame, objs))
 
     def capture(self, p: np.ndarray, q: np.ndarray,

@@ -4,11 +4,13 @@ At every control step (0.005 s, the paper's) the NMPC is solved from the plant's
 u*_0 is applied for one step, and the step records x_mpc, u_mpc, the sensitivity K_t and the
 solve statistics. The plant is pluggable (`Plant`): `ModelPlant` is the tube setting of the
 paper (the nominal model with bounded random-walk disturbances w in W); `EmulatorPlant`
-(rtmpc.emulator_plant, when the emulator core is available) runs the emulator's physics.
+runs the emulator's core (plant_emulator.core.PlantCore) fed through the flight server's
+amplitude allocator and the DAC command codec.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -120,7 +122,8 @@ class Demonstration:
 
     t (T,); x_mpc (T, 13) the true state at each step; u_mpc (T, 3) the applied u*_0;
     K (T, 3, 13) sensitivities (NaN where not computed); iterations (T,), solve_time (T,) s,
-    success (T,) bool; x_final (13,); wrench (T, 6) the plant's [F_ext, tau_ext] if known.
+    success (T,) bool; x_final (13,); wrench (T, 6) the plant's [F_ext, tau_ext] if known;
+    sensitivity_time (T,) s, wall time of each K evaluation (NaN where not computed).
     """
 
     name: str
@@ -135,6 +138,7 @@ class Demonstration:
     x_final: np.ndarray
     wrench: np.ndarray
     notes: tuple[str, ...] = field(default=())
+    sensitivity_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def failures(self) -> int:
@@ -145,7 +149,7 @@ class Demonstration:
         return {"t": self.t, "x_mpc": self.x_mpc, "u_mpc": self.u_mpc, "K": self.K,
                 "iterations": self.iterations, "solve_time": self.solve_time,
                 "success": self.success.astype(np.float64), "x_final": self.x_final,
-                "wrench": self.wrench}
+                "wrench": self.wrench, "sensitivity_time": self.sensitivity_time}
 
 
 def _fallback_input(prev: NmpcSolution | None, t: float, ref: ReferenceArtifact,
@@ -180,6 +184,7 @@ def run_demonstration(nmpc: Nmpc, ref: ReferenceArtifact, plant: Plant,
     tms = np.zeros(steps)
     ok = np.zeros(steps, dtype=bool)
     wr = np.full((steps, 6), np.nan)
+    st = np.full(steps, np.nan)
     notes: list[str] = []
     last_good: NmpcSolution | None = None
     for k in range(steps):
@@ -195,10 +200,12 @@ def run_demonstration(nmpc: Nmpc, ref: ReferenceArtifact, plant: Plant,
             u = sol.u0
             last_good = sol
             if sensitivity is not None:
+                t0 = time.perf_counter()  # a measurement for reports, not a control input
                 try:
                     ks[k] = sensitivity(sol).K
                 except SensitivityError as exc:
                     notes.append(str(exc))
+                st[k] = time.perf_counter() - t0
         else:
             u = _fallback_input(last_good, t, ref, nmpc.cfg.step)
             notes.append(f"t={t:.3f} s: {sol.stats.status}")
@@ -208,7 +215,7 @@ def run_demonstration(nmpc: Nmpc, ref: ReferenceArtifact, plant: Plant,
             progress(k)
     return Demonstration(name=ref.name, dt=dt, t=t_arr, x_mpc=xs, u_mpc=us, K=ks,
                          iterations=its, solve_time=tms, success=ok, x_final=x, wrench=wr,
-                         notes=tuple(notes))
+                         notes=tuple(notes), sensitivity_time=st)
 
 
 class EmulatorPlant:
@@ -218,7 +225,8 @@ class EmulatorPlant:
     (flight_server.amplitudes.AmplitudeAllocator, the server's calibration), sends one DAC
     command for the next flapping cycle and advances the emulator by dt. The state returned is
     the emulator's true state; actuator filter, delay, saturation, mapping error,
-    disturbances and the floor are the scenario's.
+    disturbances and the floor are the scenario's. `commands` counts the DAC commands sent,
+    `last_amplitudes` (4,) V holds the latest ones; `crash` is the core's crash record.
     """
 
     def __init__(self, params: RobotParams, scenario: str = "nominal",
@@ -232,6 +240,16 @@ class EmulatorPlant:
         self.core: object | None = None
         self.t = 0.0
         self.seq = 0
+        self.last_amplitudes = np.zeros(4)
+
+    @property
+    def commands(self) -> int:
+        return self.seq
+
+    @property
+    def crash(self) -> object | None:
+        """The emulator core's crash record (plant_emulator.core.CrashInfo) or None."""
+        return getattr(self.core, "crash", None)
 
     def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         from flight_server.amplitudes import AmplitudeAllocator
@@ -242,6 +260,7 @@ class EmulatorPlant:
         self._alloc = AmplitudeAllocator(self.bank, self.params)
         self.t = 0.0
         self.seq = 0
+        self.last_amplitudes = np.zeros(4)
         return np.asarray(self.core.x, dtype=float).copy()
 
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:
@@ -252,6 +271,7 @@ class EmulatorPlant:
         if not isinstance(core, PlantCore):
             raise RuntimeError("EmulatorPlant.step before reset")
         amps = self._alloc(np.asarray(u, dtype=float))
+        self.last_amplitudes = np.array(amps, dtype=float)
         self.seq += 1
         cmd = DacCommand(seq=self.seq, cycle=core.dac.k_next,
                          amplitudes=(float(amps[0]), float(amps[1]), float(amps[2]),

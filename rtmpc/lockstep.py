@@ -8,6 +8,7 @@ so a lockstep flight and a `hil run` flight differ only by the operating system'
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,9 +17,12 @@ from typing import Any
 import numpy as np
 
 from flight_server.core import FlightCore, build_core
+from flight_server.tube import tube_coordinates
 from plant_emulator.core import MocapDelivery, PlantCore, SyncDelivery
 from plant_emulator.scenario import load_scenario
+from protocol.artifacts import PolicyArtifact, ReferenceArtifact
 from robot_model.actuators import load_actuators
+from robot_model.attitude import quat_to_rotmat
 from robot_model.params import load_robot_params
 
 REPO = Path(__file__).resolve().parent.parent
@@ -80,8 +84,16 @@ def make_pair(scenario: str = "nominal", seed: int = 0, *,
 def run_lockstep(core: FlightCore, plant: PlantCore, steps: Sequence[Step], duration: float,
                  *, tick: float = 1e-3, command_transit: float = 1.5e-4,
                  stop: Callable[[FlightCore, PlantCore], bool] | None = None,
-                 progress: Callable[[float], None] | None = None) -> LockstepResult:
-    """Fly for `duration` s of virtual time (or until `stop` returns True)."""
+                 progress: Callable[[float], None] | None = None,
+                 on_tick: Callable[[float, FlightCore, PlantCore], None] | None = None,
+                 deliver: Callable[[MocapDelivery | SyncDelivery], bool] | None = None,
+                 ) -> LockstepResult:
+    """Fly for `duration` s of virtual time (or until `stop` returns True).
+
+    on_tick(now, core, plant): called every tick after the plant reached `now` and before
+    the server ticks (tests inject faults through it). deliver(d): when given, an output of
+    the plant reaches the server only if it returns True (tests cut the mocap feed).
+    """
     pending = sorted(steps, key=lambda s: s.t)
     n = int(round(duration / tick))
     ts = np.empty(n + 1)
@@ -101,10 +113,14 @@ def run_lockstep(core: FlightCore, plant: PlantCore, steps: Sequence[Step], dura
         in_flight.clear()
         due.extend(plant.advance(now))
         for d in due:
+            if deliver is not None and not deliver(d):
+                continue
             if isinstance(d, MocapDelivery):
                 core.on_mocap(d.data, d.deliver_at)
             elif isinstance(d, SyncDelivery):
                 core.on_dac_sync(d.data, d.deliver_at)
+        if on_tick is not None:
+            on_tick(now, core, plant)
         ts[k] = now
         xs[k] = plant.x
         while pending and pending[0].t <= now and (
@@ -123,3 +139,31 @@ def run_lockstep(core: FlightCore, plant: PlantCore, steps: Sequence[Step], dura
         if stop is not None and stop(core, plant):
             break
     return LockstepResult(ts[: last + 1], xs[: last + 1], rows, replies, plant, core)
+
+
+def synthetic_policy(ref: ReferenceArtifact, rng: np.random.Generator, *, hidden: int = 128,
+                     thrust: float = 7.0e-3, half_width_m: float = 1.0e3,
+                     activation: str = "tanh") -> PolicyArtifact:
+    """A policy artifact with random weights on the timing of `ref` (for tests and benches).
+
+    The MLP (14-hidden-hidden-3, weights ~ N(0, 1/fan_in)) outputs thrust (N) +- 1% and
+    torques of ~1e-8 N m: it computes like a trained policy but barely moves the robot.
+    The tube centre is the reference; its position half-width is half_width_m (m), every
+    other component's is 1e3 (never left).
+    """
+    n = int(hidden)
+    w = (rng.normal(size=(n, 14)) / math.sqrt(14.0), rng.normal(size=n) * 0.1,
+         rng.normal(size=(n, n)) / math.sqrt(n), rng.normal(size=n) * 0.1,
+         rng.normal(size=(3, n)) / math.sqrt(n), rng.normal(size=3) * 0.1)
+    x = np.asarray(ref.x, dtype=float)
+    xp = tube_coordinates(x[:, 0:3], x[:, 3:6], x[:, 6:10], x[:, 10:13])
+    dxp = np.full(xp.shape[1], 1.0e3)
+    dxp[0:3] = half_width_m
+    return PolicyArtifact(
+        name=ref.name, hidden=n, activation=activation, weights=w,
+        in_mean=np.zeros(14), in_std=np.ones(14),
+        out_mean=np.array([thrust, 0.0, 0.0]), out_std=np.array([0.01 * thrust, 1e-8, 1e-8]),
+        dt=float(ref.dt), t=np.asarray(ref.t, dtype=float), x_mpc=x,
+        u_mpc=np.asarray(ref.u, dtype=float), xp_mpc=xp, dxp=dxp,
+        r1_mpc=quat_to_rotmat(x[:, 6:10])[:, :, 0],
+        provenance={"synthetic": True, "note": "random weights, not trained"})

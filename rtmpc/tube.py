@@ -188,7 +188,8 @@ class TubeResult:
     """The tube: nominal demonstration, half-widths and every rollout's figures.
 
     dx (13,), dxp (12,), du (3,): maxima over rollouts; per_rollout_* (R, ...) in rollout
-    order; violations: (rollout index, message); nominal_violations: of the nominal itself.
+    order; violations: (rollout index, message); nominal_violations: of the nominal itself;
+    per_rollout_max_error (R,) m: each rollout's largest position error from the reference.
     """
 
     nominal: Demonstration
@@ -201,6 +202,7 @@ class TubeResult:
     violations: tuple[tuple[int, str], ...]
     nominal_violations: tuple[str, ...]
     solver_failures: int
+    per_rollout_max_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def xp_nominal(self) -> np.ndarray:
@@ -218,7 +220,10 @@ class TubeResult:
                 "dx": [float(v) for v in self.dx],
                 "violations": [f"rollout {i}: {m}" for i, m in self.violations],
                 "nominal_violations": list(self.nominal_violations),
-                "solver_failures": self.solver_failures}
+                "solver_failures": self.solver_failures,
+                "rollout_max_position_error_cm": (float(100 * self.per_rollout_max_error.max())
+                                                  if self.per_rollout_max_error.size
+                                                  else None)}
 
 
 def build_tube(nmpc_cfg: NmpcConfig, tube_cfg: TubeConfig, params: RobotParams,
@@ -264,4 +269,114 @@ def build_tube(nmpc_cfg: NmpcConfig, tube_cfg: TubeConfig, params: RobotParams,
                       violations=tuple((r.index, m) for r in results for m in r.violations),
                       nominal_violations=tuple(nom_viol),
                       solver_failures=sum(r.solver_failures for r in results)
-                      + nominal.failures)
+                      + nominal.failures,
+                      per_rollout_max_error=np.array([r.max_position_error for r in results]))
+
+
+# ---------------------------------------------------------------- run folders
+
+TUBE_NPZ = "tube.npz"
+TUBE_JSON = "tube.json"
+
+
+@dataclass(frozen=True)
+class TubeRun:
+    """A tube run folder loaded back (runs/tube-NAME-<config hash>-s<seed>/).
+
+    t (T,) s; x_mpc (T, 13), u_mpc (T, 3): the nominal closed loop (tube centre) on the model
+    plant; K (T, 3, 13): its sensitivities (NaN where not computed); xp_mpc (T, 12): the
+    centre in x' = [p, v, theta, omega_nn]; dx (13,), dxp (12,), du (3,): half-widths (SI);
+    per_rollout_* (R, ...); ref_t, ref_x, ref_u: the reference flown; summary: tube.json.
+    """
+
+    path: Path
+    trajectory: str
+    seed: int
+    config_hash: str
+    rollouts: int
+    t: np.ndarray
+    x_mpc: np.ndarray
+    u_mpc: np.ndarray
+    K: np.ndarray
+    xp_mpc: np.ndarray
+    dx: np.ndarray
+    dxp: np.ndarray
+    du: np.ndarray
+    per_rollout_dx: np.ndarray
+    per_rollout_dxp: np.ndarray
+    per_rollout_du: np.ndarray
+    ref_t: np.ndarray
+    ref_x: np.ndarray
+    ref_u: np.ndarray
+    summary: dict[str, object]
+
+    @property
+    def violations(self) -> list[str]:
+        v = self.summary.get("violations", [])
+        return list(v) if isinstance(v, list) else []
+
+
+def save_tube_run(folder: Path, res: TubeResult, ref: ReferenceArtifact, *, seed: int,
+                  config_hash: str, extra: dict[str, object] | None = None) -> dict[str, object]:
+    """Write tube.npz and tube.json into `folder`; returns the JSON summary."""
+    folder.mkdir(parents=True, exist_ok=True)
+    nom = res.nominal
+    k = nom.K if nom.K.size else np.full((nom.t.size, 3, 13), np.nan)
+    np.savez_compressed(folder / TUBE_NPZ, t=nom.t, x_mpc=nom.x_mpc, u_mpc=nom.u_mpc, K=k,
+                        xp_mpc=res.xp_nominal, dx=res.dx, dxp=res.dxp, du=res.du,
+                        per_rollout_dx=res.per_rollout_dx,
+                        per_rollout_dxp=res.per_rollout_dxp,
+                        per_rollout_du=res.per_rollout_du, ref_t=ref.t, ref_x=ref.x,
+                        ref_u=ref.u)
+    summary: dict[str, object] = {"trajectory": ref.name, "seed": seed,
+                                  "config_hash": config_hash, **(extra or {}),
+                                  **res.summary()}
+    import json
+
+    (folder / TUBE_JSON).write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def load_tube_run(path: str | Path) -> TubeRun:
+    """Load a tube run folder written by `rtmpc tube` (save_tube_run)."""
+    import json
+
+    folder = Path(path)
+    summary = json.loads((folder / TUBE_JSON).read_text())
+    with np.load(folder / TUBE_NPZ) as z:
+        a = {k: np.asarray(z[k]) for k in z.files}
+    t = a["t"]
+    k = a.get("K", np.full((t.size, 3, 13), np.nan))
+    return TubeRun(path=folder, trajectory=str(summary["trajectory"]),
+                   seed=int(summary["seed"]), config_hash=str(summary["config_hash"]),
+                   rollouts=int(summary["rollouts"]), t=t, x_mpc=a["x_mpc"],
+                   u_mpc=a["u_mpc"], K=k, xp_mpc=a["xp_mpc"], dx=a["dx"], dxp=a["dxp"],
+                   du=a["du"], per_rollout_dx=a["per_rollout_dx"],
+                   per_rollout_dxp=a["per_rollout_dxp"], per_rollout_du=a["per_rollout_du"],
+                   ref_t=a.get("ref_t", np.zeros(0)), ref_x=a.get("ref_x", np.zeros((0, 13))),
+                   ref_u=a.get("ref_u", np.zeros((0, 3))), summary=summary)
+
+
+def find_tube_runs(trajectory: str, runs: str | Path, *, seed: int | None = None,
+                   config_hash: str | None = None) -> list[Path]:
+    """Complete tube run folders of `trajectory` under `runs`, most rollouts first.
+
+    Filters on seed and config hash when given (the folder name is
+    tube-NAME-<config hash>-s<seed>).
+    """
+    import json
+
+    found: list[tuple[int, Path]] = []
+    for d in Path(runs).glob(f"tube-{trajectory}-*-s*"):
+        j = d / TUBE_JSON
+        if not (j.exists() and (d / TUBE_NPZ).exists()):
+            continue
+        s = json.loads(j.read_text())
+        if s.get("trajectory") != trajectory:
+            continue
+        if seed is not None and s.get("seed") != seed:
+            continue
+        if config_hash is not None and s.get("config_hash") != config_hash:
+            continue
+        found.append((int(s.get("rollouts", 0)), d))
+    return [d for _, d in sorted(found, key=lambda r: (-r[0], str(r[1])))]

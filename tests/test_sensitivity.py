@@ -103,3 +103,52 @@ def test_tiny_multipliers_are_not_active(setup) -> None:
     strict = KktSensitivity(m.problem, active_tol=0.0)
     with pytest.raises(SensitivityError, match="singular"):
         strict(sol)
+
+
+def _active_rows(m: Nmpc, U: np.ndarray) -> frozenset[tuple[int, int]]:
+    """(node, row) of the input constraints that hold with equality in a plan U (N, 3)."""
+    G, h = m.problem.G, m.problem.h
+    slack = h[None, :] - U @ G.T
+    return frozenset(zip(*np.nonzero(slack < 1e-9 * h.max()), strict=True))
+
+
+def test_k_along_a_demonstration_matches_finite_differences(setup) -> None:
+    """K recorded by run_demonstration at sampled steps of a lateral move, against central
+    differences of cold re-solves at the same time, where the active set does not change."""
+    from rtmpc.demos import ModelPlant, run_demonstration
+    from rtmpc.nmpc import lateral_move_reference
+
+    m, sens = setup
+    ref = lateral_move_reference(PARAMS, distance=0.3, move=0.4, hold=0.1)
+    demo = run_demonstration(m, ref, ModelPlant(PARAMS), np.random.default_rng(0),
+                             sensitivity=sens, duration=0.4)
+    assert demo.failures == 0 and np.all(np.isfinite(demo.K))
+    checked = 0
+    for k in (25, 45, 65):  # before, at and after the peak speed of the move
+        x, t = demo.x_mpc[k], float(demo.t[k])
+        m.reset()
+        base = m.solve(x, t, ref)
+        assert base.stats.success
+        # the recorded (warm-started) solution and a cold re-solve agree
+        np.testing.assert_allclose(base.u0, demo.u_mpc[k], rtol=0, atol=1e-9 * PARAMS.weight)
+        active = _active_rows(m, base.U)
+        kfd = np.zeros((3, 13))
+        same = True
+        for j in range(13):
+            cols = []
+            for sgn in (1.0, -1.0):
+                xp = x.copy()
+                xp[j] += sgn * H
+                m.reset()
+                sol = m.solve(xp, t, ref)
+                assert sol.stats.success
+                same &= _active_rows(m, sol.U) == active
+                cols.append(sol.u0)
+            kfd[:, j] = (cols[0] - cols[1]) / (2 * H)
+        if not same:
+            continue
+        scale = np.abs(kfd).max(axis=1, keepdims=True)
+        assert np.all(scale > 0)
+        assert np.max(np.abs(demo.K[k] - kfd) / scale) < REL_TOL, k
+        checked += 1
+    assert checked >= 2

@@ -1,23 +1,26 @@
 """`rtmpc tube TRAJ`: the Monte-Carlo tube of the expert NMPC, saved to a run folder.
 
-Nominal closed loop, then ROLLOUTS disturbed rollouts (W and the initial-state spread from
-[tube] of configs/rtmpc.toml) through an executor (a process pool, or a Dask cluster with
---executor tcp://HOST:PORT). runs/tube-TRAJ-<config hash>-s<seed>/ holds tube.npz (nominal
-x_mpc, u_mpc, tube centre x'_mpc, half-widths dx, dx', du, per-rollout maxima) and tube.json
-(sizes in cm, cm/s, deg, deg/s, and every X_mpc / U_mpc violation).
+Nominal closed loop (with its sensitivities K), then ROLLOUTS disturbed rollouts (W and the
+initial-state spread from [tube] of configs/rtmpc.toml) through an executor (a process pool,
+or a Dask cluster with --executor tcp://HOST:PORT). runs/tube-TRAJ-<config hash>-s<seed>/
+holds tube.npz (nominal t, x_mpc, u_mpc, K, tube centre x'_mpc, half-widths dx, dx', du,
+per-rollout maxima, the reference) and tube.json (sizes in cm, cm/s, deg, deg/s, and every
+X_mpc / U_mpc violation). Load it back with rtmpc.tube.load_tube_run(folder); find folders
+with rtmpc.tube.find_tube_runs(TRAJ, "runs", seed=...).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from concurrent.futures import Executor
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rtmpc.commands.expert import REPO, config_hash, resolve_reference, run_dir
+from rtmpc.commands.expert import REPO, config_hash, resolve_reference
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
@@ -30,53 +33,128 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
     p.add_argument("--seed", type=int, default=None, help="default: [tube] seed")
     p.add_argument("--duration", type=float, default=None, help="s (default: whole reference)")
+    p.add_argument("--no-sensitivity", action="store_true",
+                   help="skip K along the nominal closed loop")
     p.add_argument("--out", type=Path, default=REPO / "runs", help="parent of the run folder")
     p.set_defaults(func=run)
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
+                sensitivity: bool = True) -> str:
+    """The config hash of a tube run folder (configs, reference, options)."""
+    extra: dict[str, Any] = {"rollouts": rollouts, "duration": duration, "seed": seed}
+    if not sensitivity:
+        extra["sensitivity"] = False
+    return config_hash(ref, extra)
 
+
+def tube_settings(traj: str, rollouts: int | None = None,
+                  seed: int | None = None) -> tuple[Any, Any]:
+    """(reference, TubeConfig) for a tube of `traj` with [tube] overridden by the arguments."""
+    from rtmpc.tube import load_tube_config
+
+    tcfg = load_tube_config()
+    if seed is not None:
+        tcfg = replace(tcfg, seed=seed)
+    if rollouts is not None:
+        if rollouts < 1:
+            raise SystemExit("--rollouts must be >= 1")
+        tcfg = replace(tcfg, rollouts=rollouts)
+    return resolve_reference(traj), tcfg
+
+
+def tube_folder(traj: str, *, rollouts: int | None = None, seed: int | None = None,
+                duration: float | None = None, sensitivity: bool = True,
+                out: Path = REPO / "runs") -> Path:
+    """Where the tube run of these settings lives (it may not exist yet)."""
+    ref, tcfg = tube_settings(traj, rollouts, seed)
+    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity)
+    return out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
+
+
+def nominal_job(traj: str, control_dt: float, duration: float | None,
+                sensitivity: bool) -> Any:
+    """The tube centre: the undisturbed closed loop on the model plant, with K (a task)."""
     from robot_model.params import load_robot_params
-    from rtmpc.executor import get_executor
+    from rtmpc.demos import ModelPlant, run_demonstration
     from rtmpc.nmpc import load_nmpc_config
+    from rtmpc.sensitivity import KktSensitivity
     from rtmpc.sets import default_sets
-    from rtmpc.tube import build_tube, load_tube_config
+    from rtmpc.tube import _nmpc_for
 
     params = load_robot_params()
     cfg = load_nmpc_config()
-    tcfg = load_tube_config()
-    if args.seed is not None:
-        tcfg = replace(tcfg, seed=args.seed)
-    if args.rollouts is not None:
-        if args.rollouts < 1:
-            raise SystemExit("--rollouts must be >= 1")
-        tcfg = replace(tcfg, rollouts=args.rollouts)
-    ref = resolve_reference(args.traj)
     sets = default_sets(params)
-    digest = config_hash(ref, {"rollouts": tcfg.rollouts, "duration": args.duration,
-                               "seed": tcfg.seed})
+    nmpc = _nmpc_for(cfg, params, (sets.u_mpc.G, sets.u_mpc.h))
+    sens = KktSensitivity(nmpc.problem, cfg.active_tol) if sensitivity else None
+    return run_demonstration(nmpc, resolve_reference(traj), ModelPlant(params),
+                             np.random.default_rng(0), sensitivity=sens, dt=control_dt,
+                             duration=duration)
+
+
+def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | None = None,
+                seed: int | None = None, duration: float | None = None,
+                sensitivity: bool = True, out: Path = REPO / "runs",
+                progress: bool = True) -> tuple[Path, dict[str, Any]]:
+    """Rollouts around a computed nominal through `executor`; writes the run folder."""
+    from tqdm import tqdm
+
+    from robot_model.params import load_robot_params
+    from rtmpc.nmpc import load_nmpc_config
+    from rtmpc.sets import default_sets
+    from rtmpc.tube import build_tube, save_tube_run
+
+    ref, tcfg = tube_settings(traj, rollouts, seed)
+    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity)
+    params = load_robot_params()
+    sets = default_sets(params)
 
     def bar(it: Any, total: int) -> Any:
-        return tqdm(it, total=total, desc=f"tube {ref.name}", unit="rollout")
+        return tqdm(it, total=total, desc=f"tube {ref.name}", unit="rollout",
+                    disable=not progress)
 
-    with get_executor(args.executor) as ex:
-        res = build_tube(cfg, tcfg, params, ref, ex, sets=sets, duration=args.duration,
-                         progress=bar)
-    d = run_dir(args.out, "tube", ref.name, digest, tcfg.seed)
-    np.savez_compressed(d / "tube.npz", t=res.nominal.t, x_mpc=res.nominal.x_mpc,
-                        u_mpc=res.nominal.u_mpc, xp_mpc=res.xp_nominal, dx=res.dx,
-                        dxp=res.dxp, du=res.du, per_rollout_dx=res.per_rollout_dx,
-                        per_rollout_dxp=res.per_rollout_dxp, per_rollout_du=res.per_rollout_du)
-    summary = {"trajectory": ref.name, "seed": tcfg.seed, "config_hash": digest,
-               **res.summary()}
-    (d / "tube.json").write_text(json.dumps(summary, indent=2))
+    res = build_tube(load_nmpc_config(), tcfg, params, ref, executor, sets=sets,
+                     u_set=(sets.u_mpc.G, sets.u_mpc.h), duration=duration,
+                     nominal=nominal, progress=bar)
+    d = out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
+    summary = save_tube_run(d, res, ref, seed=tcfg.seed, config_hash=digest,
+                            extra={"duration": duration})
+    return d, summary
+
+
+def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
+             duration: float | None = None, executor: str | None = None,
+             sensitivity: bool = True, out: Path = REPO / "runs", force: bool = False,
+             progress: bool = True) -> tuple[Path, dict[str, Any]]:
+    """Build (or reuse, unless `force`) runs/tube-NAME-<hash>-s<seed>/.
+
+    Returns (folder, summary of tube.json).
+    """
+    from rtmpc.executor import get_executor
+    from rtmpc.tube import TUBE_JSON, TUBE_NPZ, load_tube_config
+
+    d = tube_folder(traj, rollouts=rollouts, seed=seed, duration=duration,
+                    sensitivity=sensitivity, out=out)
+    if not force and (d / TUBE_JSON).exists() and (d / TUBE_NPZ).exists():
+        return d, json.loads((d / TUBE_JSON).read_text())
+    nominal = nominal_job(traj, load_tube_config().control_dt, duration, sensitivity)
+    with get_executor(executor) as ex:
+        return finish_tube(traj, nominal, ex, rollouts=rollouts, seed=seed, duration=duration,
+                           sensitivity=sensitivity, out=out, progress=progress)
+
+
+def run(args: argparse.Namespace) -> int:
+    d, summary = run_tube(args.traj, rollouts=args.rollouts, seed=args.seed,
+                          duration=args.duration, executor=args.executor,
+                          sensitivity=not args.no_sensitivity, out=args.out, force=True)
     disp = summary["dxp_display"]
     assert isinstance(disp, dict)
     print("tube half-widths dx' (cm, cm/s, deg, deg/s): "
           + ", ".join(f"{k} {v:.2f}" for k, v in disp.items()))
-    print(f"violations: {len(res.violations)} (nominal: {len(res.nominal_violations)}), "
-          f"solver failures: {res.solver_failures}")
+    viol, nviol = summary["violations"], summary["nominal_violations"]
+    assert isinstance(viol, list) and isinstance(nviol, list)
+    print(f"violations: {len(viol)} (nominal: {len(nviol)}), "
+          f"solver failures: {summary['solver_failures']}")
     print(f"wrote {d}")
-    return 0 if not res.violations and not res.nominal_violations else 1
+    return 0 if not viol and not nviol else 1

@@ -1,0 +1,179 @@
+"""Per-tick compute of the flight core, flown in lockstep against the emulator core.
+
+Flight: arm, takeoff, hover, land (geometric controller), then `fly saccade controller=nn`
+with the shipped policy for the saccade or, if none is shipped, a synthetic artifact (random
+weights, hidden 128, on the saccade reference's timing: rtmpc.lockstep.synthetic_policy).
+Each part of the tick is timed with perf_counter around the core's own calls: UKF predict,
+UKF update, UKF estimate (mean propagated to the tick), controller (geometric or policy), tube
+check, allocation to amplitudes, DAC command (phase lock, encode, applied-wrench queue), the
+log record; `tick` is FlightCore.tick as a whole (wrappers included, ~0.3 us each call).
+The MLP alone (PolicyRuntime without frame alignment, hidden 128) is timed in a tight loop.
+
+    .venv/bin/python bench/core_tick.py [--json] [--seed N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flight_server.amplitudes import AmplitudeAllocator
+from flight_server.policy import PolicyRuntime
+from flight_server.tube import TubeMonitor
+from rtmpc.lockstep import Step, make_pair, run_lockstep, synthetic_policy
+
+POLICIES = Path(__file__).resolve().parent.parent / "policies"
+
+
+class Timer:
+    """Per-part samples (s); `wrap` returns a timed version of a callable."""
+
+    def __init__(self) -> None:
+        self.samples: dict[str, list[float]] = {}
+        self.on = False
+
+    def wrap(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        buf = self.samples.setdefault(name, [])
+        pc = time.perf_counter
+
+        def timed(*a: Any, **k: Any) -> Any:
+            if not self.on:
+                return fn(*a, **k)
+            t0 = pc()
+            r = fn(*a, **k)
+            buf.append(pc() - t0)
+            return r
+
+        return timed
+
+
+def _stats(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs) * 1e6
+    return {"n": int(a.size), "p50": float(np.percentile(a, 50)),
+            "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
+
+
+def mlp_us(hidden: int, seed: int, n: int = 20000) -> dict[str, float]:
+    """PolicyRuntime (no alignment: the bare normalised MLP) and with alignment, per call."""
+    from protocol.artifacts import load_reference
+    ref = load_reference(Path(__file__).resolve().parent.parent / "references" / "saccade.npz")
+    art = synthetic_policy(ref, np.random.default_rng(seed), hidden=hidden)
+    out = np.empty(3)
+    p, v, q, w = np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3)
+    res = {}
+    for align in (False, True):
+        pol = PolicyRuntime(art, align=align)
+        ts = np.empty(n)
+        pc = time.perf_counter
+        for i in range(n):
+            t0 = pc()
+            pol(p, v, q, w, 1.0, out=out)
+            ts[i] = pc() - t0
+        res["aligned" if align else "bare"] = float(np.median(ts) * 1e6)
+        res[("aligned" if align else "bare") + "_p99"] = float(np.percentile(ts, 99) * 1e6)
+    return res
+
+
+def run(seed: int) -> dict[str, Any]:
+    core, plant = make_pair("nominal", seed=seed)
+    ref = core.references["saccade"]
+    shipped = (POLICIES / "saccade.npz").is_file() and "saccade" in core.policies
+    if not shipped:
+        core.policies["saccade"] = synthetic_policy(
+            ref, np.random.default_rng(seed), hidden=128, thrust=0.9 * core.robot.weight)
+    tm = Timer()
+    ukf = core.ukf
+    ukf.predict = tm.wrap("ukf_predict", ukf.predict)  # type: ignore[method-assign]
+    ukf.update = tm.wrap("ukf_update", ukf.update)  # type: ignore[method-assign]
+    ukf.estimate = tm.wrap("ukf_estimate", ukf.estimate)  # type: ignore[method-assign]
+    ukf.step = tm.wrap("ukf_step", ukf.step)  # type: ignore[method-assign]
+    core.geo.track = tm.wrap("geometric", core.geo.track)  # type: ignore[method-assign]
+    core._dac_command = tm.wrap("dac_command", core._dac_command)  # type: ignore[method-assign]
+    core._record = tm.wrap("record", core._record)  # type: ignore[method-assign]
+    orig_call = PolicyRuntime.__call__
+    orig_tube = TubeMonitor.update
+    orig_alloc = AmplitudeAllocator.__call__
+    AmplitudeAllocator.__call__ = tm.wrap("allocation", orig_alloc)  # type: ignore[method-assign]
+    PolicyRuntime.__call__ = tm.wrap("policy", orig_call)  # type: ignore[method-assign]
+    TubeMonitor.update = tm.wrap("tube", orig_tube)  # type: ignore[method-assign]
+    tick = tm.wrap("tick", core.tick)
+    core.tick = tick  # type: ignore[method-assign]
+    mode_of_tick: list[str] = []
+
+    def on_tick(now: float, c: Any, p: Any) -> None:
+        tm.on = now >= 0.5  # skip start-up (lock, filter warm-up)
+        mode_of_tick.append(str(c.modes.state))
+
+    steps = [Step(0.5, "arm"), Step(0.6, "takeoff"), Step(4.0, "land", when_mode="HOVER"),
+             Step(6.0, "fly", {"name": "saccade", "controller": "nn"}, when_mode="LANDED")]
+    gc.collect()
+    gc.freeze()
+    t0 = time.perf_counter()
+    res = run_lockstep(core, plant, steps, 6.5 + ref.duration + 1.5, on_tick=on_tick)
+    wall = time.perf_counter() - t0
+    PolicyRuntime.__call__ = orig_call  # type: ignore[method-assign]
+    TubeMonitor.update = orig_tube  # type: ignore[method-assign]
+    AmplitudeAllocator.__call__ = orig_alloc  # type: ignore[method-assign]
+    modes = res.modes()
+    return {"timer": tm, "modes": modes, "events": [(e["t"], e["event"], e["to"])
+                                                     for e in core.events],
+            "shipped_policy": shipped, "wall_s": wall, "sim_s": float(res.t[-1])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    load = os.getloadavg()
+    r = run(args.seed)
+    mlp = mlp_us(128, args.seed)
+    tm: Timer = r["timer"]
+    parts = {k: _stats(v) for k, v in tm.samples.items() if v}
+    modes = [m for m in r["modes"]]
+    tick_s = np.asarray(tm.samples["tick"]) * 1e6
+    # per-mode tick figures (the timer was on from t = 0.5 s: rows align from index 500)
+    mm = np.asarray(modes[500:500 + tick_s.size])
+    per_mode = {}
+    for name in ("HOVER", "TRACKING(saccade)"):
+        sel = tick_s[mm[: tick_s.size] == name]
+        if sel.size:
+            per_mode[name] = {"n": int(sel.size), "p50": float(np.percentile(sel, 50)),
+                              "p99": float(np.percentile(sel, 99))}
+    out = {
+        "mlp128_us_p50": mlp["bare"], "mlp128_us_p99": mlp["bare_p99"],
+        "policy128_aligned_us_p50": mlp["aligned"],
+        "tick_us_p50": parts["tick"]["p50"], "tick_us_p99": parts["tick"]["p99"],
+        "tick_by_mode_us": per_mode,
+        "parts_us": {k: {"p50": round(v["p50"], 1), "p99": round(v["p99"], 1), "n": v["n"]}
+                     for k, v in parts.items()},
+        "shipped_policy": r["shipped_policy"], "events": r["events"],
+        "loadavg_before": [round(x, 2) for x in load],
+        "loadavg_after": [round(x, 2) for x in os.getloadavg()],
+        "wall_s": round(r["wall_s"], 1), "sim_s": round(r["sim_s"], 3),
+    }
+    if args.json:
+        print(json.dumps(out))
+        return
+    print(f"load average before {out['loadavg_before']} after {out['loadavg_after']}; "
+          f"{out['sim_s']} s flown in {out['wall_s']} s; policy "
+          f"{'shipped' if out['shipped_policy'] else 'synthetic (random, hidden 128)'}")
+    print(f"MLP 128 (bare): p50 {mlp['bare']:.2f} us p99 {mlp['bare_p99']:.2f} us; "
+          f"with frame alignment p50 {mlp['aligned']:.2f} us")
+    print(f"{'part':14s} {'n':>7s} {'p50 us':>8s} {'p99 us':>8s}")
+    for k, v in sorted(parts.items(), key=lambda kv: -kv[1]["p50"] * kv[1]["n"]):
+        print(f"{k:14s} {v['n']:7d} {v['p50']:8.1f} {v['p99']:8.1f}")
+    for k, v in per_mode.items():
+        print(f"tick in {k}: p50 {v['p50']:.1f} us p99 {v['p99']:.1f} us (n {v['n']})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""`rtmpc eval POLICY | --expert TRAJ --scenario NAME --seeds N [--out DIR]`: lockstep metrics.
+
+POLICY is a policy artifact (.npz) or a trajectory name (policies/NAME.npz). Each seed is one
+lockstep flight (rtmpc.evaluate: server core with the UKF, tube monitor and fallback against
+the emulator core of the scenario; seeds 0..N-1 drive the emulator's noise and disturbances).
+--expert flies the NMPC itself in the policy's slot of the same core at 200 Hz (the rate of
+its demonstrations), from the same estimate, through the same allocation and plant, without a
+tube monitor. Prints the paper's metrics; with --out, DIR/metrics.json holds the keys of
+DESIGN.md's flight metrics (top level: mean over seeds; `runs`: each flight).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from rtmpc.commands.expert import REPO
+
+SHOWN = ("success", "rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_speed_cms",
+         "mean_speed_cms", "max_accel_ms2", "max_body_angle_deg", "max_angular_speed_dps",
+         "tube_exits", "fallback_engaged")
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "eval", help="lockstep evaluation of a policy or of the NMPC expert",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("policy", nargs="?", metavar="POLICY", help="policy .npz or trajectory name")
+    p.add_argument("--expert", metavar="TRAJ", default=None, help="evaluate the NMPC on TRAJ")
+    p.add_argument("--scenario", default="nominal", help="emulator scenario")
+    p.add_argument("--seeds", type=int, default=5, help="flights (seeds 0..N-1)")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--no-tube", action="store_true", help="policy without the tube monitor")
+    p.add_argument("--out", type=Path, default=None, help="write DIR/metrics.json")
+    p.set_defaults(func=run)
+    return p
+
+
+def format_table(m: dict[str, Any]) -> str:
+    lines = [f"{m['trajectory']} / {m['scenario']} / {m['controller']} "
+             f"({m['repeats']} flights)"]
+    for k in SHOWN:
+        v = m.get(k)
+        runs = [r.get(k) for r in m.get("runs", [])]
+        per = ", ".join(f"{x:.3g}" if isinstance(x, float) else str(x) for x in runs)
+        shown = f"{v:.3f}" if isinstance(v, float) else str(v)
+        lines.append(f"  {k:<24}{shown:>12}   [{per}]")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from protocol.artifacts import load_policy
+    from rtmpc.commands.expert import resolve_reference
+    from rtmpc.evaluate import evaluate_expert, evaluate_policy
+
+    if (args.policy is None) == (args.expert is None):
+        print("rtmpc eval: give POLICY or --expert TRAJ (one of them)")
+        return 2
+    if args.seeds < 1:
+        print("rtmpc eval: --seeds must be >= 1")
+        return 2
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    bar = tqdm(total=len(seeds), desc="eval", unit="flight")
+    if args.expert is not None:
+        ref = resolve_reference(args.expert)
+        m = evaluate_expert(ref, scenario=args.scenario, seeds=seeds,
+                            progress=lambda _s: bar.update(1))
+    else:
+        path = Path(args.policy)
+        if not path.suffix == ".npz":
+            path = REPO / "policies" / f"{args.policy}.npz"
+        art = load_policy(path)
+        ref = resolve_reference(art.name)
+        m = evaluate_policy(ref, art, scenario=args.scenario, seeds=seeds,
+                            tube=not args.no_tube, progress=lambda _s: bar.update(1))
+        m["policy"] = str(path)
+        m["hidden"] = art.hidden
+    bar.close()
+    print(format_table(m))
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "metrics.json").write_text(json.dumps(m, indent=2, default=str))
+        print(f"wrote {args.out / 'metrics.json'}")
+    return 0 if m["success"] else 1

@@ -1,0 +1,129 @@
+"""DAgger fine-tuning (Methods, "Imitation learning of neural network controller").
+
+Iteration i: fly the current policy in lockstep (rtmpc.evaluate.fly: server core with the UKF
+in the loop against the emulator core, the scenario's disturbances drawn from a fresh seed per
+rollout, tube monitor off so the policy's own state distribution is visited to the end), take
+the true states every 0.005 s of trajectory time while TRACKING, relabel them with the NMPC
+(one full solve per state, sequential along the rollout so each solve is warm-started from
+the previous), and fine-tune the policy on all DAgger demonstrations so far (the augmented
+initial set is discarded, as the paper), keeping the normalisation. Every intermediate policy
+is kept; selection is the caller's (rtmpc.train).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from protocol.artifacts import PolicyArtifact, ReferenceArtifact
+from rtmpc.augment import Dataset, demo_dataset
+from rtmpc.bc import BcConfig, FitResult, Weights, fit
+from rtmpc.evaluate import fly
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """iterations: DAgger demonstrations (paper: typically 10, deployed after 3-6).
+    epochs / patience: fine-tuning (fewer than the initial phase). scenario: of the rollouts;
+    seed: base of the rollout seeds (rollout i uses seed + i). dt: relabel step (s)."""
+
+    iterations: int = 6
+    epochs: int = 100
+    patience: int = 20
+    scenario: str = "nominal"
+    seed: int = 1000
+    dt: float = 0.005
+    tube_in_rollouts: bool = False
+
+
+@dataclass(frozen=True)
+class Relabelled:
+    """Visited states x (M, 13) at trajectory times t (M,) and the NMPC's u (M, 3);
+    ok (M,) solve succeeded; solves: NMPC solves spent."""
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    ok: np.ndarray
+    solves: int
+
+
+@dataclass
+class DaggerStep:
+    index: int
+    weights: Weights
+    fit: FitResult
+    rollout_metrics: dict[str, Any]
+    samples: int
+    solves: int
+
+
+@dataclass
+class DaggerResult:
+    steps: list[DaggerStep] = field(default_factory=list)
+
+    @property
+    def solves(self) -> int:
+        return sum(s.solves for s in self.steps)
+
+
+def relabel(nmpc: Any, ref: ReferenceArtifact, t: np.ndarray, x: np.ndarray,
+            progress: Callable[[int], None] | None = None) -> Relabelled:
+    """Solve the NMPC at every (t_k, x_k), in order (warm starts chain along the rollout)."""
+    nmpc.reset()
+    u = np.zeros((t.size, 3))
+    ok = np.zeros(t.size, dtype=bool)
+    for k in range(t.size):
+        xk = x[k].copy()
+        xk[6:10] /= np.linalg.norm(xk[6:10])
+        sol = nmpc.solve(xk, float(min(t[k], ref.duration)), ref)
+        ok[k] = sol.stats.success
+        u[k] = sol.u0
+        if progress is not None:
+            progress(k)
+    return Relabelled(t=t, x=x, u=u, ok=ok, solves=int(t.size))
+
+
+def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
+           artifact: Callable[[Weights], PolicyArtifact], x_nominal: np.ndarray,
+           u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray, cfg: DaggerConfig,
+           bc_cfg: BcConfig, *, on_step: Callable[[DaggerStep], None] | None = None,
+           log: Callable[[str], None] = print, progress: bool = True) -> DaggerResult:
+    """Run cfg.iterations DAgger iterations from `init`; artifact(w) builds a flyable policy."""
+    from tqdm import tqdm
+
+    out = DaggerResult()
+    cur = init
+    parts: list[Dataset] = []
+    ft = replace(bc_cfg, epochs=cfg.epochs, patience=cfg.patience)
+    for i in range(1, cfg.iterations + 1):
+        f = fly(ref, policy=artifact(cur), scenario=cfg.scenario, seed=cfg.seed + i,
+                tube=cfg.tube_in_rollouts)
+        t, x = f.tracking_samples(cfg.dt, ref.duration)
+        if t.size == 0:
+            log(f"dagger {i}: the rollout never tracked; stopping")
+            break
+        with tqdm(total=t.size, desc=f"dagger {i} relabel", unit="solve", leave=False,
+                  disable=not progress) as bar:
+            lab = relabel(nmpc, ref, t, x, progress=lambda _k: bar.update(1))
+        d = demo_dataset(lab.t[lab.ok], lab.x[lab.ok], lab.u[lab.ok], x_nominal, cfg.dt, u_set,
+                         u_scale, meta={"dagger_iteration": i, "rollout_seed": cfg.seed + i})
+        # rows of different demonstrations are distinct validation groups
+        parts.append(Dataset(d.X, d.Y, d.step + 100_000 * i, d.meta))
+        data = Dataset.concat(parts)
+        res = fit(data.X, data.Y, data.step, replace(ft, seed=bc_cfg.seed + i), init=cur,
+                  progress=f"dagger {i} fine-tune" if progress else False)
+        cur = res.weights
+        m = f.metrics
+        step = DaggerStep(i, cur, res, m, int(d.size), lab.solves)
+        out.steps.append(step)
+        log(f"dagger {i}: rollout of the previous policy rms {m.get('rms_position_cm', 0):.2f} "
+            f"cm, success {m.get('success')}, crash {m.get('crash')}; {lab.solves} solves "
+            f"({int((~lab.ok).sum())} failed), {data.size} rows, val {res.val_loss:.2e} after "
+            f"{res.epochs} epochs")
+        if on_step is not None:
+            on_step(step)
+    return out

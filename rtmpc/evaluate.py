@@ -1,0 +1,224 @@
+"""Closed-loop lockstep evaluation of a policy or of the NMPC expert (rtmpc.lockstep).
+
+A flight: the server core (UKF in the loop, tube monitor, fallback, allocation, phase lock)
+against the emulator core of a scenario on a virtual clock: `arm` at 0.5 s, `fly NAME` at
+1.0 s from rest at the start point, until LANDED (or KILLED, or a crash, or a timeout of the
+trajectory's duration + 4 s). The random seed drives the emulator (Vicon noise and timing,
+disturbance walks, wind gusts).
+
+- A policy flies as the server flies it: `fly NAME controller=nn` with the artifact loaded into
+  the core (PolicyRuntime at the core's feedback rate, 1 kHz, tube monitor on unless asked).
+- The expert flies in the same place: an `NmpcController` takes the policy's slot in the core
+  (same estimate in, same wrench out, same allocation, delays and plant), solving the NMPC
+  from the UKF estimate every `expert_period` s (0.005 s: the expert's 200 Hz rate, the one
+  its demonstrations were recorded at) and holding u between solves, with no tube monitor.
+Both are measured with rtmpc.metrics over the trajectory's maneuver segments.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flight_server.core import FlightCore, build_core
+from flight_server.modes import Mode
+from protocol.artifacts import PolicyArtifact, ReferenceArtifact
+from rtmpc.lockstep import DEFAULT_CONFIG, LockstepResult, Step, make_pair, run_lockstep
+from rtmpc.metrics import FlightRecord, aggregate, flight_metrics
+
+ARM_AT = 0.5
+FLY_AT = 1.0
+
+
+class NmpcController:
+    """The NMPC in the policy's slot of the core: same call as PolicyRuntime.
+
+    Solves at t_traj = 0, period, 2 period, ... from the estimate (warm-started along the
+    flight) and holds u in between. `solves` counts them, `failures` the unsuccessful ones
+    (the previous plan's input is applied then).
+    """
+
+    def __init__(self, nmpc: Any, ref: ReferenceArtifact, period: float = 0.005) -> None:
+        self.nmpc = nmpc
+        self.ref = ref
+        self.period = period
+        self.omega_nn = np.zeros(3)
+        self.u = np.zeros(3)
+        self._next = 0.0
+        self._last: Any = None
+        self.solves = 0
+        self.failures = 0
+        nmpc.reset()
+
+    def __call__(self, p: np.ndarray, v: np.ndarray, q: np.ndarray, omega: np.ndarray,
+                 t: float, out: np.ndarray | None = None) -> np.ndarray:
+        self.omega_nn[:] = omega
+        if t >= self._next - 1e-9 and t <= self.ref.duration + self.period:
+            k = round(t / self.period)
+            tk = k * self.period
+            x = np.concatenate((p, v, q / np.linalg.norm(q), omega))
+            sol = self.nmpc.solve(x, min(tk, self.ref.duration), self.ref)
+            self.solves += 1
+            if sol.stats.success:
+                self.u[:] = sol.u0
+                self._last = sol
+            else:
+                self.failures += 1
+                if self._last is not None:
+                    j = min(int((tk - self._last.t) / self.nmpc.cfg.step),
+                            self._last.U.shape[0] - 1)
+                    self.u[:] = self._last.U[max(j, 0)]
+            self._next = tk + self.period
+        if out is None:
+            out = np.empty(3)
+        out[:] = self.u
+        return out
+
+
+@dataclass
+class Flight:
+    """One lockstep flight and its metrics (rtmpc.metrics keys + flips, crash)."""
+
+    name: str
+    seed: int
+    scenario: str
+    metrics: dict[str, Any]
+    result: LockstepResult
+    t_start: float | None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def tracking_samples(self, dt: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
+        """(t_traj (M,), truth x (M, 13)) every dt s of trajectory time while TRACKING."""
+        if self.t_start is None:
+            return np.zeros(0), np.zeros((0, 13))
+        tt = self.result.t - self.t_start
+        modes = self.result.modes()
+        keep = []
+        nxt = 0.0
+        for i, m in enumerate(modes):
+            if not m.startswith("TRACKING") or tt[i] < nxt - 1e-9:
+                continue
+            if tt[i] > duration + 1e-9:
+                break
+            keep.append(i)
+            nxt = round(tt[i] / dt) * dt + dt
+        idx = np.asarray(keep, dtype=int)
+        return np.round(tt[idx] / dt) * dt, self.result.x[idx]
+
+
+def _install(core: FlightCore, make: Callable[[FlightCore], Any] | None, tube: bool) -> None:
+    """After `fly` is accepted, put `make(core)` in the policy slot and/or drop the monitor."""
+    orig = core.request
+
+    def request(cmd: str, args: dict[str, Any], now: float) -> tuple[bool, dict | str]:
+        ok, res = orig(cmd, args, now)
+        if ok and cmd == "fly" and core.modes.mode is Mode.TRACKING:
+            if make is not None:
+                core.flight.policy = make(core)  # type: ignore[assignment]
+            if not tube:
+                core.flight.tube = None
+        return ok, res
+
+    core.request = request  # type: ignore[method-assign]
+
+
+def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
+        controller: Callable[[FlightCore], Any] | None = None, scenario: str = "nominal",
+        seed: int = 0, tube: bool = True, config: Path = DEFAULT_CONFIG,
+        core: FlightCore | None = None) -> Flight:
+    """One lockstep flight of `ref` with a policy artifact (or a controller in its slot)."""
+    if core is None:
+        core = build_core(config)
+    core.references[ref.name] = ref
+    if policy is not None:
+        core.policies[ref.name] = policy
+    elif ref.name not in core.policies:
+        raise ValueError(f"no policy for {ref.name!r}: give policy= (controller= replaces it "
+                         "after takeoff, but `fly` needs one to accept)")
+    _install(core, controller, tube)
+    core, plant = make_pair(scenario, seed, core=core)
+    steps = [Step(ARM_AT, "arm"), Step(FLY_AT, "fly", {"name": ref.name, "controller": "nn"})]
+
+    def stop(c: FlightCore, p: Any) -> bool:
+        return c.modes.mode in (Mode.LANDED, Mode.KILLED) or p.crash is not None
+
+    res = run_lockstep(core, plant, steps, FLY_AT + ref.duration + 4.0, stop=stop)
+    ts = res.t_mode_start("TRACKING")
+    t_traj = res.column("t_traj")
+    modes = res.modes()
+    tracked = max((float(tt) for tt, m in zip(t_traj, modes, strict=True)
+                   if m.startswith("TRACKING")), default=-1.0)
+    seg_end = max(b for _, b in ref.segments)
+    completed = core.modes.mode is Mode.LANDED and tracked >= seg_end
+    crash = None if plant.crash is None else str(plant.crash)
+    rec = FlightRecord(res.t, res.x, ts if ts is not None else FLY_AT, crash, completed,
+                       core.counters["tube_exits"], core.counters["fallback_engaged"] > 0)
+    try:
+        m = flight_metrics(rec, ref)
+    except ValueError:
+        m = {"success": False, "rms_position_cm": float("nan"), "crash": crash}
+    return Flight(ref.name, seed, scenario, m, res, ts)
+
+
+def evaluate_policy(ref: ReferenceArtifact, policy: PolicyArtifact, *, scenario: str = "nominal",
+                    seeds: list[int], tube: bool = True,
+                    progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """metrics.json contents (rtmpc.metrics.aggregate) of the policy over `seeds`."""
+    runs = []
+    for s in seeds:
+        runs.append(fly(ref, policy=policy, scenario=scenario, seed=s, tube=tube).metrics)
+        if progress is not None:
+            progress(s)
+    return aggregate(runs, trajectory=ref.name, scenario=scenario, controller="nn",
+                     rate_hz=1000.0)
+
+
+def placeholder_policy(ref: ReferenceArtifact, x_mpc: np.ndarray | None = None,
+                       u_mpc: np.ndarray | None = None) -> PolicyArtifact:
+    """A zero-weight artifact that outputs u_ref(0): lets `fly` accept before the expert
+    takes the policy slot (it never commands: the expert is installed with the request)."""
+    from rtmpc.bc import Normalization, Weights
+    from rtmpc.export import build_artifact
+
+    n = 8
+    x = ref.x if x_mpc is None else x_mpc
+    u = ref.u if u_mpc is None else u_mpc
+    layers = (np.zeros((n, 14)), np.zeros(n), np.zeros((n, n)), np.zeros(n), np.zeros((3, n)),
+              np.zeros(3))
+    norm = Normalization(np.zeros(14), np.ones(14), u[0].astype(float), np.ones(3))
+    return build_artifact(ref.name, Weights(layers, norm, "tanh"), ref.dt, x, u,
+                          np.ones(12), {"placeholder": True})
+
+
+def evaluate_expert(ref: ReferenceArtifact, *, scenario: str = "nominal", seeds: list[int],
+                    period: float = 0.005,
+                    progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """metrics.json contents of the NMPC expert flown in the policy's slot (see the module)."""
+    from robot_model.params import load_robot_params
+    from rtmpc.nmpc import Nmpc, load_nmpc_config
+
+    nmpc = Nmpc(load_nmpc_config(), load_robot_params())
+    runs = []
+    ctl: list[NmpcController] = []
+
+    def make(_core: FlightCore) -> NmpcController:
+        c = NmpcController(nmpc, ref, period)
+        ctl.append(c)
+        return c
+
+    for s in seeds:
+
+        f = fly(ref, policy=placeholder_policy(ref), controller=make, scenario=scenario,
+                seed=s, tube=False)
+        runs.append(f.metrics)
+        if progress is not None:
+            progress(s)
+    out = aggregate(runs, trajectory=ref.name, scenario=scenario, controller="expert",
+                    rate_hz=1.0 / period)
+    out["expert_solves"] = sum(c.solves for c in ctl)
+    out["expert_failures"] = sum(c.failures for c in ctl)
+    return out

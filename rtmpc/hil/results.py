@@ -1,0 +1,325 @@
+"""docs/RESULTS.md from a sweep directory: our HIL figures beside the paper's.
+
+The paper's numbers (its text: Results and Fig. 6) are in PAPER_TARGETS; each target names
+the experiment, the metric, the comparison and the paper's figure. A target is met when the
+mean over the repeats satisfies it and every repeat succeeded; otherwise RESULTS.md says
+"missed" with the real figure and the cause it can read from the runs (failed repeats and
+their errors, missing policies, real-time health).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rtmpc.hil.sweep import HIDDEN, LIBRARY, RATES, ROBUST_SCENARIOS
+
+REGENERATE = "hil sweep --repeats 5"
+
+
+@dataclass(frozen=True)
+class Target:
+    """The paper's figure `paper` for `metric` of experiment `exp_id`; op "<=" (an error
+    to stay under) or ">=" (a speed to reach)."""
+
+    exp_id: str
+    label: str
+    metric: str
+    op: str
+    paper: float
+    unit: str
+
+
+PAPER_TARGETS: tuple[Target, ...] = (
+    Target("lib_saccade_nn", "saccade", "rms_lateral_cm", "<=", 1.12, "cm"),
+    Target("lib_saccade_nn", "saccade", "rms_altitude_cm", "<=", 0.75, "cm"),
+    Target("lib_repeated_saccade_nn", "repeated saccade", "rms_lateral_cm", "<=", 2.58, "cm"),
+    Target("lib_repeated_saccade_nn", "repeated saccade", "rms_altitude_cm", "<=", 1.28, "cm"),
+    Target("lib_x_shape_nn", "x_shape", "rms_lateral_cm", "<=", 2.11, "cm"),
+    Target("lib_x_shape_nn", "x_shape", "rms_altitude_cm", "<=", 1.24, "cm"),
+    Target("lib_plus_shape_nn", "plus_shape", "rms_lateral_cm", "<=", 2.72, "cm"),
+    Target("lib_plus_shape_nn", "plus_shape", "rms_altitude_cm", "<=", 0.74, "cm"),
+    Target("lib_figure8_nn", "figure8", "max_speed_cms", ">=", 197.0, "cm/s"),
+    Target("lib_figure8_nn", "figure8", "rms_lateral_cm", "<=", 2.60, "cm"),
+    Target("lib_figure8_nn", "figure8", "rms_altitude_cm", "<=", 1.33, "cm"),
+    # the paper: 152 cm/s on the perimeter (the segment); the issue asks for >= 150
+    Target("lib_circle_nn", "circle", "mean_speed_cms", ">=", 150.0, "cm/s"),
+    Target("lib_circle_nn", "circle", "rms_lateral_cm", "<=", 1.80, "cm"),
+    Target("lib_circle_nn", "circle", "rms_altitude_cm", "<=", 1.84, "cm"),
+    Target("lib_flip_nn", "flip", "rms_position_cm", "<=", 2.24, "cm"),
+    Target("lib_flips_10_nn", "flips_10 (all ten complete)", "rms_position_cm", "<=", 2.49,
+           "cm"),
+    Target("robust_mapping_error_33_nn", "repeated saccade, 33% mapping error",
+           "rms_position_cm", "<=", 4.72, "cm"),
+    Target("robust_wind_160_nn", "repeated saccade, 160 cm/s wind", "rms_position_cm", "<=",
+           4.58, "cm"),
+)
+
+RATE_FLAT_FACTOR = 2.19
+"""Paper: above 200 Hz the RMS position error changed within 119% (factor 2.19)."""
+RATE_LOSS_FACTOR = 2.0
+"""A 'marked loss' at 50 Hz: twice the 1000 Hz error or failed repeats (paper: +472%, success
+rate down 60%)."""
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def load_sweep(sweep_dir: Path) -> dict[str, dict[str, Any]]:
+    """id -> {"metrics": ... | None, "skipped": reason | None, "dir": Path}."""
+    out: dict[str, dict[str, Any]] = {}
+    if not sweep_dir.is_dir():
+        return out
+    for d in sorted(p for p in sweep_dir.iterdir() if p.is_dir()):
+        entry: dict[str, Any] = {"metrics": None, "skipped": None, "dir": d}
+        m = d / "metrics.json"
+        s = d / "skipped.json"
+        if m.exists():
+            entry["metrics"] = json.loads(m.read_text())
+        elif s.exists():
+            entry["skipped"] = json.loads(s.read_text()).get("reason", "skipped")
+        else:
+            continue
+        out[d.name] = entry
+    return out
+
+
+def _f(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int | float):
+        return f"{v:.{nd}f}" if abs(v) < 1000 else f"{v:.0f}"
+    return str(v)
+
+
+def successes(m: dict[str, Any]) -> tuple[int, int]:
+    runs = m.get("runs", [])
+    return sum(1 for r in runs if r.get("success")), len(runs)
+
+
+def cause(m: dict[str, Any]) -> str:
+    """What the runs say went wrong (empty when nothing did)."""
+    parts: list[str] = []
+    ok, n = successes(m)
+    if ok < n:
+        errs = [r.get("crash") or r.get("error") or "did not land upright at rest"
+                for r in m.get("runs", []) if not r.get("success")]
+        first = sorted(set(str(e).splitlines()[0][:120] for e in errs))
+        parts.append(f"{n - ok} of {n} repeats failed ({'; '.join(first)})")
+    late = m.get("tick_late_p99_us")
+    if late is not None and late > 1000.0:
+        parts.append(f"server tick lateness p99 {late:.0f} us (machine under load)")
+    missed = m.get("dac_missed")
+    if missed:
+        parts.append(f"{missed:.0f} DAC cycles missed per flight")
+    if m.get("fallback_engaged"):
+        parts.append(f"fallback engaged ({m.get('tube_exits', 0):.1f} tube exits per flight)")
+    return "; ".join(parts)
+
+
+def verdict(t: Target, entry: dict[str, Any] | None) -> tuple[str, str, str]:
+    """(our figure, verdict, cause) for one target."""
+    if entry is None:
+        return "–", "not flown", "no run in the sweep directory"
+    if entry["metrics"] is None:
+        return "–", "not flown", str(entry["skipped"])
+    m = entry["metrics"]
+    v = m.get(t.metric)
+    ok_runs, n = successes(m)
+    if v is None:
+        return "–", "**missed**", cause(m) or "no figure"
+    met = (v <= t.paper) if t.op == "<=" else (v >= t.paper)
+    if met and ok_runs == n:
+        return _f(v), "met", ""
+    why = cause(m)
+    if not met:
+        why = (f"{_f(v)} {t.unit} vs {t.paper:g} {t.unit}" + (f"; {why}" if why else ""))
+    return _f(v), "**missed**", why
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    out = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def _metric(entries: dict[str, dict[str, Any]], exp_id: str, key: str) -> Any:
+    e = entries.get(exp_id)
+    if e is None or e["metrics"] is None:
+        return None
+    return e["metrics"].get(key)
+
+
+def _succ(entries: dict[str, dict[str, Any]], exp_id: str) -> str:
+    e = entries.get(exp_id)
+    if e is None:
+        return "not flown"
+    if e["metrics"] is None:
+        return "not flown (" + str(e["skipped"]).split(" (")[0] + ")"
+    ok, n = successes(e["metrics"])
+    return f"{ok}/{n}"
+
+
+def rate_trend(entries: dict[str, dict[str, Any]], controller: str) -> str:
+    """The paper's rate trend checked on our rate sweep for one controller."""
+    errs = {r: _metric(entries, f"rate_{r}_{controller}", "rms_position_cm") for r in RATES}
+    base = errs[1000]
+    if base is None or base <= 0:
+        return "not evaluated: the 1000 Hz run is missing"
+    high = [errs[r] for r in RATES if r >= 200 and errs[r] is not None]
+    flat = all(e <= RATE_FLAT_FACTOR * base for e in high)
+    all_ok = all(_succ(entries, f"rate_{r}_{controller}").split("/")[0]
+                 == _succ(entries, f"rate_{r}_{controller}").split("/")[-1]
+                 for r in RATES if r >= 200)
+    e50 = errs[50]
+    s50 = _succ(entries, f"rate_50_{controller}")
+    lost = (e50 is not None and e50 >= RATE_LOSS_FACTOR * base) or \
+        ("/" in s50 and s50.split("/")[0] != s50.split("/")[1])
+    worst = max(high) / base if high else float("nan")
+    parts = [f"200-1000 Hz: worst error {worst:.2f}x the 1000 Hz one "
+             f"({'within' if flat else 'beyond'} the paper's 2.19x), "
+             f"{'all flights succeeded' if all_ok else 'some flights failed'}"]
+    if e50 is None:
+        parts.append(f"50 Hz: {s50}")
+    else:
+        parts.append(f"50 Hz: {e50 / base:.2f}x the 1000 Hz error, {s50} succeeded "
+                     f"({'a marked loss, as in the paper' if lost else 'no marked loss'})")
+    trend = "matches" if flat and all_ok and lost else "does not match"
+    return f"The trend {trend} the paper's: " + "; ".join(parts) + "."
+
+
+def _copy_plots(entry: dict[str, Any], exp_id: str, out_dir: Path) -> list[str]:
+    """Copy an experiment's PNGs to out_dir as <id>_flight.png / <id>_path.png."""
+    names = []
+    for stem in ("flight", "path"):
+        src = Path(entry["dir"]) / f"{stem}.png"
+        if src.exists():
+            out_dir.mkdir(parents=True, exist_ok=True)
+            dst = out_dir / f"{exp_id}_{stem}.png"
+            shutil.copyfile(src, dst)
+            names.append(dst.name)
+    return names
+
+
+def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = None,
+                   command: str = REGENERATE, generated: str = "") -> str:
+    """The RESULTS.md text. plots_dir: where to copy the plots (docs/results); None: no
+    plots section (tests)."""
+    L: list[str] = ["# Results: hardware-in-the-loop flights against the paper", ""]
+    L += ["Every figure here comes from the real `flight-server` flying the `plant-emulator` "
+          "through the real UDP path in real time (emulator jitter, delays and noise on, "
+          "scenario files in `configs/scenarios/`), errors from the emulator's ground truth "
+          "against the reference over the maneuver segments (DESIGN.md, Flight metrics), "
+          "mean over the repeats.", "",
+          f"Regenerate (resumable; `--force` flies again): `{command}`", ""]
+    if generated:
+        L += [generated, ""]
+    # ---- targets
+    L += ["## The paper's flight results and ours", ""]
+    rows = []
+    for t in PAPER_TARGETS:
+        ours, ver, why = verdict(t, entries.get(t.exp_id))
+        base_id = t.exp_id.rsplit("_", 1)[0] + "_baseline"
+        base = _metric(entries, base_id, t.metric)
+        rows.append([t.label, t.metric, f"{t.op} {t.paper:g} {t.unit}", ours, _f(base), ver,
+                     why])
+    L += _table(["experiment", "metric", "paper", "ours (NN)", "baseline", "verdict",
+                 "cause"], rows)
+    L += ["", "Baseline: the model-based geometric controller (the fallback) flying the same "
+          "reference, for comparison.", ""]
+    # ---- rate
+    L += ["## Feedback rate (saccade)", "",
+          "Paper: little change above 200 Hz (RMS position error within 119%, all flights "
+          "successful), a marked loss at 50 Hz (+472% error, success rate down 60%).", ""]
+    ctrls = sorted({k.rsplit("_", 1)[1] for k in entries if k.startswith("rate_")},
+                   key=lambda c: c != "nn")
+    for c in ctrls or ["nn"]:
+        rows = [[f"{r}", _f(_metric(entries, f"rate_{r}_{c}", "rms_position_cm")),
+                 _f(_metric(entries, f"rate_{r}_{c}", "rms_lateral_cm")),
+                 _f(_metric(entries, f"rate_{r}_{c}", "rms_altitude_cm")),
+                 _succ(entries, f"rate_{r}_{c}")] for r in RATES]
+        L += [f"Controller: {c}", ""]
+        L += _table(["rate (Hz)", "RMS position (cm)", "lateral", "altitude", "success"], rows)
+        L += ["", rate_trend(entries, c), ""]
+    # ---- hidden
+    L += ["## Hidden layer size (saccade)", "",
+          "Paper: flies stably with as few as 8 neurons (+126% RMS position error).", ""]
+    rows = [[f"{n}", _f(_metric(entries, f"hidden_{n}", "rms_position_cm")),
+             _succ(entries, f"hidden_{n}")] for n in HIDDEN]
+    L += _table(["neurons", "RMS position (cm)", "success"], rows)
+    s8 = _succ(entries, "hidden_8")
+    if "/" in s8 and not s8.startswith("not"):
+        ok, n = s8.split("/")
+        L += ["", f"8 neurons: {ok} of {n} saccades flown successfully"
+              + (" (the paper's claim holds)." if ok == n else " (the paper's claim is missed).")]
+    else:
+        L += ["", f"8 neurons: {s8}."]
+    L += [""]
+    # ---- robustness
+    L += ["## Robustness (repeated saccade)", ""]
+    rows = []
+    for sc in ROBUST_SCENARIOS:
+        for c in ("nn", "baseline"):
+            eid = f"robust_{sc}_{c}"
+            if eid in entries or c == "nn":
+                rows.append([sc, c, _f(_metric(entries, eid, "rms_position_cm")),
+                             _f(_metric(entries, eid, "max_angular_speed_dps"), 0),
+                             _succ(entries, eid)])
+    L += _table(["scenario", "controller", "RMS position (cm)", "max body rate (deg/s)",
+                 "success"], rows)
+    L += [""]
+    # ---- library
+    L += ["## Trajectory library, nominal: NN and baseline", ""]
+    keys = ("rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_speed_cms",
+            "mean_speed_cms", "max_accel_ms2", "max_body_angle_deg", "max_angular_speed_dps",
+            "tick_late_p99_us", "dac_missed")
+    rows = []
+    for traj in LIBRARY:
+        for c in ("nn", "baseline"):
+            eid = f"lib_{traj}_{c}"
+            rows.append([traj, c, _succ(entries, eid)]
+                        + [_f(_metric(entries, eid, k), 0 if k.startswith(("max_a", "tick",
+                                                                            "dac")) else 2)
+                           for k in keys])
+    L += _table(["trajectory", "controller", "success", "lateral (cm)", "altitude (cm)",
+                 "position (cm)", "max speed (cm/s)", "mean speed (cm/s)", "max accel (m/s²)",
+                 "max body angle (deg)", "max body rate (deg/s)", "tick late p99 (us)",
+                 "DAC missed"], rows)
+    L += [""]
+    # ---- plots
+    if plots_dir is not None:
+        L += ["## Plots", "",
+              "Desired (dashed) against flown (repeats in lighter shades), maneuver segment "
+              "shaded; the flown path in the trajectory's plane.", ""]
+        order = [f"lib_{t}_{c}" for t in LIBRARY for c in ("nn", "baseline")] + \
+                [f"robust_{sc}_{c}" for sc in ROBUST_SCENARIOS for c in ("nn", "baseline")]
+        for eid in order:
+            e = entries.get(eid)
+            if e is None or e["metrics"] is None:
+                continue
+            names = _copy_plots(e, eid, plots_dir)
+            if names:
+                L += [f"### {eid}", ""]
+                L += [f"![{eid} {n}]({plots_dir.name}/{n})" for n in names]
+                L += [""]
+    return "\n".join(L).rstrip() + "\n"
+
+
+def write_results(sweep_dir: Path, docs_dir: Path, command: str = REGENERATE,
+                  generated: str = "") -> Path:
+    """Write docs_dir/RESULTS.md (plots into docs_dir/results/). Returns its path."""
+    entries = load_sweep(sweep_dir)
+    text = render_results(entries, docs_dir / "results", command, generated)
+    path = docs_dir / "RESULTS.md"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path

@@ -1,0 +1,216 @@
+"""The paper's imitation-learning claim, measured (docs/imitation.md).
+
+`python -m rtmpc.ilstudy compare [--traj saccade] [--seeds 3] [--out DIR]`: expert NMPC solves
+spent versus closed-loop tracking error reached, for three ways of distilling the expert:
+
+- SA + DAgger: BC on one demonstration + sampling augmentation, then DAgger (the candidates of
+  the `rtmpc train` run: runs/train-NAME-h128-<hash>-s0/policy_i.npz);
+- BC on demonstrations alone: k expert demonstrations (the NMPC on the model plant under the
+  tube's disturbances W, from perturbed starts), no augmentation, no DAgger, k = 1, 2, 4, 8;
+- DAgger alone: BC on the one nominal demonstration without augmentation, then DAgger.
+Every point is a policy (hidden 128) flown in lockstep (nominal scenario, seeds 0..N-1).
+
+`python -m rtmpc.ilstudy shipped [--seeds 5] [--out DIR]`: every shipped policy and the NMPC
+expert on its trajectory, nominal scenario (rtmpc.evaluate), as a table.
+Both write JSON to DIR and the comparison a plot DIR/imitation_NAME.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.artifacts import load_policy
+from rtmpc.commands.expert import REPO, resolve_reference
+
+
+def _disturbed_demos(ref: Any, params: Any, nmpc: Any, k: int, seed: int) -> list[Any]:
+    from rtmpc.demos import ModelPlant, run_demonstration
+    from rtmpc.tube import load_tube_config, perturbed_start
+
+    tcfg = load_tube_config()
+    out = []
+    for i, ss in enumerate(np.random.SeedSequence(seed).spawn(k)):
+        rng = np.random.default_rng(ss)
+        x0 = perturbed_start(ref.x[0], tcfg, rng)
+        d = run_demonstration(nmpc, ref, ModelPlant(params, tcfg.disturbance), rng, x0=x0)
+        print(f"  demonstration {i + 1}/{k}: {d.failures} failed solves", flush=True)
+        out.append(d)
+    return out
+
+
+def compare(traj: str, seeds: int, out: Path, budget: str = "full") -> dict[str, Any]:
+    from robot_model.params import load_robot_params
+    from rtmpc.bc import BcConfig, fit
+    from rtmpc.dagger import DaggerConfig, dagger
+    from rtmpc.evaluate import evaluate_policy
+    from rtmpc.export import build_artifact
+    from rtmpc.nmpc import Nmpc, input_scale, load_nmpc_config
+    from rtmpc.sets import default_sets
+    from rtmpc.train import BUDGETS, dataset_from_demos, expert_demo, get_tube
+
+    out.mkdir(parents=True, exist_ok=True)
+    b = BUDGETS[budget]
+    ref = resolve_reference(traj)
+    params = load_robot_params()
+    sets = default_sets(params)
+    u_set = (sets.u_mpc.G, sets.u_mpc.h)
+    u_scale = input_scale(params)
+    nmpc = Nmpc(load_nmpc_config(), params, u_set)
+    runs = REPO / "runs"
+    demo, _ = expert_demo(ref, params, nmpc, runs, 0, print)
+    tube = get_tube(ref, params, demo, b.tube_rollouts, None, runs, 0, print)
+    eval_seeds = list(range(seeds))
+    bc_cfg = BcConfig(hidden=128, epochs=b.bc_epochs, patience=b.bc_patience,
+                      max_seconds=b.bc_max_seconds, seed=0)
+
+    def art(w: Any) -> Any:
+        return build_artifact(ref.name, w, demo.dt, demo.x_mpc, demo.u_mpc, tube["dxp"],
+                              {"study": True})
+
+    def point(method: str, solves: int, a: Any, label: str) -> dict[str, Any]:
+        m = evaluate_policy(ref, a, seeds=eval_seeds)
+        row = {"method": method, "label": label, "expert_solves": solves,
+               "success_rate": float(np.mean([r["success"] for r in m["runs"]])),
+               "rms_position_cm": m["rms_position_cm"],
+               "rms_per_seed": [r["rms_position_cm"] for r in m["runs"]],
+               "tube_exits": m["tube_exits"]}
+        print(json.dumps(row), flush=True)
+        return row
+
+    rows: list[dict[str, Any]] = []
+    t0 = time.monotonic()
+    # SA + DAgger: the candidates of the train run
+    rdirs = sorted(runs.glob(f"train-{ref.name}-h128-*-s0"), key=lambda p: p.stat().st_mtime)
+    rep = [d for d in rdirs if (d / "report.json").exists()]
+    if not rep:
+        raise SystemExit(f"no finished `rtmpc train {ref.name}` run under {runs}")
+    report = json.loads((rep[-1] / "report.json").read_text())
+    for c in report["candidates"]:
+        a = load_policy(rep[-1] / f"policy_{c['index']}.npz")
+        rows.append(point("SA + DAgger", c["expert_solves"], a, c["stage"]))
+    # BC on demonstrations alone
+    extra = _disturbed_demos(ref, params, nmpc, 7, seed=77)
+    for k in (1, 2, 4, 8):
+        demos = [demo, *extra[: k - 1]]
+        data = dataset_from_demos(demos, demo.x_mpc, u_set, u_scale)
+        r = fit(data.X, data.Y, data.step, bc_cfg, progress=f"bc {k} demos")
+        rows.append(point("BC, demonstrations only", sum(d.t.size for d in demos),
+                          art(r.weights), f"{k} demos"))
+    # DAgger alone: BC on the nominal demonstration, no augmentation, then DAgger
+    data = dataset_from_demos([demo], demo.x_mpc, u_set, u_scale)
+    r0 = fit(data.X, data.Y, data.step, bc_cfg, progress="bc 1 demo")
+    rows.append(point("DAgger alone", int(demo.t.size), art(r0.weights), "bc"))
+    spent = [int(demo.t.size)]
+
+    def on(step: Any) -> None:
+        spent.append(spent[-1] + step.solves)
+        rows.append(point("DAgger alone", spent[-1], art(step.weights), f"dagger {step.index}"))
+
+    dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
+                        patience=b.ft_patience, seed=1000)
+    dagger(ref, nmpc, r0.weights, art, demo.x_mpc, u_set, u_scale, dcfg,
+           replace(bc_cfg, seed=0), on_step=on)
+    res = {"trajectory": ref.name, "eval_seeds": eval_seeds, "scenario": "nominal",
+           "train_run": str(rep[-1]), "rows": rows,
+           "minutes": round((time.monotonic() - t0) / 60, 1)}
+    (out / f"imitation_{ref.name}.json").write_text(json.dumps(res, indent=2))
+    plot(res, out / f"imitation_{ref.name}.png")
+    return res
+
+
+def plot(res: dict[str, Any], path: Path, expert_rms: float | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.0))
+    for method, mk in (("SA + DAgger", "o-"), ("BC, demonstrations only", "s--"),
+                       ("DAgger alone", "^-.")):
+        pts = [r for r in res["rows"] if r["method"] == method]
+        if not pts:
+            continue
+        x = [r["expert_solves"] for r in pts]
+        y = [r["rms_position_cm"] for r in pts]
+        ax.plot(x, y, mk, label=method)
+        for r, xi, yi in zip(pts, x, y, strict=True):
+            if r["success_rate"] < 1.0:
+                ax.plot([xi], [yi], "x", color="red", ms=9)
+    if expert_rms is not None:
+        ax.axhline(expert_rms, color="k", lw=0.8, ls=":", label="NMPC expert")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("expert NMPC solves spent")
+    ax.set_ylabel("RMS position error (cm), lockstep")
+    ax.set_title(f"{res['trajectory']}: {len(res['eval_seeds'])} seeds, nominal scenario "
+                 "(x: a flight failed)", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def shipped(seeds: int, out: Path, names: list[str] | None = None) -> list[dict[str, Any]]:
+    from rtmpc.evaluate import evaluate_expert, evaluate_policy
+
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    files = sorted((REPO / "policies").glob("*.npz"))
+    for f in files:
+        art = load_policy(f)
+        if names and f.stem not in names:
+            continue
+        ref = resolve_reference(art.name)
+        ss = list(range(seeds))
+        m = evaluate_policy(ref, art, seeds=ss)
+        key = f"expert-{ref.name}.json"
+        ef = out / key
+        if ef.exists():
+            e = json.loads(ef.read_text())
+        else:
+            e = evaluate_expert(ref, seeds=ss)
+            ef.write_text(json.dumps(e, indent=2, default=str))
+        (out / f"policy-{f.stem}.json").write_text(json.dumps(m, indent=2, default=str))
+        row = {"policy": f.stem, "trajectory": ref.name, "hidden": art.hidden,
+               "policy_rms_cm": m["rms_position_cm"], "expert_rms_cm": e["rms_position_cm"],
+               "ratio": m["rms_position_cm"] / e["rms_position_cm"],
+               "policy_success": m["success"], "expert_success": e["success"],
+               "flips": [r.get("flips_completed") for r in m["runs"]],
+               "tube_exits": m["tube_exits"], "stage": art.provenance.get("stage"),
+               "expert_solves": art.provenance.get("expert_solves_selected")}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    (out / "shipped.json").write_text(json.dumps(rows, indent=2))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m rtmpc.ilstudy", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("compare")
+    c.add_argument("--traj", default="saccade")
+    c.add_argument("--seeds", type=int, default=3)
+    c.add_argument("--out", type=Path, default=REPO / "runs" / "ilstudy")
+    s = sub.add_parser("shipped")
+    s.add_argument("--seeds", type=int, default=5)
+    s.add_argument("--only", nargs="*", default=None)
+    s.add_argument("--out", type=Path, default=REPO / "runs" / "eval-shipped")
+    a = p.parse_args(argv)
+    if a.cmd == "compare":
+        compare(a.traj, a.seeds, a.out)
+    else:
+        shipped(a.seeds, a.out, a.only)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

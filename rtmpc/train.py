@@ -1,0 +1,298 @@
+"""The imitation-learning chain of one trajectory (what `rtmpc train TRAJ` runs).
+
+reference -> expert demonstration with sensitivities (nominal model, no disturbance: the tube
+centre) -> Monte-Carlo tube (reused from runs/tube-NAME-<hash>-s<seed>/ when `rtmpc tube` made
+it with the same configuration, else built with the budget's rollouts and written there in
+the same format) -> sampling augmentation -> behaviour cloning -> DAgger -> selection of the
+policy to deploy by lockstep evaluation under the nominal scenario's disturbances (seeds apart
+from the rollouts' and from `rtmpc eval`'s 0..N-1) -> export to OUT/NAME.npz (or
+OUT/NAME_hN.npz for a hidden size other than 128). Everything intermediate goes to
+runs/train-NAME-h<N>-<hash>-s<seed>/ (dataset, every intermediate policy, report.json).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import Executor
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.artifacts import PolicyArtifact, ReferenceArtifact
+from rtmpc.augment import AugmentConfig, Dataset, augment, demo_dataset
+from rtmpc.bc import BcConfig, Weights, fit
+from rtmpc.commands.expert import REPO, config_hash, run_dir
+from rtmpc.dagger import DaggerConfig, dagger
+from rtmpc.demos import Demonstration
+from rtmpc.export import build_artifact, export_policy
+
+SHIPPED_HIDDEN = 128
+SELECT_SEED = 500
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much of everything one chain spends. tube_rollouts: used only when no cached tube
+    exists; select_seeds: lockstep flights per candidate policy in the selection."""
+
+    name: str
+    tube_rollouts: int
+    samples_per_step: int
+    bc_epochs: int
+    bc_patience: int
+    bc_max_seconds: float | None
+    dagger_iterations: int
+    ft_epochs: int
+    ft_patience: int
+    select_seeds: int
+    batch: int = 1024
+
+
+BUDGETS = {
+    # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
+    "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=300,
+                   bc_patience=30, bc_max_seconds=240.0, dagger_iterations=5, ft_epochs=60,
+                   ft_patience=15, select_seeds=2),
+    # a smoke test of the whole chain (tests, CI): tiny everything
+    "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
+                    bc_patience=5, bc_max_seconds=20.0, dagger_iterations=1, ft_epochs=5,
+                    ft_patience=3, select_seeds=1, batch=256),
+}
+
+
+@dataclass
+class TrainReport:
+    name: str
+    hidden: int
+    budget: str
+    policy_path: Path
+    run_dir: Path
+    selected: int
+    expert_solves: int
+    seconds: dict[str, float]
+    candidates: list[dict[str, Any]]
+
+    def as_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["policy_path"] = str(self.policy_path)
+        d["run_dir"] = str(self.run_dir)
+        return d
+
+
+def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed: int,
+                log: Callable[[str], None], progress: bool = True,
+                duration: float | None = None) -> tuple[Demonstration, Path]:
+    """The nominal expert demonstration with K, cached as `rtmpc expert` writes it."""
+    from tqdm import tqdm
+
+    from rtmpc.commands.expert import demo_summary
+    from rtmpc.demos import ModelPlant, run_demonstration
+    from rtmpc.sensitivity import KktSensitivity
+
+    opts = {"plant": "model", "scenario": None, "disturbed": False, "duration": duration,
+            "sensitivity": True}
+    digest = config_hash(ref, opts)
+    d = runs / f"expert-{ref.name}-{digest}-s{seed}"
+    f = d / "demo.npz"
+    if f.exists():
+        with np.load(f) as z:
+            demo = Demonstration(name=ref.name, dt=0.005, t=z["t"], x_mpc=z["x_mpc"],
+                                 u_mpc=z["u_mpc"], K=z["K"], iterations=z["iterations"],
+                                 solve_time=z["solve_time"], success=z["success"] > 0.5,
+                                 x_final=z["x_final"], wrench=z["wrench"])
+        log(f"expert demonstration: cached {d}")
+        return demo, d
+    sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
+    total = ref.duration if duration is None else duration
+    steps = int(np.floor(total / 0.005 + 1e-9))
+    with tqdm(total=steps, desc=f"expert {ref.name}", unit="step", leave=False,
+              disable=not progress) as bar:
+        demo = run_demonstration(nmpc, ref, ModelPlant(params), np.random.default_rng(seed),
+                                 sensitivity=sens, duration=duration,
+                                 progress=lambda _k: bar.update(1))
+    d = run_dir(runs, "expert", ref.name, digest, seed)
+    np.savez_compressed(d / "demo.npz", **demo.arrays(), ref_t=ref.t, ref_x=ref.x, ref_u=ref.u)
+    summary = {"trajectory": ref.name, "seed": seed, "config_hash": digest, **opts,
+               **demo_summary(demo, ref)}
+    (d / "summary.json").write_text(json.dumps(summary, indent=2))
+    log(f"expert demonstration: {demo.t.size} steps, {demo.failures} failed solves, "
+        f"rms {summary['rms_position_cm']:.2f} cm -> {d}")
+    return demo, d
+
+
+def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollouts: int,
+             executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
+             progress: bool = True, duration: float | None = None) -> dict[str, np.ndarray]:
+    """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
+    first, then this budget's) or a new one with `rollouts`."""
+    from tqdm import tqdm
+
+    from rtmpc.executor import get_executor
+    from rtmpc.nmpc import load_nmpc_config
+    from rtmpc.sets import default_sets
+    from rtmpc.tube import build_tube, load_tube_config
+
+    tcfg = replace(load_tube_config(), seed=seed)
+    for n in dict.fromkeys((tcfg.rollouts, rollouts)):
+        digest = config_hash(ref, {"rollouts": n, "duration": duration, "seed": seed})
+        f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
+        if f.exists():
+            with np.load(f) as z:
+                log(f"tube: cached {f.parent} ({n} rollouts)")
+                return {k: z[k] for k in ("dx", "dxp", "du")}
+    tcfg = replace(tcfg, rollouts=rollouts)
+    digest = config_hash(ref, {"rollouts": rollouts, "duration": duration, "seed": seed})
+    sets = default_sets(params)
+
+    def bar(it: Any, total: int) -> Any:
+        return tqdm(it, total=total, desc=f"tube {ref.name}", unit="rollout", leave=False,
+                    disable=not progress)
+
+    own = executor is None
+    ex = get_executor(None) if own else executor
+    try:
+        res = build_tube(load_nmpc_config(), tcfg, params, ref, ex, sets=sets,
+                         nominal=nominal, duration=duration,
+                         progress=bar)
+    finally:
+        if own:
+            ex.shutdown()
+    d = run_dir(runs, "tube", ref.name, digest, seed)
+    np.savez_compressed(d / "tube.npz", t=res.nominal.t, x_mpc=res.nominal.x_mpc,
+                        u_mpc=res.nominal.u_mpc, xp_mpc=res.xp_nominal, dx=res.dx,
+                        dxp=res.dxp, du=res.du, per_rollout_dx=res.per_rollout_dx,
+                        per_rollout_dxp=res.per_rollout_dxp, per_rollout_du=res.per_rollout_du)
+    (d / "tube.json").write_text(json.dumps({"trajectory": ref.name, "seed": seed,
+                                             "config_hash": digest, **res.summary()},
+                                            indent=2))
+    log(f"tube: {rollouts} rollouts, {len(res.violations)} violations -> {d}")
+    return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
+
+
+def policy_file(out: Path, name: str, hidden: int) -> Path:
+    return out / (f"{name}.npz" if hidden == SHIPPED_HIDDEN else f"{name}_h{hidden}.npz")
+
+
+def score(metrics: dict[str, Any]) -> tuple[int, float]:
+    """Selection order: successful flights first, then the smaller RMS position error."""
+    rms = metrics.get("rms_position_cm")
+    rms = math.inf if rms is None or not math.isfinite(rms) else float(rms)
+    return (0 if metrics.get("success") else 1, rms)
+
+
+def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
+          budget: str | Budget = "full", executor: Executor | None = None,
+          out: Path = REPO / "policies", runs: Path = REPO / "runs", seed: int = 0,
+          activation: str = "tanh", duration: float | None = None, threads: int = 2,
+          progress: bool = True, log: Callable[[str], None] = print) -> TrainReport:
+    """Run the whole chain for one trajectory and export the selected policy."""
+    from tqdm import tqdm
+
+    from robot_model.params import load_robot_params
+    from rtmpc.commands.expert import resolve_reference
+    from rtmpc.evaluate import evaluate_policy
+    from rtmpc.nmpc import Nmpc, input_scale, load_nmpc_config
+    from rtmpc.sets import default_sets
+
+    b = BUDGETS[budget] if isinstance(budget, str) else budget
+    ref = traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)
+    params = load_robot_params()
+    cfg = load_nmpc_config()
+    sets = default_sets(params)
+    u_set = (sets.u_mpc.G, sets.u_mpc.h)
+    u_scale = input_scale(params)
+    nmpc = Nmpc(cfg, params, u_set)
+    opts = {"hidden": hidden, "budget": asdict(b), "activation": activation, "seed": seed,
+            "duration": duration}
+    digest = config_hash(ref, opts)
+    rd = run_dir(runs, "train", f"{ref.name}-h{hidden}", digest, seed)
+    secs: dict[str, float] = {}
+    t0 = time.monotonic()
+
+    def lap(key: str, start: float) -> float:
+        now = time.monotonic()
+        secs[key] = round(now - start, 1)
+        return now
+
+    demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration)
+    t1 = lap("demonstration", t0)
+    tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
+                    duration)
+    t1 = lap("tube", t1)
+    aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed)
+    data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale, aug_cfg,
+                   meta={"config_hash": digest, "seed": seed, "trajectory": ref.name})
+    data.save(rd / "dataset.npz")
+    log(f"augmentation: {data.size} rows ({b.samples_per_step} per step, "
+        f"{data.meta['steps_with_K']}/{data.meta['steps']} steps with K)")
+    t1 = lap("augmentation", t1)
+    bc_cfg = BcConfig(hidden=hidden, activation=activation, epochs=b.bc_epochs,
+                      patience=b.bc_patience, batch=b.batch, seed=seed,
+                      max_seconds=b.bc_max_seconds, threads=threads)
+    res = fit(data.X, data.Y, data.step, bc_cfg, progress="bc" if progress else False)
+    log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "
+        f"{res.seconds:.0f} s")
+    t1 = lap("bc", t1)
+    solves = [int(demo.t.size)]  # expert solves spent up to each candidate
+
+    def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
+        prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
+                "budget": b.name, **(extra or {})}
+        return build_artifact(ref.name, w, demo.dt, demo.x_mpc, demo.u_mpc, tube["dxp"], prov)
+
+    candidates: list[Weights] = [res.weights]
+    export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))
+    dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
+                        patience=b.ft_patience, seed=1000 + 100 * seed)
+
+    def keep(step: Any) -> None:
+        candidates.append(step.weights)
+        solves.append(solves[-1] + step.solves)
+        export_policy(rd / f"policy_{step.index}.npz",
+                      artifact(step.weights, {"stage": f"dagger {step.index}"}))
+
+    dres = dagger(ref, nmpc, res.weights, artifact, demo.x_mpc, u_set, u_scale, dcfg, bc_cfg,
+                  on_step=keep, log=log, progress=progress)
+    t1 = lap("dagger", t1)
+    rows: list[dict[str, Any]] = []
+    seeds = [SELECT_SEED + 10 * seed + k for k in range(b.select_seeds)]
+    for i, w in enumerate(tqdm(candidates, desc="selection", unit="policy", leave=False,
+                               disable=not progress)):
+        m = evaluate_policy(ref, artifact(w), seeds=seeds)
+        roll = dres.steps[i].rollout_metrics if i < len(dres.steps) else {}
+        rows.append({"index": i, "stage": "bc" if i == 0 else f"dagger {i}",
+                     "expert_solves": solves[i], "success": m["success"],
+                     "rms_position_cm": m["rms_position_cm"],
+                     "tube_exits": m["tube_exits"],
+                     "rollout_rms_position_cm": roll.get("rms_position_cm")})
+        log(f"candidate {i}: success {m['success']}, rms {m['rms_position_cm']:.3f} cm, "
+            f"tube exits {m['tube_exits']:.1f} ({solves[i]} expert solves)")
+    best = min(range(len(rows)), key=lambda i: score(rows[i]))
+    t1 = lap("selection", t1)
+    path = policy_file(out, ref.name, hidden)
+    total_solves = solves[-1]
+    export_policy(path, artifact(candidates[best], {
+        "stage": rows[best]["stage"], "selected": best, "expert_solves_total": total_solves,
+        "expert_solves_selected": solves[best], "selection_seeds": seeds,
+        "selection_rms_position_cm": rows[best]["rms_position_cm"]}))
+    lap("total", t0)
+    rep = TrainReport(ref.name, hidden, b.name, path, rd, best, total_solves, secs, rows)
+    (rd / "report.json").write_text(json.dumps(rep.as_json(), indent=2, default=float))
+    log(f"selected candidate {best} ({rows[best]['stage']}) -> {path} "
+        f"[{secs['total']:.0f} s, {total_solves} expert solves]")
+    return rep
+
+
+def dataset_from_demos(demos: list[Demonstration], x_nominal: np.ndarray,
+                       u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray) -> Dataset:
+    """Plain demonstration pairs (no augmentation) of several demonstrations."""
+    parts = []
+    for j, d in enumerate(demos):
+        ds = demo_dataset(d.t, d.x_mpc, d.u_mpc, x_nominal, d.dt, u_set, u_scale)
+        parts.append(Dataset(ds.X, ds.Y, ds.step + 100_000 * j, ds.meta))
+    return Dataset.concat(parts, {"kind": "demonstrations", "count": len(demos)})

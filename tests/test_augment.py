@@ -1,0 +1,142 @@
+"""Sampling augmentation: tube sampling, tangential-predictor labels, projection onto U_mpc."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robot_model.limits import input_polytope
+from robot_model.params import load_robot_params
+from rtmpc.augment import (
+    AugmentConfig,
+    Dataset,
+    augment,
+    nn_inputs,
+    outputs_to_nn,
+    project_polytope,
+    sample_tube_states,
+)
+from rtmpc.nmpc import input_scale
+
+PARAMS = load_robot_params()
+FMAX = np.array([3.0e-3, 3.1e-3, 2.9e-3, 3.2e-3])
+U_SET = input_polytope(PARAMS.arm_x, PARAMS.arm_y, FMAX)
+SCALE = input_scale(PARAMS)
+
+
+def _traj(T: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = 0.005 * np.arange(T)
+    x = np.zeros((T, 13))
+    x[:, 0] = 0.3 * t
+    x[:, 2] = 0.1
+    pitch = np.linspace(0.0, 0.8, T)
+    x[:, 6] = np.cos(pitch / 2)
+    x[:, 8] = np.sin(pitch / 2)
+    x[:, 11] = 2.0
+    u = np.tile([PARAMS.weight, 0.0, 1e-6], (T, 1))
+    return t, x, u
+
+
+DX = np.array([0.01, 0.02, 0.01, 0.1, 0.1, 0.1, 0.01, 0.02, 0.03, 0.01, 1.0, 1.0, 0.3])
+
+
+def test_projection_keeps_inside_points_and_lands_on_the_polytope() -> None:
+    rng = np.random.default_rng(1)
+    G, h = U_SET
+    u = rng.normal(size=(400, 3)) * SCALE * np.array([0.5, 0.6, 0.6]) \
+        + np.array([PARAMS.weight, 0.0, 0.0])
+    p = project_polytope(u, G, h, SCALE)
+    inside = np.all(u @ G.T <= h, axis=1)
+    assert 20 < inside.sum() < 380  # both kinds present
+    np.testing.assert_array_equal(p[inside], u[inside])
+    assert np.all(p @ G.T <= h + 1e-9 * np.abs(h).max())
+    # idempotent, and no feasible point is nearer (in the scaled coordinates)
+    np.testing.assert_allclose(project_polytope(p, G, h, SCALE), p, atol=1e-15)
+    cand = rng.normal(size=(20000, 3)) * SCALE * 0.4 + np.array([PARAMS.weight, 0, 0])
+    cand = cand[np.all(cand @ G.T <= h, axis=1)]
+    for i in np.nonzero(~inside)[0][:30]:
+        d_p = np.sum(((p[i] - u[i]) / SCALE) ** 2)
+        d_c = np.min(np.sum(((cand - u[i]) / SCALE) ** 2, axis=1))
+        assert d_p <= d_c + 1e-12
+
+
+def test_samples_lie_inside_the_tube() -> None:
+    _, x, _ = _traj()
+    xs = sample_tube_states(x, DX, 150, np.random.default_rng(2))
+    assert xs.shape == (30, 150, 13)
+    d = np.abs(xs - x[:, None, :])
+    for sl in (slice(0, 3), slice(3, 6), slice(10, 13)):
+        assert np.all(d[..., sl] <= DX[sl] + 1e-15)
+        # the box is used, not a sliver of it
+        assert np.all(d[..., sl].max(axis=(0, 1)) > 0.9 * DX[sl])
+    np.testing.assert_allclose(np.linalg.norm(xs[..., 6:10], axis=-1), 1.0, atol=1e-12)
+    assert np.all(d[..., 6:10] <= DX[6:10] + 1e-12)
+    assert np.all(d[..., 7:10].max(axis=(0, 1)) > 0.3 * DX[7:10])
+
+
+def test_samples_stay_above_the_floor() -> None:
+    _, x, _ = _traj()
+    x[:, 2] = 0.0
+    xs = sample_tube_states(x, DX, 50, np.random.default_rng(3))
+    assert xs[..., 2].min() == 0.0 and xs[..., 2].max() > 0.005
+
+
+def test_labels_are_the_tangential_predictor_in_the_nn_frame() -> None:
+    t, x, u = _traj()
+    rng = np.random.default_rng(4)
+    K = rng.normal(size=(30, 3, 13)) * np.array([1e-3, 1e-7, 1e-7])[:, None]
+    K[5] = np.nan
+    cfg = AugmentConfig(samples_per_step=40, seed=7)
+    d = augment(t, x, u, K, DX, U_SET, SCALE, cfg, meta={"config_hash": "abc"})
+    assert d.size == 30 + 29 * 40
+    assert d.meta["augment"]["seed"] == 7 and d.meta["config_hash"] == "abc"
+    assert not np.any(d.step[30:] == 5)  # no samples where K is missing
+    # rebuild the labels of the samples: same draw, body-frame predictor, then NN frame
+    xs = sample_tube_states(x, DX, 40, np.random.default_rng(7))
+    good = np.arange(30) != 5
+    ua = u[:, None, :] + np.einsum("tij,tnj->tni", np.nan_to_num(K), xs - x[:, None, :])
+    ua = project_polytope(ua[good].reshape(-1, 3), *U_SET, SCALE)
+    xg = xs[good].reshape(-1, 13)
+    steps = np.repeat(np.nonzero(good)[0], 40)
+    r1 = np.stack([1 - 2 * (x[:, 8] ** 2 + x[:, 9] ** 2), 2 * (x[:, 7] * x[:, 8] + x[:, 6]
+                   * x[:, 9]), 2 * (x[:, 7] * x[:, 9] - x[:, 6] * x[:, 8])], axis=1)
+    X, rm = nn_inputs(xg, t[steps], r1[steps], x[steps, 6:10])
+    np.testing.assert_allclose(d.X[30:], X, atol=1e-12)
+    np.testing.assert_allclose(d.Y[30:], outputs_to_nn(ua, rm), atol=1e-15)
+    # the demonstration pairs come first, unchanged (upright-ish reference: F kept)
+    np.testing.assert_allclose(d.Y[:30, 0], u[:, 0])
+
+
+def test_augmentation_is_seeded_and_round_trips(tmp_path: object) -> None:
+    t, x, u = _traj(10)
+    K = np.zeros((10, 3, 13))
+    a = augment(t, x, u, K, DX, U_SET, SCALE, AugmentConfig(20, seed=3))
+    b = augment(t, x, u, K, DX, U_SET, SCALE, AugmentConfig(20, seed=3))
+    c = augment(t, x, u, K, DX, U_SET, SCALE, AugmentConfig(20, seed=4))
+    np.testing.assert_array_equal(a.X, b.X)
+    assert not np.allclose(a.X, c.X)
+    # K = 0: every label is the expert's own input (inside U_mpc), torques rotated only
+    np.testing.assert_allclose(a.Y[:, 0], PARAMS.weight)
+    np.testing.assert_allclose(np.hypot(a.Y[:, 1], a.Y[:, 2]), 1e-6, rtol=1e-9)
+    from pathlib import Path
+
+    p = Path(str(tmp_path)) / "d.npz"
+    a.save(p)
+    r = Dataset.load(p)
+    np.testing.assert_array_equal(r.X, a.X)
+    assert r.meta == a.meta
+
+
+def test_nn_inputs_put_the_quaternion_on_the_expert_hemisphere() -> None:
+    t, x, _ = _traj(5)
+    xm = x.copy()
+    xm[:, 6:10] *= -1.0
+    r1 = np.tile([1.0, 0.0, 0.0], (5, 1))
+    X1, _ = nn_inputs(x, t, r1, x[:, 6:10])
+    X2, _ = nn_inputs(xm, t, r1, x[:, 6:10])
+    np.testing.assert_allclose(X1, X2, atol=1e-12)
+    assert np.all(np.sum(X1[:, 6:10] * x[:, 6:10], axis=1) > 0)
+
+
+def test_projection_rejects_nothing_inside() -> None:
+    u = np.array([[PARAMS.weight, 0.0, 0.0]])
+    np.testing.assert_array_equal(project_polytope(u, *U_SET, SCALE), u)

@@ -1,0 +1,392 @@
+"""FlightCore unit tests: request handling, DAC flags per mode, the applied-wrench queue,
+watchdogs and the tube fallback.
+
+Request handling runs against a synthetic rig (a robot resting where the test puts it: a
+400 Hz Vicon feed of that pose and 330 Hz DAC syncs); watchdogs and the tube fallback fly in
+lockstep with the emulator core (nominal scenario), with the feed cut by the harness.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from flight_server.core import FlightCore, build_core
+from flight_server.modes import Mode
+from plant_emulator.core import MocapDelivery, SyncDelivery
+from protocol.dac import FLAG_ENABLE, FLAG_KILL, FLAG_LAND, DacSync, decode_dac_command, \
+    encode_dac_sync
+from protocol.vicon import ViconObject, ViconPacket, encode_vicon
+from robot_model.allocation import forces_to_wrench
+from rtmpc.lockstep import DEFAULT_CONFIG, LockstepResult, Step, make_pair, run_lockstep, \
+    synthetic_policy
+
+PERIOD = 1.0 / 330.0
+
+
+class Rig:
+    """The core fed a robot at rest at `p` (m): Vicon at 400 Hz with 0.2 mm / 1 mrad noise
+    (seeded; an exact all-zero pose would read as occluded), DAC syncs at 330 Hz."""
+
+    def __init__(self, core: FlightCore | None = None, p: tuple[float, float, float] = (0, 0, 0),
+                 ) -> None:
+        self.core = core if core is not None else build_core(DEFAULT_CONFIG)
+        self.p = np.asarray(p, dtype=float)
+        self.k = 0
+        self.frame = 7000
+        self.cycle = 0
+        self.mocap = True
+        self.sync = True
+        self.outputs: list[Any] = []
+        self.rng = np.random.default_rng(11)
+
+    @property
+    def now(self) -> float:
+        return self.k * 1e-3
+
+    def run(self, seconds: float, each: Any = None) -> None:
+        for _ in range(int(round(seconds * 1000))):
+            now = self.now
+            # each datagram stamped at its arrival (between ticks), as the service does
+            while (t_in := self.frame * 0.0025 - 17.5) <= now:  # frame 7000 arrives at t = 0
+                if self.mocap:
+                    mm = 1000.0 * self.p + 0.2 * self.rng.standard_normal(3)
+                    rot = 1e-3 * self.rng.standard_normal(3)
+                    obj = ViconObject("robot", (mm[0], mm[1], mm[2]),
+                                      (rot[0], rot[1], rot[2]))
+                    self.core.on_mocap(encode_vicon(ViconPacket(self.frame, (obj,))), t_in)
+                self.frame += 1
+            while (t_in := self.cycle * PERIOD + 1.5e-4) <= now:
+                if self.sync:
+                    data = encode_dac_sync(DacSync(self.cycle, 500.0 + self.cycle * PERIOD))
+                    self.core.on_dac_sync(data, t_in)
+                self.cycle += 1
+            out = self.core.tick(now)
+            self.outputs.append(out)
+            if each is not None:
+                each(self)
+            self.k += 1
+
+    def req(self, cmd: str, **args: Any) -> tuple[bool, Any]:
+        return self.core.request(cmd, args, self.now)
+
+    def mode(self) -> str:
+        return str(self.core.modes.state)
+
+
+@pytest.fixture
+def rig() -> Rig:
+    r = Rig()
+    r.run(0.3)  # the estimate warms up and the phase lock locks
+    return r
+
+
+# ------------------------------------------------------------------ requests
+def test_status_has_the_documented_fields_and_is_json(rig: Rig) -> None:
+    ok, st = rig.req("status")
+    assert ok
+    for key in ("mode", "trajectory", "controller", "mocap", "dac", "latency_us", "estimate",
+                "ukf", "counters", "events"):
+        assert key in st
+    assert st["mode"] == "IDLE" and st["trajectory"] is None and st["controller"] is None
+    assert st["mocap"]["accepted"] >= 100 and st["mocap"]["rate_hz"] == pytest.approx(400, 5)
+    assert st["dac"]["locked"] is True and st["dac"]["lost"] is False
+    assert st["estimate"]["healthy"] is True
+    assert np.allclose(st["estimate"]["p"], rig.p, atol=1e-3)
+    json.dumps(st, allow_nan=False)  # plain JSON types only
+
+
+def test_list_names_every_reference(rig: Rig) -> None:
+    ok, res = rig.req("list")
+    assert ok
+    names = [t["name"] for t in res["trajectories"]]
+    assert names == sorted(rig.core.references) and "saccade" in names
+    sac = next(t for t in res["trajectories"] if t["name"] == "saccade")
+    assert sac["policy"] is ("saccade" in rig.core.policies)
+    assert sac["duration_s"] == pytest.approx(rig.core.references["saccade"].duration)
+
+
+def test_unknown_command_is_refused_with_a_reason(rig: Rig) -> None:
+    ok, why = rig.req("jump")
+    assert not ok and "unknown command 'jump'" in why
+
+
+def test_arm_needs_a_healthy_estimate() -> None:
+    r = Rig()
+    r.mocap = False
+    r.run(0.3)
+    ok, why = r.req("arm")
+    assert not ok and "arm refused in mode IDLE: state estimate not healthy" in why
+    assert r.core.counters["refused"] == 1 and r.mode() == "IDLE"
+    r.mocap = True
+    r.run(0.2)
+    ok, res = r.req("arm")
+    assert ok and res == {"mode": "ARMED", "from": "IDLE"}
+
+
+def test_every_operator_command_through_the_core(rig: Rig) -> None:
+    r = rig
+    steps: list[tuple[str, dict[str, Any], bool, str]] = [
+        ("takeoff", {}, False, "takeoff not allowed in mode IDLE"),
+        ("land", {}, False, "land not allowed in mode IDLE"),
+        ("arm", {}, True, "ARMED"),
+        ("arm", {}, False, "arm not allowed in mode ARMED"),
+        ("hover", {}, False, "hover not allowed in mode ARMED"),
+        ("disarm", {}, True, "IDLE"),
+        ("arm", {}, True, "ARMED"),
+        ("abort", {}, True, "IDLE"),  # abort on the ground disarms
+        ("arm", {}, True, "ARMED"),
+        ("takeoff", {}, True, "TAKEOFF"),
+        ("disarm", {}, False, "disarm refused in mode TAKEOFF: flying"),
+        ("fly", {"name": "saccade", "controller": "baseline"}, False,
+         "fly refused in mode TAKEOFF: fly starts on the ground"),
+        ("hover", {}, True, "HOVER"),
+        ("land", {}, True, "LANDING"),
+        ("hover", {}, True, "HOVER"),
+        ("abort", {}, True, "RECOVERY"),
+    ]
+    for cmd, args, accepted, expect in steps:
+        ok, res = r.req(cmd, **args)
+        assert ok is accepted, (cmd, res)
+        if accepted:
+            assert res["mode"] == expect and r.mode() == expect
+        else:
+            assert expect in res, (cmd, res)
+        r.run(0.005)
+    # RECOVERY lands by itself (the robot rests upright and still): it is already LANDING
+    assert r.mode() == "LANDING"
+    ok, res = r.req("kill")
+    assert ok and r.mode() == "KILLED"
+    for cmd in ("arm", "takeoff", "land", "hover", "abort", "disarm"):
+        ok, why = r.req(cmd)
+        assert not ok and f"{cmd} refused in mode KILLED: reset first" in why
+    assert r.req("kill")[0]  # kill is never refused
+    ok, res = r.req("reset")
+    assert ok and res == {"mode": "IDLE", "from": "KILLED"}
+    assert r.core.counters["refused"] == 6 + 6
+    kinds = [e["event"] for e in r.core.events]
+    assert kinds.count("arm") == 4 and kinds[-1] == "reset"
+
+
+def test_fly_checks_name_controller_policy_and_start_tolerance(rig: Rig) -> None:
+    r = rig
+    assert r.req("arm")[0]
+    ok, why = r.req("fly")
+    assert not ok and "fly needs a trajectory name" in why
+    ok, why = r.req("fly", name="nowhere", controller="baseline")
+    assert not ok and "'nowhere' has no loaded policy/reference" in why
+    ok, why = r.req("fly", name="saccade", controller="pid")
+    assert not ok and "controller must be one of nn, baseline, got 'pid'" in why
+    if "saccade" not in r.core.policies:
+        ok, why = r.req("fly", name="saccade", controller="nn")
+        assert not ok and "'saccade' has no loaded policy/reference" in why
+    ok, res = r.req("fly", name="saccade", controller="baseline")
+    assert ok and res == {"mode": "TRACKING(saccade)", "from": "ARMED"}
+    r.run(0.01)
+    ok, st = r.req("status")
+    assert st["mode"] == "TRACKING(saccade)" and st["trajectory"] == "saccade"
+    assert st["controller"] == "baseline"
+
+
+@pytest.mark.parametrize("offset, accepted", [(0.025, True), (0.035, False)])
+def test_fly_start_tolerance(offset: float, accepted: bool) -> None:
+    r = Rig(p=(offset, 0.0, 0.0))
+    r.run(0.3)
+    assert r.req("arm")[0]
+    ok, res = r.req("fly", name="saccade", controller="baseline")
+    assert ok is accepted
+    if not accepted:
+        assert "fly refused in mode ARMED: robot is 3.5 cm from the start of 'saccade' " \
+               "(tolerance 3.0 cm)" in res
+        assert r.mode() == "ARMED"
+
+
+# ------------------------------------------------------------------ DAC commands
+def _last_cmd(r: Rig) -> Any:
+    data = r.outputs[-1].dac
+    assert data is not None
+    return decode_dac_command(data)
+
+
+def test_no_dac_command_before_the_phase_lock() -> None:
+    r = Rig()
+    r.sync = False
+    r.run(0.1)
+    assert all(o.dac is None for o in r.outputs)
+    r.sync = True
+    r.run(0.1)
+    assert r.outputs[-1].dac is not None
+
+
+def test_dac_flags_and_amplitudes_per_mode(rig: Rig) -> None:
+    r = rig
+    c = _last_cmd(r)
+    assert r.mode() == "IDLE" and c.flags == 0 and c.amplitudes == (0.0, 0.0, 0.0, 0.0)
+    r.req("arm")
+    r.run(0.002)
+    c = _last_cmd(r)
+    assert c.flags == FLAG_ENABLE and c.amplitudes == (0.0, 0.0, 0.0, 0.0)
+    r.req("takeoff")
+    r.run(0.002)
+    c = _last_cmd(r)
+    assert c.flags == FLAG_ENABLE and min(c.amplitudes) > 500.0
+    assert max(c.amplitudes) <= max(r.core.bank.v_max)
+    r.req("land")
+    r.run(0.002)
+    c = _last_cmd(r)
+    assert c.flags == FLAG_ENABLE | FLAG_LAND and min(c.amplitudes) > 0.0
+    r.req("abort")
+    r.run(0.002)
+    assert _last_cmd(r).flags & FLAG_ENABLE
+    r.req("kill")
+    r.run(0.002)
+    c = _last_cmd(r)
+    assert c.flags == FLAG_KILL and c.amplitudes == (0.0, 0.0, 0.0, 0.0)
+    # commands target cycles ahead of the sender, with increasing sequence numbers
+    cmds = [decode_dac_command(o.dac) for o in r.outputs if o.dac is not None]
+    seqs = [x.seq for x in cmds]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert all(b.cycle >= a.cycle for a, b in zip(cmds, cmds[1:], strict=False))
+
+
+def test_the_ukf_is_told_the_wrench_of_the_cycle_acting_now(rig: Rig) -> None:
+    """Each command's wrench acts from its cycle's start plus actuation_delay; a newer command
+    for the same cycle replaces the older one."""
+    r = rig
+    core = r.core
+    r.req("arm")
+    r.run(0.01)
+    assert np.all(core.u_applied == 0.0)  # nothing driven on the ground
+    r.req("takeoff")
+    sent: dict[int, np.ndarray] = {}
+    act: dict[int, float] = {}
+    checks = 0
+
+    def each(rr: Rig) -> None:
+        nonlocal checks
+        out = rr.outputs[-1]
+        if out.dac is not None:
+            c = decode_dac_command(out.dac)
+            sent[c.cycle] = forces_to_wrench(core.bank.forces(np.array(c.amplitudes)),
+                                             core.robot.arm_x, core.robot.arm_y)
+            act[c.cycle] = core.phase.cycle_time(c.cycle) + core.cfg.actuation_delay
+        # the wrench used by the UKF on the next tick
+        nxt = rr.now + 1e-3
+        due = [k for k, t in act.items() if t <= nxt]
+        if due:
+            k = max(due, key=lambda k: act[k])
+            core_next = _peek_applied(core, nxt)
+            assert np.allclose(core_next, sent[k], rtol=1e-12, atol=0.0)
+            checks += 1
+
+    r.run(0.1, each)
+    assert checks > 80
+    assert np.any(core.u_applied != 0.0)
+
+
+def _peek_applied(core: FlightCore, t: float) -> np.ndarray:
+    u = core.u_applied
+    for t_act, w in core.applied_queue():
+        if t_act <= t:
+            u = w
+    return u
+
+
+# ------------------------------------------------------------------ watchdogs (lockstep)
+def _flight(steps: list[Step], duration: float, core: FlightCore | None = None,
+            deliver: Any = None, stop: Any = None) -> LockstepResult:
+    c, plant = make_pair("nominal", seed=3, core=core)
+    return run_lockstep(c, plant, steps, duration, deliver=deliver, stop=stop)
+
+
+def _ev(res: LockstepResult) -> list[tuple[float, str, str, str]]:
+    return [(float(e["t"]), str(e["event"]), str(e["to"]), str(e["why"]))
+            for e in res.core.events]
+
+
+def test_mocap_timeout_recovery_blind_descent_then_kill() -> None:
+    t_cut = 1.5
+    last: list[float] = []
+
+    def deliver(d: MocapDelivery | SyncDelivery) -> bool:
+        if isinstance(d, MocapDelivery):
+            if d.deliver_at >= t_cut:
+                return False
+            last.append(d.deliver_at)
+        return True
+
+    res = _flight([Step(0.5, "arm"), Step(0.6, "takeoff")], t_cut + 2.2, deliver=deliver)
+    ev = _ev(res)
+    lost = next(e for e in ev if e[1] == "mocap_lost")
+    assert lost[2] == "RECOVERY" and "no mocap for" in lost[3]
+    assert 0.1 < lost[0] - last[-1] <= 0.102
+    killed = next(e for e in ev if e[1] == "kill")
+    assert killed[2] == "KILLED" and "no mocap for 2.00 s" in killed[3]
+    assert 2.0 < killed[0] - last[-1] <= 2.002
+    # between mocap_land_after and the kill: blind descent at 85% of the weight, no torque
+    w = res.core.robot.weight
+    u = res.column("u")
+    blind = (res.t > last[-1] + 0.502) & (res.t < killed[0])
+    assert blind.sum() > 1000
+    assert np.allclose(u[blind], [0.85 * w, 0.0, 0.0])
+    assert res.core.counters["mocap_lost"] == 1
+    assert res.modes()[-1] == "KILLED"
+    assert np.all(res.column("amps")[res.t > killed[0]] == 0.0)
+
+
+def test_dac_sync_lost_kills() -> None:
+    t_cut = 1.2
+    res = _flight([Step(0.5, "arm"), Step(0.6, "takeoff")], t_cut + 0.2,
+                  deliver=lambda d: not (isinstance(d, SyncDelivery) and d.deliver_at >= t_cut))
+    ev = _ev(res)
+    assert ev[-1][1:3] == ("dac_lost", "KILLED") and ev[-1][3] == "DAC sync lost"
+    lost_after = ev[-1][0] - t_cut
+    assert 0.05 - PERIOD < lost_after <= 0.052  # lost_timeout_ms = 50 after the last sync
+
+
+def test_geofence_exit_goes_to_recovery() -> None:
+    core = build_core(DEFAULT_CONFIG)
+    core.cfg = replace(core.cfg, geofence_max=(1.0, 1.0, 0.05))  # a 5 cm ceiling
+    res = _flight([Step(0.5, "arm"), Step(0.6, "takeoff")], 2.5, core=core)
+    ev = _ev(res)
+    fence = next(e for e in ev if e[1] == "geofence")
+    assert fence[2] == "RECOVERY" and "left the geofence" in fence[3]
+    i = int(np.searchsorted(res.t, fence[0]))
+    assert res.column("est_p")[i, 2] > 0.05 >= res.column("est_p")[i - 1, 2]
+    assert res.core.counters["geofence"] == 1
+
+
+def test_tube_exit_engages_the_fallback_which_lands() -> None:
+    core = build_core(DEFAULT_CONFIG)
+    ref = core.references["saccade"]
+    # a policy that only holds the robot down (thrust 0.9 m g) with a 1 cm position tube:
+    # the reference leaves, the state stays, the tube is left
+    pol = synthetic_policy(ref, np.random.default_rng(5), hidden=16,
+                           thrust=0.9 * core.robot.weight, half_width_m=0.01)
+    core.policies["saccade"] = pol
+    res = _flight([Step(0.5, "arm"), Step(0.8, "fly", {"name": "saccade", "controller": "nn"})],
+                  ref.duration + 3.0, core=core,
+                  stop=lambda c, p: str(c.modes.state) == "LANDED")
+    ev = _ev(res)
+    kinds = [(e[1], e[2]) for e in ev]
+    assert kinds[:3] == [("arm", "ARMED"), ("fly", "TRACKING(saccade)"),
+                         ("tube_exit", "RECOVERY")]
+    assert kinds[-1] == ("landed", "LANDED")
+    exit_ev = ev[2]
+    assert exit_ev[3].startswith("outside the tube: ") and "p" in exit_ev[3]
+    # the reference had moved out of the 1 cm tube, for more than exit_after_s
+    t_traj = exit_ev[0] - 0.8
+    k = int(round(t_traj / ref.dt))
+    assert float(np.max(np.abs(ref.x[k, 0:3] - ref.x[0, 0:3]))) > 0.01
+    assert res.core.counters["tube_exits"] == 1 and res.core.counters["fallback_engaged"] == 1
+    inside = res.column("tube_inside")
+    tr = np.array([m.startswith("TRACKING") for m in res.modes()])
+    assert inside[tr][0] is True and inside[tr][-1] is False
+    assert res.plant.crash is None
+    assert all(math.isfinite(float(v)) for v in res.column("tube_margin")[tr])
+    assert res.core.modes.mode is Mode.LANDED

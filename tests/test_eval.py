@@ -1,0 +1,66 @@
+"""Lockstep evaluation: the NMPC expert in the policy's slot, policies through the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.artifacts import ReferenceArtifact, load_reference, save_policy, save_reference
+from rtmpc.cli import main
+from rtmpc.evaluate import evaluate_expert, fly, placeholder_policy
+from rtmpc.metrics import METRIC_KEYS
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def head_reference(n: int = 241) -> ReferenceArtifact:
+    """The first 1.2 s of the saccade: resting, spin-up, liftoff."""
+    ref = load_reference(REPO / "references" / "saccade.npz")
+    return ReferenceArtifact(name="saccade_head", dt=ref.dt, t=ref.t[:n], x=ref.x[:n],
+                             u=ref.u[:n], segments=((0.6, 0.2 * (n - 1) / 40),), plane="xz")
+
+
+@pytest.mark.timeout(120)
+def test_expert_flies_liftoff_in_lockstep_and_samples_on_the_expert_grid(tmp_path: Path) -> None:
+    ref = head_reference()
+    m = evaluate_expert(ref, seeds=[3])
+    assert set(METRIC_KEYS) <= set(m)
+    assert m["controller"] == "expert" and m["rate_hz"] == pytest.approx(200.0)
+    # one solve per 5 ms of trajectory (t = 0 .. duration) and the liftoff tracked to ~mm
+    assert abs(m["expert_solves"] - ref.t.size) <= 2
+    assert m["expert_failures"] == 0
+    assert m["rms_position_cm"] < 0.5
+    assert m["runs"][0]["crash"] is None
+    # a placeholder policy commanding u_ref(0) = 0 never lifts off: the samples show it
+    f = fly(ref, policy=placeholder_policy(ref), seed=0, tube=False)
+    t, x = f.tracking_samples(0.005, ref.duration)
+    assert t[0] == 0.0 and np.allclose(np.diff(t), 0.005)
+    assert t[-1] == pytest.approx(ref.duration)
+    assert x.shape == (t.size, 13) and np.max(x[:, 2]) < 0.002
+    assert f.metrics["rms_position_cm"] > 1.0
+
+
+@pytest.mark.timeout(120)
+def test_eval_cli_writes_the_design_metrics(tmp_path: Path) -> None:
+    ref = load_reference(REPO / "references" / "saccade.npz")
+    p = tmp_path / "saccade.npz"
+    save_policy(p, placeholder_policy(ref))
+    out = tmp_path / "eval"
+    rc = main(["eval", str(p), "--seeds", "1", "--out", str(out)])
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(m) and m["repeats"] == 1 and len(m["runs"]) == 1
+    assert m["controller"] == "nn" and m["hidden"] == 8
+    # the placeholder never takes off: the saccade's 60 cm traverse is missed
+    assert m["max_speed_cms"] < 5.0 and m["rms_position_cm"] > 5.0
+    assert rc in (0, 1)
+
+
+def test_eval_cli_rejects_bad_arguments(tmp_path: Path) -> None:
+    assert main(["eval"]) == 2
+    ref = head_reference()
+    save_reference(tmp_path / "r.npz", ref)
+    assert main(["eval", "x.npz", "--expert", str(tmp_path / "r.npz")]) == 2
+    assert main(["eval", "--expert", str(tmp_path / "r.npz"), "--seeds", "0"]) == 2

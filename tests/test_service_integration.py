@@ -1,0 +1,265 @@
+"""Loopback integration: the real `flight-server` and `plant-emulator` as separate processes.
+
+Flown through the control port as an operator would (bench/realtime_hover.py's `Rig`):
+a hover with every tick in the flight log, the status fields of `flightctl status --json`,
+the ground truth of the emulator; then the watchdogs and signals: a mocap outage, the DAC
+sync lost (both through UDP relays that can cut a stream), SIGINT while flying and a second
+SIGINT. Everything binds to 127.0.0.1 on free ports. The processes request SCHED_FIFO (the
+lab setting; ignored where the OS refuses), since this machine is shared with other jobs.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+
+from realtime_hover import Rig, hover_point  # noqa: E402
+
+from plant_emulator.truth import read_truth  # noqa: E402
+from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
+
+pytestmark = pytest.mark.integration
+FIFO = 20  # requested SCHED_FIFO priority (server; the emulator gets one less)
+
+STATUS_FIELDS: dict[str, tuple[str, ...]] = {
+    "tick": ("count", "late_p50_us", "late_p99_us", "late_p999_us", "late_max_us", "overruns"),
+    "compute_us": ("p50", "p99", "max"),
+    "mocap": ("received", "accepted", "rejected", "duplicates", "out_of_order", "gaps",
+              "rate_hz"),
+    "dac": ("sent", "late", "missed", "phase_err_p99_us"),
+    "latency_us": ("mocap_to_dac_p50", "mocap_to_dac_p99"),
+    "estimate": ("p", "v", "q", "omega", "tau_ext"),
+}
+
+
+def mode_events(log: FlightLog) -> list[str]:
+    return [str(e["detail"]["mode"]).split("(")[0] for e in log.events if e["kind"] == "mode"]
+
+
+def event_time(log: FlightLog, mode: str, after: float = -np.inf) -> float:
+    for e in log.events:
+        if e["kind"] == "mode" and e["detail"]["mode"] == mode and e["t"] > after:
+            return float(e["t"])
+    raise AssertionError(f"no mode event {mode} after {after}: {mode_events(log)}")
+
+
+def tilt_deg(q: np.ndarray) -> np.ndarray:
+    """Angle between body z and world z (deg) of quaternions (..., 4) [w, x, y, z]."""
+    b3z = 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
+    return np.degrees(np.arccos(np.clip(b3z, -1.0, 1.0)))
+
+
+def takeoff_to_hover(rig: Rig) -> tuple[float, float]:
+    """arm + takeoff; (operator time of takeoff, time HOVER was seen)."""
+    rig.ctl("arm")
+    t0 = time.monotonic()
+    rig.ctl("takeoff")
+    _, t_hover = rig.wait_mode("HOVER", timeout=10.0, poll=0.05)
+    return t0, t_hover
+
+
+def check_status_fields(st: dict[str, Any]) -> None:
+    assert isinstance(st["mode"], str) and "trajectory" in st
+    for block, keys in STATUS_FIELDS.items():
+        missing = [k for k in keys if k not in st[block]]
+        assert not missing, f"status.{block} lacks {missing}"
+    for k in ("p", "v", "omega", "tau_ext"):
+        assert len(st["estimate"][k]) == 3
+    assert len(st["estimate"]["q"]) == 4
+
+
+@pytest.mark.timeout(120)
+def test_hover_through_the_control_port(tmp_path: Path) -> None:
+    rig = Rig(tmp_path, sched_fifo=FIFO)
+    try:
+        st0 = rig.start()
+        assert st0["mode"] == "IDLE" and st0["estimate"]["healthy"]
+        with pytest.raises(Exception, match="mode"):
+            rig.ctl("takeoff")  # refused: not armed, and the reply names the mode
+        t_takeoff, t_hover = takeoff_to_hover(rig)
+        time.sleep(max(0.0, t_hover + 20.0 - time.monotonic()))
+        cli = subprocess.run([sys.executable, "-m", "flight_server.flightctl", "--config",
+                              str(rig.server_config), "--json", "status"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=20)
+        assert cli.returncode == 0, cli.stderr
+        st = json.loads(cli.stdout.strip().splitlines()[-1])
+        t_land = time.monotonic()
+        rig.ctl("land")
+        rig.wait_mode("LANDED", timeout=15.0, poll=0.05)
+        rig.ctl("disarm")
+        assert rig.mode() == "IDLE"
+        codes = rig.stop()
+    finally:
+        rig.close()
+    assert codes == (0, 0), rig.output("server")[-2000:]
+
+    # -- status ---------------------------------------------------------------------------
+    check_status_fields(st)
+    assert st["mode"] == "HOVER"
+    assert st["tick"]["count"] > 20000 and st["mocap"]["accepted"] > 0.9 * 400 * 20
+    assert 300.0 < st["mocap"]["rate_hz"] < 500.0
+    assert st["dac"]["sent"] > 0 or st["server"]["dac_sent"] > 0
+    assert st["latency_us"]["mocap_to_dac_p99"] is not None
+    assert np.linalg.norm(np.array(st["estimate"]["p"]) - [0, 0, 0.1]) < 0.02
+
+    # -- flight log: every tick, the modes in order ----------------------------------------
+    log = read_flight_log(rig.log_path)
+    assert log.complete
+    t = log.ticks["t"]
+    final = log.status[-1]
+    assert t.size == final["tick"]["count"] == final["server"]["log"]["rows"]
+    span_ticks = (t[-1] - t[0]) * 1000.0 + 1
+    skipped = final["tick"]["skipped"]
+    assert t.size + skipped == pytest.approx(span_ticks, abs=2)  # every tick run is logged
+    assert skipped < 0.01 * span_ticks, f"{skipped} ticks skipped of {span_ticks:.0f}"
+    gaps = np.diff(t)
+    assert np.all(gaps > 0) and gaps.max() < 0.010, f"largest tick gap {gaps.max():.4f} s"
+    assert mode_events(log) == ["IDLE", "ARMED", "TAKEOFF", "HOVER", "LANDING", "LANDED",
+                                "IDLE"]
+    requests = [e["detail"]["cmd"] for e in log.events if e["kind"] == "request"]
+    assert requests == ["takeoff", "arm", "takeoff", "land", "disarm"]
+    t_hover_log = event_time(log, "HOVER")
+    assert abs(t_hover_log - t_hover) < 0.2
+
+    # -- ground truth: hovered within 1 cm, landed upright, no crash ------------------------
+    truth = read_truth(rig.truth_path)
+    summary = json.loads(rig.summary_path.read_text())
+    assert summary["crash"] is None
+    p_hold = hover_point(truth, t_takeoff)
+    tt = truth["t"]
+    hov = (tt > t_hover_log + 2.0) & (tt < t_land)
+    assert hov.sum() > 500 * 15
+    err = np.linalg.norm(truth["p"][hov] - p_hold, axis=1)
+    assert err.max() < 0.01, f"max hover error {100 * err.max():.2f} cm"
+    end = tt > tt[-1] - 0.2
+    assert np.all(truth["contact"][end])
+    assert np.all(tilt_deg(truth["q"][end]) < 10.0)
+    assert np.linalg.norm(truth["p"][-1, :2] - p_hold[:2]) < 0.02
+    assert summary["touchdowns"] >= 1 and summary["takeoffs"] >= 1
+    # DAC: missed and late cycles are counted by the emulator and reported by the server
+    for k in ("missed", "late", "applied"):
+        assert isinstance(summary["dac"][k], int) and summary["dac"][k] >= 0
+        assert final["dac"][k] <= summary["dac"][k]
+    assert summary["dac"]["applied"] > 0.9 * 330 * (t_land - t_takeoff)
+    # the DAC watchdog only trips once the server has stopped sending
+    t_stop = max(e["t"] for e in log.events if e["kind"] == "stop")
+    assert all(ev["t"] > t_land for ev in summary["watchdog"]["events"])
+    assert t_stop > t_land
+
+
+@pytest.mark.timeout(120)
+def test_mocap_outage_then_dac_sync_lost(tmp_path: Path) -> None:
+    """Mocap silent 300 ms while hovering -> RECOVERY, then (pose back, upright) LANDING and
+    LANDED. Then a second takeoff and the DAC sync cut -> KILLED, amplitudes zero."""
+    rig = Rig(tmp_path, sched_fifo=FIFO, relay=("mocap", "dac_sync"))
+    try:
+        rig.start()
+        takeoff_to_hover(rig)
+        time.sleep(1.0)
+        t_cut = time.monotonic()
+        rig.relays["mocap"].cut()
+        time.sleep(0.3)
+        rig.relays["mocap"].restore()
+        rig.wait_mode("LANDED", timeout=15.0, poll=0.05)
+        # second flight: the sync stream stops
+        rig.ctl("takeoff")
+        rig.wait_mode("HOVER", timeout=10.0, poll=0.05)
+        time.sleep(0.5)
+        t_sync_cut = time.monotonic()
+        rig.relays["dac_sync"].cut()
+        rig.wait_mode("KILLED", timeout=3.0, poll=0.02)
+        time.sleep(0.5)
+        codes = rig.stop()
+    finally:
+        rig.close()
+    assert codes == (0, 0), rig.output("server")[-2000:]
+    log = read_flight_log(rig.log_path)
+    modes = mode_events(log)
+    assert modes == ["IDLE", "ARMED", "TAKEOFF", "HOVER", "RECOVERY", "LANDING", "LANDED",
+                     "TAKEOFF", "HOVER", "KILLED"], modes
+    t_rec = event_time(log, "RECOVERY")
+    # mocap_timeout is 100 ms; the relay drops frames already on their way
+    assert 0.08 < t_rec - t_cut < 0.25
+    t_kill = event_time(log, "KILLED")
+    assert 0.04 < t_kill - t_sync_cut < 0.2  # lost_timeout 50 ms
+    st = log.status[-1]
+    assert st["dac"]["lost"] and any(e["why"] == "DAC sync lost" for e in st["events"])
+    ticks = log.ticks
+    killed = ticks["t"] >= t_kill
+    assert np.all(np.asarray(ticks["amps"])[killed] == 0.0)
+    assert np.all(np.asarray(ticks["u"])[killed] == 0.0)
+    truth = read_truth(rig.truth_path)
+    later = truth["t"] > t_kill + 0.2  # emulator watchdog 50 ms + 100 ms ramp
+    assert later.sum() > 50 and np.all(truth["amplitudes"][later] == 0.0)
+    # the first flight (outage) ended resting upright
+    t_landed = event_time(log, "LANDED")
+    i = int(np.searchsorted(truth["t"], t_landed))
+    assert truth["contact"][i] and tilt_deg(truth["q"][i]) < 10.0
+
+
+@pytest.mark.timeout(90)
+def test_sigint_while_flying_lands_and_exits_0(tmp_path: Path) -> None:
+    rig = Rig(tmp_path, sched_fifo=FIFO)
+    try:
+        rig.start()
+        takeoff_to_hover(rig)
+        time.sleep(1.0)
+        t_sig = time.monotonic()
+        rig.signal("server", signal.SIGINT)
+        code = rig.wait("server", timeout=20.0)
+        t_exit = time.monotonic()
+        rig.signal("emulator", signal.SIGINT)
+        code_emu = rig.wait("emulator", timeout=20.0)
+    finally:
+        rig.close()
+    assert (code, code_emu) == (0, 0)
+    log = read_flight_log(rig.log_path)
+    assert log.complete
+    assert mode_events(log)[-3:] == ["HOVER", "LANDING", "LANDED"]
+    sig = [e for e in log.events if e["kind"] == "signal"]
+    assert len(sig) == 1 and sig[0]["detail"]["signal"] == "SIGINT"
+    assert sig[0]["detail"]["mode"] == "HOVER"
+    assert t_exit - t_sig < 10.0
+    truth = read_truth(rig.truth_path)
+    summary = json.loads(rig.summary_path.read_text())
+    assert summary["crash"] is None and summary["touchdowns"] >= 1
+    t_landed = event_time(log, "LANDED")
+    i = int(np.searchsorted(truth["t"], t_landed))
+    assert truth["contact"][i] and tilt_deg(truth["q"][i]) < 10.0
+
+
+@pytest.mark.timeout(90)
+def test_second_sigint_kills(tmp_path: Path) -> None:
+    rig = Rig(tmp_path, sched_fifo=FIFO)
+    try:
+        rig.start()
+        takeoff_to_hover(rig)
+        time.sleep(0.5)
+        rig.signal("server", signal.SIGINT)
+        time.sleep(0.3)
+        assert rig.mode() == "LANDING"
+        rig.signal("server", signal.SIGINT)
+        code = rig.wait("server", timeout=10.0)
+        rig.signal("emulator", signal.SIGINT)
+        code_emu = rig.wait("emulator", timeout=20.0)
+    finally:
+        rig.close()
+    assert (code, code_emu) == (0, 0)
+    log = read_flight_log(rig.log_path)
+    assert mode_events(log)[-3:] == ["HOVER", "LANDING", "KILLED"]
+    sig = [e["detail"]["count"] for e in log.events if e["kind"] == "signal"]
+    assert sig == [1, 2]
+    t_kill = event_time(log, "KILLED")
+    killed = log.ticks["t"] >= t_kill
+    assert killed.sum() >= 1 and np.all(np.asarray(log.ticks["amps"])[killed] == 0.0)

@@ -1,0 +1,83 @@
+"""The whole imitation chain at a reduced budget, on the first 1.2 s of the saccade (liftoff):
+expert demonstration, tube, augmentation, BC, one DAgger iteration, selection, export."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flight_server.policy import PolicyRuntime
+from protocol.artifacts import ReferenceArtifact, load_policy, load_reference
+from rtmpc.augment import Dataset
+from rtmpc.executor import SerialExecutor
+from rtmpc.export import DXP_FLOOR
+from rtmpc.train import BUDGETS, expert_demo, get_tube, policy_file, score, train
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def head_reference(n: int = 241) -> ReferenceArtifact:
+    ref = load_reference(REPO / "references" / "saccade.npz")
+    return ReferenceArtifact(name="saccade_head", dt=ref.dt, t=ref.t[:n], x=ref.x[:n],
+                             u=ref.u[:n], segments=((0.6, 0.2 * (n - 1) / 40),), plane="xz")
+
+
+def test_score_orders_success_then_error() -> None:
+    rows = [{"success": False, "rms_position_cm": 0.1},
+            {"success": True, "rms_position_cm": 0.5},
+            {"success": True, "rms_position_cm": 0.4},
+            {"success": True, "rms_position_cm": float("nan")}]
+    assert min(range(4), key=lambda i: score(rows[i])) == 2
+
+
+def test_policy_file_names() -> None:
+    assert policy_file(Path("p"), "saccade", 128) == Path("p/saccade.npz")
+    assert policy_file(Path("p"), "saccade", 8) == Path("p/saccade_h8.npz")
+
+
+@pytest.mark.timeout(150)
+def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
+    ref = head_reference()
+    logs: list[str] = []
+    rep = train(ref, hidden=16, budget="quick", executor=SerialExecutor(),
+                out=tmp_path / "policies", runs=tmp_path / "runs", threads=1, progress=False,
+                log=logs.append)
+    b = BUDGETS["quick"]
+    # artifacts: the exported policy and every intermediate one, all loadable by the server
+    assert rep.policy_path == tmp_path / "policies" / "saccade_head_h16.npz"
+    art = load_policy(rep.policy_path)
+    assert art.name == "saccade_head" and art.hidden == 16
+    assert art.t.size == ref.t.size - 1 and art.dt == pytest.approx(0.005)
+    prov = art.provenance
+    assert prov["config_hash"] and prov["seed"] == 0 and "torch" in prov["versions"]
+    assert prov["expert_solves_total"] == rep.expert_solves
+    for i in range(b.dagger_iterations + 1):
+        assert load_policy(rep.run_dir / f"policy_{i}.npz").hidden == 16
+    # the selected one is the best candidate by the selection's own figures
+    assert rep.selected == min(range(len(rep.candidates)),
+                               key=lambda i: score(rep.candidates[i]))
+    # solves: one demonstration, then one relabelled rollout per DAgger iteration
+    solves = [c["expert_solves"] for c in rep.candidates]
+    assert solves[0] == ref.t.size - 1
+    assert len(solves) == b.dagger_iterations + 1 and all(np.diff(solves) > 0)
+    data = Dataset.load(rep.run_dir / "dataset.npz")
+    assert data.meta["seed"] == 0 and data.meta["config_hash"] == prov["config_hash"]
+    assert data.size == (ref.t.size - 1) * (1 + b.samples_per_step)
+    report = json.loads((rep.run_dir / "report.json").read_text())
+    assert report["selected"] == rep.selected
+    # the server's runtime flies it: finite output at the start state
+    rt = PolicyRuntime(art)
+    u = rt(ref.x[0, 0:3], ref.x[0, 3:6], ref.x[0, 6:10], ref.x[0, 10:13], 0.0)
+    assert np.all(np.isfinite(u))
+    # caches: a second run reuses the demonstration and the tube
+    from robot_model.params import load_robot_params
+
+    logs.clear()
+    demo, _ = expert_demo(ref, load_robot_params(), None, tmp_path / "runs", 0, logs.append)
+    tube = get_tube(ref, None, demo, b.tube_rollouts, None, tmp_path / "runs", 0, logs.append)
+    assert logs[0].startswith("expert demonstration: cached") and logs[1].startswith("tube: cached")
+    np.testing.assert_allclose(np.maximum(tube["dxp"], DXP_FLOOR), art.dxp)
+    np.testing.assert_allclose(demo.x_mpc[:, 0:6], art.x_mpc[:, 0:6])
