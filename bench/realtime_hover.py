@@ -11,7 +11,9 @@ counters), the emulator's truth log (position error against the hover point) and
 and psutil (CPU of each process during the hover). Tick figures are over the hover window.
 
 `--sched-fifo PRIO` sets [server].sched_fifo_priority = PRIO and starts the emulator under
-SCHED_FIFO PRIO - 1 (both fall back to the default policy where the OS refuses).
+SCHED_FIFO PRIO - 1 (both fall back to the default policy where the OS refuses), the server
+pinned to CPU 1 and the emulator to CPU 0: Linux throttles real-time tasks per CPU (a 50 ms
+stall once they use 95 % of a second), and the two together need more than one CPU.
 The section "Real-time hover" of docs/benchmarks.md is replaced with the figures (one
 sub-section per policy: default / SCHED_FIFO), unless `--no-docs`.
 With `--json` the last line of the output is one JSON object with the figures.
@@ -189,6 +191,7 @@ class Rig:
     seed: int = 1
     sched_fifo: int = 0
     relay: tuple[str, ...] = ()
+    pin: bool = True
     extra_config: dict[tuple[str, str], str] = field(default_factory=dict)
     config: Path = field(init=False)
     server_config: Path = field(init=False)
@@ -206,9 +209,13 @@ class Rig:
         self.log_path = self.workdir / "flight.mcap"
         self.truth_path = self.workdir / "truth.mcap"
         self.summary_path = self.workdir / "summary.json"
+        server_extra = dict(self.extra_config)
+        if self.sched_fifo and self.pin and (os.cpu_count() or 1) >= 2:
+            # one CPU each: the kernel throttles real-time tasks per CPU (95 % of each
+            # second), and the server and the emulator together need more than one CPU
+            server_extra.setdefault(("server", "cpus"), "[1]")
         self.server_config = write_config(self.workdir / "server.toml", ports, self.workdir,
-                                          sched_fifo=self.sched_fifo,
-                                          extra=self.extra_config)
+                                          sched_fifo=self.sched_fifo, extra=server_extra)
         emu_ports = dict(ports)
         for name in self.relay:
             r = Relay(ports[name])
@@ -226,10 +233,13 @@ class Rig:
         locked DAC phase."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         prio = self.sched_fifo
+        pin = self.pin and (os.cpu_count() or 1) >= 2
 
         def emu_rt() -> None:  # runs in the child before exec
             if prio > 1:
                 with contextlib.suppress(OSError, AttributeError):
+                    if pin:
+                        os.sched_setaffinity(0, {0})
                     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio - 1))
 
         self.emulator = subprocess.Popen(
@@ -297,8 +307,17 @@ class Rig:
         return codes[0], codes[1]
 
     def close(self) -> None:
-        """Kill whatever still runs (after a failure) and stop the relays."""
+        """Stop whatever still runs (after a failure: SIGINT so the logs are finished, then
+        SIGKILL) and the relays."""
         for p in (self.server, self.emulator):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=5)
+                if p.poll() is None:
+                    p.send_signal(signal.SIGINT)  # the server kills on a second signal
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        p.wait(timeout=3)
             if p is not None and p.poll() is None:
                 p.kill()
                 with contextlib.suppress(subprocess.TimeoutExpired):
@@ -345,7 +364,8 @@ class Rig:
 
 @dataclass
 class HoverTimeline:
-    """Monotonic times (s) of the flight's phases, seen by the operator."""
+    """Monotonic times (s) of the flight's phases, seen by the operator. failure: why the
+    hover did not complete as flown (a watchdog's mode), or None."""
 
     takeoff: float
     hover: float
@@ -353,29 +373,40 @@ class HoverTimeline:
     landed: float
     cpu_hover: dict[str, float]
     status_hover_end: dict[str, Any]
+    failure: str | None = None
 
 
 def fly_hover(rig: Rig, seconds: float) -> HoverTimeline:
-    """arm, takeoff, hover `seconds`, land, disarm through the control port."""
+    """arm, takeoff, hover `seconds`, land, disarm through the control port. A watchdog that
+    ends the hover early is recorded in `failure` (the figures still cover the flight)."""
     rig.ctl("arm")
     t_takeoff = time.monotonic()
     rig.ctl("takeoff")
     _, t_hover = rig.wait_mode("HOVER", timeout=15.0, poll=0.05)
     cpu0 = rig.cpu_times()
     w0 = time.monotonic()
-    time.sleep(max(0.0, t_hover + seconds - time.monotonic()))
+    failure = None
+    while time.monotonic() < t_hover + seconds:
+        time.sleep(min(0.5, max(0.0, t_hover + seconds - time.monotonic())))
+        m = rig.mode()
+        if m != "HOVER":
+            st = rig.ctl("status")
+            failure = f"left HOVER: {st.get('mode')}, events {st.get('events')}"
+            break
     cpu1 = rig.cpu_times()
     w1 = time.monotonic()
     st = rig.ctl("status")
-    if str(st.get("mode")) != "HOVER":
-        raise RuntimeError(f"left HOVER during the hover: {st.get('mode')}, "
-                           f"events {st.get('events')}")
     t_end = time.monotonic()
-    rig.ctl("land")
-    _, t_landed = rig.wait_mode("LANDED", timeout=20.0, poll=0.05)
-    rig.ctl("disarm")
+    if failure is None:
+        rig.ctl("land")
+        _, t_landed = rig.wait_mode("LANDED", timeout=20.0, poll=0.05)
+        rig.ctl("disarm")
+    else:
+        with contextlib.suppress(ControlError, TimeoutError):
+            rig.wait_mode(("LANDED", "KILLED", "IDLE"), timeout=20.0, poll=0.05)
+        t_landed = time.monotonic()
     cpu = {k: (cpu1[k] - cpu0[k]) / (w1 - w0) for k in cpu1 if k in cpu0}
-    return HoverTimeline(t_takeoff, t_hover, t_end, t_landed, cpu, st)
+    return HoverTimeline(t_takeoff, t_hover, t_end, t_landed, cpu, st, failure)
 
 
 # --------------------------------------------------------------------------- analysis
@@ -440,6 +471,7 @@ def analyse(log: FlightLog, truth: dict[str, np.ndarray], summary: dict[str, Any
         "server_realtime": st.get("server", {}).get("realtime"),
         "emulator_send_late_p99_us": summary.get("send_lateness_us", {}).get("p99"),
         "crash": summary.get("crash"),
+        "failure": tl.failure,
     }
 
 
@@ -477,10 +509,14 @@ ROWS = (("tick lateness p50 / p99 / p99.9 / max (us)",
         ("mocap-to-DAC p50 / p99 (us)", "{mocap_to_dac_p50_us} / {mocap_to_dac_p99_us}",
          "p99 <= 1500"),
         ("position error RMS / max (cm)", "{rms_position_cm} / {max_position_cm}", ""),
-        ("CPU server / emulator (fraction of one core)", "{cpu_server} / {cpu_emulator}", ""))
+        ("CPU server / emulator (fraction of one core)", "{cpu_server} / {cpu_emulator}", ""),
+        ("flight", "{outcome}", "hover completed, no crash"))
 
 
 def format_table(r: dict[str, Any]) -> str:
+    r = dict(r)
+    r["outcome"] = "completed" if not r.get("failure") and not r.get("crash") else \
+        f"{r.get('failure') or ''} {'crash: ' + str(r['crash']) if r.get('crash') else ''}"
     lines = ["| figure | value | target |", "|---|---|---|"]
     for name, fmt, target in ROWS:
         lines.append(f"| {name} | {fmt.format(**r)} | {target} |")

@@ -60,7 +60,6 @@ from protocol.dac import (
 )
 from protocol.errors import DecodeError
 from robot_model.actuators import ActuatorBank, DacParams, load_actuators
-from robot_model.allocation import forces_to_wrench
 from robot_model.configio import ConfigError, Section, load_toml
 from robot_model.params import RobotParams, load_robot_params
 
@@ -215,6 +214,8 @@ class FlightCore:
         self._tube_status: TubeStatus | None = None
         self._mocap_lost_at: float | None = None
         self._outside_fence = False
+        self._f_max = [float(m.f_max) for m in bank.maps]
+        self._lx, self._ly = float(robot.arm_x), float(robot.arm_y)
 
     @property
     def u_applied(self) -> np.ndarray:
@@ -501,10 +502,18 @@ class FlightCore:
                          flags, now)
         self._seq += 1
         self.counters["dac_sent"] += 1
-        # what the actuators will produce, from the calibration, once the cycle has started
+        # what the actuators will produce, from the calibration, once the cycle has started:
+        # f2v^-1(f2v(f)) = f clamped to [0, f_max] (the allocator's unit forces), so the
+        # wrench follows from the standard allocation without inverting the maps again
         if mode in FLYING:
-            wrench = forces_to_wrench(self.bank.forces(amps), self.robot.arm_x,
-                                      self.robot.arm_y)
+            fs = self.alloc.forces.tolist()
+            fm = self._f_max
+            f0 = min(max(fs[0], 0.0), fm[0])
+            f1 = min(max(fs[1], 0.0), fm[1])
+            f2 = min(max(fs[2], 0.0), fm[2])
+            f3 = min(max(fs[3], 0.0), fm[3])
+            wrench = np.array((f0 + f1 + f2 + f3, self._lx * (-f0 + f1 + f2 - f3),
+                               self._ly * (-f0 - f1 + f2 + f3)))
         else:
             wrench = np.zeros(3)
         t_act = self.phase.cycle_time(k) + self.cfg.actuation_delay

@@ -62,7 +62,7 @@ ET = slice(12, 15)
 COUNTER_KEYS = (
     "queued", "accepted", "gated", "stale", "duplicate", "out_of_order", "invalid",
     "implausible", "future", "queue_full", "init", "reinit_gated", "reinit_lost",
-    "diverged", "coast_lost",
+    "diverged", "coast_lost", "inflated",
 )
 
 
@@ -76,7 +76,11 @@ class UkfConfig:
     second: position m^2, attitude MRP^2, velocity (m/s)^2, angular velocity (rad/s)^2,
     tau_ext (N m)^2. r_position_std (m), r_attitude_std (rad): measurement noise.
     init_*: initial standard deviations (m, rad, m/s, rad/s, N m). nis_threshold: gate on the
-    6-dof NIS. max_consecutive_gated: re-initialize after that many. max_coast_s (s),
+    6-dof NIS. inflate_after: after that many gated poses in a row, the attitude, velocity
+    rate and tau_ext variances are widened by inflate_*_std (rad, m/s, rad/s, N m) and the
+    pose retried,
+    so a sudden unmodelled motion (a tether snag, a 1000 deg/s tumble) is followed instead
+    of gated. max_consecutive_gated: re-initialize after that many. max_coast_s (s),
     warmup_updates, max_position_std (m): health. max_abs_position (m), quat_norm_tol,
     max_future_s (s), max_queue: plausibility. ground_contact, ground_z (m),
     ground_margin (m): ground support in the model.
@@ -101,6 +105,11 @@ class UkfConfig:
     init_tau_ext_std: float = 5.0e-6
     nis_threshold: float = 22.46
     max_consecutive_gated: int = 20
+    inflate_after: int = 2
+    inflate_attitude_std: float = 0.05
+    inflate_velocity_std: float = 0.3
+    inflate_angular_velocity_std: float = 15.0
+    inflate_tau_ext_std: float = 1.0e-5
     max_coast_s: float = 0.3
     warmup_updates: int = 10
     max_position_std: float = 0.5
@@ -141,7 +150,9 @@ def ukf_config_from_table(sec: Section) -> UkfConfig:
     ini.unknown_keys(["position_std_m", "attitude_std_rad", "velocity_std_ms",
                       "angular_velocity_std_rads", "tau_ext_std_nm"])
     ga = sec.sub("gate")
-    ga.unknown_keys(["nis_threshold", "max_consecutive_gated"])
+    ga.unknown_keys(["nis_threshold", "max_consecutive_gated", "inflate_after",
+                     "inflate_attitude_std_rad", "inflate_velocity_std_ms",
+                     "inflate_angular_velocity_std_rads", "inflate_tau_ext_std_nm"])
     he = sec.sub("health")
     he.unknown_keys(["max_coast_s", "warmup_updates", "max_position_std_m"])
     pl = sec.sub("plausibility")
@@ -168,6 +179,12 @@ def ukf_config_from_table(sec: Section) -> UkfConfig:
         init_tau_ext_std=_pos(ini, "tau_ext_std_nm"),
         nis_threshold=_pos(ga, "nis_threshold"),
         max_consecutive_gated=ga.int("max_consecutive_gated", lo=1),
+        inflate_after=ga.int("inflate_after", 2, lo=1),
+        inflate_attitude_std=ga.float("inflate_attitude_std_rad", 0.05, lo=0.0),
+        inflate_velocity_std=ga.float("inflate_velocity_std_ms", 0.3, lo=0.0),
+        inflate_angular_velocity_std=ga.float("inflate_angular_velocity_std_rads", 15.0,
+                                              lo=0.0),
+        inflate_tau_ext_std=ga.float("inflate_tau_ext_std_nm", 1.0e-5, lo=0.0),
         max_coast_s=_pos(he, "max_coast_s"),
         warmup_updates=he.int("warmup_updates", lo=0),
         max_position_std=_pos(he, "max_position_std_m"),
@@ -719,12 +736,31 @@ class Ukf:
         else:
             self._reject("gated")
             self._consecutive_gated += 1
-            if self._consecutive_gated >= self.cfg.max_consecutive_gated:
+            if self._consecutive_gated >= self.cfg.inflate_after:
+                self._inflate()
+                res = self.update(m.p, m.q)
+                if res.accepted:
+                    self.counters["inflated"] += 1
+                    self.counters["accepted"] += 1
+                    self._last_update_t = m.t
+                    self._updates_since_init += 1
+                    self._consecutive_gated = 0
+            if 0 < self._consecutive_gated >= self.cfg.max_consecutive_gated:
                 self.counters["reinit_gated"] += 1
                 self.set_state(m.t, m.p, m.q, np.zeros(3), np.zeros(3), np.zeros(3))
         if not self._sane():
             self.counters["diverged"] += 1
             self.set_state(m.t, m.p, m.q, np.zeros(3), np.zeros(3), np.zeros(3))
+
+    def _inflate(self) -> None:
+        """Widen the attitude, velocity, rate and tau_ext variances (the model lost the motion)."""
+        cfg = self.cfg
+        d = np.zeros(N_ERR)
+        d[EE] = (cfg.inflate_attitude_std / 4.0) ** 2  # MRP ~ angle / 4
+        d[EV] = cfg.inflate_velocity_std**2
+        d[EW] = cfg.inflate_angular_velocity_std**2
+        d[ET] = cfg.inflate_tau_ext_std**2
+        self.P[np.diag_indices(N_ERR)] += d
 
     def _sane(self) -> bool:
         """Finite mean and covariance, non-negative variances, position std in bounds."""

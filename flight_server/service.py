@@ -155,7 +155,11 @@ class FlightService:
         self.wall = wall
         self.scheduler = Scheduler(cfg.scheduler, self._on_tick, self._slack, clock=clock,
                                    pre_tick=self._pre_tick)
-        self._inputs: list[Callable[[float], None]] = []
+        self._inputs: list[Callable[[float, int], None]] = []
+        events = getattr(core, "events", None)  # FlightCore's transition list, if any
+        self._core_events: list[dict[str, Any]] | None = \
+            events if isinstance(events, list) else None
+        self._n_core_events = 0
         self.compute = RingStats(cfg.scheduler.stats_window)
         self.control = ControlPort(cfg.control, self.handle_request, lambda d, a: None)
         self.control_server: ControlServer | None = None
@@ -214,27 +218,27 @@ class FlightService:
 
     # -- I/O callbacks -----------------------------------------------------------------------
     def _reader(self, sock: socket.socket, deliver: Callable[[bytes, float], None],
-                counter: str) -> Callable[[float], None]:
-        """A function that reads the queued datagrams (at most 64, none once the clock
-        passes `until` unless `force`: then one at least) and hands each to `deliver` with its arrival time: the kernel
-        receive time when the socket has SO_TIMESTAMPNS (the true arrival, whenever the
-        loop gets to it), else the time of the read."""
+                counter: str) -> Callable[[float, int], None]:
+        """A function that reads the queued datagrams (at most 64; after `min_reads` of
+        them, none once the clock passes `until`) and hands each to `deliver` with its
+        arrival time: the kernel receive time when the socket has SO_TIMESTAMPNS (the true
+        arrival, whenever the loop gets to it), else the time of the read."""
         clock = self.clock
         counters = self.counters
         kernel = self._kernel_stamps and sock in self._stamped
         anc = socket.CMSG_SPACE(_TIMESPEC.size)
         unpack = _TIMESPEC.unpack_from
 
-        def readable(until: float = math.inf, force: bool = False) -> None:
+        def readable(until: float = math.inf, min_reads: int = 0) -> None:
             for i in range(64):
-                if clock() >= until and not (force and i == 0):
+                if i >= min_reads and clock() >= until:
                     return
                 try:
                     if kernel:
                         data, cmsgs, _flags, _addr = sock.recvmsg(65535, anc)
                     else:
                         data = sock.recv(65535)
-                        cmsgs = ()
+                        cmsgs = []
                 except (BlockingIOError, InterruptedError):
                     return
                 except OSError:
@@ -269,16 +273,19 @@ class FlightService:
         self._rt_offset = best[1]
 
     def _pre_tick(self, deadline: float) -> None:
-        """In the spin before a tick: read mocap and sync until shortly before it."""
+        """In the spin before a tick: read mocap and sync until shortly before it. A tick
+        that is already late (a stall) reads everything queued first: the watchdogs must
+        judge the stream by its kernel stamps, not by how long the process was away."""
         until = deadline - INPUT_GUARD
+        late = self.clock() >= until
         for read in self._inputs:
-            read(until)
+            read(until, 64 if late else 0)
 
     def _read_inputs_in_slack(self, until: float) -> None:
         """After a tick: read what arrived during it, one datagram per stream at least
         (progress when every tick overruns), more while time is left before `until`."""
         for read in self._inputs:
-            read(until, True)
+            read(until, 1)
 
     def _on_tick(self, now: float) -> None:
         out = self.core.tick(now)
@@ -305,6 +312,22 @@ class FlightService:
                 fl.log_tick(now, row)
             if self.live is not None:
                 self.live.publish(now, row)
+        evs = self._core_events
+        if evs is not None and len(evs) < self._n_core_events:  # the core trimmed its list
+            self._n_core_events = len(evs)
+        if evs is not None and len(evs) > self._n_core_events:
+            # every transition, also those entered and left within one tick
+            # (e.g. MOCAP_LOST -> RECOVERY, already upright -> LANDING)
+            for e in evs[self._n_core_events:]:
+                if e.get("from") == e.get("to"):
+                    continue
+                m = mode_name(e.get("to", ""))
+                if fl is not None:
+                    fl.log_event(float(e.get("t", now)), "mode", previous=self._mode or None,
+                                 mode=m, state=str(e.get("to")), event=e.get("event"),
+                                 why=e.get("why") or None)
+                self._mode = m
+            self._n_core_events = len(evs)
         mode = rec.get("mode")
         if mode is not None:
             m = mode_name(mode)
@@ -423,6 +446,17 @@ class FlightService:
             if not self.live.start():
                 self.live = None
 
+    def _warm_up(self) -> None:
+        """First-call costs (status assembly, log channels and schemas, chunk set-up) are
+        paid here, before the first tick, instead of in the slack of the first ticks."""
+        now = self.clock()
+        st = self.status(now)
+        if self.flightlog is not None:
+            self.flightlog.log_status(now, st)
+            self.flightlog.pump()
+            self.flightlog.flush(now)
+        self._next_status_log = now + self.cfg.status_log_interval
+
     def _drain(self, sock: socket.socket) -> Callable[[], None]:
         """The DAC command socket only sends; drain ICMP errors / stray datagrams."""
 
@@ -468,6 +502,7 @@ class FlightService:
         self._started = self.clock()
         if self.flightlog is not None:
             self.flightlog.log_event(self._started, "start", config=str(self.cfg.config_path))
+        self._warm_up()
         log.info("flight server: mocap %s, DAC %s -> %s, control %s:%d", _addr(self.cfg.mocap),
                  _addr(self.cfg.dac_sync), _addr(self.cfg.dac_command),
                  *self.cfg.control.bind)

@@ -1,5 +1,6 @@
 """`plant-emulator --config configs/emulator.toml --scenario NAME [--summary PATH]
-[--truth PATH] [--seed N] [--duration S]`: the simulated rig in real time on UDP."""
+[--truth PATH] [--seed N] [--duration S] [--start-position X Y Z] [--start-state TRUTH.mcap]
+[--control HOST:PORT]`: the simulated rig in real time on UDP."""
 
 from __future__ import annotations
 
@@ -12,14 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from plant_emulator.config import load_emulator_config
+from plant_emulator.config import load_emulator_config, parse_endpoint
 from plant_emulator.core import PlantCore
 from plant_emulator.scenario import load_scenario
 from plant_emulator.shell import EmulatorShell
-from plant_emulator.truth import TruthWriter
+from plant_emulator.truth import TruthWriter, read_truth
 from robot_model.actuators import load_actuators
 from robot_model.configio import ConfigError
 from robot_model.params import load_robot_params
+from robot_model.state import make_state
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +33,29 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--truth", type=Path, help="write the ground-truth MCAP log here")
     ap.add_argument("--seed", type=int, help="RNG seed (default: [emulator].seed)")
     ap.add_argument("--duration", type=float, help="stop after this many seconds")
+    ap.add_argument("--start-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                    help="initial position (m, world); Z = 0 rests on the floor")
+    ap.add_argument("--start-state", type=Path, metavar="TRUTH",
+                    help="resume the robot from the last sample of this truth log (a "
+                    "restarted emulator); the DAC cycle counter starts again from its epoch")
+    ap.add_argument("--control", metavar="HOST:PORT",
+                    help="UDP fault-control socket (JSON: fire / inject / restart)")
     return ap
+
+
+def start_state(args: argparse.Namespace) -> np.ndarray | None:
+    """The initial state (13,) from --start-state and/or --start-position, None if neither."""
+    x: np.ndarray | None = None
+    if args.start_state is not None:
+        tr = read_truth(args.start_state)
+        if tr["t"].size == 0:
+            raise ConfigError(f"--start-state {args.start_state}: no truth samples")
+        x = np.concatenate([tr["p"][-1], tr["v"][-1], tr["q"][-1], tr["omega"][-1]])
+    if args.start_position is not None:
+        if x is None:
+            x = make_state()
+        x[0:3] = args.start_position
+    return x
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +65,9 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario, cfg.scenarios)
         robot = load_robot_params(cfg.robot)
         bank, dac = load_actuators(cfg.actuators)
-    except ConfigError as exc:
+        x0 = start_state(args)
+        control = None if args.control is None else parse_endpoint(args.control, "--control")
+    except (ConfigError, OSError) as exc:
         print(f"plant-emulator: {exc}", file=sys.stderr)
         return 2
     seed = cfg.shell.seed if args.seed is None else args.seed
@@ -52,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:  # pragma: no cover - non-Linux fallback
         pass
     t0 = time.monotonic()
-    core = PlantCore(robot, bank, dac, scenario, np.random.default_rng(seed), t0=t0)
+    core = PlantCore(robot, bank, dac, scenario, np.random.default_rng(seed), x0=x0, t0=t0)
     truth = None
     if args.truth is not None:
         truth = TruthWriter(args.truth, cfg.shell.truth_chunk_bytes,
@@ -62,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         shell = EmulatorShell(core, cfg.shell, cfg.mocap, cfg.dac_command, cfg.dac_sync,
                               truth, args.summary,
                               {"seed": seed, "truth": None if args.truth is None
-                               else str(args.truth)})
+                               else str(args.truth)}, control)
     except OSError as exc:
         print(f"plant-emulator: cannot bind {cfg.dac_command}: {exc}", file=sys.stderr)
         return 1

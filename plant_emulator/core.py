@@ -38,15 +38,15 @@ from plant_emulator.aero import AeroModel
 from plant_emulator.amplifier import AmplifierChain
 from plant_emulator.dac import DacModel
 from plant_emulator.disturbance import DisturbanceProcess
-from plant_emulator.faults import MOCAP_KINDS, Fault, FaultSchedule
 from plant_emulator.fastdyn import ScalarDynamics
+from plant_emulator.faults import MOCAP_KINDS, Fault, FaultSchedule
 from plant_emulator.ripple import RippleModel
 from plant_emulator.scenario import Scenario
 from plant_emulator.tether import TetherModel
 from plant_emulator.vicon import ViconModel
 from protocol.dac import FLAG_ENABLE, FLAG_KILL, decode_dac_command, encode_dac_sync
-from protocol.vicon import ViconObject
 from protocol.errors import DecodeError
+from protocol.vicon import ViconObject
 from robot_model.actuators import ActuatorBank, DacParams
 from robot_model.allocation import standard_map
 from robot_model.attitude import quat_exp, quat_mul
@@ -141,7 +141,6 @@ class PlantCore:
         self._last_mocap_depart = -math.inf
         self.restarts: list[dict[str, object]] = []
         self._actions: list[tuple[float, int, str, Fault]] = []
-        self._started([a for ws in self.faults.windows.values() for a in ws])
         self.thrust_factor = 1.0
         self._scale = [1.0, 1.0, 1.0, 1.0]
         self._uniform = True
@@ -181,6 +180,7 @@ class PlantCore:
         self.touchdowns = 0
         self._n_trips = 0
         self._vicon_frame_start = scenario.vicon.frame_start
+        self._started([a for ws in self.faults.windows.values() for a in ws])
 
     # ---------------------------------------------------------------- properties
     @property

@@ -27,6 +27,7 @@ import numpy as np
 
 from plant_emulator.config import ShellConfig
 from plant_emulator.core import MocapDelivery, PlantCore
+from plant_emulator.faults import Fault, fault_from_dict
 from plant_emulator.truth import TruthWriter
 
 _CLOCK_MONOTONIC = 1
@@ -97,7 +98,8 @@ class EmulatorShell:
     def __init__(self, core: PlantCore, cfg: ShellConfig, mocap: tuple[str, int],
                  dac_command: tuple[str, int], dac_sync: tuple[str, int],
                  truth: TruthWriter | None = None, summary_path: Path | None = None,
-                 extra_summary: dict[str, Any] | None = None) -> None:
+                 extra_summary: dict[str, Any] | None = None,
+                 control: tuple[str, int] | None = None) -> None:
         self.core = core
         self.cfg = cfg
         self.mocap_addr = mocap
@@ -120,6 +122,59 @@ class EmulatorShell:
         except (OSError, AttributeError):
             self.timer = None
         self._wake: asyncio.Future[None] | None = None
+        self.ctl_sock: socket.socket | None = None
+        if control is not None:
+            self.ctl_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.ctl_sock.bind(control)
+            self.ctl_sock.setblocking(False)
+        self.control_requests = 0
+
+    def restart_now(self) -> None:
+        """SIGHUP: the emulator restarts in place at once (plant_emulator.faults,
+        emulator_restart with no downtime): DAC cycle counter from 0, robot state kept."""
+        self.core.inject(Fault("emulator_restart", name="sighup"), time.monotonic())
+
+    def handle_control(self, data: bytes, now: float) -> dict[str, Any]:
+        """One fault-control request (JSON object), answered with a JSON object:
+        {"fire": NAME} fires the scenario's manual faults called NAME ("" = all);
+        {"inject": {fault table as in a scenario}} starts a fault at now + at;
+        {"restart": DOWNTIME_S} is an emulator_restart with that downtime."""
+        self.control_requests += 1
+        try:
+            req = json.loads(data)
+            if not isinstance(req, dict):
+                raise ValueError("expected a JSON object")
+            if "fire" in req:
+                n = self.core.fire(str(req["fire"]), now)
+                return {"ok": True, "fired": n, "t": now}
+            if "inject" in req:
+                f = fault_from_dict(dict(req["inject"]), "control.inject")
+                self.core.inject(f, now)
+                return {"ok": True, "injected": f.name, "t": now}
+            if "restart" in req:
+                self.core.inject(Fault("emulator_restart", duration=float(req["restart"]),
+                                       name="control"), now)
+                return {"ok": True, "restart": float(req["restart"]), "t": now}
+            raise ValueError("expected one of fire, inject, restart")
+        except Exception as exc:  # a bad request is answered, never raised
+            return {"ok": False, "error": str(exc)}
+
+    def _on_control(self) -> None:
+        sock = self.ctl_sock
+        assert sock is not None
+        while True:
+            try:
+                data, addr = sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            now = time.monotonic()
+            reply = self.handle_control(data, now)
+            try:
+                sock.sendto(json.dumps(reply).encode(), addr)
+            except OSError:
+                pass
 
     def stop(self) -> None:
         self._stop = True
@@ -186,6 +241,12 @@ class EmulatorShell:
                 loop.add_signal_handler(sig, self.stop)
             except (NotImplementedError, RuntimeError):
                 pass
+        try:
+            loop.add_signal_handler(signal.SIGHUP, self.restart_now)
+        except (NotImplementedError, RuntimeError, AttributeError):
+            pass
+        if self.ctl_sock is not None:
+            loop.add_reader(self.ctl_sock.fileno(), self._on_control)
         if self.cfg.gc_freeze:
             gc.collect()
             gc.freeze()
@@ -236,6 +297,8 @@ class EmulatorShell:
                     break
         finally:
             loop.remove_reader(self.in_sock.fileno())
+            if self.ctl_sock is not None:
+                loop.remove_reader(self.ctl_sock.fileno())
             if self.timer is not None:
                 loop.remove_reader(self.timer.fd)
         wall = time.monotonic() - wall0
@@ -262,6 +325,7 @@ class EmulatorShell:
         s["send_lateness_us"] = _percentiles_us(self.lateness)
         s["wakeups"] = self.stats.wakeups
         s["truth_samples"] = 0 if self.truth is None else self.truth.samples
+        s["control_requests"] = self.control_requests
         return s
 
     def close(self) -> None:
@@ -271,6 +335,8 @@ class EmulatorShell:
             self.truth.close()
         self.in_sock.close()
         self.out_sock.close()
+        if self.ctl_sock is not None:
+            self.ctl_sock.close()
         if self.timer is not None:
             self.timer.close()
             self.timer = None

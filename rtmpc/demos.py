@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from robot_model.params import RobotParams
 from robot_model.state import NU, NX
 from rtmpc.nmpc import Nmpc, NmpcSolution
 from rtmpc.sensitivity import KktSensitivity, SensitivityError
+
+if TYPE_CHECKING:
+    from plant_emulator.core import CrashInfo, PlantCore
 
 CONTROL_DT = 0.005  # s, the paper's control / simulation step
 
@@ -237,7 +240,7 @@ class EmulatorPlant:
         self.params = params
         self.scenario = load_scenario(scenario)
         self.bank, self.dac = load_actuators(actuators or DEFAULT_ACTUATORS_TOML)
-        self.core: object | None = None
+        self.core: PlantCore | None = None
         self.t = 0.0
         self.seq = 0
         self.last_amplitudes = np.zeros(4)
@@ -247,9 +250,9 @@ class EmulatorPlant:
         return self.seq
 
     @property
-    def crash(self) -> object | None:
-        """The emulator core's crash record (plant_emulator.core.CrashInfo) or None."""
-        return getattr(self.core, "crash", None)
+    def crash(self) -> CrashInfo | None:
+        """The emulator core's crash record or None."""
+        return None if self.core is None else self.core.crash
 
     def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         from flight_server.amplitudes import AmplitudeAllocator
@@ -264,11 +267,10 @@ class EmulatorPlant:
         return np.asarray(self.core.x, dtype=float).copy()
 
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:
-        from plant_emulator.core import PlantCore
         from protocol.dac import FLAG_ENABLE, DacCommand, encode_dac_command
 
         core = self.core
-        if not isinstance(core, PlantCore):
+        if core is None:
             raise RuntimeError("EmulatorPlant.step before reset")
         amps = self._alloc(np.asarray(u, dtype=float))
         self.last_amplitudes = np.array(amps, dtype=float)

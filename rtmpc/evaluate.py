@@ -118,7 +118,7 @@ def _install(core: FlightCore, make: Callable[[FlightCore], Any] | None, tube: b
         ok, res = orig(cmd, args, now)
         if ok and cmd == "fly" and core.modes.mode is Mode.TRACKING:
             if make is not None:
-                core.flight.policy = make(core)  # type: ignore[assignment]
+                core.flight.policy = make(core)
             if not tube:
                 core.flight.tube = None
         return ok, res
@@ -159,8 +159,14 @@ def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
                        core.counters["tube_exits"], core.counters["fallback_engaged"] > 0)
     try:
         m = flight_metrics(rec, ref)
-    except ValueError:
-        m = {"success": False, "rms_position_cm": float("nan"), "crash": crash}
+    except ValueError:  # the flight ended before the maneuver segment (a crash)
+        nan = float("nan")
+        m = {"success": False, "rms_lateral_cm": nan, "rms_altitude_cm": nan,
+             "rms_position_cm": nan, "max_speed_cms": nan, "mean_speed_cms": nan,
+             "max_accel_ms2": nan, "max_body_angle_deg": nan, "max_angular_speed_dps": nan,
+             "tube_exits": rec.tube_exits, "fallback_engaged": rec.fallback_engaged,
+             "tick_late_p99_us": None, "dac_missed": None, "flips_completed": 0,
+             "crash": crash or "no maneuver flown"}
     return Flight(ref.name, seed, scenario, m, res, ts)
 
 

@@ -95,7 +95,7 @@ def run_lockstep(core: FlightCore, plant: PlantCore, steps: Sequence[Step], dura
     the plant reaches the server only if it returns True (tests cut the mocap feed).
     """
     pending = sorted(steps, key=lambda s: s.t)
-    n = int(round(duration / tick))
+    n = round(duration / tick)
     ts = np.empty(n + 1)
     xs = np.empty((n + 1, 13))
     rows: list[dict[str, Any]] = []

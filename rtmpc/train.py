@@ -116,7 +116,8 @@ def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed
                                  sensitivity=sens, duration=duration,
                                  progress=lambda _k: bar.update(1))
     d = run_dir(runs, "expert", ref.name, digest, seed)
-    np.savez_compressed(d / "demo.npz", **demo.arrays(), ref_t=ref.t, ref_x=ref.x, ref_u=ref.u)
+    arrays: dict[str, Any] = {**demo.arrays(), "ref_t": ref.t, "ref_x": ref.x, "ref_u": ref.u}
+    np.savez_compressed(d / "demo.npz", **arrays)
     summary = {"trajectory": ref.name, "seed": seed, "config_hash": digest, **opts,
                **demo_summary(demo, ref)}
     (d / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -154,7 +155,7 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
                     disable=not progress)
 
     own = executor is None
-    ex = get_executor(None) if own else executor
+    ex: Executor = get_executor(None) if executor is None else executor
     try:
         res = build_tube(load_nmpc_config(), tcfg, params, ref, ex, sets=sets,
                          nominal=nominal, duration=duration,
@@ -270,8 +271,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                      "rms_position_cm": m["rms_position_cm"],
                      "tube_exits": m["tube_exits"],
                      "rollout_rms_position_cm": roll.get("rms_position_cm")})
-        log(f"candidate {i}: success {m['success']}, rms {m['rms_position_cm']:.3f} cm, "
-            f"tube exits {m['tube_exits']:.1f} ({solves[i]} expert solves)")
+        log(f"candidate {i}: success {m['success']}, rms {m['rms_position_cm']} cm, "
+            f"tube exits {m['tube_exits']} ({solves[i]} expert solves)")
     best = min(range(len(rows)), key=lambda i: score(rows[i]))
     t1 = lap("selection", t1)
     path = policy_file(out, ref.name, hidden)

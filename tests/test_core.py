@@ -8,6 +8,7 @@ lockstep with the emulator core (nominal scenario), with the feed cut by the har
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import replace
@@ -19,12 +20,24 @@ import pytest
 from flight_server.core import FlightCore, build_core
 from flight_server.modes import Mode
 from plant_emulator.core import MocapDelivery, SyncDelivery
-from protocol.dac import FLAG_ENABLE, FLAG_KILL, FLAG_LAND, DacSync, decode_dac_command, \
-    encode_dac_sync
+from protocol.dac import (
+    FLAG_ENABLE,
+    FLAG_KILL,
+    FLAG_LAND,
+    DacSync,
+    decode_dac_command,
+    encode_dac_sync,
+)
 from protocol.vicon import ViconObject, ViconPacket, encode_vicon
 from robot_model.allocation import forces_to_wrench
-from rtmpc.lockstep import DEFAULT_CONFIG, LockstepResult, Step, make_pair, run_lockstep, \
-    synthetic_policy
+from rtmpc.lockstep import (
+    DEFAULT_CONFIG,
+    LockstepResult,
+    Step,
+    make_pair,
+    run_lockstep,
+    synthetic_policy,
+)
 
 PERIOD = 1.0 / 330.0
 
@@ -50,7 +63,7 @@ class Rig:
         return self.k * 1e-3
 
     def run(self, seconds: float, each: Any = None) -> None:
-        for _ in range(int(round(seconds * 1000))):
+        for _ in range(round(seconds * 1000)):
             now = self.now
             # each datagram stamped at its arrival (between ticks), as the service does
             while (t_in := self.frame * 0.0025 - 17.5) <= now:  # frame 7000 arrives at t = 0
@@ -170,7 +183,7 @@ def test_every_operator_command_through_the_core(rig: Rig) -> None:
     assert ok and res == {"mode": "IDLE", "from": "KILLED"}
     assert r.core.counters["refused"] == 6 + 6
     kinds = [e["event"] for e in r.core.events]
-    assert kinds.count("arm") == 4 and kinds[-1] == "reset"
+    assert kinds.count("arm") == 3 and kinds.count("kill") == 2 and kinds[-1] == "reset"
 
 
 def test_fly_checks_name_controller_policy_and_start_tolerance(rig: Rig) -> None:
@@ -251,7 +264,7 @@ def test_dac_flags_and_amplitudes_per_mode(rig: Rig) -> None:
     cmds = [decode_dac_command(o.dac) for o in r.outputs if o.dac is not None]
     seqs = [x.seq for x in cmds]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
-    assert all(b.cycle >= a.cycle for a, b in zip(cmds, cmds[1:], strict=False))
+    assert all(b.cycle >= a.cycle for a, b in itertools.pairwise(cmds))
 
 
 def test_the_ukf_is_told_the_wrench_of_the_cycle_acting_now(rig: Rig) -> None:
@@ -281,7 +294,8 @@ def test_the_ukf_is_told_the_wrench_of_the_cycle_acting_now(rig: Rig) -> None:
         if due:
             k = max(due, key=lambda k: act[k])
             core_next = _peek_applied(core, nxt)
-            assert np.allclose(core_next, sent[k], rtol=1e-12, atol=0.0)
+            # equal up to the round-off of inverting the f2v map (~1e-16 N per module)
+            assert np.allclose(core_next, sent[k], rtol=1e-9, atol=1e-15)
             checks += 1
 
     r.run(0.1, each)
@@ -381,7 +395,7 @@ def test_tube_exit_engages_the_fallback_which_lands() -> None:
     assert exit_ev[3].startswith("outside the tube: ") and "p" in exit_ev[3]
     # the reference had moved out of the 1 cm tube, for more than exit_after_s
     t_traj = exit_ev[0] - 0.8
-    k = int(round(t_traj / ref.dt))
+    k = round(t_traj / ref.dt)
     assert float(np.max(np.abs(ref.x[k, 0:3] - ref.x[0, 0:3]))) > 0.01
     assert res.core.counters["tube_exits"] == 1 and res.core.counters["fallback_engaged"] == 1
     inside = res.column("tube_inside")

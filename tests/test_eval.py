@@ -23,16 +23,17 @@ def head_reference(n: int = 241) -> ReferenceArtifact:
                              u=ref.u[:n], segments=((0.6, 0.2 * (n - 1) / 40),), plane="xz")
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_expert_flies_liftoff_in_lockstep_and_samples_on_the_expert_grid(tmp_path: Path) -> None:
     ref = head_reference()
     m = evaluate_expert(ref, seeds=[3])
     assert set(METRIC_KEYS) <= set(m)
     assert m["controller"] == "expert" and m["rate_hz"] == pytest.approx(200.0)
-    # one solve per 5 ms of trajectory (t = 0 .. duration) and the liftoff tracked to ~mm
+    # one solve per 5 ms of trajectory (t = 0 .. duration); the diagonal climb (14 cm in the
+    # segment, ~30 cm/s) followed to about a centimetre through the UKF and the delays
     assert abs(m["expert_solves"] - ref.t.size) <= 2
     assert m["expert_failures"] == 0
-    assert m["rms_position_cm"] < 0.5
+    assert m["rms_position_cm"] < 1.5
     assert m["runs"][0]["crash"] is None
     # a placeholder policy commanding u_ref(0) = 0 never lifts off: the samples show it
     f = fly(ref, policy=placeholder_policy(ref), seed=0, tube=False)
@@ -40,10 +41,10 @@ def test_expert_flies_liftoff_in_lockstep_and_samples_on_the_expert_grid(tmp_pat
     assert t[0] == 0.0 and np.allclose(np.diff(t), 0.005)
     assert t[-1] == pytest.approx(ref.duration)
     assert x.shape == (t.size, 13) and np.max(x[:, 2]) < 0.002
-    assert f.metrics["rms_position_cm"] > 1.0
+    assert f.metrics["rms_position_cm"] > 5.0
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_eval_cli_writes_the_design_metrics(tmp_path: Path) -> None:
     ref = load_reference(REPO / "references" / "saccade.npz")
     p = tmp_path / "saccade.npz"

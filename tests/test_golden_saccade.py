@@ -90,7 +90,7 @@ def test_planner_reproduces_the_shipped_saccade(golden: dict[str, Any]) -> None:
     assert reference_hash(shipped) == golden["reference_sha256"]
     s, g = reference_summary(planned), golden["reference"]
     assert s["samples"] == g["samples"] and s["plane"] == g["plane"]
-    assert s["segments"] == pytest.approx(g["segments"], rel=1e-12)
+    np.testing.assert_allclose(s["segments"], g["segments"], rtol=1e-12)
     for k in ("duration", "peak_speed", "lateral_span", "max_height", "thrust_max",
               "tau_y_absmax"):
         assert s[k] == pytest.approx(g[k], rel=1e-9), k

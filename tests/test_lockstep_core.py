@@ -221,7 +221,7 @@ def test_baseline_flies_the_saccade_and_lands_at_its_start() -> None:
     ref = res.core.references["saccade"]
     tr = _mask(res, "TRACKING(saccade)")
     t0 = float(res.t[np.flatnonzero(tr)[0]])
-    x_ref = np.array([ref.x[min(int(round((t - t0) / ref.dt)), len(ref.t) - 1), 0:3]
+    x_ref = np.array([ref.x[min(round((t - t0) / ref.dt), len(ref.t) - 1), 0:3]
                       for t in res.t[tr]])
     err = np.linalg.norm(res.x[tr, 0:3] - x_ref, axis=1)
     span = float(np.ptp(ref.x[:, 0])) + float(np.ptp(ref.x[:, 2]))
@@ -249,3 +249,30 @@ def test_hover_is_stable_at_lower_feedback_rates(rate: int) -> None:
     assert res.plant.crash is None
     assert float(np.sqrt(np.mean(err ** 2))) < 0.01
     assert err.max() < 0.02
+
+
+# ------------------------------------------------------------------ unmodelled motion
+def test_estimator_follows_a_sudden_large_torque_instead_of_gating_it() -> None:
+    """A torque step of ~21% of the hover authority (a tether snag): the UKF gates the first
+    poses, widens its covariance and follows; the hover survives within a few cm."""
+    t_inj = 2.5
+    step = np.array([2.5e-5, -1.75e-5, 0.0])
+
+    def inject(now: float, core: object, plant: PlantCore) -> None:
+        if now >= t_inj:
+            d = plant.disturbance
+            d.t_sigma = np.zeros(3)
+            d.t_max = np.full(3, 1.0)
+            d.tau_ext = step.copy()
+
+    res = _fly([Step(0.5, "arm"), Step(0.6, "takeoff")], t_inj + 2.0, on_tick=inject)
+    after = res.t > t_inj
+    dev = float(np.max(np.linalg.norm(res.x[after, 0:3] - HOLD, axis=1)))
+    te = res.column("est_tau_ext")[-1]
+    c = res.core.ukf.counters
+    print(f"torque step {step}: max deviation {100 * dev:.2f} cm, tau_ext {te}, counters "
+          f"gated={c['gated']} inflated={c['inflated']} reinit={c['reinit_gated']}")
+    assert res.plant.crash is None and str(res.core.modes.state) == "HOVER"
+    assert dev < 0.03
+    assert c["reinit_gated"] == 0
+    assert np.linalg.norm(te - step) < 0.2 * np.linalg.norm(step)

@@ -105,6 +105,9 @@ def test_tiny_multipliers_are_not_active(setup) -> None:
         strict(sol)
 
 
+H_DEMO = 1e-6
+
+
 def _active_rows(m: Nmpc, U: np.ndarray) -> frozenset[tuple[int, int]]:
     """(node, row) of the input constraints that hold with equality in a plan U (N, 3)."""
     G, h = m.problem.G, m.problem.h
@@ -114,7 +117,13 @@ def _active_rows(m: Nmpc, U: np.ndarray) -> frozenset[tuple[int, int]]:
 
 def test_k_along_a_demonstration_matches_finite_differences(setup) -> None:
     """K recorded by run_demonstration at sampled steps of a lateral move, against central
-    differences of cold re-solves at the same time, where the active set does not change."""
+    differences of cold re-solves at the same time, where the active set does not change.
+
+    The move lies in the xz-plane, so omega_x = 0 and the drag term c omega_x |omega_x| is only
+    C1 there: u0 has a kink in its second derivative and a central difference carries an O(H)
+    (not O(H^2)) error in the tau_x row (2e-6 relative at H = 1e-5, 2e-7 at 1e-6, measured).
+    Hence the smaller step here; the other rows then agree to ~3e-11 (solver noise is not
+    visible at tol 1e-11)."""
     from rtmpc.demos import ModelPlant, run_demonstration
     from rtmpc.nmpc import lateral_move_reference
 
@@ -138,13 +147,13 @@ def test_k_along_a_demonstration_matches_finite_differences(setup) -> None:
             cols = []
             for sgn in (1.0, -1.0):
                 xp = x.copy()
-                xp[j] += sgn * H
+                xp[j] += sgn * H_DEMO
                 m.reset()
                 sol = m.solve(xp, t, ref)
                 assert sol.stats.success
                 same &= _active_rows(m, sol.U) == active
                 cols.append(sol.u0)
-            kfd[:, j] = (cols[0] - cols[1]) / (2 * H)
+            kfd[:, j] = (cols[0] - cols[1]) / (2 * H_DEMO)
         if not same:
             continue
         scale = np.abs(kfd).max(axis=1, keepdims=True)

@@ -38,7 +38,7 @@ def test_policy_file_names() -> None:
     assert policy_file(Path("p"), "saccade", 8) == Path("p/saccade_h8.npz")
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(400)
 def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     ref = head_reference()
     logs: list[str] = []

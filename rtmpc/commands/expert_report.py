@@ -25,16 +25,18 @@ from rtmpc.commands.tube import finish_tube, nominal_job, tube_folder
 
 LIBRARY = ("hover", "saccade", "repeated_saccade", "x_shape", "plus_shape", "figure8",
            "circle", "flip", "flips_10")
-# Rollouts per trajectory: about an hour of background work on two shared cores for the
-# whole library (cost grows with the trajectory's length; the saccade gets the most).
-DEFAULT_ROLLOUTS = {"saccade": 40, "hover": 4, "repeated_saccade": 6, "x_shape": 6,
-                    "plus_shape": 6, "figure8": 6, "circle": 6, "flip": 6, "flips_10": 6}
+# Rollouts per trajectory: about an hour of background work for the whole library on two
+# cores shared with other jobs (measured: 30-60 ms per closed-loop step under that load; the
+# library is 19 180 steps per rollout set, hover alone 6 720). The saccade gets the most.
+DEFAULT_ROLLOUTS = {"saccade": 24, "hover": 2, "repeated_saccade": 4, "x_shape": 4,
+                    "plus_shape": 4, "figure8": 4, "circle": 4, "flip": 4, "flips_10": 4}
 PAPER_HORIZON = {"horizon": 100, "step": 0.05}
 EMULATOR = {"plant": "emulator", "scenario": "nominal", "disturbed": False,
             "sensitivity": True}
 DISTURBED = {"plant": "model", "disturbed": True, "sensitivity": False}
 LONG = {"plant": "model", "disturbed": False, "sensitivity": False,
         "nmpc_overrides": PAPER_HORIZON}
+SHORT = {"plant": "model", "disturbed": False, "sensitivity": False}
 
 
 def _expert_job(traj: str, seed: int, out: str, options: dict[str, Any]) -> dict[str, Any]:
@@ -62,7 +64,7 @@ def run_all(trajs: Sequence[str], rollouts: dict[str, int], executor: Executor, 
         if part in parts:
             jobs += [(t, opts) for t in trajs]
     if "horizon" in parts:
-        jobs.append(("saccade", LONG))
+        jobs += [("saccade", LONG), ("saccade", SHORT)]
     for traj, opts in jobs:
         if not (expert_folder(traj, seed=seed, out=out, **opts) / "summary.json").exists():
             futs.append((f"expert {traj} {opts['plant']}",
@@ -108,8 +110,8 @@ def collect(trajs: Sequence[str], rollouts: dict[str, int], *, seed: int,
         tf = tube_folder(traj, rollouts=rollouts[traj], seed=seed, out=out)
         r["tube_folder"] = str(tf.relative_to(REPO) if tf.is_relative_to(REPO) else tf)
         rows[traj] = r
-    rows["_long"] = {"saccade": _read(expert_folder("saccade", seed=seed, out=out, **LONG),
-                                      "summary.json")}
+    rows["_long"] = {k: _read(expert_folder("saccade", seed=seed, out=out, **o),
+                              "summary.json") for k, o in (("long", LONG), ("short", SHORT))}
     return rows
 
 
@@ -165,8 +167,8 @@ def render(rows: dict[str, dict[str, Any]], trajs: Sequence[str], rollouts: dict
         "## Horizon",
         "",
     ]
-    long = rows["_long"]["saccade"]
-    emu = rows.get("saccade", {}).get("emulator") if "saccade" in rows else None
+    long, short = rows["_long"]["long"], rows["_long"]["short"]
+    conv = ("px", "py", "pz", "vx", "vy", "vz", "theta_x", "theta_y", "wx_nn", "wy_nn")
     out += [
         "N = 20 nodes at 0.025 s (a 0.5 s horizon) instead of the paper's N = 100 at 0.05 s",
         "(5 s). The 0.5 s still spans a whole flip (the rotation lasts 0.2-0.3 s) and its",
@@ -179,18 +181,34 @@ def render(rows: dict[str, dict[str, Any]], trajs: Sequence[str], rollouts: dict
         "| horizon | RMS position (cm) | solve ms p50 / p99 | iterations p50 / max |",
         "|---|---|---|---|",
     ]
-    for label, s in (("N = 20, 0.025 s (emulator run)", emu), ("N = 100, 0.05 s", long)):
+    for label, s in (("N = 20, 0.025 s", short), ("N = 100, 0.05 s", long)):
         if s is None:
             out.append(f"| {label} | (not run) | | |")
         else:
             out.append(f"| {label} | {_f(s['rms_segment_position_cm'])} | "
                        f"{_f(s['solve_ms_p50'], 1)} / {_f(s['solve_ms_p99'], 1)} | "
                        f"{_f(s['iterations_p50'], 0)} / {s['iterations_max']} |")
+    out += ["", "## Summary", "",
+            "| trajectory | emulator RMS position (cm) | flips | emulator solve ms p50 / p99 | "
+            "K ms p50 | model + W RMS position (cm) | tube R | tube position half-width "
+            "max (cm) | tube violations |", "|---" * 9 + "|"]
+    for traj in trajs:
+        r = rows[traj]
+        e, w, t = r["emulator"], r["disturbed"], r["tube"]
+        cells = [traj,
+                 _f(e["rms_segment_position_cm"]) if e else "-",
+                 f"{e['flips_completed']} / {e['flips_expected']}" if e else "-",
+                 f"{_f(e['solve_ms_p50'], 1)} / {_f(e['solve_ms_p99'], 1)}" if e else "-",
+                 _f(e.get("sensitivity_ms_p50"), 1) if e else "-",
+                 _f(w["rms_segment_position_cm"]) if w else "-",
+                 str(t["rollouts"]) if t else "-",
+                 _f(100 * max(t["dxp"][k] for k in conv[0:3])) if t else "-",
+                 str(len(t["violations"]) + len(t["nominal_violations"])) if t else "-"]
+        out.append("| " + " | ".join(cells) + " |")
     out += ["", "## Rollouts", "",
             "Tube rollouts per trajectory (seed 0): "
             + ", ".join(f"{t} {rollouts[t]}" for t in trajs) + ".", "",
             "## Per trajectory", ""]
-    conv = ("px", "py", "pz", "vx", "vy", "vz", "theta_x", "theta_y", "wx_nn", "wy_nn")
     for traj in trajs:
         r = rows[traj]
         out += [f"### {traj}", "", head, sep]

@@ -15,6 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from rtmpc.hil.flight import DEFAULT_RT_PRIORITY
 from rtmpc.hil.runconfig import REPO
 
 DEFAULT_SWEEP = REPO / "runs" / "hil" / "sweep"
@@ -34,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--repeat", type=int, default=1, help="flights, each with its own seed")
     r.add_argument("--seed", type=int, default=1, help="emulator seed of the first flight")
     r.add_argument("--out", type=Path, help="run folder (default runs/hil/NAME-...)")
+    r.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY,
+                   help="SCHED_FIFO priority of server and emulator, each on its own core "
+                        "(0: ordinary scheduling)")
     s = sub.add_parser("sweep", help="the paper's experiments, then docs/RESULTS.md")
     s.add_argument("--repeats", type=int, default=5)
     s.add_argument("--only", nargs="+", metavar="ID", help="experiment ids, groups (rate, "
@@ -67,7 +71,7 @@ def _cmd_run(ns: argparse.Namespace) -> int:
         print("hil run: --policy / --hidden need --controller nn", file=sys.stderr)
         return 2
     exp = Experiment(ns.trajectory, ns.scenario, ns.controller, ns.rate, ns.policy, ns.hidden,
-                     ns.repeat, ns.seed)
+                     ns.repeat, ns.seed, ns.rt_priority)
     out = ns.out
     if out is None:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")

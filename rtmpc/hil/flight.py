@@ -28,6 +28,13 @@ from rtmpc.hil.runconfig import REPO, RunFiles, write_run_config
 
 Progress = Callable[[str], None]
 END_MODES = frozenset({"LANDED", "KILLED", "IDLE"})
+DEFAULT_RT_PRIORITY = 30
+"""SCHED_FIFO priority of the server (the emulator gets one less): real-time scheduling keeps
+both processes on time on a shared 2-core host (measurements.md: max tick lateness 10 ms ->
+0.9 ms with the other core busy); the tick's timerfd sleep + short spin leaves the CPU to
+others between ticks, so the RT throttle never engages."""
+OVERLOAD_WARN_US = 1000.0
+"""Tick lateness p99 (us) before arming above which the run warns of an overloaded host."""
 
 
 class FlightError(RuntimeError):
@@ -38,7 +45,9 @@ class FlightError(RuntimeError):
 class FlightSpec:
     """What to fly. rate_hz: feedback rate (None: the controller config's). policy: artifact
     to fly with controller "nn" (None: the shipped policies/NAME.npz). seed: emulator seed.
-    settle_s: time allowed after the trajectory's end for the touchdown (s)."""
+    settle_s: time allowed after the trajectory's end for the touchdown (s). rt_priority:
+    SCHED_FIFO priority of both processes, each pinned to its own core when there are two
+    (as on a lab PC; 0: ordinary scheduling; refused quietly without the permission)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -48,17 +57,21 @@ class FlightSpec:
     seed: int = 1
     settle_s: float = 8.0
     startup_timeout_s: float = 20.0
+    rt_priority: int = DEFAULT_RT_PRIORITY
 
 
 @dataclass(frozen=True)
 class FlightOutcome:
     """files: the run folder's files. final_mode: the server's mode when the flight ended.
-    error: why the flight was not flown to the end (None: it was). wall_s: duration."""
+    error: why the flight was not flown to the end (None: it was). wall_s: duration.
+    load_average: the host's 1-minute load average at the end (2 cores: above ~2 the two
+    processes compete with other work)."""
 
     files: RunFiles
     final_mode: str
     error: str | None
     wall_s: float
+    load_average: float | None = None
 
 
 def _tail(path: Path, n: int = 12) -> str:
@@ -112,6 +125,17 @@ class _Procs:
             self.stop(name, 10.0)
 
 
+def _realtime(pid: int, priority: int, cpus: set[int] | None) -> bool:
+    """SCHED_FIFO (and affinity) for a child process; False when not permitted."""
+    try:
+        if cpus:
+            os.sched_setaffinity(pid, cpus)
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 def _request(ctl: ControlConfig, cmd: str, args: dict[str, Any] | None = None) -> Any:
     host, port = ctl.address
     if host in ("0.0.0.0", "::"):
@@ -136,9 +160,11 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
     kept for inspection); raises FlightError only when the processes cannot be started."""
     say = progress or (lambda s: None)
     t_wall0 = time.monotonic()
+    two = (os.cpu_count() or 1) >= 2 and spec.rt_priority > 0
     files = write_run_config(run_dir, rate_hz=spec.rate_hz, policy=spec.policy,
                              trajectory=spec.trajectory if spec.policy else None,
-                             seed=spec.seed)
+                             seed=spec.seed, rt_priority=spec.rt_priority,
+                             server_cpus=[1] if two else None)
     for f in (files.flight_log, files.truth, files.summary):
         f.unlink(missing_ok=True)
     ctl = ControlConfig.load(files.config)
@@ -147,16 +173,20 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
     final_mode = "?"
     error: str | None = None
     try:
-        procs.start("plant-emulator", [py, "-m", "plant_emulator.cli", "--config",
-                                       str(files.config), "--scenario", spec.scenario,
-                                       "--summary", str(files.summary), "--truth",
-                                       str(files.truth), "--seed", str(spec.seed)],
-                    files.emulator_out)
+        emu = procs.start("plant-emulator", [py, "-m", "plant_emulator.cli", "--config",
+                                             str(files.config), "--scenario", spec.scenario,
+                                             "--summary", str(files.summary), "--truth",
+                                             str(files.truth), "--seed", str(spec.seed)],
+                          files.emulator_out)
+        if spec.rt_priority > 0:
+            _realtime(emu.pid, spec.rt_priority - 1 if spec.rt_priority > 1 else 1,
+                      {0} if two else None)
         procs.start("flight-server", [py, "-m", "flight_server.cli", "--config",
                                       str(files.config), "--log", str(files.flight_log)],
                     files.server_out)
+        started: list[float] = []
         try:
-            final_mode = _operate(spec, ctl, procs, duration_s, say)
+            final_mode = _operate(spec, ctl, procs, duration_s, say, started)
         except (FlightError, NoReply) as exc:
             error = str(exc)
             say(f"flight failed: {error.splitlines()[0]}")
@@ -166,17 +196,24 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
                     _request(ctl, "kill")
             except (FlightError, NoReply):
                 pass
+        if started:
+            # a flight that ended early (killed, crashed): keep the truth running to the end
+            # of the trajectory, so its metrics cover the maneuver segment
+            rest = started[0] + duration_s + 0.3 - time.monotonic()
+            if rest > 0:
+                time.sleep(rest)
         rc_emu = procs.stop("plant-emulator", 20.0)
         rc_srv = procs.stop("flight-server", 30.0)
         if error is None and (rc_emu != 0 or rc_srv != 0):
             error = f"exit codes: plant-emulator {rc_emu}, flight-server {rc_srv}"
     finally:
         procs.stop_all()
-    return FlightOutcome(files, final_mode, error, time.monotonic() - t_wall0)
+    return FlightOutcome(files, final_mode, error, time.monotonic() - t_wall0,
+                         round(os.getloadavg()[0], 2))
 
 
 def _operate(spec: FlightSpec, ctl: ControlConfig, procs: _Procs, duration_s: float,
-             say: Progress) -> str:
+             say: Progress, started: list[float]) -> str:
     """Arm, fly, wait for the end, disarm. Returns the mode the flight ended in."""
     deadline = time.monotonic() + spec.startup_timeout_s
     while True:
@@ -193,8 +230,13 @@ def _operate(spec: FlightSpec, ctl: ControlConfig, procs: _Procs, duration_s: fl
                               f"{spec.startup_timeout_s:.0f} s (status: mode "
                               f"{st.get('mode')}, estimate {st.get('estimate')})")
         time.sleep(0.2)
+    late = (st.get("tick") or {}).get("late_p99_us")
     say(f"server ready: estimate at {_fmt_p(est.get('p'))}, mocap "
-        f"{(st.get('mocap') or {}).get('rate_hz')} Hz")
+        f"{(st.get('mocap') or {}).get('rate_hz')} Hz, tick lateness p99 {late} us, "
+        f"load average {os.getloadavg()[0]:.1f}")
+    if late is not None and late > OVERLOAD_WARN_US:
+        say(f"warning: the server's ticks are {late:.0f} us late (p99): the machine is "
+            f"overloaded and this flight will not be real time")
     _request(ctl, "arm")
     time.sleep(0.3)
     args: dict[str, Any] = {"name": spec.trajectory, "controller": spec.controller}
@@ -202,6 +244,7 @@ def _operate(spec: FlightSpec, ctl: ControlConfig, procs: _Procs, duration_s: fl
     say(f"fly {spec.trajectory} controller={spec.controller}"
         + (f" rate={spec.rate_hz} Hz" if spec.rate_hz else ""))
     t_fly = time.monotonic()
+    started.append(t_fly)
     limit = t_fly + duration_s + spec.settle_s
     landing_forced = False
     last_mode = ""

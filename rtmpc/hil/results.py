@@ -229,9 +229,13 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
     for t in PAPER_TARGETS:
         ours, ver, why = verdict(t, entries.get(t.exp_id))
         base_id = t.exp_id.rsplit("_", 1)[0] + "_baseline"
-        base = _metric(entries, base_id, t.metric)
-        rows.append([t.label, t.metric, f"{t.op} {t.paper:g} {t.unit}", ours, _f(base), ver,
-                     why])
+        base = _f(_metric(entries, base_id, t.metric))
+        e = entries.get(base_id)
+        if e is not None and e["metrics"] is not None:
+            ok, n = successes(e["metrics"])
+            if ok < n:
+                base += f" ({ok}/{n} ok)"
+        rows.append([t.label, t.metric, f"{t.op} {t.paper:g} {t.unit}", ours, base, ver, why])
     L += _table(["experiment", "metric", "paper", "ours (NN)", "baseline", "verdict",
                  "cause"], rows)
     L += ["", "Baseline: the model-based geometric controller (the fallback) flying the same "
@@ -258,9 +262,10 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
     L += _table(["neurons", "RMS position (cm)", "success"], rows)
     s8 = _succ(entries, "hidden_8")
     if "/" in s8 and not s8.startswith("not"):
-        ok, n = s8.split("/")
-        L += ["", f"8 neurons: {ok} of {n} saccades flown successfully"
-              + (" (the paper's claim holds)." if ok == n else " (the paper's claim is missed).")]
+        ok8, n8 = s8.split("/")
+        L += ["", f"8 neurons: {ok8} of {n8} saccades flown successfully"
+              + (" (the paper's claim holds)." if ok8 == n8 else
+                 " (the paper's claim is missed).")]
     else:
         L += ["", f"8 neurons: {s8}."]
     L += [""]

@@ -24,7 +24,7 @@ import numpy as np
 from protocol.artifacts import ReferenceArtifact, load_reference
 from protocol.flightlog import read_flight_log
 from rtmpc.hil.collect import estimate_lag, flight_record, truth_state
-from rtmpc.hil.flight import FlightOutcome, FlightSpec, fly, read_summary
+from rtmpc.hil.flight import DEFAULT_RT_PRIORITY, FlightOutcome, FlightSpec, fly, read_summary
 from rtmpc.hil.plots import FlownRun, plot_flight, plot_path
 from rtmpc.hil.runconfig import BASE_CONFIG, REPO, policy_path
 from rtmpc.metrics import METRIC_KEYS, aggregate, flight_metrics
@@ -38,7 +38,8 @@ RUN_KEYS = METRIC_KEYS[6:]
 class Experiment:
     """One `hil run`: trajectory, scenario, controller ("nn" or "baseline"), feedback rate
     (Hz, None: the controller config's), policy file or hidden size (nn only), repeats and
-    the first emulator seed (repeat k flies seed + k)."""
+    the first emulator seed (repeat k flies seed + k); rt_priority: SCHED_FIFO priority of
+    the two processes (0: ordinary scheduling)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -48,6 +49,7 @@ class Experiment:
     hidden: int | None = None
     repeats: int = 1
     seed: int = 1
+    rt_priority: int = DEFAULT_RT_PRIORITY
 
 
 def default_rate_hz() -> int:
@@ -83,7 +85,8 @@ def evaluate(outcome: FlightOutcome, ref: ReferenceArtifact
     """Metrics of one flown repeat, its truth for the plots and its diagnostics."""
     files = outcome.files
     diag: dict[str, Any] = {"final_mode": outcome.final_mode, "error": outcome.error,
-                            "wall_s": round(outcome.wall_s, 2)}
+                            "wall_s": round(outcome.wall_s, 2),
+                            "load_average": outcome.load_average}
     summary = read_summary(files.summary)
     if summary is not None:
         diag["emulator"] = {k: summary.get(k) for k in ("real_time_factor", "cpu_fraction",
@@ -173,7 +176,7 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
             say(f"[{exp.trajectory} {k + 1}/{exp.repeats}] {s}")
 
         spec = FlightSpec(exp.trajectory, exp.scenario, exp.controller, exp.rate_hz, policy,
-                          seed)
+                          seed, rt_priority=exp.rt_priority)
         outcome = fly(spec, out_dir / f"run{k + 1}", ref.duration, tell)
         m, fr, diag = evaluate(outcome, ref)
         diag["seed"] = seed

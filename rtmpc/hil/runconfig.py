@@ -138,12 +138,15 @@ class RunFiles:
 
 def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | None = None,
                      policy: Path | None = None, trajectory: str | None = None,
-                     ports: list[int] | None = None, seed: int | None = None) -> RunFiles:
+                     ports: list[int] | None = None, seed: int | None = None,
+                     rt_priority: int = 0, server_cpus: list[int] | None = None) -> RunFiles:
     """Write run_dir/config.toml (and controller.toml / policies/ when needed).
 
     rate_hz: feedback rate written into a copy of the controller config. policy: artifact
     staged as run_dir/policies/TRAJECTORY.npz (the only policy the server then loads).
     ports: four loopback ports for mocap, dac_command, dac_sync, control (default: free).
+    rt_priority: SCHED_FIFO priority of the server's tick thread (0: the config's).
+    server_cpus: CPU affinity of the server (None: the config's).
     """
     run_dir = run_dir.resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -181,6 +184,10 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
     doc["network"] = net
     srv = dict(doc.get("server", {}))
     srv["log_dir"] = str(run_dir)
+    if rt_priority > 0:
+        srv["sched_fifo_priority"] = int(rt_priority)
+    if server_cpus is not None:
+        srv["cpus"] = [int(c) for c in server_cpus]
     doc["server"] = srv
     if seed is not None:
         doc.setdefault("emulator", {})["seed"] = int(seed)
