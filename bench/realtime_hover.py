@@ -391,7 +391,9 @@ def fly_hover(rig: Rig, seconds: float) -> HoverTimeline:
         m = rig.mode()
         if m != "HOVER":
             st = rig.ctl("status")
-            failure = f"left HOVER: {st.get('mode')}, events {st.get('events')}"
+            last = (st.get("events") or [{}])[-1]
+            failure = (f"left HOVER after {time.monotonic() - t_hover:.1f} s: "
+                       f"{last.get('event')} -> {st.get('mode')} ({last.get('why')})")
             break
     cpu1 = rig.cpu_times()
     w1 = time.monotonic()
@@ -472,6 +474,7 @@ def analyse(log: FlightLog, truth: dict[str, np.ndarray], summary: dict[str, Any
         "emulator_send_late_p99_us": summary.get("send_lateness_us", {}).get("p99"),
         "crash": summary.get("crash"),
         "failure": tl.failure,
+        "t_hover": tl.hover,
     }
 
 
@@ -515,8 +518,12 @@ ROWS = (("tick lateness p50 / p99 / p99.9 / max (us)",
 
 def format_table(r: dict[str, Any]) -> str:
     r = dict(r)
-    r["outcome"] = "completed" if not r.get("failure") and not r.get("crash") else \
-        f"{r.get('failure') or ''} {'crash: ' + str(r['crash']) if r.get('crash') else ''}"
+    crash = r.get("crash")
+    r["outcome"] = "; ".join(
+        [x for x in (r.get("failure"),
+                     crash and f"crash ({crash.get('reason')}) at +"
+                               f"{crash['t'] - r['t_hover']:.1f} s of hover") if x]
+    ) or "completed"
     lines = ["| figure | value | target |", "|---|---|---|"]
     for name, fmt, target in ROWS:
         lines.append(f"| {name} | {fmt.format(**r)} | {target} |")

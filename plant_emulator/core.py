@@ -18,7 +18,7 @@ forces give [F, tau_x, tau_y] through the standard allocation with the true arms
 Ground: z = 0 is the floor, a unilateral constraint. In contact the robot is held (p_z = 0,
 v_z = 0) while the free vertical acceleration is not upward; Coulomb friction holds it
 horizontally while the horizontal force is within mu N, and the legs hold its attitude while
-|tau| <= N * foot_radius. Touchdown is perfectly inelastic (no bounce). A crash freezes the
+|tau| <= N * foot_radius, settling it flat onto its feet (settle_time) when it rests tilted. Touchdown is perfectly inelastic (no bounce). A crash freezes the
 robot where it is.
 """
 
@@ -54,6 +54,22 @@ from robot_model.params import RobotParams
 from robot_model.state import make_state
 
 _EPS_T = 1e-12
+
+
+def _settle(q: np.ndarray, a: float) -> np.ndarray:
+    """Rotate q (4,) towards the flat attitude of the same heading by the fraction a of its
+    tilt (a world-frame rotation about the horizontal axis body z x world z)."""
+    w, x, y, z = (float(v) for v in q)
+    bx, by, bz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+    s = math.hypot(bx, by)
+    if s < 1e-12:
+        return np.array(q, dtype=float)
+    half = 0.5 * a * math.atan2(s, bz)
+    c, sn = math.cos(half), math.sin(half) / s
+    rx, ry = by * sn, -bx * sn  # axis (b3 x e_z) / |.|, scaled by sin(half)
+    out = np.array([c * w - rx * x - ry * y, c * x + rx * w + ry * z,
+                    c * y - rx * z + ry * w, c * z + rx * y - ry * x])
+    return out / np.linalg.norm(out)
 
 
 def _tilt_deg(x: np.ndarray) -> float:
@@ -616,7 +632,7 @@ class PlantCore:
                 xn[0:2] = x[0:2] + 0.5 * (vh + vnew) * h
             tau = u0[1:3] + te[0:2]
             if math.hypot(float(tau[0]), float(tau[1])) <= normal * g.foot_radius:
-                xn[6:10] = x[6:10]
+                xn[6:10] = _settle(x[6:10], min(1.0, h / g.settle_time))
                 xn[10:13] = 0.0
             tilt = _tilt_deg(xn)
             if tilt > g.crash_tilt_deg:

@@ -142,7 +142,9 @@ class GroundScenario:
     friction: Coulomb coefficient. foot_radius (m): lever of the legs; the legs hold the
     attitude while |tau| <= N * foot_radius. crash_speed (m/s): touchdown speed above which the
     impact is a crash; crash_tilt_deg: touchdown tilt above which it is a crash. arena_min,
-    arena_max (m): leaving this box is a crash.
+    arena_max (m): leaving this box is a crash. settle_time (s): a robot resting on its legs
+    with a tilt below crash_tilt_deg settles flat with this time constant (gravity tips it onto
+    all four feet).
     """
 
     friction: float
@@ -151,6 +153,7 @@ class GroundScenario:
     crash_tilt_deg: float
     arena_min: tuple[float, float, float]
     arena_max: tuple[float, float, float]
+    settle_time: float = 0.03
 
 
 @dataclass(frozen=True)
@@ -245,7 +248,7 @@ def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
     pl.unknown_keys(["mass_scale", "inertia_scale", "arm_scale"])
     g = root.sub("ground")
     g.unknown_keys(["friction", "foot_radius", "crash_speed", "crash_tilt_deg", "arena_min",
-                    "arena_max"])
+                    "arena_max", "settle_time"])
     te = root.sub("tether")
     te.unknown_keys(["enabled", "anchor", "length", "linear_density", "attach",
                      "bend_stiffness", "taut_stiffness", "drag", "snag_rate", "snag_force",
@@ -329,6 +332,7 @@ def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
             crash_tilt_deg=g.float("crash_tilt_deg", lo=0.0, lo_open=True, hi=180.0),
             arena_min=_three(g, "arena_min"),
             arena_max=_three(g, "arena_max"),
+            settle_time=g.float("settle_time", 0.03, lo=1e-4, hi=10.0),
         ),
         tether=TetherScenario(
             enabled=te.bool("enabled"),

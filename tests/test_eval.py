@@ -39,9 +39,13 @@ def test_expert_flies_liftoff_in_lockstep_and_samples_on_the_expert_grid(tmp_pat
     f = fly(ref, policy=placeholder_policy(ref), seed=0, tube=False)
     t, x = f.tracking_samples(0.005, ref.duration)
     assert t[0] == 0.0 and np.allclose(np.diff(t), 0.005)
-    assert t[-1] == pytest.approx(ref.duration)
+    # ... until TRACKING ended (touchdown detected on the ground after duration - 0.5 s)
+    tt = f.result.column("t_traj")
+    last = max(v for v, md in zip(tt, f.result.modes(), strict=True) if md.startswith("TRACK"))
+    assert ref.duration - 0.5 < last < ref.duration
+    assert t[-1] == pytest.approx(np.floor(last / 0.005 + 1e-6) * 0.005)
     assert x.shape == (t.size, 13) and np.max(x[:, 2]) < 0.002
-    assert f.metrics["rms_position_cm"] > 5.0
+    assert f.metrics["rms_position_cm"] > 3.0  # the climb it never made (to 0.85 s)
 
 
 @pytest.mark.timeout(300)
