@@ -18,8 +18,8 @@ forces give [F, tau_x, tau_y] through the standard allocation with the true arms
 Ground: z = 0 is the floor, a unilateral constraint. In contact the robot is held (p_z = 0,
 v_z = 0) while the free vertical acceleration is not upward; Coulomb friction holds it
 horizontally while the horizontal force is within mu N, and the legs hold its attitude while
-|tau| <= N * foot_radius, settling it flat onto its feet (settle_time) when it rests tilted. Touchdown is perfectly inelastic (no bounce). A crash freezes the
-robot where it is.
+|tau| <= N * foot_radius, settling it flat onto its feet (settle_time) when it rests
+tilted. Touchdown is perfectly inelastic (no bounce). A crash freezes the robot where it is.
 """
 
 from __future__ import annotations
