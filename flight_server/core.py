@@ -77,8 +77,8 @@ class CoreConfig:
     mocap_timeout: no accepted pose this long while flying -> RECOVERY; mocap_land_after:
     still none -> blind descent; mocap_kill_after: still none -> KILLED.
     geofence_min/max: m, world box. start_tolerance: m, how far from a trajectory's start
-    the robot may rest for `fly` to be accepted. landed_height (m) and landed_speed (m/s):
-    touchdown detection, held for landed_hold. default_controller: "nn" or "baseline".
+    the robot may rest for `fly` to be accepted. landed_height (m) and landed_speed (m/s,
+    vertical): touchdown detection, held for landed_hold. default_controller: "nn" or "baseline".
     settle_timeout: s after a trajectory that ends on the ground without touchdown -> LAND.
     hover_hold: s of hover reference generated at a time (renewed).
     """
@@ -207,7 +207,8 @@ class FlightCore:
         self.events: list[dict[str, Any]] = []
         self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
                          "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
-                         "refused": 0, "ticks": 0}
+                         "refused": 0, "ticks": 0, "dac_restarts": 0}
+        self._relocks_seen = 0
         self._landed_since: float | None = None
         self._last_tick: float | None = None
         self._last_est: Estimate | None = None
@@ -382,6 +383,15 @@ class FlightCore:
         if self.phase.lost(now) and mode not in (Mode.IDLE, Mode.KILLED):
             self._event(Event.DAC_LOST, est, now, "DAC sync lost")
             return
+        if self.phase.relocks != self._relocks_seen:
+            # the DAC restarted (cycle count back, clock step) or its stream was unusable:
+            # no command reached it while the lock was rebuilt and its state is unknown, so
+            # a flight does not go on with the maneuver; the fallback lands (docs/operations.md)
+            self._relocks_seen = self.phase.relocks
+            self.counters["dac_restarts"] += 1
+            if mode in FLYING and mode is not Mode.RECOVERY:
+                self._event(Event.ABORT, est, now, "DAC restarted (phase relock): fallback")
+                mode = self.modes.mode
         if mode not in FLYING:
             self._mocap_lost_at = None
             self._outside_fence = False
@@ -464,16 +474,24 @@ class FlightCore:
         return tube
 
     def _check_landed(self, est: Estimate, now: float, force: bool = False) -> None:
-        """Touchdown: low and slow for landed_hold (TRACKING only near its end)."""
+        """Touchdown (TRACKING only near its end). Either the reference has reached the floor
+        and the robot is down (cut the drive at once: a sub-gram robot left sitting on its
+        legs in the position loop skids and hops, in wind especially), or the robot is low
+        and not sinking for landed_hold."""
         cfg = self.cfg
         fl = self.flight
+        t = now - fl.t0
         if self.modes.mode is Mode.TRACKING and fl.track is not None and not force:
-            if now - fl.t0 < fl.track.duration - 0.5:
+            if t < fl.track.duration - 0.5:
                 return
         # an unhealthy estimate (no pose for too long: zeros) says nothing about touchdown
-        low = est.healthy and est.p[2] <= cfg.landed_height \
-            and float(np.linalg.norm(est.v)) <= cfg.landed_speed
-        if not low:
+        if not est.healthy or est.p[2] > cfg.landed_height:
+            self._landed_since = None
+            return
+        if fl.track is not None and fl.track.sample(t)[0][2] <= 0.5 * cfg.landed_height:
+            self._event(Event.LANDED, est, now, "touchdown (reference on the floor)")
+            return
+        if abs(float(est.v[2])) > cfg.landed_speed:
             self._landed_since = None
             return
         if self._landed_since is None:

@@ -99,6 +99,15 @@ def rig() -> Rig:
     return r
 
 
+@pytest.fixture
+def high_rig() -> Rig:
+    """The robot held 10 cm above the floor (a hand-held or tethered robot): `land` then
+    flies a landing profile instead of touching down at once."""
+    r = Rig(p=(0.0, 0.0, 0.1))
+    r.run(0.3)
+    return r
+
+
 # ------------------------------------------------------------------ requests
 def test_status_has_the_documented_fields_and_is_json(rig: Rig) -> None:
     ok, st = rig.req("status")
@@ -142,8 +151,8 @@ def test_arm_needs_a_healthy_estimate() -> None:
     assert ok and res == {"mode": "ARMED", "from": "IDLE"}
 
 
-def test_every_operator_command_through_the_core(rig: Rig) -> None:
-    r = rig
+def test_every_operator_command_through_the_core(high_rig: Rig) -> None:
+    r = high_rig
     steps: list[tuple[str, dict[str, Any], bool, str]] = [
         ("takeoff", {}, False, "takeoff not allowed in mode IDLE"),
         ("land", {}, False, "land not allowed in mode IDLE"),
@@ -184,6 +193,17 @@ def test_every_operator_command_through_the_core(rig: Rig) -> None:
     assert r.core.counters["refused"] == 6 + 6
     kinds = [e["event"] for e in r.core.events]
     assert kinds.count("arm") == 3 and kinds.count("kill") == 2 and kinds[-1] == "reset"
+
+
+def test_land_on_the_floor_touches_down_at_once(rig: Rig) -> None:
+    r = rig
+    assert r.req("arm")[0] and r.req("takeoff")[0]
+    r.run(0.005)
+    ok, res = r.req("land")
+    assert ok and res["mode"] == "LANDING"
+    r.run(0.005)
+    assert r.mode() == "LANDED"
+    assert r.core.events[-1]["why"] == "touchdown (reference on the floor)"
 
 
 def test_fly_checks_name_controller_policy_and_start_tolerance(rig: Rig) -> None:
@@ -236,8 +256,8 @@ def test_no_dac_command_before_the_phase_lock() -> None:
     assert r.outputs[-1].dac is not None
 
 
-def test_dac_flags_and_amplitudes_per_mode(rig: Rig) -> None:
-    r = rig
+def test_dac_flags_and_amplitudes_per_mode(high_rig: Rig) -> None:
+    r = high_rig
     c = _last_cmd(r)
     assert r.mode() == "IDLE" and c.flags == 0 and c.amplitudes == (0.0, 0.0, 0.0, 0.0)
     r.req("arm")

@@ -58,8 +58,10 @@ def test_eval_cli_writes_the_design_metrics(tmp_path: Path) -> None:
     m = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(m) and m["repeats"] == 1 and len(m["runs"]) == 1
     assert m["controller"] == "nn" and m["hidden"] == 8
-    # the placeholder never takes off: the saccade's 60 cm traverse is missed
-    assert m["max_speed_cms"] < 5.0 and m["rms_position_cm"] > 5.0
+    # the placeholder stays on the ground as the reference climbs: the tube monitor sees it
+    # leave the tube and the fallback takes over; the saccade's traverse is missed
+    assert m["tube_exits"] >= 1 and m["fallback_engaged"] is True
+    assert m["rms_position_cm"] > 5.0
     assert rc in (0, 1)
 
 

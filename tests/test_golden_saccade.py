@@ -26,7 +26,14 @@ from rtmpc.executor import SerialExecutor
 from rtmpc.nmpc import load_nmpc_config
 from rtmpc.plan import plan_named
 from rtmpc.sets import default_sets
-from rtmpc.tube import build_tube, load_tube_config
+from rtmpc.tube import (
+    TubeResult,
+    build_tube,
+    find_tube_runs,
+    load_tube_config,
+    load_tube_run,
+    save_tube_run,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 GOLDEN = Path(__file__).resolve().parent / "golden" / "saccade.json"
@@ -56,12 +63,15 @@ def reference_summary(ref: ReferenceArtifact) -> dict[str, Any]:
             "tau_y_absmax": float(np.abs(ref.u[:, 2]).max())}
 
 
-def short_tube(ref: ReferenceArtifact) -> dict[str, Any]:
+def run_short_tube(ref: ReferenceArtifact) -> TubeResult:
     params = load_robot_params()
     tcfg = replace(load_tube_config(), seed=GOLDEN_SEED)
-    res = build_tube(load_nmpc_config(), tcfg, params, ref, SerialExecutor(),
-                     sets=default_sets(params), duration=GOLDEN_DURATION,
-                     rollouts=GOLDEN_ROLLOUTS)
+    return build_tube(load_nmpc_config(), tcfg, params, ref, SerialExecutor(),
+                      sets=default_sets(params), duration=GOLDEN_DURATION,
+                      rollouts=GOLDEN_ROLLOUTS)
+
+
+def tube_figures(res: TubeResult) -> dict[str, Any]:
     return {"dxp": res.dxp.tolist(), "du": res.du.tolist(),
             "per_rollout_dxp": res.per_rollout_dxp.tolist(),
             "nominal_final": res.nominal.x_final.tolist(),
@@ -73,7 +83,7 @@ def golden_now() -> dict[str, Any]:
     ref = load_reference(REPO / "references" / "saccade.npz")
     return {"reference_sha256": reference_hash(ref), "reference": reference_summary(ref),
             "tube": {"duration": GOLDEN_DURATION, "rollouts": GOLDEN_ROLLOUTS,
-                     "seed": GOLDEN_SEED, **short_tube(ref)}}
+                     "seed": GOLDEN_SEED, **tube_figures(run_short_tube(ref))}}
 
 
 @pytest.fixture(scope="module")
@@ -100,11 +110,13 @@ def test_planner_reproduces_the_shipped_saccade(golden: dict[str, Any]) -> None:
 
 
 @pytest.mark.slow
-def test_short_fixed_seed_tube_is_reproducible(golden: dict[str, Any]) -> None:
+def test_short_fixed_seed_tube_is_reproducible(golden: dict[str, Any], tmp_path: Path) -> None:
     g = golden["tube"]
     assert (g["duration"], g["rollouts"], g["seed"]) == (GOLDEN_DURATION, GOLDEN_ROLLOUTS,
                                                          GOLDEN_SEED)
-    now = short_tube(load_reference(REPO / "references" / "saccade.npz"))
+    ref = load_reference(REPO / "references" / "saccade.npz")
+    res = run_short_tube(ref)
+    now = tube_figures(res)
     assert now["violations"] == g["violations"] == 0
     assert now["solver_failures"] == g["solver_failures"] == 0
     np.testing.assert_allclose(now["nominal_final"], g["nominal_final"], rtol=RTOL,
@@ -113,8 +125,23 @@ def test_short_fixed_seed_tube_is_reproducible(golden: dict[str, Any]) -> None:
                                atol=1e-9)
     np.testing.assert_allclose(now["dxp"], g["dxp"], rtol=RTOL, atol=1e-9)
     np.testing.assert_allclose(now["du"], g["du"], rtol=RTOL, atol=1e-12)
-    # a real tube: nonzero in position and velocity, sub-centimetre-ish for this short run
+    # a real tube: nonzero in position and velocity, a few centimetres at most
     assert min(now["dxp"][:6]) > 0 and max(now["dxp"][:3]) < 0.05
+    # the run folder the imitation-learning stage reads back holds the same tube
+    folder = tmp_path / f"tube-saccade-abc123-s{GOLDEN_SEED}"
+    save_tube_run(folder, res, ref, seed=GOLDEN_SEED, config_hash="abc123")
+    assert find_tube_runs("saccade", tmp_path, seed=GOLDEN_SEED) == [folder]
+    assert find_tube_runs("saccade", tmp_path, seed=GOLDEN_SEED + 1) == []
+    assert find_tube_runs("flip", tmp_path) == []
+    run = load_tube_run(folder)
+    assert (run.trajectory, run.seed, run.config_hash, run.rollouts) == (
+        "saccade", GOLDEN_SEED, "abc123", GOLDEN_ROLLOUTS)
+    np.testing.assert_array_equal(run.dxp, res.dxp)
+    np.testing.assert_array_equal(run.x_mpc, res.nominal.x_mpc)
+    np.testing.assert_array_equal(run.u_mpc, res.nominal.u_mpc)
+    np.testing.assert_array_equal(run.xp_mpc, res.xp_nominal)
+    np.testing.assert_array_equal(run.ref_x, ref.x)
+    assert run.K.shape == (res.nominal.t.size, 3, 13) and run.violations == []
 
 
 if __name__ == "__main__":
