@@ -56,7 +56,7 @@ class Budget:
 BUDGETS = {
     # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
     "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=300,
-                   bc_patience=30, bc_max_seconds=240.0, dagger_iterations=5, ft_epochs=60,
+                   bc_patience=30, bc_max_seconds=200.0, dagger_iterations=5, ft_epochs=60,
                    ft_patience=15, select_seeds=2),
     # a smoke test of the whole chain (tests, CI): tiny everything
     "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
@@ -235,9 +235,20 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     bc_cfg = BcConfig(hidden=hidden, activation=activation, epochs=b.bc_epochs,
                       patience=b.bc_patience, batch=b.batch, seed=seed,
                       max_seconds=b.bc_max_seconds, threads=threads)
-    res = fit(data.X, data.Y, data.step, bc_cfg, progress="bc" if progress else False)
-    log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "
-        f"{res.seconds:.0f} s")
+    cached_bc = rd / "policy_0.npz"
+    if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
+        from protocol.artifacts import load_policy
+        from rtmpc.bc import FitResult, Normalization
+
+        a0 = load_policy(cached_bc)
+        w0 = Weights(a0.weights, Normalization(a0.in_mean, a0.in_std, a0.out_mean, a0.out_std),
+                     a0.activation)
+        res = FitResult(w0, 0, 0, math.nan, math.nan, 0.0)
+        log(f"bc: cached {cached_bc}")
+    else:
+        res = fit(data.X, data.Y, data.step, bc_cfg, progress="bc" if progress else False)
+        log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "
+            f"{res.seconds:.0f} s")
     t1 = lap("bc", t1)
     solves = [int(demo.t.size)]  # expert solves spent up to each candidate
 

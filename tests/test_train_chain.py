@@ -13,7 +13,7 @@ from flight_server.policy import PolicyRuntime
 from protocol.artifacts import ReferenceArtifact, load_policy, load_reference
 from rtmpc.augment import Dataset
 from rtmpc.executor import SerialExecutor
-from rtmpc.export import DXP_FLOOR
+from rtmpc.export import DXP_FLOOR, monitor_half_widths
 from rtmpc.train import BUDGETS, expert_demo, get_tube, policy_file, score, train
 
 REPO = Path(__file__).resolve().parent.parent
@@ -79,5 +79,6 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     demo, _ = expert_demo(ref, load_robot_params(), None, tmp_path / "runs", 0, logs.append)
     tube = get_tube(ref, None, demo, b.tube_rollouts, None, tmp_path / "runs", 0, logs.append)
     assert logs[0].startswith("expert demonstration: cached") and logs[1].startswith("tube: cached")
-    np.testing.assert_allclose(np.maximum(tube["dxp"], DXP_FLOOR), art.dxp)
+    np.testing.assert_allclose(monitor_half_widths(tube["dxp"]), art.dxp)
+    assert np.all(art.dxp >= DXP_FLOOR) and np.all(art.dxp > tube["dxp"])
     np.testing.assert_allclose(demo.x_mpc[:, 0:6], art.x_mpc[:, 0:6])
