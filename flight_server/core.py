@@ -80,6 +80,8 @@ class CoreConfig:
     the robot may rest for `fly` to be accepted. landed_height (m) and landed_speed (m/s,
     vertical): touchdown detection, held for landed_hold. default_controller: "nn" or "baseline".
     settle_timeout: s after a trajectory that ends on the ground without touchdown -> LAND.
+    crash_height (m), crash_tilt_deg, crash_hold (s): a flying robot below crash_height and
+    tilted beyond crash_tilt_deg for crash_hold lies tipped over: the drive is killed.
     hover_hold: s of hover reference generated at a time (renewed).
     """
 
@@ -99,6 +101,9 @@ class CoreConfig:
     default_controller: str = "nn"
     feedback_rate_hz: int = 1000
     settle_timeout: float = 2.0
+    crash_height: float = 0.02
+    crash_tilt_deg: float = 60.0
+    crash_hold: float = 0.05
 
     @property
     def tick_period(self) -> float:
@@ -214,6 +219,13 @@ class FlightCore:
         self._last_est: Estimate | None = None
         self._tube_status: TubeStatus | None = None
         self._mocap_lost_at: float | None = None
+        self._crash_since: float | None = None
+        self._cos_crash = math.cos(math.radians(cfg.crash_tilt_deg))
+        # built once: a library reference's track and its policy runtime and tube monitor
+        self._tracks = {n: ReferenceTrack(r, robot) for n, r in self.references.items()}
+        self._runtimes: dict[str, tuple[PolicyRuntime, TubeMonitor, PolicyArtifact]] = {
+            n: (PolicyRuntime(a), TubeMonitor.from_artifact(ctrl_cfg.tube, a), a)
+            for n, a in self.policies.items()}
         self._outside_fence = False
         self._f_max = [float(m.f_max) for m in bank.maps]
         self._lx, self._ly = float(robot.arm_x), float(robot.arm_y)
@@ -295,6 +307,23 @@ class FlightCore:
         self._enter(tr, est, now, controller)
         return True, {"mode": str(self.modes.state), "from": str(tr.before)}
 
+    def _track(self, name: str) -> ReferenceTrack:
+        """The library reference's track (built at start-up; on first use if added later)."""
+        art = self.references[name]
+        tr = self._tracks.get(name)
+        if tr is None or tr.artifact is not art:
+            tr = self._tracks[name] = ReferenceTrack(art, self.robot)
+        return tr
+
+    def _runtime(self, name: str) -> tuple[PolicyRuntime, TubeMonitor]:
+        """The policy runtime and tube monitor of a trajectory (cached like `_track`)."""
+        art = self.policies[name]
+        rt = self._runtimes.get(name)
+        if rt is None or rt[2] is not art:
+            rt = self._runtimes[name] = (PolicyRuntime(art),
+                                         TubeMonitor.from_artifact(self.ctrl_cfg.tube, art), art)
+        return rt[0], rt[1]
+
     # ------------------------------------------------------------------ mode entry
     def _event(self, event: Event, est: Estimate, now: float, why: str = "") -> bool:
         tr = self.modes.handle(event, self._conditions(est, self.flight.controller), now,
@@ -327,11 +356,10 @@ class FlightCore:
                                       self.robot)
         elif mode is Mode.TRACKING:
             name = tr.after.trajectory or ""
-            fl.track = ReferenceTrack(self.references[name], self.robot)
+            fl.track = self._track(name)
             if controller == "nn":
-                art = self.policies[name]
-                fl.policy = PolicyRuntime(art)
-                fl.tube = TubeMonitor.from_artifact(self.ctrl_cfg.tube, art)
+                fl.policy, fl.tube = self._runtime(name)
+                fl.tube.reset()
         elif mode is Mode.LANDING:
             fl.track = ReferenceTrack(landing_reference(p, 0.0, self.robot, rc), self.robot)
         elif mode is Mode.RECOVERY and tr.event is Event.TUBE_EXIT:
@@ -405,8 +433,14 @@ class FlightCore:
                 self._mocap_lost_at = now
                 self.counters["mocap_lost"] += 1
                 self._event(Event.MOCAP_LOST, est, now, f"no mocap for {1000 * age:.0f} ms")
+            elif age > cfg.mocap_land_after and self.modes.mode is Mode.RECOVERY:
+                self._event(Event.MOCAP_BLIND, est, now,
+                            f"no mocap for {1000 * age:.0f} ms: blind descent")
             return
         self._mocap_lost_at = None
+        if est.healthy and self._crashed(est, now):
+            self._event(Event.CRASH, est, now, "robot tipped over on the floor")
+            return
         if est.healthy:
             p = est.p
             lo, hi = cfg.geofence_min, cfg.geofence_max
@@ -419,6 +453,17 @@ class FlightCore:
                     self.counters["geofence"] += 1
             elif inside:
                 self._outside_fence = False
+
+    def _crashed(self, est: Estimate, now: float) -> bool:
+        """Low and tilted beyond crash_tilt for crash_hold: lying on its side or back."""
+        q = est.q
+        r33 = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
+        if float(est.p[2]) < self.cfg.crash_height and r33 < self._cos_crash:
+            if self._crash_since is None:
+                self._crash_since = now
+            return now - self._crash_since >= self.cfg.crash_hold
+        self._crash_since = None
+        return False
 
     def _blind(self) -> bool:
         """Mocap has been silent past mocap_land_after: fly without an estimate."""

@@ -19,6 +19,8 @@ Policy decisions written down here (the paper leaves them open):
 - `abort` while flying -> RECOVERY (the fallback: damp rotation, restore upright, then land);
   on the ground (ARMED, LANDED) it disarms. `geofence` while flying (except RECOVERY, which is
   already the fallback) -> RECOVERY.
+- `mocap blind` (no pose past the blind-descent time) ends RECOVERY in LANDING, flown blind
+  by the core; `crash` (the robot lies tipped over on the floor) kills from any flying mode.
 - RECOVERY ends by itself (`recovered` -> LANDING); operator hover / land / fly requests are
   refused until then, since position control is not yet safe.
 - `fly NAME` starts on the ground (ARMED or LANDED): every library trajectory, as the paper
@@ -72,6 +74,8 @@ class Event(Enum):
     RECOVERED = "recovered"
     LANDED = "landed"
     DAC_LOST = "dac_lost"
+    MOCAP_BLIND = "mocap_blind"
+    CRASH = "crash"
 
 
 OPERATOR_EVENTS = frozenset({Event.ARM, Event.DISARM, Event.TAKEOFF, Event.HOVER, Event.FLY,
@@ -171,6 +175,8 @@ _add(Mode.RECOVERY, Event.RECOVERED, Mode.LANDING)
 _add((Mode.TRACKING, Mode.RECOVERY, Mode.LANDING), Event.LANDED, Mode.LANDED)
 _add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.LANDING), Event.MOCAP_LOST, Mode.RECOVERY)
 _add(_AIR, Event.DAC_LOST, Mode.KILLED)
+_add(Mode.RECOVERY, Event.MOCAP_BLIND, Mode.LANDING)
+_add(_AIR, Event.CRASH, Mode.KILLED)
 
 
 def _refusal(state: ModeState, event: Event) -> str:

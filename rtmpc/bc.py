@@ -52,7 +52,7 @@ class BcConfig:
     epochs: int = 400
     patience: int = 40
     batch: int = 1024
-    lr: float = 1e-3
+    lr: float = 3e-3
     lr_final: float = 1e-4
     val_fraction: float = 0.1
     seed: int = 0

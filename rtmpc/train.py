@@ -55,8 +55,8 @@ class Budget:
 
 BUDGETS = {
     # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
-    "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=300,
-                   bc_patience=30, bc_max_seconds=200.0, dagger_iterations=5, ft_epochs=60,
+    "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=250,
+                   bc_patience=30, bc_max_seconds=None, dagger_iterations=5, ft_epochs=60,
                    ft_patience=15, select_seeds=2),
     # a smoke test of the whole chain (tests, CI): tiny everything
     "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,

@@ -45,6 +45,8 @@ EXPECTED: dict[tuple[Mode, Event], Mode] = {
     (M.LANDING, E.LANDED): M.LANDED,
     **{(m, E.MOCAP_LOST): M.RECOVERY for m in (M.TAKEOFF, M.HOVER, M.TRACKING, M.LANDING)},
     **{(m, E.DAC_LOST): M.KILLED for m in AIR},
+    (M.RECOVERY, E.MOCAP_BLIND): M.LANDING,
+    **{(m, E.CRASH): M.KILLED for m in AIR},
 }
 
 GOOD = Conditions(estimate_healthy=True, flyable=frozenset({"saccade", "flip"}))
