@@ -2,6 +2,7 @@
 
     flight-server --config configs/emulator.toml [--log FILE | --no-log] [--log-level INFO]
     flight-server --config configs/lab.toml --check     # validate the config and exit
+    flight-server --config ... [--policy FILE.npz] [--feedback-rate HZ]
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="INFO",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--check", action="store_true", help="load the config and the core, exit")
+    p.add_argument("--policy", type=Path,
+                   help="fly this policy artifact for its trajectory instead of the shipped one")
+    p.add_argument("--feedback-rate", type=int, metavar="HZ",
+                   help="controller/policy update rate (the estimator stays at the tick rate)")
     return p
 
 
@@ -39,7 +44,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = ServiceConfig.load(ns.config)
         from flight_server.core import build_core
 
-        core = build_core(ns.config)
+        core = build_core(ns.config, policy_override=ns.policy,
+                          feedback_rate_hz=ns.feedback_rate)
     except ConfigError as exc:
         print(f"flight-server: {exc}", file=sys.stderr)
         return 2

@@ -220,6 +220,7 @@ class FlightCore:
         self._tube_status: TubeStatus | None = None
         self._mocap_lost_at: float | None = None
         self._crash_since: float | None = None
+        self._flight_rate = cfg.feedback_rate_hz
         self._cos_crash = math.cos(math.radians(cfg.crash_tilt_deg))
         # built once: a library reference's track and its policy runtime and tube monitor
         self._tracks = {n: ReferenceTrack(r, robot) for n, r in self.references.items()}
@@ -291,6 +292,13 @@ class FlightCore:
             if controller not in CONTROLLERS:
                 return False, f"controller must be one of {', '.join(CONTROLLERS)}, " \
                               f"got {controller!r}"
+            rate = args.get("rate_hz", self.cfg.feedback_rate_hz)
+            base = self.rate.base_hz
+            if isinstance(rate, bool) or not isinstance(rate, int | float) \
+                    or not float(rate).is_integer() or not 1 <= rate <= base:
+                return False, f"rate_hz must be a whole number of Hz in [1, {base}], " \
+                              f"got {rate!r}"
+            flight_rate = int(rate)
             if isinstance(name, str) and name in self.references and est.healthy:
                 start = self.references[name].x[0, 0:3]
                 dist = float(np.linalg.norm(est.p - start))
@@ -304,6 +312,10 @@ class FlightCore:
         if not tr.accepted:
             self.counters["refused"] += 1
             return False, tr.reason
+        if event is Event.FLY:
+            # the feedback rate of this flight (the paper's rate experiment); the estimator
+            # stays at the tick rate, the other modes at the configured rate
+            self._flight_rate = flight_rate
         self._enter(tr, est, now, controller)
         return True, {"mode": str(self.modes.state), "from": str(tr.before)}
 
@@ -340,6 +352,9 @@ class FlightCore:
         if not tr.changed:
             return
         self.geo.reset()
+        rate = self._flight_rate if mode is Mode.TRACKING else self.cfg.feedback_rate_hz
+        if rate != self.rate.rate_hz:
+            self.rate = RateDivider(rate, self.rate.base_hz)
         self.rate.reset()
         fl = _Flight(controller=controller)
         p = est.p.copy() if est.healthy else np.zeros(3)

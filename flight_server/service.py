@@ -55,8 +55,10 @@ SERVER_KEYS = ("tick_hz", "timer_arm_early_us", "cpus", "sched_fifo_priority", "
 
 
 class TickOutputLike(Protocol):
-    dac: bytes | None
-    record: dict[str, Any]
+    @property
+    def dac(self) -> bytes | None: ...
+    @property
+    def record(self) -> dict[str, Any]: ...
 
 
 class CoreLike(Protocol):

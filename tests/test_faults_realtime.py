@@ -1,0 +1,432 @@
+"""Faults against the real processes on loopback: each fault of docs/operations.md, flown.
+
+One flight server runs for the whole module (bench/soak.py's `Session`); the plant emulator
+is restarted per case (a fresh robot resting at the start point, its own truth log and
+summary) and faults are injected through its control socket during a saccade (at 2.1 s
+after `fly`, inside the maneuver segment 2.07-2.54 s) or by signals. After every case the
+server's flight log is read back (unfinished, while the server runs) and must hold every
+tick the scheduler ran up to the fault or the kill. 127.0.0.1 only; the processes request
+SCHED_FIFO and one core each (the lab setting; refused quietly elsewhere). As in
+tests/test_service_integration.py, the DAC-sync timeout is 200 ms instead of 50 ms: this
+VM is shared and stalls the emulator for tens of ms now and then; the tests judge the
+behaviour, bench/soak.py the timing with the shipped values.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+
+from soak import Flight, Flood, Session, tick_continuity  # noqa: E402
+
+from plant_emulator.truth import read_truth  # noqa: E402
+from protocol.artifacts import load_reference  # noqa: E402
+from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
+from rtmpc.hil.collect import base_mode, flight_record  # noqa: E402
+from rtmpc.metrics import flight_metrics  # noqa: E402
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+LENIENT = {("server.phaselock", "lost_timeout_ms"): 200.0}
+T_FAULT = 2.1  # s after `fly`: inside the saccade's maneuver segment
+SACCADE = load_reference(ROOT / "references" / "saccade.npz")
+FLIP = load_reference(ROOT / "references" / "flip.npz")
+WATCHDOG = 0.05 + 0.1  # emulator DAC watchdog timeout + ramp (configs/scenarios/nominal.toml)
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Session]:
+    s = Session(tmp_path_factory.mktemp("faults"), overrides=LENIENT)
+    try:
+        s.start_emulator("nominal")
+        s.start_server()
+        s.wait_ready(60.0)
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture(scope="module")
+def clean(rig: Session) -> dict[str, Any]:
+    """The same saccade without any fault: the reference for accuracy and timing."""
+    fl = rig.fly("saccade")
+    return evaluate(rig, fl)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def inject(rig: Session, fault: dict[str, Any]) -> Any:
+    return lambda t_fly: rig.emu({"inject": fault})
+
+
+def modes_between(log: FlightLog, t0: float, t1: float) -> list[str]:
+    out: list[str] = []
+    for e in log.events:
+        if e["kind"] == "mode" and t0 <= e["t"] <= t1:
+            m = base_mode(str(e["detail"]["mode"]))
+            if not out or out[-1] != m:
+                out.append(m)
+    return out
+
+
+def event_t(log: FlightLog, mode: str, after: float) -> float:
+    for e in log.events:
+        if e["kind"] == "mode" and base_mode(e["detail"]["mode"]) == mode and e["t"] >= after:
+            return float(e["t"])
+    raise AssertionError(f"no {mode} after {after}")
+
+
+def check_log_complete(log: FlightLog, t_until: float | None = None) -> dict[str, Any]:
+    """Nothing lost: every tick the scheduler ran up to each /status snapshot is a row
+    of the log (rows with t <= snapshot time == the snapshot's tick count), the rows are
+    in order, and the gaps between rows are exactly the ticks the scheduler skipped."""
+    t = log.ticks["t"]
+    assert t.size > 0
+    start = next(e["t"] for e in log.events if e["kind"] == "start")
+    snaps = [s for s in log.status if s.get("server", {}).get("uptime_s")]
+    assert snaps
+    for s in snaps:
+        ts = start + s["server"]["uptime_s"]
+        if t_until is not None and ts > t_until:
+            break
+        rows = int(np.searchsorted(t, ts + 0.0005, side="right"))
+        assert abs(rows - s["tick"]["count"]) <= 2, (rows, s["tick"]["count"])
+    cont = tick_continuity(t)
+    assert cont["backwards"] == 0
+    skipped = snaps[-1]["tick"]["skipped"]
+    # rows after the last snapshot may add a few skipped ticks of their own
+    assert skipped <= cont["missing"] <= skipped + 50, (cont, skipped)
+    return cont
+
+
+def evaluate(rig: Session, fl: Flight, ref: Any = SACCADE) -> dict[str, Any]:
+    """Flight metrics of one flight (truth of the current emulator, the window of the
+    server log that belongs to this flight), its modes, its tick lateness and its log."""
+    time.sleep(1.2)  # the truth log is flushed every second
+    assert rig.emulator is not None
+    log = read_flight_log(rig.flight_log)
+    truth = read_truth(rig.emulator.truth)
+    t = log.ticks["t"]
+    w = (t >= fl.t_fly - 0.3) & (t <= fl.t_end)
+    ticks = {k: v[w] for k, v in log.ticks.items()}
+    rec, win = flight_record(ticks, log.status, truth, None, ref)
+    m = flight_metrics(rec, ref)
+    tilt_end = _tilt(truth["q"][-1])
+    return {"log": log, "truth": truth, "metrics": m, "window": win,
+            "modes": modes_between(log, fl.t_fly - 0.3, fl.t_end + 0.01),
+            "late_us": ticks["tick_late_us"], "tilt_end": tilt_end, "flight": fl}
+
+
+def _tilt(q: np.ndarray) -> float:
+    b3z = 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
+    return float(np.degrees(np.arccos(np.clip(b3z, -1.0, 1.0))))
+
+
+def landed_upright(r: dict[str, Any]) -> None:
+    truth = r["truth"]
+    assert bool(truth["contact"][-1]) and r["tilt_end"] < 10.0, r["tilt_end"]
+
+
+def dac_counters(rig: Session) -> dict[str, int]:
+    d = rig.status()["dac"]
+    return {k: int(d[k]) for k in ("applied", "late", "missed", "relocks")}
+
+
+# --------------------------------------------------------------------------- the clean flight
+
+
+def test_clean_saccade_reference(clean: dict[str, Any]) -> None:
+    assert clean["modes"] == ["TRACKING", "LANDED"], clean["modes"]
+    assert clean["metrics"]["success"], clean["metrics"]
+    assert clean["metrics"]["rms_position_cm"] < 3.0
+    landed_upright(clean)
+    check_log_complete(clean["log"])
+
+
+# --------------------------------------------------------------------------- mocap: coasted
+
+
+BENIGN = {
+    "outage_50ms": [{"kind": "mocap_outage", "at": T_FAULT, "duration": 0.05}],
+    "loss_bursts": [{"kind": "mocap_loss", "at": T_FAULT - 0.6 + 0.5 * i, "duration": 0.2,
+                     "probability": 0.6} for i in range(3)],
+    "delay_spike_20ms": [{"kind": "mocap_delay", "at": T_FAULT, "duration": 0.02,
+                          "delay": 0.02}],
+    "storm": [{"kind": "mocap_duplicate", "at": T_FAULT - 0.5, "duration": 1.0,
+               "probability": 1.0, "count": 2, "delay": 0.0002},
+              {"kind": "mocap_reorder", "at": T_FAULT - 0.5, "duration": 1.0,
+               "probability": 0.3, "delay": 0.004},
+              {"kind": "second_body", "at": T_FAULT - 0.5, "duration": 1.0,
+               "body_name": "robot_spare", "body_position": [0.3, -0.3, 0.0]}],
+}
+
+
+@pytest.mark.parametrize("case", sorted(BENIGN))
+def test_mocap_fault_is_coasted(rig: Session, clean: dict[str, Any], case: str) -> None:
+    """Short mocap faults: the UKF coasts, no mode change, the flight keeps its accuracy."""
+    before = rig.status()["mocap"]
+
+    def start(t_fly: float) -> None:
+        for f in BENIGN[case]:
+            rig.emu({"inject": f})
+
+    fl = rig.fly("saccade", at_start=start)
+    r = evaluate(rig, fl)
+    after = rig.status()["mocap"]
+    assert r["modes"] == ["TRACKING", "LANDED"], r["modes"]
+    assert r["metrics"]["success"], r["metrics"]
+    assert r["metrics"]["rms_position_cm"] < clean["metrics"]["rms_position_cm"] + 1.0
+    landed_upright(r)
+    check_log_complete(r["log"])
+    age = r["log"].ticks["mocap_age"][(r["log"].ticks["t"] >= fl.t_fly)
+                                      & (r["log"].ticks["t"] <= fl.t_end)]
+    assert np.nanmax(age) < 0.1  # never reached the mocap timeout
+    if case == "outage_50ms":
+        assert np.nanmax(age) > 0.04  # the outage happened
+    if case == "storm":
+        assert after["duplicates"] - before["duplicates"] > 500
+        assert after["out_of_order"] > before["out_of_order"]
+
+
+# --------------------------------------------------------------------------- mocap: watchdogs
+
+
+def test_mocap_outage_500ms_recovers_and_lands(rig: Session) -> None:
+    rig.restart_emulator("nominal")
+    fl = rig.fly("saccade", at_start=inject(
+        rig, {"kind": "mocap_outage", "at": T_FAULT, "duration": 0.5}))
+    r = evaluate(rig, fl)
+    assert r["modes"][:2] == ["TRACKING", "RECOVERY"] and r["modes"][-1] == "LANDED", r["modes"]
+    log = r["log"]
+    t_rec = event_t(log, "RECOVERY", fl.t_fly)
+    assert 0.09 < t_rec - (fl.t_fly + T_FAULT) < 0.2  # mocap_timeout 100 ms
+    landed_upright(r)
+    check_log_complete(log)
+
+
+def test_mocap_lost_for_good_ends_killed_and_undriven(rig: Session) -> None:
+    rig.restart_emulator("nominal")
+    fl = rig.fly("saccade", at_start=inject(
+        rig, {"kind": "mocap_outage", "at": T_FAULT, "duration": float("inf")}))
+    assert fl.final_mode == "KILLED"
+    time.sleep(0.5)
+    r = evaluate(rig, fl)
+    log = r["log"]
+    assert r["modes"][:2] == ["TRACKING", "RECOVERY"] and r["modes"][-1] == "KILLED"
+    t_kill = event_t(log, "KILLED", fl.t_fly)
+    assert 1.9 < t_kill - (fl.t_fly + T_FAULT) < 2.3  # mocap_kill_after 2 s
+    t = log.ticks["t"]
+    after = t >= t_kill
+    assert after.sum() > 100
+    assert np.all(np.asarray(log.ticks["amps"])[after] == 0.0)
+    truth = r["truth"]
+    later = truth["t"] > t_kill + 0.01  # FLAG_KILL zeroes at its arrival (next tick)
+    assert later.sum() > 100 and np.all(truth["amplitudes"][later] == 0.0)
+    check_log_complete(log)
+
+
+# --------------------------------------------------------------------------- DAC
+
+
+def test_dac_sync_lost_kills_with_zero_amplitudes(rig: Session) -> None:
+    rig.restart_emulator("nominal")
+    fl = rig.fly("saccade", at_start=inject(
+        rig, {"kind": "dac_sync_lost", "at": T_FAULT, "duration": float("inf")}))
+    assert fl.final_mode == "KILLED"
+    time.sleep(0.5)
+    r = evaluate(rig, fl)
+    log = r["log"]
+    assert r["modes"] == ["TRACKING", "KILLED"], r["modes"]
+    t_kill = event_t(log, "KILLED", fl.t_fly)
+    assert 0.19 < t_kill - (fl.t_fly + T_FAULT) < 0.4  # lost_timeout 200 ms (LENIENT)
+    after = log.ticks["t"] >= t_kill
+    assert np.all(np.asarray(log.ticks["amps"])[after] == 0.0)
+    truth = r["truth"]
+    later = truth["t"] > t_kill + WATCHDOG + 0.01  # no commands: the DAC watchdog ramps down
+    assert later.sum() > 100 and np.all(truth["amplitudes"][later] == 0.0)
+    check_log_complete(log)
+
+
+def test_dac_drift_100ppm_phase_lock_holds(rig: Session) -> None:
+    rig.restart_emulator("dac_drift_100ppm")
+    time.sleep(1.0)  # a full fit window on the drifting clock
+    c0 = dac_counters(rig)
+    fl = rig.fly("saccade")
+    st = rig.status()["dac"]
+    c1 = dac_counters(rig)
+    r = evaluate(rig, fl)
+    assert r["modes"] == ["TRACKING", "LANDED"], r["modes"]
+    assert 80.0 < st["drift_ppm"] < 120.0, st  # nominal drift 30 ppm, this DAC 100 ppm
+    assert st["locked"] and not st["lost"]
+    assert c1["relocks"] == c0["relocks"]
+    assert c1["missed"] == c0["missed"], (c0, c1)  # no missed cycle during the flight
+    assert c1["applied"] - c0["applied"] > 330 * 4
+    landed_upright(r)
+
+
+def test_emulator_restart_in_place_mid_flight_lands(rig: Session) -> None:
+    """SIGHUP: the DAC restarts (new epoch, cycle count from 0) while flying: the phase lock
+    detects it and relocks, and the core hands over to the fallback, which lands."""
+    rig.restart_emulator("nominal")
+    c0 = dac_counters(rig)
+
+    def hup(t_fly: float) -> None:
+        time.sleep(max(0.0, t_fly + T_FAULT - time.monotonic()))
+        assert rig.emulator is not None
+        rig.emulator.proc.send_signal(signal.SIGHUP)
+
+    fl = rig.fly("saccade", at_start=hup)
+    r = evaluate(rig, fl)
+    c1 = dac_counters(rig)
+    assert c1["relocks"] == c0["relocks"] + 1
+    assert r["modes"][:2] == ["TRACKING", "RECOVERY"] and r["modes"][-1] == "LANDED", r["modes"]
+    why = [e["detail"].get("why") for e in r["log"].events if e["kind"] == "mode"
+           and e["t"] > fl.t_fly and base_mode(e["detail"]["mode"]) == "RECOVERY"]
+    assert why and "DAC restarted" in str(why[0])
+    landed_upright(r)
+    check_log_complete(r["log"])
+
+
+def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) -> None:
+    """The emulator process dies mid-flight and is started again from its truth log: the
+    server declares the DAC lost (KILLED) and, once the new DAC is back and relocked, keeps
+    it killed (every command carries FLAG_KILL): the robot is never driven again."""
+    rig.restart_emulator("nominal")
+    old = rig.emulator
+    assert old is not None
+
+    def die(t_fly: float) -> None:
+        time.sleep(max(0.0, t_fly + T_FAULT - time.monotonic()))
+        old.proc.kill()
+
+    rig.to_armed()
+    time.sleep(0.2)
+    rig.ctl("fly", {"name": "saccade", "controller": "baseline"})
+    t_fly = time.monotonic()
+    die(t_fly)
+    t_die = time.monotonic()
+    old.proc.wait(5.0)
+    rig.emulator = None
+    rig.wait_mode({"KILLED"}, timeout=2.0, poll=0.02)
+    new = rig.start_emulator("nominal", start_state=old.truth)
+    rig.wait_ready(30.0)
+    assert rig.mode() == "KILLED"
+    time.sleep(1.5)
+    st = rig.status()
+    assert base_mode(st["mode"]) == "KILLED" and st["dac"]["locked"]
+    log = read_flight_log(rig.flight_log)
+    t_kill = event_t(log, "KILLED", t_fly)
+    assert 0.15 < t_kill - t_die < 0.5
+    truth = read_truth(new.truth)
+    assert truth["t"].size > 300
+    assert truth["p"][0, 2] > 0.01  # it came back in the air, from the old truth
+    assert np.all(truth["amplitudes"] == 0.0)
+    check_log_complete(log)
+    rig.ctl("reset")
+    assert rig.mode() == "IDLE"
+
+
+# --------------------------------------------------------------------------- control port
+
+
+def test_control_port_flood_keeps_timing_and_accuracy(rig: Session,
+                                                       clean: dict[str, Any]) -> None:
+    rig.restart_emulator("nominal")
+    c0 = rig.status()["server"]["control"]
+    flood = Flood(rig.address, rig.ctl_cfg.secret, rate=10000.0, seconds=5.5, sources=4)
+    fl = rig.fly("saccade", at_start=lambda t: flood.start())
+    sent = flood.join()
+    c1 = rig.status()["server"]["control"]
+    r = evaluate(rig, fl)
+    assert sent["sent"] is not None and sent["sent"] >= 50000, sent
+    assert c1["received"] - c0["received"] > 0.8 * sent["sent"]
+    assert c1["rate_limited"] - c0["rate_limited"] > 0.9 * (c1["received"] - c0["received"])
+    assert r["modes"] == ["TRACKING", "LANDED"], r["modes"]
+    assert r["metrics"]["success"]
+    assert r["metrics"]["rms_position_cm"] < clean["metrics"]["rms_position_cm"] + 0.5
+    late, late0 = r["late_us"], clean["late_us"]
+    p99, p99_0 = float(np.percentile(late, 99)), float(np.percentile(late0, 99))
+    assert p99 < max(2.0 * p99_0, p99_0 + 200.0), (p99, p99_0)
+    assert p99 < 1000.0
+    check_log_complete(r["log"])
+
+
+# --------------------------------------------------------------------------- flip
+
+
+def _inverted_time(ref: Any) -> float:
+    q = ref.x[:, 6:10]
+    b3z = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+    return float(ref.t[int(np.argmin(b3z))])
+
+
+def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
+    """The jerk of fault_flip_impulse while inverted; the baseline (no tube check)."""
+    rig.restart_emulator("nominal")
+    t_inv = _inverted_time(FLIP)
+    fl = rig.fly("flip", duration=FLIP.duration, at_start=inject(
+        rig, {"kind": "impulse", "at": t_inv - 0.02, "duration": 0.04,
+              "force": [0.004, 0.0, 0.0], "torque": [2.0e-5, 0.0, 0.0]}))
+    r = evaluate(rig, fl, FLIP)
+    assert fl.final_mode == "LANDED", r["modes"]
+    landed_upright(r)
+    check_log_complete(r["log"])
+
+
+@pytest.mark.skipif(not (ROOT / "policies" / "flip.npz").exists(),
+                    reason="policies/flip.npz not trained yet (rtmpc train flip): the nn "
+                           "flip with the tube monitor needs it")
+def test_flip_impulse_nn_tube_exit_falls_back_and_lands(rig: Session) -> None:
+    rig.restart_emulator("nominal")
+    t_inv = _inverted_time(FLIP)
+    c0 = rig.status()["counters"]
+    fl = rig.fly("flip", controller="nn", duration=FLIP.duration, at_start=inject(
+        rig, {"kind": "impulse", "at": t_inv - 0.02, "duration": 0.04,
+              "force": [0.004, 0.0, 0.0], "torque": [2.0e-5, 0.0, 0.0]}))
+    c1 = rig.status()["counters"]
+    r = evaluate(rig, fl, FLIP)
+    assert c1["fallback_engaged"] > c0["fallback_engaged"]
+    assert r["modes"][:2] == ["TRACKING", "RECOVERY"] and r["modes"][-1] == "LANDED"
+    landed_upright(r)
+
+
+# --------------------------------------------------------------------------- SIGKILL (last)
+
+
+def test_server_sigkill_mid_flight_watchdog_zeroes(rig: Session) -> None:
+    """Last: the server dies with SIGKILL while flying. The emulator's DAC watchdog zeroes
+    the actuators within its timeout + ramp and its summary records the trip; the
+    unfinished flight log reads back with every tick up to at most 1 s before the kill."""
+    rig.restart_emulator("nominal")
+    rig.to_armed()
+    time.sleep(0.2)
+    rig.ctl("fly", {"name": "saccade", "controller": "baseline"})
+    t_fly = time.monotonic()
+    time.sleep(max(0.0, t_fly + T_FAULT - time.monotonic()))
+    t_kill = rig.kill_server()
+    time.sleep(1.5)
+    summary = rig.stop_emulator()
+    assert summary is not None
+    trips = summary["watchdog"]["events"]
+    assert summary["watchdog"]["trips"] >= 1
+    trip = [e for e in trips if e["t"] > t_kill]
+    assert trip and trip[0]["t"] - t_kill < 0.05 + 2 / 330 + 0.02
+    truth = read_truth(rig.emulators[-1].truth)
+    later = truth["t"] > t_kill + WATCHDOG + 0.02
+    assert later.sum() > 200 and np.all(truth["amplitudes"][later] == 0.0)
+    log = read_flight_log(rig.flight_log)
+    assert not log.complete
+    t = log.ticks["t"]
+    assert t[-1] > t_kill - 1.0, t_kill - t[-1]
+    assert t[-1] > t_fly  # the flight itself is in the log
+    check_log_complete(log, t_until=t_kill)
