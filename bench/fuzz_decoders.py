@@ -69,6 +69,89 @@ def _control_request(data: bytes) -> object:
     return ReplayGuard(window=5.0).check(req, 1.7e9)
 
 
+class NeverRaised(Exception):
+    """For targets that must not raise at all (they answer every input)."""
+
+
+class _StubCore:
+    """What the emulator's control handler calls on its core (no physics)."""
+
+    def fire(self, name: str, now: float) -> int:
+        return len(name)
+
+    def inject(self, fault: object, now: float) -> None:
+        return None
+
+
+class _StubShell:
+    def __init__(self) -> None:
+        self.core = _StubCore()
+        self.control_requests = 0
+
+
+def _emulator_control(data: bytes) -> object:
+    """plant_emulator.shell.EmulatorShell.handle_control: every datagram gets a JSON reply
+    {"ok": ...}; nothing may escape."""
+    from plant_emulator.shell import EmulatorShell
+
+    rep = EmulatorShell.handle_control(_StubShell(), data, 1.0)  # type: ignore[arg-type]
+    if not isinstance(rep, dict) or "ok" not in rep:
+        raise AssertionError(f"bad reply {rep!r}")
+    json.dumps(rep)
+    return rep
+
+
+def _emulator_control_seeds() -> list[bytes]:
+    return [b'{"fire": "short_outage"}',
+            b'{"inject": {"kind": "mocap_outage", "at": 0.5, "duration": 0.05}}',
+            b'{"inject": {"kind": "impulse", "duration": 0.04, "force": [0.004, 0, 0], '
+            b'"torque": [2e-5, 0, 0]}}',
+            b'{"restart": 0.2}']
+
+
+def _flight_log(data: bytes) -> object:
+    """protocol.flightlog.read_flight_log on arbitrary bytes (a corrupt or truncated log)."""
+    from protocol.flightlog import read_flight_log
+
+    p = _tmp_file().with_suffix(".mcap")
+    p.write_bytes(data)
+    return read_flight_log(p)
+
+
+def _flight_log_seeds() -> list[bytes]:
+    from protocol.flightlog import FlightLogConfig, FlightLogWriter
+
+    out = []
+    with tempfile.TemporaryDirectory() as d:
+        for comp in ("none", "lz4"):
+            p = Path(d) / f"log_{comp}.mcap"
+            w = FlightLogWriter(p, FlightLogConfig(chunk_bytes=2048, compression=comp),
+                                metadata={"config": "x"}, epoch_offset=0.0, threaded=False)
+            for i in range(12):
+                w.log_tick(0.001 * i, {"t": 0.001 * i, "mode": "HOVER", "u": [1e-3, 0.0, i],
+                                       "ok": True, "x": None})
+            w.log_event(0.005, "mode", mode="HOVER")
+            w.log_status(0.01, {"tick": {"count": 12}})
+            w.pump()
+            w.close()
+            data = p.read_bytes()
+            out += [data, data[: len(data) * 2 // 3]]  # finished, and cut short by a kill
+    return out
+
+
+def _scenario(data: bytes) -> object:
+    """plant_emulator.scenario.load_scenario on a file (a copy of nominal.toml beside it)."""
+    from plant_emulator.scenario import load_scenario
+
+    d = _tmp_file().parent
+    base = d / "nominal.toml"  # what the seeds' `extends = "nominal"` names, beside them
+    if not base.exists():
+        base.write_bytes((REPO / "configs" / "scenarios" / "nominal.toml").read_bytes())
+    p = d / "fuzzed.toml"
+    p.write_bytes(data)
+    return load_scenario(str(p), d)
+
+
 def _vicon_seeds() -> list[bytes]:
     from protocol.vicon import ViconObject, ViconPacket, encode_vicon
 
@@ -171,6 +254,12 @@ def targets() -> dict[str, Target]:
                lambda: _config_seeds("robot.toml"), 4096),
         Target("actuators_config", _via_file(load_actuators), ConfigError,
                lambda: _config_seeds("actuators.toml"), 8192),
+        Target("flight_log", _flight_log, DecodeError, _flight_log_seeds, 1 << 14),
+        Target("emulator_control", _emulator_control, NeverRaised, _emulator_control_seeds,
+               4096),
+        Target("scenario", _scenario, ConfigError,
+               lambda: [(REPO / "configs" / "scenarios" / n).read_bytes()
+                        for n in ("fault_mocap_storm.toml", "nominal.toml")], 16384),
     ]
     return {t.name: t for t in ts}
 
@@ -182,9 +271,10 @@ def _child(name: str, seconds: float, stats_path: Path, crash_dir: Path) -> None
 
     import atheris
 
-    with atheris.instrument_imports(include=["protocol", "robot_model"]):
-        for mod in ("protocol.artifacts", "protocol.control", "protocol.dac", "protocol.vicon",
-                    "robot_model.actuators", "robot_model.configio", "robot_model.params"):
+    with atheris.instrument_imports(include=["protocol", "robot_model", "plant_emulator"]):
+        for mod in ("plant_emulator.scenario", "plant_emulator.faults", "protocol.artifacts", "protocol.control", "protocol.dac", "protocol.vicon",
+                    "protocol.flightlog", "robot_model.actuators", "robot_model.configio",
+                    "robot_model.params"):
             importlib.import_module(mod)
 
     target = targets()[name]

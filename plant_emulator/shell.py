@@ -11,11 +11,8 @@ from __future__ import annotations
 
 import array
 import asyncio
-import ctypes
-import ctypes.util
 import gc
 import json
-import os
 import signal
 import socket
 import time
@@ -29,50 +26,7 @@ from plant_emulator.config import ShellConfig
 from plant_emulator.core import MocapDelivery, PlantCore
 from plant_emulator.faults import Fault, fault_from_dict
 from plant_emulator.truth import TruthWriter
-
-_CLOCK_MONOTONIC = 1
-_TFD_NONBLOCK = 0o4000
-_TFD_CLOEXEC = 0o2000000
-_TFD_TIMER_ABSTIME = 1
-
-
-class _Timespec(ctypes.Structure):
-    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
-
-
-class _Itimerspec(ctypes.Structure):
-    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
-
-
-class TimerFd:
-    """An absolute CLOCK_MONOTONIC timerfd (Linux), or None where unavailable."""
-
-    def __init__(self) -> None:
-        name = ctypes.util.find_library("c") or "libc.so.6"
-        self._libc = ctypes.CDLL(name, use_errno=True)
-        fd = self._libc.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
-        if fd < 0:
-            raise OSError(ctypes.get_errno(), "timerfd_create failed")
-        self.fd = int(fd)
-        self._spec = _Itimerspec()
-
-    def arm(self, t: float) -> None:
-        """Fire at monotonic time t (s)."""
-        sec = int(t)
-        self._spec.it_value.tv_sec = sec
-        self._spec.it_value.tv_nsec = max(1, int((t - sec) * 1e9))
-        if self._libc.timerfd_settime(self.fd, _TFD_TIMER_ABSTIME, ctypes.byref(self._spec),
-                                      None) != 0:
-            raise OSError(ctypes.get_errno(), "timerfd_settime failed")
-
-    def clear(self) -> None:
-        try:
-            os.read(self.fd, 8)
-        except BlockingIOError:
-            pass
-
-    def close(self) -> None:
-        os.close(self.fd)
+from realtime.timerfd import TimerFd
 
 
 @dataclass

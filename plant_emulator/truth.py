@@ -14,11 +14,15 @@ flush interval, so a crash of the process loses at most that much.
 from __future__ import annotations
 
 import json
+import struct
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 TRUTH_TOPIC = "/emulator/truth"
@@ -93,6 +97,20 @@ class TruthWriter:
             self.closed = True
 
 
+def _messages(fh: IO[bytes]) -> Iterator[tuple[str | None, bytes]]:
+    """(topic, data) of every message in file order; a file still being written or cut
+    short by a kill (no summary, a partial chunk at the end) yields what precedes the cut."""
+    channels: dict[int, str] = {}
+    try:
+        for rec in StreamReader(fh, skip_magic=False).records:
+            if isinstance(rec, Channel):
+                channels[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                yield channels.get(rec.channel_id), rec.data
+    except (McapError, EndOfFile, ValueError, RuntimeError, struct.error):
+        return
+
+
 def read_truth(path: str | Path) -> dict[str, np.ndarray]:
     """Read a truth log: arrays t (N,), p, v, omega, f_ext, tau_ext, v_air, wrench (N, 3),
     q, amplitudes, f_sat, forces (N, 4), contact (N,) bool; events as event_t (M,) and
@@ -102,16 +120,15 @@ def read_truth(path: str | Path) -> dict[str, np.ndarray]:
     ev_kind: list[str] = []
     ev_json: list[str] = []
     with Path(path).open("rb") as fh:
-        reader = make_reader(fh)
-        for _schema, channel, message in reader.iter_messages():
-            d = json.loads(message.data)
-            if channel.topic == TRUTH_TOPIC:
+        for topic, data in _messages(fh):
+            d = json.loads(data)
+            if topic == TRUTH_TOPIC:
                 for k in cols:
                     cols[k].append(d[k])
-            elif channel.topic == EVENT_TOPIC:
+            elif topic == EVENT_TOPIC:
                 ev_t.append(float(d["t"]))
                 ev_kind.append(str(d["kind"]))
-                ev_json.append(message.data.decode())
+                ev_json.append(data.decode())
     out: dict[str, np.ndarray] = {"t": np.asarray(cols["t"], dtype=float)}
     n = out["t"].size
     for k in _ARRAYS:

@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from protocol.errors import DecodeError
+
 TICK_TOPIC = "/tick"
 EVENTS_TOPIC = "/events"
 STATUS_TOPIC = "/status"
@@ -472,7 +474,12 @@ def _parse(content: memoryview, op: int, whole: bool, out: _Records) -> None:
             if comp:
                 if avail < n:
                     return  # a compressed chunk cut short cannot be decoded
-                inner = memoryview(_decompress(comp, data, usize))
+                try:
+                    inner = memoryview(_decompress(comp, data, usize))
+                except Exception:  # a corrupt chunk (lz4/zstd raise their own errors)
+                    return  # loses only its own messages
+                if len(inner) > usize:
+                    inner = inner[:usize]
             else:
                 inner = data
             for iop, icontent, iwhole in _records(inner, 0, len(inner)):
@@ -484,7 +491,7 @@ def _parse(content: memoryview, op: int, whole: bool, out: _Records) -> None:
 def _read_records(data: bytes) -> _Records:
     buf = memoryview(data)
     if bytes(buf[:8]) != MAGIC:
-        raise ValueError("not an MCAP file (bad magic)")
+        raise DecodeError("not_mcap", "not an MCAP file (bad magic)")
     out = _Records()
     for op, content, whole in _records(buf, 8, len(buf)):
         if op in (_OP_DATA_END, _OP_FOOTER):

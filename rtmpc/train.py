@@ -175,6 +175,18 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
 
 
+REFERENCE_ROWS = 100_000
+
+
+def bc_schedule(b: Budget, rows: int) -> tuple[int, int]:
+    """(epochs, patience) for a dataset of `rows`: the budget's figures up to REFERENCE_ROWS
+    (a 5 s trajectory at 100 samples per step), then scaled down so the number of gradient
+    steps stays the budget's (a 34 s hover has 6.7x the rows per epoch)."""
+    f = min(1.0, REFERENCE_ROWS / max(rows, 1))
+    return max(min(30, b.bc_epochs), round(b.bc_epochs * f)), max(min(10, b.bc_patience),
+                                                                   round(b.bc_patience * f))
+
+
 def policy_file(out: Path, name: str, hidden: int) -> Path:
     return out / (f"{name}.npz" if hidden == SHIPPED_HIDDEN else f"{name}_h{hidden}.npz")
 
@@ -232,9 +244,9 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     log(f"augmentation: {data.size} rows ({b.samples_per_step} per step, "
         f"{data.meta['steps_with_K']}/{data.meta['steps']} steps with K)")
     t1 = lap("augmentation", t1)
-    bc_cfg = BcConfig(hidden=hidden, activation=activation, epochs=b.bc_epochs,
-                      patience=b.bc_patience, batch=b.batch, seed=seed,
-                      max_seconds=b.bc_max_seconds, threads=threads)
+    epochs, patience = bc_schedule(b, data.size)
+    bc_cfg = BcConfig(hidden=hidden, activation=activation, epochs=epochs, patience=patience,
+                      batch=b.batch, seed=seed, max_seconds=b.bc_max_seconds, threads=threads)
     cached_bc = rd / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
         from protocol.artifacts import load_policy

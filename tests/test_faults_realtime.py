@@ -123,7 +123,7 @@ def evaluate(rig: Session, fl: Flight, ref: Any = SACCADE) -> dict[str, Any]:
     m = flight_metrics(rec, ref)
     tilt_end = _tilt(truth["q"][-1])
     return {"log": log, "truth": truth, "metrics": m, "window": win,
-            "modes": modes_between(log, fl.t_fly - 0.3, fl.t_end + 0.01),
+            "modes": modes_between(log, fl.t_fly - 0.1, fl.t_end + 0.01),
             "late_us": ticks["tick_late_us"], "tilt_end": tilt_end, "flight": fl}
 
 

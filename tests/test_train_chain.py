@@ -14,7 +14,7 @@ from protocol.artifacts import ReferenceArtifact, load_policy, load_reference
 from rtmpc.augment import Dataset
 from rtmpc.executor import SerialExecutor
 from rtmpc.export import DXP_FLOOR, monitor_half_widths
-from rtmpc.train import BUDGETS, expert_demo, get_tube, policy_file, score, train
+from rtmpc.train import BUDGETS, bc_schedule, expert_demo, get_tube, policy_file, score, train
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -82,3 +82,11 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     np.testing.assert_allclose(monitor_half_widths(tube["dxp"]), art.dxp)
     assert np.all(art.dxp >= DXP_FLOOR) and np.all(art.dxp > tube["dxp"])
     np.testing.assert_allclose(demo.x_mpc[:, 0:6], art.x_mpc[:, 0:6])
+
+
+def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
+    b = BUDGETS["full"]
+    assert bc_schedule(b, 98_980) == (b.bc_epochs, b.bc_patience)
+    e, p = bc_schedule(b, 672_000)  # the 34 s hover at 100 samples per step
+    assert e * 672_000 == pytest.approx(b.bc_epochs * 100_000, rel=0.02)
+    assert 10 <= p < b.bc_patience

@@ -1,0 +1,1 @@
+"""Real-time OS primitives shared by the flight server and the plant emulator shells."""
