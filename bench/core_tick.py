@@ -9,12 +9,20 @@ check, allocation to amplitudes, DAC command (phase lock, encode, applied-wrench
 log record; `tick` is FlightCore.tick as a whole (wrappers included, ~0.3 us each call).
 The MLP alone (PolicyRuntime without frame alignment, hidden 128) is timed in a tight loop.
 
-    .venv/bin/python bench/core_tick.py [--json] [--seed N]
+    .venv/bin/python bench/core_tick.py [--json] [--seed N] [--sched-fifo PRIO] [--cpu N]
+
+On a shared, loaded machine the kernel preempts the process for a whole scheduler tick (~4 ms)
+in a few percent of the ticks, which sets p99 whatever the compute costs. `--sched-fifo PRIO`
+runs the benchmark under SCHED_FIFO (as the real-time service does on this machine; the
+lockstep run is pure compute, so Linux's RT throttling pauses it ~50 ms once a second: that
+lands in ~0.1 % of the ticks), `--cpu N` pins it to one CPU. Both fall back quietly where the
+OS refuses; the JSON says what was in force.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import os
@@ -128,11 +136,32 @@ def run(seed: int) -> dict[str, Any]:
             "shipped_policy": shipped, "wall_s": wall, "sim_s": float(res.t[-1])}
 
 
+def _realtime(prio: int, cpu: int | None) -> dict[str, Any]:
+    """Apply SCHED_FIFO / CPU affinity where permitted; report what is in force."""
+    state: dict[str, Any] = {"sched_fifo": False, "cpus": None}
+    if cpu is not None:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setaffinity(0, {cpu})
+    if prio > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            state["sched_fifo"] = True
+        except (OSError, AttributeError):
+            pass
+    with contextlib.suppress(OSError, AttributeError):
+        state["cpus"] = sorted(os.sched_getaffinity(0))
+    return state
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--sched-fifo", type=int, default=0, metavar="PRIO",
+                    help="run under SCHED_FIFO with this priority (1-99; 0: default policy)")
+    ap.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
     args = ap.parse_args()
+    realtime = _realtime(args.sched_fifo, args.cpu)
     load = os.getloadavg()
     r = run(args.seed)
     mlp = mlp_us(128, args.seed)
@@ -159,6 +188,9 @@ def main() -> None:
         "loadavg_before": [round(x, 2) for x in load],
         "loadavg_after": [round(x, 2) for x in os.getloadavg()],
         "wall_s": round(r["wall_s"], 1), "sim_s": round(r["sim_s"], 3),
+        "tick_us_p95": float(np.percentile(tick_s, 95)),
+        "ticks_over_1ms": int(np.sum(tick_s > 1000.0)),
+        "realtime": realtime,
     }
     if args.json:
         print(json.dumps(out))
@@ -166,6 +198,8 @@ def main() -> None:
     print(f"load average before {out['loadavg_before']} after {out['loadavg_after']}; "
           f"{out['sim_s']} s flown in {out['wall_s']} s; policy "
           f"{'shipped' if out['shipped_policy'] else 'synthetic (random, hidden 128)'}")
+    print(f"scheduling: {realtime}; ticks over 1 ms: {out['ticks_over_1ms']} of "
+          f"{tick_s.size} (tick p95 {out['tick_us_p95']:.1f} us)")
     print(f"MLP 128 (bare): p50 {mlp['bare']:.2f} us p99 {mlp['bare_p99']:.2f} us; "
           f"with frame alignment p50 {mlp['aligned']:.2f} us")
     print(f"{'part':14s} {'n':>7s} {'p50 us':>8s} {'p99 us':>8s}")

@@ -272,7 +272,8 @@ def _child(name: str, seconds: float, stats_path: Path, crash_dir: Path) -> None
     import atheris
 
     with atheris.instrument_imports(include=["protocol", "robot_model", "plant_emulator"]):
-        for mod in ("plant_emulator.scenario", "plant_emulator.faults", "protocol.artifacts", "protocol.control", "protocol.dac", "protocol.vicon",
+        for mod in ("plant_emulator.scenario", "plant_emulator.faults", "protocol.artifacts",
+                    "protocol.control", "protocol.dac", "protocol.vicon",
                     "protocol.flightlog", "robot_model.actuators", "robot_model.configio",
                     "robot_model.params"):
             importlib.import_module(mod)

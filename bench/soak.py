@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
-import math
 import os
 import re
 import signal
@@ -127,12 +126,15 @@ class Session:
         self.emulators: list[EmulatorRun] = []
         self.flight_log = self.files.flight_log
         self.server_out = self.files.server_out
+        self.server_started = 0.0
+        self.logs: list[Path] = []
 
     # -- processes ---------------------------------------------------------------------------
     def start_server(self, log: Path | None = None) -> None:
         if log is not None:
             self.flight_log = log
         self.flight_log.unlink(missing_ok=True)
+        self.server_started = time.monotonic()
         self.server = self.procs.start(
             f"flight-server-{len(self.procs.procs)}",
             [sys.executable, "-m", "flight_server.cli", "--config", str(self.files.config),
@@ -177,11 +179,25 @@ class Session:
         self.emulator = None
         return run.read_summary()
 
+    def new_server_log(self) -> None:
+        """Stop the server (on the ground) and start a new one with its own flight log
+        (flight_N.mcap; the output goes on in the same file)."""
+        if self.server is not None and self.server.poll() is None:
+            self.stop_server()
+        self.logs.append(self.flight_log)
+        self.start_server(self.dir / f"flight_{len(self.logs)}.mcap")
+
     def restart_emulator(self, scenario: str = "nominal", *, seed: int = 1,
-                         ready_timeout: float = 30.0, **kw: Any) -> EmulatorRun:
+                         ready_timeout: float = 30.0, max_log_s: float | None = None,
+                         **kw: Any) -> EmulatorRun:
         """Stop the current emulator (if any), wait until the server has seen the DAC go
         (phase lock lost) and start a new one; returns once the server has relocked to it
-        with a healthy estimate."""
+        with a healthy estimate. max_log_s: when the server's log is older than this, the
+        server is restarted too (a new log file, so reading it back stays quick)."""
+        if max_log_s is not None and time.monotonic() - self.server_started > max_log_s:
+            self.stop_emulator()
+            self.emulator = None
+            self.new_server_log()
         if self.emulator is not None:
             self.stop_emulator()
             end = time.monotonic() + 5.0
@@ -336,7 +352,7 @@ def flood_worker(address: tuple[str, int], secret: bytes, rate: float, seconds: 
     counts = {"valid": 0, "invalid": 0, "garbage": 0}
     sent = errors = replies = 0
     t0 = time.monotonic()
-    batch = max(1, int(round(rate * 1e-3)))
+    batch = max(1, round(rate * 1e-3))
     n_total = int(rate * seconds)
     i = 0
     while i < n_total:
@@ -416,16 +432,29 @@ class Flood:
 # --------------------------------------------------------------------------- log checks
 
 
-def tick_continuity(t: np.ndarray, period: float = 1e-3) -> dict[str, Any]:
-    """Gaps of a tick time series (s): rows, span in ticks, ticks missing (a gap of g
-    periods misses round(g) - 1), largest gap (s), non-increasing steps."""
+def tick_continuity(t: np.ndarray, late_us: np.ndarray | None = None,
+                    period: float = 1e-3) -> dict[str, Any]:
+    """Continuity of the ticks of a flight log. t: tick times (s); late_us: each tick's
+    lateness (us), so t - late is its deadline, which lies on the scheduler's grid
+    t0 + n period: then `missing` is exactly the number of grid ticks absent from the rows
+    (the scheduler's skipped ticks, if the log lost nothing). Without late_us the gaps
+    between the times are rounded. Also: rows, span (ticks), largest gap (s), and
+    non-increasing steps."""
     if t.size < 2:
         return {"rows": int(t.size), "span": int(t.size), "missing": 0, "max_gap": 0.0,
                 "backwards": 0}
     d = np.diff(t)
-    missing = int(np.sum(np.maximum(np.round(d / period) - 1, 0)))
-    return {"rows": int(t.size), "span": int(round((t[-1] - t[0]) / period)) + 1,
-            "missing": missing, "max_gap": float(d.max()), "backwards": int(np.sum(d <= 0))}
+    if late_us is not None:
+        dl = t - 1e-6 * np.nan_to_num(np.asarray(late_us, dtype=float))
+        n = np.round((dl - dl[0]) / period).astype(np.int64)
+        steps = np.diff(n)
+        missing = int(np.sum(np.maximum(steps - 1, 0)))
+        span = int(n[-1]) + 1
+    else:
+        missing = int(np.sum(np.maximum(np.round(d / period) - 1, 0)))
+        span = round((t[-1] - t[0]) / period) + 1
+    return {"rows": int(t.size), "span": span, "missing": missing, "max_gap": float(d.max()),
+            "backwards": int(np.sum(d <= 0))}
 
 
 def rss_kb(pid: int) -> int | None:
@@ -501,7 +530,7 @@ def soak(minutes: float, workdir: Path, say: Any = print) -> dict[str, Any]:
     modes = log.ticks["mode"]
     flying = np.array([base_mode(m) not in ("IDLE", "ARMED", "LANDED", "KILLED")
                        for m in modes])
-    cont = tick_continuity(t)
+    cont = tick_continuity(t, late)
     last_status = log.status[-1] if log.status else {}
     skipped = int((last_status.get("tick") or {}).get("skipped", 0))
     half = len(rss_t) // 2
@@ -543,7 +572,7 @@ def soak(minutes: float, workdir: Path, say: Any = print) -> dict[str, Any]:
                          "max": round(max(load), 2) if load else None},
         "server_dac_status": st_final.get("dac"),
         "error": error,
-        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
     }
     return out
 
@@ -625,7 +654,8 @@ def main(argv: list[str] | None = None) -> int:
                          ns.seconds, ns.sources, ns.seed)
         print(json.dumps(r))
         return 0
-    say = (lambda s: print(s, file=sys.stderr, flush=True))
+    def say(s):
+        return (print(s, file=sys.stderr, flush=True))
     r = soak(ns.minutes, ns.dir, say)
     cmd = ".venv/bin/python bench/soak.py" + ("" if ns.minutes == 10.0
                                               else f" --minutes {ns.minutes:g}")

@@ -119,9 +119,16 @@ class Aligner:
 
     __slots__ = ("c", "omega_nn", "q_nn", "s")
 
-    def __init__(self) -> None:
-        self.q_nn = np.array([1.0, 0.0, 0.0, 0.0])
-        self.omega_nn = np.zeros(3)
+    def __init__(self, q_nn: np.ndarray | None = None,
+                 omega_nn: np.ndarray | None = None) -> None:
+        """q_nn (4,), omega_nn (3,): optional float64 buffers to write into (e.g. views of
+        a network's input vector)."""
+        self.q_nn = np.array([1.0, 0.0, 0.0, 0.0]) if q_nn is None else q_nn
+        self.omega_nn = np.zeros(3) if omega_nn is None else omega_nn
+        if q_nn is not None:
+            q_nn[:] = (1.0, 0.0, 0.0, 0.0)
+        if omega_nn is not None:
+            omega_nn[:] = 0.0
         self.c = 1.0
         self.s = 0.0
 
@@ -154,16 +161,9 @@ class Aligner:
         if q_ref is not None and (qw * q_ref[0] + qx * q_ref[1] + qy * q_ref[2]
                                   + qz * q_ref[3]) < 0.0:
             qw, qx, qy, qz = -qw, -qx, -qy, -qz
-        qn = self.q_nn
-        qn[0] = qw
-        qn[1] = qx
-        qn[2] = qy
-        qn[3] = qz
+        self.q_nn[:] = (qw, qx, qy, qz)
         wx, wy, wz = omega.tolist() if isinstance(omega, np.ndarray) else omega
-        on = self.omega_nn
-        on[0] = c * wx + s * wy
-        on[1] = -s * wx + c * wy
-        on[2] = wz
+        self.omega_nn[:] = (c * wx + s * wy, -s * wx + c * wy, wz)
 
     def torque_to_body(self, tx_nn: float, ty_nn: float) -> tuple[float, float]:
         """Body torques (tau_x, tau_y) of an NN-frame torque (tx_nn, ty_nn, 0)."""
@@ -171,10 +171,11 @@ class Aligner:
         return c * tx_nn - s * ty_nn, s * tx_nn + c * ty_nn
 
 
-def yaw_cs(q: np.ndarray, r1: np.ndarray) -> tuple[float, float]:
+def yaw_cs(q: np.ndarray | Sequence[float],
+           r1: np.ndarray | Sequence[float]) -> tuple[float, float]:
     """Scalar `yaw_correction` for one state: (cos delta, sin delta) of R_nn = R Rz(delta)."""
-    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-    r0, r1_, r2 = float(r1[0]), float(r1[1]), float(r1[2])
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else (float(v) for v in q)
+    r0, r1_, r2 = r1.tolist() if isinstance(r1, np.ndarray) else (float(v) for v in r1)
     bx = (1 - 2 * (y * y + z * z)) * r0 + 2 * (x * y + w * z) * r1_ + 2 * (x * z - w * y) * r2
     by = 2 * (x * y - w * z) * r0 + (1 - 2 * (x * x + z * z)) * r1_ + 2 * (y * z + w * x) * r2
     n = math.hypot(bx, by)

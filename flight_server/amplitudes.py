@@ -111,23 +111,16 @@ class AmplitudeAllocator:
             if f0 > ceil:
                 f0 = max(ceil, floor)
                 self.lowered = True
-        fs = self.forces
-        fs[0] = f0 + d1
-        fs[1] = f0 + d2
-        fs[2] = f0 + d3
-        fs[3] = f0 + d4
-        sat = 0
-        vs = self.volts
+        f1, f2, f3, f4 = f0 + d1, f0 + d2, f0 + d3, f0 + d4
+        self.forces[:] = (f1, f2, f3, f4)
+        sat = ((f1 > fm[0]) | (f2 > fm[1]) << 1 | (f3 > fm[2]) << 2 | (f4 > fm[3]) << 3)
         vf = self._v
-        for i in range(4):
-            fi = float(fs[i])
-            if fi > fm[i]:
-                sat |= 1 << i
-            vs[i] = vf[i](fi)
+        volts = (vf[0](f1), vf[1](f2), vf[2](f3), vf[3](f4))
+        self.volts[:] = volts
         self.saturated = sat
         if out is None:
-            return vs.copy()
-        out[:] = vs
+            return self.volts.copy()
+        out[:] = volts
         return out
 
     def zero(self, out: np.ndarray | None = None) -> np.ndarray:

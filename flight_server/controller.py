@@ -30,6 +30,7 @@ output between updates (zero-order hold).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -139,18 +140,23 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
     )
 
 
+def _floats(a: np.ndarray | Sequence[float]) -> list[float]:
+    """Plain floats of a vector (ndarray.tolist() is the fast path)."""
+    return a.tolist() if isinstance(a, np.ndarray) else [float(v) for v in a]
+
+
 def project_to_polytope(u: np.ndarray, arm_x: float, arm_y: float,
-                        f_max: np.ndarray) -> bool:
+                        f_max: np.ndarray | Sequence[float]) -> bool:
     """Move u = [F, tau_x, tau_y] (in place) into {0 <= M u <= f_max}; True if it changed.
 
     The torque keeps its direction and is scaled only as far as needed for some thrust to
     produce it; the thrust is then clipped into the interval that produces that torque.
     """
-    tx, ty = float(u[1]), float(u[2])
+    f_in, tx, ty = u.tolist()
     ux = 0.25 * tx / arm_x
     uy = 0.25 * ty / arm_y
     d = (-ux - uy, ux - uy, ux + uy, -ux + uy)
-    fm = (float(f_max[0]), float(f_max[1]), float(f_max[2]), float(f_max[3]))
+    fm = f_max.tolist() if isinstance(f_max, np.ndarray) else tuple(f_max)
     scale = 1.0
     for j in range(4):
         for i in range(4):
@@ -163,7 +169,7 @@ def project_to_polytope(u: np.ndarray, arm_x: float, arm_y: float,
         u[2] = ty * scale
     lo = max(0.0, -scale * min(d))
     hi = min(fm[k] - scale * d[k] for k in range(4))
-    f4 = 0.25 * float(u[0])
+    f4 = 0.25 * f_in
     if f4 < lo:
         u[0] = 4.0 * lo
         changed = True
@@ -185,12 +191,14 @@ class GeometricController:
         self.cfg = cfg
         self.robot = robot
         self.f_lim = np.asarray(f_max, dtype=float).reshape(4) * cfg.f_max_margin
+        self._f_lim = tuple(self.f_lim.tolist())
+        self._arm_x, self._arm_y = float(robot.arm_x), float(robot.arm_y)
         self._ixx, self._iyy, self._izz = (float(i) for i in robot.inertia)
         self._m = float(robot.mass)
         self._g = float(robot.gravity)
         self._ctra = float(robot.drag_translational)
         self._crot = float(robot.drag_rotational)
-        self._i = np.zeros(3)
+        self._i = [0.0, 0.0, 0.0]   # position integral (m/s^2)
         self.b3d = np.array([0.0, 0.0, 1.0])
         self.tilt = 0.0
         self.saturated = False
@@ -198,18 +206,20 @@ class GeometricController:
 
     def reset(self) -> None:
         """Clear the position integral (on every mode change)."""
-        self._i[:] = 0.0
+        self._i[:] = (0.0, 0.0, 0.0)
 
     # ------------------------------------------------------------------ attitude
-    def _torque(self, q: np.ndarray, omega: np.ndarray, b3d: tuple[float, float, float],
-                wff: tuple[float, float], aff: tuple[float, float]) -> tuple[float, float]:
-        w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    def _torque(self, q: Sequence[float], omega: Sequence[float],
+                b3d: tuple[float, float, float], wff: tuple[float, float],
+                aff: tuple[float, float]) -> tuple[float, float]:
+        """Body torques (tau_x, tau_y) for q (4 floats), omega (3 floats)."""
+        w, x, y, z = q
         # b3d in body coordinates: R^T b3d
         X, Y, Z = b3d
         bx = (1 - 2 * (y * y + z * z)) * X + 2 * (x * y + w * z) * Y + 2 * (x * z - w * y) * Z
         by = 2 * (x * y - w * z) * X + (1 - 2 * (x * x + z * z)) * Y + 2 * (y * z + w * x) * Z
         bz = 2 * (x * z + w * y) * X + 2 * (y * z - w * x) * Y + (1 - 2 * (x * x + y * y)) * Z
-        wx, wy, wz = float(omega[0]), float(omega[1]), float(omega[2])
+        wx, wy, wz = omega
         sxy = math.hypot(bx, by)
         angle = math.atan2(sxy, bz)
         self.tilt = angle
@@ -233,18 +243,18 @@ class GeometricController:
         return tx, ty
 
     def _finish(self, f: float, tx: float, ty: float) -> np.ndarray:
-        u = np.array([f, tx, ty])
-        self.saturated = project_to_polytope(u, self.robot.arm_x, self.robot.arm_y, self.f_lim)
+        u = np.array((f, tx, ty))
+        self.saturated = project_to_polytope(u, self._arm_x, self._arm_y, self._f_lim)
         return u
 
     # ------------------------------------------------------------------ modes
     def recover(self, est: StateLike, dt: float) -> np.ndarray:
         """Damp rotation and restore upright, no position control: u (3,)."""
-        q = est.q
-        x, y = float(q[1]), float(q[2])
+        q = _floats(est.q)
+        x, y = q[1], q[2]
         b3z = 1.0 - 2.0 * (x * x + y * y)
         self.b3d[:] = (0.0, 0.0, 1.0)
-        tx, ty = self._torque(q, est.omega, (0.0, 0.0, 1.0), (0.0, 0.0), (0.0, 0.0))
+        tx, ty = self._torque(q, _floats(est.omega), (0.0, 0.0, 1.0), (0.0, 0.0), (0.0, 0.0))
         cfg = self.cfg
         f_up = self._m * (self._g - cfg.k_vz * float(est.v[2]))
         w0 = cfg.upright_cos
@@ -270,30 +280,32 @@ class GeometricController:
         (integrator). Hover, takeoff and landing are tracks of their references."""
         cfg = self.cfg
         m = self._m
-        p, v, q = est.p, est.v, est.q
-        ep = (float(x_ref[0] - p[0]), float(x_ref[1] - p[1]), float(x_ref[2] - p[2]))
-        ev = (float(x_ref[3] - v[0]), float(x_ref[4] - v[1]), float(x_ref[5] - v[2]))
+        xr = _floats(x_ref)
+        p, v, q = _floats(est.p), _floats(est.v), _floats(est.q)
+        ep = (xr[0] - p[0], xr[1] - p[1], xr[2] - p[2])
+        ev = (xr[3] - v[0], xr[4] - v[1], xr[5] - v[2])
         ig = self._i
         lim = cfg.i_err_max  # conditional integration: big steps do not wind it up
-        ig[0] += cfg.ki_xy * min(max(ep[0], -lim), lim) * dt
-        ig[1] += cfg.ki_xy * min(max(ep[1], -lim), lim) * dt
-        ig[2] += cfg.ki_z * min(max(ep[2], -lim), lim) * dt
-        n_i = math.sqrt(float(ig @ ig))
+        i0 = ig[0] + cfg.ki_xy * min(max(ep[0], -lim), lim) * dt
+        i1 = ig[1] + cfg.ki_xy * min(max(ep[1], -lim), lim) * dt
+        i2 = ig[2] + cfg.ki_z * min(max(ep[2], -lim), lim) * dt
+        n_i = math.sqrt(i0 * i0 + i1 * i1 + i2 * i2)
         if n_i > cfg.i_max:
-            ig *= cfg.i_max / n_i
-        ax = cfg.kp_xy * ep[0] + cfg.kv_xy * ev[0] + float(ig[0])
-        ay = cfg.kp_xy * ep[1] + cfg.kv_xy * ev[1] + float(ig[1])
-        az = cfg.kp_z * ep[2] + cfg.kv_z * ev[2] + float(ig[2])
+            k_i = cfg.i_max / n_i
+            i0, i1, i2 = i0 * k_i, i1 * k_i, i2 * k_i
+        ig[0], ig[1], ig[2] = i0, i1, i2
+        ax = cfg.kp_xy * ep[0] + cfg.kv_xy * ev[0] + i0
+        ay = cfg.kp_xy * ep[1] + cfg.kv_xy * ev[1] + i1
+        az = cfg.kp_z * ep[2] + cfg.kv_z * ev[2] + i2
         na = math.sqrt(ax * ax + ay * ay + az * az)
         if na > cfg.a_fb_max:
             k = cfg.a_fb_max / na
             ax, ay, az = ax * k, ay * k, az * k
         # reference attitude: body z (for the force) and body x (for the yaw alignment)
-        qr = x_ref[6:10]
-        rw, rx, ry, rz = float(qr[0]), float(qr[1]), float(qr[2]), float(qr[3])
+        rw, rx, ry, rz = xr[6:10]
         b3r = (2 * (rx * rz + rw * ry), 2 * (ry * rz - rw * rx), 1 - 2 * (rx * rx + ry * ry))
         r1r = (1 - 2 * (ry * ry + rz * rz), 2 * (rx * ry + rw * rz), 2 * (rx * rz - rw * ry))
-        f_ref = float(u_ref[0])
+        f_ref, t_ref_x, t_ref_y = _floats(u_ref)
         c = self._ctra
         fx = f_ref * b3r[0] + m * ax - c * ev[0]
         fy = f_ref * b3r[1] + m * ay - c * ev[1]
@@ -309,17 +321,16 @@ class GeometricController:
             b3d = (gx / ng, gy / ng, gz / ng) if ng > 1e-12 else b3r
         self.b3d[:] = b3d
         # feedforward body rates / accelerations of the reference, turned into our yaw
-        cs, sn = yaw_cs(q, np.asarray(r1r))
-        wr = x_ref[10:13]
-        wrx, wry, wrz = float(wr[0]), float(wr[1]), float(wr[2])
+        cs, sn = yaw_cs(q, r1r)
+        wrx, wry, wrz = xr[10:13]
         ixx, iyy, izz = self._ixx, self._iyy, self._izz
         cr = self._crot
-        arx = (float(u_ref[1]) - (izz - iyy) * wry * wrz - cr * wrx * abs(wrx)) / ixx
-        ary = (float(u_ref[2]) - (ixx - izz) * wrz * wrx - cr * wry * abs(wry)) / iyy
+        arx = (t_ref_x - (izz - iyy) * wry * wrz - cr * wrx * abs(wrx)) / ixx
+        ary = (t_ref_y - (ixx - izz) * wrz * wrx - cr * wry * abs(wry)) / iyy
         wff = (cs * wrx - sn * wry, sn * wrx + cs * wry)
         aff = (cs * arx - sn * ary, sn * arx + cs * ary)
-        tx, ty = self._torque(q, est.omega, b3d, wff, aff)
-        w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+        tx, ty = self._torque(q, _floats(est.omega), b3d, wff, aff)
+        w, x, y, z = q
         b3 = (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
         f = fx * b3[0] + fy * b3[1] + fz * b3[2]
         return self._finish(max(f, 0.0), tx, ty)

@@ -248,11 +248,18 @@ class ControlPort:
         return len(self._queue)
 
     # -- per tick ----------------------------------------------------------------------------
-    def process(self, now: float, wall: float, max_n: int | None = None) -> int:
-        """Handle up to max_n (default max_per_tick) queued requests; returns how many."""
+    def process(self, now: float, wall: float, max_n: int | None = None,
+                until: float | None = None,
+                clock: Callable[[], float] | None = None) -> int:
+        """Handle up to max_n (default max_per_tick) queued requests; returns how many.
+        With `until` and `clock`: after the first request, no further one once clock()
+        has passed until (a status reply costs a few hundred us; a flood of valid
+        requests must not push the next tick late)."""
         n = 0
         limit = self.cfg.max_per_tick if max_n is None else max_n
         while self._queue and n < limit:
+            if n and until is not None and clock is not None and clock() >= until:
+                break
             data, addr = self._queue.popleft()
             self._handle(data, addr, now, wall)
             n += 1
@@ -322,7 +329,7 @@ class ControlServer:
     """The UDP socket of a `ControlPort`, read with `loop.add_reader`."""
 
     def __init__(self, port: ControlPort, clock: Callable[[], float] = time.monotonic,
-                 max_per_read: int = 64) -> None:
+                 max_per_read: int = 16) -> None:
         self.port = port
         self.clock = clock
         self.max_per_read = max_per_read

@@ -80,6 +80,8 @@ class CoreConfig:
     the robot may rest for `fly` to be accepted. landed_height (m) and landed_speed (m/s,
     vertical): touchdown detection, held for landed_hold. default_controller: "nn" or "baseline".
     settle_timeout: s after a trajectory that ends on the ground without touchdown -> LAND.
+    recovery_timeout: s in RECOVERY without recovering (upright, rates damped) -> KILLED: a
+    robot that cannot be uprighted that long is tipped over, tangled or crashed.
     crash_height (m), crash_tilt_deg, crash_hold (s): a flying robot below crash_height and
     tilted beyond crash_tilt_deg for crash_hold lies tipped over: the drive is killed.
     hover_hold: s of hover reference generated at a time (renewed).
@@ -101,6 +103,7 @@ class CoreConfig:
     default_controller: str = "nn"
     feedback_rate_hz: int = 1000
     settle_timeout: float = 2.0
+    recovery_timeout: float = 3.0
     crash_height: float = 0.02
     crash_tilt_deg: float = 60.0
     crash_hold: float = 0.05
@@ -115,7 +118,7 @@ def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
     core = root.sub("core", default_empty=True)
     core.unknown_keys(["body", "actuation_delay_ms", "send_every_tick", "start_tolerance_m",
                        "landed_height_m", "landed_speed_ms", "landed_hold_s",
-                       "default_controller", "mocap_kill_after_ms"])
+                       "default_controller", "mocap_kill_after_ms", "recovery_timeout_s"])
     wd = root.sub("watchdogs", default_empty=True)
     wd.unknown_keys(["mocap_timeout_ms", "mocap_land_after_ms", "geofence_min",
                      "geofence_max"])
@@ -141,6 +144,9 @@ def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
         landed_hold=core.float("landed_hold_s", 0.15, lo=0.0, hi=5.0),
         default_controller=core.str("default_controller", "nn", choices=CONTROLLERS),
         feedback_rate_hz=feedback_rate_hz,
+        # assumed: the fallback uprights from any attitude in well under a second in the
+        # lockstep tests; 3 s also covers a 2 s blind descent entered 0.1 s into an outage
+        recovery_timeout=core.float("recovery_timeout_s", 3.0, lo=0.1, hi=60.0),
     )
     if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
         raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "
@@ -464,7 +470,13 @@ class FlightCore:
             # every tick while it brings the robot back inside
             if not inside and not self._outside_fence:
                 self._outside_fence = True
-                if self._event(Event.GEOFENCE, est, now, f"left the geofence at {p.round(3)}"):
+                if mode is Mode.RECOVERY:
+                    # the fallback has no position control: it cannot bring the robot back
+                    self.counters["geofence"] += 1
+                    self._event(Event.KILL, est, now,
+                                f"left the geofence at {p.round(3)} while recovering")
+                elif self._event(Event.GEOFENCE, est, now,
+                                 f"left the geofence at {p.round(3)}"):
                     self.counters["geofence"] += 1
             elif inside:
                 self._outside_fence = False
@@ -495,6 +507,11 @@ class FlightCore:
             self.u[:] = (0.85 * self.robot.weight, 0.0, 0.0)
             return None
         if mode is Mode.RECOVERY:
+            if now - fl.t0 > self.cfg.recovery_timeout:
+                self.u[:] = 0.0
+                self._event(Event.KILL, est, now, f"not recovered within "
+                            f"{self.cfg.recovery_timeout:.1f} s")
+                return None
             self.u[:] = self.geo.recover(est, dt_ctrl)
             if est.healthy and self.geo.is_recovered(est):
                 self._event(Event.RECOVERED, est, now, "upright and rates damped")

@@ -37,8 +37,9 @@ controller, then `step(u, now)` with the command just sent.
 from __future__ import annotations
 
 import math
+import warnings
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -239,6 +240,16 @@ class Estimate:
         return np.concatenate((self.p, self.v, self.q, self.omega))
 
 
+_ESTIMATE_FIELDS = ("t", "p", "v", "q", "omega", "tau_ext", "P_diag", "healthy", "age_s")
+
+
+def _estimate(*values: object) -> Estimate:
+    """Estimate(*values) without the frozen dataclass's per-field setattr (~2-4 us a tick)."""
+    est = object.__new__(Estimate)
+    est.__dict__.update(zip(_ESTIMATE_FIELDS, values, strict=True))
+    return est
+
+
 @dataclass(frozen=True)
 class UkfHealth:
     """Filter health: t_filter (s, lagged filter time), age_s (s since the last accepted
@@ -370,11 +381,23 @@ _T4 = _rotation_tensor()
 BZ = np.ascontiguousarray(_T4[:, 2].reshape(3, 16))           # body z = BZ @ kron(q, q)
 # R(q_ref) @ BZ = (kron(q_ref, q_ref) @ RBZ).reshape(3, 16)
 RBZ = np.einsum("klij,lm->ijkm", _T4, BZ).reshape(16, 48)
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def _left_matrix(a: np.ndarray) -> np.ndarray:
     """L(a) (4, 4) with a ⊗ b = L(a) b."""
     return (a @ LEFT).reshape(4, 4)
+
+
+# workspace rows of SigmaPropagator (one (40, N) array; every block a contiguous row range)
+_WS_ONE = 15          # constant 1
+_WS_AW = 16           # |omega| (3)
+_WS_PR1 = 19          # products at omega: omega_k |omega_k| (3), omega_{k+1} omega_{k+2} (3)
+_WS_WM = 25           # Heun midpoint omega + dt f(omega) (3)
+_WS_AWM = 28          # |midpoint| (3)
+_WS_PR2 = 31          # products at the midpoint (6)
+_WS_BZ = 37           # R(q_ref) (bz(dq) + bz(dq')) (3)
+_WS_ROWS = 40
 
 
 class SigmaPropagator:
@@ -384,102 +407,248 @@ class SigmaPropagator:
     points into `self.out` with MRPs w.r.t. the propagated central point (column 0), and
     returns that quaternion (4,). u = [F, tau_x, tau_y]. `supported`: ground holds the robot
     (translational acceleration zero).
+
+    Implementation: NumPy's cost here is per call (~1 us), not per flop, so the step is a
+    few whole-block operations on one workspace `ws` (40, N) whose rows hold the sigma
+    points [p, e, v, omega, tau_ext], a row of ones and the nonlinear terms (|omega|, the
+    drag and gyroscopic products at omega and at the Heun midpoint, the averaged thrust
+    direction). Every linear combination of them (the midpoint, the rotation vector, and
+    p', v', omega', tau_ext' of the output) is one matrix product with coefficient matrices
+    that depend on dt and u only (filled per call from 12 scalars). Same equations as the
+    module docstring; results agree with a term-by-term evaluation to round-off.
     """
 
     def __init__(self, robot: RobotParams, n_points: int = N_SIGMA) -> None:
-        self.n = n_points
+        n = self.n = n_points
         ixx, iyy, izz = (float(v) for v in robot.inertia)
-        inv_i = np.array([1.0 / ixx, 1.0 / iyy, 1.0 / izz])
-        self.inv_inertia = inv_i[:, None]
-        self.drag_i = (robot.drag_rotational * inv_i)[:, None]
+        inv_i = (1.0 / ixx, 1.0 / iyy, 1.0 / izz)
+        c_rot = float(robot.drag_rotational)
+        drag_i = tuple(c_rot * a for a in inv_i)
         # (omega x I omega)_k / I_k = gyro_k * (omega_{k+1} omega_{k+2})
-        self.gyro_i = (np.array([izz - iyy, ixx - izz, iyy - ixx]) * inv_i)[:, None]
-        self.c_tra_m = robot.drag_translational / robot.mass
-        self.inv_mass = 1.0 / robot.mass
-        self.g = robot.gravity
-        self.out = np.empty((N_ERR, n_points))
-        self._dq = np.empty((4, n_points))
-        self._ex = np.empty((4, n_points))
-        self._tau = np.zeros((3, 1))
-        self._pair = [1, 2, 0, 2, 0, 1]
+        gyro_i = ((izz - iyy) / ixx, (ixx - izz) / iyy, (iyy - ixx) / izz)
+        self.c_tra_m = float(robot.drag_translational) / float(robot.mass)
+        self.inv_mass = 1.0 / float(robot.mass)
+        self.g = float(robot.gravity)
+        ws = self.ws = np.zeros((_WS_ROWS, n))
+        ws[_WS_ONE] = 1.0
+        self.out = np.zeros((N_ERR, n))
+        self._sig = ws[0:N_ERR]
+        self._e = ws[EE]
+        self._aw = ws[_WS_AW:_WS_AW + 3]
+        self._pr1 = ws[_WS_PR1:_WS_PR1 + 6]
+        self._wm = ws[_WS_WM:_WS_WM + 3]
+        self._awm = ws[_WS_AWM:_WS_AWM + 3]
+        self._pr2 = ws[_WS_PR2:_WS_PR2 + 6]
+        self._bz = ws[_WS_BZ:_WS_BZ + 3]
+        self._w = ws[EW]
+        self._blk_mid = ws[9:_WS_PR1 + 6]      # [omega, tau_ext, 1, |omega|, products]
+        self._blk_rot = ws[9:_WS_PR2 + 6]      # ... and the midpoint's
+        # factor pairs gathered from ws: the products' left (6) and right (6) factors
+        self._idx1 = np.array([9, 10, 11, 10, 11, 9, 16, 17, 18, 11, 9, 10], dtype=np.intp)
+        self._idx2 = np.array([25, 26, 27, 26, 27, 25, 28, 29, 30, 27, 25, 26], dtype=np.intp)
+        self._fac = np.empty((12, n))
+        self._fa, self._fb = self._fac[:6], self._fac[6:]
+        # quaternions: [dq (4), dq' (4)], their products, the rotation half-vector, exp
+        self._q8 = np.zeros((2, 4, n))
+        self._dq, self._dq1 = self._q8[0], self._q8[1]
+        self._q32 = np.empty((2, 4, 4, n))
+        self._q32_a, self._q32_b = self._q8[:, :, None, :], self._q8[:, None, :, :]
+        self._q32_f = self._q32.reshape(32, n)
+        self._q16 = np.empty((4, 4, n))
+        self._q16_f = self._q16.reshape(16, n)
+        self._ex = np.empty((4, n))
+        self._dq_b, self._ex_b = self._dq[:, None, :], self._ex[None, :, :]
+        self._hv = np.empty((3, n))
+        self._rel = np.empty((4, n))
+        self._t3 = np.empty((3, n))
+        self._r_a, self._r_b = np.empty(n), np.empty(n)
+        self._r_h = np.empty(n)
+        self._ones_n = np.ones(n)
+        self._twos_n = np.full(n, 2.0)
+        self._tiny_n = np.full(n, 1e-300)
+        self._ones3 = np.ones(3)
+        self._qq = np.empty((4, 4))
+        self._qq_f = self._qq.reshape(16)
+        self._rb2 = np.empty((3, 32))
+        self._rb2_f = self._rb2.reshape(96)
+        # coefficient matrices, views into one flat buffer; entries that change per call
+        # are filled from 12 scalars k (see `_coefficients`) as flat[idx] = k @ basis
+        sizes = (3 * 16, 3 * 28, N_ERR * _WS_ROWS)
+        self._flat = np.zeros(sum(sizes))
+        self._m_mid = self._flat[:sizes[0]].reshape(3, 16)        # cols: ws rows 9..24
+        self._m_rot = self._flat[sizes[0]:sizes[0] + sizes[1]].reshape(3, 28)  # 9..36
+        self._m_out = self._flat[sizes[0] + sizes[1]:].reshape(N_ERR, _WS_ROWS)
+        entries: list[tuple[int, int, int, int, float]] = []   # (matrix, row, col, k, base)
+        for i in range(3):
+            self._m_mid[i, i] = 1.0
+            self._m_out[i, i] = 1.0                 # p' = p + ...
+            self._m_out[9 + i, 9 + i] = 1.0         # omega' = omega + ...
+            self._m_out[12 + i, 12 + i] = 1.0       # tau_ext' = tau_ext
+            # midpoint: omega + dt (I^-1 (tau_ext + tau_u) - drag - gyro)
+            entries += [(0, i, 3 + i, 0, inv_i[i]), (0, i, 10 + i, 0, -drag_i[i]),
+                        (0, i, 13 + i, 0, -gyro_i[i])]
+            # half rotation vector dt/4 (omega + omega')
+            #   = dt/2 omega + dt^2/4 drive + dt^2/8 (f(omega) + f(mid))
+            entries += [(1, i, i, 0, 0.5), (1, i, 3 + i, 3, 0.25 * inv_i[i]),
+                        (1, i, 10 + i, 3, -0.125 * drag_i[i]),
+                        (1, i, 13 + i, 3, -0.125 * gyro_i[i]),
+                        (1, i, 22 + i, 3, -0.125 * drag_i[i]),
+                        (1, i, 25 + i, 3, -0.125 * gyro_i[i])]
+            # omega' = omega + dt drive + dt/2 (f + f_mid)
+            entries += [(2, 9 + i, 12 + i, 0, inv_i[i]),
+                        (2, 9 + i, _WS_PR1 + i, 0, -0.5 * drag_i[i]),
+                        (2, 9 + i, _WS_PR1 + 3 + i, 0, -0.5 * gyro_i[i]),
+                        (2, 9 + i, _WS_PR2 + i, 0, -0.5 * drag_i[i]),
+                        (2, 9 + i, _WS_PR2 + 3 + i, 0, -0.5 * gyro_i[i])]
+            # v' = alpha v + k_F bz + gz e3;  p' = p + dt/2 (1 + alpha) v + dt/2 (k_F bz + gz e3)
+            entries += [(2, 6 + i, 6 + i, 7, 1.0), (2, 6 + i, _WS_BZ + i, 8, 1.0),
+                        (2, i, 6 + i, 6, 1.0), (2, i, _WS_BZ + i, 9, 1.0)]
+        for j, k_dt, k_dt2 in ((0, 1, 4), (1, 2, 5)):   # the commanded torques (x, y)
+            entries += [(0, j, 6, k_dt, inv_i[j]), (1, j, 6, k_dt2, 0.25 * inv_i[j]),
+                        (2, 9 + j, _WS_ONE, k_dt, inv_i[j])]
+        entries += [(2, 8, _WS_ONE, 10, 1.0), (2, 2, _WS_ONE, 11, 1.0)]
+        offsets = (0, sizes[0], sizes[0] + sizes[1])
+        cols = (16, 28, _WS_ROWS)
+        self._idx = np.array([offsets[m] + r * cols[m] + c for m, r, c, _, _ in entries],
+                             dtype=np.intp)
+        basis = np.zeros((12, len(entries)))
+        for j, (_, _, _, k, base) in enumerate(entries):
+            basis[k, j] = base
+        self._basis = basis
+        # kron(q_ref, q_ref) @ RBZ2 = [R(q_ref) BZ, R(q_ref) BZ] (3, 32)
+        rbz = RBZ.reshape(16, 3, 16)
+        self._rbz2 = np.ascontiguousarray(np.concatenate((rbz, rbz), axis=2).reshape(16, 96))
+        self._leftc = np.ascontiguousarray(_CONJ[:, None] * LEFT)  # L(conj(a)) = a @ leftc
+
+    def _coefficients(self, u: np.ndarray | Sequence[float], dt: float,
+                      supported: bool) -> None:
+        f, tx, ty = u.tolist() if isinstance(u, np.ndarray) else (float(v) for v in u)
+        h = 0.5 * dt * self.c_tra_m
+        beta = 1.0 / (1.0 + h)
+        alpha = (1.0 - h) * beta
+        dt2 = dt * dt
+        if supported:
+            k_f = gz = 0.0
+        else:
+            k_f = 0.5 * f * self.inv_mass * beta * dt
+            gz = -self.g * beta * dt
+        hd = 0.5 * dt
+        k = np.array((dt, dt * tx, dt * ty, dt2, dt2 * tx, dt2 * ty, hd * (1.0 + alpha), alpha,
+                      k_f, hd * k_f, gz, hd * gz))
+        self._flat[self._idx] = np.dot(k, self._basis)
 
     def run(self, sig: np.ndarray, q_ref: np.ndarray, u: np.ndarray, dt: float,
             supported: bool = False) -> np.ndarray:
-        n = self.n
-        out = self.out
-        e = sig[EE]
-        v = sig[EV]
-        w = sig[EW]
-        # attitude of each point relative to q_ref: dq = quat(e)
-        n2 = (e * e).sum(0)
-        inv = 1.0 / (1.0 + n2)
+        np.copyto(self._sig, sig)
+        qw, qx, qy, qz = self.propagate(q_ref, u, dt, supported)
+        return np.array([qw, qx, qy, qz])
+
+    def propagate(self, q_ref: np.ndarray, u: np.ndarray | Sequence[float], dt: float,
+                  supported: bool = False) -> tuple[float, float, float, float]:
+        """`run` on the points already in `ws[0:15]`; returns the new central quaternion."""
+        self._coefficients(u, dt, supported)
+        ws = self.ws
+        mul = np.multiply
+        dot = np.dot
+        # attitude of each point relative to q_ref: dq = quat(e) = [1 - |e|^2, 2 e] / (1 + |e|^2)
+        e = self._e
+        t3 = self._t3
+        ra, rb = self._r_a, self._r_b
         dq = self._dq
-        np.multiply(1.0 - n2, inv, out=dq[0])
-        np.multiply(e, inv + inv, out=dq[1:])
-        # rate: omega' = omega + dt I^-1 (tau - omega x I omega - c omega |omega| + tau_ext)
-        tau = self._tau
-        tau[0, 0] = u[1]
-        tau[1, 0] = u[2]
-        # Heun: the constant torque part is exact, the omega-dependent part trapezoidal
-        drive = (sig[ET] + tau) * self.inv_inertia
-        acc = drive - self.drag_i * (w * np.abs(w))
-        ww = w[self._pair]
-        acc -= self.gyro_i * (ww[:3] * ww[3:])
-        w1 = out[EW]
-        np.multiply(acc, dt, out=w1)
-        w1 += w
-        acc += drive
-        acc -= self.drag_i * (w1 * np.abs(w1))
-        ww = w1[self._pair]
-        acc -= self.gyro_i * (ww[:3] * ww[3:])
-        np.multiply(acc, 0.5 * dt, out=w1)
-        w1 += w
-        # attitude: dq' = dq ⊗ exp(dt (omega + omega') / 2), exact exponential
-        rv = (w + w1) * (0.5 * dt)
-        ang = np.sqrt((rv * rv).sum(0))
-        np.maximum(ang, 1e-300, out=ang)
-        half = 0.5 * ang
+        mul(e, e, t3)
+        dot(self._ones3, t3, ra)
+        np.add(ra, self._ones_n, ra)
+        np.divide(self._twos_n, ra, rb)
+        np.subtract(rb, self._ones_n, dq[0])
+        mul(e, rb, dq[1:4])
+        # rates, Heun: products at omega, the midpoint, products there
+        np.abs(self._w, self._aw)
+        ws.take(self._idx1, 0, self._fac, "clip")
+        mul(self._fa, self._fb, self._pr1)
+        dot(self._m_mid, self._blk_mid, self._wm)
+        np.abs(self._wm, self._awm)
+        ws.take(self._idx2, 0, self._fac, "clip")
+        mul(self._fa, self._fb, self._pr2)
+        # attitude: dq' = dq ⊗ exp(dt (omega + omega') / 2), exact exponential of the half
+        # rotation vector hv = dt (omega + omega') / 4: [cos |hv|, hv sin |hv| / |hv|]
+        hv = self._hv
+        dot(self._m_rot, self._blk_rot, hv)
+        mul(hv, hv, t3)
+        dot(self._ones3, t3, ra)
+        np.maximum(ra, self._tiny_n, out=ra)
+        np.sqrt(ra, ra)
         ex = self._ex
-        np.cos(half, out=ex[0])
-        np.multiply(rv, np.sin(half) / ang, out=ex[1:])
-        dq1 = QPROD @ (dq[:, None, :] * ex[None, :, :]).reshape(16, n)
-        # translation: thrust direction averaged over the step (world frame), drag implicit
-        # (trapezoid): v' = a v + b dt (F/m bz_avg - g e3), p' = p + dt (v + v') / 2
-        h = 0.5 * dt * self.c_tra_m
-        beta = 1.0 / (1.0 + h)
-        v1 = out[EV]
+        np.cos(ra, ex[0])
+        np.sin(ra, rb)
+        np.divide(rb, ra, rb)
+        mul(hv, rb, ex[1:4])
+        mul(self._dq_b, self._ex_b, self._q16)
+        dot(QPROD, self._q16_f, self._dq1)
+        # thrust direction averaged over the step, in the world: R(q_ref) (bz(dq) + bz(dq'))
         if supported:
-            np.multiply(v, (1.0 - h) * beta, out=v1)
+            self._bz.fill(0.0)
         else:
-            quad = (dq[:, None, :] * dq[None, :, :]).reshape(16, n)
-            quad += (dq1[:, None, :] * dq1[None, :, :]).reshape(16, n)
-            qq = (q_ref[:, None] * q_ref[None, :]).reshape(16)
-            rb = (qq @ RBZ).reshape(3, 16)
-            rb *= 0.5 * float(u[0]) * self.inv_mass * beta * dt
-            np.matmul(rb, quad, out=v1)
-            v1[2] -= self.g * beta * dt
-            v1 += ((1.0 - h) * beta) * v
-        np.add(v, v1, out=out[EP])
-        out[EP] *= 0.5 * dt
-        out[EP] += sig[EP]
-        out[ET] = sig[ET]
-        # re-centre on the propagated central point: e' = mrp(dq1_0^-1 ⊗ dq1)
-        c0 = dq1[:, 0] * _CONJ
-        rel = _left_matrix(c0) @ dq1
-        r0 = rel[0]
-        k = np.copysign(1.0 / (1.0 + np.abs(r0)), r0)
-        np.multiply(rel[1:], k, out=out[EE])
-        a = q_ref.tolist()
-        b = dq1[:, 0].tolist()
-        qn = _qmul(a, b)
+            mul(self._q32_a, self._q32_b, self._q32)
+            mul(q_ref[:, None], q_ref, self._qq)
+            dot(self._qq_f, self._rbz2, self._rb2_f)
+            dot(self._rb2, self._q32_f, self._bz)
+        out = self.out
+        dot(self._m_out, ws, out)
+        # re-centre on the propagated central point: e' = mrp(dq'_0^-1 ⊗ dq')
+        c0 = self._dq1[:, 0]
+        rel = self._rel
+        dot(dot(c0, self._leftc).reshape(4, 4), self._dq1, rel)
+        np.copysign(self._ones_n, rel[0], rb)
+        np.add(rb, rel[0], rb)
+        np.divide(rel[1:4], rb, out[EE])
+        qn = _qmul(q_ref.tolist(), c0.tolist())
         s = 1.0 / math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
-        return np.array([qn[0] * s, qn[1] * s, qn[2] * s, qn[3] * s])
+        return qn[0] * s, qn[1] * s, qn[2] * s, qn[3] * s
 
-
-_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 # ----------------------------------------------------------------------------- scalar helpers
+_CHOLESKY_LO: Callable[[np.ndarray], np.ndarray] | None
+_INV: Callable[[np.ndarray], np.ndarray] | None
+try:  # the gufuncs behind numpy.linalg.cholesky / inv, without ~8 us of Python wrapping
+    from numpy.linalg import _umath_linalg
+
+    _CHOLESKY_LO = _umath_linalg.cholesky_lo
+    _INV = _umath_linalg.inv
+except (ImportError, AttributeError):  # pragma: no cover - other NumPy layouts
+    _CHOLESKY_LO = _INV = None
+
+# the gufuncs fill a failed result with NaN and raise the FP "invalid" flag; `_cholesky`
+# and `_inverse` then raise LinAlgError themselves, so that warning carries no information
+for _name in ("cholesky_lo", "inv"):
+    warnings.filterwarnings("ignore", message=f"invalid value encountered in {_name}",
+                            category=RuntimeWarning)
+
+
+def _inverse(a: np.ndarray) -> np.ndarray:
+    """Inverse of a (n, n); LinAlgError when a is singular."""
+    if _INV is not None:
+        try:
+            inv = _INV(a)
+        except FloatingPointError:
+            return np.linalg.inv(a)
+        if inv[0, 0] == inv[0, 0]:
+            return inv
+    return np.linalg.inv(a)
+
+
+def _cholesky(a: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of a (n, n); LinAlgError when a is not positive definite."""
+    if _CHOLESKY_LO is not None:
+        try:
+            low = _CHOLESKY_LO(a)
+        except FloatingPointError:   # np.seterr(invalid="raise") in force
+            return np.linalg.cholesky(a)
+        if low[-1, -1] == low[-1, -1]:   # not NaN
+            return low
+    return np.linalg.cholesky(a)
+
+
 def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -524,7 +693,32 @@ class Ukf:
         self._p0 = np.diag(cfg.p0_diag())
         self._max_pos_var = cfg.max_position_std**2
         self._prop = SigmaPropagator(robot)
-        self._sig = np.empty((N_ERR, N_SIGMA))
+        ixx, iyy, izz = (float(i) for i in robot.inertia)
+        self._mean_consts = (ixx, iyy, izz, float(robot.drag_rotational), izz - iyy,
+                             ixx - izz, iyy - ixx, float(robot.mass), float(robot.gravity),
+                             float(robot.drag_translational))
+        # sigma-point offsets [0, L, -L] sqrt(n + lambda) (column 0 stays zero)
+        self._offsets = np.zeros((N_ERR, N_SIGMA))
+        self._off_plus = self._offsets[:, 1:N_ERR + 1]
+        self._off_minus = self._offsets[:, N_ERR + 1:]
+        self._sqrt_scale = np.full((N_ERR, N_ERR), math.sqrt(self._scale))
+        # weighted covariance as one product: [D wc, diag(Q dt)] @ [D^T; I]
+        self._dev_t = np.zeros((N_SIGMA + N_ERR, N_ERR))
+        self._dev_t[N_SIGMA:] = np.eye(N_ERR)
+        self._dev_t_top = self._dev_t[:N_SIGMA]
+        self._dev_w = np.zeros((N_ERR, N_SIGMA + N_ERR))
+        self._dev_w_left = self._dev_w[:, :N_SIGMA]
+        self._dev_w_diag = self._dev_w.reshape(-1)[N_SIGMA::N_SIGMA + N_ERR + 1]
+        # Joseph form as one product: [I - K H, K] (15, 21) and blockdiag(P, R) / 2 (21, 21)
+        self._ak = np.zeros((N_ERR, N_ERR + 6))
+        self._ak[:, 6:N_ERR] = np.eye(N_ERR)[:, 6:]
+        self._ak_ikh = self._ak[:, :6]
+        self._ak_k = self._ak[:, N_ERR:]
+        self._eye_h = np.ascontiguousarray(np.eye(N_ERR)[:, :6])
+        self._bd = np.zeros((N_ERR + 6, N_ERR + 6))
+        self._bd[N_ERR:, N_ERR:] = 0.5 * self._r
+        self._bd_p = self._bd[:N_ERR, :N_ERR]
+        self._halves = np.full((N_ERR, N_ERR), 0.5)
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_KEYS, 0)
         self.last_reason: str | None = None
         self.last_nis = math.nan
@@ -539,7 +733,7 @@ class Ukf:
         self.P = self._p0.copy()
         self.t = -math.inf              # lagged filter time (s)
         self._queue: deque[_Meas] = deque()
-        self._inputs: deque[tuple[float, np.ndarray]] = deque()
+        self._inputs: deque[tuple[float, tuple[float, float, float]]] = deque()
         self._last_stamp = -math.inf    # newest stamp queued (s)
         self._last_update_t = -math.inf  # stamp of the last accepted pose (s)
         self._updates_since_init = 0
@@ -559,30 +753,40 @@ class Ukf:
         self._consecutive_gated = 0
 
     # ------------------------------------------------------------------ synchronous core
-    def predict(self, dt: float, u: np.ndarray) -> None:
+    def predict(self, dt: float, u: np.ndarray | Sequence[float]) -> None:
         """One prediction over dt (s) with input u = [F, tau_x, tau_y] held.
 
         Raises numpy.linalg.LinAlgError when P has lost positive definiteness.
         """
-        sig = sigma_points(self.x, self.P, self._scale, self._sig)
-        q_new = self._prop.run(sig, self.q, u, dt, self._supported(u))
-        mean, cov = weighted_mean_cov(self._prop.out, self.wm, self.wc, self._qd * dt)
-        self.q = _apply_mrp_f(q_new.tolist(), mean[EE].tolist())
+        # the same sigma points, mean and covariance as `sigma_points` and
+        # `weighted_mean_cov`, with fewer NumPy calls
+        prop = self._prop
+        np.multiply(_cholesky(self.P), self._sqrt_scale, self._off_plus)
+        np.negative(self._off_plus, self._off_minus)
+        np.add(self._offsets, self.x[:, None], prop.ws[0:N_ERR])
+        q_new = prop.propagate(self.q, u, dt, self._supported(u))
+        out = prop.out
+        mean = np.dot(out, self.wm)
+        np.subtract(out.T, mean, self._dev_t_top)
+        np.multiply(self._dev_t_top.T, self.wc, self._dev_w_left)
+        np.multiply(self._qd, dt, self._dev_w_diag)
+        cov = np.dot(self._dev_w, self._dev_t)
+        self.q = _apply_mrp_f(q_new, mean[EE].tolist())
         mean[EE] = 0.0
         self.x = mean
         self.P = cov
 
     def innovation(self, p_meas: np.ndarray, q_meas: np.ndarray) -> np.ndarray:
         """z - H s^-: [p_meas - p, mrp(q^-1 ⊗ q_meas)] (6,)."""
-        y = np.empty(6)
-        np.subtract(p_meas, self.x[EP], out=y[:3])
-        y[3:] = _mrp_rel_f(self.q.tolist(), np.asarray(q_meas, dtype=float).tolist())
-        return y
+        x0, x1, x2 = self.x[EP].tolist()
+        m0, m1, m2 = np.asarray(p_meas, dtype=float).tolist()
+        e0, e1, e2 = _mrp_rel_f(self.q.tolist(), np.asarray(q_meas, dtype=float).tolist())
+        return np.array((m0 - x0, m1 - x1, m2 - x2, e0, e1, e2))
 
     def update(self, p_meas: np.ndarray, q_meas: np.ndarray, gate: bool = True) -> UpdateResult:
         """Linear update with one pose (m, unit quaternion); gated on the NIS when `gate`."""
         y = self.innovation(p_meas, q_meas)
-        x_new, p_new, nis = joseph_update(self.x, self.P, y, self._r)
+        x_new, p_new, nis = self._joseph(y)
         self.last_nis = nis
         if gate and not nis <= self.cfg.nis_threshold:   # NaN is rejected too
             return UpdateResult(False, nis)
@@ -592,7 +796,23 @@ class Ukf:
         self.P = p_new
         return UpdateResult(True, nis)
 
-    def _supported(self, u: np.ndarray) -> bool:
+    def _joseph(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """`joseph_update(self.x, self.P, y, R)` with preallocated factors:
+        P+ = [I - K H, K] blockdiag(P, R) [I - K H, K]^T, symmetrized; the halves of the
+        symmetrization ride in the middle factor (exact: powers of two)."""
+        p = self.P
+        s_inv = _inverse(np.add(p[:6, :6], self._r))
+        kt = np.dot(s_inv, p[:6])             # K^T = S^-1 H P (S symmetric)
+        nis = float(np.dot(y, np.dot(s_inv, y)))
+        k = kt.T
+        np.subtract(self._eye_h, k, self._ak_ikh)
+        np.copyto(self._ak_k, k)
+        np.multiply(p, self._halves, self._bd_p)
+        ak = self._ak
+        half = np.dot(np.dot(ak, self._bd), ak.T)
+        return self.x + np.dot(k, y), np.add(half, half.T), nis
+
+    def _supported(self, u: np.ndarray | Sequence[float]) -> bool:
         cfg = self.cfg
         if not cfg.ground_contact or self.x[2] > cfg.ground_z + cfg.ground_margin:
             return False
@@ -646,12 +866,13 @@ class Ukf:
         of a tick the filter stays at its stamp (one prediction per tick).
         """
         try:
-            ua = np.array(u, dtype=float).reshape(3)
-            ok = math.isfinite(float(ua.sum()))
+            f, tx, ty = np.asarray(u, dtype=float).reshape(3).tolist()
+            ua = (f, tx, ty)
+            ok = math.isfinite(f + tx + ty)
         except (TypeError, ValueError):
             ok = False
         if not ok:   # a broken command must not stop the filter: hold the last one
-            ua = self._inputs[-1][1] if self._inputs else np.zeros(3)
+            ua = self._inputs[-1][1] if self._inputs else (0.0, 0.0, 0.0)
         inputs = self._inputs
         if inputs and now <= inputs[-1][0]:
             inputs[-1] = (inputs[-1][0], ua)
@@ -685,10 +906,10 @@ class Ukf:
         """The lagged mean propagated to `now` with the logged inputs (mean only)."""
         if not self.initialized:
             return Estimate(float(now), np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]),
-                            np.zeros(3), np.zeros(3), np.diag(self.P).copy(), False, math.inf)
+                            np.zeros(3), np.zeros(3), self.P.diagonal().copy(), False, math.inf)
         xl = self.x.tolist()
         s = xl[0:3] + self.q.tolist() + xl[6:12]
-        te = (xl[12], xl[13], xl[14])
+        te = xl[12:15]
         t = self.t
         horizon = now - t
         if horizon > 0.0:
@@ -700,9 +921,9 @@ class Ukf:
                 s = self._mean_step(s, te, u, dt, supported)
                 t += dt
         age = float(now) - self._last_update_t
-        return Estimate(float(now), np.array(s[0:3]), np.array(s[7:10]), np.array(s[3:7]),
-                        np.array(s[10:13]), np.array(te), np.diag(self.P).copy(),
-                        self._healthy(age), age)
+        a = np.array(s + te)   # [p, q, v, omega, tau_ext]; the fields are views
+        return _estimate(float(now), a[0:3], a[7:10], a[3:7], a[10:13], a[13:16],
+                         self.P.diagonal().copy(), self._healthy(age), age)
 
     def health(self, now: float) -> UkfHealth:
         """Health figures at `now` (s)."""
@@ -764,10 +985,10 @@ class Ukf:
 
     def _sane(self) -> bool:
         """Finite mean and covariance, non-negative variances, position std in bounds."""
-        d = self.P.ravel()[:: N_ERR + 1]
-        total = float(self.x.sum()) + float(d.sum())   # NaN/inf anywhere propagates
-        return (math.isfinite(total) and float(d.min()) >= 0.0
-                and max(float(d[0]), float(d[1]), float(d[2])) <= self._max_pos_var)
+        d = self.P.diagonal().tolist()
+        total = sum(self.x.tolist()) + sum(d)   # NaN/inf anywhere propagates
+        return (math.isfinite(total) and min(d) >= 0.0
+                and max(d[0], d[1], d[2]) <= self._max_pos_var)
 
     def _advance(self, t_to: float) -> bool:
         """Predict from self.t to t_to in equal steps <= max_dt_s; False if it failed."""
@@ -796,8 +1017,8 @@ class Ukf:
             return False
         return True
 
-    def _avg_input(self, ta: float, tb: float) -> np.ndarray:
-        """Time average over [ta, tb] of the logged input (3,).
+    def _avg_input(self, ta: float, tb: float) -> tuple[float, float, float]:
+        """Time average over [ta, tb] of the logged input [F, tau_x, tau_y] (floats).
 
         Entry i holds from its time to the next entry's; before the first entry u = 0.
         """
@@ -809,19 +1030,28 @@ class Ukf:
         # entry i (or none, i = -1) is active at ta
         if i >= 0 and (i == n - 1 or inputs[i + 1][0] >= tb):
             return inputs[i][1]
-        acc = np.zeros(3)
+        a0 = a1 = a2 = 0.0
         t0 = ta
         j = i + 1
         while j < n and t0 < tb:
             t1 = min(inputs[j][0], tb)
             if i >= 0:
-                acc += (t1 - t0) * inputs[i][1]
+                w = t1 - t0
+                ui = inputs[i][1]
+                a0 += w * ui[0]
+                a1 += w * ui[1]
+                a2 += w * ui[2]
             t0 = t1
             i = j
             j += 1
         if t0 < tb and i >= 0:
-            acc += (tb - t0) * inputs[i][1]
-        return acc / (tb - ta)
+            w = tb - t0
+            ui = inputs[i][1]
+            a0 += w * ui[0]
+            a1 += w * ui[1]
+            a2 += w * ui[2]
+        span = tb - ta
+        return a0 / span, a1 / span, a2 / span
 
     def _prune_inputs(self) -> None:
         inputs = self._inputs
@@ -830,31 +1060,34 @@ class Ukf:
         while len(inputs) > 4096:
             inputs.popleft()
 
-    def _mean_step(self, s: list[float], te: tuple[float, float, float], u: np.ndarray,
+    def _mean_step(self, s: list[float], te: Sequence[float], u: Sequence[float],
                    dt: float, supported: bool) -> list[float]:
         """The sigma-point integrator for one state in floats: s = [p, q, v, omega] (13)."""
-        r = self.robot
-        ixx, iyy, izz = r.inertia
-        c = r.drag_rotational
+        ixx, iyy, izz, c, gx, gy, gz, mass, grav, c_tra = self._mean_consts
         px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = s
-        f, tx, ty = float(u[0]), float(u[1]), float(u[2])
+        f, tx, ty = u
         dx, dy, dz = (tx + te[0]) / ixx, (ty + te[1]) / iyy, te[2] / izz
-        ax = dx - (c * wx * abs(wx) + (izz - iyy) * wy * wz) / ixx
-        ay = dy - (c * wy * abs(wy) + (ixx - izz) * wz * wx) / iyy
-        az = dz - (c * wz * abs(wz) + (iyy - ixx) * wx * wy) / izz
+        ax = dx - (c * wx * abs(wx) + gx * wy * wz) / ixx
+        ay = dy - (c * wy * abs(wy) + gy * wz * wx) / iyy
+        az = dz - (c * wz * abs(wz) + gz * wx * wy) / izz
         px_, py_, pz_ = wx + dt * ax, wy + dt * ay, wz + dt * az
-        ax += dx - (c * px_ * abs(px_) + (izz - iyy) * py_ * pz_) / ixx
-        ay += dy - (c * py_ * abs(py_) + (ixx - izz) * pz_ * px_) / iyy
-        az += dz - (c * pz_ * abs(pz_) + (iyy - ixx) * px_ * py_) / izz
-        w1x, w1y, w1z = wx + 0.5 * dt * ax, wy + 0.5 * dt * ay, wz + 0.5 * dt * az
-        rx, ry, rz = 0.5 * dt * (wx + w1x), 0.5 * dt * (wy + w1y), 0.5 * dt * (wz + w1z)
+        ax += dx - (c * px_ * abs(px_) + gx * py_ * pz_) / ixx
+        ay += dy - (c * py_ * abs(py_) + gy * pz_ * px_) / iyy
+        az += dz - (c * pz_ * abs(pz_) + gz * px_ * py_) / izz
+        h = 0.5 * dt
+        w1x, w1y, w1z = wx + h * ax, wy + h * ay, wz + h * az
+        rx, ry, rz = h * (wx + w1x), h * (wy + w1y), h * (wz + w1z)
         ang = math.sqrt(rx * rx + ry * ry + rz * rz)
         if ang > 1e-300:
             k = math.sin(0.5 * ang) / ang
-            ex = (math.cos(0.5 * ang), k * rx, k * ry, k * rz)
+            ew, ex, ey, ez = math.cos(0.5 * ang), k * rx, k * ry, k * rz
         else:
-            ex = (1.0, 0.0, 0.0, 0.0)
-        nw, nx, ny, nz = _qmul((qw, qx, qy, qz), ex)
+            ew, ex, ey, ez = 1.0, 0.0, 0.0, 0.0
+        # q ⊗ exp, as _qmul
+        nw = qw * ew - qx * ex - qy * ey - qz * ez
+        nx = qw * ex + qx * ew + qy * ez - qz * ey
+        ny = qw * ey - qx * ez + qy * ew + qz * ex
+        nz = qw * ez + qx * ey - qy * ex + qz * ew
         qn = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
         nw, nx, ny, nz = nw * qn, nx * qn, ny * qn, nz * qn
         if supported:
@@ -863,13 +1096,12 @@ class Ukf:
             b0 = (qx * qz + qw * qy) + (nx * nz + nw * ny)
             b1 = (qy * qz - qw * qx) + (ny * nz - nw * nx)
             b2 = 1.0 - (qx * qx + qy * qy) - (nx * nx + ny * ny)
-            fm = f / r.mass
-            a0, a1, a2 = fm * b0, fm * b1, fm * b2 - r.gravity
-        hc = 0.5 * dt * r.drag_translational / r.mass
+            fm = f / mass
+            a0, a1, a2 = fm * b0, fm * b1, fm * b2 - grav
+        hc = h * c_tra / mass
         beta = 1.0 / (1.0 + hc)
         alpha = (1.0 - hc) * beta
         v1x, v1y, v1z = (alpha * vx + beta * dt * a0, alpha * vy + beta * dt * a1,
                          alpha * vz + beta * dt * a2)
-        h = 0.5 * dt
         return [px + h * (vx + v1x), py + h * (vy + v1y), pz + h * (vz + v1z),
                 nw, nx, ny, nz, v1x, v1y, v1z, w1x, w1y, w1z]

@@ -21,6 +21,19 @@ from flight_server.alignment import Aligner
 from protocol.artifacts import PolicyArtifact
 
 
+def _padded(n: int) -> int:
+    """n rounded up to a multiple of 8."""
+    return -(-n // 8) * 8
+
+
+def _with_bias(w: np.ndarray, b: np.ndarray, cols: int) -> np.ndarray:
+    """[w, b, 0...] (rows, cols), C-contiguous."""
+    out = np.zeros((w.shape[0], cols))
+    out[:, :w.shape[1]] = w
+    out[:, w.shape[1]] = b
+    return out
+
+
 class PolicyRuntime:
     """Evaluate a policy artifact for one state per call. Not thread-safe (shared buffers)."""
 
@@ -35,28 +48,34 @@ class PolicyRuntime:
         self.activation = artifact.activation
         self.align = align
         # fold (x - m) / s into the first layer and out_mean + out_std * y into the last;
-        # each layer's bias rides as an extra column against a constant 1 in its input
+        # each layer's bias rides as an extra column against a constant 1 in its input, and
+        # rows are zero-padded to a multiple of 8 entries (64-byte rows: the matrix-vector
+        # products run ~15% faster; the padding multiplies zeros)
         w1f = w1 * inv_std[None, :]
         b1f = b1 - w1f @ np.asarray(artifact.in_mean, dtype=float)
         out_std = np.asarray(artifact.out_std, dtype=float)
-        self._w1 = np.ascontiguousarray(np.c_[w1f, b1f])
-        self._w2 = np.ascontiguousarray(np.c_[w2, b2])
-        self._w3 = np.ascontiguousarray(np.c_[w3 * out_std[:, None],
-                                              b3 * out_std + np.asarray(artifact.out_mean)])
+        n_in, n_hid = _padded(14 + 1), _padded(n + 1)
+        self._w1 = _with_bias(w1f, b1f, n_in)
+        self._w2 = _with_bias(w2, b2, n_hid)
+        self._w3 = _with_bias(w3 * out_std[:, None],
+                              b3 * out_std + np.asarray(artifact.out_mean), n_hid)
         self._relu = artifact.activation == "relu"
-        self._x = np.zeros(15)
+        self._x = np.zeros(n_in)
         self._x[14] = 1.0
-        self._h1a = np.ones(n + 1)
-        self._h2a = np.ones(n + 1)
-        self._h1 = self._h1a[:n]  # views: the activations; the last entry stays 1
+        self._h1a = np.zeros(n_hid)
+        self._h2a = np.zeros(n_hid)
+        self._h1a[n] = self._h2a[n] = 1.0
+        self._h1 = self._h1a[:n]  # views: the activations; entry n stays 1, the rest 0
         self._h2 = self._h2a[:n]
+        self._zeros = np.zeros(n)
         self._y = np.zeros(3)
         self._dt = float(artifact.dt)
         self._last = int(np.asarray(artifact.t).size) - 1
         self.duration = float(artifact.t[-1])
         self._r1 = np.asarray(artifact.r1_mpc, dtype=float).tolist()
         self._qmpc = np.asarray(artifact.x_mpc[:, 6:10], dtype=float).tolist()
-        self.aligner = Aligner()
+        # the aligned q_nn and omega_nn are written straight into the network input
+        self.aligner = Aligner(self._x[6:10], self._x[10:13])
 
     @property
     def q_nn(self) -> np.ndarray:
@@ -89,35 +108,32 @@ class PolicyRuntime:
         x = self._x
         x[0:3] = p
         x[3:6] = v
-        if self.align:
+        al = self.aligner
+        if self.align:   # writes q_nn, omega_nn into x[6:13]
             r1, q_ref = self._ref_axis(t)
-            al = self.aligner
             al.update(q, omega, r1, q_ref)
-            x[6:10] = al.q_nn
-            x[10:13] = al.omega_nn
-        else:
-            self.aligner.q_nn[:] = q
-            self.aligner.omega_nn[:] = omega
+        else:            # q_nn, omega_nn are q, omega (the aligner's buffers are x[6:13])
             x[6:10] = q
             x[10:13] = omega
         x[13] = t
         h1, h2, y = self._h1, self._h2, self._y
-        np.dot(self._w1, x, out=h1)
+        dot = np.dot
+        dot(self._w1, x, h1)
         if self._relu:
-            np.maximum(h1, 0.0, out=h1)
+            np.maximum(h1, self._zeros, out=h1)
         else:
-            np.tanh(h1, out=h1)
-        np.dot(self._w2, self._h1a, out=h2)
+            np.tanh(h1, h1)
+        dot(self._w2, self._h1a, h2)
         if self._relu:
-            np.maximum(h2, 0.0, out=h2)
+            np.maximum(h2, self._zeros, out=h2)
         else:
-            np.tanh(h2, out=h2)
-        np.dot(self._w3, self._h2a, out=y)
-        if out is None:
-            out = np.empty(3)
+            np.tanh(h2, h2)
+        dot(self._w3, self._h2a, y)
         f, tx, ty = y.tolist()
         if self.align:
-            tx, ty = self.aligner.torque_to_body(tx, ty)
+            tx, ty = al.torque_to_body(tx, ty)
+        if out is None:
+            return np.array((f, tx, ty))
         out[0] = f
         out[1] = tx
         out[2] = ty

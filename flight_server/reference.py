@@ -13,6 +13,7 @@ the model (F = m (a_z + g) + c_tra v_z, zero torques).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,8 @@ class ReferenceTrack:
             self._a = dynamics(self._x, self._u, robot)[:, 3:6].copy()
         else:
             self._a = np.gradient(self._x[:, 3:6], self._dt, axis=0)
+        # [x, u, a] per sample (T, 19): one interpolation per call
+        self._xua = np.ascontiguousarray(np.concatenate((self._x, self._u, self._a), axis=1))
         self.segments = artifact.segments
 
     @property
@@ -85,23 +88,28 @@ class ReferenceTrack:
         """(x_ref (13,), u_ref (3,), a_ref (3,)) at time t (s), clamped to the ends."""
         s = float(t) / self._dt
         if s <= 0.0:
-            return self._x[0].copy(), self._u[0].copy(), self._a[0].copy()
+            r = self._xua[0].copy()
+            return r[0:13], r[13:16], r[16:19]
         i = int(s)
         if i >= self._last:
-            k = self._last
-            return self._x[k].copy(), self._u[k].copy(), self._a[k].copy()
+            r = self._xua[self._last].copy()
+            return r[0:13], r[13:16], r[16:19]
         a = s - i
-        x0, x1 = self._x[i], self._x[i + 1]
-        x = x0 + a * (x1 - x0)
-        q0, q1 = x0[6:10], x1[6:10]
-        if float(q0 @ q1) < 0.0:
-            q = q0 - a * (q1 + q0)
+        r0, r1 = self._xua[i], self._xua[i + 1]
+        r = r1 - r0
+        r *= a
+        r += r0
+        x = r[0:13]
+        w0, x0, y0, z0 = r0[6:10].tolist()
+        w1, x1, y1, z1 = r1[6:10].tolist()
+        if w0 * w1 + x0 * x1 + y0 * y1 + z0 * z1 < 0.0:   # shortest arc: nlerp towards -q1
+            qw, qx, qy, qz = (w0 - a * (w1 + w0), x0 - a * (x1 + x0), y0 - a * (y1 + y0),
+                              z0 - a * (z1 + z0))
         else:
-            q = x[6:10]
-        x[6:10] = q / np.sqrt(float(q @ q))
-        u = self._u[i] + a * (self._u[i + 1] - self._u[i])
-        acc = self._a[i] + a * (self._a[i + 1] - self._a[i])
-        return x, u, acc
+            qw, qx, qy, qz = x[6:10].tolist()
+        k = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        x[6:10] = (qw * k, qx * k, qy * k, qz * k)
+        return x, r[13:16], r[16:19]
 
     def segment_at(self, t: float) -> int | None:
         """Index of the maneuver segment containing t, or None."""

@@ -345,7 +345,8 @@ class FlightService:
         if self._stamped and now >= self._next_rt_refresh:
             self._next_rt_refresh = now + 1.0
             self._refresh_rt_offset()
-        self.control.process(now, self.wall())
+        # one request per tick always; more only while ~0.4 ms of slack is left
+        self.control.process(now, self.wall(), until=until - 400e-6, clock=self.clock)
         fl = self.flightlog
         if fl is not None:
             now = self.clock()

@@ -12,6 +12,7 @@ event is raised for that excursion (the fallback takes over); the monitor counts
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,6 +65,10 @@ class TubeStatus:
     margin: float
 
 
+def _floats(a: np.ndarray | Sequence[float]) -> list[float]:
+    return a.tolist() if isinstance(a, np.ndarray) else [float(v) for v in a]
+
+
 class TubeMonitor:
     """Stateful monitor for one trajectory (the tube of one policy artifact)."""
 
@@ -79,6 +84,9 @@ class TubeMonitor:
         self._xp = np.ascontiguousarray(xp_mpc, dtype=float)
         self._half = np.asarray(dxp, dtype=float) * cfg.scale
         self._inv_half = 1.0 / self._half
+        # the same table as Python floats for the per-tick check
+        self._xp_rows = self._xp.tolist()
+        self._inv_half_l = self._inv_half.tolist()
         self._x = np.zeros(12)
         self._c = np.zeros(12)
         self._d = np.zeros(12)
@@ -115,19 +123,27 @@ class TubeMonitor:
                omega_nn: np.ndarray, now: float) -> TubeStatus:
         """Check the state at trajectory time t_traj (s); `now` (s) is the clock that measures
         the time spent outside (the tick time, monotonic)."""
-        x = self._x
-        x[0:3] = p
-        x[3:6] = v
-        w, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-        x[6] = math.acos(min(1.0, max(-1.0, 2.0 * (qx * qz + w * qy))))
-        x[7] = math.acos(min(1.0, max(-1.0, 2.0 * (qy * qz - w * qx))))
-        x[8] = math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (qx * qx + qy * qy))))
-        x[9:12] = omega_nn
-        d = self._d
-        np.subtract(x, self.centre(t_traj), out=d)
-        np.abs(d, out=d)
-        d *= self._inv_half
-        worst = float(d.max())
+        w, qx, qy, qz = _floats(q)
+        x = _floats(p) + _floats(v)
+        x += (math.acos(min(1.0, max(-1.0, 2.0 * (qx * qz + w * qy)))),
+              math.acos(min(1.0, max(-1.0, 2.0 * (qy * qz - w * qx)))),
+              math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (qx * qx + qy * qy)))))
+        x += _floats(omega_nn)
+        # |x' - x'_mpc(t)| / dx', the centre interpolated as `centre` does
+        s = (t_traj - self._t0) / self._dt
+        ih = self._inv_half_l
+        if s <= 0.0 or s >= self._last:
+            c = self._xp_rows[0 if s <= 0.0 else self._last]
+            d = [abs(xk - ck) * hk for xk, ck, hk in zip(x, c, ih, strict=True)]
+        else:
+            i = int(s)
+            a = s - i
+            r0, r1 = self._xp_rows[i], self._xp_rows[i + 1]
+            d = [abs(xk - ((c1 - c0) * a + c0)) * hk
+                 for xk, c0, c1, hk in zip(x, r0, r1, ih, strict=True)]
+        worst = max(d)
+        if math.isnan(sum(d)):   # as NumPy's max: a NaN anywhere makes the state outside
+            worst = math.nan
         inside = worst <= 1.0
         fired = False
         if inside:
@@ -144,6 +160,8 @@ class TubeMonitor:
                 self._exited = True
                 self.exits += 1
                 fired = True
-            violated = tuple(COMPONENTS[i] for i in np.flatnonzero(d > 1.0))
-        return TubeStatus(inside, fired, outside_s, violated, self.excursions, self.exits,
-                          1.0 - worst)
+            violated = tuple(name for name, dk in zip(COMPONENTS, d, strict=True) if dk > 1.0)
+        st = object.__new__(TubeStatus)   # frozen dataclass, without per-field setattr
+        st.__dict__.update(inside=inside, exit=fired, outside_s=outside_s, violated=violated,
+                           excursions=self.excursions, exits=self.exits, margin=1.0 - worst)
+        return st

@@ -28,7 +28,9 @@ from rtmpc.evaluate import fly
 class DaggerConfig:
     """iterations: DAgger demonstrations (paper: typically 10, deployed after 3-6).
     epochs / patience: fine-tuning (fewer than the initial phase). scenario: of the rollouts;
-    seed: base of the rollout seeds (rollout i uses seed + i). dt: relabel step (s)."""
+    seed: base of the rollout seeds (rollout i uses seed + i). dt: relabel step (s).
+    lr, lr_final: Adam step of the fine-tuning, decayed exponentially (smaller than the
+    initial phase's: the dataset is small and the policy already close)."""
 
     iterations: int = 6
     epochs: int = 100
@@ -37,6 +39,8 @@ class DaggerConfig:
     seed: int = 1000
     dt: float = 0.005
     tube_in_rollouts: bool = False
+    lr: float = 1e-3
+    lr_final: float = 1e-4
 
 
 @dataclass(frozen=True)
@@ -98,7 +102,8 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
     out = DaggerResult()
     cur = init
     parts: list[Dataset] = []
-    ft = replace(bc_cfg, epochs=cfg.epochs, patience=cfg.patience)
+    ft = replace(bc_cfg, epochs=cfg.epochs, patience=cfg.patience, lr=cfg.lr,
+                 lr_final=cfg.lr_final)
     for i in range(1, cfg.iterations + 1):
         f = fly(ref, policy=artifact(cur), scenario=cfg.scenario, seed=cfg.seed + i,
                 tube=cfg.tube_in_rollouts)

@@ -2,9 +2,9 @@
 
 A flight: the server core (UKF in the loop, tube monitor, fallback, allocation, phase lock)
 against the emulator core of a scenario on a virtual clock: `arm` at 0.5 s, `fly NAME` at
-1.0 s from rest at the start point, until LANDED (or KILLED, or a crash, or a timeout of the
-trajectory's duration + 4 s). The random seed drives the emulator (Vicon noise and timing,
-disturbance walks, wind gusts).
+1.0 s from rest at the start point, until 0.3 s after LANDED (or KILLED, or a crash, or a
+timeout of the trajectory's duration + 4 s). The random seed drives the emulator (Vicon
+noise and timing, disturbance walks, wind gusts).
 
 - A policy flies as the server flies it: `fly NAME controller=nn` with the artifact loaded into
   the core (PolicyRuntime at the core's feedback rate, 1 kHz, tube monitor on unless asked).
@@ -32,6 +32,7 @@ from rtmpc.metrics import FlightRecord, aggregate, flight_metrics
 
 ARM_AT = 0.5
 FLY_AT = 1.0
+SETTLE = 0.3  # s on the ground after LANDED before the flight is judged
 
 
 class NmpcController:
@@ -143,8 +144,15 @@ def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
     core, plant = make_pair(scenario, seed, core=core)
     steps = [Step(ARM_AT, "arm"), Step(FLY_AT, "fly", {"name": ref.name, "controller": "nn"})]
 
+    landed_at: list[float] = []
+
     def stop(c: FlightCore, p: Any) -> bool:
-        return c.modes.mode in (Mode.LANDED, Mode.KILLED) or p.crash is not None
+        # settle for SETTLE s on the ground before judging "landed upright and at rest"
+        if c.modes.mode is Mode.LANDED:
+            if not landed_at:
+                landed_at.append(float(p.t))
+            return float(p.t) - landed_at[0] >= SETTLE
+        return c.modes.mode is Mode.KILLED or p.crash is not None
 
     res = run_lockstep(core, plant, steps, FLY_AT + ref.duration + 4.0, stop=stop)
     ts = res.t_mode_start("TRACKING")

@@ -2,9 +2,9 @@
 
 Weights and normalisation from rtmpc.bc; the expert's nominal trajectory (t, x_mpc, u_mpc on
 the 0.005 s grid); the tube centre x'_mpc and half-widths dx' for the tube monitor; r1_mpc,
-the body x-axis of x_mpc, for frame alignment (dx' grown by the estimation error, see
-ESTIMATE_MARGIN); provenance (config hash, seed, package
-versions, expert solves spent).
+the body x-axis of x_mpc, for frame alignment (dx' grown by the estimation error and the
+loop lag the Monte-Carlo tube does not model: ESTIMATE_MARGIN, LAG); provenance (config
+hash, seed, package versions, expert solves spent).
 """
 
 from __future__ import annotations
@@ -36,9 +36,29 @@ least observed states). Without it a rate component of a few tenths of a rad/s (
 xz-plane trajectory) fires the fallback on estimator noise alone."""
 
 
-def monitor_half_widths(dxp: np.ndarray) -> np.ndarray:
-    """dx' of the artifact: Monte-Carlo dx' (12,) + ESTIMATE_MARGIN, at least DXP_FLOOR."""
-    return np.maximum(np.asarray(dxp, dtype=float) + ESTIMATE_MARGIN, DXP_FLOOR)
+LAG = 0.010
+"""s: the loop lag the Monte-Carlo tube does not see. The tube's rollouts fly the model plant,
+where u acts at once on the true state; on the rig (and in the emulator) the robot acts on a
+pose ~3 ms old, through a DAC that waits for the next cycle (~1.5 ms on average), a 2.5 ms
+actuator delay and a 100 Hz actuator filter (~1.6 ms): ~9 ms. A flight that lags the nominal
+by LAG stays within max_t |x'_mpc(t) - x'_mpc(t - LAG)| of it (8 deg of pitch at the saccade's
+800 deg/s), so that envelope is added to the monitor's tube."""
+
+
+def lag_margin(xp_mpc: np.ndarray, dt: float, lag: float = LAG) -> np.ndarray:
+    """max over t of |x'_mpc(t) - x'_mpc(t - lag)| per component (12,), xp_mpc (T, 12)."""
+    k = max(1, round(lag / dt))
+    if xp_mpc.shape[0] <= k:
+        return np.zeros(xp_mpc.shape[1])
+    return np.max(np.abs(xp_mpc[k:] - xp_mpc[:-k]), axis=0)
+
+
+def monitor_half_widths(dxp: np.ndarray, xp_mpc: np.ndarray | None = None,
+                        dt: float = 0.005) -> np.ndarray:
+    """dx' of the artifact: Monte-Carlo dx' (12,) + ESTIMATE_MARGIN (+ the lag envelope of
+    xp_mpc (T, 12) when given), at least DXP_FLOOR."""
+    lagm = np.zeros(12) if xp_mpc is None else lag_margin(xp_mpc, dt)
+    return np.maximum(np.asarray(dxp, dtype=float) + ESTIMATE_MARGIN + lagm, DXP_FLOOR)
 
 
 def package_versions() -> dict[str, str]:
@@ -61,14 +81,18 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
     r1 = body_x_axes(x[:, 6:10])
     r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
     n = weights.norm
-    prov = {"versions": package_versions(), **provenance}
+    xp = to_tube_coordinates(x, x)
+    prov = {"versions": package_versions(), "monitor_margins": {
+        "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
+        "lag": lag_margin(xp, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()},
+        **provenance}
     return PolicyArtifact(
         name=name, hidden=weights.hidden, activation=weights.activation,
         weights=tuple(np.asarray(w, dtype=float) for w in weights.layers),
         in_mean=n.in_mean.astype(float), in_std=n.in_std.astype(float),
         out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
         t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
-        xp_mpc=to_tube_coordinates(x, x), dxp=monitor_half_widths(dxp),
+        xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt),
         r1_mpc=r1, provenance=prov)
 
 

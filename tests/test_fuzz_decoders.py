@@ -27,13 +27,14 @@ _spec.loader.exec_module(fuzz)
 TARGETS = fuzz.targets()
 SEEDS = {name: t.seeds() for name, t in TARGETS.items()}
 # config loaders go through a file: fewer examples keep the pass fast
-EXAMPLES = {"robot_config": 120, "actuators_config": 120, "reference": 150, "policy": 150}
+EXAMPLES = {"robot_config": 120, "actuators_config": 120, "reference": 150, "policy": 150,
+            "flight_log": 200, "scenario": 120}
 
 
 def test_every_decoder_is_a_target() -> None:
     assert set(TARGETS) == {"vicon", "dac_command", "dac_sync", "control_request",
                             "control_reply", "reference", "policy", "robot_config",
-                            "actuators_config"}
+                            "actuators_config", "flight_log", "emulator_control", "scenario"}
 
 
 @pytest.mark.parametrize("name", sorted(TARGETS))
@@ -43,6 +44,8 @@ def test_seeds_are_valid(name: str) -> None:
         result = TARGETS[name].run(seed)  # raises on an invalid seed
         if name == "control_request":
             assert result is None  # decoded, and fresh for the replay guard
+        elif name == "emulator_control":
+            assert result["ok"] is True  # type: ignore[index]
         else:
             assert result is not None
 

@@ -79,7 +79,7 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     demo, _ = expert_demo(ref, load_robot_params(), None, tmp_path / "runs", 0, logs.append)
     tube = get_tube(ref, None, demo, b.tube_rollouts, None, tmp_path / "runs", 0, logs.append)
     assert logs[0].startswith("expert demonstration: cached") and logs[1].startswith("tube: cached")
-    np.testing.assert_allclose(monitor_half_widths(tube["dxp"]), art.dxp)
+    np.testing.assert_allclose(monitor_half_widths(tube["dxp"], art.xp_mpc, 0.005), art.dxp)
     assert np.all(art.dxp >= DXP_FLOOR) and np.all(art.dxp > tube["dxp"])
     np.testing.assert_allclose(demo.x_mpc[:, 0:6], art.x_mpc[:, 0:6])
 

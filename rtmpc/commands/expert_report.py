@@ -82,7 +82,11 @@ def run_all(trajs: Sequence[str], rollouts: dict[str, int], executor: Executor, 
         log(f"tube {traj}: {s['rollouts']} rollouts, {len(s['violations'])} violations "
             f"-> {d}")
     for what, f in futs:
-        s = f.result()
+        try:
+            s = f.result()
+        except Exception as exc:  # one broken run must not lose the others
+            log(f"{what}: FAILED: {type(exc).__name__}: {exc}")
+            continue
         log(f"{what}: rms {s['rms_position_cm']:.2f} cm, failures {s['solver_failures']}")
 
 
