@@ -194,12 +194,15 @@ class Session:
         (phase lock lost) and start a new one; returns once the server has relocked to it
         with a healthy estimate. max_log_s: when the server's log is older than this, the
         server is restarted too (a new log file, so reading it back stays quick)."""
+        fresh = False
         if max_log_s is not None and time.monotonic() - self.server_started > max_log_s:
             self.stop_emulator()
             self.emulator = None
             self.new_server_log()
+            fresh = True
         if self.emulator is not None:
             self.stop_emulator()
+        if self.emulators and not fresh:  # the last one is gone: the server must see it
             end = time.monotonic() + 5.0
             while not (self.status().get("dac") or {}).get("lost"):
                 if time.monotonic() > end:

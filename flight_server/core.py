@@ -470,8 +470,11 @@ class FlightCore:
             # every tick while it brings the robot back inside
             if not inside and not self._outside_fence:
                 self._outside_fence = True
-                if mode is Mode.RECOVERY:
+                sideways = not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1]
+                                and p[2] <= hi[2])
+                if mode is Mode.RECOVERY and sideways:
                     # the fallback has no position control: it cannot bring the robot back
+                    # (below the floor bound is only the estimate; the floor holds the robot)
                     self.counters["geofence"] += 1
                     self._event(Event.KILL, est, now,
                                 f"left the geofence at {p.round(3)} while recovering")
@@ -684,7 +687,8 @@ def _ms(x: float) -> float | None:
 def load_artifacts(ref_dir: Path, pol_dir: Path) -> tuple[dict[str, ReferenceArtifact],
                                                           dict[str, PolicyArtifact]]:
     """Every references/NAME.npz and policies/NAME.npz (a file that fails to decode is an
-    error naming it: the operator must know what cannot be flown)."""
+    error naming it: the operator must know what cannot be flown). Policy files whose stem
+    is not their trajectory's name (policies/saccade_h8.npz) are alternatives, not loaded."""
     refs: dict[str, ReferenceArtifact] = {}
     pols: dict[str, PolicyArtifact] = {}
     for path in sorted(ref_dir.glob("*.npz")) if ref_dir.is_dir() else []:
@@ -698,6 +702,10 @@ def load_artifacts(ref_dir: Path, pol_dir: Path) -> tuple[dict[str, ReferenceArt
             pol = load_policy(path)
         except DecodeError as exc:
             raise ConfigError(f"{path}: not a valid policy artifact: {exc}") from exc
+        if path.stem != pol.name:
+            # an alternative policy for pol.name (e.g. saccade_h8.npz of the size sweep):
+            # flown only when named explicitly (build_core(policy_override=...))
+            continue
         pols[pol.name] = pol
     return refs, pols
 

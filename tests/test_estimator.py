@@ -15,12 +15,22 @@ import pytest
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from flight_server.estimator import (
+    _CONJ,
     EE,
+    EP,
+    ET,
+    EV,
+    EW,
     N_ERR,
     N_SIGMA,
+    QPROD,
+    RBZ,
     SigmaPropagator,
     Ukf,
     UkfConfig,
+    _cholesky,
+    _left_matrix,
+    _qmul,
     joseph_update,
     load_ukf_config,
     merwe_weights,
@@ -606,3 +616,216 @@ def test_config_loads_and_rejects_bad_values(tmp_path: Path) -> None:
     bad.write_text(text.replace("velocity = 0.02", "velocty = 0.02"))
     with pytest.raises(ConfigError, match="velocty"):
         load_ukf_config(bad)
+
+
+# ----------------------------------------------------------------------------- fused step
+class ReferencePropagator:
+    """The sigma-point integrator written term by term (the implementation before the
+    step was fused into whole-block operations), kept as the reference it must equal.
+
+    `run(sig, q_ref, u, dt, supported)` reads sig (MRPs w.r.t. q_ref), writes the propagated
+    points into `self.out` with MRPs w.r.t. the propagated central point (column 0), and
+    returns that quaternion (4,). u = [F, tau_x, tau_y]. `supported`: ground holds the robot
+    (translational acceleration zero).
+    """
+
+    def __init__(self, robot: RobotParams, n_points: int = N_SIGMA) -> None:
+        self.n = n_points
+        ixx, iyy, izz = (float(v) for v in robot.inertia)
+        inv_i = np.array([1.0 / ixx, 1.0 / iyy, 1.0 / izz])
+        self.inv_inertia = inv_i[:, None]
+        self.drag_i = (robot.drag_rotational * inv_i)[:, None]
+        # (omega x I omega)_k / I_k = gyro_k * (omega_{k+1} omega_{k+2})
+        self.gyro_i = (np.array([izz - iyy, ixx - izz, iyy - ixx]) * inv_i)[:, None]
+        self.c_tra_m = robot.drag_translational / robot.mass
+        self.inv_mass = 1.0 / robot.mass
+        self.g = robot.gravity
+        self.out = np.empty((N_ERR, n_points))
+        self._dq = np.empty((4, n_points))
+        self._ex = np.empty((4, n_points))
+        self._tau = np.zeros((3, 1))
+        self._pair = [1, 2, 0, 2, 0, 1]
+
+    def run(self, sig: np.ndarray, q_ref: np.ndarray, u: np.ndarray, dt: float,
+            supported: bool = False) -> np.ndarray:
+        n = self.n
+        out = self.out
+        e = sig[EE]
+        v = sig[EV]
+        w = sig[EW]
+        # attitude of each point relative to q_ref: dq = quat(e)
+        n2 = (e * e).sum(0)
+        inv = 1.0 / (1.0 + n2)
+        dq = self._dq
+        np.multiply(1.0 - n2, inv, out=dq[0])
+        np.multiply(e, inv + inv, out=dq[1:])
+        # rate: omega' = omega + dt I^-1 (tau - omega x I omega - c omega |omega| + tau_ext)
+        tau = self._tau
+        tau[0, 0] = u[1]
+        tau[1, 0] = u[2]
+        # Heun: the constant torque part is exact, the omega-dependent part trapezoidal
+        drive = (sig[ET] + tau) * self.inv_inertia
+        acc = drive - self.drag_i * (w * np.abs(w))
+        ww = w[self._pair]
+        acc -= self.gyro_i * (ww[:3] * ww[3:])
+        w1 = out[EW]
+        np.multiply(acc, dt, out=w1)
+        w1 += w
+        acc += drive
+        acc -= self.drag_i * (w1 * np.abs(w1))
+        ww = w1[self._pair]
+        acc -= self.gyro_i * (ww[:3] * ww[3:])
+        np.multiply(acc, 0.5 * dt, out=w1)
+        w1 += w
+        # attitude: dq' = dq ⊗ exp(dt (omega + omega') / 2), exact exponential
+        rv = (w + w1) * (0.5 * dt)
+        ang = np.sqrt((rv * rv).sum(0))
+        np.maximum(ang, 1e-300, out=ang)
+        half = 0.5 * ang
+        ex = self._ex
+        np.cos(half, out=ex[0])
+        np.multiply(rv, np.sin(half) / ang, out=ex[1:])
+        dq1 = QPROD @ (dq[:, None, :] * ex[None, :, :]).reshape(16, n)
+        # translation: thrust direction averaged over the step (world frame), drag implicit
+        # (trapezoid): v' = a v + b dt (F/m bz_avg - g e3), p' = p + dt (v + v') / 2
+        h = 0.5 * dt * self.c_tra_m
+        beta = 1.0 / (1.0 + h)
+        v1 = out[EV]
+        if supported:
+            np.multiply(v, (1.0 - h) * beta, out=v1)
+        else:
+            quad = (dq[:, None, :] * dq[None, :, :]).reshape(16, n)
+            quad += (dq1[:, None, :] * dq1[None, :, :]).reshape(16, n)
+            qq = (q_ref[:, None] * q_ref[None, :]).reshape(16)
+            rb = (qq @ RBZ).reshape(3, 16)
+            rb *= 0.5 * float(u[0]) * self.inv_mass * beta * dt
+            np.matmul(rb, quad, out=v1)
+            v1[2] -= self.g * beta * dt
+            v1 += ((1.0 - h) * beta) * v
+        np.add(v, v1, out=out[EP])
+        out[EP] *= 0.5 * dt
+        out[EP] += sig[EP]
+        out[ET] = sig[ET]
+        # re-centre on the propagated central point: e' = mrp(dq1_0^-1 ⊗ dq1)
+        c0 = dq1[:, 0] * _CONJ
+        rel = _left_matrix(c0) @ dq1
+        r0 = rel[0]
+        k = np.copysign(1.0 / (1.0 + np.abs(r0)), r0)
+        np.multiply(rel[1:], k, out=out[EE])
+        a = q_ref.tolist()
+        b = dq1[:, 0].tolist()
+        qn = _qmul(a, b)
+        s = 1.0 / math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
+        return np.array([qn[0] * s, qn[1] * s, qn[2] * s, qn[3] * s])
+
+
+class ReferenceUkf(Ukf):
+    """The filter with its prediction and update composed from the public building blocks
+    (sigma_points, the term-by-term propagator, weighted_mean_cov, joseph_update)."""
+
+    def __init__(self, cfg: UkfConfig, robot: RobotParams) -> None:
+        super().__init__(cfg, robot)
+        self._ref_prop = ReferencePropagator(robot)
+        self._ref_sig = np.empty((N_ERR, N_SIGMA))
+
+    def predict(self, dt: float, u: np.ndarray) -> None:  # type: ignore[override]
+        sig = sigma_points(self.x, self.P, self._scale, self._ref_sig)
+        q_new = self._ref_prop.run(sig, self.q, np.asarray(u, dtype=float), dt,
+                                   self._supported(u))
+        mean, cov = weighted_mean_cov(self._ref_prop.out, self.wm, self.wc, self._qd * dt)
+        self.q = apply_mrp(q_new, mean[EE])
+        mean[EE] = 0.0
+        self.x, self.P = mean, cov
+
+    def _joseph(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        return joseph_update(self.x, self.P, y, self._r)
+
+
+def _random_sigma(rng: np.random.Generator, n: int) -> np.ndarray:
+    sig = np.zeros((N_ERR, n))
+    sig[EP] = rng.normal(size=(3, 1)) * 0.1 + rng.normal(size=(3, n)) * 1e-3
+    sig[EE] = rng.normal(size=(3, n)) * 0.05
+    sig[EV] = rng.normal(size=(3, 1)) + rng.normal(size=(3, n)) * 0.5
+    sig[EW] = rng.normal(size=(3, 1)) * 20.0 + rng.normal(size=(3, n)) * 10.0
+    sig[ET] = rng.normal(size=(3, n)) * 5e-6
+    sig[:, 0] = 0.5 * (sig[:, 0] + sig[:, -1])
+    sig[EE, 0] = 0.0
+    return sig
+
+
+@pytest.mark.parametrize("n", [1, 2, N_SIGMA])
+def test_fused_propagator_equals_the_term_by_term_integrator(rng: np.random.Generator,
+                                                             n: int) -> None:
+    """Random points (flip rates up to ~50 rad/s, 0..2 g thrust, dt up to 2 ms, on and off
+    the ground): every block of the output equals the reference to round-off."""
+    for trial in range(40):
+        sig = _random_sigma(rng, n)
+        q = quat_normalize(rng.normal(size=4))
+        u = np.array([ROBOT.weight * rng.uniform(0.0, 2.0), rng.normal() * 5e-5,
+                      rng.normal() * 5e-5])
+        dt = float(rng.uniform(1e-5, 2e-3))
+        supported = trial % 4 == 0
+        ref, new = ReferencePropagator(ROBOT, n), SigmaPropagator(ROBOT, n)
+        q_ref = ref.run(sig, q, u, dt, supported)
+        q_new = new.run(sig, q, u, dt, supported)
+        for block in (EP, EE, EV, EW, ET):
+            scale = max(float(np.max(np.abs(ref.out[block]))), 1e-300)
+            assert np.max(np.abs(new.out[block] - ref.out[block])) <= 1e-14 * scale
+        assert np.max(np.abs(q_new - q_ref)) < 1e-15
+
+
+def test_fast_update_equals_joseph_update(rng: np.random.Generator) -> None:
+    f = _random_state_ukf(rng)
+    for _ in range(5):
+        y = np.concatenate((rng.normal(size=3) * 2e-4, rng.normal(size=3) * 1e-3))
+        x1, p1, nis1 = f._joseph(y)
+        x2, p2, nis2 = joseph_update(f.x, f.P, y, f._r)
+        np.testing.assert_allclose(x1, x2, rtol=1e-12, atol=1e-18)
+        assert_cov_close(p1, p2, 1e-12)
+        assert nis1 == pytest.approx(nis2, rel=1e-11)
+        assert np.array_equal(p1, p1.T)
+        f.predict(1e-3, np.array([ROBOT.weight, 1e-5, 0.0]))
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in cholesky_lo")
+def test_prediction_failure_raises_linalg_error() -> None:
+    f = Ukf(CFG, ROBOT)
+    f.set_state(0.0, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3),
+                np.zeros(3))
+    f.P[0, 0] = -1.0
+    with pytest.raises(np.linalg.LinAlgError):
+        _cholesky(f.P)
+    with pytest.raises(np.linalg.LinAlgError):
+        f.predict(1e-3, np.zeros(3))
+    low = _cholesky(CFG.p0_diag() * np.eye(N_ERR))
+    np.testing.assert_allclose(low, np.diag(np.sqrt(CFG.p0_diag())), rtol=1e-15)
+
+
+def test_flip_flight_equals_the_reference_filter() -> None:
+    """The 2000 deg/s flip and a hover, flown through the filter and through the same filter
+    built from the reference blocks: estimates equal within round-off growth."""
+    rate = math.radians(2000.0)
+    x0 = hover_x0(1.5)
+    x0[10] = rate
+
+    def spin(x: np.ndarray, t: float) -> np.ndarray:
+        w = x[10:13]
+        tau = np.asarray(ROBOT.inertia) * (20.0 * (np.array([rate, 0.0, 0.0]) - w))
+        tau += ROBOT.drag_rotational * w * np.abs(w)
+        return np.array([0.0, tau[0], tau[1]])
+
+    for x_start, ctrl, seconds in ((x0, spin, 0.4),
+                                   (hover_x0(), hover_controller(circle, ROBOT), 0.4)):
+        _, fast = simulate(CFG, np.random.default_rng(7), seconds, x0=x_start,
+                           controller=ctrl, init_truth=True)
+        ref_f = ReferenceUkf(CFG, ROBOT)
+        _, ref = simulate(CFG, np.random.default_rng(7), seconds, x0=x_start,
+                          controller=ctrl, init_truth=True, filt=ref_f)
+        a, b = fast.arr("est"), ref.arr("est")
+        for sl in (slice(0, 3), slice(3, 6), slice(10, 13)):
+            scale = float(np.max(np.abs(b[:, sl])))
+            assert np.max(np.abs(a[:, sl] - b[:, sl])) < 1e-10 * scale
+        assert max(angle_between(p, q) for p, q in zip(fast.arr("est_q"), ref.arr("est_q"),
+                                                       strict=True)) < 1e-10
+        np.testing.assert_allclose(fast.arr("p_diag"), ref.arr("p_diag"), rtol=1e-9)
+        assert fast.reasons == ref.reasons
