@@ -12,6 +12,7 @@ import itertools
 import json
 import math
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -424,3 +425,19 @@ def test_tube_exit_engages_the_fallback_which_lands() -> None:
     assert res.plant.crash is None
     assert all(math.isfinite(float(v)) for v in res.column("tube_margin")[tr])
     assert res.core.modes.mode is Mode.LANDED
+
+
+def test_alternative_policy_files_are_not_loaded_as_the_shipped_one(tmp_path: Path) -> None:
+    from flight_server.core import load_artifacts
+    from protocol.artifacts import load_reference, save_policy, save_reference
+    from rtmpc.lockstep import synthetic_policy
+
+    ref = load_reference(DEFAULT_CONFIG.parent.parent / "references" / "saccade.npz")
+    save_reference(tmp_path / "refs" / "saccade.npz", ref)
+    shipped = synthetic_policy(ref, np.random.default_rng(1), hidden=16)
+    small = synthetic_policy(ref, np.random.default_rng(2), hidden=8)
+    save_policy(tmp_path / "pols" / "saccade.npz", shipped)
+    save_policy(tmp_path / "pols" / "saccade_h8.npz", small)  # sorts after saccade.npz
+    refs, pols = load_artifacts(tmp_path / "refs", tmp_path / "pols")
+    assert set(refs) == {"saccade"} and set(pols) == {"saccade"}
+    assert pols["saccade"].hidden == 16
