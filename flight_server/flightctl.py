@@ -176,6 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=0.5, help="per attempt (s)")
     p.add_argument("--retries", type=int, default=2, help="re-sends on timeout")
     p.add_argument("--address", help="override the control address (host:port)")
+    # `--json` after the command too (`flightctl status --json`); SUPPRESS keeps a global
+    # `--json` given before the command when the sub-command does not repeat it
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                        help="print the reply as JSON")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     for name, text in [("status", "mode, timing, mocap, DAC, estimate"),
                        ("list", "available trajectories"),
@@ -184,15 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
                        ("takeoff", "take off and hover"),
                        ("hover", "hold position"),
                        ("land", "land and stop"),
-                       ("abort", "leave the trajectory, fall back and hover"),
+                       ("abort", "fall back: recover upright, then land (disarm on the ground)"),
                        ("kill", "zero the actuators now"),
-                       ("reset", "clear KILLED / LANDED")]:
-        sub.add_parser(name, help=text)
-    fly = sub.add_parser("fly", help="fly a trajectory")
+                       ("reset", "leave KILLED (back to IDLE)")]:
+        sub.add_parser(name, help=text, parents=[common])
+    fly = sub.add_parser("fly", help="fly a trajectory", parents=[common])
     fly.add_argument("name")
-    fly.add_argument("--rate", type=float, help="controller rate (Hz), e.g. 500")
+    fly.add_argument("--rate", type=int, help="controller rate (Hz), e.g. 500")
     fly.add_argument("--controller", choices=("nn", "baseline"), help="policy or fallback")
-    w = sub.add_parser("watch", help="status, refreshed")
+    w = sub.add_parser("watch", help="status, refreshed", parents=[common])
     w.add_argument("--interval", type=float, default=0.5, help="s between updates")
     w.add_argument("--count", type=int, default=0, help="stop after N updates (0: never)")
     return p

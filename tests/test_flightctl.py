@@ -324,3 +324,14 @@ async def asyncio_wait(coro: Any, timeout: float) -> Any:
     import asyncio
 
     return await asyncio.wait_for(coro, timeout)
+
+
+def test_json_flag_is_accepted_before_and_after_the_command() -> None:
+    from flight_server.flightctl import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["--config", "c.toml", "status", "--json"]).json is True
+    assert p.parse_args(["--config", "c.toml", "--json", "status"]).json is True
+    assert p.parse_args(["--config", "c.toml", "status"]).json is False
+    ns = p.parse_args(["--config", "c.toml", "fly", "saccade", "--rate", "500", "--json"])
+    assert ns.json is True and ns.rate == 500 and ns.name == "saccade"
