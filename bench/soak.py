@@ -3,10 +3,13 @@
     .venv/bin/python bench/soak.py                 # 10 minutes (default)
     .venv/bin/python bench/soak.py --minutes 2 --json
     .venv/bin/python bench/soak.py --no-docs       # do not rewrite docs/benchmarks.md
+    .venv/bin/python bench/soak.py --controller baseline
 
 One flight server and one plant emulator (nominal scenario) run for the whole soak; the
 operator loop arms, flies `saccade` (controller nn when policies/saccade.npz exists, else
-baseline), waits for LANDED, disarms and starts again. Measured: tick lateness (every tick
+baseline; --controller chooses), waits for LANDED, disarms and starts again; a flight that
+does not land (killed, tipped over) is counted and the emulator restarted with a fresh
+robot at the start point. Measured: tick lateness (every tick
 of the flight log), DAC cycles applied / late / missed (the emulator's counters), the RSS of
 both processes (sampled every few seconds; "flat" = the growth over the second half of the
 soak), the flight log's completeness (every tick run is in the log: rows + skipped ticks =
@@ -242,8 +245,12 @@ class Session:
     # -- control -----------------------------------------------------------------------------
     def request(self, cmd: str, args: dict[str, Any] | None = None, *, timeout: float = 0.5,
                 retries: int = 4) -> tuple[bool, Any]:
-        rep = call(self.address, self.ctl_cfg.secret, cmd, args or {}, timeout=timeout,
-                   retries=retries)
+        for _ in range(20):  # "busy" (queue full under a flood) asks for a retry
+            rep = call(self.address, self.ctl_cfg.secret, cmd, args or {}, timeout=timeout,
+                       retries=retries)
+            if rep.ok or not str(rep.error).startswith("busy"):
+                break
+            time.sleep(0.02)
         return rep.ok, (rep.result or {}) if rep.ok else rep.error
 
     def ctl(self, cmd: str, args: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -479,13 +486,16 @@ def _slope_kb_per_min(t: list[float], v: list[int]) -> float | None:
     return float(a[0])
 
 
-def soak(minutes: float, workdir: Path, say: Any = print) -> dict[str, Any]:
+def soak(minutes: float, workdir: Path, say: Any = print, controller: str = "auto"
+         ) -> dict[str, Any]:
     from plant_emulator.truth import read_truth
     from protocol.flightlog import read_flight_log
 
-    controller = "nn" if (REPO / "policies" / "saccade.npz").exists() else "baseline"
+    if controller == "auto":
+        controller = "nn" if (REPO / "policies" / "saccade.npz").exists() else "baseline"
     sess = Session(workdir)
     flights: list[dict[str, Any]] = []
+    summaries: list[dict[str, Any] | None] = []
     rss: dict[str, list[int]] = {"server": [], "emulator": []}
     rss_t: list[float] = []
     load: list[float] = []
@@ -498,7 +508,25 @@ def soak(minutes: float, workdir: Path, say: Any = print) -> dict[str, Any]:
         end = t0 + 60.0 * minutes
         next_sample = 0.0
         while time.monotonic() < end:
-            fl = sess.fly("saccade", controller)
+            try:
+                fl = sess.fly("saccade", controller)
+            except (FlightError, NoReply) as exc:  # e.g. the host froze a process
+                if sess.server is not None and sess.server.poll() is not None:
+                    raise
+                emu_gone = sess.emulator is not None and sess.emulator.proc.poll() is not None
+                say(f"flight {len(flights) + 1} failed: {exc}"
+                    + (" (the emulator process ended: restarted)" if emu_gone else ""))
+                flights.append({"t_fly": time.monotonic(), "final": "ERROR",
+                                "error": str(exc)[:300], "emulator_ended": emu_gone})
+                time.sleep(1.0)
+                try:
+                    if sess.mode() not in END_MODES:
+                        sess.ctl("kill")
+                except (FlightError, NoReply):
+                    pass
+                summaries.append(sess.stop_emulator())
+                sess.restart_emulator("nominal")
+                continue
             flights.append({"t_fly": fl.t_fly, "final": fl.final_mode,
                             "modes": fl.polled_modes})
             now = time.monotonic()
@@ -516,13 +544,15 @@ def soak(minutes: float, workdir: Path, say: Any = print) -> dict[str, Any]:
                 f"{rss['emulator'][-1] if rss['emulator'] else '-'} kB, load "
                 f"{os.getloadavg()[0]:.1f}")
             if fl.final_mode != "LANDED":
-                time.sleep(0.5)
+                # a fresh robot at the start point (a killed flight may leave it tipped over)
+                summaries.append(sess.stop_emulator())
+                sess.restart_emulator("nominal")
         st_final = sess.status()
-        summary = sess.stop_emulator()
+        summaries.append(sess.stop_emulator())
         code = sess.stop_server()
     except Exception as exc:  # report what was measured
         error = f"{type(exc).__name__}: {exc}"
-        st_final, summary, code = {}, None, None
+        st_final, code = {}, None
         say(f"soak stopped: {error}")
     finally:
         sess.close()
@@ -537,6 +567,7 @@ def soak(minutes: float, workdir: Path, say: Any = print) -> dict[str, Any]:
     last_status = log.status[-1] if log.status else {}
     skipped = int((last_status.get("tick") or {}).get("skipped", 0))
     half = len(rss_t) // 2
+    done = [x for x in summaries if x]
     truth_rows = None
     try:
         truth_rows = int(read_truth(sess.emulators[0].truth)["t"].size)
@@ -561,9 +592,11 @@ def soak(minutes: float, workdir: Path, say: Any = print) -> dict[str, Any]:
                 "missing": cont["missing"], "skipped_by_scheduler": skipped,
                 "status_tick_count": (last_status.get("tick") or {}).get("count"),
                 "truth_samples": truth_rows},
-        "dac": None if summary is None else summary.get("dac"),
-        "watchdog_trips": None if summary is None else summary.get("watchdog", {}).get("trips"),
-        "emulator_crash": None if summary is None else summary.get("crash"),
+        "dac": {k: sum(int((x.get("dac") or {}).get(k, 0)) for x in done)
+                for k in ("cycles", "applied", "late", "missed")} if done else None,
+        "watchdog_trips": sum(int(x["watchdog"]["trips"]) for x in done) if done else None,
+        "emulator_runs": len(done),
+        "emulator_crashes": [x["crash"]["reason"] for x in done if x.get("crash")],
         "server_exit": code,
         "rss_kb": {k: {"first": v[0] if v else None, "last": v[-1] if v else None,
                        "max": max(v) if v else None,
@@ -645,6 +678,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--no-docs", action="store_true", help="leave docs/benchmarks.md alone")
     ap.add_argument("--dir", type=Path, default=REPO / "runs" / "soak")
+    ap.add_argument("--controller", default="auto", choices=("auto", "nn", "baseline"),
+                    help="auto: nn when policies/saccade.npz exists, else baseline")
     ap.add_argument("--flood-worker", metavar="HOST:PORT", help=argparse.SUPPRESS)
     ap.add_argument("--rate", type=float, default=10000.0, help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, default=5.0, help=argparse.SUPPRESS)
@@ -659,9 +694,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     def say(s):
         return (print(s, file=sys.stderr, flush=True))
-    r = soak(ns.minutes, ns.dir, say)
+    r = soak(ns.minutes, ns.dir, say, ns.controller)
     cmd = ".venv/bin/python bench/soak.py" + ("" if ns.minutes == 10.0
-                                              else f" --minutes {ns.minutes:g}")
+                                              else f" --minutes {ns.minutes:g}") + (
+        "" if ns.controller == "auto" else f" --controller {ns.controller}")
     print(json.dumps(r, default=str) if ns.json else format_table(r))
     if not ns.no_docs:
         update_docs(r, cmd)

@@ -202,6 +202,7 @@ class ControlPort:
         self.guard = ReplayGuard(window=cfg.replay_window)
         self.stats = ControlStats()
         self._queue: collections.deque[tuple[bytes, Any]] = collections.deque()
+        self._queued: dict[Any, int] = {}  # queued requests per source
         self._buckets: collections.OrderedDict[Any, tuple[TokenBucket, TokenBucket]] = \
             collections.OrderedDict()
         self._last_log: dict[str, float] = {}
@@ -216,11 +217,15 @@ class ControlPort:
                               f"rate limited: more than {self.cfg.rate_per_s:g} requests/s "
                               f"from this source")
             return
-        if len(self._queue) >= self.cfg.queue:
+        mine = self._queued.get(addr, 0)
+        # one source may hold at most an eighth of the queue: a flood of (even valid)
+        # requests from a few sources leaves room for the operator's
+        if len(self._queue) >= self.cfg.queue or mine >= max(1, self.cfg.queue // 8):
             self.stats.queue_full += 1
             self._quick_error(data, addr, now, err_bucket, "busy: request queue full, retry")
             return
         self._queue.append((data, addr))
+        self._queued[addr] = mine + 1
 
     def _bucket(self, addr: Any, now: float) -> tuple[TokenBucket, TokenBucket]:
         b = self._buckets.get(addr)
@@ -261,6 +266,11 @@ class ControlPort:
             if n and until is not None and clock is not None and clock() >= until:
                 break
             data, addr = self._queue.popleft()
+            left = self._queued.get(addr, 1) - 1
+            if left > 0:
+                self._queued[addr] = left
+            else:
+                self._queued.pop(addr, None)
             self._handle(data, addr, now, wall)
             n += 1
         return n

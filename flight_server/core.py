@@ -219,7 +219,8 @@ class FlightCore:
         self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
                          "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
                          "refused": 0, "ticks": 0, "dac_restarts": 0}
-        self._relocks_seen = 0
+        self._last_sync_cycle: int | None = None
+        self._dac_restarted = False
         self._landed_since: float | None = None
         self._last_tick: float | None = None
         self._last_est: Estimate | None = None
@@ -264,6 +265,12 @@ class FlightCore:
         except DecodeError:
             self.counters["dac_decode_errors"] += 1
             return
+        k, last = sync.cycle, self._last_sync_cycle
+        if last is None or k > last:
+            self._last_sync_cycle = k
+        elif last - k > self.phase.cfg.max_reorder:  # the cycle count went back: restarted
+            self._last_sync_cycle = k
+            self._dac_restarted = True
         self.phase.on_sync(sync, t_arrival)
 
     # ------------------------------------------------------------------ operator
@@ -432,14 +439,15 @@ class FlightCore:
         if self.phase.lost(now) and mode not in (Mode.IDLE, Mode.KILLED):
             self._event(Event.DAC_LOST, est, now, "DAC sync lost")
             return
-        if self.phase.relocks != self._relocks_seen:
-            # the DAC restarted (cycle count back, clock step) or its stream was unusable:
-            # no command reached it while the lock was rebuilt and its state is unknown, so
-            # a flight does not go on with the maneuver; the fallback lands (docs/operations.md)
-            self._relocks_seen = self.phase.relocks
+        if self._dac_restarted:
+            # the DAC restarted (its cycle count went back): no command reached it while the
+            # phase lock was rebuilt and its state is unknown, so a flight does not go on
+            # with the maneuver; the fallback lands (docs/operations.md). A relock for sync
+            # jitter alone (a stalled host) does not abort.
+            self._dac_restarted = False
             self.counters["dac_restarts"] += 1
             if mode in FLYING and mode is not Mode.RECOVERY:
-                self._event(Event.ABORT, est, now, "DAC restarted (phase relock): fallback")
+                self._event(Event.ABORT, est, now, "DAC restarted (cycle count back): fallback")
                 mode = self.modes.mode
         if mode not in FLYING:
             self._mocap_lost_at = None

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -559,7 +559,7 @@ def test_one_prediction_per_tick_and_the_filter_lags_by_the_latency() -> None:
     calls = 0
     orig = f.predict
 
-    def counting(dt: float, u: np.ndarray) -> None:
+    def counting(dt: float, u: np.ndarray | Sequence[float]) -> None:
         nonlocal calls
         calls += 1
         orig(dt, u)

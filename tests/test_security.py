@@ -121,11 +121,14 @@ def test_server_refuses_bad_requests_and_never_logs_the_secret(tmp_path: Path) -
         finally:
             flooder.close()
         served = [r for r in replies if r.ok]
-        limited = [r for r in replies if not r.ok and "rate limited" in (r.error or "")]
-        assert 40 <= len(served) <= 40 + 20  # burst + what refills in the meantime
+        limited = [r for r in replies if not r.ok and (r.error or "").startswith(
+            ("rate limited", "busy"))]
+        # at most the bucket's burst plus its refill, and at least the source's share of
+        # the request queue (an eighth: 8) when the burst arrives faster than it drains
+        assert 8 <= len(served) <= 40 + 20
         assert limited and len(replies) < 120  # then dropped, not answered
         stats = sess.status()["server"]["control"]
-        assert stats["rate_limited"] >= 200 - len(served) - 5
+        assert stats["rate_limited"] + stats["queue_full"] >= 200 - len(served) - 5
         for tag in ("unauthenticated", "replayed", "stale"):
             assert stats["refused"].get(tag, 0) >= 1, stats
         assert sess.stop_server() == 0
@@ -151,3 +154,27 @@ def test_shipped_configs_keep_the_port_on_loopback_and_the_secret_out_of_line() 
     control = lab.split("[control]", 1)[1].split("\n[", 1)[0]
     assert "secret_file" in control or "secret_env" in control
     assert "\nsecret =" not in control and "\nbind" not in control
+
+
+def test_valid_flood_from_a_few_sources_leaves_room_for_the_operator() -> None:
+    """Signed, fresh requests (an insider's flood) from 4 sources cannot fill the request
+    queue: each source holds at most an eighth of it, so the operator is still served."""
+    from flight_server.controlport import ControlPort
+
+    cfg = ControlConfig(address=("127.0.0.1", 0), bind=("127.0.0.1", 0),
+                        secret=b"queue-share-secret-0123456789", queue=64, burst=40)
+    sent: list[tuple[bytes, Any]] = []
+    port = ControlPort(cfg, lambda cmd, args, now: (True, {"mode": "HOVER"}),
+                       lambda d, a: sent.append((d, a)))
+    wall = time.time()
+    for _ in range(40):
+        for src in range(4):
+            port.on_datagram(encode_request(make_request(cfg.secret, "status", ts=wall)),
+                             ("127.0.0.1", 50000 + src), 1.0)
+    assert port.pending == 4 * 64 // 8
+    operator = ("127.0.0.1", 40000)
+    port.on_datagram(encode_request(make_request(cfg.secret, "land", ts=wall)), operator, 1.0)
+    port.process(1.0, wall, max_n=1000)
+    mine = [decode_reply(d) for d, a in sent if a == operator]
+    assert len(mine) == 1 and mine[0].ok and mine[0].cmd == "land"
+    assert port.stats.queue_full > 0
