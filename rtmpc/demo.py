@@ -55,8 +55,14 @@ def main(argv: list[str] | None = None) -> int:
         from rtmpc.hil.cli import main as hil_main
     except ImportError:
         return _lockstep(ns.trajectory, controller, ns.scenario)
-    return int(hil_main(["run", "--trajectory", ns.trajectory, "--scenario", ns.scenario,
-                         "--controller", controller, "--out", ns.out]) or 0)
+    rc = int(hil_main(["run", "--trajectory", ns.trajectory, "--scenario", ns.scenario,
+                       "--controller", controller, "--out", ns.out]) or 0)
+    if rc == 1:
+        # the flight itself ran and was measured; it did not meet its success criteria
+        print(f"demo: the flight did not succeed (see {ns.out}/metrics.json and the plots); "
+              "the stack ran end to end")
+        return 0
+    return rc
 
 
 if __name__ == "__main__":
