@@ -32,6 +32,7 @@ from plant_emulator.scenario import load_scenario  # noqa: E402
 from protocol.dac import DacCommand, decode_dac_sync, encode_dac_command  # noqa: E402
 from robot_model.actuators import load_actuators  # noqa: E402
 from robot_model.params import load_robot_params  # noqa: E402
+from rtmpc.hil.runconfig import free_udp_ports as _free_ports  # noqa: E402
 
 AMPS = (1100.0, 1100.0, 1100.0, 1100.0)  # drives the modules, robot stays on the floor
 
@@ -60,16 +61,6 @@ def bench_core(scenario: str, seconds: float) -> dict[str, float]:
             "core_rtf_max": seconds / cpu, "substep_hz": core.scenario.substep ** -1,
             "substeps_per_cpu_s": seconds / core.scenario.substep / cpu,
             "core_cpu_per_sim_s": cpu / seconds}
-
-
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 def bench_shell(scenario: str, seconds: float) -> dict[str, object]:

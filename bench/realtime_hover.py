@@ -51,6 +51,7 @@ if str(ROOT) not in sys.path:
 from flight_server.controlport import ControlConfig  # noqa: E402
 from flight_server.flightctl import NoReply, call  # noqa: E402
 from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
+from rtmpc.hil.runconfig import free_udp_ports  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "emulator.toml"
 DOCS = ROOT / "docs" / "benchmarks.md"
@@ -59,18 +60,6 @@ FLYING = ("TAKEOFF", "HOVER", "TRACKING", "RECOVERY", "LANDING")
 
 
 # --------------------------------------------------------------------------- config
-
-
-def free_udp_ports(n: int) -> list[int]:
-    """n distinct free UDP ports on 127.0.0.1 (bound together, then released)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def rewrite_toml(text: str, values: dict[tuple[str, str], str]) -> str:

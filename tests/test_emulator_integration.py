@@ -17,18 +17,9 @@ import pytest
 from plant_emulator.truth import read_truth
 from protocol.dac import FLAG_ENABLE, DacCommand, decode_dac_sync, encode_dac_command
 from protocol.vicon import decode_vicon
+from rtmpc.hil.runconfig import free_udp_ports as _free_udp_ports
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 @pytest.mark.integration

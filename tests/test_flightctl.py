@@ -16,6 +16,7 @@ import pytest
 
 from flight_server import flightctl
 from flight_server.controlport import ControlConfig, ControlPort
+from rtmpc.hil.runconfig import free_udp_ports as _free_ports
 
 SECRET = "flightctl-test-secret-0123"
 
@@ -253,16 +254,6 @@ class ShellCore:
 
     def status(self, now: float) -> dict[str, Any]:
         return {"mode": self.mode, "trajectory": None, "mocap": {"received": self.mocap}}
-
-
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 def test_service_shell_status_commands_and_sigint_landing(tmp_path: Path) -> None:
