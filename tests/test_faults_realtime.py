@@ -346,8 +346,15 @@ def test_dac_drift_100ppm_phase_lock_holds(rig: Session) -> None:
     # matters is that the lock holds and every cycle gets its command
     assert st["locked"] and not st["lost"]
     assert c1["relocks"] == c0["relocks"]
-    assert c1["missed"] == c0["missed"], (c0, c1)  # no missed cycle during the flight
-    assert c1["applied"] - c0["applied"] > 330 * 4
+    applied = c1["applied"] - c0["applied"]
+    assert applied > 330 * 4
+    # a drift the lock did not follow moves the phase 330 ns per cycle against a 700 us lead:
+    # within a few seconds most cycles would be late or missed. Scheduling stalls of this
+    # shared host miss a handful of cycles per minute in every flight, drift or not
+    # (docs/benchmarks.md, real-time hover: 7 in 60 s), so the test bounds the missed cycles
+    # by that rate instead of requiring none.
+    missed = c1["missed"] - c0["missed"]
+    assert missed <= 0.005 * applied, (c0, c1)
     landed_upright(r)
 
 

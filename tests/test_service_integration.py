@@ -84,6 +84,14 @@ def check_status_fields(st: dict[str, Any]) -> None:
 
 
 @pytest.mark.timeout(120)
+
+def _settled_index(truth: dict[str, Any], t_landed: float, settle: float = 0.3) -> int:
+    """Truth sample `settle` s after LANDED (or the last one; it must follow LANDED)."""
+    t = truth["t"]
+    i = min(int(np.searchsorted(t, t_landed + settle)), len(t) - 1)
+    assert t[i] > t_landed, "no ground truth after LANDED"
+    return i
+
 def test_hover_through_the_control_port(tmp_path: Path) -> None:
     rig = Rig(tmp_path, sched_fifo=FIFO, extra_config=LENIENT)
     try:
@@ -226,10 +234,12 @@ def test_mocap_outage_then_dac_sync_lost(tmp_path: Path) -> None:
     truth = read_truth(rig.truth_path)
     later = truth["t"] > t_kill + 0.2  # no commands once lost: DAC watchdog 50 ms + ramp 100 ms
     assert later.sum() > 50 and np.all(truth["amplitudes"][later] == 0.0)
-    # the first flight (outage) ended resting upright
+    # the first flight (outage) ended on the floor, upright, before the second takeoff (the
+    # drive is cut at touchdown detection a few mm up: the robot drops onto its legs)
     t_landed = event_time(log, "LANDED")
-    i = int(np.searchsorted(truth["t"], t_landed))
-    assert truth["contact"][i] and tilt_deg(truth["q"][i]) < 10.0
+    t_next = event_time(log, "TAKEOFF", after=t_landed)
+    rest = (truth["t"] > t_landed) & (truth["t"] < t_next)
+    assert np.any(truth["contact"][rest] & (tilt_deg(truth["q"][rest]) < 10.0))
 
 
 @pytest.mark.timeout(90)
@@ -258,8 +268,7 @@ def test_sigint_while_flying_lands_and_exits_0(tmp_path: Path) -> None:
     truth = read_truth(rig.truth_path)
     summary = json.loads(rig.summary_path.read_text())
     assert summary["crash"] is None and summary["touchdowns"] >= 1
-    t_landed = event_time(log, "LANDED")
-    i = int(np.searchsorted(truth["t"], t_landed))
+    i = _settled_index(truth, event_time(log, "LANDED"))
     assert truth["contact"][i] and tilt_deg(truth["q"][i]) < 10.0
 
 
