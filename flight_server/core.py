@@ -562,10 +562,10 @@ class FlightCore:
         return tube
 
     def _check_landed(self, est: Estimate, now: float, force: bool = False) -> None:
-        """Touchdown (TRACKING only near its end). Either the reference has reached the floor
-        and the robot is down (cut the drive at once: a sub-gram robot left sitting on its
-        legs in the position loop skids and hops, in wind especially), or the robot is low
-        and not sinking for landed_hold."""
+        """Touchdown (TRACKING only near its end): low and no longer sinking, and either the
+        reference has reached the floor (cut the drive at once: a sub-gram robot left sitting
+        on its legs in the position loop skids and hops, in wind especially) or that for
+        landed_hold."""
         cfg = self.cfg
         fl = self.flight
         t = now - fl.t0
@@ -576,11 +576,11 @@ class FlightCore:
         if not est.healthy or est.p[2] > cfg.landed_height:
             self._landed_since = None
             return
+        if abs(float(est.v[2])) > cfg.landed_speed:  # still sinking: not on the floor yet
+            self._landed_since = None
+            return
         if fl.track is not None and fl.track.sample(t)[0][2] <= 0.5 * cfg.landed_height:
             self._event(Event.LANDED, est, now, "touchdown (reference on the floor)")
-            return
-        if abs(float(est.v[2])) > cfg.landed_speed:
-            self._landed_since = None
             return
         if self._landed_since is None:
             self._landed_since = now
