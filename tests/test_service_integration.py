@@ -138,12 +138,11 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     assert skipped < 0.01 * span_ticks, f"{skipped} ticks skipped of {span_ticks:.0f}"
     gaps = np.diff(t)
     assert np.all(gaps > 0)
-    # after the first 0.5 s (first calls of the start-up): no tick gap beyond what the VM's
-    # host stalls cause now and then (several ms, even under SCHED_FIFO), far below the 50 ms
-    # the DAC watchdogs allow; and long gaps are rare
+    # after the first 0.5 s (first calls of the start-up): no tick gap near the 50 ms the
+    # DAC watchdogs allow (how often the VM's host stalls delay a tick by a few ms is a
+    # timing figure: bench/realtime_hover.py measures it, docs/benchmarks.md)
     flight = gaps[t[1:] > t[0] + 0.5]
     assert flight.max() < 0.020, f"largest tick gap {flight.max():.4f} s"
-    assert np.mean(flight > 0.002) < 1e-3, f"{np.sum(flight > 0.002)} gaps > 2 ms"
     # the operator's sequence; a mocap watchdog detour (RECOVERY, then LANDING again) is
     # accepted only where the log shows the stream really was silent past mocap_timeout (a
     # stall of the emulator on this shared machine)
