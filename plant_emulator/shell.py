@@ -13,6 +13,7 @@ import array
 import asyncio
 import gc
 import json
+import math
 import signal
 import socket
 import time
@@ -36,6 +37,11 @@ class ShellStats:
     send_errors: int = 0
     commands_received: int = 0
     wakeups: int = 0
+
+
+STALL_S = 1e-3
+"""A send later than this (s) is a stall of the emulator's process (host scheduling)."""
+MAX_STALLS_REPORTED = 1000
 
 
 def _percentiles_us(a: array.array) -> dict[str, float | None]:
@@ -63,6 +69,8 @@ class EmulatorShell:
         self.extra = dict(extra_summary or {})
         self.stats = ShellStats()
         self.lateness = array.array("d")
+        self.stalls: list[list[float]] = []  # [host time (s), lateness (s)] per stall episode
+        self._stall_until = -math.inf
         self.busy = 0.0
         self._stop = False
         self.out_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -183,7 +191,14 @@ class EmulatorShell:
                 self.stats.mocap_sent += 1
             else:
                 self.stats.sync_sent += 1
-            self.lateness.append(time.monotonic() - o.deliver_at)
+            late = time.monotonic() - o.deliver_at
+            self.lateness.append(late)
+            if late > STALL_S:  # one episode per stall, however many sends it delayed
+                if o.deliver_at > self._stall_until:
+                    self.stalls.append([o.deliver_at, late])
+                else:
+                    self.stalls[-1][1] = max(self.stalls[-1][1], late)
+                self._stall_until = max(self._stall_until, o.deliver_at + late)
 
     async def run(self, duration: float | None = None) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
@@ -277,6 +292,8 @@ class EmulatorShell:
         s["busy_fraction"] = self.busy / wall if wall > 0 else None
         s["max_real_time_factor"] = sim / self.busy if self.busy > 0 else None
         s["send_lateness_us"] = _percentiles_us(self.lateness)
+        s["stalls"] = {"over_us": STALL_S * 1e6, "count": len(self.stalls),
+                       "episodes": self.stalls[-MAX_STALLS_REPORTED:]}
         s["wakeups"] = self.stats.wakeups
         s["truth_samples"] = 0 if self.truth is None else self.truth.samples
         s["control_requests"] = self.control_requests

@@ -29,6 +29,16 @@ from realtime_hover import Rig, hover_point  # noqa: E402
 from plant_emulator.truth import read_truth  # noqa: E402
 from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
 
+
+def host_froze(summary: dict[str, Any], t0: float, t1: float) -> bool:
+    """The emulator (the other real-time process) stalled for at least half of the server's
+    tick gap [t0, t1] (host monotonic s): its sends over that span were held back too."""
+    for t_stall, late in summary["stalls"]["episodes"]:
+        overlap = min(t1, t_stall + late) - max(t0, t_stall)
+        if overlap >= 0.5 * (t1 - t0):
+            return True
+    return False
+
 pytestmark = pytest.mark.integration
 FIFO = 20  # requested SCHED_FIFO priority (server; the emulator gets one less)
 # This VM is shared: a stall of the emulator of some tens of ms happens now and then, and
@@ -132,7 +142,10 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     t = log.ticks["t"]
     final = log.status[-1]
     assert t.size == final["tick"]["count"] == final["server"]["log"]["rows"]
-    span_ticks = (t[-1] - t[0]) * 1000.0 + 1
+    # the tick grid spans from the first tick's deadline to the last one's (a tick runs late
+    # of its deadline by tick_late_us; the very first one after start-up often by many ms)
+    deadline = t - log.ticks["tick_late_us"] * 1e-6
+    span_ticks = (deadline[-1] - deadline[0]) * 1000.0 + 1
     skipped = final["tick"]["skipped"]
     assert t.size + skipped == pytest.approx(span_ticks, abs=2)  # every tick run is logged
     assert skipped < 0.01 * span_ticks, f"{skipped} ticks skipped of {span_ticks:.0f}"
@@ -140,9 +153,13 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     assert np.all(gaps > 0)
     # after the first 0.5 s (first calls of the start-up): no tick gap near the 50 ms the
     # DAC watchdogs allow (how often the VM's host stalls delay a tick by a few ms is a
-    # timing figure: bench/realtime_hover.py measures it, docs/benchmarks.md)
-    flight = gaps[t[1:] > t[0] + 0.5]
-    assert flight.max() < 0.020, f"largest tick gap {flight.max():.4f} s"
+    # timing figure: bench/realtime_hover.py measures it, docs/benchmarks.md); a longer gap is
+    # accepted only where the emulator froze at the same moment (the whole VM was descheduled,
+    # which no server code can cause or prevent)
+    summary = json.loads(rig.summary_path.read_text())
+    in_flight = t[1:] > t[0] + 0.5
+    for i in np.flatnonzero(in_flight & (gaps >= 0.020)):
+        assert host_froze(summary, t[i], t[i + 1]), f"tick gap {gaps[i]:.4f} s at t = {t[i]:.3f}"
     # the operator's sequence; a mocap watchdog detour (RECOVERY, then LANDING again) is
     # accepted only where the log shows the stream really was silent past mocap_timeout (a
     # stall of the emulator on this shared machine)
