@@ -19,7 +19,7 @@ import numpy as np
 
 from protocol.artifacts import PolicyArtifact
 from robot_model.attitude import tilt_angles
-from robot_model.configio import Section
+from robot_model.configio import ConfigError, Section
 
 COMPONENTS = ("px", "py", "pz", "vx", "vy", "vz", "theta_x", "theta_y", "theta_z",
               "wx_nn", "wy_nn", "wz_nn")
@@ -36,16 +36,28 @@ def tube_coordinates(p: np.ndarray, v: np.ndarray, q: np.ndarray,
 @dataclass(frozen=True)
 class TubeConfig:
     """exit_after_s: s the state may stay outside the tube before an exit is raised.
-    scale: factor on the artifact's half-widths dx' (1 = the tube as computed)."""
+    scale: factor on the artifact's half-widths dx' (1 = the tube as computed).
+    ignore: names of x' components (COMPONENTS) left out of the check."""
 
     exit_after_s: float = 0.02
     scale: float = 1.0
+    ignore: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        bad = [n for n in self.ignore if n not in COMPONENTS]
+        if bad:
+            raise ValueError(f"tube ignore: unknown components {bad}; known: {COMPONENTS}")
 
     @staticmethod
     def from_section(sec: Section) -> TubeConfig:
-        sec.unknown_keys(["exit_after_s", "scale"])
+        sec.unknown_keys(["exit_after_s", "scale", "ignore"])
+        ignore = sec.table.get("ignore", [])
+        if not isinstance(ignore, list) or not all(n in COMPONENTS for n in ignore):
+            raise ConfigError(f"{sec.where}.ignore: a list of names from {list(COMPONENTS)}, "
+                              f"got {ignore!r}")
         return TubeConfig(exit_after_s=sec.float("exit_after_s", lo=0.0, hi=10.0),
-                          scale=sec.float("scale", 1.0, lo=0.0, lo_open=True, hi=100.0))
+                          scale=sec.float("scale", 1.0, lo=0.0, lo_open=True, hi=100.0),
+                          ignore=tuple(ignore))
 
 
 @dataclass(frozen=True)
@@ -84,6 +96,8 @@ class TubeMonitor:
         self._xp = np.ascontiguousarray(xp_mpc, dtype=float)
         self._half = np.asarray(dxp, dtype=float) * cfg.scale
         self._inv_half = 1.0 / self._half
+        for name in cfg.ignore:  # an ignored component never counts as outside
+            self._inv_half[COMPONENTS.index(name)] = 0.0
         # the same table as Python floats for the per-tick check
         self._xp_rows = self._xp.tolist()
         self._inv_half_l = self._inv_half.tolist()

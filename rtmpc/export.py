@@ -36,13 +36,15 @@ least observed states). Without it a rate component of a few tenths of a rad/s (
 xz-plane trajectory) fires the fallback on estimator noise alone."""
 
 
-LAG = 0.010
+LAG = 0.020
 """s: the loop lag the Monte-Carlo tube does not see. The tube's rollouts fly the model plant,
 where u acts at once on the true state; on the rig (and in the emulator) the robot acts on a
 pose ~3 ms old, through a DAC that waits for the next cycle (~1.5 ms on average), a 2.5 ms
-actuator delay and a 100 Hz actuator filter (~1.6 ms): ~9 ms. A flight that lags the nominal
-by LAG stays within max_t |x'_mpc(t) - x'_mpc(t - LAG)| of it (8 deg of pitch at the saccade's
-800 deg/s), so that envelope is added to the monitor's tube."""
+actuator delay and a 100 Hz actuator filter (~2.3 ms group delay): ~9 ms before the feedback
+itself. Measured: the UKF's body rates of lockstep policy flights (nominal scenario, tube
+monitor off, seeds 0-2) match x_mpc's best when x_mpc is delayed by 13-17 ms on the saccade
+and 11-23 ms on the flip. A flight that lags the nominal by LAG stays within
+max_t |x'_mpc(t) - x'_mpc(t - LAG)| of it, so that envelope is added to the monitor's tube."""
 
 
 def lag_margin(xp_mpc: np.ndarray, dt: float, lag: float = LAG) -> np.ndarray:
@@ -100,3 +102,41 @@ def export_policy(path: str | Path, art: PolicyArtifact) -> Path:
     p = Path(path)
     save_policy(p, art)
     return p
+
+
+def refresh_monitor(path: str | Path) -> np.ndarray:
+    """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
+    (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); the file is rewritten. Returns the
+    new dx' (12,)."""
+    from dataclasses import replace
+
+    from protocol.artifacts import load_policy
+
+    art = load_policy(path)
+    mm = art.provenance.get("monitor_margins")
+    if not isinstance(mm, dict) or "monte_carlo" not in mm:
+        raise ValueError(f"{path}: no provenance.monitor_margins.monte_carlo to start from")
+    mc = np.asarray(mm["monte_carlo"], dtype=float)
+    dxp = monitor_half_widths(mc, art.xp_mpc, art.dt)
+    prov = {**art.provenance, "monitor_margins": {
+        "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
+        "lag": lag_margin(art.xp_mpc, art.dt).tolist(), "monte_carlo": mc.tolist()}}
+    save_policy(Path(path), replace(art, dxp=dxp, provenance=prov))
+    return dxp
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m rtmpc.export --refresh-monitor POLICY.npz...`"""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m rtmpc.export", description=main.__doc__)
+    ap.add_argument("--refresh-monitor", nargs="+", type=Path, required=True, metavar="NPZ")
+    args = ap.parse_args(argv)
+    for p in args.refresh_monitor:
+        dxp = refresh_monitor(p)
+        print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

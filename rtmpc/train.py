@@ -38,7 +38,8 @@ SELECT_SEED = 500
 @dataclass(frozen=True)
 class Budget:
     """How much of everything one chain spends. tube_rollouts: used only when no cached tube
-    exists; select_seeds: lockstep flights per candidate policy in the selection."""
+    exists; select_seeds: lockstep flights per candidate policy in the selection; ft_lr: the
+    Adam step the DAgger fine-tuning starts from (decayed to a tenth)."""
 
     name: str
     tube_rollouts: int
@@ -51,6 +52,7 @@ class Budget:
     ft_patience: int
     select_seeds: int
     batch: int = 1024
+    ft_lr: float = 1e-3
 
 
 BUDGETS = {
@@ -58,6 +60,15 @@ BUDGETS = {
     "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=250,
                    bc_patience=30, bc_max_seconds=None, dagger_iterations=5, ft_epochs=60,
                    ft_patience=15, select_seeds=2),
+    # the library beyond the saccade on 2 cores in hours, not days: the tube that
+    # `rtmpc expert-report` cached (3 rollouts), two DAgger iterations, BC 2.4x the full
+    # budget's gradient steps (the saccade's steps left the repeated saccade at 2.4x its
+    # validation loss and 5 cm RMS) capped at 7 min;
+    # a fine-tuning step a fifth of the full budget's (measured on the flip: at 1e-3 the
+    # first fine-tuning on one rollout's 775 rows made the policy crash in the next rollout)
+    "library": Budget("library", tube_rollouts=3, samples_per_step=100, bc_epochs=600,
+                      bc_patience=60, bc_max_seconds=420.0, dagger_iterations=2, ft_epochs=60,
+                      ft_patience=15, select_seeds=2, ft_lr=2e-4),
     # a smoke test of the whole chain (tests, CI): tiny everything
     "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
                     bc_patience=5, bc_max_seconds=20.0, dagger_iterations=1, ft_epochs=5,
@@ -272,7 +283,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     candidates: list[Weights] = [res.weights]
     export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))
     dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
-                        patience=b.ft_patience, seed=1000 + 100 * seed)
+                        patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
+                        lr_final=0.1 * b.ft_lr)
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)

@@ -509,6 +509,9 @@ def test_flip_impulse_nn_tube_exit_falls_back_and_lands(rig: Session) -> None:
     r = evaluate(rig, fl, FLIP)
     assert c1["fallback_engaged"] > c0["fallback_engaged"]
     assert r["modes"][:2] == ["TRACKING", "RECOVERY"] and r["modes"][-1] == "LANDED"
+    # the exit is the impulse's doing: the policy flew the flip inside its tube up to then
+    t_exit = event_t(r["log"], "RECOVERY", fl.t_fly) - fl.t_fly
+    assert t_exit >= t_inv - 0.02 - 0.005, f"tube exit at t = {t_exit:.3f} s, before the impulse"
     landed_upright(r)
 
 

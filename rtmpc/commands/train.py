@@ -27,7 +27,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "(hidden 8, 16, 32, 64)")
     p.add_argument("--hidden", type=int, default=128, help="neurons per hidden layer (8-128)")
     p.add_argument("--activation", choices=("tanh", "relu"), default="tanh")
-    p.add_argument("--budget", choices=("quick", "full"), default="full")
+    p.add_argument("--budget", choices=("quick", "library", "full"), default="full")
     p.add_argument("--executor", default=None,
                    help="for the tube when none is cached: serial, process, process:N or "
                         "tcp://HOST:PORT (default: process pool)")
