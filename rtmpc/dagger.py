@@ -30,7 +30,11 @@ class DaggerConfig:
     epochs / patience: fine-tuning (fewer than the initial phase). scenario: of the rollouts;
     seed: base of the rollout seeds (rollout i uses seed + i). dt: relabel step (s).
     lr, lr_final: Adam step of the fine-tuning, decayed exponentially (smaller than the
-    initial phase's: the dataset is small and the policy already close)."""
+    initial phase's: the dataset is small and the policy already close).
+    samples_per_step: when > 0, each relabelled rollout is itself a demonstration for the
+    sampling augmentation: its NMPC solves also give K, and that many states per visited state
+    are drawn in the tube around it and labelled u + K (x - x_visited) (the initial augmented
+    set stays discarded). 0: the visited states alone."""
 
     iterations: int = 6
     epochs: int = 100
@@ -41,18 +45,21 @@ class DaggerConfig:
     tube_in_rollouts: bool = False
     lr: float = 1e-3
     lr_final: float = 1e-4
+    samples_per_step: int = 0
 
 
 @dataclass(frozen=True)
 class Relabelled:
     """Visited states x (M, 13) at trajectory times t (M,) and the NMPC's u (M, 3);
-    ok (M,) solve succeeded; solves: NMPC solves spent."""
+    ok (M,) solve succeeded; solves: NMPC solves spent; K (M, 3, 13) the sensitivities
+    du0/dx0 (NaN where not computed) or None."""
 
     t: np.ndarray
     x: np.ndarray
     u: np.ndarray
     ok: np.ndarray
     solves: int
+    K: np.ndarray | None = None
 
 
 @dataclass
@@ -75,29 +82,47 @@ class DaggerResult:
 
 
 def relabel(nmpc: Any, ref: ReferenceArtifact, t: np.ndarray, x: np.ndarray,
-            progress: Callable[[int], None] | None = None) -> Relabelled:
-    """Solve the NMPC at every (t_k, x_k), in order (warm starts chain along the rollout)."""
+            progress: Callable[[int], None] | None = None,
+            sensitivity: Callable[[Any], Any] | None = None) -> Relabelled:
+    """Solve the NMPC at every (t_k, x_k), in order (warm starts chain along the rollout);
+    with `sensitivity` (rtmpc.sensitivity.KktSensitivity) also K at each successful solve."""
+    from rtmpc.sensitivity import SensitivityError
+
     nmpc.reset()
     u = np.zeros((t.size, 3))
     ok = np.zeros(t.size, dtype=bool)
+    K = None if sensitivity is None else np.full((t.size, 3, 13), np.nan)
     for k in range(t.size):
         xk = x[k].copy()
         xk[6:10] /= np.linalg.norm(xk[6:10])
         sol = nmpc.solve(xk, float(min(t[k], ref.duration)), ref)
         ok[k] = sol.stats.success
         u[k] = sol.u0
+        if K is not None and sensitivity is not None and ok[k]:
+            try:
+                K[k] = sensitivity(sol).K
+            except SensitivityError:
+                pass  # that state contributes its own pair only
         if progress is not None:
             progress(k)
-    return Relabelled(t=t, x=x, u=u, ok=ok, solves=int(t.size))
+    return Relabelled(t=t, x=x, u=u, ok=ok, solves=int(t.size), K=K)
 
 
 def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
            artifact: Callable[[Weights], PolicyArtifact], x_nominal: np.ndarray,
            u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray, cfg: DaggerConfig,
            bc_cfg: BcConfig, *, on_step: Callable[[DaggerStep], None] | None = None,
-           log: Callable[[str], None] = print, progress: bool = True) -> DaggerResult:
-    """Run cfg.iterations DAgger iterations from `init`; artifact(w) builds a flyable policy."""
+           log: Callable[[str], None] = print, progress: bool = True,
+           tube_dx: np.ndarray | None = None,
+           sensitivity: Callable[[Any], Any] | None = None) -> DaggerResult:
+    """Run cfg.iterations DAgger iterations from `init`; artifact(w) builds a flyable policy.
+    cfg.samples_per_step > 0 needs tube_dx (13,), the sampling box, and `sensitivity`."""
     from tqdm import tqdm
+
+    from rtmpc.augment import AugmentConfig, augment
+
+    if cfg.samples_per_step > 0 and (tube_dx is None or sensitivity is None):
+        raise ValueError("DAgger with sampling augmentation needs tube_dx and sensitivity")
 
     out = DaggerResult()
     cur = init
@@ -113,9 +138,19 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
             break
         with tqdm(total=t.size, desc=f"dagger {i} relabel", unit="solve", leave=False,
                   disable=not progress) as bar:
-            lab = relabel(nmpc, ref, t, x, progress=lambda _k: bar.update(1))
-        d = demo_dataset(lab.t[lab.ok], lab.x[lab.ok], lab.u[lab.ok], x_nominal, cfg.dt, u_set,
-                         u_scale, meta={"dagger_iteration": i, "rollout_seed": cfg.seed + i})
+            lab = relabel(nmpc, ref, t, x, progress=lambda _k: bar.update(1),
+                          sensitivity=sensitivity if cfg.samples_per_step > 0 else None)
+        meta = {"dagger_iteration": i, "rollout_seed": cfg.seed + i}
+        if cfg.samples_per_step > 0 and lab.K is not None and tube_dx is not None:
+            good = lab.ok
+            idx = np.clip(np.round(lab.t[good] / cfg.dt).astype(int), 0, x_nominal.shape[0] - 1)
+            d = augment(lab.t[good], lab.x[good], lab.u[good], lab.K[good], tube_dx, u_set,
+                        u_scale, AugmentConfig(samples_per_step=cfg.samples_per_step,
+                                               seed=cfg.seed + i),
+                        x_nominal=x_nominal[idx], meta=meta)
+        else:
+            d = demo_dataset(lab.t[lab.ok], lab.x[lab.ok], lab.u[lab.ok], x_nominal, cfg.dt,
+                             u_set, u_scale, meta=meta)
         # rows of different demonstrations are distinct validation groups
         parts.append(Dataset(d.X, d.Y, d.step + 100_000 * i, d.meta))
         data = Dataset.concat(parts)

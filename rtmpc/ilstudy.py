@@ -126,12 +126,15 @@ def compare(traj: str, seeds: int, out: Path, budget: str = "full") -> dict[str,
 
 
 def plot(res: dict[str, Any], path: Path, expert_rms: float | None = None) -> None:
+    """Two panels against expert solves spent: RMS position error of the policies whose
+    flights all ended (failed flights marked), and the share of successful flights."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.0))
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(6.5, 5.6), sharex=True,
+                                 gridspec_kw={"height_ratios": [2, 1]})
     for method, mk in (("SA + DAgger", "o-"), ("BC, demonstrations only", "s--"),
                        ("DAgger alone", "^-.")):
         pts = [r for r in res["rows"] if r["method"] == method]
@@ -139,20 +142,25 @@ def plot(res: dict[str, Any], path: Path, expert_rms: float | None = None) -> No
             continue
         x = [r["expert_solves"] for r in pts]
         y = [r["rms_position_cm"] for r in pts]
-        ax.plot(x, y, mk, label=method)
+        (line,) = ax.plot(x, y, mk, label=method)
         for r, xi, yi in zip(pts, x, y, strict=True):
-            if r["success_rate"] < 1.0:
+            if r["success_rate"] < 1.0 and np.isfinite(yi):
                 ax.plot([xi], [yi], "x", color="red", ms=9)
+        bx.plot(x, [100.0 * r["success_rate"] for r in pts], mk, color=line.get_color(),
+                label=method)
     if expert_rms is not None:
         ax.axhline(expert_rms, color="k", lw=0.8, ls=":", label="NMPC expert")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("expert NMPC solves spent")
-    ax.set_ylabel("RMS position error (cm), lockstep")
-    ax.set_title(f"{res['trajectory']}: {len(res['eval_seeds'])} seeds, nominal scenario "
-                 "(x: a flight failed)", fontsize=9)
+    ax.set_ylabel("RMS position error (cm)")
+    ax.set_title(f"{res['trajectory']}: lockstep, {len(res['eval_seeds'])} seeds, nominal "
+                 "scenario (x: some flight failed; no point: every flight crashed)", fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
+    bx.set_ylim(-5, 105)
+    bx.set_ylabel("successful flights (%)")
+    bx.set_xlabel("expert NMPC solves spent")
+    bx.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -204,9 +212,15 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--seeds", type=int, default=5)
     s.add_argument("--only", nargs="*", default=None)
     s.add_argument("--out", type=Path, default=REPO / "runs" / "eval-shipped")
+    g = sub.add_parser("plot", help="redraw the comparison plot from its JSON")
+    g.add_argument("json", type=Path)
+    g.add_argument("--out", type=Path, default=None, help="PNG (default: beside the JSON)")
     a = p.parse_args(argv)
     if a.cmd == "compare":
         compare(a.traj, a.seeds, a.out)
+    elif a.cmd == "plot":
+        res = json.loads(a.json.read_text())
+        plot(res, a.out or a.json.with_suffix(".png"), res.get("expert_rms_cm"))
     else:
         shipped(a.seeds, a.out, a.only)
     return 0

@@ -39,7 +39,8 @@ SELECT_SEED = 500
 class Budget:
     """How much of everything one chain spends. tube_rollouts: used only when no cached tube
     exists; select_seeds: lockstep flights per candidate policy in the selection; ft_lr: the
-    Adam step the DAgger fine-tuning starts from (decayed to a tenth)."""
+    Adam step the DAgger fine-tuning starts from (decayed to a tenth); dagger_samples: states
+    drawn around each relabelled DAgger state with its sensitivity (0: none)."""
 
     name: str
     tube_rollouts: int
@@ -53,6 +54,7 @@ class Budget:
     select_seeds: int
     batch: int = 1024
     ft_lr: float = 1e-3
+    dagger_samples: int = 0
 
 
 BUDGETS = {
@@ -61,14 +63,16 @@ BUDGETS = {
                    bc_patience=30, bc_max_seconds=None, dagger_iterations=5, ft_epochs=60,
                    ft_patience=15, select_seeds=2),
     # the library beyond the saccade on 2 cores in hours, not days: the tube that
-    # `rtmpc expert-report` cached (3 rollouts), two DAgger iterations, BC 2.4x the full
-    # budget's gradient steps (the saccade's steps left the repeated saccade at 2.4x its
-    # validation loss and 5 cm RMS) capped at 7 min;
+    # `rtmpc expert-report` cached (3 rollouts), two DAgger iterations, BC for up to 8x the
+    # full budget's gradient steps, capped at 15 min (measured: with the saccade's steps the
+    # repeated saccade's BC ended at 2.4x the saccade's validation loss and flew at 5 cm RMS;
+    # with 2.4x the steps the x-shape's BC still missed the labels u_mpc + K dx it was trained
+    # on by 0.35 m g of thrust where its flight strayed 2.4 cm, and was still improving);
     # a fine-tuning step a fifth of the full budget's (measured on the flip: at 1e-3 the
     # first fine-tuning on one rollout's 775 rows made the policy crash in the next rollout)
-    "library": Budget("library", tube_rollouts=3, samples_per_step=100, bc_epochs=600,
-                      bc_patience=60, bc_max_seconds=420.0, dagger_iterations=2, ft_epochs=60,
-                      ft_patience=15, select_seeds=2, ft_lr=2e-4),
+    "library": Budget("library", tube_rollouts=3, samples_per_step=100, bc_epochs=2000,
+                      bc_patience=60, bc_max_seconds=900.0, dagger_iterations=2, ft_epochs=60,
+                      ft_patience=15, select_seeds=2, ft_lr=2e-4, dagger_samples=20),
     # a smoke test of the whole chain (tests, CI): tiny everything
     "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
                     bc_patience=5, bc_max_seconds=20.0, dagger_iterations=1, ft_epochs=5,
@@ -258,7 +262,13 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     epochs, patience = bc_schedule(b, data.size)
     bc_cfg = BcConfig(hidden=hidden, activation=activation, epochs=epochs, patience=patience,
                       batch=b.batch, seed=seed, max_seconds=b.bc_max_seconds, threads=threads)
-    cached_bc = rd / "policy_0.npz"
+    # BC depends on the demonstration, the tube and these options only, not on what follows
+    bc_opts = {"hidden": hidden, "activation": activation, "seed": seed, "duration": duration,
+               "tube_rollouts": b.tube_rollouts, "samples_per_step": b.samples_per_step,
+               "bc_epochs": b.bc_epochs, "bc_patience": b.bc_patience,
+               "bc_max_seconds": b.bc_max_seconds, "batch": b.batch}
+    bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
+    cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
         from protocol.artifacts import load_policy
         from rtmpc.bc import FitResult, Normalization
@@ -282,9 +292,11 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
 
     candidates: list[Weights] = [res.weights]
     export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))
+    if not cached_bc.exists():
+        export_policy(cached_bc, artifact(res.weights, {"stage": "bc"}))
     dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
                         patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
-                        lr_final=0.1 * b.ft_lr)
+                        lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples)
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)
@@ -292,8 +304,14 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         export_policy(rd / f"policy_{step.index}.npz",
                       artifact(step.weights, {"stage": f"dagger {step.index}"}))
 
+    sens = None
+    if dcfg.samples_per_step > 0:
+        from rtmpc.sensitivity import KktSensitivity
+
+        sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
     dres = dagger(ref, nmpc, res.weights, artifact, demo.x_mpc, u_set, u_scale, dcfg, bc_cfg,
-                  on_step=keep, log=log, progress=progress)
+                  on_step=keep, log=log, progress=progress, tube_dx=tube["dx"],
+                  sensitivity=sens)
     t1 = lap("dagger", t1)
     rows: list[dict[str, Any]] = []
     seeds = [SELECT_SEED + 10 * seed + k for k in range(b.select_seeds)]

@@ -90,3 +90,57 @@ def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
     e, p = bc_schedule(b, 672_000)  # the 34 s hover at 100 samples per step
     assert e * 672_000 == pytest.approx(b.bc_epochs * 100_000, rel=0.02)
     assert 10 <= p < b.bc_patience
+
+
+def test_refresh_monitor_rederives_the_half_widths(tmp_path: Path) -> None:
+    import dataclasses
+
+    from protocol.artifacts import save_policy
+    from rtmpc.export import LAG, refresh_monitor
+
+    art = load_policy(REPO / "policies" / "saccade.npz")
+    mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
+    stale = dataclasses.replace(art, dxp=np.full(12, 7.0))
+    save_policy(tmp_path / "p.npz", stale)
+    dxp = refresh_monitor(tmp_path / "p.npz")
+    back = load_policy(tmp_path / "p.npz")
+    np.testing.assert_allclose(back.dxp, monitor_half_widths(mc, art.xp_mpc, art.dt))
+    np.testing.assert_allclose(back.dxp, dxp)
+    assert back.provenance["monitor_margins"]["lag_s"] == LAG
+    np.testing.assert_allclose(back.weights[0], art.weights[0])  # nothing else changed
+    bare = dataclasses.replace(art, provenance={})
+    save_policy(tmp_path / "q.npz", bare)
+    with pytest.raises(ValueError, match="monte_carlo"):
+        refresh_monitor(tmp_path / "q.npz")
+
+
+def test_relabel_records_sensitivities_where_asked() -> None:
+    from types import SimpleNamespace
+
+    from rtmpc.dagger import relabel
+    from rtmpc.sensitivity import SensitivityError
+
+    ref = head_reference()
+
+    class FakeNmpc:
+        def reset(self) -> None:
+            self.calls = 0
+
+        def solve(self, x: np.ndarray, t: float, _ref: object) -> SimpleNamespace:
+            self.calls += 1
+            ok = self.calls != 2  # the second solve fails
+            return SimpleNamespace(stats=SimpleNamespace(success=ok), u0=np.full(3, t))
+
+    def sens(sol: SimpleNamespace) -> SimpleNamespace:
+        if sol.u0[0] == 0.02:
+            raise SensitivityError("degenerate")
+        return SimpleNamespace(K=np.full((3, 13), sol.u0[0]))
+
+    t = np.array([0.0, 0.01, 0.02, 0.03])
+    x = np.tile(ref.x[0], (4, 1))
+    lab = relabel(FakeNmpc(), ref, t, x, sensitivity=sens)
+    assert lab.K is not None and lab.K.shape == (4, 3, 13)
+    assert list(lab.ok) == [True, False, True, True]
+    assert np.all(lab.K[0] == 0.0) and np.all(np.isnan(lab.K[1])) and np.all(np.isnan(lab.K[2]))
+    assert np.all(lab.K[3] == 0.03)
+    assert relabel(FakeNmpc(), ref, t, x).K is None

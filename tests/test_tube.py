@@ -113,3 +113,18 @@ def test_monitor_uses_the_same_coordinates_as_the_batched_map() -> None:
     for k in range(n):
         st = mon.update(float(t[k]), p[k], v[k], q[k], w[k], now=float(t[k]))
         assert st.inside, st.violated
+
+
+def test_ignored_components_never_count_as_outside() -> None:
+    t, xp, dxp = _upright_xp()
+    mon = TubeMonitor(TubeConfig(exit_after_s=0.0, ignore=("wz_nn",)), t, xp, dxp)
+    v = np.array([0.3, 0.0, 0.0])
+    st = mon.update(0.0, np.zeros(3), v, Q0, np.array([0.0, 0.0, 50.0]), now=0.0)
+    assert st.inside and not st.exit and mon.excursions == 0  # 25x its half-width in yaw rate
+    st = mon.update(0.0, np.zeros(3), v, Q0, np.array([0.0, 5.0, 50.0]), now=0.001)
+    assert st.exit and st.violated == ("wy_nn",)  # the other rates are still checked
+
+
+def test_ignore_names_are_checked() -> None:
+    with pytest.raises(ValueError, match="unknown components"):
+        TubeConfig(ignore=("yaw_rate",))
