@@ -37,11 +37,14 @@ def tube_coordinates(p: np.ndarray, v: np.ndarray, q: np.ndarray,
 class TubeConfig:
     """exit_after_s: s the state may stay outside the tube before an exit is raised.
     scale: factor on the artifact's half-widths dx' (1 = the tube as computed).
-    ignore: names of x' components (COMPONENTS) left out of the check."""
+    ignore: names of x' components (COMPONENTS) left out of the check.
+    min_height: m; while the tube centre's height is below this (the reference rests on or
+    leaves / reaches the floor) the state counts as inside (0: always checked)."""
 
     exit_after_s: float = 0.02
     scale: float = 1.0
     ignore: tuple[str, ...] = ()
+    min_height: float = 0.0
 
     def __post_init__(self) -> None:
         bad = [n for n in self.ignore if n not in COMPONENTS]
@@ -50,14 +53,15 @@ class TubeConfig:
 
     @staticmethod
     def from_section(sec: Section) -> TubeConfig:
-        sec.unknown_keys(["exit_after_s", "scale", "ignore"])
+        sec.unknown_keys(["exit_after_s", "scale", "ignore", "min_height_m"])
         ignore = sec.table.get("ignore", [])
         if not isinstance(ignore, list) or not all(n in COMPONENTS for n in ignore):
             raise ConfigError(f"{sec.where}.ignore: a list of names from {list(COMPONENTS)}, "
                               f"got {ignore!r}")
         return TubeConfig(exit_after_s=sec.float("exit_after_s", lo=0.0, hi=10.0),
                           scale=sec.float("scale", 1.0, lo=0.0, lo_open=True, hi=100.0),
-                          ignore=tuple(ignore))
+                          ignore=tuple(ignore),
+                          min_height=sec.float("min_height_m", 0.0, lo=0.0, hi=10.0))
 
 
 @dataclass(frozen=True)
@@ -149,12 +153,16 @@ class TubeMonitor:
         if s <= 0.0 or s >= self._last:
             c = self._xp_rows[0 if s <= 0.0 else self._last]
             d = [abs(xk - ck) * hk for xk, ck, hk in zip(x, c, ih, strict=True)]
+            z_c = c[2]
         else:
             i = int(s)
             a = s - i
             r0, r1 = self._xp_rows[i], self._xp_rows[i + 1]
             d = [abs(xk - ((c1 - c0) * a + c0)) * hk
                  for xk, c0, c1, hk in zip(x, r0, r1, ih, strict=True)]
+            z_c = (r1[2] - r0[2]) * a + r0[2]
+        if z_c < self.cfg.min_height:  # on the ground in the reference: not checked
+            d = [0.0] * 12
         worst = max(d)
         if math.isnan(sum(d)):   # as NumPy's max: a NaN anywhere makes the state outside
             worst = math.nan

@@ -67,11 +67,13 @@ BUDGETS = {
     # full budget's gradient steps, capped at 15 min (measured: with the saccade's steps the
     # repeated saccade's BC ended at 2.4x the saccade's validation loss and flew at 5 cm RMS;
     # with 2.4x the steps the x-shape's BC still missed the labels u_mpc + K dx it was trained
-    # on by 0.35 m g of thrust where its flight strayed 2.4 cm, and was still improving);
+    # on by 0.35 m g of thrust where its flight strayed 2.4 cm, and was still improving;
+    # a patience of 200 epochs: while the step is still large the validation loss jitters by
+    # +-20 %, and a patience of 60 stopped the plus-shape's BC after 243 epochs at 7 cm RMS);
     # a fine-tuning step a fifth of the full budget's (measured on the flip: at 1e-3 the
     # first fine-tuning on one rollout's 775 rows made the policy crash in the next rollout)
     "library": Budget("library", tube_rollouts=3, samples_per_step=100, bc_epochs=2000,
-                      bc_patience=60, bc_max_seconds=900.0, dagger_iterations=2, ft_epochs=60,
+                      bc_patience=200, bc_max_seconds=900.0, dagger_iterations=2, ft_epochs=60,
                       ft_patience=15, select_seeds=2, ft_lr=2e-4, dagger_samples=20),
     # a smoke test of the whole chain (tests, CI): tiny everything
     "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,

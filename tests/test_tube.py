@@ -128,3 +128,16 @@ def test_ignored_components_never_count_as_outside() -> None:
 def test_ignore_names_are_checked() -> None:
     with pytest.raises(ValueError, match="unknown components"):
         TubeConfig(ignore=("yaw_rate",))
+
+
+def test_not_checked_while_the_reference_is_on_the_floor() -> None:
+    t, xp, dxp = _upright_xp()
+    xp[:, 2] = np.where(t < 0.3, 0.0, 0.1)  # resting until 0.3 s, then 10 cm up
+    mon = TubeMonitor(TubeConfig(exit_after_s=0.0, min_height=0.01), t, xp, dxp)
+    tilted = quat_exp(np.array([0.0, 0.5, 0.0]))
+    far = np.array([0.0, 0.05, 0.0])
+    st = mon.update(0.1, far, np.zeros(3), tilted, np.zeros(3), now=0.0)
+    assert st.inside and not st.exit
+    p = np.array([0.15, 0.05, 0.1])  # on the moving centre in x and z, 5 cm off in y
+    st = mon.update(0.5, p, np.array([0.3, 0, 0]), Q0, np.zeros(3), now=0.1)
+    assert st.exit and st.violated == ("py",)
