@@ -56,11 +56,53 @@ def lag_margin(xp_mpc: np.ndarray, dt: float, lag: float = LAG) -> np.ndarray:
 
 
 def monitor_half_widths(dxp: np.ndarray, xp_mpc: np.ndarray | None = None,
-                        dt: float = 0.005) -> np.ndarray:
+                        dt: float = 0.005, envelope: np.ndarray | None = None) -> np.ndarray:
     """dx' of the artifact: Monte-Carlo dx' (12,) + ESTIMATE_MARGIN (+ the lag envelope of
-    xp_mpc (T, 12) when given), at least DXP_FLOOR."""
+    xp_mpc (T, 12) when given), at least DXP_FLOOR and at least `envelope` (12,), the
+    expert's own excursions on the emulator (expert_envelope)."""
     lagm = np.zeros(12) if xp_mpc is None else lag_margin(xp_mpc, dt)
-    return np.maximum(np.asarray(dxp, dtype=float) + ESTIMATE_MARGIN + lagm, DXP_FLOOR)
+    out = np.maximum(np.asarray(dxp, dtype=float) + ESTIMATE_MARGIN + lagm, DXP_FLOOR)
+    if envelope is not None:
+        out = np.maximum(out, np.asarray(envelope, dtype=float))
+    return out
+
+
+AIRBORNE_M = 0.01
+"""m: tube-centre height above which the envelope is measured (the monitor's min_height_m)."""
+
+
+def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
+                    scenario: str = "nominal") -> np.ndarray:
+    """max |x'_est - x'_mpc(t)| (12,) over lockstep flights of the NMPC expert in the policy's
+    slot (rtmpc.evaluate, tube monitor off, one flight per seed), while the tube centre of
+    `art` is airborne: what the monitor would see of the expert itself on the emulator, where
+    the Monte-Carlo tube's model plant has no sensing, delay or actuator lag."""
+    from flight_server.alignment import align
+    from flight_server.tube import tube_coordinates
+    from robot_model.params import load_robot_params
+    from rtmpc.evaluate import NmpcController, fly, placeholder_policy
+    from rtmpc.nmpc import Nmpc, load_nmpc_config
+
+    nmpc = Nmpc(load_nmpc_config(), load_robot_params())
+    env = np.zeros(12)
+    for s in seeds:
+        f = fly(ref, policy=placeholder_policy(ref),
+                controller=lambda _c: NmpcController(nmpc, ref), scenario=scenario, seed=s,
+                tube=False)
+        rows = [r for r in f.result.rows if str(r["mode"]).startswith("TRACKING")]
+        if not rows:
+            continue
+        t = np.array([r["t_traj"] for r in rows], dtype=float)
+        p, v, q, w = (np.array([r[k] for r in rows], dtype=float)
+                      for k in ("est_p", "est_v", "est_q", "est_omega"))
+        i = np.clip(np.round(t / art.dt).astype(int), 0, art.t.size - 1)
+        _, w_nn, _ = align(q, w, art.r1_mpc[i])
+        xp = tube_coordinates(p, v, q, w_nn)
+        xc = np.stack([np.interp(t, art.t, art.xp_mpc[:, k]) for k in range(12)], axis=1)
+        air = xc[:, 2] >= AIRBORNE_M
+        if air.any():
+            env = np.maximum(env, np.max(np.abs(xp - xc)[air], axis=0))
+    return env
 
 
 def package_versions() -> dict[str, str]:
@@ -74,9 +116,11 @@ def package_versions() -> dict[str, str]:
 
 
 def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
-                   u_mpc: np.ndarray, dxp: np.ndarray,
-                   provenance: dict[str, Any]) -> PolicyArtifact:
-    """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3)."""
+                   u_mpc: np.ndarray, dxp: np.ndarray, provenance: dict[str, Any],
+                   envelope: np.ndarray | None = None,
+                   envelope_seeds: list[int] | None = None) -> PolicyArtifact:
+    """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3);
+    envelope (12,): the expert's excursions on the emulator over `envelope_seeds`."""
     T = x_mpc.shape[0]
     x = x_mpc.copy()
     x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
@@ -84,17 +128,20 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
     r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
     n = weights.norm
     xp = to_tube_coordinates(x, x)
-    prov = {"versions": package_versions(), "monitor_margins": {
+    margins: dict[str, Any] = {
         "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
-        "lag": lag_margin(xp, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()},
-        **provenance}
+        "lag": lag_margin(xp, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()}
+    if envelope is not None:
+        margins.update(expert_emulator=np.asarray(envelope).tolist(),
+                       expert_seeds=list(envelope_seeds or []))
+    prov = {"versions": package_versions(), "monitor_margins": margins, **provenance}
     return PolicyArtifact(
         name=name, hidden=weights.hidden, activation=weights.activation,
         weights=tuple(np.asarray(w, dtype=float) for w in weights.layers),
         in_mean=n.in_mean.astype(float), in_std=n.in_std.astype(float),
         out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
         t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
-        xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt),
+        xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope),
         r1_mpc=r1, provenance=prov)
 
 
@@ -104,36 +151,49 @@ def export_policy(path: str | Path, art: PolicyArtifact) -> Path:
     return p
 
 
-def refresh_monitor(path: str | Path) -> np.ndarray:
+def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None) -> np.ndarray:
     """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
-    (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); the file is rewritten. Returns the
-    new dx' (12,)."""
+    (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); with `expert_seeds`, the expert's
+    envelope on the emulator (expert_envelope) is measured anew, else the stored one is kept.
+    The file is rewritten. Returns the new dx' (12,)."""
     from dataclasses import replace
 
     from protocol.artifacts import load_policy
+    from rtmpc.commands.expert import resolve_reference
 
     art = load_policy(path)
     mm = art.provenance.get("monitor_margins")
     if not isinstance(mm, dict) or "monte_carlo" not in mm:
         raise ValueError(f"{path}: no provenance.monitor_margins.monte_carlo to start from")
     mc = np.asarray(mm["monte_carlo"], dtype=float)
-    dxp = monitor_half_widths(mc, art.xp_mpc, art.dt)
-    prov = {**art.provenance, "monitor_margins": {
-        "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
-        "lag": lag_margin(art.xp_mpc, art.dt).tolist(), "monte_carlo": mc.tolist()}}
+    env = mm.get("expert_emulator")
+    seeds = mm.get("expert_seeds")
+    if expert_seeds:
+        env = expert_envelope(resolve_reference(art.name), art, expert_seeds).tolist()
+        seeds = list(expert_seeds)
+    dxp = monitor_half_widths(mc, art.xp_mpc, art.dt,
+                              None if env is None else np.asarray(env, dtype=float))
+    margins = {"estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
+               "lag": lag_margin(art.xp_mpc, art.dt).tolist(), "monte_carlo": mc.tolist()}
+    if env is not None:
+        margins.update(expert_emulator=env, expert_seeds=seeds)
+    prov = {**art.provenance, "monitor_margins": margins}
     save_policy(Path(path), replace(art, dxp=dxp, provenance=prov))
     return dxp
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m rtmpc.export --refresh-monitor POLICY.npz...`"""
+    """`python -m rtmpc.export --refresh-monitor POLICY.npz... [--expert-seeds N]`"""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m rtmpc.export", description=main.__doc__)
     ap.add_argument("--refresh-monitor", nargs="+", type=Path, required=True, metavar="NPZ")
+    ap.add_argument("--expert-seeds", type=int, default=0, metavar="N",
+                    help="measure the expert's envelope on the emulator anew over N lockstep "
+                         "flights (seeds 0..N-1); 0 keeps the stored one")
     args = ap.parse_args(argv)
     for p in args.refresh_monitor:
-        dxp = refresh_monitor(p)
+        dxp = refresh_monitor(p, list(range(args.expert_seeds)) or None)
         print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
     return 0
 

@@ -40,7 +40,8 @@ class Budget:
     """How much of everything one chain spends. tube_rollouts: used only when no cached tube
     exists; select_seeds: lockstep flights per candidate policy in the selection; ft_lr: the
     Adam step the DAgger fine-tuning starts from (decayed to a tenth); dagger_samples: states
-    drawn around each relabelled DAgger state with its sensitivity (0: none)."""
+    drawn around each relabelled DAgger state with its sensitivity (0: none); envelope_seeds:
+    lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export)."""
 
     name: str
     tube_rollouts: int
@@ -55,6 +56,7 @@ class Budget:
     batch: int = 1024
     ft_lr: float = 1e-3
     dagger_samples: int = 0
+    envelope_seeds: int = 3
 
 
 BUDGETS = {
@@ -78,7 +80,7 @@ BUDGETS = {
     # a smoke test of the whole chain (tests, CI): tiny everything
     "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
                     bc_patience=5, bc_max_seconds=20.0, dagger_iterations=1, ft_epochs=5,
-                    ft_patience=3, select_seeds=1, batch=256),
+                    ft_patience=3, select_seeds=1, batch=256, envelope_seeds=0),
 }
 
 
@@ -287,10 +289,21 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     t1 = lap("bc", t1)
     solves = [int(demo.t.size)]  # expert solves spent up to each candidate
 
+    env: np.ndarray | None = None
+    env_seeds = list(range(b.envelope_seeds))
+
     def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
         prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
                 "budget": b.name, **(extra or {})}
-        return build_artifact(ref.name, w, demo.dt, demo.x_mpc, demo.u_mpc, tube["dxp"], prov)
+        return build_artifact(ref.name, w, demo.dt, demo.x_mpc, demo.u_mpc, tube["dxp"], prov,
+                              env, env_seeds)
+
+    if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
+        from rtmpc.export import expert_envelope
+
+        env = expert_envelope(ref, artifact(res.weights), env_seeds)
+        log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
+            f"{np.array2string(env, precision=3)}")
 
     candidates: list[Weights] = [res.weights]
     export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))

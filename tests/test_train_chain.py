@@ -144,3 +144,27 @@ def test_relabel_records_sensitivities_where_asked() -> None:
     assert np.all(lab.K[0] == 0.0) and np.all(np.isnan(lab.K[1])) and np.all(np.isnan(lab.K[2]))
     assert np.all(lab.K[3] == 0.03)
     assert relabel(FakeNmpc(), ref, t, x).K is None
+
+
+def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
+    import dataclasses
+
+    from protocol.artifacts import save_policy
+    from rtmpc.export import refresh_monitor
+
+    art = load_policy(REPO / "policies" / "saccade.npz")
+    mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
+    base = monitor_half_widths(mc, art.xp_mpc, art.dt)
+    env = np.zeros(12)
+    env[0] = 2.0 * base[0]  # the expert strayed twice the band in x, nowhere else
+    np.testing.assert_allclose(monitor_half_widths(mc, art.xp_mpc, art.dt, env)[1:], base[1:])
+    assert monitor_half_widths(mc, art.xp_mpc, art.dt, env)[0] == pytest.approx(env[0])
+    # a stored envelope survives a refresh that does not measure it anew
+    mm = {**art.provenance["monitor_margins"], "expert_emulator": env.tolist(),
+          "expert_seeds": [0]}
+    save_policy(tmp_path / "p.npz",
+                dataclasses.replace(art, provenance={**art.provenance, "monitor_margins": mm}))
+    dxp = refresh_monitor(tmp_path / "p.npz")
+    assert dxp[0] == pytest.approx(env[0])
+    back = load_policy(tmp_path / "p.npz")
+    assert back.provenance["monitor_margins"]["expert_seeds"] == [0]
