@@ -100,7 +100,10 @@ def test_refresh_monitor_rederives_the_half_widths(tmp_path: Path) -> None:
 
     art = load_policy(REPO / "policies" / "saccade.npz")
     mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
-    stale = dataclasses.replace(art, dxp=np.full(12, 7.0))
+    mm = {k: v for k, v in art.provenance["monitor_margins"].items()
+          if k not in ("expert_emulator", "expert_seeds")}  # the derivation alone
+    stale = dataclasses.replace(art, dxp=np.full(12, 7.0),
+                                provenance={**art.provenance, "monitor_margins": mm})
     save_policy(tmp_path / "p.npz", stale)
     dxp = refresh_monitor(tmp_path / "p.npz")
     back = load_policy(tmp_path / "p.npz")
