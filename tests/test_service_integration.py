@@ -225,6 +225,7 @@ def test_mocap_outage_then_dac_sync_lost(tmp_path: Path) -> None:
         time.sleep(0.3)
         rig.relays["mocap"].restore()
         rig.wait_mode("LANDED", timeout=15.0, poll=0.05)
+        time.sleep(0.5)  # the drive is cut a few mm up: let it drop onto its legs first
         # second flight: the sync stream stops
         rig.ctl("takeoff")
         rig.wait_mode("HOVER", timeout=10.0, poll=0.05)
