@@ -152,17 +152,15 @@ class TubeMonitor:
         ih = self._inv_half_l
         if s <= 0.0 or s >= self._last:
             c = self._xp_rows[0 if s <= 0.0 else self._last]
-            d = [abs(xk - ck) * hk for xk, ck, hk in zip(x, c, ih, strict=True)]
-            z_c = c[2]
         else:
             i = int(s)
             a = s - i
             r0, r1 = self._xp_rows[i], self._xp_rows[i + 1]
-            d = [abs(xk - ((c1 - c0) * a + c0)) * hk
-                 for xk, c0, c1, hk in zip(x, r0, r1, ih, strict=True)]
-            z_c = (r1[2] - r0[2]) * a + r0[2]
-        if z_c < self.cfg.min_height:  # on the ground in the reference: not checked
+            c = [(c1 - c0) * a + c0 for c0, c1 in zip(r0, r1, strict=True)]
+        if c[2] < self.cfg.min_height:  # on the ground in the reference: not checked
             d = [0.0] * 12
+        else:
+            d = [abs(xk - ck) * hk for xk, ck, hk in zip(x, c, ih, strict=True)]
         worst = max(d)
         if math.isnan(sum(d)):   # as NumPy's max: a NaN anywhere makes the state outside
             worst = math.nan

@@ -105,6 +105,19 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
     return env
 
 
+def monitor_margins(dxp: np.ndarray, xp_mpc: np.ndarray, dt: float,
+                    envelope: np.ndarray | None = None,
+                    envelope_seeds: list[int] | None = None) -> dict[str, Any]:
+    """The parts of dx' for the artifact's provenance (monitor_margins)."""
+    out: dict[str, Any] = {
+        "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
+        "lag": lag_margin(xp_mpc, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()}
+    if envelope is not None:
+        out.update(expert_emulator=np.asarray(envelope).tolist(),
+                   expert_seeds=list(envelope_seeds or []))
+    return out
+
+
 def package_versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for pkg in ("numpy", "torch", "casadi", "scipy"):
@@ -128,13 +141,9 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
     r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
     n = weights.norm
     xp = to_tube_coordinates(x, x)
-    margins: dict[str, Any] = {
-        "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
-        "lag": lag_margin(xp, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()}
-    if envelope is not None:
-        margins.update(expert_emulator=np.asarray(envelope).tolist(),
-                       expert_seeds=list(envelope_seeds or []))
-    prov = {"versions": package_versions(), "monitor_margins": margins, **provenance}
+    prov = {"versions": package_versions(),
+            "monitor_margins": monitor_margins(dxp, xp, dt, envelope, envelope_seeds),
+            **provenance}
     return PolicyArtifact(
         name=name, hidden=weights.hidden, activation=weights.activation,
         weights=tuple(np.asarray(w, dtype=float) for w in weights.layers),
@@ -173,11 +182,8 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None) -> 
         seeds = list(expert_seeds)
     dxp = monitor_half_widths(mc, art.xp_mpc, art.dt,
                               None if env is None else np.asarray(env, dtype=float))
-    margins = {"estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
-               "lag": lag_margin(art.xp_mpc, art.dt).tolist(), "monte_carlo": mc.tolist()}
-    if env is not None:
-        margins.update(expert_emulator=env, expert_seeds=seeds)
-    prov = {**art.provenance, "monitor_margins": margins}
+    prov = {**art.provenance, "monitor_margins": monitor_margins(
+        mc, art.xp_mpc, art.dt, None if env is None else np.asarray(env, dtype=float), seeds)}
     save_policy(Path(path), replace(art, dxp=dxp, provenance=prov))
     return dxp
 

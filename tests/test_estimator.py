@@ -445,18 +445,25 @@ def test_persistent_jump_reinitializes_after_consecutive_gates() -> None:
     assert est.p[0] == pytest.approx(0.2, abs=1e-3)
 
 
+def spin_controller(rate: float) -> Callable[[np.ndarray, float], np.ndarray]:
+    """[F, tau_x, tau_y] holding a body-x rate (rad/s) against drag, the other axes damped,
+    thrust off as in a flip."""
+
+    def spin(x: np.ndarray, t: float) -> np.ndarray:
+        w = x[10:13]
+        tau = np.asarray(ROBOT.inertia) * (20.0 * (np.array([rate, 0.0, 0.0]) - w))
+        tau += ROBOT.drag_rotational * w * np.abs(w)
+        return np.array([0.0, tau[0], tau[1]])
+
+    return spin
+
+
 def test_fast_flip_is_tracked_through_180_degrees(rng: np.random.Generator) -> None:
     """2000 deg/s about body x (several full turns): no blow-up near 180 deg."""
     rate = math.radians(2000.0)
     x0 = hover_x0(1.5)                # falls ~1.2 m with the thrust off: stays above ground
     x0[10] = rate
-
-    def spin(x: np.ndarray, t: float) -> np.ndarray:
-        w = x[10:13]
-        # hold the rate against drag; damp the other axes; thrust off as in a flip
-        tau = np.asarray(ROBOT.inertia) * (20.0 * (np.array([rate, 0.0, 0.0]) - w))
-        tau += ROBOT.drag_rotational * w * np.abs(w)
-        return np.array([0.0, tau[0], tau[1]])
+    spin = spin_controller(rate)
 
     f, log = simulate(CFG, rng, 0.5, x0=x0, controller=spin, init_truth=True)
     truth, est_q = log.arr("truth"), log.arr("est_q")
@@ -807,12 +814,7 @@ def test_flip_flight_equals_the_reference_filter() -> None:
     rate = math.radians(2000.0)
     x0 = hover_x0(1.5)
     x0[10] = rate
-
-    def spin(x: np.ndarray, t: float) -> np.ndarray:
-        w = x[10:13]
-        tau = np.asarray(ROBOT.inertia) * (20.0 * (np.array([rate, 0.0, 0.0]) - w))
-        tau += ROBOT.drag_rotational * w * np.abs(w)
-        return np.array([0.0, tau[0], tau[1]])
+    spin = spin_controller(rate)
 
     for x_start, ctrl, seconds in ((x0, spin, 0.4),
                                    (hover_x0(), hover_controller(circle, ROBOT), 0.4)):

@@ -444,22 +444,20 @@ def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) ->
 
 def test_control_port_flood_keeps_timing_and_accuracy(rig: Session,
                                                        clean: dict[str, Any]) -> None:
-    rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
-    c0 = rig.status()["server"]["control"]
-    flood = Flood(rig.address, rig.ctl_cfg.secret, rate=10000.0, seconds=5.5, sources=4)
-    fl = rig.fly("saccade", at_start=lambda t: flood.start())
-    sent = flood.join()
-    c1 = rig.status()["server"]["control"]
-    r = evaluate(rig, fl)
-    if first_deviation(r["log"], fl, ["TRACKING", "LANDED"], HOST_EVENTS) == -1.0:
-        # a watchdog detour: repeat once to tell a host stall from the flood's doing
+    def flooded_flight() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any], Flight,
+                                  dict[str, Any]]:
         rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
         c0 = rig.status()["server"]["control"]
         flood = Flood(rig.address, rig.ctl_cfg.secret, rate=10000.0, seconds=5.5, sources=4)
         fl = rig.fly("saccade", at_start=lambda t: flood.start())
         sent = flood.join()
         c1 = rig.status()["server"]["control"]
-        r = evaluate(rig, fl)
+        return c0, c1, sent, fl, evaluate(rig, fl)
+
+    c0, c1, sent, fl, r = flooded_flight()
+    if first_deviation(r["log"], fl, ["TRACKING", "LANDED"], HOST_EVENTS) == -1.0:
+        # a watchdog detour: repeat once to tell a host stall from the flood's doing
+        c0, c1, sent, fl, r = flooded_flight()
     assert sent["sent"] is not None and sent["sent"] >= 50000, sent
     assert c1["received"] - c0["received"] > 0.8 * sent["sent"]
     assert c1["rate_limited"] - c0["rate_limited"] > 0.9 * (c1["received"] - c0["received"])
