@@ -190,6 +190,13 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     # held it, rather than drifted off or oscillated: how precisely is an accuracy figure of
     # the real-time loop on this shared host (bench/realtime_hover.py: RMS 0.36-0.42 cm, max
     # 0.75-1.06 cm over 20 s; one fresh-clone run reached 1.34 cm), not a test assertion
+    # a DAC watchdog trip while the whole VM was frozen (the emulator stalled too) lets the
+    # robot sag: that second is not the controller's doing, the rest of the hover is judged
+    stalls = summary["stalls"]["episodes"]
+    for t_ev, kind in zip(truth["event_t"], truth["event_kind"], strict=True):
+        froze = any(t_ev - 0.1 <= a <= t_ev and late >= 0.01 for a, late in stalls)
+        if kind == "watchdog_trip" and froze:
+            hov &= ~((tt >= t_ev - 0.1) & (tt < t_ev + 1.0))
     err = np.linalg.norm(truth["p"][hov] - p_hold, axis=1)
     rms = float(np.sqrt(np.mean(err ** 2)))
     assert rms < 0.01, f"RMS hover error {100 * rms:.2f} cm"
