@@ -31,13 +31,11 @@ lint: install
 references: install
 	$(VENV)/bin/rtmpc plan --all --out references
 
-# the saccade (and its size sweep) with the full budget, the rest of the library with the
-# library budget (docs/imitation.md): about 2 hours on 2 cores
+# `rtmpc train --all`: the saccade with the full budget, its size sweep (8-64 neurons) with BC
+# for up to 2000 epochs, the rest of the library with the library budget (docs/imitation.md):
+# about 2 hours on 2 cores
 policies: install
-	$(VENV)/bin/rtmpc train saccade --out policies
-	$(VENV)/bin/rtmpc train --budget library flip flips_10 circle figure8 plus_shape x_shape \
-		repeated_saccade hover --out policies
-	for h in 8 16 32 64; do $(VENV)/bin/rtmpc train saccade --hidden $$h --out policies || exit 1; done
+	$(VENV)/bin/rtmpc train --all --out policies
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -34,7 +34,10 @@ class DaggerConfig:
     samples_per_step: when > 0, each relabelled rollout is itself a demonstration for the
     sampling augmentation: its NMPC solves also give K, and that many states per visited state
     are drawn in the tube around it and labelled u + K (x - x_visited) (the initial augmented
-    set stays discarded). 0: the visited states alone."""
+    set stays discarded). 0: the visited states alone. rollouts: rollouts per iteration, each
+    with its own disturbance seed (seed + i + 1000 r for the r-th) and each relabelled: one
+    rollout is one DAgger demonstration (the paper's), more give each fine-tuning the states
+    of several disturbance draws instead of one."""
 
     iterations: int = 6
     epochs: int = 100
@@ -46,6 +49,7 @@ class DaggerConfig:
     lr: float = 1e-3
     lr_final: float = 1e-4
     samples_per_step: int = 0
+    rollouts: int = 1
 
 
 @dataclass(frozen=True)
@@ -119,8 +123,6 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
     cfg.samples_per_step > 0 needs tube_dx (13,), the sampling box, and `sensitivity`."""
     from tqdm import tqdm
 
-    from rtmpc.augment import AugmentConfig, augment
-
     if cfg.samples_per_step > 0 and (tube_dx is None or sensitivity is None):
         raise ValueError("DAgger with sampling augmentation needs tube_dx and sensitivity")
 
@@ -130,40 +132,74 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
     ft = replace(bc_cfg, epochs=cfg.epochs, patience=cfg.patience, lr=cfg.lr,
                  lr_final=cfg.lr_final)
     for i in range(1, cfg.iterations + 1):
-        f = fly(ref, policy=artifact(cur), scenario=cfg.scenario, seed=cfg.seed + i,
-                tube=cfg.tube_in_rollouts)
-        t, x = f.tracking_samples(cfg.dt, ref.duration)
-        if t.size == 0:
-            log(f"dagger {i}: the rollout never tracked; stopping")
+        metrics: list[dict[str, Any]] = []
+        solves = rows = added = 0
+        for r in range(max(1, cfg.rollouts)):
+            seed = cfg.seed + i + 1000 * r
+            f = fly(ref, policy=artifact(cur), scenario=cfg.scenario, seed=seed,
+                    tube=cfg.tube_in_rollouts)
+            metrics.append(f.metrics)
+            t, x = f.tracking_samples(cfg.dt, ref.duration)
+            if t.size == 0:
+                log(f"dagger {i}: rollout {r} (seed {seed}) never tracked")
+                continue
+            with tqdm(total=t.size, desc=f"dagger {i}.{r} relabel", unit="solve", leave=False,
+                      disable=not progress) as bar:
+                lab = relabel(nmpc, ref, t, x, progress=lambda _k: bar.update(1),
+                              sensitivity=sensitivity if cfg.samples_per_step > 0 else None)
+            d = _demonstration(lab, cfg, x_nominal, u_set, u_scale, tube_dx,
+                               {"dagger_iteration": i, "rollout_seed": seed}, seed)
+            # rows of different demonstrations are distinct validation groups
+            parts.append(Dataset(d.X, d.Y, d.step + 100_000 * (i + 1000 * r), d.meta))
+            solves += lab.solves
+            rows += d.size
+            added += 1
+            m = f.metrics
+            log(f"dagger {i}.{r}: rollout of the previous policy rms "
+                f"{m.get('rms_position_cm', 0):.2f} cm, success {m.get('success')}, crash "
+                f"{m.get('crash')}; {lab.solves} solves ({int((~lab.ok).sum())} failed)")
+        if not added:
+            log(f"dagger {i}: no rollout tracked; stopping")
             break
-        with tqdm(total=t.size, desc=f"dagger {i} relabel", unit="solve", leave=False,
-                  disable=not progress) as bar:
-            lab = relabel(nmpc, ref, t, x, progress=lambda _k: bar.update(1),
-                          sensitivity=sensitivity if cfg.samples_per_step > 0 else None)
-        meta = {"dagger_iteration": i, "rollout_seed": cfg.seed + i}
-        if cfg.samples_per_step > 0 and lab.K is not None and tube_dx is not None:
-            good = lab.ok
-            idx = np.clip(np.round(lab.t[good] / cfg.dt).astype(int), 0, x_nominal.shape[0] - 1)
-            d = augment(lab.t[good], lab.x[good], lab.u[good], lab.K[good], tube_dx, u_set,
-                        u_scale, AugmentConfig(samples_per_step=cfg.samples_per_step,
-                                               seed=cfg.seed + i),
-                        x_nominal=x_nominal[idx], meta=meta)
-        else:
-            d = demo_dataset(lab.t[lab.ok], lab.x[lab.ok], lab.u[lab.ok], x_nominal, cfg.dt,
-                             u_set, u_scale, meta=meta)
-        # rows of different demonstrations are distinct validation groups
-        parts.append(Dataset(d.X, d.Y, d.step + 100_000 * i, d.meta))
         data = Dataset.concat(parts)
         res = fit(data.X, data.Y, data.step, replace(ft, seed=bc_cfg.seed + i), init=cur,
                   progress=f"dagger {i} fine-tune" if progress else False)
         cur = res.weights
-        m = f.metrics
-        step = DaggerStep(i, cur, res, m, int(d.size), lab.solves)
+        step = DaggerStep(i, cur, res, _mean_metrics(metrics), rows, solves)
         out.steps.append(step)
-        log(f"dagger {i}: rollout of the previous policy rms {m.get('rms_position_cm', 0):.2f} "
-            f"cm, success {m.get('success')}, crash {m.get('crash')}; {lab.solves} solves "
-            f"({int((~lab.ok).sum())} failed), {data.size} rows, val {res.val_loss:.2e} after "
+        log(f"dagger {i}: {solves} solves, {data.size} rows, val {res.val_loss:.2e} after "
             f"{res.epochs} epochs")
         if on_step is not None:
             on_step(step)
+    return out
+
+
+def _demonstration(lab: Relabelled, cfg: DaggerConfig, x_nominal: np.ndarray,
+                   u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray,
+                   tube_dx: np.ndarray | None, meta: dict[str, Any], seed: int) -> Dataset:
+    """One relabelled rollout as training rows: its pairs, or (cfg.samples_per_step > 0)
+    its pairs augmented in the tube around each visited state with that state's K."""
+    from rtmpc.augment import AugmentConfig, augment
+
+    if cfg.samples_per_step > 0 and lab.K is not None and tube_dx is not None:
+        good = lab.ok
+        idx = np.clip(np.round(lab.t[good] / cfg.dt).astype(int), 0, x_nominal.shape[0] - 1)
+        return augment(lab.t[good], lab.x[good], lab.u[good], lab.K[good], tube_dx, u_set,
+                       u_scale, AugmentConfig(samples_per_step=cfg.samples_per_step, seed=seed),
+                       x_nominal=x_nominal[idx], meta=meta)
+    return demo_dataset(lab.t[lab.ok], lab.x[lab.ok], lab.u[lab.ok], x_nominal, cfg.dt, u_set,
+                        u_scale, meta=meta)
+
+
+def _mean_metrics(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The rollouts' metrics of one iteration: the first run's keys, RMS position averaged,
+    success / crash over all (one rollout: that rollout's metrics unchanged)."""
+    if len(runs) == 1:
+        return runs[0]
+    out = dict(runs[0])
+    rms = [float(m["rms_position_cm"]) for m in runs if m.get("rms_position_cm") is not None]
+    out["rms_position_cm"] = float(np.mean(rms)) if rms else None
+    out["success"] = all(bool(m.get("success")) for m in runs)
+    out["crash"] = any(bool(m.get("crash")) for m in runs)
+    out["rollouts"] = runs
     return out

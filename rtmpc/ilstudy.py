@@ -10,8 +10,10 @@ spent versus closed-loop tracking error reached, for three ways of distilling th
 - DAgger alone: BC on the one nominal demonstration without augmentation, then DAgger.
 Every point is a policy (hidden 128) flown in lockstep (nominal scenario, seeds 0..N-1).
 
-`python -m rtmpc.ilstudy shipped [--seeds 5] [--out DIR]`: every shipped policy and the NMPC
-expert on its trajectory, nominal scenario (rtmpc.evaluate), as a table.
+`python -m rtmpc.ilstudy shipped [--seeds 5] [--only NAME...] [--policies DIR] [--out DIR]`:
+every shipped policy (or those named, or those of another directory) and the NMPC expert on
+its trajectory, nominal scenario (rtmpc.evaluate): DIR/shipped.json (rows of earlier runs into
+DIR kept unless re-flown) and the table DIR/shipped.md.
 Both write JSON to DIR and the comparison a plot DIR/imitation_NAME.png.
 """
 
@@ -166,12 +168,13 @@ def plot(res: dict[str, Any], path: Path, expert_rms: float | None = None) -> No
     plt.close(fig)
 
 
-def shipped(seeds: int, out: Path, names: list[str] | None = None) -> list[dict[str, Any]]:
+def shipped(seeds: int, out: Path, names: list[str] | None = None,
+            policies: Path = REPO / "policies") -> list[dict[str, Any]]:
     from rtmpc.evaluate import evaluate_expert, evaluate_policy
 
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    files = sorted((REPO / "policies").glob("*.npz"))
+    files = sorted(policies.glob("*.npz"))
     for f in files:
         art = load_policy(f)
         if names and f.stem not in names:
@@ -196,8 +199,40 @@ def shipped(seeds: int, out: Path, names: list[str] | None = None) -> list[dict[
                "expert_solves": art.provenance.get("expert_solves_selected")}
         print(json.dumps(row), flush=True)
         rows.append(row)
-    (out / "shipped.json").write_text(json.dumps(rows, indent=2))
+    f_json = out / "shipped.json"
+    if f_json.exists():  # keep the rows of policies this run did not fly
+        mine = {r["policy"] for r in rows}
+        rows = [r for r in json.loads(f_json.read_text()) if r["policy"] not in mine] + rows
+    rows.sort(key=lambda r: r["policy"])
+    f_json.write_text(json.dumps(rows, indent=2))
+    (out / "shipped.md").write_text(shipped_table(rows, seeds))
     return rows
+
+
+def shipped_table(rows: list[dict[str, Any]], seeds: int) -> str:
+    """Markdown table of `shipped` rows: policy against expert RMS position error, the
+    issue's 10 % criterion, successes, flips and tube exits."""
+    def cm(v: Any) -> str:
+        return "-" if v is None or not np.isfinite(v) else f"{v:.2f}"
+
+    lines = [f"Lockstep, nominal scenario, {seeds} seeds (0..{seeds - 1}); RMS position over "
+             "the maneuver segment, mean of the runs.", "",
+             "| policy | hidden | stage | expert solves | policy RMS (cm) | expert RMS (cm) | "
+             "ratio | within 10 % | policy success | expert success | flips | tube exits / run |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ratio = r.get("ratio")
+        ok = (ratio is not None and np.isfinite(ratio) and ratio <= 1.10
+              and bool(r.get("policy_success")))
+        flips = r.get("flips") or []
+        lines.append(
+            f"| {r['policy']} | {r['hidden']} | {r.get('stage') or '-'} | "
+            f"{r.get('expert_solves') or '-'} | {cm(r['policy_rms_cm'])} | "
+            f"{cm(r['expert_rms_cm'])} | {cm(ratio)} | {'yes' if ok else 'no'} | "
+            f"{r['policy_success']} | {r['expert_success']} | "
+            f"{','.join(str(f) for f in flips) if any(flips) else '-'} | "
+            f"{r.get('tube_exits', 0):.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -212,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--seeds", type=int, default=5)
     s.add_argument("--only", nargs="*", default=None)
     s.add_argument("--out", type=Path, default=REPO / "runs" / "eval-shipped")
+    s.add_argument("--policies", type=Path, default=REPO / "policies",
+                   help="directory of the artifacts (default: the shipped ones)")
     g = sub.add_parser("plot", help="redraw the comparison plot from its JSON")
     g.add_argument("json", type=Path)
     g.add_argument("--out", type=Path, default=None, help="PNG (default: beside the JSON)")
@@ -222,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         res = json.loads(a.json.read_text())
         plot(res, a.out or a.json.with_suffix(".png"), res.get("expert_rms_cm"))
     else:
-        shipped(a.seeds, a.out, a.only)
+        shipped(a.seeds, a.out, a.only, a.policies)
     return 0
 
 

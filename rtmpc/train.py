@@ -41,7 +41,8 @@ class Budget:
     exists; select_seeds: lockstep flights per candidate policy in the selection; ft_lr: the
     Adam step the DAgger fine-tuning starts from (decayed to a tenth); dagger_samples: states
     drawn around each relabelled DAgger state with its sensitivity (0: none); envelope_seeds:
-    lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export)."""
+    lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export);
+    dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration."""
 
     name: str
     tube_rollouts: int
@@ -57,6 +58,7 @@ class Budget:
     ft_lr: float = 1e-3
     dagger_samples: int = 0
     envelope_seeds: int = 3
+    dagger_rollouts: int = 1
 
 
 BUDGETS = {
@@ -311,7 +313,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         export_policy(cached_bc, artifact(res.weights, {"stage": "bc"}))
     dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
                         patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
-                        lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples)
+                        lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
+                        rollouts=b.dagger_rollouts)
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)

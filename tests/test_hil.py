@@ -276,6 +276,25 @@ def test_rate_trend_flags_a_flat_curve(tmp_path: Path) -> None:
     assert rate_trend(load_sweep(root), "baseline").startswith("The trend does not match")
 
 
+@pytest.mark.parametrize(("failed_at_50", "marked"), [(1, False), (2, True), (3, True)])
+def test_rate_trend_success_drop_at_50_hz(tmp_path: Path, failed_at_50: int,
+                                          marked: bool) -> None:
+    """Same error at every rate: the 50 Hz loss is marked only by a drop of >= 40 points of
+    success (2 of 5 repeats), not by one failed repeat."""
+    root = tmp_path / "sweep"
+    for r in sweep_mod.RATES:
+        m = _metrics("saccade", "nn", rms=1.0, n=5)
+        if r == 50:
+            for run in m["runs"][:failed_at_50]:
+                run["success"] = False
+        d = root / f"rate_{r}_nn"
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps(m))
+    trend = rate_trend(load_sweep(root), "nn")
+    assert trend.startswith("The trend matches" if marked else "The trend does not match")
+    assert f"{5 - failed_at_50}/5 succeeded" in trend
+
+
 def test_render_results_writes_tables_and_plots(tmp_path: Path) -> None:
     _write_sweep(tmp_path / "sweep")
     entries = load_sweep(tmp_path / "sweep")
@@ -388,3 +407,24 @@ def test_hil_run_nn_with_synthetic_policy_falls_back(tmp_path: Path) -> None:
                     f"{m['tick_late_p99_us']:.0f} us; the landing is not judged")
     assert diag["final_mode"] == "LANDED" and m["runs"][0]["error"] is None
     assert m["runs"][0]["crash"] is None
+
+
+def test_results_keep_what_a_partial_sweep_did_not_fly(tmp_path: Path) -> None:
+    from rtmpc.hil.results import write_results
+
+    _write_sweep(tmp_path / "sweep")
+    docs = tmp_path / "docs"
+    text = write_results(tmp_path / "sweep", docs).read_text()
+    assert "| <= 1.12 cm | 0.90 | 2.70 | met |" in text and "Not flown by the last" not in text
+    assert (docs / "results" / "metrics" / "lib_saccade_nn.json").exists()
+    # a later sweep flies the saccade NN only: its new figure, the rest as archived
+    part = tmp_path / "sweep2" / "lib_saccade_nn"
+    part.mkdir(parents=True)
+    (part / "metrics.json").write_text(json.dumps(_metrics("saccade", "nn", rms=1.5, lat=1.3,
+                                                           alt=0.5)))
+    text = write_results(tmp_path / "sweep2", docs).read_text()
+    assert "| <= 1.12 cm | 1.30 | 2.70 | **missed** |" in text
+    assert "lib_saccade_baseline" in text.split("Not flown by the last sweep")[1].split("\n")[0]
+    assert "lib_saccade_nn," not in text.split("Not flown by the last sweep")[1].split("\n")[0]
+    assert "(results/lib_saccade_baseline_flight.png)" in text  # archived plots still shown
+    assert "| 50 | 5.00 |" in text

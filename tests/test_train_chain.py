@@ -4,6 +4,8 @@ expert demonstration, tube, augmentation, BC, one DAgger iteration, selection, e
 from __future__ import annotations
 
 import json
+import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +84,18 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     np.testing.assert_allclose(monitor_half_widths(tube["dxp"], art.xp_mpc, 0.005), art.dxp)
     assert np.all(art.dxp >= DXP_FLOOR) and np.all(art.dxp > tube["dxp"])
     np.testing.assert_allclose(demo.x_mpc[:, 0:6], art.x_mpc[:, 0:6])
+    # two DAgger demonstrations per iteration: both rollouts relabelled, their solves summed
+    logs.clear()
+    b2 = replace(b, dagger_rollouts=2, name="quick+r2")
+    rep2 = train(ref, hidden=16, budget=b2, executor=SerialExecutor(),
+                 out=tmp_path / "policies2", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    per_rollout = [int(m.group(1)) for line in logs
+                   if (m := re.match(r"dagger 1\.[01]: .*; (\d+) solves", line))]
+    assert len(per_rollout) == 2 and all(n > 0 for n in per_rollout)
+    s2 = [c["expert_solves"] for c in rep2.candidates]
+    assert s2[1] - s2[0] == sum(per_rollout)
+    assert load_policy(rep2.policy_path).provenance["budget"] == "quick+r2"
 
 
 def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
@@ -171,3 +185,45 @@ def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
     assert dxp[0] == pytest.approx(env[0])
     back = load_policy(tmp_path / "p.npz")
     assert back.provenance["monitor_margins"]["expert_seeds"] == [0]
+
+
+def test_command_line_overrides_name_the_budget() -> None:
+    import argparse
+
+    from rtmpc.commands.train import budget_of, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    a = parser.parse_args(["train", "saccade", "--hidden", "8", "--bc-epochs", "2000"])
+    b = budget_of(a)
+    assert b.name == "full+e2000" and b.bc_epochs == 2000
+    assert b.dagger_rollouts == BUDGETS["full"].dagger_rollouts
+    a = parser.parse_args(["train", "x_shape", "--budget", "library", "--dagger-rollouts", "3",
+                           "--dagger-iterations", "3"])
+    b = budget_of(a)
+    assert (b.name, b.dagger_rollouts, b.dagger_iterations) == ("library+r3+i3", 3, 3)
+    assert budget_of(parser.parse_args(["train", "flip"])) is BUDGETS["full"]
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "flip", "--dagger-rollouts", "0"]))
+
+
+def test_train_all_is_what_make_policies_ships() -> None:
+    import argparse
+
+    from rtmpc.commands.train import SWEEP_BC_EPOCHS, jobs, register
+    from rtmpc.trajectories import library_names
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    todo = jobs(parser.parse_args(["train", "--all"]))
+    by = {(n, h): b for n, h, b in todo}
+    assert len(by) == len(todo) == len(library_names()) + 4
+    assert by[("saccade", 128)] is BUDGETS["full"]
+    assert all(by[(t, 128)] is BUDGETS["library"] for t in library_names() if t != "saccade")
+    for h in (8, 16, 32, 64):
+        assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS
+        assert by[("saccade", h)].name == f"full+e{SWEEP_BC_EPOCHS}"
+    # named trajectories come first, with the command line's budget; no job twice
+    todo = jobs(parser.parse_args(["train", "flip", "--all", "--budget", "quick"]))
+    assert todo[0][:2] == ("flip", 128) and todo[0][2] is BUDGETS["quick"]
+    assert sum(1 for n, h, _ in todo if (n, h) == ("flip", 128)) == 1

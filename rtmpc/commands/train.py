@@ -23,11 +23,19 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("traj", nargs="*", metavar="TRAJ", help="library name or reference .npz")
     p.add_argument("--all", action="store_true",
-                   help="every library trajectory (hidden 128) and the saccade size sweep "
-                        "(hidden 8, 16, 32, 64)")
+                   help="what `make policies` ships: the saccade (full budget), the rest of "
+                        "the library (library budget) and the saccade size sweep (hidden 8, "
+                        "16, 32, 64; full budget, BC up to 2000 epochs); budget options "
+                        "apply to TRAJ only")
     p.add_argument("--hidden", type=int, default=128, help="neurons per hidden layer (8-128)")
     p.add_argument("--activation", choices=("tanh", "relu"), default="tanh")
     p.add_argument("--budget", choices=("quick", "library", "full"), default="full")
+    p.add_argument("--bc-epochs", type=int, default=None, metavar="N",
+                   help="behaviour-cloning epochs (default: the budget's)")
+    p.add_argument("--dagger-rollouts", type=int, default=None, metavar="N",
+                   help="DAgger demonstrations per iteration (default: the budget's)")
+    p.add_argument("--dagger-iterations", type=int, default=None, metavar="N",
+                   help="DAgger iterations (default: the budget's)")
     p.add_argument("--executor", default=None,
                    help="for the tube when none is cached: serial, process, process:N or "
                         "tcp://HOST:PORT (default: process pool)")
@@ -39,14 +47,62 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def jobs(args: argparse.Namespace) -> list[tuple[str, int]]:
+SWEEP_BC_EPOCHS = 2000
+"""BC epochs of the size sweep: at the full budget's 250 the 8-neuron saccade policy's BC
+was still improving (validation 0.11 at epoch 248) and flew at 6.8 cm with tube exits; with up
+to 2000 it stopped early at 672 epochs (validation 0.06, 99 s) and flew at 0.87 cm."""
+
+
+def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
+    """(trajectory, hidden, Budget) to train, in order, without repeats."""
+    from dataclasses import replace
+
+    from rtmpc.train import BUDGETS
     from rtmpc.trajectories import library_names
 
-    out = [(t, args.hidden) for t in args.traj]
+    b = budget_of(args)
+    out = [(t, args.hidden, b) for t in args.traj]
     if args.all:
-        out += [(t, 128) for t in library_names()]
-        out += [("saccade", h) for h in (8, 16, 32, 64)]
-    return list(dict.fromkeys(out))
+        sweep = replace(BUDGETS["full"], bc_epochs=SWEEP_BC_EPOCHS,
+                        name=f"full+e{SWEEP_BC_EPOCHS}")
+        out += [(t, 128, BUDGETS["full" if t == "saccade" else "library"])
+                for t in library_names()]
+        out += [("saccade", h, sweep) for h in (8, 16, 32, 64)]
+    seen: set[tuple[str, int]] = set()
+    todo = []
+    for name, hidden, budget in out:
+        if (name, hidden) not in seen:
+            seen.add((name, hidden))
+            todo.append((name, hidden, budget))
+    return todo
+
+
+def budget_of(args: argparse.Namespace) -> Any:
+    """The named budget with the command line's DAgger overrides; an overridden budget is
+    named e.g. `full+e2000` or `library+r3` (BC epochs, DAgger rollouts) so its
+    artifacts say so."""
+    from dataclasses import replace
+
+    from rtmpc.train import BUDGETS
+
+    b = BUDGETS[args.budget]
+    tags = []
+    if args.bc_epochs is not None:
+        if args.bc_epochs < 1:
+            raise SystemExit("rtmpc train: --bc-epochs must be >= 1")
+        b = replace(b, bc_epochs=args.bc_epochs)
+        tags.append(f"e{args.bc_epochs}")
+    if args.dagger_rollouts is not None:
+        if args.dagger_rollouts < 1:
+            raise SystemExit("rtmpc train: --dagger-rollouts must be >= 1")
+        b = replace(b, dagger_rollouts=args.dagger_rollouts)
+        tags.append(f"r{args.dagger_rollouts}")
+    if args.dagger_iterations is not None:
+        if args.dagger_iterations < 0:
+            raise SystemExit("rtmpc train: --dagger-iterations must be >= 0")
+        b = replace(b, dagger_iterations=args.dagger_iterations)
+        tags.append(f"i{args.dagger_iterations}")
+    return replace(b, name="+".join([b.name, *tags])) if tags else b
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,16 +113,16 @@ def run(args: argparse.Namespace) -> int:
     if not todo:
         print("rtmpc train: give TRAJ names or --all")
         return 2
-    if any(not 1 <= h <= 4096 for _, h in todo):
+    if any(not 1 <= h <= 4096 for _, h, _ in todo):
         print("rtmpc train: --hidden must be in 1..4096")
         return 2
     ex = get_executor(args.executor) if args.executor else None
     done = []
     try:
-        for name, hidden in todo:
+        for name, hidden, budget in todo:
             t0 = time.monotonic()
-            print(f"== train {name} (hidden {hidden}, budget {args.budget})", flush=True)
-            rep = train(name, hidden=hidden, budget=args.budget, executor=ex, out=args.out,
+            print(f"== train {name} (hidden {hidden}, budget {budget.name})", flush=True)
+            rep = train(name, hidden=hidden, budget=budget, executor=ex, out=args.out,
                         runs=args.runs, seed=args.seed, activation=args.activation,
                         threads=args.threads)
             done.append({"trajectory": name, "hidden": hidden, "policy": str(rep.policy_path),

@@ -114,8 +114,7 @@ def _cmd_sweep(ns: argparse.Namespace) -> int:
     command = f"hil sweep --repeats {ns.repeats}" + \
         (f" --controllers {ns.controllers}" if ctrls != ("nn",) else "")
     run_sweep(ns.out, items, force=ns.force, progress=_say, command=command)
-    path = write_results(ns.out, ns.docs, command + "  (or `hil results` to only rewrite it)",
-                         _stamp())
+    path = write_results(ns.out, ns.docs, command, _stamp())
     print(f"results: {path}")
     return 0
 

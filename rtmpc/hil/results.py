@@ -18,7 +18,7 @@ from typing import Any
 
 from rtmpc.hil.sweep import HIDDEN, LIBRARY, RATES, ROBUST_SCENARIOS
 
-REGENERATE = "hil sweep --repeats 5"
+REGENERATE = "hil sweep --repeats 5 --controllers nn,baseline"
 
 
 @dataclass(frozen=True)
@@ -62,8 +62,10 @@ PAPER_TARGETS: tuple[Target, ...] = (
 RATE_FLAT_FACTOR = 2.19
 """Paper: above 200 Hz the RMS position error changed within 119% (factor 2.19)."""
 RATE_LOSS_FACTOR = 2.0
-"""A 'marked loss' at 50 Hz: twice the 1000 Hz error or failed repeats (paper: +472%, success
-rate down 60%)."""
+RATE_LOSS_SUCCESS_DROP = 0.4
+"""A 'marked loss' at 50 Hz: twice the 1000 Hz error, or a success rate at least 40 points
+below the 1000 Hz one (paper: +472 %, success rate down 60 %). One failed repeat in five is a
+20-point drop, within what single tube exits produce at other rates, so it is not one."""
 
 
 # --------------------------------------------------------------------------- reading
@@ -169,6 +171,15 @@ def _succ(entries: dict[str, dict[str, Any]], exp_id: str) -> str:
     return f"{ok}/{n}"
 
 
+def _success_rate(entries: dict[str, dict[str, Any]], eid: str) -> float:
+    """Share of successful repeats of an experiment (0 when it was not flown)."""
+    e = entries.get(eid)
+    if e is None or e["metrics"] is None:
+        return 0.0
+    ok, n = successes(e["metrics"])
+    return ok / n if n else 0.0
+
+
 def rate_trend(entries: dict[str, dict[str, Any]], controller: str) -> str:
     """The paper's rate trend checked on our rate sweep for one controller."""
     errs = {r: _metric(entries, f"rate_{r}_{controller}", "rms_position_cm") for r in RATES}
@@ -183,7 +194,8 @@ def rate_trend(entries: dict[str, dict[str, Any]], controller: str) -> str:
     e50 = errs[50]
     s50 = _succ(entries, f"rate_50_{controller}")
     lost = (e50 is not None and e50 >= RATE_LOSS_FACTOR * base) or \
-        ("/" in s50 and s50.split("/")[0] != s50.split("/")[1])
+        _success_rate(entries, f"rate_1000_{controller}") - \
+        _success_rate(entries, f"rate_50_{controller}") >= RATE_LOSS_SUCCESS_DROP - 1e-9
     worst = max(high) / base if high else float("nan")
     parts = [f"200-1000 Hz: worst error {worst:.2f}x the 1000 Hz one "
              f"({'within' if flat else 'beyond'} the paper's 2.19x), "
@@ -201,6 +213,10 @@ def _copy_plots(entry: dict[str, Any], exp_id: str, out_dir: Path) -> list[str]:
     """Copy an experiment's PNGs to out_dir as <id>_flight.png / <id>_path.png."""
     names = []
     for stem in ("flight", "path"):
+        if entry.get("archived"):  # flown by an earlier sweep: its plots are in out_dir
+            if (out_dir / f"{exp_id}_{stem}.png").exists():
+                names.append(f"{exp_id}_{stem}.png")
+            continue
         src = Path(entry["dir"]) / f"{stem}.png"
         if src.exists():
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -220,7 +236,8 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
           "scenario files in `configs/scenarios/`), errors from the emulator's ground truth "
           "against the reference over the maneuver segments (DESIGN.md, Flight metrics), "
           "mean over the repeats.", "",
-          f"Regenerate (resumable; `--force` flies again): `{command}`", ""]
+          f"Regenerate (resumable; `--force` flies again): `{command}`; `hil results` "
+          "rewrites this file from the sweep directory without flying.", ""]
     if generated:
         L += [generated, ""]
     # ---- targets
@@ -319,10 +336,33 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
     return "\n".join(L).rstrip() + "\n"
 
 
+def load_archive(archive: Path) -> dict[str, dict[str, Any]]:
+    """The metrics of earlier sweeps kept in docs (id -> entry, marked archived)."""
+    if not archive.is_dir():
+        return {}
+    return {f.stem: {"metrics": json.loads(f.read_text()), "skipped": None,
+                     "dir": archive, "archived": True} for f in sorted(archive.glob("*.json"))}
+
+
 def write_results(sweep_dir: Path, docs_dir: Path, command: str = REGENERATE,
                   generated: str = "") -> Path:
-    """Write docs_dir/RESULTS.md (plots into docs_dir/results/). Returns its path."""
-    entries = load_sweep(sweep_dir)
+    """Write docs_dir/RESULTS.md (plots into docs_dir/results/). Returns its path.
+
+    Every flown experiment's metrics.json is also kept in docs_dir/results/metrics/ID.json, so
+    a sweep of some experiments (`--only`) regenerates RESULTS.md with the others' figures as
+    they were last flown (named in the text), instead of dropping them."""
+    archive = docs_dir / "results" / "metrics"
+    fresh = load_sweep(sweep_dir)
+    archived = {k: v for k, v in load_archive(archive).items() if k not in fresh}
+    for eid, e in fresh.items():
+        if e["metrics"] is not None:
+            archive.mkdir(parents=True, exist_ok=True)
+            (archive / f"{eid}.json").write_text(json.dumps(e["metrics"], indent=1) + "\n")
+    entries = {**archived, **fresh}
+    if archived:
+        note = ("Not flown by the last sweep, figures as last flown (kept in "
+                f"`{archive.relative_to(docs_dir)}/`): " + ", ".join(sorted(archived)) + ".")
+        generated = f"{generated}\n\n{note}" if generated else note
     text = render_results(entries, docs_dir / "results", command, generated)
     path = docs_dir / "RESULTS.md"
     path.parent.mkdir(parents=True, exist_ok=True)
