@@ -41,7 +41,7 @@ class TubeConfig:
     min_height: m; while the tube centre's height is below this (the reference rests on or
     leaves / reaches the floor) the state counts as inside (0: always checked)."""
 
-    exit_after_s: float = 0.02
+    exit_after_s: float = 0.05
     scale: float = 1.0
     ignore: tuple[str, ...] = ()
     min_height: float = 0.0

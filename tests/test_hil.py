@@ -276,6 +276,19 @@ def test_rate_trend_flags_a_flat_curve(tmp_path: Path) -> None:
     assert rate_trend(load_sweep(root), "baseline").startswith("The trend does not match")
 
 
+def test_cause_names_a_fallback_handover() -> None:
+    from rtmpc.hil.results import cause
+
+    m = _metrics("flip", "nn", rms=2.0, n=3)
+    m["runs"][0].update(success=False, fallback_engaged=True, tube_exits=1)
+    m["runs"][1].update(success=False)
+    m["fallback_engaged"] = True
+    why = cause(m)
+    assert "2 of 3 repeats failed" in why
+    assert "a tube exit handed it to the fallback" in why
+    assert "did not land upright at rest" in why
+
+
 @pytest.mark.parametrize(("failed_at_50", "marked"), [(1, False), (2, True), (3, True)])
 def test_rate_trend_success_drop_at_50_hz(tmp_path: Path, failed_at_50: int,
                                           marked: bool) -> None:

@@ -33,8 +33,13 @@ DEFAULT_RT_PRIORITY = 30
 both processes on time on a shared 2-core host (measurements.md: max tick lateness 10 ms ->
 0.9 ms with the other core busy); the tick's timerfd sleep + short spin leaves the CPU to
 others between ticks, so the RT throttle never engages."""
-OVERLOAD_WARN_US = 1000.0
-"""Tick lateness p99 (us) before arming above which the run warns of an overloaded host."""
+OVERLOAD_WARN_SHARE = 0.01
+"""Share of the ticks over one READY_SETTLE_S before arming that overran their period, above
+which the run warns of an overloaded host. (The status's lateness percentiles cover the
+server's first ticks too, which start-up makes late on any host: judged by them, flights on a
+quiet host were announced as overloaded.)"""
+READY_SETTLE_S = 1.0
+"""s between the first healthy status and arming, over which the tick health is judged."""
 
 
 class FlightError(RuntimeError):
@@ -230,13 +235,18 @@ def _operate(spec: FlightSpec, ctl: ControlConfig, procs: _Procs, duration_s: fl
                               f"{spec.startup_timeout_s:.0f} s (status: mode "
                               f"{st.get('mode')}, estimate {st.get('estimate')})")
         time.sleep(0.2)
-    late = (st.get("tick") or {}).get("late_p99_us")
-    say(f"server ready: estimate at {_fmt_p(est.get('p'))}, mocap "
-        f"{(st.get('mocap') or {}).get('rate_hz')} Hz, tick lateness p99 {late} us, "
-        f"load average {os.getloadavg()[0]:.1f}")
-    if late is not None and late > OVERLOAD_WARN_US:
-        say(f"warning: the server's ticks are {late:.0f} us late (p99): the machine is "
-            f"overloaded and this flight will not be real time")
+    tick0 = st.get("tick") or {}
+    time.sleep(READY_SETTLE_S)
+    st = _request(ctl, "status")
+    tick1 = st.get("tick") or {}
+    ticks = int(tick1.get("count", 0)) - int(tick0.get("count", 0))
+    over = int(tick1.get("overruns", 0)) - int(tick0.get("overruns", 0))
+    say(f"server ready: estimate at {_fmt_p((st.get('estimate') or {}).get('p'))}, mocap "
+        f"{(st.get('mocap') or {}).get('rate_hz')} Hz, {over} of {ticks} ticks overran in "
+        f"the last {READY_SETTLE_S:.0f} s, load average {os.getloadavg()[0]:.1f}")
+    if ticks > 0 and over > OVERLOAD_WARN_SHARE * ticks:
+        say(f"warning: {over} of the server's last {ticks} ticks overran their period: the "
+            f"machine is overloaded and this flight will not be real time")
     _request(ctl, "arm")
     time.sleep(0.3)
     args: dict[str, Any] = {"name": spec.trajectory, "controller": spec.controller}

@@ -110,7 +110,9 @@ def cause(m: dict[str, Any]) -> str:
     parts: list[str] = []
     ok, n = successes(m)
     if ok < n:
-        errs = [r.get("crash") or r.get("error") or "did not land upright at rest"
+        errs = [r.get("crash") or r.get("error")
+                or ("a tube exit handed it to the fallback" if r.get("fallback_engaged")
+                    else "did not land upright at rest")
                 for r in m.get("runs", []) if not r.get("success")]
         first = sorted(set(str(e).splitlines()[0][:120] for e in errs))
         parts.append(f"{n - ok} of {n} repeats failed ({'; '.join(first)})")
