@@ -68,17 +68,18 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
         out += [(t, 128, BUDGETS["full" if t == "saccade" else "library"])
                 for t in library_names()]
         out += [("saccade", h, sweep) for h in (8, 16, 32, 64)]
-    seen: set[tuple[str, int]] = set()
-    todo = []
+    first: dict[tuple[str, int], Any] = {}
     for name, hidden, budget in out:
-        if (name, hidden) not in seen:
-            seen.add((name, hidden))
-            todo.append((name, hidden, budget))
-    return todo
+        first.setdefault((name, hidden), budget)
+    return [(name, hidden, budget) for (name, hidden), budget in first.items()]
+
+
+OVERRIDES = (("bc_epochs", "e", 1), ("dagger_rollouts", "r", 1), ("dagger_iterations", "i", 0))
+"""(Budget field = option --FIELD, tag in the budget's name, smallest value)."""
 
 
 def budget_of(args: argparse.Namespace) -> Any:
-    """The named budget with the command line's DAgger overrides; an overridden budget is
+    """The named budget with the command line's overrides; an overridden budget is
     named e.g. `full+e2000` or `library+r3` (BC epochs, DAgger rollouts) so its
     artifacts say so."""
     from dataclasses import replace
@@ -87,21 +88,14 @@ def budget_of(args: argparse.Namespace) -> Any:
 
     b = BUDGETS[args.budget]
     tags = []
-    if args.bc_epochs is not None:
-        if args.bc_epochs < 1:
-            raise SystemExit("rtmpc train: --bc-epochs must be >= 1")
-        b = replace(b, bc_epochs=args.bc_epochs)
-        tags.append(f"e{args.bc_epochs}")
-    if args.dagger_rollouts is not None:
-        if args.dagger_rollouts < 1:
-            raise SystemExit("rtmpc train: --dagger-rollouts must be >= 1")
-        b = replace(b, dagger_rollouts=args.dagger_rollouts)
-        tags.append(f"r{args.dagger_rollouts}")
-    if args.dagger_iterations is not None:
-        if args.dagger_iterations < 0:
-            raise SystemExit("rtmpc train: --dagger-iterations must be >= 0")
-        b = replace(b, dagger_iterations=args.dagger_iterations)
-        tags.append(f"i{args.dagger_iterations}")
+    for field, tag, lowest in OVERRIDES:
+        value = getattr(args, field)
+        if value is None:
+            continue
+        if value < lowest:
+            raise SystemExit(f"rtmpc train: --{field.replace('_', '-')} must be >= {lowest}")
+        b = replace(b, **{field: value})
+        tags.append(f"{tag}{value}")
     return replace(b, name="+".join([b.name, *tags])) if tags else b
 
 
