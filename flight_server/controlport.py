@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import os
 import re
 import socket
@@ -336,10 +337,13 @@ def _fmt(addr: Any) -> str:
 
 
 class ControlServer:
-    """The UDP socket of a `ControlPort`, read with `loop.add_reader`."""
+    """The UDP socket of a `ControlPort`, read by the flight server in the slack after a
+    tick (`read`), never by a loop reader: a flood of datagrams then costs at most the slack
+    it is given, never the tick's schedule, and what the slack cannot read the kernel drops
+    once the socket buffer (`rcvbuf` bytes; None: the system default) is full."""
 
     def __init__(self, port: ControlPort, clock: Callable[[], float] = time.monotonic,
-                 max_per_read: int = 16) -> None:
+                 max_per_read: int = 16, rcvbuf: int | None = None) -> None:
         self.port = port
         self.clock = clock
         self.max_per_read = max_per_read
@@ -347,6 +351,8 @@ class ControlServer:
         fam = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(fam, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        if rcvbuf is not None:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
         self.sock.bind((host, p))
         port.send = self._send
 
@@ -356,16 +362,28 @@ class ControlServer:
         except BlockingIOError:
             self.port.stats.send_errors += 1
 
-    def readable(self) -> None:
+    def read(self, until: float = math.inf) -> int:
+        """Read queued datagrams into the port: at most `max_per_read`, and after the first
+        none once clock() has passed `until` (s). Returns how many were read."""
         sock = self.sock
-        for _ in range(self.max_per_read):
+        clock = self.clock
+        n = 0
+        for i in range(self.max_per_read):
+            if i and clock() >= until:
+                break
             try:
                 data, addr = sock.recvfrom(8192)
             except (BlockingIOError, InterruptedError):
-                return
+                break
             except OSError:  # e.g. ICMP port unreachable from an earlier reply
                 continue
-            self.port.on_datagram(data, addr, self.clock())
+            n += 1
+            self.port.on_datagram(data, addr, clock())
+        return n
+
+    def readable(self) -> None:
+        """`read` without a time limit (for a loop reader or a test)."""
+        self.read()
 
     def close(self) -> None:
         self.sock.close()

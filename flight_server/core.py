@@ -37,6 +37,7 @@ from flight_server.controller import (
     load_controller_config,
 )
 from flight_server.estimator import Estimate, Ukf, UkfConfig, load_ukf_config
+from flight_server.frameclock import FrameClockConfig
 from flight_server.mocap import MocapIngest
 from flight_server.modes import FLYING, Conditions, Event, Mode, ModeMachine, Transition
 from flight_server.phaselock import PhaseLock, PhaseLockConfig
@@ -84,7 +85,8 @@ class CoreConfig:
     robot that cannot be uprighted that long is tipped over, tangled or crashed.
     crash_height (m), crash_tilt_deg, crash_hold (s): a flying robot below crash_height and
     tilted beyond crash_tilt_deg for crash_hold lies tipped over: the drive is killed.
-    hover_hold: s of hover reference generated at a time (renewed).
+    hover_hold: s of hover reference generated at a time (renewed). frame_clock: the mocap
+    stream's frame clock ([mocap], `flight_server.frameclock`).
     """
 
     tick_hz: float = 1000.0
@@ -107,10 +109,24 @@ class CoreConfig:
     crash_height: float = 0.02
     crash_tilt_deg: float = 60.0
     crash_hold: float = 0.05
+    frame_clock: FrameClockConfig = field(default_factory=FrameClockConfig)
 
     @property
     def tick_period(self) -> float:
         return 1.0 / self.tick_hz
+
+
+def _frame_clock_config(root: Section) -> FrameClockConfig:
+    """[mocap] of a server config file: the frame clock (`FrameClockConfig.from_section`)."""
+    sec = root.sub("mocap", default_empty=True)
+    sec.unknown_keys(["frame_clock", "frame_clock_window", "frame_clock_fit_every",
+                      "frame_clock_min_frames", "frame_clock_reject_sigmas",
+                      "frame_clock_reject_floor_ms", "frame_clock_max_correction_ms",
+                      "frame_clock_relock_after"])
+    try:
+        return FrameClockConfig.from_section(sec)
+    except ValueError as exc:
+        raise ConfigError(f"{sec.where}: {exc}") from exc
 
 
 def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
@@ -147,6 +163,7 @@ def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
         # assumed: the fallback uprights from any attitude in well under a second in the
         # lockstep tests; 3 s also covers a 2 s blind descent entered 0.1 s into an outage
         recovery_timeout=core.float("recovery_timeout_s", 3.0, lo=0.1, hi=60.0),
+        frame_clock=_frame_clock_config(root),
     )
     if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
         raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "
@@ -200,7 +217,7 @@ class FlightCore:
         self.references = dict(references or {})
         self.policies = dict(policies or {})
         self.ukf = Ukf(ukf_cfg, robot)
-        self.mocap = MocapIngest(cfg.body)
+        self.mocap = MocapIngest(cfg.body, frame_clock=cfg.frame_clock)
         self.phase = PhaseLock(phase_cfg)
         self.modes = ModeMachine(0.0)
         self.geo = GeometricController(ctrl_cfg.geometric, robot, bank.f_max)
@@ -253,7 +270,7 @@ class FlightCore:
         s = self.mocap.ingest(data, t_arrival)
         if s is None:
             return
-        reason = self.ukf.add_measurement(s.p, s.q, s.t_arrival)
+        reason = self.ukf.add_measurement(s.p, s.q, s.t)
         if reason is None:
             self._last_sample_arrival = s.t_arrival
             self._sample_pending_send = True
@@ -657,7 +674,8 @@ class FlightCore:
         c = self.mocap.counters
         rejected = sum(v for k, v in c.items() if k not in ("accepted", "datagrams", "gap",
                                                             "frames_missed", "resync",
-                                                            "relock", "other_bodies"))
+                                                            "relock", "other_bodies",
+                                                            "late"))
         lat50, lat99 = self.latency.percentiles((50.0, 99.0))
         st = self.modes.state
         dac = self.phase.status(now)
@@ -672,7 +690,8 @@ class FlightCore:
                       "rejected": rejected, "duplicates": c.get("duplicate", 0),
                       "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
                       "rate_hz": round(self.mocap.rate_hz(now), 1),
-                      "age_ms": _ms(self.mocap.age_s(now))},
+                      "age_ms": _ms(self.mocap.age_s(now)),
+                      "frame_clock": self.mocap.clock.status()},
             "dac": dac,
             "latency_us": {"mocap_to_dac_p50": _us(lat50), "mocap_to_dac_p99": _us(lat99)},
             "estimate": {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),

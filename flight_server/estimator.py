@@ -829,17 +829,18 @@ class Ukf:
         "future", "queue_full"); the reason is also counted in `counters`.
         """
         try:
-            pa = np.array(p, dtype=float).reshape(3)
-            qa = np.array(q, dtype=float).reshape(4)
+            px, py, pz = (float(v) for v in np.asarray(p, dtype=float).reshape(3))
+            qw, qx, qy, qz = (float(v) for v in np.asarray(q, dtype=float).reshape(4))
             t_s = float(t_meas) - self.cfg.latency_s
         except (TypeError, ValueError):
             return self._reject("invalid")
-        if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(qa)) and math.isfinite(t_s)):
+        # scalar checks: NumPy reductions on 3- and 4-vectors cost more than the pose
+        if not math.isfinite(px + py + pz + qw + qx + qy + qz + t_s):
             return self._reject("invalid")
-        qn = math.sqrt(float(qa @ qa))
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if abs(qn - 1.0) > self.cfg.quat_norm_tol:
             return self._reject("invalid")
-        if float(np.max(np.abs(pa))) > self.cfg.max_abs_position:
+        if max(abs(px), abs(py), abs(pz)) > self.cfg.max_abs_position:
             return self._reject("implausible")
         # frame-level duplicates are caught by flight_server.mocap; here a duplicate is a
         # second pose for the same instant (identical poses at new instants are legitimate:
@@ -854,7 +855,8 @@ class Ukf:
             return self._reject("future")
         if len(self._queue) >= self.cfg.max_queue:
             return self._reject("queue_full")
-        self._queue.append(_Meas(t_s, pa, qa / qn))
+        self._queue.append(_Meas(t_s, np.array((px, py, pz)),
+                                 np.array((qw / qn, qx / qn, qy / qn, qz / qn))))
         self._last_stamp = t_s
         self.counters["queued"] += 1
         return None

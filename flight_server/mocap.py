@@ -15,8 +15,13 @@ accepted one than `max_jump_m + max_speed_ms * dt` (or rotated more than `max_ju
 max_rate_rads * dt`) is a "jump"; after `relock_after` jumps in a row the new place is
 believed (the body really moved, or the old reference was the wrong one).
 
+Every new frame (not a duplicate or reordered one) goes through the stream's frame clock
+(`flight_server.frameclock`): a frame that arrives late of the line its number predicts is
+stamped at that line (`t_stamp`; counted "late"), any other at its arrival. The plausibility
+check and the filter use `t_stamp`; the watchdogs (`age_s`, `rate_hz`) use arrivals.
+
 Units out: p in m (Vicon sends mm), q unit quaternion [w, x, y, z] (w >= 0) from Vicon's
-Euler XYZ (robot_model.attitude.euler_xyz_to_quat), t_arrival as given (s).
+Euler XYZ (robot_model.attitude.euler_xyz_to_quat1), t_arrival and t_stamp in s.
 """
 
 from __future__ import annotations
@@ -27,28 +32,36 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flight_server.frameclock import FrameClock, FrameClockConfig
 from protocol.errors import DecodeError
 from protocol.vicon import decode_vicon
-from robot_model.attitude import euler_xyz_to_quat
+from robot_model.attitude import euler_xyz_to_quat1
 
 _U32 = 1 << 32
 _HALF = 1 << 31
 
 OUTCOMES = ("accepted", "duplicate", "out_of_order", "body_missing", "occluded", "jump",
             "bad_time", "malformed_type", "internal_error")
-INFO = ("datagrams", "gap", "frames_missed", "resync", "relock", "other_bodies")
+INFO = ("datagrams", "gap", "frames_missed", "resync", "relock", "other_bodies", "late")
 
 
 @dataclass(frozen=True, eq=False)
 class MocapSample:
     """One accepted pose: Vicon frame number, arrival time (s), p (3,) m world, q (4,)
-    unit quaternion body-to-world, gap = frames missing just before this one."""
+    unit quaternion body-to-world, gap = frames missing just before this one, t_stamp
+    the frame clock's time for it (s, <= t_arrival; nan: the arrival)."""
 
     frame: int
     t_arrival: float
     p: np.ndarray
     q: np.ndarray
     gap: int = 0
+    t_stamp: float = math.nan
+
+    @property
+    def t(self) -> float:
+        """The time the pose is taken at (s): t_stamp, or the arrival without one."""
+        return self.t_arrival if math.isnan(self.t_stamp) else self.t_stamp
 
 
 def frame_delta(frame: int, ref: int) -> int:
@@ -66,13 +79,16 @@ class MocapIngest:
     35 rad/s, so 5 m/s and 60 rad/s plus a floor for noise and one lost frame are generous).
     relock_after: consecutive jumps after which the new pose is believed. resync_frames: a
     frame this far behind the newest is a counter restart. rate_window_s: window of `rate_hz`.
+    frame_clock: the stream's frame clock settings (None: the defaults).
     """
 
     def __init__(self, body: str = "robot", *, max_speed_ms: float = 5.0,
                  max_jump_m: float = 0.02, max_rate_rads: float = 60.0,
                  max_jump_rad: float = 0.5, relock_after: int = 10,
-                 resync_frames: int = 1000, rate_window_s: float = 1.0) -> None:
+                 resync_frames: int = 1000, rate_window_s: float = 1.0,
+                 frame_clock: FrameClockConfig | None = None) -> None:
         self.body = body
+        self.clock = FrameClock(frame_clock)
         self.max_speed_ms = max_speed_ms
         self.max_jump_m = max_jump_m
         self.max_rate_rads = max_rate_rads
@@ -88,6 +104,8 @@ class MocapIngest:
     def reset(self) -> None:
         """Forget the stream (frame reference, last pose, rate window); counters are kept."""
         self._newest_frame: int | None = None
+        self._clock_ref: int | None = None  # frame number at frame-clock offset 0
+        self.clock.reset()
         self._last: MocapSample | None = None
         self._jumps_in_row = 0
         self._accepted_times: deque[float] = deque()
@@ -132,9 +150,17 @@ class MocapIngest:
                 self.counters["resync"] += 1
                 self._last = None
                 self._jumps_in_row = 0
+                self._clock_ref = None
+                self.clock.reset()
             else:
                 gap = d - 1
         self._newest_frame = frame
+        t_arrival = float(t_arrival)
+        if self._clock_ref is None:
+            self._clock_ref = frame
+        t_stamp = self.clock.stamp(frame_delta(frame, self._clock_ref), t_arrival)
+        if t_stamp < t_arrival:
+            self.counters["late"] += 1
         # body selection
         obj = None
         for o in packet.objects:
@@ -144,18 +170,25 @@ class MocapIngest:
                 self.counters["other_bodies"] += 1
         if obj is None:
             return self._out("body_missing", f"frame {frame}")
-        vals = obj.translation_mm + obj.rotation_rad
-        if all(v == 0.0 for v in vals):
+        x, y, z = obj.translation_mm
+        a, b, c = obj.rotation_rad
+        if x == 0.0 and y == 0.0 and z == 0.0 and a == 0.0 and b == 0.0 and c == 0.0:
             return self._out("occluded", f"frame {frame}")
-        p = np.array(obj.translation_mm, dtype=float) * 1e-3
-        q = euler_xyz_to_quat(np.array(obj.rotation_rad, dtype=float))
-        sample = MocapSample(frame, float(t_arrival), p, q, gap)
+        # scalar arithmetic: a few small NumPy calls cost more than the whole pose
+        qt = euler_xyz_to_quat1(a, b, c)
+        pt = (x * 1e-3, y * 1e-3, z * 1e-3)
+        p = np.array(pt)
+        q = np.array(qt)
+        sample = MocapSample(frame, t_arrival, p, q, gap, t_stamp)
         # plausibility against the last accepted pose
         last = self._last
         if last is not None:
-            dt = max(float(t_arrival) - last.t_arrival, 0.0)
-            dist = float(np.linalg.norm(p - last.p))
-            cosang = min(1.0, abs(float(q @ last.q)))
+            dt = max(t_stamp - last.t, 0.0)
+            lp = last.p
+            dist = math.sqrt((pt[0] - lp[0]) ** 2 + (pt[1] - lp[1]) ** 2 + (pt[2] - lp[2]) ** 2)
+            lq = last.q
+            cosang = min(1.0, abs(qt[0] * lq[0] + qt[1] * lq[1] + qt[2] * lq[2]
+                                  + qt[3] * lq[3]))
             ang = 2.0 * math.acos(cosang)
             if dist > self.max_jump_m + self.max_speed_ms * dt or \
                     ang > self.max_jump_rad + self.max_rate_rads * dt:
@@ -170,7 +203,7 @@ class MocapIngest:
             self.counters["frames_missed"] += gap
         self._last = sample
         times = self._accepted_times
-        times.append(float(t_arrival))
+        times.append(t_arrival)
         while times[0] <= t_arrival - self.rate_window_s:
             times.popleft()
         self._out("accepted", "")

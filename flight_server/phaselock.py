@@ -62,8 +62,8 @@ class PhaseLockConfig:
     max_drift_ppm: float = 2000.0
     lost_timeout: float = 0.05
     stats_window: int = 4096
-    fit_every: int = 4  # once locked, refit every this many syncs (a fit costs ~70-150 us;
-    # the line changes by ppm per second, so 12 ms between fits loses nothing)
+    fit_every: int = 8  # once locked, refit every this many syncs (a fit costs 70-300 us;
+    # the fitted slope carries a drift between fits, so 24 ms between them loses nothing)
 
     @property
     def lead(self) -> float:

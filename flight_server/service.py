@@ -7,7 +7,8 @@ shell only moves bytes and time:
   mapped to the monotonic clock) and handed to `core.on_mocap` / `core.on_dac_sync`;
 - every tick calls `core.tick(now)`, sends the DAC command it returns, and queues the
   flight-log row (with the tick's lateness and compute time added);
-- in the slack after the tick: a bounded number of control requests, log encoding within
+- in the slack after the tick: control datagrams and a bounded number of requests (only
+  there: a flood costs slack, never the schedule), log encoding within
   a time budget, the live view, the shutdown sequence;
 - SIGINT/SIGTERM: land if flying and stop once on the ground (kill after `land_timeout`),
   a second signal kills at once; logs are flushed and the process exits 0.
@@ -21,7 +22,6 @@ import logging
 import math
 import signal
 import socket
-import struct
 import sys
 import time
 from collections.abc import Callable
@@ -39,14 +39,15 @@ from flight_server.controlport import (
 from flight_server.scheduler import RingStats, Scheduler, SchedulerConfig
 from flight_server.telemetry import LiveView, TelemetryConfig
 from protocol.flightlog import COMPRESSIONS, FlightLogConfig, FlightLogWriter
+from realtime import rxstamp
 from robot_model.configio import Section, load_toml
 
 log = logging.getLogger(__name__)
 
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux asm-generic value
-SCM_TIMESTAMPNS = SO_TIMESTAMPNS
-_TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux
 INPUT_GUARD = 20e-6  # s; input reads stop this long before the tick deadline
+CONTROL_GUARD = 400e-6  # s; control requests stop this long before the next timer arm
+CONTROL_READ_GUARD = 50e-6  # s; control datagram reads stop this long before it
+CONTROL_READS_PER_TICK = 256  # datagrams; a rate-limited one costs ~5-10 us, so time bounds it
 FLYING = frozenset({"TAKEOFF", "HOVER", "TRACKING", "RECOVERY", "LANDING"})
 SERVER_KEYS = ("tick_hz", "timer_arm_early_us", "cpus", "sched_fifo_priority", "lock_memory",
                "stats_window", "gc_slack_us", "gc_every_ticks", "log_dir", "log_chunk_kb",
@@ -228,8 +229,8 @@ class FlightService:
         clock = self.clock
         counters = self.counters
         kernel = self._kernel_stamps and sock in self._stamped
-        anc = socket.CMSG_SPACE(_TIMESPEC.size)
-        unpack = _TIMESPEC.unpack_from
+        anc = rxstamp.ANCILLARY_SIZE
+        kernel_time = rxstamp.kernel_time
 
         def readable(until: float = math.inf, min_reads: int = 0) -> None:
             for i in range(64):
@@ -247,32 +248,20 @@ class FlightService:
                     counters["recv_errors"] += 1
                     continue
                 t = clock()
-                for level, kind, raw in cmsgs:
-                    if level == socket.SOL_SOCKET and kind == SCM_TIMESTAMPNS \
-                            and len(raw) >= _TIMESPEC.size:
-                        sec, nsec = unpack(raw)
-                        tk = sec + nsec * 1e-9 - self._rt_offset
+                if cmsgs:
+                    tk = kernel_time(cmsgs, self._rt_offset)
+                    if tk is not None:
                         if tk < t:  # never in the future (offset refresh rounding)
                             t = tk
                         counters["kernel_stamps"] += 1
-                        break
                 counters[counter] += 1
                 deliver(data, t)
 
         return readable
 
     def _refresh_rt_offset(self) -> None:
-        """CLOCK_REALTIME - CLOCK_MONOTONIC (kernel stamps are realtime), the tightest of a
-        few back-to-back readings."""
-        best = None
-        for _ in range(3):
-            m0 = time.monotonic()
-            r = time.clock_gettime(time.CLOCK_REALTIME)
-            m1 = time.monotonic()
-            if best is None or m1 - m0 < best[0]:
-                best = (m1 - m0, r - 0.5 * (m0 + m1))
-        assert best is not None
-        self._rt_offset = best[1]
+        """CLOCK_REALTIME - CLOCK_MONOTONIC (kernel stamps are realtime)."""
+        self._rt_offset = rxstamp.realtime_offset()
 
     def _pre_tick(self, deadline: float) -> None:
         """In the spin before a tick: read mocap and sync until shortly before it. A tick
@@ -345,8 +334,9 @@ class FlightService:
         if self._stamped and now >= self._next_rt_refresh:
             self._next_rt_refresh = now + 1.0
             self._refresh_rt_offset()
-        # one request per tick always; more only while ~0.4 ms of slack is left
-        self.control.process(now, self.wall(), until=until - 400e-6, clock=self.clock)
+        # requests read in earlier slacks: one per tick always, more only while ~0.4 ms of
+        # slack is left (a status reply costs a few hundred us)
+        self.control.process(now, self.wall(), until=until - CONTROL_GUARD, clock=self.clock)
         fl = self.flightlog
         if fl is not None:
             now = self.clock()
@@ -358,6 +348,11 @@ class FlightService:
                 fl.log_status(now, st)
                 if self.live is not None:
                     self.live.publish_status(st)
+        # control datagrams with the rest of the slack (one per tick always): a flood is
+        # read, bucketed and mostly dropped at the pace the slack allows, the kernel drops
+        # what it cannot hold, and the tick's schedule never waits for it
+        if self.control_server is not None:
+            self.control_server.read(until - CONTROL_READ_GUARD)
         end = self.clock()
         self._shutdown_step(end)
         self._slack_time = end - t_start
@@ -418,11 +413,10 @@ class FlightService:
         if self._kernel_stamps:
             self._refresh_rt_offset()
             for s in (mocap, sync):
-                try:
-                    s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                if rxstamp.enable(s):
                     self._stamped.add(s)
-                except OSError as exc:
-                    log.info("SO_TIMESTAMPNS not available (%s): stamping on read", exc)
+                else:
+                    log.info("SO_TIMESTAMPNS not available: stamping on read")
         dac = _udp(None, cfg.rcvbuf)
         dac.connect(cfg.dac_command)
         self._dac_sock = dac
@@ -433,8 +427,10 @@ class FlightService:
         self._inputs = [self._reader(mocap, self.core.on_mocap, "mocap_datagrams"),
                         self._reader(sync, self.core.on_dac_sync, "sync_datagrams")]
         loop.add_reader(dac.fileno(), self._drain(dac))
-        self.control_server = ControlServer(self.control, clock=self.clock)
-        loop.add_reader(self.control_server.sock.fileno(), self.control_server.readable)
+        # control datagrams are read in the slack (`_slack`), not by a loop reader: a
+        # reader runs whenever the loop wakes, also just before a deadline
+        self.control_server = ControlServer(self.control, clock=self.clock,
+                                            max_per_read=CONTROL_READS_PER_TICK)
         if self.log_path is None and cfg.log_dir is not None:
             stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
             self.log_path = cfg.log_dir / f"flight-{stamp}.mcap"
@@ -482,10 +478,6 @@ class FlightService:
                 pass
             s.close()
         if self.control_server is not None:
-            try:
-                loop.remove_reader(self.control_server.sock.fileno())
-            except (ValueError, OSError):
-                pass
             self.control_server.close()
         if self.live is not None:
             self.live.stop()

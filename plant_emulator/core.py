@@ -312,6 +312,17 @@ class PlantCore:
             out.append(heapq.heappop(heap)[2])
         return out
 
+    def pop_due(self, now: float) -> list[MocapDelivery | SyncDelivery]:
+        """Outputs already created whose delivery time has come (deliver_at <= now, s),
+        without integrating: the real-time shell sends them before it advances the physics,
+        so a send does not wait for the integration (each output is built when its capture
+        or cycle start is reached, ahead of its delivery). `advance` returns only the rest."""
+        out: list[MocapDelivery | SyncDelivery] = []
+        heap = self._heap
+        while heap and heap[0][0] <= now:
+            out.append(heapq.heappop(heap)[2])
+        return out
+
     # ---------------------------------------------------------------- faults
     def inject(self, fault: Fault, now: float) -> None:
         """Start `fault` at host time now + fault.at (s), whatever its trigger."""

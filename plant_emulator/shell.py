@@ -2,9 +2,15 @@
 
 Every output of the core has an absolute host time (CLOCK_MONOTONIC); the shell sleeps until
 the earliest one with a timerfd armed `timer_lead` early (uvloop's own timers round to
-milliseconds), spins the rest, advances the core to the current time and sends what is due.
+milliseconds), spins the rest, sends the outputs that are due (built when their capture or
+cycle start was reached), then advances the core to the current time and sends what that
+made due.
 Deadlines come from the core, never from accumulated sleeps, so the schedule cannot drift.
-DAC commands are stamped with the monotonic clock when read and handed to the core.
+DAC commands are stamped with their kernel receive time (SO_TIMESTAMPNS, on the monotonic
+clock; the time of the read where the kernel cannot) and all queued ones are handed to the
+core before every advance: a real DAC latches a command when it arrives, so the emulator's own
+delays in reading (a busy step, a stall of this process) must not make a command late for
+its cycle.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from plant_emulator.config import ShellConfig
 from plant_emulator.core import MocapDelivery, PlantCore
 from plant_emulator.faults import Fault, fault_from_dict
 from plant_emulator.truth import TruthWriter
+from realtime import rxstamp
 from realtime.timerfd import TimerFd
 
 
@@ -79,6 +86,8 @@ class EmulatorShell:
         self.in_sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.in_sock.bind(dac_command)
         self.in_sock.setblocking(False)
+        self.rx = rxstamp.RxStamper()
+        self._kernel_stamps = rxstamp.enable(self.in_sock)
         try:
             self.timer: TimerFd | None = TimerFd()
         except (OSError, AttributeError):
@@ -144,16 +153,23 @@ class EmulatorShell:
             self._wake.set_result(None)
 
     def _on_command(self) -> None:
+        """Hand every queued DAC command to the core with its arrival time."""
         sock = self.in_sock
+        rx = self.rx
+        kernel = self._kernel_stamps
         while True:
             try:
-                data = sock.recv(2048)
+                if kernel:
+                    data, t = rx.recv(sock, 2048)
+                else:
+                    data = sock.recv(2048)
+                    t = time.monotonic()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 return
             self.stats.commands_received += 1
-            self.core.receive_command(data, time.monotonic())
+            self.core.receive_command(data, t)
 
     def _on_timer(self) -> None:
         assert self.timer is not None
@@ -244,7 +260,10 @@ class EmulatorShell:
                 if self._stop:
                     break
                 b0 = time.perf_counter()
+                self._send(core.pop_due(time.monotonic()))  # built already: send, then integrate
+                self._on_command()  # what arrived while away, before the cycles it may target
                 now = time.monotonic()
+                self.rx.refresh(now)
                 self.stats.wakeups += 1
                 truth = self.truth
                 while truth is not None and next_truth <= now:
@@ -286,6 +305,7 @@ class EmulatorShell:
                         "duplicated": v["duplicated"], "reordered": v["reordered"],
                         "sync_sent": self.stats.sync_sent, "send_errors": self.stats.send_errors}
         s["commands_received"] = self.stats.commands_received
+        s["commands_kernel_stamped"] = self.rx.kernel_stamps
         s["wall_time"] = wall
         s["real_time_factor"] = sim / wall if wall > 0 else None
         s["cpu_fraction"] = cpu / wall if wall > 0 else None

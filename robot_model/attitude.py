@@ -6,6 +6,8 @@ MRPs are e = q_vec / (1 + q_w) (|e| <= 1 on the principal set, e = tan(angle/4) 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _EPS = 1e-12
@@ -183,6 +185,21 @@ def euler_xyz_to_quat(angles: np.ndarray) -> np.ndarray:
     qy = np.stack((c[..., 1], z, s[..., 1], z), -1)
     qz = np.stack((c[..., 2], z, z, s[..., 2]), -1)
     return quat_canonical(quat_mul(quat_mul(qx, qy), qz))
+
+
+def euler_xyz_to_quat1(a: float, b: float, c: float) -> tuple[float, float, float, float]:
+    """`euler_xyz_to_quat` of one set of angles (rad) in scalar arithmetic: (w, x, y, z)."""
+    ca, sa = math.cos(0.5 * a), math.sin(0.5 * a)
+    cb, sb = math.cos(0.5 * b), math.sin(0.5 * b)
+    cc, sc = math.cos(0.5 * c), math.sin(0.5 * c)
+    w0, x0, y0, z0 = ca * cb, sa * cb, ca * sb, sa * sb  # Rx(a) Ry(b)
+    w = w0 * cc - z0 * sc
+    x = x0 * cc + y0 * sc
+    y = y0 * cc - x0 * sc
+    z = w0 * sc + z0 * cc
+    if w < 0.0:
+        return (-w, -x, -y, -z)
+    return (w, x, y, z)
 
 
 def quat_to_euler_xyz(q: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ from robot_model.attitude import (
     body_deviation_angle,
     body_z,
     euler_xyz_to_quat,
+    euler_xyz_to_quat1,
     euler_xyz_to_rotmat,
     mrp_error,
     mrp_shadow,
@@ -194,6 +195,14 @@ def test_euler_xyz_quat_matches_rotmat(rng: np.random.Generator) -> None:
     assert np.all(q[:, 0] >= 0)
     np.testing.assert_allclose(quat_to_rotmat(q), euler_xyz_to_rotmat(ang), atol=1e-14)
     np.testing.assert_allclose(q, rotmat_to_quat(euler_xyz_to_rotmat(ang)), atol=1e-12)
+
+
+def test_scalar_euler_xyz_quat_matches_the_vectorized(rng: np.random.Generator) -> None:
+    ang = np.vstack([rng.uniform(-np.pi, np.pi, (500, 3)),
+                     [[0.0, 0.0, 0.0], [np.pi, 0.0, 0.0], [0.0, np.pi, np.pi]]])
+    q = np.array([euler_xyz_to_quat1(*map(float, a)) for a in ang])
+    assert np.all(q[:, 0] >= 0)
+    np.testing.assert_allclose(q, euler_xyz_to_quat(ang), atol=1e-15)
 
 
 def test_euler_xyz_is_intrinsic_x_then_y_then_z(rng: np.random.Generator) -> None:

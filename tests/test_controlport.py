@@ -274,3 +274,27 @@ def test_explicit_bind_allows_other_interface(tmp_path: Path) -> None:
     c = ControlConfig.load(write_config(
         tmp_path, 'secret = "0123456789abcdef0123"\nbind = "0.0.0.0:53000"', "10.0.0.5:53000"))
     assert c.bind == ("0.0.0.0", 53000) and c.address == ("10.0.0.5", 53000)
+
+
+def test_server_reads_in_slack_within_its_limits() -> None:
+    """`ControlServer.read`: at most max_per_read datagrams, none after the first once the
+    clock has passed `until`; the rest wait in the socket (or are dropped by the kernel)."""
+    import time
+
+    port = ControlPort(cfg(), FakeCore(), lambda d, a: None)
+    now = [5.0]
+    server = ControlServer(port, clock=lambda: now[0], max_per_read=16)
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        addr = server.sock.getsockname()
+        for _ in range(30):
+            client.sendto(b"garbage", addr)
+        time.sleep(0.05)  # loopback delivery
+        assert server.read() == 16  # no limit in time: max_per_read
+        assert server.read(until=4.0) == 1  # past `until`: one datagram, progress only
+        assert server.read(until=6.0) == 13  # before it: the rest
+        assert server.read() == 0
+        assert port.stats.received == 30
+    finally:
+        client.close()
+        server.close()
