@@ -484,7 +484,7 @@ class FlightCore:
                             f"no mocap for {1000 * age:.0f} ms: blind descent")
             return
         self._mocap_lost_at = None
-        if est.healthy and self._crashed(est, now):
+        if self._crashed(now):
             self._event(Event.CRASH, est, now, "robot tipped over on the floor")
             return
         if est.healthy:
@@ -509,11 +509,19 @@ class FlightCore:
             elif inside:
                 self._outside_fence = False
 
-    def _crashed(self, est: Estimate, now: float) -> bool:
-        """Low and tilted beyond crash_tilt for crash_hold: lying on its side or back."""
-        q = est.q
+    def _crashed(self, now: float) -> bool:
+        """Low and tilted beyond crash_tilt for crash_hold: lying on its side or back.
+
+        Judged on the newest mocap pose (fresh: the mocap watchdog runs first), not on the
+        estimate: the filter's model has no ground torques, so a robot lying on its side
+        while driven is the one case where its attitude is wrong (seen: the estimate's tilt
+        jumping between 6 and 168 deg for a robot at 61 deg)."""
+        s = self.mocap.last_sample
+        if s is None:
+            return False
+        q = s.q
         r33 = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
-        if float(est.p[2]) < self.cfg.crash_height and r33 < self._cos_crash:
+        if float(s.p[2]) < self.cfg.crash_height and r33 < self._cos_crash:
             if self._crash_since is None:
                 self._crash_since = now
             return now - self._crash_since >= self.cfg.crash_hold

@@ -58,6 +58,7 @@ class Rig:
         self.sync = True
         self.outputs: list[Any] = []
         self.rng = np.random.default_rng(11)
+        self.roll = 0.0  # rad, the Vicon attitude about x (0: upright)
 
     @property
     def now(self) -> float:
@@ -70,7 +71,7 @@ class Rig:
             while (t_in := self.frame * 0.0025 - 17.5) <= now:  # frame 7000 arrives at t = 0
                 if self.mocap:
                     mm = 1000.0 * self.p + 0.2 * self.rng.standard_normal(3)
-                    rot = 1e-3 * self.rng.standard_normal(3)
+                    rot = 1e-3 * self.rng.standard_normal(3) + (self.roll, 0.0, 0.0)
                     obj = ViconObject("robot", (mm[0], mm[1], mm[2]),
                                       (rot[0], rot[1], rot[2]))
                     self.core.on_mocap(encode_vicon(ViconPacket(self.frame, (obj,))), t_in)
@@ -342,6 +343,22 @@ def _flight(steps: list[Step], duration: float, core: FlightCore | None = None,
 def _ev(res: LockstepResult) -> list[tuple[float, str, str, str]]:
     return [(float(e["t"]), str(e["event"]), str(e["to"]), str(e["why"]))
             for e in res.core.events]
+
+
+def test_tipped_over_on_the_floor_while_driven_is_killed_by_the_mocap_pose(rig: Rig) -> None:
+    """A robot lying on its side while the drive is on (a takeoff gone wrong): judged on the
+    measured pose, whatever the estimate makes of a driven robot held by the floor."""
+    assert rig.req("arm")[0] and rig.req("takeoff")[0]
+    rig.run(0.05)
+    assert rig.mode() == "TAKEOFF"
+    rig.roll = math.radians(70.0)  # on its side, on the floor
+    t_tip = rig.now
+    rig.run(0.2)
+    assert rig.mode() == "KILLED"
+    ev = [e for e in rig.core.events if e["event"] == "crash"]
+    assert ev and ev[0]["why"] == "robot tipped over on the floor"
+    # crash_hold (50 ms) after the first tilted pose, which the filter lag delays by 3 ms
+    assert 0.05 <= ev[0]["t"] - t_tip <= 0.06
 
 
 def test_mocap_timeout_recovery_blind_descent_then_kill() -> None:
