@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.install-stamp
 
-.PHONY: install demo test test-fast lint policies references bench clean
+.PHONY: install demo test test-fast test-realtime lint policies references bench clean
 
 install: $(STAMP)
 
@@ -23,6 +23,12 @@ test: install
 
 test-fast: install
 	$(PY) -m pytest -q -m "not integration and not slow"
+
+# The fault flights of the real processes on loopback (tests/test_faults_realtime.py): judged
+# on flight quality and timing, so run them on a quiet host (no other load, no hypervisor
+# steal); `make test` flies the same faults in lockstep (tests/test_faults_lockstep.py).
+test-realtime: install
+	$(PY) -m pytest -q -m realtime
 
 lint: install
 	$(VENV)/bin/ruff check .

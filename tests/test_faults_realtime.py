@@ -1,5 +1,11 @@
 """Faults against the real processes on loopback: each fault of docs/operations.md, flown.
 
+These flights are judged on flight quality and timing, which a shared host under load cannot
+give: all but the last (the server killed mid-flight, whose flight log must read back) are
+marked `realtime` and left out of `make test`; `make test-realtime` runs them (on a quiet
+host). `make test` flies the same faults in lockstep (tests/test_faults_lockstep.py), which
+judges the mode logic, estimator, frame clock and phase lock on a virtual clock.
+
 One flight server runs for the whole module (bench/soak.py's `Session`); the plant emulator
 is restarted per case (a fresh robot resting at the start point, its own truth log and
 summary) and faults are injected through its control socket during a saccade (at 2.1 s
@@ -213,6 +219,7 @@ def dac_counters(rig: Session) -> dict[str, int]:
 # --------------------------------------------------------------------------- the clean flight
 
 
+@pytest.mark.realtime
 def test_clean_saccade_reference(clean: dict[str, Any]) -> None:
     assert clean["modes"] == ["TRACKING", "LANDED"], clean["modes"]
     assert clean["metrics"]["success"], clean["metrics"]
@@ -239,6 +246,7 @@ BENIGN: dict[str, list[dict[str, Any]]] = {
 }
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("case", sorted(BENIGN))
 def test_mocap_fault_is_coasted(rig: Session, clean: dict[str, Any], case: str) -> None:
     """Short mocap faults: the UKF coasts, no mode change, the flight keeps its accuracy."""
@@ -277,6 +285,7 @@ def test_mocap_fault_is_coasted(rig: Session, clean: dict[str, Any], case: str) 
 # --------------------------------------------------------------------------- mocap: watchdogs
 
 
+@pytest.mark.realtime
 def test_mocap_outage_500ms_recovery_then_lands_or_is_killed(rig: Session) -> None:
     """500 ms without poses in the fastest part of the saccade: RECOVERY at 100 ms on the
     coasting estimate, blind descent from 500 ms; the poses come back and the fallback
@@ -303,6 +312,7 @@ def test_mocap_outage_500ms_recovery_then_lands_or_is_killed(rig: Session) -> No
     check_log_complete(log)
 
 
+@pytest.mark.realtime
 def test_mocap_lost_for_good_ends_killed_and_undriven(rig: Session) -> None:
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     fl = rig.fly("saccade", at_start=inject(
@@ -327,6 +337,7 @@ def test_mocap_lost_for_good_ends_killed_and_undriven(rig: Session) -> None:
 # --------------------------------------------------------------------------- DAC
 
 
+@pytest.mark.realtime
 def test_dac_sync_lost_kills_with_zero_amplitudes(rig: Session) -> None:
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     fl = rig.fly("saccade", at_start=inject(
@@ -346,6 +357,7 @@ def test_dac_sync_lost_kills_with_zero_amplitudes(rig: Session) -> None:
     check_log_complete(log)
 
 
+@pytest.mark.realtime
 def test_dac_drift_100ppm_phase_lock_holds(rig: Session) -> None:
     rig.restart_emulator("dac_drift_100ppm", max_log_s=MAX_LOG_S)
     time.sleep(1.0)  # a full fit window on the drifting clock
@@ -381,6 +393,7 @@ def test_dac_drift_100ppm_phase_lock_holds(rig: Session) -> None:
     landed_upright(r)
 
 
+@pytest.mark.realtime
 def test_emulator_restart_in_place_mid_flight_lands(rig: Session) -> None:
     """SIGHUP: the DAC restarts (new epoch, cycle count from 0) while flying: the phase lock
     detects it and relocks, and the core hands over to the fallback, which lands."""
@@ -405,6 +418,7 @@ def test_emulator_restart_in_place_mid_flight_lands(rig: Session) -> None:
     check_log_complete(r["log"])
 
 
+@pytest.mark.realtime
 def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) -> None:
     """The emulator process dies mid-flight and is started again from its truth log: the
     server declares the DAC lost (KILLED) and, once the new DAC is back and relocked, keeps
@@ -447,6 +461,7 @@ def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) ->
 # --------------------------------------------------------------------------- control port
 
 
+@pytest.mark.realtime
 def test_control_port_flood_keeps_schedule_and_accuracy(rig: Session,
                                                        clean: dict[str, Any]) -> None:
     def flooded_flight() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any], Flight,
@@ -488,6 +503,7 @@ def _inverted_time(ref: Any) -> float:
     return float(ref.t[int(np.argmin(b3z))])
 
 
+@pytest.mark.realtime
 def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
     """The jerk of fault_flip_impulse while inverted; the baseline (no tube check)."""
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
@@ -501,9 +517,11 @@ def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
     check_log_complete(r["log"])
 
 
+@pytest.mark.realtime
 @pytest.mark.skipif(not (ROOT / "policies" / "flip.npz").exists(),
                     reason="policies/flip.npz not trained yet (rtmpc train flip): the nn "
                            "flip with the tube monitor needs it")
+@pytest.mark.realtime
 def test_flip_impulse_nn_tube_exit_falls_back_and_lands(rig: Session) -> None:
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     t_inv = _inverted_time(FLIP)

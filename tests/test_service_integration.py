@@ -221,6 +221,7 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     assert t_stop > t_land
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(120)
 def test_mocap_outage_then_dac_sync_lost(tmp_path: Path) -> None:
     """Mocap silent 300 ms while hovering -> RECOVERY, then (pose back, upright) LANDING and
