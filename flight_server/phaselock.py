@@ -8,6 +8,14 @@ recent syncs, with outliers (arrival jitter, e.g. a sync queued behind other tra
 rejected by a median-absolute-deviation gate and the fit repeated without them; a sync far
 off the current line is gated before it enters the window.
 
+While the window spans fewer than `slope_min_syncs` cycles the period is not fitted but held
+(nominal, or the period of the lock before): over 16 cycles (48 ms) an arrival jitter of
+0.5 ms makes the fitted slope uncertain by ~1 %, where any DAC crystal is within ~100 ppm of
+nominal (20 us over 64 cycles). So the lock is quick and sound under a jittery sync path.
+When the DAC's clock steps (or a burst of delayed syncs ends the lock), the lock is re-seeded
+from the syncs that left the line, keeping the period: commands go on at once. Only a DAC
+restart (its cycle count going back) starts over from nothing.
+
 The amplitudes for cycle k must leave the host `lead` seconds before t_k, where
 lead = transit (sync path + command path) + margin. `due(now, tick_period)` returns k at
 the last tick before t_k - lead, so the command carries the newest amplitudes, and returns
@@ -46,7 +54,10 @@ class PhaseLockConfig:
     newest is out of order (ignored); further back, the DAC restarted. lost_timeout: no
     sync for this long -> lost. max_drift_ppm: a fitted period further than this from
     nominal is refused (a burst of syncs released together after a stall of the sender
-    must not pass for a fast clock).
+    must not pass for a fast clock). slope_min_syncs: below this many syncs in the window
+    only the offset is fitted, the period held. period_prior_ppm: the spread of DAC clock
+    rates the fitted period is weighed against (a crystal's tolerance; the fitted period is
+    pulled toward nominal as far as the window's own uncertainty exceeds it).
     """
 
     nominal_period: float = 1.0 / 330.0
@@ -62,6 +73,8 @@ class PhaseLockConfig:
     max_drift_ppm: float = 2000.0
     lost_timeout: float = 0.05
     stats_window: int = 4096
+    slope_min_syncs: int = 64
+    period_prior_ppm: float = 200.0
     fit_every: int = 8  # once locked, refit every this many syncs (a fit costs 70-300 us;
     # the fitted slope carries a drift between fits, so 24 ms between them loses nothing)
 
@@ -74,7 +87,8 @@ class PhaseLockConfig:
         """From [server.phaselock]; flap_frequency from the actuator config (Hz)."""
         s.unknown_keys(["window", "min_syncs", "transit_us", "margin_us", "reject_sigmas",
                         "reject_floor_us", "gate_us", "relock_after", "max_reorder",
-                        "max_drift_ppm", "lost_timeout_ms"])
+                        "max_drift_ppm", "lost_timeout_ms", "slope_min_syncs",
+                        "period_prior_ppm"])
         return cls(
             nominal_period=1.0 / flap_frequency,
             window=s.int("window", 256, lo=8, hi=4096),
@@ -88,6 +102,8 @@ class PhaseLockConfig:
             max_reorder=s.int("max_reorder", 8, lo=0),
             max_drift_ppm=s.float("max_drift_ppm", 2000.0, lo=1.0, hi=1e5),
             lost_timeout=s.float("lost_timeout_ms", 50.0, lo=1.0) * 1e-3,
+            slope_min_syncs=s.int("slope_min_syncs", 64, lo=3, hi=4096),
+            period_prior_ppm=s.float("period_prior_ppm", 200.0, lo=1.0, hi=1e5),
         )
 
 
@@ -118,6 +134,18 @@ def robust_line(k: np.ndarray, t: np.ndarray, reject_sigmas: float, reject_floor
             break
         mask = new
     return a, b, mask
+
+
+def robust_offset(k: np.ndarray, t: np.ndarray, period: float, reject_sigmas: float,
+                  reject_floor: float) -> tuple[float, np.ndarray]:
+    """Offset a of t = a + period k with the period given: the median of t - period k, with
+    the MAD outlier gate of `robust_line` and the mean of the inliers. k, t: (n,) arrays.
+    Returns (a, inlier mask)."""
+    r = t - period * k
+    med = float(np.median(r))
+    mad = float(np.median(np.abs(r - med)))
+    mask = np.abs(r - med) <= max(reject_sigmas * MAD_TO_SIGMA * mad, reject_floor)
+    return float(np.mean(r[mask])), mask
 
 
 class PhaseLock:
@@ -154,26 +182,46 @@ class PhaseLock:
         self._dac_carry: dict[str, int] = {}
 
     def _restart(self) -> None:
+        """Start over from nothing: the DAC restarted (new cycle count, counters from 0)."""
         self._n = 0
         self._i = 0
         self._a = 0.0  # host time of cycle _kref (s)
         self._b = self.cfg.nominal_period  # period (s)
         self._kref = 0
         self._fitted = False
+        self._seeded = False
         self._since_fit = 0
         self._last_cycle = -1
         self._last_arrival: float | None = None
         self._last_sent = -1
         self._dac_carry = self.dac_counters()  # carry + this lock's deltas
         self._dac_base = None
-        self._bad: list[float] = []
+        self._bad: list[tuple[int, float]] = []  # (cycle, arrival) of syncs gated in a row
         self._gated_run = 0
         self._refused_run = 0
 
+    def _reseed(self, syncs: list[tuple[int, float]]) -> None:
+        """Same DAC, new offset: the window restarts from `syncs` (cycle, arrival), the
+        period is kept, the offset fitted on them; locked again at once."""
+        self.relocks += 1
+        self._n = 0
+        self._i = 0
+        for k, t in syncs:
+            self._k[self._i] = k
+            self._t[self._i] = t
+            self._i += 1
+            self._n += 1
+        self._bad = []
+        self._gated_run = 0
+        self._refused_run = 0
+        self._seeded = True
+        self._fit()
+
     @property
     def locked(self) -> bool:
-        """Enough syncs in the window for `due` to schedule commands."""
-        return self._fitted and self._n >= self.cfg.min_syncs
+        """Enough syncs in the window for `due` to schedule commands (after a re-seed, the
+        syncs that agreed on the new offset)."""
+        return self._fitted and (self._seeded or self._n >= self.cfg.min_syncs)
 
     @property
     def period(self) -> float:
@@ -213,16 +261,15 @@ class PhaseLock:
             err = t_arrival - self.cycle_time(k)
             if abs(err) > self.cfg.gate:
                 self.gated += 1
-                self._bad.append(err)
+                self._last_cycle = k
+                self._bad.append((k, t_arrival))
                 self._gated_run += 1
                 if len(self._bad) > self.cfg.relock_after:
                     del self._bad[0]
                 if (len(self._bad) >= self.cfg.relock_after and self._is_step()) \
                         or self._gated_run >= 4 * self.cfg.relock_after:
-                    self.relocks += 1
-                    self._restart()
-                else:
-                    return
+                    self._reseed(self._bad)
+                return
             else:
                 self._bad.clear()
                 self._gated_run = 0
@@ -237,22 +284,37 @@ class PhaseLock:
         self._i = (self._i + 1) % self.cfg.window
         self._n = min(self._n + 1, self.cfg.window)
         self._since_fit += 1
-        if self._n >= 3 and (not self.locked or self._since_fit >= self.cfg.fit_every):
+        if self._n >= 3 and (not self.locked or self._n < self.cfg.slope_min_syncs
+                             or self._since_fit >= self.cfg.fit_every):
             self._since_fit = 0
             self._fit()
 
     def _is_step(self) -> bool:
         """The last gated syncs agree on one new offset (a clock step), rather than
         drifting through the gate as a burst of delayed syncs does."""
-        bad = self._bad
-        return max(bad) - min(bad) <= self.cfg.gate / 2
+        errs = [t - self.cycle_time(k) for k, t in self._bad]
+        return max(errs) - min(errs) <= self.cfg.gate / 2
 
     def _fit(self) -> None:
         n = self._n
         k = self._k[:n] if n < self.cfg.window else self._k
         t = self._t[:n] if n < self.cfg.window else self._t
-        kref = int(self._last_cycle)
+        kref = int(self._k[(self._i - 1) % self.cfg.window])
         tref = float(self._t[(self._i - 1) % self.cfg.window])
+        if n < self.cfg.slope_min_syncs:  # too short a span for a slope: offset only
+            # syncs released together by a stalled sender are no clock: their arrivals are
+            # far closer together than their cycles (the window is in arrival order here)
+            step = float(np.median(np.diff(t) / np.maximum(np.diff(k), 1)))
+            if abs(step / self._b - 1.0) > 0.5:
+                self.refused_fits += 1
+                return
+            a, mask = robust_offset((k - kref).astype(float), t - tref, self._b,
+                                    self.cfg.reject_sigmas, self.cfg.reject_floor)
+            self.window_outliers = int(n - mask.sum())
+            self._kref = kref
+            self._a = tref + a
+            self._fitted = True
+            return
         a, b, mask = robust_line((k - kref).astype(float), t - tref,
                                  self.cfg.reject_sigmas, self.cfg.reject_floor)
         self.window_outliers = int(n - mask.sum())
@@ -262,15 +324,33 @@ class PhaseLock:
             self._refused_run += 1
             if not self._fitted:
                 self._b = nominal
-            if self._refused_run >= self.cfg.window // 2:  # the window is polluted: start over
-                self.relocks += 1
-                self._restart()
+            if self._refused_run >= self.cfg.window // 2:  # the window is polluted: re-seed
+                last = [(int(self._k[(self._i - 1 - j) % self.cfg.window]),
+                         float(self._t[(self._i - 1 - j) % self.cfg.window]))
+                        for j in range(min(n, self.cfg.relock_after))][::-1]
+                self._reseed(last)
             return
         self._refused_run = 0
+        # shrink the fitted period toward nominal by their variances: under a jittery sync
+        # path the slope of one window is uncertain by more than any crystal's error, and
+        # that error, carried from the window's middle to its newest end, biases the
+        # predicted cycle start by up to half the window times it
+        kk = (k - kref).astype(float)[mask]
+        tt = (t - tref)[mask]
+        dk = kk - kk.mean()
+        sxx = float(dk @ dk)
+        sigma = float(np.std(tt - (a + b * kk)))
+        prior = self.cfg.period_prior_ppm * 1e-6 * nominal
+        if sxx > 0.0 and sigma > 0.0:
+            w_fit = sxx / sigma ** 2
+            w_prior = 1.0 / prior ** 2
+            b = (w_fit * b + w_prior * nominal) / (w_fit + w_prior)
+            a = float(np.mean(tt - b * kk))
         self._kref = kref
         self._a = tref + a
         self._b = b
         self._fitted = True
+        self._seeded = False
 
     # -- output --------------------------------------------------------------------------
     def next_cycle(self, now: float) -> int | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -236,3 +237,63 @@ def test_burst_before_lock_does_not_fake_a_fast_clock() -> None:
         pl.on_sync(DacSync(cycle=i, dac_time=0.0), 1.0 + i * NOMINAL)
     assert pl.locked
     assert abs(pl.period - NOMINAL) < 1e-9
+
+
+def loaded_stream(rng: np.random.Generator, seconds: float,
+                  t0: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
+    """(cycle start, arrival) of the syncs of a loaded sender, as the plant emulator's on a
+    busy 2-core host: a lateness that is lognormal about a level which moves every 1-3 s
+    between 0.15 and 1.2 ms, and stalls (2 per s, 5-40 ms) whose syncs arrive together at
+    their end, in order (one socket)."""
+    n = int(seconds / NOMINAL)
+    true = t0 + NOMINAL * np.arange(n)
+    level = np.empty(n)
+    i, cur = 0, 0.3e-3
+    while i < n:
+        m = int(rng.uniform(1.0, 3.0) / NOMINAL)
+        level[i:i + m] = cur
+        i += m
+        cur = rng.uniform(0.15e-3, 1.2e-3)
+    arr = true + np.minimum(level * rng.lognormal(0.0, 0.6, n), 8e-3)
+    t = t0
+    while t < true[-1]:
+        t += rng.exponential(0.5)
+        d = rng.uniform(5e-3, 40e-3)
+        w = (arr >= t) & (arr < t + d)
+        arr[w] = t + d + 20e-6 * np.arange(int(w.sum()))
+    return true, np.maximum.accumulate(arr)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 5])
+def test_loaded_sync_path_never_stops_the_commands(seed: int) -> None:
+    """A jittery, stalling sync path (the emulator on a loaded host): the lock re-seeds
+    instead of starting over, so a command goes out on every 1 ms tick once locked, except
+    while the sync path itself is silent for the lost timeout. (Restarting the lock took
+    16 syncs, 48 ms without commands, and tripped the DAC's 50 ms watchdog mid-flight.)"""
+    rng = np.random.default_rng(seed)
+    true, arr = loaded_stream(rng, 20.0)
+    cfg = PhaseLockConfig()
+    pl = PhaseLock(cfg)
+    j, now = 0, float(true[0])
+    sends: list[float] = []
+    silent: list[float] = []
+    while now < true[-1]:
+        while j < len(arr) and arr[j] <= now:
+            pl.on_sync(DacSync(cycle=j + 10, dac_time=0.0), float(arr[j]))
+            j += 1
+        if pl.next_cycle(now) is not None:
+            sends.append(now)
+        elif sends and pl.lost(now):
+            silent.append(now)
+        now += 1e-3
+    s = np.array(sends)
+    gaps = np.diff(s)
+    long_gaps = [(a, b) for a, b in itertools.pairwise(s) if b - a > 2.5e-3]
+    # every gap of more than 2 ticks lies in a stretch where the sync path was silent
+    silent_arr = np.array(silent)
+    for a, b in long_gaps:
+        assert np.any((silent_arr > a) & (silent_arr < b)), (a, b, b - a)
+    assert s[0] - true[0] < 0.06  # locked after 16 syncs
+    assert pl.relocks >= 1  # the level moves: re-seeds happened
+    assert float(np.max(gaps[(s[1:] - true[0]) > 0.1] if gaps.size else 0.0)) < 0.1
+    assert abs(pl.drift_ppm) < 1000.0
