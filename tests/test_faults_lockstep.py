@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time
 
 from plant_emulator.core import PlantCore
 from plant_emulator.faults import Fault, fault_from_dict
@@ -27,7 +28,6 @@ from rtmpc.lockstep import LockstepResult, Step, make_pair, run_lockstep
 
 ROOT = Path(__file__).resolve().parent.parent
 T_FLY = 1.0  # s: the fly request (armed at 0.5 s)
-T_FAULT = 2.1  # s after `fly`: inside the saccade's maneuver segment
 SACCADE = load_reference(ROOT / "references" / "saccade.npz")
 FLIP = load_reference(ROOT / "references" / "flip.npz")
 SEED = 3
@@ -149,21 +149,6 @@ def test_clean_saccade(clean: Flown) -> None:
 
 # --------------------------------------------------------------------------- mocap: coasted
 
-BENIGN: dict[str, list[dict[str, Any]]] = {
-    "outage_50ms": [{"kind": "mocap_outage", "at": T_FAULT, "duration": 0.05}],
-    "loss_bursts": [{"kind": "mocap_loss", "at": T_FAULT - 0.6 + 0.5 * i, "duration": 0.2,
-                     "probability": 0.6} for i in range(3)],
-    "delay_spike_20ms": [{"kind": "mocap_delay", "at": T_FAULT, "duration": 0.02,
-                          "delay": 0.02}],
-    "storm": [{"kind": "mocap_duplicate", "at": T_FAULT - 0.5, "duration": 1.0,
-               "probability": 1.0, "count": 2, "delay": 0.0002},
-              {"kind": "mocap_reorder", "at": T_FAULT - 0.5, "duration": 1.0,
-               "probability": 0.3, "delay": 0.004},
-              {"kind": "second_body", "at": T_FAULT - 0.5, "duration": 1.0,
-               "body_name": "robot_spare", "body_position": [0.3, -0.3, 0.0]}],
-}
-
-
 @pytest.mark.parametrize("case", sorted(BENIGN))
 def test_mocap_fault_is_coasted(clean: Flown, case: str) -> None:
     """Short mocap faults: the UKF coasts, no mode change, the flight keeps its accuracy
@@ -264,19 +249,11 @@ def test_emulator_restart_in_place_mid_flight_relocks_and_lands() -> None:
 
 # --------------------------------------------------------------------------- flip
 
-IMPULSE = {"kind": "impulse", "duration": 0.04, "force": [0.004, 0.0, 0.0],
-           "torque": [2.0e-5, 0.0, 0.0]}
-
-
-def _inverted_time(ref: Any) -> float:
-    q = ref.x[:, 6:10]
-    b3z = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
-    return float(ref.t[int(np.argmin(b3z))])
 
 
 def test_flip_impulse_baseline_lands_upright() -> None:
     """The jerk of fault_flip_impulse while inverted; the baseline (no tube check)."""
-    t_inv = _inverted_time(FLIP)
+    t_inv = inverted_time(FLIP)
     f = Flown([{**IMPULSE, "at": t_inv - 0.02}], name="flip")
     assert f.modes[-1] == "LANDED", f.modes
     f.landed_upright()
@@ -287,7 +264,7 @@ def test_flip_impulse_baseline_lands_upright() -> None:
 def test_flip_impulse_nn_tube_exit_falls_back_and_lands() -> None:
     """The policy flies the flip inside its tube up to the impulse; the impulse throws the
     robot out of the tube, the fallback takes over and lands it upright."""
-    t_inv = _inverted_time(FLIP)
+    t_inv = inverted_time(FLIP)
     clean_nn = Flown([], name="flip", controller="nn")
     assert clean_nn.modes == ["TRACKING", "LANDED"], clean_nn.modes
     f = Flown([{**IMPULSE, "at": t_inv - 0.02}], name="flip", controller="nn", settle=8.0)

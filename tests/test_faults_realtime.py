@@ -34,6 +34,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
+from faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time  # noqa: E402
 from soak import Flight, Flood, Session, tick_continuity  # noqa: E402
 
 from plant_emulator.truth import read_truth  # noqa: E402
@@ -44,7 +45,6 @@ from rtmpc.metrics import flight_metrics  # noqa: E402
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 LENIENT = {("server.phaselock", "lost_timeout_ms"): 200.0}
-T_FAULT = 2.1  # s after `fly`: inside the saccade's maneuver segment
 SACCADE = load_reference(ROOT / "references" / "saccade.npz")
 FLIP = load_reference(ROOT / "references" / "flip.npz")
 MAX_LOG_S = 45.0  # a new server (and flight log) after this long: logs read back quickly
@@ -229,21 +229,6 @@ def test_clean_saccade_reference(clean: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------- mocap: coasted
-
-
-BENIGN: dict[str, list[dict[str, Any]]] = {
-    "outage_50ms": [{"kind": "mocap_outage", "at": T_FAULT, "duration": 0.05}],
-    "loss_bursts": [{"kind": "mocap_loss", "at": T_FAULT - 0.6 + 0.5 * i, "duration": 0.2,
-                     "probability": 0.6} for i in range(3)],
-    "delay_spike_20ms": [{"kind": "mocap_delay", "at": T_FAULT, "duration": 0.02,
-                          "delay": 0.02}],
-    "storm": [{"kind": "mocap_duplicate", "at": T_FAULT - 0.5, "duration": 1.0,
-               "probability": 1.0, "count": 2, "delay": 0.0002},
-              {"kind": "mocap_reorder", "at": T_FAULT - 0.5, "duration": 1.0,
-               "probability": 0.3, "delay": 0.004},
-              {"kind": "second_body", "at": T_FAULT - 0.5, "duration": 1.0,
-               "body_name": "robot_spare", "body_position": [0.3, -0.3, 0.0]}],
-}
 
 
 @pytest.mark.realtime
@@ -497,20 +482,14 @@ def test_control_port_flood_keeps_schedule_and_accuracy(rig: Session,
 # --------------------------------------------------------------------------- flip
 
 
-def _inverted_time(ref: Any) -> float:
-    q = ref.x[:, 6:10]
-    b3z = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
-    return float(ref.t[int(np.argmin(b3z))])
-
 
 @pytest.mark.realtime
 def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
     """The jerk of fault_flip_impulse while inverted; the baseline (no tube check)."""
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
-    t_inv = _inverted_time(FLIP)
+    t_inv = inverted_time(FLIP)
     fl = rig.fly("flip", duration=FLIP.duration, at_start=inject(
-        rig, {"kind": "impulse", "at": t_inv - 0.02, "duration": 0.04,
-              "force": [0.004, 0.0, 0.0], "torque": [2.0e-5, 0.0, 0.0]}))
+        rig, {**IMPULSE, "at": t_inv - 0.02}))
     r = evaluate(rig, fl, FLIP)
     assert fl.final_mode == "LANDED", r["modes"]
     landed_upright(r)
@@ -524,11 +503,10 @@ def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
 @pytest.mark.realtime
 def test_flip_impulse_nn_tube_exit_falls_back_and_lands(rig: Session) -> None:
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
-    t_inv = _inverted_time(FLIP)
+    t_inv = inverted_time(FLIP)
     c0 = rig.status()["counters"]
     fl = rig.fly("flip", controller="nn", duration=FLIP.duration, at_start=inject(
-        rig, {"kind": "impulse", "at": t_inv - 0.02, "duration": 0.04,
-              "force": [0.004, 0.0, 0.0], "torque": [2.0e-5, 0.0, 0.0]}))
+        rig, {**IMPULSE, "at": t_inv - 0.02}))
     c1 = rig.status()["counters"]
     r = evaluate(rig, fl, FLIP)
     assert c1["fallback_engaged"] > c0["fallback_engaged"]

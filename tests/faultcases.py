@@ -1,0 +1,36 @@
+"""Fault cases shared by the lockstep and the loopback fault flights (a saccade with the
+fault 2.1 s after `fly`, inside its maneuver segment 2.07-2.54 s; the flip's impulse)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+T_FAULT = 2.1  # s after `fly`: inside the saccade's maneuver segment
+
+BENIGN: dict[str, list[dict[str, Any]]] = {
+    "outage_50ms": [{"kind": "mocap_outage", "at": T_FAULT, "duration": 0.05}],
+    "loss_bursts": [{"kind": "mocap_loss", "at": T_FAULT - 0.6 + 0.5 * i, "duration": 0.2,
+                     "probability": 0.6} for i in range(3)],
+    "delay_spike_20ms": [{"kind": "mocap_delay", "at": T_FAULT, "duration": 0.02,
+                          "delay": 0.02}],
+    "storm": [{"kind": "mocap_duplicate", "at": T_FAULT - 0.5, "duration": 1.0,
+               "probability": 1.0, "count": 2, "delay": 0.0002},
+              {"kind": "mocap_reorder", "at": T_FAULT - 0.5, "duration": 1.0,
+               "probability": 0.3, "delay": 0.004},
+              {"kind": "second_body", "at": T_FAULT - 0.5, "duration": 1.0,
+               "body_name": "robot_spare", "body_position": [0.3, -0.3, 0.0]}],
+}
+"""Short mocap faults the UKF must coast through (docs/operations.md)."""
+
+IMPULSE: dict[str, Any] = {"kind": "impulse", "duration": 0.04, "force": [0.004, 0.0, 0.0],
+                           "torque": [2.0e-5, 0.0, 0.0]}
+"""The jerk of configs/scenarios/fault_flip_impulse.toml (its `at` set per flight)."""
+
+
+def inverted_time(ref: Any) -> float:
+    """Time (s) at which a reference's body z points most downward."""
+    q = ref.x[:, 6:10]
+    b3z = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+    return float(ref.t[int(np.argmin(b3z))])
