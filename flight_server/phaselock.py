@@ -58,6 +58,9 @@ class PhaseLockConfig:
     only the offset is fitted, the period held. period_prior_ppm: the spread of DAC clock
     rates the fitted period is weighed against (a crystal's tolerance; the fitted period is
     pulled toward nominal as far as the window's own uncertainty exceeds it).
+    offset_quantile: the line's offset is this quantile of the inlier residuals, not their
+    mean: a sync's delay only adds, and a command sent early is kept while one sent late is
+    lost, so the line follows the early edge of the arrivals.
     """
 
     nominal_period: float = 1.0 / 330.0
@@ -75,6 +78,7 @@ class PhaseLockConfig:
     stats_window: int = 4096
     slope_min_syncs: int = 64
     period_prior_ppm: float = 200.0
+    offset_quantile: float = 0.1
     fit_every: int = 8  # once locked, refit every this many syncs (a fit costs 70-300 us;
     # the fitted slope carries a drift between fits, so 24 ms between them loses nothing)
 
@@ -88,7 +92,7 @@ class PhaseLockConfig:
         s.unknown_keys(["window", "min_syncs", "transit_us", "margin_us", "reject_sigmas",
                         "reject_floor_us", "gate_us", "relock_after", "max_reorder",
                         "max_drift_ppm", "lost_timeout_ms", "slope_min_syncs",
-                        "period_prior_ppm"])
+                        "period_prior_ppm", "offset_quantile"])
         return cls(
             nominal_period=1.0 / flap_frequency,
             window=s.int("window", 256, lo=8, hi=4096),
@@ -104,6 +108,7 @@ class PhaseLockConfig:
             lost_timeout=s.float("lost_timeout_ms", 50.0, lo=1.0) * 1e-3,
             slope_min_syncs=s.int("slope_min_syncs", 64, lo=3, hi=4096),
             period_prior_ppm=s.float("period_prior_ppm", 200.0, lo=1.0, hi=1e5),
+            offset_quantile=s.float("offset_quantile", 0.1, lo=0.0, hi=0.5),
         )
 
 
@@ -137,15 +142,15 @@ def robust_line(k: np.ndarray, t: np.ndarray, reject_sigmas: float, reject_floor
 
 
 def robust_offset(k: np.ndarray, t: np.ndarray, period: float, reject_sigmas: float,
-                  reject_floor: float) -> tuple[float, np.ndarray]:
-    """Offset a of t = a + period k with the period given: the median of t - period k, with
-    the MAD outlier gate of `robust_line` and the mean of the inliers. k, t: (n,) arrays.
-    Returns (a, inlier mask)."""
+                  reject_floor: float, quantile: float) -> tuple[float, np.ndarray]:
+    """Offset a of t = a + period k with the period given: the MAD outlier gate of
+    `robust_line` about the median of t - period k, then the `quantile` of the inliers.
+    k, t: (n,) arrays. Returns (a, inlier mask)."""
     r = t - period * k
     med = float(np.median(r))
     mad = float(np.median(np.abs(r - med)))
     mask = np.abs(r - med) <= max(reject_sigmas * MAD_TO_SIGMA * mad, reject_floor)
-    return float(np.mean(r[mask])), mask
+    return float(np.quantile(r[mask], quantile)), mask
 
 
 class PhaseLock:
@@ -198,6 +203,7 @@ class PhaseLock:
         self._dac_base = None
         self._bad: list[tuple[int, float]] = []  # (cycle, arrival) of syncs gated in a row
         self._gated_run = 0
+        self._run_lo, self._run_hi = math.inf, -math.inf  # extremes of the gated run (s)
         self._refused_run = 0
 
     def _reseed(self, syncs: list[tuple[int, float]]) -> None:
@@ -213,8 +219,15 @@ class PhaseLock:
             self._n += 1
         self._bad = []
         self._gated_run = 0
+        self._run_lo, self._run_hi = math.inf, -math.inf
         self._refused_run = 0
         self._seeded = True
+        nominal = self.cfg.nominal_period
+        if abs(self._b / nominal - 1.0) > self.cfg.period_prior_ppm * 1e-6:
+            # a period beyond any crystal's tolerance came from a polluted window: held
+            # through the short windows that follow, it would walk the line off the
+            # arrivals and re-seed again and again
+            self._b = nominal
         self._fit()
 
     @property
@@ -266,13 +279,24 @@ class PhaseLock:
                 self._gated_run += 1
                 if len(self._bad) > self.cfg.relock_after:
                     del self._bad[0]
+                self._run_lo = min(self._run_lo, err)
+                self._run_hi = max(self._run_hi, err)
+                run, gate = self._gated_run, self.cfg.gate
+                # re-seed on a clock step ahead (relock_after agreeing early syncs), on a run
+                # of early syncs that do not agree, and after a whole window of gated syncs
+                # whatever they say. Not on a run of late ones: a sender or a host running
+                # behind delays the syncs, not the cycles (measured: re-seeding on 32 late
+                # syncs put the line late on the loaded emulator, and 15 % of its cycles
+                # went without a command in time)
                 if (len(self._bad) >= self.cfg.relock_after and self._is_step()) \
-                        or self._gated_run >= 4 * self.cfg.relock_after:
+                        or (run >= 4 * self.cfg.relock_after and self._run_hi < -gate) \
+                        or run >= self.cfg.window:
                     self._reseed(self._bad)
                 return
             else:
                 self._bad.clear()
                 self._gated_run = 0
+                self._run_lo, self._run_hi = math.inf, -math.inf
                 self.phase_err.add(abs(err))
         self._last_arrival = t_arrival
         self._last_cycle = k
@@ -290,10 +314,13 @@ class PhaseLock:
             self._fit()
 
     def _is_step(self) -> bool:
-        """The last gated syncs agree on one new offset (a clock step), rather than
-        drifting through the gate as a burst of delayed syncs does."""
+        """The last gated syncs came early and agree on one new offset (the DAC's clock
+        stepped ahead), rather than drifting through the gate as a burst of delayed syncs
+        does. Late syncs are no step: a command sent early is kept (up to the DAC's lead limit,
+        1 s on the emulator), one sent late is lost, and a late sync is most often a delayed
+        one."""
         errs = [t - self.cycle_time(k) for k, t in self._bad]
-        return max(errs) - min(errs) <= self.cfg.gate / 2
+        return max(errs) < 0.0 and max(errs) - min(errs) <= self.cfg.gate / 2
 
     def _fit(self) -> None:
         n = self._n
@@ -309,7 +336,8 @@ class PhaseLock:
                 self.refused_fits += 1
                 return
             a, mask = robust_offset((k - kref).astype(float), t - tref, self._b,
-                                    self.cfg.reject_sigmas, self.cfg.reject_floor)
+                                    self.cfg.reject_sigmas, self.cfg.reject_floor,
+                                    self.cfg.offset_quantile)
             self.window_outliers = int(n - mask.sum())
             self._kref = kref
             self._a = tref + a
@@ -345,7 +373,7 @@ class PhaseLock:
             w_fit = sxx / sigma ** 2
             w_prior = 1.0 / prior ** 2
             b = (w_fit * b + w_prior * nominal) / (w_fit + w_prior)
-            a = float(np.mean(tt - b * kk))
+        a = float(np.quantile(tt - b * kk, self.cfg.offset_quantile))
         self._kref = kref
         self._a = tref + a
         self._b = b

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-import math
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -50,9 +50,9 @@ def test_offset_and_drift_recovered(drift_ppm: float) -> None:
     # period within 20 ns per cycle (100 ppm is 303 ns per cycle)
     assert abs(pl.period - true_period) < 20e-9
     assert abs(pl.drift_ppm - drift_ppm) < 7.0
-    # predicted arrival of the next 20 cycles within a few microseconds of the truth,
-    # after removing the mean of the one-sided jitter (|N(0, s)| has mean s sqrt(2/pi))
-    bias = 10e-6 * math.sqrt(2 / math.pi)
+    # predicted arrival of the next 20 cycles within a few microseconds of the truth, the
+    # line on the early edge of the one-sided jitter: the offset_quantile of |N(0, s)|
+    bias = 10e-6 * NormalDist().inv_cdf((1.0 + PhaseLockConfig().offset_quantile) / 2.0)
     sync, _, true = items[-1]
     for j in range(1, 21):
         pred = pl.cycle_time(sync.cycle + j)
@@ -68,7 +68,7 @@ def test_jitter_outliers_rejected() -> None:
     feed(pl, items)
     period = NOMINAL / (1 + 80e-6)
     sync, _, true = items[-1]
-    bias = 5e-6 * math.sqrt(2 / math.pi)
+    bias = 5e-6 * NormalDist().inv_cdf((1.0 + cfg.offset_quantile) / 2.0)
     assert abs(pl.cycle_time(sync.cycle) - true - bias) < 4e-6
     assert abs(pl.period - period) < 20e-9
     # a plain least-squares fit of the same window is pulled by the outliers
@@ -184,17 +184,24 @@ def test_lost_and_dac_counters_and_restart() -> None:
     assert abs(pl.cycle_time(19) - (t + 19 * NOMINAL)) < 1e-6
 
 
-def test_clock_step_relocks() -> None:
+@pytest.mark.parametrize("step", [-1e-3, 1e-3])
+def test_clock_step_relocks(step: float) -> None:
+    """The phase jumps by 1 ms (the DAC's clock stepped). Ahead (syncs early: commands on
+    the old line would be late): re-seeded after relock_after agreeing syncs. Behind
+    (commands early, which the DAC keeps): only after a whole window of gated syncs, as a
+    delayed sender looks the same for a while. Commands go on throughout (no restart)."""
     cfg = PhaseLockConfig()
     pl = PhaseLock(cfg)
-    for i in range(40):
+    for i in range(80):
         pl.on_sync(DacSync(cycle=i, dac_time=0.0), 1.0 + i * NOMINAL)
-    # the phase jumps by 1 ms (e.g. DAC clock stepped): first gated, then relocked
-    for i in range(40, 80):
-        pl.on_sync(DacSync(cycle=i, dac_time=0.0), 1.0 + i * NOMINAL + 1e-3)
-    assert pl.gated == cfg.relock_after
+    n = 80 + cfg.window + 40
+    for i in range(80, n):
+        t = 1.0 + i * NOMINAL + step
+        pl.on_sync(DacSync(cycle=i, dac_time=0.0), t)
+        assert pl.next_cycle(t) is not None
+    assert pl.gated == (cfg.relock_after if step < 0 else cfg.window)
     assert pl.relocks == 1
-    assert abs(pl.cycle_time(79) - (1.0 + 79 * NOMINAL + 1e-3)) < 1e-6
+    assert abs(pl.cycle_time(n - 1) - (1.0 + (n - 1) * NOMINAL + step)) < 1e-6
 
 
 def test_status_fields() -> None:
@@ -294,6 +301,5 @@ def test_loaded_sync_path_never_stops_the_commands(seed: int) -> None:
     for a, b in long_gaps:
         assert np.any((silent_arr > a) & (silent_arr < b)), (a, b, b - a)
     assert s[0] - true[0] < 0.06  # locked after 16 syncs
-    assert pl.relocks >= 1  # the level moves: re-seeds happened
     assert float(np.max(gaps[(s[1:] - true[0]) > 0.1] if gaps.size else 0.0)) < 0.1
     assert abs(pl.drift_ppm) < 1000.0

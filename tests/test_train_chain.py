@@ -210,7 +210,7 @@ def test_command_line_overrides_name_the_budget() -> None:
 def test_train_all_is_what_make_policies_ships() -> None:
     import argparse
 
-    from rtmpc.commands.train import SWEEP_BC_EPOCHS, jobs, register
+    from rtmpc.commands.train import SHIPPED_OVERRIDES, SWEEP_BC_EPOCHS, jobs, register
     from rtmpc.trajectories import library_names
 
     parser = argparse.ArgumentParser()
@@ -219,7 +219,11 @@ def test_train_all_is_what_make_policies_ships() -> None:
     by = {(n, h): b for n, h, b in todo}
     assert len(by) == len(todo) == len(library_names()) + 4
     assert by[("saccade", 128)] is BUDGETS["full"]
-    assert all(by[(t, 128)] is BUDGETS["library"] for t in library_names() if t != "saccade")
+    assert all(by[(t, 128)] is BUDGETS["library"] for t in library_names()
+               if t not in ("saccade", *SHIPPED_OVERRIDES))
+    plus = by[("plus_shape", 128)]
+    assert plus.name == "library+i4" and plus.dagger_iterations == 4
+    assert plus.bc_epochs == BUDGETS["library"].bc_epochs
     for h in (8, 16, 32, 64):
         assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS
         assert by[("saccade", h)].name == f"full+e{SWEEP_BC_EPOCHS}"

@@ -65,8 +65,7 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
     if args.all:
         sweep = replace(BUDGETS["full"], bc_epochs=SWEEP_BC_EPOCHS,
                         name=f"full+e{SWEEP_BC_EPOCHS}")
-        out += [(t, 128, BUDGETS["full" if t == "saccade" else "library"])
-                for t in library_names()]
+        out += [(t, 128, library_budget(t)) for t in library_names()]
         out += [("saccade", h, sweep) for h in (8, 16, 32, 64)]
     first: dict[tuple[str, int], Any] = {}
     for name, hidden, budget in out:
@@ -76,6 +75,29 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
 
 OVERRIDES = (("bc_epochs", "e", 1), ("dagger_rollouts", "r", 1), ("dagger_iterations", "i", 0))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value)."""
+
+SHIPPED_OVERRIDES: dict[str, dict[str, int]] = {
+    # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
+    # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md)
+    "plus_shape": {"dagger_iterations": 4},
+}
+"""Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
+
+
+def library_budget(name: str) -> Any:
+    """The budget `make policies` trains library trajectory `name` with: the full budget for
+    the saccade, the library budget for the rest, with SHIPPED_OVERRIDES, named as the
+    command line would name them (e.g. `library+i4`)."""
+    from dataclasses import replace
+
+    from rtmpc.train import BUDGETS
+
+    b = BUDGETS["full" if name == "saccade" else "library"]
+    over = SHIPPED_OVERRIDES.get(name, {})
+    if not over:
+        return b
+    tags = [f"{tag}{over[field]}" for field, tag, _ in OVERRIDES if field in over]
+    return replace(b, **over, name="+".join([b.name, *tags]))
 
 
 def budget_of(args: argparse.Namespace) -> Any:
