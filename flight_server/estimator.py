@@ -990,7 +990,6 @@ class Ukf:
         v = float(np.linalg.norm(self.x[EV]))
         w = float(np.linalg.norm(self.x[EW]))
         r0 = self._r
-        bd0 = self._bd[N_ERR:, N_ERR:].copy()
         dp, da = (v * age) ** 2, ((w * age) / 4.0) ** 2  # attitude noise as in r_matrix
         r = r0 + np.diag([dp, dp, dp, da, da, da])
         self._r = r
@@ -1000,7 +999,7 @@ class Ukf:
             self._apply(m)
         finally:
             self._r = r0
-            self._bd[N_ERR:, N_ERR:] = bd0
+            self._bd[N_ERR:, N_ERR:] = 0.5 * r0
 
     def _inflate(self) -> None:
         """Widen the attitude, velocity, rate and tau_ext variances (the model lost the motion)."""

@@ -12,8 +12,8 @@ While the window spans fewer than `slope_min_syncs` cycles the period is not fit
 (nominal, or the period of the lock before): over 16 cycles (48 ms) an arrival jitter of
 0.5 ms makes the fitted slope uncertain by ~1 %, where any DAC crystal is within ~100 ppm of
 nominal (20 us over 64 cycles). So the lock is quick and sound under a jittery sync path.
-When the DAC's clock steps (or a burst of delayed syncs ends the lock), the lock is re-seeded
-from the syncs that left the line, keeping the period: commands go on at once. Only a DAC
+When the DAC's clock steps ahead (syncs early of the line), the lock is re-seeded from the
+syncs that left the line, keeping the period: commands go on at once. Only a DAC
 restart (its cycle count going back) starts over from nothing.
 
 The amplitudes for cycle k must leave the host `lead` seconds before t_k, where
@@ -203,7 +203,7 @@ class PhaseLock:
         self._dac_base = None
         self._bad: list[tuple[int, float]] = []  # (cycle, arrival) of syncs gated in a row
         self._gated_run = 0
-        self._run_lo, self._run_hi = math.inf, -math.inf  # extremes of the gated run (s)
+        self._run_hi = -math.inf  # latest arrival error of the gated run (s)
         self._refused_run = 0
 
     def _reseed(self, syncs: list[tuple[int, float]]) -> None:
@@ -219,7 +219,7 @@ class PhaseLock:
             self._n += 1
         self._bad = []
         self._gated_run = 0
-        self._run_lo, self._run_hi = math.inf, -math.inf
+        self._run_hi = -math.inf
         self._refused_run = 0
         self._seeded = True
         nominal = self.cfg.nominal_period
@@ -279,7 +279,6 @@ class PhaseLock:
                 self._gated_run += 1
                 if len(self._bad) > self.cfg.relock_after:
                     del self._bad[0]
-                self._run_lo = min(self._run_lo, err)
                 self._run_hi = max(self._run_hi, err)
                 run, gate = self._gated_run, self.cfg.gate
                 # re-seed on a clock step ahead (relock_after agreeing early syncs), on a run
@@ -296,7 +295,7 @@ class PhaseLock:
             else:
                 self._bad.clear()
                 self._gated_run = 0
-                self._run_lo, self._run_hi = math.inf, -math.inf
+                self._run_hi = -math.inf
                 self.phase_err.add(abs(err))
         self._last_arrival = t_arrival
         self._last_cycle = k
