@@ -61,7 +61,7 @@ EW = slice(9, 12)
 ET = slice(12, 15)
 
 COUNTER_KEYS = (
-    "queued", "accepted", "gated", "stale", "late", "duplicate", "out_of_order", "invalid",
+    "queued", "accepted", "gated", "stale", "duplicate", "out_of_order", "invalid",
     "implausible", "future", "queue_full", "init", "reinit_gated", "reinit_lost",
     "diverged", "coast_lost", "inflated",
 )
@@ -83,10 +83,8 @@ class UkfConfig:
     so a sudden unmodelled motion (a tether snag, a 1000 deg/s tumble) is followed instead
     of gated. max_consecutive_gated: re-initialize after that many. max_coast_s (s),
     warmup_updates, max_position_std (m): health. max_abs_position (m), quat_norm_tol,
-    max_future_s (s), max_queue: plausibility. late_pose_max_s (s): a pose whose stamp
-    the filter has already passed, by at most this, is applied at the filter's time with its
-    noise grown by the motion over its age (|v| age, |omega| age) instead of dropped.
-    ground_contact, ground_z (m), ground_margin (m): ground support in the model.
+    max_future_s (s), max_queue: plausibility. ground_contact, ground_z (m),
+    ground_margin (m): ground support in the model.
     """
 
     alpha: float = 1.0
@@ -120,7 +118,6 @@ class UkfConfig:
     quat_norm_tol: float = 1.0e-3
     max_future_s: float = 0.1
     max_queue: int = 32
-    late_pose_max_s: float = 0.05
     ground_contact: bool = True
     ground_z: float = 0.0
     ground_margin: float = 0.005
@@ -852,7 +849,7 @@ class Ukf:
             return self._reject("duplicate")
         if t_s < self._last_stamp:
             return self._reject("out_of_order")
-        if self.initialized and t_s <= self.t - self.cfg.late_pose_max_s:
+        if self.initialized and t_s <= self.t:
             return self._reject("stale")
         if t_s > self._last_now + self.cfg.max_future_s and math.isfinite(self._last_now):
             return self._reject("future")
@@ -893,11 +890,7 @@ class Ukf:
                 self._init_from(m)
                 continue
             if m.t <= self.t:
-                if self.t - m.t <= self.cfg.late_pose_max_s:
-                    self._apply_late(m)
-                    updated = True
-                else:
-                    self._reject("stale")
+                self._reject("stale")
                 continue
             if not self._advance(m.t):
                 self._init_from(m)
@@ -981,25 +974,6 @@ class Ukf:
         if not self._sane():
             self.counters["diverged"] += 1
             self.set_state(m.t, m.p, m.q, np.zeros(3), np.zeros(3), np.zeros(3))
-
-    def _apply_late(self, m: _Meas) -> None:
-        """A pose stamped `age` = self.t - m.t before the filter's time (a frame held back on
-        its way): applied now with the position noise grown by |v| age and the attitude
-        noise by |omega| age (what the robot moved since), counted `late`."""
-        age = self.t - m.t
-        v = float(np.linalg.norm(self.x[EV]))
-        w = float(np.linalg.norm(self.x[EW]))
-        r0 = self._r
-        dp, da = (v * age) ** 2, ((w * age) / 4.0) ** 2  # attitude noise as in r_matrix
-        r = r0 + np.diag([dp, dp, dp, da, da, da])
-        self._r = r
-        self._bd[N_ERR:, N_ERR:] = 0.5 * r
-        try:
-            self.counters["late"] += 1
-            self._apply(m)
-        finally:
-            self._r = r0
-            self._bd[N_ERR:, N_ERR:] = 0.5 * r0
 
     def _inflate(self) -> None:
         """Widen the attitude, velocity, rate and tau_ext variances (the model lost the motion)."""

@@ -519,44 +519,17 @@ def test_rejections_are_reasoned_and_counted() -> None:
 
 
 def test_stale_measurement_is_rejected() -> None:
-    """A pose handed over after the filter has passed its stamp by more than
-    late_pose_max_s is stale; a younger one is applied at the filter's time with its noise
-    grown by the motion over its age (counted late), not dropped."""
+    """A pose handed over after the filter has passed its stamp is stale: at once when the
+    filter is already there, or at the tick when a re-initialization moved it."""
     f = _started()
     f.step(np.zeros(3), 0.010)            # filter time 0.007
     q = np.array([1.0, 0, 0, 0])
     assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0102) is None
     assert f.add_measurement(np.array([2e-4, 0, 0]), q, 0.0099) == "out_of_order"
     f2 = _started()
-    f2.step(np.zeros(3), 0.100)           # coasting: filter time 0.097
-    old = 0.100 - CFG.late_pose_max_s - 1e-3
-    assert f2.add_measurement(np.array([1e-4, 0, 0]), q, old) == "stale"
+    f2.step(np.zeros(3), 0.010)
+    assert f2.add_measurement(np.array([1e-4, 0, 0]), q, 0.0095) == "stale"
     assert f2.counters["stale"] == 1
-    f3 = _started()
-    f3.step(np.zeros(3), 0.010)
-    r0 = f3._r.copy()
-    accepted = f3.counters["accepted"]
-    assert f3.add_measurement(np.array([1e-4, 0, 0]), q, 0.0095) is None  # 0.5 ms behind
-    f3.step(np.zeros(3), 0.011)
-    assert f3.counters["late"] == 1 and f3.counters["accepted"] == accepted + 1
-    assert np.array_equal(f3._r, r0)  # the grown noise was for that pose only
-
-
-def test_late_pose_noise_grows_with_the_motion_over_its_age() -> None:
-    """The same late pose moves a filter that believes the robot is still more than one
-    that believes it moves at 1 m/s (whose late pose is worth less)."""
-    q = np.array([1.0, 0, 0, 0])
-    moved = []
-    for v in (0.0, 1.0):
-        f = _started()
-        f.step(np.zeros(3), 0.040)        # filter time 0.037
-        f.x[EV] = np.array([0.0, v, 0.0])
-        p0 = f.x[EP].copy()
-        assert f.add_measurement(f.x[EP] + [5e-4, 0, 0], q, 0.020) is None  # 20 ms behind
-        f.step(np.zeros(3), 0.041)
-        assert f.counters["late"] == 1
-        moved.append(float(f.x[0] - p0[0]))  # toward the pose, along x
-    assert moved[0] > 2.0 * moved[1] > 0.0
 
 
 def test_queue_is_bounded() -> None:
