@@ -5,14 +5,19 @@ is piecewise constant (it changes only when the DAC latches a cycle, t_d later),
 is propagated with its exact transition matrix over each constant piece: no discretization
 error whatever the step. The transport delay is applied on the input side (the filter is
 linear and time-invariant, so delaying its input by t_d equals delaying its output).
+`LiftMaps` evaluates the modules' true voltage-to-lift maps once per DAC latch.
 """
 
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
+
+from robot_model.actuators import ActuatorBank
 
 
 def butterworth_transition(omega_c: float, dt: float) -> tuple[float, float, float, float]:
@@ -35,31 +40,70 @@ def butterworth_step(omega_c: float, t: np.ndarray) -> np.ndarray:
     return np.where(t > 0.0, 1.0 - np.exp(-a * t) * (np.cos(a * t) + np.sin(a * t)), 0.0)
 
 
+_CACHE_SIZE = 256  # transition matrices kept per filter bank
+
+
+class LiftMaps:
+    """`ActuatorBank.forces(np.minimum(volts, v_cap))` of one set of four voltages (V) in
+    float arithmetic: lift (N) of each module, the voltage clamped to [0, min(v_cap, v_max)]
+    (v_cap (4,) V, default none); a table map is interpolated as np.interp does it (the same
+    operations), so the results agree to the bit."""
+
+    def __init__(self, bank: ActuatorBank,
+                 v_cap: Sequence[float] | np.ndarray | None = None) -> None:
+        caps = [math.inf] * 4 if v_cap is None else [float(v) for v in v_cap]
+        self._maps = [(m.kind == "quadratic", float(m.v0), float(m.gain),
+                       min(c, float(m.v_max)), list(m.table[0]), list(m.table[1]))
+                      for m, c in zip(bank.maps, caps, strict=True)]
+
+    def forces(self, volts: Sequence[float]) -> list[float]:
+        out = []
+        for v_in, (quadratic, v0, gain, v_hi, vt, ft) in zip(volts, self._maps, strict=True):
+            v = min(max(0.0, float(v_in)), v_hi)
+            if quadratic:
+                s = max(v - v0, 0.0)
+                out.append(gain * s * s)
+                continue
+            j = bisect_right(vt, v) - 1
+            if j < 0:
+                out.append(0.0)
+            elif j >= len(vt) - 1 or vt[j] == v:
+                out.append(ft[j])
+            else:
+                out.append((ft[j + 1] - ft[j]) / (vt[j + 1] - vt[j]) * (v - vt[j]) + ft[j])
+        return out
+
+
 class ActuatorFilterBank:
-    """Four filters (vector state y, y' in N, N/s) with a schedule of future input changes.
+    """Four filters (state y, y' in N, N/s, 4 floats each) with a schedule of future input
+    changes.
 
     `schedule(t, f)` queues a new input f (4,) taking effect at time t (s); changes must be
-    queued in time order. `advance_to(t)` propagates exactly to t.
+    queued in time order. `advance(t)` propagates exactly to t.
     """
 
     def __init__(self, omega_c: float, t0: float, f0: np.ndarray | None = None) -> None:
         self.omega_c = float(omega_c)
         self.t = float(t0)
-        init = np.zeros(4) if f0 is None else np.array(f0, dtype=float)
-        self.y = init.copy()
-        self.yd = np.zeros(4)
-        self.u = init.copy()
-        self._queue: deque[tuple[float, np.ndarray]] = deque()
+        init = [0.0] * 4 if f0 is None else [float(v) for v in f0]
+        self.y = init
+        self.yd = [0.0] * 4
+        self.u = init
+        self._queue: deque[tuple[float, list[float]]] = deque()
         self._cache: dict[float, tuple[float, float, float, float]] = {}
+        self._steps: list[float] = []
 
     def precompute(self, dt: float) -> None:
-        """Cache the transition matrix of a step length used often (s)."""
-        self._cache[float(dt)] = butterworth_transition(self.omega_c, float(dt))
+        """Cache the transition matrix of a step length used often (s), and of the lengths
+        within 1e-9 of it met later (the step as rounded at the current time)."""
+        dt = float(dt)
+        self._steps.append(dt)
+        self._cache[dt] = butterworth_transition(self.omega_c, dt)
 
-    def schedule(self, t: float, f: np.ndarray) -> None:
+    def schedule(self, t: float, f: np.ndarray | list[float]) -> None:
         if self._queue and t < self._queue[-1][0]:
             t = self._queue[-1][0]
-        self._queue.append((max(float(t), self.t), np.array(f, dtype=float)))
+        self._queue.append((max(float(t), self.t), [float(v) for v in f]))
 
     def _propagate(self, dt: float) -> None:
         if dt <= 0.0:
@@ -67,22 +111,37 @@ class ActuatorFilterBank:
         phi = self._cache.get(dt)
         if phi is None:
             phi = butterworth_transition(self.omega_c, dt)
-        e = self.y - self.u
-        yd = self.yd
-        self.y = self.u + phi[0] * e + phi[1] * yd
-        self.yd = phi[2] * e + phi[3] * yd
+            if len(self._cache) < _CACHE_SIZE and any(abs(dt - d) <= 1e-9 * d
+                                                      for d in self._steps):
+                self._cache[dt] = phi
+        p11, p12, p21, p22 = phi
+        u0, u1, u2, u3 = self.u
+        y0, y1, y2, y3 = self.y
+        d0, d1, d2, d3 = self.yd
+        e0, e1, e2, e3 = y0 - u0, y1 - u1, y2 - u2, y3 - u3
+        self.y = [u0 + p11 * e0 + p12 * d0, u1 + p11 * e1 + p12 * d1,
+                  u2 + p11 * e2 + p12 * d2, u3 + p11 * e3 + p12 * d3]
+        self.yd = [p21 * e0 + p22 * d0, p21 * e1 + p22 * d1,
+                   p21 * e2 + p22 * d2, p21 * e3 + p22 * d3]
 
-    def advance_to(self, t: float) -> np.ndarray:
-        """Propagate to time t (s) through every queued input change; return y (4,) in N."""
+    def advance(self, t: float) -> list[float]:
+        """Propagate to time t (s) through every queued input change; return y (4 floats, N).
+        The list is not modified later (each propagation makes a new one)."""
         q = self._queue
         while q and q[0][0] <= t:
             ts, f = q.popleft()
             self._propagate(ts - self.t)
-            self.t = max(self.t, ts)
+            if ts > self.t:
+                self.t = ts
             self.u = f
         self._propagate(t - self.t)
-        self.t = max(self.t, t)
+        if t > self.t:
+            self.t = t
         return self.y
+
+    def advance_to(self, t: float) -> np.ndarray:
+        """`advance` with y as an array (4,) in N."""
+        return np.array(self.advance(t))
 
     def next_change_time(self) -> float:
         """Time (s) of the next queued input change, inf if none."""

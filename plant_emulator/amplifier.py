@@ -8,6 +8,7 @@ G_nom (1 + gain_error_i) and adds offset_i (V). dac_bits = 0 switches quantizati
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,14 +34,21 @@ class AmplifierChain:
         self.off = np.asarray(sc.offset, dtype=float)
         self.ideal = (self.levels == 0.0 and not np.any(self.g != self.gain)
                       and not np.any(self.off))
+        self._channels = list(zip(self.g.tolist(), self.off.tolist(), strict=True))
 
     def output(self, amplitudes: np.ndarray) -> np.ndarray:
         """Actuator voltages (V, >= 0) for requested amplitudes (4,) V."""
-        a = np.asarray(amplitudes, dtype=float)
+        return np.array(self.voltages(np.asarray(amplitudes, dtype=float).tolist()))
+
+    def voltages(self, amplitudes: Sequence[float]) -> list[float]:
+        """`output` in float arithmetic: 4 floats (V) in and out."""
         if self.ideal:
-            return a
-        v_dac = np.clip(a / self.gain, 0.0, self.fs)
-        if self.levels > 0.0:
-            v_dac = np.round(v_dac * (self.levels / self.fs)) * (self.fs / self.levels)
-        out: np.ndarray = np.maximum(v_dac * self.g + np.where(a > 0.0, self.off, 0.0), 0.0)
+            return [float(a) for a in amplitudes]
+        gain, fs, levels = self.gain, self.fs, self.levels
+        out = []
+        for a, (g, off) in zip(amplitudes, self._channels, strict=True):
+            v_dac = min(max(0.0, a / gain), fs)
+            if levels > 0.0:
+                v_dac = round(v_dac * (levels / fs)) * (fs / levels)
+            out.append(max(v_dac * g + (off if a > 0.0 else 0.0), 0.0))
         return out

@@ -28,18 +28,20 @@ import dataclasses
 import heapq
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from plant_emulator.actuators import ActuatorFilterBank
+from plant_emulator.actuators import ActuatorFilterBank, LiftMaps
 from plant_emulator.aero import AeroModel
 from plant_emulator.amplifier import AmplifierChain
 from plant_emulator.dac import DacModel
 from plant_emulator.disturbance import DisturbanceProcess
 from plant_emulator.fastdyn import ScalarDynamics
 from plant_emulator.faults import MOCAP_KINDS, Fault, FaultSchedule
+from plant_emulator.quatfast import quat_mul_exp
 from plant_emulator.ripple import RippleModel
 from plant_emulator.scenario import Scenario
 from plant_emulator.tether import TetherModel
@@ -49,31 +51,31 @@ from protocol.errors import DecodeError
 from protocol.vicon import ViconObject
 from robot_model.actuators import ActuatorBank, DacParams
 from robot_model.allocation import standard_map
-from robot_model.attitude import quat_exp, quat_mul
 from robot_model.params import RobotParams
 from robot_model.state import make_state
 
 _EPS_T = 1e-12
 
 
-def _settle(q: np.ndarray, a: float) -> np.ndarray:
-    """Rotate q (4,) towards the flat attitude of the same heading by the fraction a of its
-    tilt (a world-frame rotation about the horizontal axis body z x world z)."""
+def _settle(q: Sequence[float], a: float) -> list[float]:
+    """Rotate q (4 floats) towards the flat attitude of the same heading by the fraction a of
+    its tilt (a world-frame rotation about the horizontal axis body z x world z)."""
     w, x, y, z = (float(v) for v in q)
     bx, by, bz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
     s = math.hypot(bx, by)
     if s < 1e-12:
-        return np.array(q, dtype=float)
+        return [w, x, y, z]
     half = 0.5 * a * math.atan2(s, bz)
     c, sn = math.cos(half), math.sin(half) / s
     rx, ry = by * sn, -bx * sn  # axis (b3 x e_z) / |.|, scaled by sin(half)
-    out = np.array([c * w - rx * x - ry * y, c * x + rx * w + ry * z,
-                    c * y - rx * z + ry * w, c * z + rx * y - ry * x])
-    return out / np.linalg.norm(out)
+    ow, ox = c * w - rx * x - ry * y, c * x + rx * w + ry * z
+    oy, oz = c * y - rx * z + ry * w, c * z + rx * y - ry * x
+    n = math.sqrt(ow * ow + ox * ox + oy * oy + oz * oz)
+    return [ow / n, ox / n, oy / n, oz / n]
 
 
-def _tilt_deg(x: np.ndarray) -> float:
-    """Angle (deg) between body z and world z of state x (13,)."""
+def _tilt_deg(x: Sequence[float]) -> float:
+    """Angle (deg) between body z and world z of state x (13)."""
     qx, qy = float(x[7]), float(x[8])
     r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
     return math.degrees(math.acos(max(-1.0, min(1.0, r33))))
@@ -129,11 +131,18 @@ class PlantCore:
         self.calibration = bank
         self.true_bank = bank.scaled(tuple(1.0 + e for e in scenario.actuator.mapping_error))
         self.v_max = bank.v_max
+        self._lift = LiftMaps(self.true_bank, self.v_max)  # true lift of saturated voltages
         self.dac_params = dac
         self.h = scenario.substep
         self.delay = scenario.actuator.delay
         self._alloc = standard_map(self.params.arm_x, self.params.arm_y)
-        self._lx, self._ly = self.params.arm_x, self.params.arm_y
+        lx, ly = self.params.arm_x, self.params.arm_y
+        self._lx, self._ly = lx, ly
+        # rate-dependent lift: per-module products of the torque arms a_i (tau_x), b_i (tau_y)
+        a = (-lx, lx, lx, -lx)
+        b = (-ly, -ly, ly, ly)
+        self._arms = (a, b, tuple(v * v for v in a),
+                      tuple(u * v for u, v in zip(a, b, strict=True)), tuple(v * v for v in b))
         self._dyn = ScalarDynamics(self.params, scenario.aero.rate_damping)
         g = scenario.ground
         self._arena = (g.arena_min, g.arena_max)
@@ -174,8 +183,9 @@ class PlantCore:
         self._split = scenario.actuator.omega_c * self.h > 1.0
         x = make_state() if x0 is None else np.array(x0, dtype=float)
         x[6:10] /= np.linalg.norm(x[6:10])
-        self._x = x
-        self._x_prev = x.copy()
+        # integrated states (13 floats) at the end and the start of the last substep
+        self._x: list[float] = x.tolist()
+        self._x_prev: list[float] = x.tolist()
         self._tp = float(t0)
         self._tp_prev = float(t0)
         self._n = 0
@@ -183,9 +193,9 @@ class PlantCore:
         if self.contact:
             self._x[2] = 0.0
             self._x[5] = 0.0
-        self.forces = np.zeros(4)  # filtered (and delayed) lift per module, N
-        self.f_sat = np.zeros(4)  # saturated lift per module at the latest latch, N
-        self.wrench = np.zeros(3)  # applied [F, tau_x, tau_y], N and N m
+        self._forces = [0.0, 0.0, 0.0, 0.0]  # filtered (and delayed) lift per module, N
+        self._f_sat = [0.0, 0.0, 0.0, 0.0]  # saturated lift per module at the latest latch, N
+        self._u = [0.0, 0.0, 0.0]  # applied [F, tau_x, tau_y], N and N m
         self.crash: CrashInfo | None = None
         self._heap: list[tuple[float, int, MocapDelivery | SyncDelivery]] = []
         self._seq = 0
@@ -207,7 +217,22 @@ class PlantCore:
     @property
     def x_mean(self) -> np.ndarray:
         """Integrated, cycle-averaged state (13,) at the end of the last substep."""
-        return self._x.copy()
+        return np.array(self._x)
+
+    @property
+    def forces(self) -> np.ndarray:
+        """Filtered (and delayed) lift per module (4,), N."""
+        return np.array(self._forces)
+
+    @property
+    def f_sat(self) -> np.ndarray:
+        """Saturated lift per module at the latest latch (4,), N."""
+        return np.array(self._f_sat)
+
+    @property
+    def wrench(self) -> np.ndarray:
+        """Applied [F, tau_x, tau_y] (3,), N and N m."""
+        return np.array(self._u)
 
     @property
     def amplitudes(self) -> np.ndarray:
@@ -269,9 +294,8 @@ class PlantCore:
             self._latch(t)
 
     def _latch(self, t: float) -> None:
-        v = np.minimum(self.amplifier.output(self.dac.amplitudes), self.v_max)
-        self.f_sat = self.true_bank.forces(v)
-        self.filters.schedule(t + self.delay, self.f_sat)
+        self._f_sat = self._lift.forces(self.amplifier.voltages(self.dac.amplitudes.tolist()))
+        self.filters.schedule(t + self.delay, self._f_sat)
 
     # ---------------------------------------------------------------- time
     def advance(self, until: float) -> list[MocapDelivery | SyncDelivery]:
@@ -378,7 +402,7 @@ class PlantCore:
     def _capture(self, t_cap: float) -> None:
         """One Vicon frame at its capture time, through the mocap faults."""
         vicon = self.vicon
-        xc = self.state_at(t_cap)
+        xc = self._state(t_cap)
         fs = self.faults
         if not fs.windows or (not fs.any_started(MOCAP_KINDS) and t_cap >= self._down_until):
             for when, data, frame in vicon.capture(xc[0:3], xc[6:10], self._rng_vicon):
@@ -456,46 +480,62 @@ class PlantCore:
     def state_at(self, t: float) -> np.ndarray:
         """True state (13,) at host time t within the last substep: the interpolated mean
         motion plus, while airborne, the flapping-cycle vibration (plant_emulator.ripple)."""
+        return np.array(self._state(t))
+
+    def _state(self, t: float) -> list[float]:
+        """`state_at` as 13 floats."""
         x = self._mean_state_at(t)
         rp = self.ripple
         if not rp.active or self.contact or self.crash is not None:
             return x
         phase = 2.0 * math.pi * self.dac_params.flap_frequency * self.dac.dac_time(t)
-        dp, dv, dth, dom = rp.offsets(phase, self.forces)
+        dp, dv, dth, dom = rp.offsets(phase, self._forces)
         qw, qx, qy, qz = x[6], x[7], x[8], x[9]
-        rot = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz),
-                         2 * (qx * qz + qw * qy)],
-                        [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz),
-                         2 * (qy * qz - qw * qx)],
-                        [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx),
-                         1 - 2 * (qx * qx + qy * qy)]])
-        x[0:3] += rot @ dp
-        x[3:6] += rot @ dv
-        x[6:10] = quat_mul(x[6:10], quat_exp(dth))
-        x[10:13] += dom
+        # body to world rotation of the mean attitude
+        r00, r01 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz)
+        r02, r10 = 2 * (qx * qz + qw * qy), 2 * (qx * qy + qw * qz)
+        r11, r12 = 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+        r20, r21 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx)
+        r22 = 1 - 2 * (qx * qx + qy * qy)
+        x[0] += r00 * dp[0] + r01 * dp[1] + r02 * dp[2]
+        x[1] += r10 * dp[0] + r11 * dp[1] + r12 * dp[2]
+        x[2] += r20 * dp[0] + r21 * dp[1] + r22 * dp[2]
+        x[3] += r00 * dv[0] + r01 * dv[1] + r02 * dv[2]
+        x[4] += r10 * dv[0] + r11 * dv[1] + r12 * dv[2]
+        x[5] += r20 * dv[0] + r21 * dv[1] + r22 * dv[2]
+        x[6:10] = quat_mul_exp((qw, qx, qy, qz), dth[0], dth[1], dth[2])
+        x[10] += dom[0]
+        x[11] += dom[1]
+        x[12] += dom[2]
         return x
 
-    def _mean_state_at(self, t: float) -> np.ndarray:
-        """Cycle-averaged state (13,) at host time t within the last substep (interpolated)."""
+    def _mean_state_at(self, t: float) -> list[float]:
+        """Cycle-averaged state (13 floats, a new list) at host time t within the last
+        substep (interpolated)."""
         if t >= self._tp - _EPS_T or self._tp <= self._tp_prev:
-            return self._x.copy()
+            return list(self._x)
         h = self._tp - self._tp_prev
         s = (t - self._tp_prev) / h
         if s <= 0.0:
-            return self._x_prev.copy()
+            return list(self._x_prev)
         a, b = self._x_prev, self._x
-        out = a + s * (b - a)
         # cubic Hermite for position (uses the velocities as end slopes)
         s2, s3 = s * s, s * s * s
         h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
         h01, h11 = -2 * s3 + 3 * s2, s3 - s2
-        out[0:3] = h00 * a[0:3] + h10 * h * a[3:6] + h01 * b[0:3] + h11 * h * b[3:6]
+        g10, g11 = h10 * h, h11 * h
         # attitude: integrate the linearly interpolated body rate from the start of the step
         tau = s * h
-        w0, w1 = a[10:13], b[10:13]
-        rot = w0 * tau + (w1 - w0) * (tau * tau / (2.0 * h))
-        out[6:10] = quat_mul(a[6:10], quat_exp(rot))
-        return out
+        c = tau * tau / (2.0 * h)
+        wx, wy, wz = a[10], a[11], a[12]
+        q = quat_mul_exp(a[6:10], wx * tau + (b[10] - wx) * c, wy * tau + (b[11] - wy) * c,
+                         wz * tau + (b[12] - wz) * c)
+        return [h00 * a[0] + g10 * a[3] + h01 * b[0] + g11 * b[3],
+                h00 * a[1] + g10 * a[4] + h01 * b[1] + g11 * b[4],
+                h00 * a[2] + g10 * a[5] + h01 * b[2] + g11 * b[5],
+                a[3] + s * (b[3] - a[3]), a[4] + s * (b[4] - a[4]), a[5] + s * (b[5] - a[5]),
+                q[0], q[1], q[2], q[3],
+                wx + s * (b[10] - wx), wy + s * (b[11] - wy), wz + s * (b[12] - wz)]
 
     def _physics_to(self, t: float) -> None:
         while self._tp < t - _EPS_T:
@@ -515,8 +555,8 @@ class PlantCore:
                 t = ts
             xn = self._rk4(xn, t, t1)
         else:
-            self.forces = self.filters.advance_to(t1).copy()
-            self.wrench = self._alloc @ self.forces
+            self._forces = self.filters.advance(t1)
+            self._u = (self._alloc @ np.array(self._forces)).tolist()
             xn = x
         self.disturbance.step(t1 - self._tp)
         self._x_prev = x
@@ -525,27 +565,23 @@ class PlantCore:
         self._tp = t1
         self._n += 1
 
-    def _external(self, x: np.ndarray, t: float, h: float) -> None:
-        """Inputs held over the substep [t, t + h] from its start state x: the thrust factor
-        (downwash, ground effect), a wrapped tether's lift loss, and the external force
-        (world) and torque (body) of the random walks, the tether and impulse faults."""
-        dist = self.disturbance
-        xl = x.tolist()
-        va = dist.v_air.tolist()
-        fe = dist.f_ext.tolist()
-        te = dist.tau_ext.tolist()
-        k = self.aero.thrust_factor(xl, va, h) if self.aero.active else 1.0
+    def _external(self, x: list[float], t: float, h: float) -> None:
+        """Inputs held over the substep [t, t + h] from its start state x (13 floats): the
+        thrust factor (downwash, ground effect), a wrapped tether's lift loss, and the external
+        force (world) and torque (body) of the random walks, the tether and impulse faults."""
+        fe, te, va = self.disturbance.state()
+        k = self.aero.thrust_factor(x, va, h) if self.aero.active else 1.0
         scale = [k, k, k, k]
         tether = self.tether
         if tether is not None:
-            tether.update(xl, t)
+            tether.update(x, t)
             if tether.events:
                 self.events.extend(tether.events)
                 tether.events.clear()
             i, lf = tether.lift_scale(t)
             if i >= 0:
                 scale[i] *= lf
-            tf, tt = tether.wrench(xl, t, va)
+            tf, tt = tether.wrench(x, t, va)
             fe = [fe[0] + tf[0], fe[1] + tf[1], fe[2] + tf[2]]
             te = [te[0] + tt[0], te[1] + tt[1], te[2] + tt[2]]
         if self.faults.windows and "impulse" in self.faults.windows:
@@ -560,26 +596,25 @@ class PlantCore:
             te = [te[j] + imp_t[j] for j in range(3)]
         kap = self.scenario.aero.rate_lift_sensitivity
         if kap > 0.0:
-            f = self.forces.tolist()
-            fs = [max(0.0, f[i]) * scale[i] for i in range(4)]
-            lx, ly = self._lx, self._ly
-            a = (-lx, lx, lx, -lx)
-            b = (-ly, -ly, ly, ly)
+            f0, f1, f2, f3 = self._forces
+            g0, g1 = max(0.0, f0) * scale[0], max(0.0, f1) * scale[1]
+            g2, g3 = max(0.0, f2) * scale[2], max(0.0, f3) * scale[3]
+            a, b, aa, ab, bb = self._arms
             dyn = self._dyn
-            dyn.mxx = kap * sum(a[i] * a[i] * fs[i] for i in range(4))
-            dyn.mxy = dyn.myx = kap * sum(a[i] * b[i] * fs[i] for i in range(4))
-            dyn.myy = kap * sum(b[i] * b[i] * fs[i] for i in range(4))
-            dyn.cfx = kap * sum(a[i] * fs[i] for i in range(4))
-            dyn.cfy = kap * sum(b[i] * fs[i] for i in range(4))
+            dyn.mxx = kap * (aa[0] * g0 + aa[1] * g1 + aa[2] * g2 + aa[3] * g3)
+            dyn.mxy = dyn.myx = kap * (ab[0] * g0 + ab[1] * g1 + ab[2] * g2 + ab[3] * g3)
+            dyn.myy = kap * (bb[0] * g0 + bb[1] * g1 + bb[2] * g2 + bb[3] * g3)
+            dyn.cfx = kap * (a[0] * g0 + a[1] * g1 + a[2] * g2 + a[3] * g3)
+            dyn.cfy = kap * (b[0] * g0 + b[1] * g1 + b[2] * g2 + b[3] * g3)
         self.thrust_factor = k
         self._scale = scale
         self._uniform = scale[0] == scale[1] == scale[2] == scale[3]
         self._fe, self._te, self._va = fe, te, va
 
-    def _wrench(self, f: np.ndarray) -> list[float]:
-        """[F, tau_x, tau_y] of unit forces f (4,) by the standard allocation, true arms,
-        each module's lift scaled by the substep's thrust factors."""
-        f0, f1, f2, f3 = f.tolist()
+    def _wrench(self, f: list[float]) -> list[float]:
+        """[F, tau_x, tau_y] of unit forces f (4 floats) by the standard allocation, true
+        arms, each module's lift scaled by the substep's thrust factors."""
+        f0, f1, f2, f3 = f
         sc = self._scale
         if self._uniform:
             k = sc[0]
@@ -590,31 +625,30 @@ class PlantCore:
         return [f0 + f1 + f2 + f3, self._lx * (-f0 + f1 + f2 - f3),
                 self._ly * (-f0 - f1 + f2 + f3)]
 
-    def _rk4(self, x: np.ndarray, t: float, t1: float) -> np.ndarray:
+    def _rk4(self, x: list[float], t: float, t1: float) -> list[float]:
         """One RK4 step from t to t1 with the stage inputs from the exact filter."""
         h = t1 - t
         filt = self.filters
-        u0 = self._wrench(self.forces)
-        um = self._wrench(filt.advance_to(t + 0.5 * h))
-        f1 = filt.advance_to(t1).copy()
+        u0 = self._wrench(self._forces)
+        um = self._wrench(filt.advance(t + 0.5 * h))
+        f1 = filt.advance(t1)
         u1 = self._wrench(f1)
         te = self._te
-        xl, k1l = self._dyn.rk4(x.tolist(), u0, um, u1, h, self._fe, te, self._va)
-        xn = np.array(xl)
-        self.forces = f1
-        self.wrench = np.array(u1)
-        xn = self._ground(x, xn, np.array(k1l), np.array(u0), np.array(te), t1, h)
+        xn, k1 = self._dyn.rk4(x, u0, um, u1, h, self._fe, te, self._va)
+        self._forces = f1
+        self._u = u1
+        xn = self._ground(x, xn, k1, u0, te, t1, h)
         self._check_arena(xn, t1)
         return xn
 
     # ---------------------------------------------------------------- ground and crashes
-    def _ground(self, x: np.ndarray, xn: np.ndarray, k1: np.ndarray, u0: np.ndarray,
-                te: np.ndarray, t1: float, h: float) -> np.ndarray:
+    def _ground(self, x: list[float], xn: list[float], k1: list[float], u0: list[float],
+                te: list[float], t1: float, h: float) -> list[float]:
+        """Floor contact over the step x -> xn (13 floats each; xn is changed in place) with
+        k1 the derivative at its start, u0 [F, tau_x, tau_y] and te tau_ext there."""
         g = self.scenario.ground
-        m = self.params.mass
         if self.contact:
-            acc = k1[3:6]
-            if acc[2] > 0.0:
+            if k1[5] > 0.0:
                 self.contact = False
                 self.takeoffs += 1
                 self.events.append({"t": t1, "kind": "takeoff"})
@@ -623,34 +657,36 @@ class PlantCore:
                 if xn[2] < 0.0:
                     xn[2] = 0.0
                 return xn
-            normal = -m * float(acc[2])
+            m = self.params.mass
+            normal = -m * k1[5]
             xn[2] = 0.0
             xn[5] = 0.0
-            vh = x[3:5]
-            fh = m * acc[0:2]
-            speed = math.hypot(float(vh[0]), float(vh[1]))
-            fmag = math.hypot(float(fh[0]), float(fh[1]))
+            vx, vy = x[3], x[4]
+            fx, fy = m * k1[3], m * k1[4]
+            speed = math.hypot(vx, vy)
+            fmag = math.hypot(fx, fy)
             fric = g.friction * normal
             if speed < 1e-6 and fmag <= fric:
-                xn[0:2] = x[0:2]
-                xn[3:5] = 0.0
+                xn[0], xn[1] = x[0], x[1]
+                xn[3] = xn[4] = 0.0
             else:
-                d = vh / speed if speed >= 1e-6 else fh / fmag
-                vnew = vh + (fh - fric * d) * (h / m)
-                if float(vnew @ d) < 0.0 and fmag <= fric:
-                    vnew = np.zeros(2)
-                xn[3:5] = vnew
-                xn[0:2] = x[0:2] + 0.5 * (vh + vnew) * h
-            tau = u0[1:3] + te[0:2]
-            if math.hypot(float(tau[0]), float(tau[1])) <= normal * g.foot_radius:
+                dx, dy = (vx / speed, vy / speed) if speed >= 1e-6 else (fx / fmag, fy / fmag)
+                c = h / m
+                nx, ny = vx + (fx - fric * dx) * c, vy + (fy - fric * dy) * c
+                if nx * dx + ny * dy < 0.0 and fmag <= fric:
+                    nx = ny = 0.0
+                xn[3], xn[4] = nx, ny
+                xn[0] = x[0] + 0.5 * (vx + nx) * h
+                xn[1] = x[1] + 0.5 * (vy + ny) * h
+            if math.hypot(u0[1] + te[0], u0[2] + te[1]) <= normal * g.foot_radius:
                 xn[6:10] = _settle(x[6:10], min(1.0, h / g.settle_time))
-                xn[10:13] = 0.0
+                xn[10] = xn[11] = xn[12] = 0.0
             tilt = _tilt_deg(xn)
             if tilt > g.crash_tilt_deg:
                 self._crash(t1, "tipped_over", xn, tilt, "tipped over while on the floor")
             return xn
         if xn[2] < 0.0:
-            vz = float(xn[5])
+            vz = xn[5]
             tilt = _tilt_deg(xn)
             speed = max(0.0, -vz)
             xn[2] = 0.0
@@ -664,29 +700,30 @@ class PlantCore:
                 self._crash(t1, "tilted_impact", xn, tilt,
                             f"touchdown tilted {tilt:.1f} deg > {g.crash_tilt_deg} deg")
             xn[5] = 0.0
-            xn[10:13] = 0.0
+            xn[10] = xn[11] = xn[12] = 0.0
         return xn
 
-    def _check_arena(self, xn: np.ndarray, t1: float) -> None:
+    def _check_arena(self, xn: list[float], t1: float) -> None:
         if self.crash is not None:
             return
         lo, hi = self._arena
-        x, y, z = float(xn[0]), float(xn[1]), float(xn[2])
+        x, y, z = xn[0], xn[1], xn[2]
         if (lo[0] <= x <= hi[0]) and (lo[1] <= y <= hi[1]) and (lo[2] <= z <= hi[2]):
             return
-        p = xn[0:3]
         self._crash(t1, "left_arena", xn, _tilt_deg(xn),
-                    f"position {np.round(p, 3).tolist()} m outside the arena")
-        np.clip(p, np.asarray(lo), np.asarray(hi), out=p)
+                    f"position {np.round(np.array(xn[0:3]), 3).tolist()} m outside the arena")
+        for i in range(3):
+            xn[i] = min(hi[i], max(lo[i], xn[i]))
 
-    def _crash(self, t: float, reason: str, xn: np.ndarray, tilt: float, detail: str) -> None:
+    def _crash(self, t: float, reason: str, xn: list[float], tilt: float,
+               detail: str) -> None:
         if self.crash is not None:
             return
         self.crash = CrashInfo(t, reason, (float(xn[0]), float(xn[1]), float(xn[2])),
                                (float(xn[3]), float(xn[4]), float(xn[5])), tilt, detail)
         self.events.append({"t": t, "kind": "crash", "reason": reason, "detail": detail})
-        xn[3:6] = 0.0
-        xn[10:13] = 0.0
+        for i in (3, 4, 5, 10, 11, 12):
+            xn[i] = 0.0
 
     # ---------------------------------------------------------------- reporting
     def drain_events(self) -> list[dict[str, object]]:

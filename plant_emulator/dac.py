@@ -139,8 +139,9 @@ class DacModel:
                     self.counters.applied += 1
                     self.last_seq = cmd.seq
                     if cmd.flags & FLAG_ENABLE:
-                        self.amplitudes = np.clip(np.asarray(cmd.amplitudes, dtype=float),
-                                                  0.0, self.v_limit)
+                        lim = self.v_limit
+                        self.amplitudes = np.array([min(max(0.0, float(a)), lim)
+                                                    for a in cmd.amplitudes])
                     else:
                         self.amplitudes = np.zeros(4)
         if self.state == "tripped":
@@ -151,7 +152,7 @@ class DacModel:
         if self.pending:
             for key in [key for key in self.pending if key <= k]:
                 del self.pending[key]
-        return k, t_k, bool(np.any(self.amplitudes != old))
+        return k, t_k, self.amplitudes.tolist() != old.tolist()
 
     def sync_message(self, k: int) -> DacSync:
         """The sync message of cycle k (just started)."""

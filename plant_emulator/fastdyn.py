@@ -67,9 +67,9 @@ class ScalarDynamics:
         d = self.deriv
         k1 = d(x, u0, fe, te, va)
         hh = 0.5 * h
-        k2 = d([a + hh * b for a, b in zip(x, k1, strict=True)], um, fe, te, va)
-        k3 = d([a + hh * b for a, b in zip(x, k2, strict=True)], um, fe, te, va)
-        k4 = d([a + h * b for a, b in zip(x, k3, strict=True)], u1, fe, te, va)
+        k2 = d(_axpy(x, hh, k1), um, fe, te, va)
+        k3 = d(_axpy(x, hh, k2), um, fe, te, va)
+        k4 = d(_axpy(x, h, k3), u1, fe, te, va)
         h6 = h / 6.0
         xn = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
               for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
@@ -79,3 +79,12 @@ class ScalarDynamics:
         xn[8] *= n
         xn[9] *= n
         return xn, k1
+
+
+def _axpy(x: Sequence[float], a: float, k: Sequence[float]) -> list[float]:
+    """x + a k for 13-element x and k."""
+    x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11, x12 = x
+    k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12 = k
+    return [x0 + a * k0, x1 + a * k1, x2 + a * k2, x3 + a * k3, x4 + a * k4, x5 + a * k5,
+            x6 + a * k6, x7 + a * k7, x8 + a * k8, x9 + a * k9, x10 + a * k10, x11 + a * k11,
+            x12 + a * k12]

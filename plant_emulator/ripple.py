@@ -33,6 +33,9 @@ class RippleScenario:
     wing_height: float
 
 
+Vec3 = tuple[float, float, float]
+
+
 class RippleModel:
     """Vibration offsets of the body for given module forces and flapping phase."""
 
@@ -52,22 +55,35 @@ class RippleModel:
         # per newton of module lift: lateral force and torque amplitudes (body frame)
         self.lat_force = sc.lateral_1f * self.dirs  # (4, 3)
         self.lat_torque = sc.lateral_1f * np.cross(self.r, self.dirs)  # (4, 3)
+        self._lf = self.lat_force.tolist()  # (4, 3): per module, per axis
+        self._lt = self.lat_torque.tolist()
+        self._j = (float(inertia[0]), float(inertia[1]), float(inertia[2]))
 
-    def offsets(self, phase: float, forces: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Body-frame offsets (dp m, dv m/s, dtheta rad, domega rad/s), each (3,), at flapping
-        phase `phase` (rad, 2 pi f t on the DAC clock) for module lifts `forces` (4,) N."""
+    def offsets(self, phase: float, forces: list[float] | np.ndarray
+                ) -> tuple[Vec3, Vec3, Vec3, Vec3]:
+        """Body-frame offsets (dp m, dv m/s, dtheta rad, domega rad/s), 3 floats each, at
+        flapping phase `phase` (rad, 2 pi f t on the DAC clock) for module lifts `forces`
+        (4,) N."""
         w = self.w
-        f = np.maximum(np.asarray(forces, dtype=float), 0.0)
+        f0, f1, f2, f3 = forces
+        f0, f1 = (0.0 if f0 < 0.0 else f0), (0.0 if f1 < 0.0 else f1)
+        f2, f3 = (0.0 if f2 < 0.0 else f2), (0.0 if f3 < 0.0 else f3)
         c1, s1 = math.cos(phase), math.sin(phase)
         c2, s2 = math.cos(2.0 * phase), math.sin(2.0 * phase)
-        a2 = self.sc.lift_2f * float(f.sum()) / self.m  # m/s^2 at 2f along body z
-        a1 = (f @ self.lat_force) / self.m  # m/s^2 at f
-        al1 = (f @ self.lat_torque) / self.inertia  # rad/s^2 at f
-        dp = -a1 * (c1 / (w * w))
-        dv = a1 * (s1 / w)
-        dp[2] -= a2 * c2 / (4.0 * w * w)
-        dv[2] += a2 * s2 / (2.0 * w)
-        dth = -al1 * (c1 / (w * w))
-        dom = al1 * (s1 / w)
-        return dp, dv, dth, dom
+        m = self.m
+        a2 = self.sc.lift_2f * (f0 + f1 + f2 + f3) / m  # m/s^2 at 2f along body z
+        # m/s^2 and rad/s^2 at f: f @ lat_force / m and f @ lat_torque / J, summed in pairs
+        (l0x, l0y, l0z), (l1x, l1y, l1z), (l2x, l2y, l2z), (l3x, l3y, l3z) = self._lf
+        ax = (f0 * l0x + f1 * l1x + (f2 * l2x + f3 * l3x)) / m
+        ay = (f0 * l0y + f1 * l1y + (f2 * l2y + f3 * l3y)) / m
+        az = (f0 * l0z + f1 * l1z + (f2 * l2z + f3 * l3z)) / m
+        (l0x, l0y, l0z), (l1x, l1y, l1z), (l2x, l2y, l2z), (l3x, l3y, l3z) = self._lt
+        jx, jy, jz = self._j
+        bx = (f0 * l0x + f1 * l1x + (f2 * l2x + f3 * l3x)) / jx
+        by = (f0 * l0y + f1 * l1y + (f2 * l2y + f3 * l3y)) / jy
+        bz = (f0 * l0z + f1 * l1z + (f2 * l2z + f3 * l3z)) / jz
+        kc = c1 / (w * w)
+        ks = s1 / w
+        dp = (-ax * kc, -ay * kc, -az * kc - a2 * c2 / (4.0 * w * w))
+        dv = (ax * ks, ay * ks, az * ks + a2 * s2 / (2.0 * w))
+        return dp, dv, (-bx * kc, -by * kc, -bz * kc), (bx * ks, by * ks, bz * ks)

@@ -115,23 +115,35 @@ class TetherModel:
         self.w = sc.linear_density * gravity
         self.anchor = np.asarray(sc.anchor, dtype=float)
         self.attach = np.asarray(sc.attach, dtype=float)
+        self._anchor = (float(self.anchor[0]), float(self.anchor[1]), float(self.anchor[2]))
+        self._attach = (float(self.attach[0]), float(self.attach[1]), float(self.attach[2]))
         na = float(np.linalg.norm(self.attach))
-        self._clamp = ((float(self.attach[0]) / na, float(self.attach[1]) / na,
-                        float(self.attach[2]) / na) if na > 0.0 else (0.0, 0.0, -1.0))
+        self._clamp = ((self._attach[0] / na, self._attach[1] / na, self._attach[2] / na)
+                       if na > 0.0 else (0.0, 0.0, -1.0))
         self._u = 1.0
         self.snag_until = -math.inf
         self.snag_force = 0.0
         self._next_snag = self._draw_snag(float(t0))
         self.wrapped_until = -math.inf
-        self.wrap_attach = self.attach
+        self.wrap_attach = self._attach  # m, body frame, while wrapped
         self.wrap_module = -1
         self.inverted = False
         self.flips = 0
         self.wraps = 0
         self.snags = 0
         self.events: list[dict[str, object]] = []
-        self.force = np.zeros(3)  # world, N (last evaluation)
-        self.torque = np.zeros(3)  # body, N m
+        self._force = (0.0, 0.0, 0.0)
+        self._torque = (0.0, 0.0, 0.0)
+
+    @property
+    def force(self) -> np.ndarray:
+        """Force (N, world) of the last `wrench` evaluation, (3,)."""
+        return np.array(self._force)
+
+    @property
+    def torque(self) -> np.ndarray:
+        """Torque (N m, body) of the last `wrench` evaluation, (3,)."""
+        return np.array(self._torque)
 
     def _draw_snag(self, after: float) -> float:
         if self.sc.snag_rate <= 0.0 or self.sc.snag_force <= 0.0:
@@ -166,8 +178,8 @@ class TetherModel:
             if sc.wrap_probability > 0.0 and float(self.rng.random()) < sc.wrap_probability:
                 dur = float(self.rng.exponential(sc.wrap_duration))
                 ang = float(self.rng.uniform(0.0, 2.0 * math.pi))
-                self.wrap_attach = np.array([sc.wrap_lever * math.cos(ang),
-                                             sc.wrap_lever * math.sin(ang), 0.0])
+                self.wrap_attach = (sc.wrap_lever * math.cos(ang),
+                                    sc.wrap_lever * math.sin(ang), 0.0)
                 self.wrap_module = int(self.rng.integers(0, 4))
                 self.wrapped_until = t + dur
                 self.wraps += 1
@@ -179,7 +191,7 @@ class TetherModel:
         """Force (world, N) and torque (body, N m) of the tether on the robot in state x
         (13) at host time t (s) in air moving at v_air (m/s, world)."""
         sc = self.sc
-        qw, qx, qy, qz = float(x[6]), float(x[7]), float(x[8]), float(x[9])
+        qw, qx, qy, qz = x[6], x[7], x[8], x[9]
         # rotation body -> world
         r00 = 1 - 2 * (qy * qy + qz * qz)
         r01 = 2 * (qx * qy - qw * qz)
@@ -190,14 +202,14 @@ class TetherModel:
         r20 = 2 * (qx * qz - qw * qy)
         r21 = 2 * (qy * qz + qw * qx)
         r22 = 1 - 2 * (qx * qx + qy * qy)
-        ra = self.wrap_attach if t < self.wrapped_until else self.attach
-        ax, ay, az = float(ra[0]), float(ra[1]), float(ra[2])
-        px = float(x[0]) + r00 * ax + r01 * ay + r02 * az
-        py = float(x[1]) + r10 * ax + r11 * ay + r12 * az
-        pz = float(x[2]) + r20 * ax + r21 * ay + r22 * az
-        dx = float(self.anchor[0]) - px
-        dy = float(self.anchor[1]) - py
-        dz = float(self.anchor[2]) - pz
+        ax, ay, az = self.wrap_attach if t < self.wrapped_until else self._attach
+        px = x[0] + r00 * ax + r01 * ay + r02 * az
+        py = x[1] + r10 * ax + r11 * ay + r12 * az
+        pz = x[2] + r20 * ax + r21 * ay + r22 * az
+        anchor = self._anchor
+        dx = anchor[0] - px
+        dy = anchor[1] - py
+        dz = anchor[2] - pz
         b = math.hypot(dx, dy)
         dist = math.sqrt(b * b + dz * dz)
         length = sc.length
@@ -217,9 +229,9 @@ class TetherModel:
         fz = vv
         cd = sc.drag
         if cd > 0.0:
-            fx -= cd * (float(x[3]) - v_air[0])
-            fy -= cd * (float(x[4]) - v_air[1])
-            fz -= cd * (float(x[5]) - v_air[2])
+            fx -= cd * (x[3] - v_air[0])
+            fy -= cd * (x[4] - v_air[1])
+            fz -= cd * (x[5] - v_air[2])
         extra = 0.0
         if stretch > 0.0:
             extra += sc.taut_stiffness * stretch
@@ -254,6 +266,6 @@ class TetherModel:
                 tx += k * nx
                 ty += k * ny
                 tz += k * nz
-        self.force = np.array([fx, fy, fz])
-        self.torque = np.array([tx, ty, tz])
+        self._force = (fx, fy, fz)
+        self._torque = (tx, ty, tz)
         return [fx, fy, fz], [tx, ty, tz]

@@ -11,13 +11,14 @@ attitude as a small body-frame rotation per axis in rad), sent in mm and Euler X
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from plant_emulator.quatfast import quat_mul_exp, quat_to_euler_xyz
 from plant_emulator.scenario import ViconScenario
 from protocol.vicon import ViconObject, ViconPacket, encode_vicon
-from robot_model.attitude import quat_exp, quat_mul, quat_to_euler_xyz
 
 
 @dataclass
@@ -60,12 +61,13 @@ class ViconModel:
     def next_capture_time(self) -> float:
         return self.t_start + self.n * self.period
 
-    def encode(self, frame: int, p: np.ndarray, q: np.ndarray) -> bytes:
-        """One datagram for the robot at position p (m) and attitude q (already noisy)."""
-        eul = quat_to_euler_xyz(q)
+    def encode(self, frame: int, p: Sequence[float], q: Sequence[float]) -> bytes:
+        """One datagram for the robot at position p (3, m) and attitude q (4, already
+        noisy)."""
         robot = ViconObject(self.sc.object_name,
                             (float(p[0]) * 1e3, float(p[1]) * 1e3, float(p[2]) * 1e3),
-                            (float(eul[0]), float(eul[1]), float(eul[2])))
+                            quat_to_euler_xyz(float(q[0]), float(q[1]), float(q[2]),
+                                              float(q[3])))
         objs: tuple[ViconObject, ...] = (robot,)
         if self._second is not None:
             objs = (self._second, robot) if self.sc.second_body_first else (robot, self._second)
@@ -73,9 +75,9 @@ class ViconModel:
             objs = (self.extra, *objs)
         return encode_vicon(ViconPacket(frame, objs))
 
-    def capture(self, p: np.ndarray, q: np.ndarray,
+    def capture(self, p: Sequence[float], q: Sequence[float],
                 rng: np.random.Generator) -> list[tuple[float, bytes, int]]:
-        """Capture the current frame of the true pose (p in m, q).
+        """Capture the current frame of the true pose (p (3,) in m, q (4,)).
 
         Returns (deliver_at, data, frame) for each datagram it causes (none if dropped)."""
         sc = self.sc
@@ -93,9 +95,9 @@ class ViconModel:
             c.stalls += 1
             self.stall_count = 0
             self._next_stall = self._draw_next_stall(start, rng)
-        u = rng.random(3)
-        noise = rng.standard_normal(7)  # jitter, position (3), attitude (3)
-        depart = max(t_c + sc.latency + sc.jitter * float(noise[0]), t_c)
+        u = rng.random(3).tolist()
+        noise = rng.standard_normal(7).tolist()  # jitter, position (3), attitude (3)
+        depart = max(t_c + sc.latency + sc.jitter * noise[0], t_c)
         if t_c < self.stall_until:
             c.stalled_frames += 1
             depart = max(depart, self.stall_until + sc.latency
@@ -104,8 +106,9 @@ class ViconModel:
         if u[0] < sc.drop:
             c.dropped += 1
             return []
-        p_meas = p + sc.position_noise * noise[1:4]
-        q_meas = quat_mul(q, quat_exp(sc.attitude_noise * noise[4:7]))
+        sp, sa = sc.position_noise, sc.attitude_noise
+        p_meas = (p[0] + sp * noise[1], p[1] + sp * noise[2], p[2] + sp * noise[3])
+        q_meas = quat_mul_exp(q, sa * noise[4], sa * noise[5], sa * noise[6])
         data = self.encode(frame, p_meas, q_meas)
         out = []
         if u[1] < sc.reorder:

@@ -78,6 +78,11 @@ class ForceVoltageMap:
             raise ConfigError(f"f2v kind must be 'quadratic' or 'table', got {self.kind!r}")
 
     @property
+    def table(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(volts V, forces N) of a table map after capping at v_max (empty for quadratic)."""
+        return tuple(self._vt.tolist()), tuple(self._ft.tolist())
+
+    @property
     def f_max(self) -> float:
         """Largest lift (N), produced at v_max."""
         return float(self.force(np.array(self.v_max)))

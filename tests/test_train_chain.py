@@ -221,9 +221,10 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert by[("saccade", 128)] is BUDGETS["full"]
     assert all(by[(t, 128)] is BUDGETS["library"] for t in library_names()
                if t not in ("saccade", *SHIPPED_OVERRIDES))
-    plus = by[("plus_shape", 128)]
-    assert plus.name == "library+i4" and plus.dagger_iterations == 4
-    assert plus.bc_epochs == BUDGETS["library"].bc_epochs
+    for name in ("plus_shape", "x_shape"):
+        b = by[(name, 128)]
+        assert b.name == "library+i4" and b.dagger_iterations == 4
+        assert b.bc_epochs == BUDGETS["library"].bc_epochs
     for h in (8, 16, 32, 64):
         assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS
         assert by[("saccade", h)].name == f"full+e{SWEEP_BC_EPOCHS}"
