@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -353,6 +354,12 @@ def test_sweep_items_select_and_resume(tmp_path: Path, monkeypatch: pytest.Monke
     assert st["lib_saccade_baseline"] == "done" and flown == ["lib_saccade_baseline"]
     run_sweep(tmp_path, sel, force=True)
     assert flown == ["lib_saccade_baseline"] * 2
+    # a flown experiment records when and with which code; RESULTS.md lists it
+    m = json.loads((tmp_path / "lib_saccade_baseline" / "metrics.json").read_text())
+    assert m["commit"] == sweep_mod.source_version() != ""
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d", m["flown_at"])
+    text = render_results(load_sweep(tmp_path), None)
+    assert f"| lib_saccade_baseline | {m['flown_at']} | {m['commit']} |" in text
 
 
 # --------------------------------------------------------------------------- loopback

@@ -13,6 +13,7 @@ import json
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -319,6 +320,22 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
                  "max body angle (deg)", "max body rate (deg/s)", "tick late p99 (us)",
                  "DAC missed"], rows)
     L += [""]
+    # ---- provenance
+    L += ["## When and with which code each experiment was flown", ""]
+    rows = []
+    for eid in sorted(entries):
+        m = entries[eid]["metrics"]
+        if m is None:
+            continue
+        when = m.get("flown_at")
+        f = Path(entries[eid]["dir"]) / "metrics.json"
+        if when is None and not entries[eid].get("archived") and f.exists():
+            stamp = datetime.fromtimestamp(f.stat().st_mtime).isoformat(timespec="minutes")
+            when = f"{stamp} (file time)"
+        rows.append([eid, str(when or "-"), str(m.get("commit", "-"))])
+    L += _table(["experiment", "flown at", "commit"], rows)
+    L += ["", "Flights from before the sweep recorded both are dated by their metrics file "
+          "(commit \"-\").", ""]
     # ---- plots
     if plots_dir is not None:
         L += ["## Plots", "",
