@@ -65,6 +65,8 @@ from robot_model.configio import ConfigError, Section, load_toml
 from robot_model.params import RobotParams, load_robot_params
 
 CONTROLLERS = ("nn", "baseline")
+READ_HORIZON_MAX_S = 0.005
+"""s: a mocap read horizon older than this is ignored (the filter runs to the tick time)."""
 
 
 @dataclass(frozen=True)
@@ -240,6 +242,7 @@ class FlightCore:
         self._dac_restarted = False
         self._landed_since: float | None = None
         self._last_tick: float | None = None
+        self._mocap_read_until: float | None = None
         self._last_est: Estimate | None = None
         self._tube_status: TubeStatus | None = None
         self._mocap_lost_at: float | None = None
@@ -274,6 +277,13 @@ class FlightCore:
         if reason is None:
             self._last_sample_arrival = s.t_arrival
             self._sample_pending_send = True
+
+    def mocap_read_until(self, t: float) -> None:
+        """Every mocap datagram that arrived before t (s, host monotonic) has been handed to
+        `on_mocap`: the filter may run up to t (less its latency) without passing a pose still
+        unread. Unset (lockstep, where datagrams are handed over as they arrive), the filter
+        runs up to the tick time."""
+        self._mocap_read_until = float(t)
 
     def on_dac_sync(self, data: bytes, t_arrival: float) -> None:
         """A DacSync datagram received at t_arrival (s, host monotonic)."""
@@ -419,6 +429,15 @@ class FlightCore:
             return self._last_est
         return self.ukf.estimate(now)
 
+    def _read_horizon(self, now: float) -> float | None:
+        """How far the mocap stream has been read (s), for the filter; None (up to `now`)
+        when unknown or older than READ_HORIZON_MAX_S (the shell stopped reading: the filter
+        must not stall with it)."""
+        t = self._mocap_read_until
+        if t is None or t >= now or now - t > READ_HORIZON_MAX_S:
+            return None
+        return t
+
     def tick(self, now: float) -> TickOutput:
         """Advance one tick at time `now` (s)."""
         self.counters["ticks"] += 1
@@ -429,7 +448,7 @@ class FlightCore:
         applied = self._applied
         while applied and applied[0][0] <= now:
             self._u_applied = applied.popleft()[1]
-        self.ukf.step(self._u_applied, now)
+        self.ukf.step(self._u_applied, now, self._read_horizon(now))
         est = self.ukf.estimate(now)
         self._last_est = est
         self._watchdogs(est, now)

@@ -28,7 +28,10 @@ on) and advances the filter to `now - latency_s`; each queued pose (stamped arri
 latency_s) is applied when the filter time reaches its stamp: predict exactly to the stamp
 (inputs averaged over the interval from the log), update, and stop there for this tick, so a
 tick costs one prediction and at most one update. `estimate(now)` propagates the lagged mean
-forward to `now` with the logged inputs (mean only, pure-Python floats, cheap).
+forward to `now` with the logged inputs (mean only, pure-Python floats, cheap). In real time
+the shell reads the mocap socket before the tick, not at it: `step(u, now, read_until)` stops
+the filter at read_until - latency_s, so a pose that arrived between the last read and the
+tick (a quarter of them, read after it) is still ahead of the filter, not stale.
 
 Call order in a tick: `add_measurement` for each arrived pose, `estimate(now)`, the
 controller, then `step(u, now)` with the command just sent.
@@ -861,8 +864,10 @@ class Ukf:
         self.counters["queued"] += 1
         return None
 
-    def step(self, u: np.ndarray, now: float) -> None:
-        """1 kHz tick: log u (applied from `now` on), advance the filter to now - latency_s.
+    def step(self, u: np.ndarray, now: float, read_until: float | None = None) -> None:
+        """1 kHz tick: log u (applied from `now` on), advance the filter to now - latency_s,
+        or to read_until - latency_s when given (s, earlier than now: poses that arrived
+        after read_until may still be unread, and the filter must not pass them).
 
         Poses due by then are applied in time order at their stamps; after the first update
         of a tick the filter stays at its stamp (one prediction per tick).
@@ -881,7 +886,8 @@ class Ukf:
         else:
             inputs.append((float(now), ua))
         self._last_now = float(now)
-        target = now - self.cfg.latency_s
+        horizon = now if read_until is None else min(now, read_until)
+        target = horizon - self.cfg.latency_s
         updated = False
         queue = self._queue
         while queue and queue[0].t <= target:

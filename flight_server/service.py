@@ -45,6 +45,8 @@ from robot_model.configio import Section, load_toml
 log = logging.getLogger(__name__)
 
 INPUT_GUARD = 20e-6  # s; input reads stop this long before the tick deadline
+HORIZON_MARGIN = 50e-6
+"""s: a datagram's kernel stamp may precede its arrival in the socket queue by this much."""
 CONTROL_GUARD = 400e-6  # s; control requests stop this long before the next timer arm
 CONTROL_READ_GUARD = 50e-6  # s; control datagram reads stop this long before it
 CONTROL_READS_PER_TICK = 256  # datagrams; a rate-limited one costs ~5-10 us, so time bounds it
@@ -221,11 +223,17 @@ class FlightService:
 
     # -- I/O callbacks -----------------------------------------------------------------------
     def _reader(self, sock: socket.socket, deliver: Callable[[bytes, float], None],
-                counter: str) -> Callable[[float, int], None]:
+                counter: str, read_until: Callable[[float], None] | None = None
+                ) -> Callable[[float, int], None]:
         """A function that reads the queued datagrams (at most 64; after `min_reads` of
         them, none once the clock passes `until`) and hands each to `deliver` with its
         arrival time: the kernel receive time when the socket has SO_TIMESTAMPNS (the true
-        arrival, whenever the loop gets to it), else the time of the read."""
+        arrival, whenever the loop gets to it), else the time of the read.
+
+        `read_until(t)`, when given, learns how far the stream has been read: every datagram
+        that arrived before t has been delivered (t: when the socket was found empty, less
+        HORIZON_MARGIN; or the arrival time of the last datagram read when the read stopped
+        with datagrams left)."""
         clock = self.clock
         counters = self.counters
         kernel = self._kernel_stamps and sock in self._stamped
@@ -233,9 +241,11 @@ class FlightService:
         kernel_time = rxstamp.kernel_time
 
         def readable(until: float = math.inf, min_reads: int = 0) -> None:
+            t_last: float | None = None
             for i in range(64):
                 if i >= min_reads and clock() >= until:
-                    return
+                    break
+                t_check = clock()
                 try:
                     if kernel:
                         data, cmsgs, _flags, _addr = sock.recvmsg(65535, anc)
@@ -243,6 +253,8 @@ class FlightService:
                         data = sock.recv(65535)
                         cmsgs = []
                 except (BlockingIOError, InterruptedError):
+                    if read_until is not None:
+                        read_until(t_check - HORIZON_MARGIN)
                     return
                 except OSError:
                     counters["recv_errors"] += 1
@@ -256,6 +268,9 @@ class FlightService:
                         counters["kernel_stamps"] += 1
                 counters[counter] += 1
                 deliver(data, t)
+                t_last = t
+            if read_until is not None and t_last is not None:
+                read_until(t_last)
 
         return readable
 
@@ -424,7 +439,10 @@ class FlightService:
         # mocap and sync are read in the scheduler's spin before each tick (pre_tick), not
         # by loop readers: their processing (UKF queueing, phase-lock fit) then never delays
         # a timer wake-up, and the tick sees the newest data
-        self._inputs = [self._reader(mocap, self.core.on_mocap, "mocap_datagrams"),
+        # the filter must not run past poses still in the socket: the core learns how far
+        # the mocap stream has been read (FlightCore.mocap_read_until)
+        self._inputs = [self._reader(mocap, self.core.on_mocap, "mocap_datagrams",
+                                     getattr(self.core, "mocap_read_until", None)),
                         self._reader(sync, self.core.on_dac_sync, "sync_datagrams")]
         loop.add_reader(dac.fileno(), self._drain(dac))
         # control datagrams are read in the slack (`_slack`), not by a loop reader: a

@@ -532,6 +532,26 @@ def test_stale_measurement_is_rejected() -> None:
     assert f2.counters["stale"] == 1
 
 
+def test_read_horizon_keeps_poses_read_after_the_tick() -> None:
+    """A pose that arrived before the tick but was read after it (the shell reads the socket
+    before the tick) is stale when the filter ran to the tick time, and applied when the
+    filter stopped at the read horizon."""
+    q = np.array([1.0, 0, 0, 0])
+    for read_until, outcome in ((None, "stale"), (0.0097, None)):
+        f = _started()
+        f.step(np.zeros(3), 0.010, read_until)   # the socket was found empty at 9.7 ms
+        assert f.t == pytest.approx((0.010 if read_until is None else read_until) - 0.003)
+        # arrived at 9.8 ms, after the read and before the tick, handed over after it
+        assert f.add_measurement(np.array([1e-4, 0, 0]), q, 0.0098) == outcome
+        if outcome is None:
+            f.step(np.zeros(3), 0.011, 0.0108)
+            assert f.counters["accepted"] >= 2 and f.counters["stale"] == 0
+            assert f.t == pytest.approx(0.0098 - 0.003)   # stopped at the pose's stamp
+    f = _started()
+    f.step(np.zeros(3), 0.010, 0.012)        # a horizon past the tick time changes nothing
+    assert f.t == pytest.approx(0.007)
+
+
 def test_queue_is_bounded() -> None:
     f = _started()
     q = np.array([1.0, 0, 0, 0])

@@ -321,6 +321,10 @@ def test_render_results_writes_tables_and_plots(tmp_path: Path) -> None:
     assert "(results/lib_saccade_nn_flight.png)" in text
     assert (tmp_path / "docs" / "results" / "lib_saccade_nn_flight.png").exists()
     assert "| 50 | 5.00 |" in text and "1/2" in text
+    assert "findings.md" not in text
+    (tmp_path / "docs" / "results" / "findings.md").write_text("# Findings\n")
+    text = render_results(entries, tmp_path / "docs" / "results", "hil sweep --repeats 5")
+    assert "[results/findings.md](results/findings.md)" in text
 
 
 def test_sweep_items_select_and_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

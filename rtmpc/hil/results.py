@@ -60,6 +60,9 @@ PAPER_TARGETS: tuple[Target, ...] = (
            4.58, "cm"),
 )
 
+FINDINGS = "findings.md"
+"""Hand-written analysis of the misses in docs/results/, linked from RESULTS.md when present."""
+
 RATE_FLAT_FACTOR = 2.19
 """Paper: above 200 Hz the RMS position error changed within 119% (factor 2.19)."""
 RATE_LOSS_FACTOR = 2.0
@@ -260,6 +263,10 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
                  "cause"], rows)
     L += ["", "Baseline: the model-based geometric controller (the fallback) flying the same "
           "reference, for comparison.", ""]
+    if plots_dir is not None and (plots_dir / FINDINGS).exists():
+        L += [f"What limits the misses, measured apart from this sweep (lockstep flights, "
+              f"with the commands that give them): [results/{FINDINGS}](results/{FINDINGS}).",
+              ""]
     # ---- rate
     L += ["## Feedback rate (saccade)", "",
           "Paper: little change above 200 Hz (RMS position error within 119%, all flights "

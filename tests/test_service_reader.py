@@ -1,0 +1,98 @@
+"""The service's input reader tells the core how far the mocap stream has been read, and the
+core's filter never runs past that (poses that arrive between the read before a tick and
+the tick are read after it; without the horizon a quarter of the loopback poses were stale)."""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flight_server.core import READ_HORIZON_MAX_S, FlightCore
+from flight_server.service import HORIZON_MARGIN, FlightService, ServiceConfig
+from rtmpc.hil.runconfig import free_udp_ports
+from rtmpc.lockstep import DEFAULT_CONFIG, build_core
+
+
+class _Core:
+    def __init__(self) -> None:
+        self.horizons: list[float] = []
+
+    def mocap_read_until(self, t: float) -> None:
+        self.horizons.append(t)
+
+
+def _service(tmp_path: Path) -> FlightService:
+    mocap, cmd, sync, ctl = free_udp_ports(4)
+    cfgp = tmp_path / "svc.toml"
+    cfgp.write_text(
+        "[network]\n"
+        f'mocap = "127.0.0.1:{mocap}"\ndac_command = "127.0.0.1:{cmd}"\n'
+        f'dac_sync = "127.0.0.1:{sync}"\ncontrol = "127.0.0.1:{ctl}"\n'
+        '[server]\nlog_dir = "logs"\n[control]\nsecret = "reader-test-secret-0123456"\n')
+    return FlightService(ServiceConfig.load(cfgp), _Core())  # type: ignore[arg-type]
+
+
+def _pair() -> tuple[socket.socket, socket.socket, tuple[str, int]]:
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    return rx, tx, rx.getsockname()
+
+
+def test_reader_reports_the_horizon_when_the_socket_is_empty(tmp_path: Path) -> None:
+    svc = _service(tmp_path)
+    core: _Core = svc.core  # type: ignore[assignment]
+    rx, tx, addr = _pair()
+    got: list[float] = []
+    read = svc._reader(rx, lambda d, t: got.append(t), "mocap_datagrams", core.mocap_read_until)
+    for _ in range(3):
+        tx.sendto(b"x", addr)
+    time.sleep(0.05)            # loopback delivery
+    t0 = time.monotonic()
+    read()
+    t1 = time.monotonic()
+    assert len(got) == 3
+    assert len(core.horizons) == 1
+    h = core.horizons[0]
+    # found empty after the three were read: the horizon is past them, before the call's end
+    assert max(got) - HORIZON_MARGIN <= h <= t1 - HORIZON_MARGIN and h >= t0 - HORIZON_MARGIN
+    read()                      # nothing queued: the horizon moves on
+    assert len(core.horizons) == 2 and core.horizons[1] >= h
+    rx.close()
+    tx.close()
+
+
+def test_reader_stopped_with_datagrams_left_reports_the_last_arrival(tmp_path: Path) -> None:
+    svc = _service(tmp_path)
+    core: _Core = svc.core  # type: ignore[assignment]
+    rx, tx, addr = _pair()
+    got: list[float] = []
+    read = svc._reader(rx, lambda d, t: got.append(t), "mocap_datagrams", core.mocap_read_until)
+    for _ in range(70):
+        tx.sendto(b"x", addr)
+    time.sleep(0.05)
+    read()                      # at most 64 per call
+    assert len(got) == 64 and core.horizons == [got[-1]]
+    read(until=0.0)             # past its deadline with no minimum: reads nothing, says nothing
+    assert len(got) == 64 and len(core.horizons) == 1
+    read()
+    assert len(got) == 70 and core.horizons[-1] > got[-1] - HORIZON_MARGIN
+    rx.close()
+    tx.close()
+
+
+def test_core_ignores_a_horizon_that_is_old_or_ahead() -> None:
+    core: FlightCore = build_core(DEFAULT_CONFIG)
+    assert core._read_horizon(1.0) is None                  # never told: run to the tick time
+    core.mocap_read_until(0.9997)
+    assert core._read_horizon(1.0) == 0.9997
+    assert core._read_horizon(0.9990) is None               # at or past the tick: the tick time
+    assert core._read_horizon(0.9997 + READ_HORIZON_MAX_S + 1e-4) is None   # stopped reading
+    est = core.ukf
+    est.step(np.zeros(3), 1.0, core._read_horizon(1.0))
+    assert not est.initialized                              # no pose yet; the step is harmless
