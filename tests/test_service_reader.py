@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import socket
 import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from flight_server.core import READ_HORIZON_MAX_S, FlightCore
 from flight_server.service import HORIZON_MARGIN, FlightService, ServiceConfig
@@ -24,7 +27,19 @@ class _Core:
         self.horizons.append(t)
 
 
-def _service(tmp_path: Path) -> FlightService:
+@dataclass
+class _Bench:
+    """A service's mocap reader on a loopback socket: `send(n)` queues n datagrams, `read`
+    reads (arrival times in `got`), `horizons` what the core was told."""
+
+    read: Callable[..., None]
+    got: list[float]
+    horizons: list[float]
+    send: Callable[[int], None]
+
+
+@pytest.fixture
+def bench(tmp_path: Path) -> Iterator[_Bench]:
     mocap, cmd, sync, ctl = free_udp_ports(4)
     cfgp = tmp_path / "svc.toml"
     cfgp.write_text(
@@ -32,58 +47,46 @@ def _service(tmp_path: Path) -> FlightService:
         f'mocap = "127.0.0.1:{mocap}"\ndac_command = "127.0.0.1:{cmd}"\n'
         f'dac_sync = "127.0.0.1:{sync}"\ncontrol = "127.0.0.1:{ctl}"\n'
         '[server]\nlog_dir = "logs"\n[control]\nsecret = "reader-test-secret-0123456"\n')
-    return FlightService(ServiceConfig.load(cfgp), _Core())  # type: ignore[arg-type]
+    core = _Core()
+    svc = FlightService(ServiceConfig.load(cfgp), core)  # type: ignore[arg-type]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        rx.bind(("127.0.0.1", 0))
+        rx.setblocking(False)
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        got: list[float] = []
+
+        def send(n: int) -> None:
+            for _ in range(n):
+                tx.sendto(b"x", rx.getsockname())
+            time.sleep(0.05)    # loopback delivery
+
+        yield _Bench(svc._reader(rx, lambda d, t: got.append(t), "mocap_datagrams",
+                                 core.mocap_read_until), got, core.horizons, send)
 
 
-def _pair() -> tuple[socket.socket, socket.socket, tuple[str, int]]:
-    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rx.bind(("127.0.0.1", 0))
-    rx.setblocking(False)
-    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    return rx, tx, rx.getsockname()
-
-
-def test_reader_reports_the_horizon_when_the_socket_is_empty(tmp_path: Path) -> None:
-    svc = _service(tmp_path)
-    core: _Core = svc.core  # type: ignore[assignment]
-    rx, tx, addr = _pair()
-    got: list[float] = []
-    read = svc._reader(rx, lambda d, t: got.append(t), "mocap_datagrams", core.mocap_read_until)
-    for _ in range(3):
-        tx.sendto(b"x", addr)
-    time.sleep(0.05)            # loopback delivery
+def test_reader_reports_the_horizon_when_the_socket_is_empty(bench: _Bench) -> None:
+    bench.send(3)
     t0 = time.monotonic()
-    read()
+    bench.read()
     t1 = time.monotonic()
-    assert len(got) == 3
-    assert len(core.horizons) == 1
-    h = core.horizons[0]
+    assert len(bench.got) == 3 and len(bench.horizons) == 1
+    h = bench.horizons[0]
     # found empty after the three were read: the horizon is past them, before the call's end
-    assert max(got) - HORIZON_MARGIN <= h <= t1 - HORIZON_MARGIN and h >= t0 - HORIZON_MARGIN
-    read()                      # nothing queued: the horizon moves on
-    assert len(core.horizons) == 2 and core.horizons[1] >= h
-    rx.close()
-    tx.close()
+    assert max(bench.got) - HORIZON_MARGIN <= h <= t1 - HORIZON_MARGIN
+    assert h >= t0 - HORIZON_MARGIN
+    bench.read()                # nothing queued: the horizon moves on
+    assert len(bench.horizons) == 2 and bench.horizons[1] >= h
 
 
-def test_reader_stopped_with_datagrams_left_reports_the_last_arrival(tmp_path: Path) -> None:
-    svc = _service(tmp_path)
-    core: _Core = svc.core  # type: ignore[assignment]
-    rx, tx, addr = _pair()
-    got: list[float] = []
-    read = svc._reader(rx, lambda d, t: got.append(t), "mocap_datagrams", core.mocap_read_until)
-    for _ in range(70):
-        tx.sendto(b"x", addr)
-    time.sleep(0.05)
-    read()                      # at most 64 per call
-    assert len(got) == 64 and core.horizons == [got[-1]]
-    read(until=0.0)             # past its deadline with no minimum: reads nothing, says nothing
-    assert len(got) == 64 and len(core.horizons) == 1
-    read()
-    assert len(got) == 70 and core.horizons[-1] > got[-1] - HORIZON_MARGIN
-    rx.close()
-    tx.close()
+def test_reader_stopped_with_datagrams_left_reports_the_last_arrival(bench: _Bench) -> None:
+    bench.send(70)
+    bench.read()                # at most 64 per call
+    assert len(bench.got) == 64 and bench.horizons == [bench.got[-1]]
+    bench.read(until=0.0)       # past its deadline with no minimum: reads nothing, says nothing
+    assert len(bench.got) == 64 and len(bench.horizons) == 1
+    bench.read()
+    assert len(bench.got) == 70 and bench.horizons[-1] > bench.got[-1] - HORIZON_MARGIN
 
 
 def test_core_ignores_a_horizon_that_is_old_or_ahead() -> None:
