@@ -204,6 +204,8 @@ class ControlPort:
         self.stats = ControlStats()
         self._queue: collections.deque[tuple[bytes, Any]] = collections.deque()
         self._queued: dict[Any, int] = {}  # queued requests per source
+        self._rate_limited = (f"rate limited: more than {cfg.rate_per_s:g} requests/s from "
+                              "this source")  # formatted once: a flood must cost little
         self._buckets: collections.OrderedDict[Any, tuple[TokenBucket, TokenBucket]] = \
             collections.OrderedDict()
         self._last_log: dict[str, float] = {}
@@ -214,9 +216,7 @@ class ControlPort:
         req_bucket, err_bucket = self._bucket(addr, now)
         if not req_bucket.take(now):
             self.stats.rate_limited += 1
-            self._quick_error(data, addr, now, err_bucket,
-                              f"rate limited: more than {self.cfg.rate_per_s:g} requests/s "
-                              f"from this source")
+            self._quick_error(data, addr, now, err_bucket, self._rate_limited)
             return
         mine = self._queued.get(addr, 0)
         # one source may hold at most an eighth of the queue: a flood of (even valid)
