@@ -13,10 +13,10 @@ from types import SimpleNamespace
 from typing import Any
 
 import pytest
+from netconfig import write_service_config
 
 from flight_server import flightctl
 from flight_server.controlport import ControlConfig, ControlPort
-from rtmpc.hil.runconfig import free_udp_ports as _free_ports
 
 SECRET = "flightctl-test-secret-0123"
 
@@ -265,13 +265,8 @@ def test_service_shell_status_commands_and_sigint_landing(tmp_path: Path) -> Non
     from flight_server.service import FlightService, ServiceConfig
     from protocol.flightlog import read_flight_log
 
-    mocap, cmd, sync, ctl = _free_ports(4)
     cfgp = tmp_path / "svc.toml"
-    cfgp.write_text(
-        "[network]\n"
-        f'mocap = "127.0.0.1:{mocap}"\ndac_command = "127.0.0.1:{cmd}"\n'
-        f'dac_sync = "127.0.0.1:{sync}"\ncontrol = "127.0.0.1:{ctl}"\n'
-        f'[server]\nlog_dir = "logs"\n[control]\nsecret = "{SECRET}"\n')
+    mocap, _, _, _ = write_service_config(cfgp, SECRET)
     core = ShellCore()
     svc = FlightService(ServiceConfig.load(cfgp), core, log_path=tmp_path / "f.mcap")
     results: dict[str, Any] = {}

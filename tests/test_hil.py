@@ -26,6 +26,7 @@ from rtmpc.hil.collect import (
     tracking_window,
 )
 from rtmpc.hil.results import PAPER_TARGETS, load_sweep, rate_trend, render_results, verdict
+from rtmpc.hil.run import source_version
 from rtmpc.hil.runconfig import dumps_toml, policy_path, write_run_config
 from rtmpc.hil.sweep import run_sweep, select, sweep_items
 from rtmpc.metrics import METRIC_KEYS, aggregate, flight_metrics
@@ -358,12 +359,11 @@ def test_sweep_items_select_and_resume(tmp_path: Path, monkeypatch: pytest.Monke
     assert st["lib_saccade_baseline"] == "done" and flown == ["lib_saccade_baseline"]
     run_sweep(tmp_path, sel, force=True)
     assert flown == ["lib_saccade_baseline"] * 2
-    # a flown experiment records when and with which code; RESULTS.md lists it
-    m = json.loads((tmp_path / "lib_saccade_baseline" / "metrics.json").read_text())
-    assert m["commit"] == sweep_mod.source_version() != ""
-    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d", m["flown_at"])
+    # RESULTS.md lists when and with which code each experiment was flown
+    m = {"flown_at": "2026-12-17T14:52", "commit": "abc1234"}
+    (tmp_path / "lib_saccade_baseline" / "metrics.json").write_text(json.dumps(m))
     text = render_results(load_sweep(tmp_path), None)
-    assert f"| lib_saccade_baseline | {m['flown_at']} | {m['commit']} |" in text
+    assert "| lib_saccade_baseline | 2026-12-17T14:52 | abc1234 |" in text
 
 
 # --------------------------------------------------------------------------- loopback
@@ -389,6 +389,9 @@ def test_hil_run_saccade_baseline_end_to_end(tmp_path: Path) -> None:
     assert set(METRIC_KEYS[6:]) <= set(m["runs"][0])
     assert (m["trajectory"], m["scenario"], m["controller"], m["rate_hz"], m["repeats"]) == \
         ("saccade", "nominal", "baseline", 1000.0, 1)
+    # when and with which code it was flown
+    assert m["commit"] == source_version() != ""
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d", m["flown_at"])
     run = m["runs"][0]
     assert run["error"] is None, run["error"]
     assert m["tick_late_p99_us"] is not None and m["dac_missed"] is not None

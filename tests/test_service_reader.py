@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from netconfig import write_service_config
 
 from flight_server.core import READ_HORIZON_MAX_S, FlightCore
 from flight_server.service import HORIZON_MARGIN, FlightService, ServiceConfig
-from rtmpc.hil.runconfig import free_udp_ports
 from rtmpc.lockstep import DEFAULT_CONFIG, build_core
 
 
@@ -40,13 +40,8 @@ class _Bench:
 
 @pytest.fixture
 def bench(tmp_path: Path) -> Iterator[_Bench]:
-    mocap, cmd, sync, ctl = free_udp_ports(4)
     cfgp = tmp_path / "svc.toml"
-    cfgp.write_text(
-        "[network]\n"
-        f'mocap = "127.0.0.1:{mocap}"\ndac_command = "127.0.0.1:{cmd}"\n'
-        f'dac_sync = "127.0.0.1:{sync}"\ncontrol = "127.0.0.1:{ctl}"\n'
-        '[server]\nlog_dir = "logs"\n[control]\nsecret = "reader-test-secret-0123456"\n')
+    write_service_config(cfgp, "reader-test-secret-0123456")
     core = _Core()
     svc = FlightService(ServiceConfig.load(cfgp), core)  # type: ignore[arg-type]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, \

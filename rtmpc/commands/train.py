@@ -55,7 +55,6 @@ to 2000 it stopped early at 672 epochs (validation 0.06, 99 s) and flew at 0.87 
 
 def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
     """(trajectory, hidden, Budget) to train, in order, without repeats."""
-    from dataclasses import replace
 
     from rtmpc.train import BUDGETS
     from rtmpc.trajectories import library_names
@@ -63,8 +62,7 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
     b = budget_of(args)
     out = [(t, args.hidden, b) for t in args.traj]
     if args.all:
-        sweep = replace(BUDGETS["full"], bc_epochs=SWEEP_BC_EPOCHS,
-                        name=f"full+e{SWEEP_BC_EPOCHS}")
+        sweep = overridden(BUDGETS["full"], {"bc_epochs": SWEEP_BC_EPOCHS})
         out += [(t, 128, library_budget(t)) for t in library_names()]
         out += [("saccade", h, sweep) for h in (8, 16, 32, 64)]
     first: dict[tuple[str, int], Any] = {}
@@ -91,12 +89,18 @@ def library_budget(name: str) -> Any:
     """The budget `make policies` trains library trajectory `name` with: the full budget for
     the saccade, the library budget for the rest, with SHIPPED_OVERRIDES, named as the
     command line would name them (e.g. `library+i4`)."""
-    from dataclasses import replace
 
     from rtmpc.train import BUDGETS
 
-    b = BUDGETS["full" if name == "saccade" else "library"]
-    over = SHIPPED_OVERRIDES.get(name, {})
+    return overridden(BUDGETS["full" if name == "saccade" else "library"],
+                      SHIPPED_OVERRIDES.get(name, {}))
+
+
+def overridden(b: Any, over: dict[str, int]) -> Any:
+    """Budget b with the OVERRIDES fields in `over` replaced, named after them (e.g.
+    `library+i4`); b itself when `over` is empty."""
+    from dataclasses import replace
+
     if not over:
         return b
     tags = [f"{tag}{over[field]}" for field, tag, _ in OVERRIDES if field in over]
@@ -107,21 +111,18 @@ def budget_of(args: argparse.Namespace) -> Any:
     """The named budget with the command line's overrides; an overridden budget is
     named e.g. `full+e2000` or `library+r3` (BC epochs, DAgger rollouts) so its
     artifacts say so."""
-    from dataclasses import replace
 
     from rtmpc.train import BUDGETS
 
-    b = BUDGETS[args.budget]
-    tags = []
-    for field, tag, lowest in OVERRIDES:
+    over = {}
+    for field, _, lowest in OVERRIDES:
         value = getattr(args, field)
         if value is None:
             continue
         if value < lowest:
             raise SystemExit(f"rtmpc train: --{field.replace('_', '-')} must be >= {lowest}")
-        b = replace(b, **{field: value})
-        tags.append(f"{tag}{value}")
-    return replace(b, name="+".join([b.name, *tags])) if tags else b
+        over[field] = value
+    return overridden(BUDGETS[args.budget], over)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import sys
 import tomllib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -148,11 +150,27 @@ def format_table(metrics: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def source_version(repo: Path = REPO) -> str:
+    """The checkout's commit (short hash, `-dirty` when tracked files differ from it), or
+    "unknown" outside a git checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=repo, check=True,
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=repo, check=True, capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
 def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = None,
                    command: str = "") -> dict[str, Any]:
-    """Fly exp.repeats flights, write DIR/metrics.json, DIR/experiment.json and the plots.
+    """Fly exp.repeats flights, write DIR/metrics.json (with `flown_at`, local time of the
+    start, and `commit`, the code flown), DIR/experiment.json and the plots.
     Returns the metrics. Raises FileNotFoundError for a missing reference or policy."""
     say = progress or (lambda s: None)
+    flown_at = datetime.now().isoformat(timespec="minutes")
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = load_library_reference(exp.trajectory)
@@ -191,6 +209,7 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
                 else ""))
     metrics = aggregate(runs, trajectory=exp.trajectory, scenario=exp.scenario,
                         controller=exp.controller, rate_hz=float(rate))
+    metrics.update(flown_at=flown_at, commit=source_version())
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json) + "\n")
     title = (f"{exp.trajectory}, {exp.scenario}, {exp.controller} @ {rate} Hz"
              + (f", {exp.hidden} neurons" if exp.hidden else "")

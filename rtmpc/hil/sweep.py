@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import fnmatch
 import json
-import subprocess
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from datetime import datetime
 from pathlib import Path
 
 from rtmpc.hil.run import Experiment, run_experiment
@@ -102,30 +100,6 @@ def run_sweep(out: Path, items: list[SweepItem], *, force: bool = False,
             say(f"  skipped: {exc}")
             continue
         (d / "skipped.json").unlink(missing_ok=True)
-        stamp(d / "metrics.json")
         status[it.id] = "flown"
     return status
 
-
-def source_version(repo: Path | None = None) -> str:
-    """The checkout's commit (short hash, `-dirty` when tracked files differ from it), or
-    "unknown" outside a git checkout."""
-    cwd = repo or Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=cwd, check=True,
-                              capture_output=True, text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=cwd, check=True, capture_output=True, text=True,
-                               timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return head + ("-dirty" if dirty else "")
-
-
-def stamp(metrics_file: Path) -> None:
-    """Record in an experiment's metrics.json when it was flown (local time, minutes) and
-    with which version of the code (`flown_at`, `commit`)."""
-    m = json.loads(metrics_file.read_text())
-    m["flown_at"] = datetime.now().isoformat(timespec="minutes")
-    m["commit"] = source_version()
-    metrics_file.write_text(json.dumps(m, indent=2) + "\n")
