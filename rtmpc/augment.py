@@ -9,9 +9,18 @@ with the tangential predictor
 clip being the Euclidean projection (in the scaled input [F / m g, tau_x / (m g l_x),
 tau_y / (m g l_y)]) onto the actuator polytope U_mpc = {u : G u <= h}. Positions, velocities
 and rates are drawn uniformly in their tube box; the attitude is x_mpc's quaternion times a
-small body rotation (renormalised), the rotation vector uniform in +-2 dq (dq the quaternion
-vector-part half-widths of dx; the half angle is the vector part for small rotations), shrunk
-where needed so the quaternion stays inside its dx box. Heights are kept on or above the floor.
+small tilt, a body rotation about body x and y (renormalised), the rotation vector uniform in
++-2 dq (dq the quaternion vector-part half-widths of dx; the half angle is the vector part for
+small rotations), shrunk where needed so the quaternion stays inside its dx box. Heights are
+kept on or above the floor.
+
+No rotation about body z is drawn, although the tube is wide in yaw (the robot cannot control
+it): the network sees the attitude aligned to the expert's body x-axis (below), so a yaw
+offset changes nothing it sees but omega_nn, and the label K dx of a yawed state is the
+expert's first-order response to it, not a function of the network's inputs. Measured
+(`python -m rtmpc.augment_check`): with yaw drawn, 2-11 % of the torque labels' variance
+within a step was no function of the inputs (a floor under every fit's loss: figure 8 11 %,
+x-shape 5 %, saccade 2 %); tilt-only draws leave < 0.1 %.
 
 Network inputs and outputs follow the flight server's conventions exactly
 (flight_server.policy, flight_server.alignment): input [p, v, q_nn, omega_nn, t] (14) with
@@ -37,11 +46,13 @@ from robot_model.state import NU, NX
 @dataclass(frozen=True)
 class AugmentConfig:
     """samples_per_step: N_k (paper: 100-200). seed: the sampling seed. tube_scale: factor on
-    the tube half-widths used as the sampling box (1 = the Monte-Carlo tube)."""
+    the tube half-widths used as the sampling box (1 = the Monte-Carlo tube). yaw: also draw
+    rotations about body z (the former sampling, kept for rtmpc.augment_check)."""
 
     samples_per_step: int = 100
     seed: int = 0
     tube_scale: float = 1.0
+    yaw: bool = False
 
 
 @dataclass(frozen=True)
@@ -147,8 +158,10 @@ def project_polytope(u: np.ndarray, G: np.ndarray, h: np.ndarray,
 
 
 def sample_tube_states(x_mpc: np.ndarray, dx: np.ndarray, n: int,
-                       rng: np.random.Generator, ground: bool = True) -> np.ndarray:
-    """n states per row of x_mpc (T, 13) inside x_mpc +- dx (13,): (T, n, 13)."""
+                       rng: np.random.Generator, ground: bool = True,
+                       yaw: bool = False) -> np.ndarray:
+    """n states per row of x_mpc (T, 13) inside x_mpc +- dx (13,): (T, n, 13). The attitude
+    is tilted about body x and y only, unless `yaw` (then also turned about body z)."""
     T = x_mpc.shape[0]
     dx = np.asarray(dx, dtype=float)
     xs = np.repeat(x_mpc[:, None, :], n, axis=1).copy()
@@ -156,6 +169,8 @@ def sample_tube_states(x_mpc: np.ndarray, dx: np.ndarray, n: int,
         xs[:, :, sl] += rng.uniform(-1.0, 1.0, (T, n, sl.stop - sl.start)) * dx[sl]
     dq = dx[6:10]
     bound = 2.0 * np.maximum(dq[1:4], 1e-9)
+    if not yaw:
+        bound[2] = 0.0  # a tilt: no rotation about body z (see the module docstring)
     rv = rng.uniform(-1.0, 1.0, (T, n, 3)) * bound
     q0 = np.repeat(x_mpc[:, None, 6:10], n, axis=1)
     for _ in range(3):
@@ -188,7 +203,7 @@ def augment(t: np.ndarray, x_mpc: np.ndarray, u_mpc: np.ndarray, K: np.ndarray,
     xn = x_mpc if x_nominal is None else x_nominal
     n = cfg.samples_per_step
     G, h = u_set
-    xs = sample_tube_states(x_mpc, cfg.tube_scale * np.asarray(dx), n, rng)
+    xs = sample_tube_states(x_mpc, cfg.tube_scale * np.asarray(dx), n, rng, yaw=cfg.yaw)
     good = np.all(np.isfinite(K.reshape(T, -1)), axis=1)
     d = xs - x_mpc[:, None, :]
     Kz = np.where(good[:, None, None], K, 0.0)

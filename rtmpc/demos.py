@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from protocol.artifacts import ReferenceArtifact
+from robot_model.allocation import allocate_unit_forces, forces_to_wrench
 from robot_model.dynamics import rk4_step
 from robot_model.params import RobotParams
 from robot_model.state import NU, NX
@@ -44,16 +45,31 @@ class Plant(Protocol):
 
 @dataclass(frozen=True)
 class DisturbanceSet:
-    """W: bounded random walks of F_ext (world, N) and tau_ext (body, N m), per axis.
+    """W: bounded random walks of F_ext (world, N) and tau_ext (body, N m), per axis, and a
+    bound on the per-module lift calibration error.
 
-    Each component walks with std sigma (per sqrt(s)) and is reflected at +-max, as the
-    emulator's disturbances (plant_emulator.scenario.DisturbanceScenario).
+    Each wrench component walks with std sigma (per sqrt(s)) and is reflected at +-max, as the
+    emulator's disturbances (plant_emulator.scenario.DisturbanceScenario). mapping_error
+    (dimensionless, >= 0): each module's true lift may be (1 + e_i) x the calibrated one with
+    |e_i| <= mapping_error, as the emulator's actuator mapping error; the tube's rollouts fly
+    the corners of that box (`mapping_vertex`).
     """
 
     force_max: tuple[float, float, float] = (0.0, 0.0, 0.0)
     force_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
     torque_max: tuple[float, float, float] = (0.0, 0.0, 0.0)
     torque_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mapping_error: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.mapping_error < 1.0:
+            raise ValueError(f"mapping_error must be in [0, 1), got {self.mapping_error}")
+
+    def mapping_vertex(self, index: int) -> np.ndarray:
+        """Per-module lift errors e (4,) of corner `index` mod 16 of the box |e_i| <=
+        mapping_error: bit i of the index set gives e_i = -mapping_error, clear +."""
+        k = index % 16
+        return np.array([-1.0 if (k >> i) & 1 else 1.0 for i in range(4)]) * self.mapping_error
 
     @property
     def is_zero(self) -> bool:
@@ -80,14 +96,24 @@ class ModelPlant:
 
     The floor: a step that would end below z = 0 ends on it, at rest (v = 0, omega = 0,
     attitude kept): a resting robot on its legs. `substeps` RK4 steps per control step.
+    lift_error (4,) or None: per-module calibration errors e_i; the command u is split into
+    unit forces as the flight server's allocator does (robot_model.allocation), each module
+    delivers (1 + e_i) x its force, and the plant feels the wrench of those.
     """
 
     def __init__(self, params: RobotParams, disturbance: DisturbanceSet | None = None,
-                 substeps: int = 1, ground: bool = True) -> None:
+                 substeps: int = 1, ground: bool = True,
+                 lift_error: np.ndarray | None = None) -> None:
         self.params = params
         self.disturbance = disturbance or DisturbanceSet()
         self.substeps = substeps
         self.ground = ground
+        self.lift_gain: np.ndarray | None = None
+        if lift_error is not None:
+            e = np.asarray(lift_error, dtype=float)
+            if e.shape != (4,) or np.any(e <= -1.0):
+                raise ValueError(f"lift_error must be 4 errors > -1, got {lift_error!r}")
+            self.lift_gain = 1.0 + e
         self.x = np.zeros(NX)
         self.w = np.zeros(6)
         self._rng = np.random.default_rng(0)
@@ -103,9 +129,18 @@ class ModelPlant:
         """Current [F_ext (world, N), tau_ext (body, N m)] (6,)."""
         return self.w.copy()
 
+    def delivered(self, u: np.ndarray) -> np.ndarray:
+        """The wrench [F, tau_x, tau_y] the modules deliver for the command u (3,)."""
+        if self.lift_gain is None:
+            return np.asarray(u, dtype=float)
+        p = self.params
+        f = allocate_unit_forces(u, p.arm_x, p.arm_y) * self.lift_gain
+        return forces_to_wrench(f, p.arm_x, p.arm_y)
+
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:
         h = dt / self.substeps
         x = self.x
+        u = self.delivered(u)
         for _ in range(self.substeps):
             x = rk4_step(x, u, h, self.params, f_ext=self.w[:3], tau_ext=self.w[3:])
             if not self.disturbance.is_zero:

@@ -32,6 +32,9 @@ from rtmpc.demos import Demonstration
 from rtmpc.export import build_artifact, export_policy
 
 SHIPPED_HIDDEN = 128
+ATTITUDE_DRAWS = "tilt"
+"""How the augmentation draws attitudes (rtmpc.augment: tilts only), in the run hashes so no
+BC cached from the former yaw-and-tilt draws is reused."""
 SELECT_SEED = 500
 
 
@@ -42,7 +45,9 @@ class Budget:
     Adam step the DAgger fine-tuning starts from (decayed to a tenth); dagger_samples: states
     drawn around each relabelled DAgger state with its sensitivity (0: none); envelope_seeds:
     lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export);
-    dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration."""
+    dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration;
+    tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
+    none; the rollouts fly the corners of the box, at least MAPPING_ROLLOUTS of them)."""
 
     name: str
     tube_rollouts: int
@@ -59,7 +64,11 @@ class Budget:
     dagger_samples: int = 0
     envelope_seeds: int = 3
     dagger_rollouts: int = 1
+    tube_mapping_error: float = 0.0
 
+
+MAPPING_ROLLOUTS = 16
+"""Tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
 
 BUDGETS = {
     # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
@@ -149,26 +158,32 @@ def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed
 
 def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollouts: int,
              executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
-             progress: bool = True, duration: float | None = None) -> dict[str, np.ndarray]:
+             progress: bool = True, duration: float | None = None,
+             mapping_error: float = 0.0) -> dict[str, np.ndarray]:
     """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
-    first, then this budget's) or a new one with `rollouts`."""
+    first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
+    W also holds per-module calibration errors up to it and at least MAPPING_ROLLOUTS
+    rollouts fly the corners of that box."""
     from tqdm import tqdm
 
+    from rtmpc.commands.tube import tube_digest, tube_settings
     from rtmpc.executor import get_executor
     from rtmpc.nmpc import load_nmpc_config
     from rtmpc.sets import default_sets
-    from rtmpc.tube import build_tube, load_tube_config
+    from rtmpc.tube import build_tube
 
-    tcfg = replace(load_tube_config(), seed=seed)
+    _, tcfg = tube_settings(ref, seed=seed, mapping_error=mapping_error)
+    if mapping_error > 0:
+        rollouts = max(rollouts, MAPPING_ROLLOUTS)
     for n in dict.fromkeys((tcfg.rollouts, rollouts)):
-        digest = config_hash(ref, {"rollouts": n, "duration": duration, "seed": seed})
+        digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error)
         f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
         if f.exists():
             with np.load(f) as z:
                 log(f"tube: cached {f.parent} ({n} rollouts)")
                 return {k: z[k] for k in ("dx", "dxp", "du")}
     tcfg = replace(tcfg, rollouts=rollouts)
-    digest = config_hash(ref, {"rollouts": rollouts, "duration": duration, "seed": seed})
+    digest = tube_digest(ref, rollouts, seed, duration, mapping_error=mapping_error)
     sets = default_sets(params)
 
     def bar(it: Any, total: int) -> Any:
@@ -190,8 +205,9 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
                         dxp=res.dxp, du=res.du, per_rollout_dx=res.per_rollout_dx,
                         per_rollout_dxp=res.per_rollout_dxp, per_rollout_du=res.per_rollout_du)
     (d / "tube.json").write_text(json.dumps({"trajectory": ref.name, "seed": seed,
-                                             "config_hash": digest, **res.summary()},
-                                            indent=2))
+                                             "config_hash": digest,
+                                             "mapping_error": mapping_error,
+                                             **res.summary()}, indent=2))
     log(f"tube: {rollouts} rollouts, {len(res.violations)} violations -> {d}")
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
 
@@ -242,7 +258,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     u_scale = input_scale(params)
     nmpc = Nmpc(cfg, params, u_set)
     opts = {"hidden": hidden, "budget": asdict(b), "activation": activation, "seed": seed,
-            "duration": duration}
+            "duration": duration, "attitude_draws": ATTITUDE_DRAWS}
     digest = config_hash(ref, opts)
     rd = run_dir(runs, "train", f"{ref.name}-h{hidden}", digest, seed)
     secs: dict[str, float] = {}
@@ -256,7 +272,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration)
     t1 = lap("demonstration", t0)
     tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
-                    duration)
+                    duration, b.tube_mapping_error)
     t1 = lap("tube", t1)
     aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed)
     data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale, aug_cfg,
@@ -272,7 +288,10 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     bc_opts = {"hidden": hidden, "activation": activation, "seed": seed, "duration": duration,
                "tube_rollouts": b.tube_rollouts, "samples_per_step": b.samples_per_step,
                "bc_epochs": b.bc_epochs, "bc_patience": b.bc_patience,
-               "bc_max_seconds": b.bc_max_seconds, "batch": b.batch}
+               "bc_max_seconds": b.bc_max_seconds, "batch": b.batch,
+               "attitude_draws": ATTITUDE_DRAWS}
+    if b.tube_mapping_error > 0:
+        bc_opts["tube_mapping_error"] = b.tube_mapping_error
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
     cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)

@@ -167,7 +167,9 @@ def run_rollout(task: RolloutTask) -> RolloutResult:
     """One disturbed closed-loop rollout and its deviations from the nominal (a task)."""
     rng = np.random.default_rng(task.seed)
     nmpc = _nmpc_for(task.nmpc_cfg, task.params, task.u_set)
-    plant = ModelPlant(task.params, task.tube_cfg.disturbance)
+    w = task.tube_cfg.disturbance
+    plant = ModelPlant(task.params, w, lift_error=(w.mapping_vertex(task.index)
+                                                   if w.mapping_error > 0 else None))
     x0 = perturbed_start(task.ref.x[0], task.tube_cfg, rng)
     steps = task.x_nominal.shape[0]
     demo = run_demonstration(nmpc, task.ref, plant, rng, x0=x0, dt=task.tube_cfg.control_dt,

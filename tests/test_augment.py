@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from robot_model.attitude import quat_conj, quat_mul
 from robot_model.limits import input_polytope
 from robot_model.params import load_robot_params
 from rtmpc.augment import (
@@ -70,7 +71,34 @@ def test_samples_lie_inside_the_tube() -> None:
         assert np.all(d[..., sl].max(axis=(0, 1)) > 0.9 * DX[sl])
     np.testing.assert_allclose(np.linalg.norm(xs[..., 6:10], axis=-1), 1.0, atol=1e-12)
     assert np.all(d[..., 6:10] <= DX[6:10] + 1e-12)
-    assert np.all(d[..., 7:10].max(axis=(0, 1)) > 0.3 * DX[7:10])
+    # the attitude is tilted about body x and y, explored, and never turned about body z
+    rel = quat_mul(quat_conj(np.repeat(x[:, None, 6:10], 150, axis=1)), xs[..., 6:10])
+    assert np.all(np.abs(rel[..., 1:3]).max(axis=(0, 1)) > 0.3 * DX[7:9])
+    np.testing.assert_allclose(rel[..., 3], 0.0, atol=1e-12)
+    turned = sample_tube_states(x, DX, 150, np.random.default_rng(2), yaw=True)
+    rel = quat_mul(quat_conj(np.repeat(x[:, None, 6:10], 150, axis=1)), turned[..., 6:10])
+    assert np.abs(rel[..., 3]).max() > 0.3 * DX[9]
+
+
+def test_tilt_only_labels_are_locally_a_function_of_the_network_inputs() -> None:
+    from rtmpc.augment_check import unexplained
+
+    t, x, u = _traj()
+    x[:, 9] = np.sin(0.3)  # a yawed, pitched reference: the alignment acts
+    x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
+    rng = np.random.default_rng(5)
+    K = rng.normal(size=(30, 3, 13)) * np.array([1e-3, 1e-5, 1e-5])[:, None]
+    wide = DX.copy()
+    wide[9] = 0.3  # the tube is wide in yaw, as the library's are
+    rem = {}
+    for yaw in (False, True):
+        d = augment(t, x, u, K, wide, U_SET, SCALE, AugmentConfig(60, 1, yaw=yaw),
+                    include_demo=False)
+        rem[yaw] = unexplained(d.X, d.Y, d.step)[1]
+    # tilt only: what is left is second order in the tilt (the quaternion's and the
+    # alignment's curvature), ~1e-4 of the variance; with yaw drawn, two orders more
+    assert np.all(rem[False] < 1e-3)
+    assert np.all(rem[True] > 30 * rem[False])
 
 
 def test_samples_stay_above_the_floor() -> None:

@@ -205,6 +205,12 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert budget_of(parser.parse_args(["train", "flip"])) is BUDGETS["full"]
     with pytest.raises(SystemExit):
         budget_of(parser.parse_args(["train", "flip", "--dagger-rollouts", "0"]))
+    b = budget_of(parser.parse_args(["train", "repeated_saccade", "--budget", "library",
+                                     "--tube-mapping-error", "0.33"]))
+    assert (b.name, b.tube_mapping_error) == ("library+m33", 0.33)
+    for bad in ("-0.1", "1.0"):
+        with pytest.raises(SystemExit):
+            budget_of(parser.parse_args(["train", "flip", "--tube-mapping-error", bad]))
 
 
 def test_train_all_is_what_make_policies_ships() -> None:
@@ -225,6 +231,7 @@ def test_train_all_is_what_make_policies_ships() -> None:
         b = by[(name, 128)]
         assert b.name == "library+i4" and b.dagger_iterations == 4
         assert b.bc_epochs == BUDGETS["library"].bc_epochs
+    assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names())
     for h in (8, 16, 32, 64):
         assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS
         assert by[("saccade", h)].name == f"full+e{SWEEP_BC_EPOCHS}"

@@ -55,6 +55,64 @@ def test_model_plant_is_the_nominal_model_and_has_a_floor() -> None:
     assert xs[2] == 0.0 and np.all(xs[3:6] == 0.0)
 
 
+def test_mapping_vertices_are_the_sixteen_corners_of_the_box() -> None:
+    w = DisturbanceSet(mapping_error=0.33)
+    corners = np.array([w.mapping_vertex(i) for i in range(16)])
+    assert len({tuple(c) for c in corners}) == 16
+    np.testing.assert_array_equal(np.abs(corners), 0.33)
+    np.testing.assert_array_equal(w.mapping_vertex(16), w.mapping_vertex(0))
+    np.testing.assert_array_equal(w.mapping_vertex(1), [-0.33, 0.33, 0.33, 0.33])
+    with pytest.raises(ValueError):
+        DisturbanceSet(mapping_error=-0.1)
+    with pytest.raises(ValueError):
+        DisturbanceSet(mapping_error=1.0)
+
+
+def test_model_plant_delivers_the_mis_calibrated_modules_wrench() -> None:
+    from robot_model.allocation import allocate_unit_forces
+
+    x0 = hover_reference(PARAMS, 0.1).x[0]
+    u = np.array([PARAMS.weight, 2e-6, -1e-6])
+    same = ModelPlant(PARAMS, lift_error=np.zeros(4))
+    same.reset(x0, np.random.default_rng(1))
+    np.testing.assert_allclose(same.step(u, 0.005), rk4_step(x0, u, 0.005, PARAMS),
+                               rtol=0, atol=1e-15)
+    e = np.array([0.33, -0.33, 0.20, -0.10])  # the mapping_error_33 scenario's modules
+    plant = ModelPlant(PARAMS, lift_error=e)
+    f = allocate_unit_forces(u, PARAMS.arm_x, PARAMS.arm_y)
+    lx, ly = PARAMS.arm_x, PARAMS.arm_y
+    expect = np.array([np.sum(f * (1 + e)),
+                       lx * (-f[0] * (1 + e[0]) + f[1] * (1 + e[1]) + f[2] * (1 + e[2])
+                             - f[3] * (1 + e[3])),
+                       ly * (-f[0] * (1 + e[0]) - f[1] * (1 + e[1]) + f[2] * (1 + e[2])
+                             + f[3] * (1 + e[3]))])
+    np.testing.assert_allclose(plant.delivered(u), expect, rtol=1e-12)
+    # at hover thrust the roll bias is l_x m g / 4 (-e1 + e2 + e3 - e4): -1.0e-5 N m here
+    bias = plant.delivered(np.array([PARAMS.weight, 0.0, 0.0]))[1]
+    assert bias == pytest.approx(lx * PARAMS.weight / 4 * (-0.33 - 0.33 + 0.20 + 0.10))
+    plant.reset(x0, np.random.default_rng(1))
+    np.testing.assert_allclose(plant.step(u, 0.005), rk4_step(x0, expect, 0.005, PARAMS),
+                               rtol=0, atol=1e-15)
+    with pytest.raises(ValueError):
+        ModelPlant(PARAMS, lift_error=np.array([0.1, 0.1, 0.1]))
+
+
+def test_a_calibration_error_in_w_widens_the_tube() -> None:
+    ref = hover_reference(PARAMS, 0.3)
+    still = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
+                    x0_tilt=0.0)
+    nmpc_cfg = load_nmpc_config()
+    plain = build_tube(nmpc_cfg, still, PARAMS, ref, SerialExecutor(), duration=0.1,
+                       rollouts=2)
+    mis = replace(still, disturbance=DisturbanceSet(mapping_error=0.2))
+    r = build_tube(nmpc_cfg, mis, PARAMS, ref, SerialExecutor(), duration=0.1, rollouts=2,
+                   nominal=plain.nominal)
+    np.testing.assert_allclose(plain.dxp, 0.0, atol=1e-12)
+    # corner 0 (+20 % on every module) climbs, corner 1 (module 1 at -20 %) also rolls
+    assert r.per_rollout_dxp[0, 2] > 1e-4 and r.per_rollout_dxp[0, 5] > 1e-3
+    assert r.per_rollout_dxp[1, 9] > 10 * r.per_rollout_dxp[0, 9] + 1e-3
+
+
 def test_demonstration_records_states_inputs_and_sensitivities(nmpc: Nmpc) -> None:
     ref = hover_reference(PARAMS, 0.2)
     x0 = ref.x[0].copy()
@@ -157,3 +215,18 @@ def test_expert_and_tube_commands_write_run_folders(tmp_path) -> None:
     (run,) = (tmp_path / "runs").glob("tube-hover_point-*-s0")
     t = json.loads((run / "tube.json").read_text())
     assert t["rollouts"] == 1 and not t["violations"]
+
+
+def test_tube_settings_carry_the_mapping_error_into_w_and_the_hash() -> None:
+    from rtmpc.commands.tube import tube_digest, tube_settings
+
+    ref = hover_reference(PARAMS, 0.2)
+    same, plain = tube_settings(ref)
+    assert same is ref and plain.disturbance.mapping_error == 0.0
+    _, mis = tube_settings(ref, rollouts=16, mapping_error=0.15)
+    assert mis.disturbance.mapping_error == 0.15 and mis.rollouts == 16
+    assert mis.disturbance.force_max == plain.disturbance.force_max
+    assert tube_digest(ref, 16, 0, None, mapping_error=0.0) == tube_digest(ref, 16, 0, None)
+    assert tube_digest(ref, 16, 0, None, mapping_error=0.15) != tube_digest(ref, 16, 0, None)
+    with pytest.raises(SystemExit):
+        tube_settings(ref, mapping_error=1.0)

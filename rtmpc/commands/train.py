@@ -36,6 +36,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="DAgger demonstrations per iteration (default: the budget's)")
     p.add_argument("--dagger-iterations", type=int, default=None, metavar="N",
                    help="DAgger iterations (default: the budget's)")
+    p.add_argument("--tube-mapping-error", type=float, default=None, metavar="E",
+                   help="per-module lift calibration error (fraction, < 1) the tube's W "
+                        "covers; its rollouts fly the 16 corners of the box (default: the "
+                        "budget's, none)")
     p.add_argument("--executor", default=None,
                    help="for the tube when none is cached: serial, process, process:N or "
                         "tcp://HOST:PORT (default: process pool)")
@@ -71,10 +75,12 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
     return [(name, hidden, budget) for (name, hidden), budget in first.items()]
 
 
-OVERRIDES = (("bc_epochs", "e", 1), ("dagger_rollouts", "r", 1), ("dagger_iterations", "i", 0))
-"""(Budget field = option --FIELD, tag in the budget's name, smallest value)."""
+OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
+             ("dagger_iterations", "i", 0, 1), ("tube_mapping_error", "m", 0.0, 100))
+"""(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
+value in the tag: `m33` is a 0.33 mapping error)."""
 
-SHIPPED_OVERRIDES: dict[str, dict[str, int]] = {
+SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
     # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md)
     "plus_shape": {"dagger_iterations": 4},
@@ -96,14 +102,15 @@ def library_budget(name: str) -> Any:
                       SHIPPED_OVERRIDES.get(name, {}))
 
 
-def overridden(b: Any, over: dict[str, int]) -> Any:
+def overridden(b: Any, over: dict[str, float]) -> Any:
     """Budget b with the OVERRIDES fields in `over` replaced, named after them (e.g.
-    `library+i4`); b itself when `over` is empty."""
+    `library+i4`, `library+m33`); b itself when `over` is empty."""
     from dataclasses import replace
 
     if not over:
         return b
-    tags = [f"{tag}{over[field]}" for field, tag, _ in OVERRIDES if field in over]
+    tags = [f"{tag}{round(over[field] * scale)}" for field, tag, _, scale in OVERRIDES
+            if field in over]
     return replace(b, **over, name="+".join([b.name, *tags]))
 
 
@@ -115,13 +122,15 @@ def budget_of(args: argparse.Namespace) -> Any:
     from rtmpc.train import BUDGETS
 
     over = {}
-    for field, _, lowest in OVERRIDES:
+    for field, _, lowest, _ in OVERRIDES:
         value = getattr(args, field)
         if value is None:
             continue
         if value < lowest:
             raise SystemExit(f"rtmpc train: --{field.replace('_', '-')} must be >= {lowest}")
         over[field] = value
+    if over.get("tube_mapping_error", 0.0) >= 1.0:
+        raise SystemExit("rtmpc train: --tube-mapping-error must be < 1")
     return overridden(BUDGETS[args.budget], over)
 
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.artifacts import ReferenceArtifact
 from rtmpc.commands.expert import REPO, config_hash, resolve_reference
 
 
@@ -33,6 +34,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
     p.add_argument("--seed", type=int, default=None, help="default: [tube] seed")
     p.add_argument("--duration", type=float, default=None, help="s (default: whole reference)")
+    p.add_argument("--mapping-error", type=float, default=0.0, metavar="E",
+                   help="W also holds per-module lift calibration errors up to E (fraction, "
+                        "< 1); rollout i flies corner i mod 16 of that box (default: 0)")
     p.add_argument("--no-sensitivity", action="store_true",
                    help="skip K along the nominal closed loop")
     p.add_argument("--out", type=Path, default=REPO / "runs", help="parent of the run folder")
@@ -41,35 +45,43 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
-                sensitivity: bool = True) -> str:
-    """The config hash of a tube run folder (configs, reference, options)."""
+                sensitivity: bool = True, mapping_error: float = 0.0) -> str:
+    """The config hash of a tube run folder (configs, reference, options; the mapping error
+    only when there is one, so tubes without it keep their hashes)."""
     extra: dict[str, Any] = {"rollouts": rollouts, "duration": duration, "seed": seed}
     if not sensitivity:
         extra["sensitivity"] = False
+    if mapping_error > 0:
+        extra["mapping_error"] = mapping_error
     return config_hash(ref, extra)
 
 
-def tube_settings(traj: str, rollouts: int | None = None,
-                  seed: int | None = None) -> tuple[Any, Any]:
-    """(reference, TubeConfig) for a tube of `traj` with [tube] overridden by the arguments."""
+def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None = None,
+                  mapping_error: float = 0.0) -> tuple[Any, Any]:
+    """(reference, TubeConfig) for a tube of `traj` (a name, path or ReferenceArtifact) with
+    [tube] overridden by the arguments."""
     from rtmpc.tube import load_tube_config
 
     tcfg = load_tube_config()
     if seed is not None:
         tcfg = replace(tcfg, seed=seed)
+    if not 0.0 <= mapping_error < 1.0:
+        raise SystemExit("--mapping-error must be in [0, 1)")
+    if mapping_error > 0:
+        tcfg = replace(tcfg, disturbance=replace(tcfg.disturbance, mapping_error=mapping_error))
     if rollouts is not None:
         if rollouts < 1:
             raise SystemExit("--rollouts must be >= 1")
         tcfg = replace(tcfg, rollouts=rollouts)
-    return resolve_reference(traj), tcfg
+    return (traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)), tcfg
 
 
 def tube_folder(traj: str, *, rollouts: int | None = None, seed: int | None = None,
                 duration: float | None = None, sensitivity: bool = True,
-                out: Path = REPO / "runs") -> Path:
+                out: Path = REPO / "runs", mapping_error: float = 0.0) -> Path:
     """Where the tube run of these settings lives (it may not exist yet)."""
-    ref, tcfg = tube_settings(traj, rollouts, seed)
-    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error)
+    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error)
     return out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
 
 
@@ -96,7 +108,7 @@ def nominal_job(traj: str, control_dt: float, duration: float | None,
 def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | None = None,
                 seed: int | None = None, duration: float | None = None,
                 sensitivity: bool = True, out: Path = REPO / "runs",
-                progress: bool = True) -> tuple[Path, dict[str, Any]]:
+                progress: bool = True, mapping_error: float = 0.0) -> tuple[Path, dict[str, Any]]:
     """Rollouts around a computed nominal through `executor`; writes the run folder."""
     from tqdm import tqdm
 
@@ -105,8 +117,8 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
     from rtmpc.sets import default_sets
     from rtmpc.tube import build_tube, save_tube_run
 
-    ref, tcfg = tube_settings(traj, rollouts, seed)
-    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error)
+    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error)
     params = load_robot_params()
     sets = default_sets(params)
 
@@ -119,14 +131,14 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
                      nominal=nominal, progress=bar)
     d = out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
     summary = save_tube_run(d, res, ref, seed=tcfg.seed, config_hash=digest,
-                            extra={"duration": duration})
+                            extra={"duration": duration, "mapping_error": mapping_error})
     return d, summary
 
 
 def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
              duration: float | None = None, executor: str | None = None,
              sensitivity: bool = True, out: Path = REPO / "runs", force: bool = False,
-             progress: bool = True) -> tuple[Path, dict[str, Any]]:
+             progress: bool = True, mapping_error: float = 0.0) -> tuple[Path, dict[str, Any]]:
     """Build (or reuse, unless `force`) runs/tube-NAME-<hash>-s<seed>/.
 
     Returns (folder, summary of tube.json).
@@ -135,19 +147,21 @@ def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
     from rtmpc.tube import TUBE_JSON, TUBE_NPZ, load_tube_config
 
     d = tube_folder(traj, rollouts=rollouts, seed=seed, duration=duration,
-                    sensitivity=sensitivity, out=out)
+                    sensitivity=sensitivity, out=out, mapping_error=mapping_error)
     if not force and (d / TUBE_JSON).exists() and (d / TUBE_NPZ).exists():
         return d, json.loads((d / TUBE_JSON).read_text())
     nominal = nominal_job(traj, load_tube_config().control_dt, duration, sensitivity)
     with get_executor(executor) as ex:
         return finish_tube(traj, nominal, ex, rollouts=rollouts, seed=seed, duration=duration,
-                           sensitivity=sensitivity, out=out, progress=progress)
+                           sensitivity=sensitivity, out=out, progress=progress,
+                           mapping_error=mapping_error)
 
 
 def run(args: argparse.Namespace) -> int:
     d, summary = run_tube(args.traj, rollouts=args.rollouts, seed=args.seed,
                           duration=args.duration, executor=args.executor,
-                          sensitivity=not args.no_sensitivity, out=args.out, force=True)
+                          sensitivity=not args.no_sensitivity, out=args.out, force=True,
+                          mapping_error=args.mapping_error)
     disp = summary["dxp_display"]
     assert isinstance(disp, dict)
     print("tube half-widths dx' (cm, cm/s, deg, deg/s): "
