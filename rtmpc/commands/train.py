@@ -85,7 +85,8 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md)
     "plus_shape": {"dagger_iterations": 4},
     # the x-shape likewise: DAgger 1 of two left its tube in 3 of 5 lockstep flights (12.8x);
-    # DAgger 3 of four flies 4 of 5 inside it at 0.75-0.92 cm (docs/imitation.md)
+    # with the tilt-only sampling DAgger 3 of four flies 5 of 5 inside it, 1.03x the expert,
+    # where DAgger 2 and 4 leave it (docs/imitation.md)
     "x_shape": {"dagger_iterations": 4},
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
