@@ -231,7 +231,10 @@ def test_train_all_is_what_make_policies_ships() -> None:
         b = by[(name, 128)]
         assert b.name == "library+i4" and b.dagger_iterations == 4
         assert b.bc_epochs == BUDGETS["library"].bc_epochs
-    assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names())
+    rs = by[("repeated_saccade", 128)]
+    assert rs.name == "library+m15" and rs.tube_mapping_error == 0.15
+    assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
+               if t != "repeated_saccade")
     for h in (8, 16, 32, 64):
         assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS
         assert by[("saccade", h)].name == f"full+e{SWEEP_BC_EPOCHS}"

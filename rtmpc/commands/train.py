@@ -88,6 +88,12 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # with the tilt-only sampling DAgger 3 of four flies 5 of 5 inside it, 1.03x the expert,
     # where DAgger 2 and 4 leave it (docs/imitation.md)
     "x_shape": {"dagger_iterations": 4},
+    # the repeated saccade is the policy the robustness experiments fly: its tube's W also
+    # holds per-module calibration errors up to +-15 % (three times the nominal rig's), whose
+    # wrench biases contain the mapping_error_33 scenario's (+33/-33/+20/-10 % gives the thrust
+    # and torque bias of a +-11.5 % split); with the [tube] W alone every lockstep flight on
+    # that rig left the tube in theta_y, with this one none does (docs/results/findings.md)
+    "repeated_saccade": {"tube_mapping_error": 0.15},
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
