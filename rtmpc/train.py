@@ -17,7 +17,7 @@ import math
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,7 @@ class Budget:
     lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export);
     dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration;
     tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
-    none; the rollouts fly the corners of the box, at least MAPPING_ROLLOUTS of them)."""
+    none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.commands.tube)."""
 
     name: str
     tube_rollouts: int
@@ -66,9 +66,6 @@ class Budget:
     dagger_rollouts: int = 1
     tube_mapping_error: float = 0.0
 
-
-MAPPING_ROLLOUTS = 16
-"""Tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
 
 BUDGETS = {
     # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
@@ -162,8 +159,8 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
              mapping_error: float = 0.0) -> dict[str, np.ndarray]:
     """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
     first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
-    W also holds per-module calibration errors up to it and at least MAPPING_ROLLOUTS
-    rollouts fly the corners of that box."""
+    W also holds per-module calibration errors up to it and at least
+    rtmpc.commands.tube.MAPPING_ROLLOUTS rollouts fly the corners of that box."""
     from tqdm import tqdm
 
     from rtmpc.commands.tube import tube_digest, tube_settings
@@ -172,18 +169,16 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     from rtmpc.sets import default_sets
     from rtmpc.tube import build_tube
 
-    _, tcfg = tube_settings(ref, seed=seed, mapping_error=mapping_error)
-    if mapping_error > 0:
-        rollouts = max(rollouts, MAPPING_ROLLOUTS)
-    for n in dict.fromkeys((tcfg.rollouts, rollouts)):
+    _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error)
+    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error)
+    for n in dict.fromkeys((default.rollouts, tcfg.rollouts)):
         digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error)
         f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
         if f.exists():
             with np.load(f) as z:
                 log(f"tube: cached {f.parent} ({n} rollouts)")
                 return {k: z[k] for k in ("dx", "dxp", "du")}
-    tcfg = replace(tcfg, rollouts=rollouts)
-    digest = tube_digest(ref, rollouts, seed, duration, mapping_error=mapping_error)
+    digest = tube_digest(ref, tcfg.rollouts, seed, duration, mapping_error=mapping_error)
     sets = default_sets(params)
 
     def bar(it: Any, total: int) -> Any:
@@ -208,7 +203,7 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
                                              "config_hash": digest,
                                              "mapping_error": mapping_error,
                                              **res.summary()}, indent=2))
-    log(f"tube: {rollouts} rollouts, {len(res.violations)} violations -> {d}")
+    log(f"tube: {tcfg.rollouts} rollouts, {len(res.violations)} violations -> {d}")
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
 
 

@@ -226,6 +226,9 @@ def test_tube_settings_carry_the_mapping_error_into_w_and_the_hash() -> None:
     _, mis = tube_settings(ref, rollouts=16, mapping_error=0.15)
     assert mis.disturbance.mapping_error == 0.15 and mis.rollouts == 16
     assert mis.disturbance.force_max == plain.disturbance.force_max
+    # with a calibration error every corner of the box is flown: at least 16 rollouts
+    assert tube_settings(ref, rollouts=3, mapping_error=0.15)[1].rollouts == 16
+    assert tube_settings(ref, rollouts=3)[1].rollouts == 3
     assert tube_digest(ref, 16, 0, None, mapping_error=0.0) == tube_digest(ref, 16, 0, None)
     assert tube_digest(ref, 16, 0, None, mapping_error=0.15) != tube_digest(ref, 16, 0, None)
     with pytest.raises(SystemExit):

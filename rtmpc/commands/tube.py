@@ -36,12 +36,17 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="s (default: whole reference)")
     p.add_argument("--mapping-error", type=float, default=0.0, metavar="E",
                    help="W also holds per-module lift calibration errors up to E (fraction, "
-                        "< 1); rollout i flies corner i mod 16 of that box (default: 0)")
+                        "< 1); rollout i flies corner i mod 16 of that box, at least 16 "
+                        "rollouts (default: 0)")
     p.add_argument("--no-sensitivity", action="store_true",
                    help="skip K along the nominal closed loop")
     p.add_argument("--out", type=Path, default=REPO / "runs", help="parent of the run folder")
     p.set_defaults(func=run)
     return p
+
+
+MAPPING_ROLLOUTS = 16
+"""Fewest tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
 
 
 def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
@@ -65,14 +70,18 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
     tcfg = load_tube_config()
     if seed is not None:
         tcfg = replace(tcfg, seed=seed)
-    if not 0.0 <= mapping_error < 1.0:
-        raise SystemExit("--mapping-error must be in [0, 1)")
-    if mapping_error > 0:
-        tcfg = replace(tcfg, disturbance=replace(tcfg.disturbance, mapping_error=mapping_error))
+    if mapping_error:
+        try:
+            w = replace(tcfg.disturbance, mapping_error=mapping_error)
+        except ValueError as e:
+            raise SystemExit(f"--mapping-error: {e}") from None
+        tcfg = replace(tcfg, disturbance=w)
     if rollouts is not None:
         if rollouts < 1:
             raise SystemExit("--rollouts must be >= 1")
         tcfg = replace(tcfg, rollouts=rollouts)
+    if mapping_error > 0:  # every corner of the calibration box flown at least once
+        tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, MAPPING_ROLLOUTS))
     return (traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)), tcfg
 
 
