@@ -136,8 +136,13 @@ def budget_of(args: argparse.Namespace) -> Any:
         if value < lowest:
             raise SystemExit(f"rtmpc train: --{field.replace('_', '-')} must be >= {lowest}")
         over[field] = value
-    if over.get("tube_mapping_error", 0.0) >= 1.0:
-        raise SystemExit("rtmpc train: --tube-mapping-error must be < 1")
+    if "tube_mapping_error" in over:
+        from rtmpc.demos import DisturbanceSet
+
+        try:
+            DisturbanceSet(mapping_error=over["tube_mapping_error"])
+        except ValueError as e:
+            raise SystemExit(f"rtmpc train: --tube-mapping-error: {e}") from None
     return overridden(BUDGETS[args.budget], over)
 
 
