@@ -22,6 +22,7 @@ from protocol.artifacts import PolicyArtifact, ReferenceArtifact
 from rtmpc.augment import Dataset, demo_dataset
 from rtmpc.bc import BcConfig, FitResult, Weights, fit
 from rtmpc.evaluate import fly
+from rtmpc.gated import gated
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,9 @@ class DaggerConfig:
     set stays discarded). 0: the visited states alone. rollouts: rollouts per iteration, each
     with its own disturbance seed (seed + i + 1000 r for the r-th) and each relabelled: one
     rollout is one DAgger demonstration (the paper's), more give each fine-tuning the states
-    of several disturbance draws instead of one."""
+    of several disturbance draws instead of one. gate: when > 0, the rollouts are expert-gated
+    (rtmpc.gated): the NMPC takes over while the state is outside gate x the policy's tube and
+    hands back inside gate_release x that (the expert's solves there count as spent)."""
 
     iterations: int = 6
     epochs: int = 100
@@ -50,6 +53,14 @@ class DaggerConfig:
     lr_final: float = 1e-4
     samples_per_step: int = 0
     rollouts: int = 1
+    gate: float = 0.0
+    gate_release: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.gate < 0.0:
+            raise ValueError(f"gate must be >= 0 (0: no gate), got {self.gate}")
+        if not 0.0 < self.gate_release <= 1.0:
+            raise ValueError(f"gate_release must be in (0, 1], got {self.gate_release}")
 
 
 @dataclass(frozen=True)
@@ -136,8 +147,18 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
         solves = rows = added = 0
         for r in range(max(1, cfg.rollouts)):
             seed = cfg.seed + i + 1000 * r
-            f = fly(ref, policy=artifact(cur), scenario=cfg.scenario, seed=seed,
+            art = artifact(cur)
+            make = (gated(nmpc, ref, art, cfg.gate, release=cfg.gate_release)
+                    if cfg.gate > 0 else None)
+            f = fly(ref, policy=art, controller=make, scenario=cfg.scenario, seed=seed,
                     tube=cfg.tube_in_rollouts)
+            gate_note = ""
+            if make is not None and make.made:
+                g = make.made[-1]
+                solves += g.expert.solves
+                f.metrics["expert_share"] = g.expert_share
+                gate_note = (f", expert {100 * g.expert_share:.0f} % of the ticks in "
+                             f"{g.handovers} take-overs ({g.expert.solves} solves)")
             metrics.append(f.metrics)
             t, x = f.tracking_samples(cfg.dt, ref.duration)
             if t.size == 0:
@@ -157,7 +178,8 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
             m = f.metrics
             log(f"dagger {i}.{r}: rollout of the previous policy rms "
                 f"{m.get('rms_position_cm', 0):.2f} cm, success {m.get('success')}, crash "
-                f"{m.get('crash')}; {lab.solves} solves ({int((~lab.ok).sum())} failed)")
+                f"{m.get('crash')}; {lab.solves} solves ({int((~lab.ok).sum())} failed)"
+                f"{gate_note}")
         if not added:
             log(f"dagger {i}: no rollout tracked; stopping")
             break

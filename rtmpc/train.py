@@ -47,7 +47,9 @@ class Budget:
     lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export);
     dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration;
     tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
-    none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.commands.tube)."""
+    none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.commands.tube);
+    dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
+    scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger)."""
 
     name: str
     tube_rollouts: int
@@ -65,6 +67,7 @@ class Budget:
     envelope_seeds: int = 3
     dagger_rollouts: int = 1
     tube_mapping_error: float = 0.0
+    dagger_gate: float = 0.0
 
 
 BUDGETS = {
@@ -328,7 +331,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
                         patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
-                        rollouts=b.dagger_rollouts)
+                        rollouts=b.dagger_rollouts, gate=b.dagger_gate)
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)

@@ -84,18 +84,20 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     np.testing.assert_allclose(monitor_half_widths(tube["dxp"], art.xp_mpc, 0.005), art.dxp)
     assert np.all(art.dxp >= DXP_FLOOR) and np.all(art.dxp > tube["dxp"])
     np.testing.assert_allclose(demo.x_mpc[:, 0:6], art.x_mpc[:, 0:6])
-    # two DAgger demonstrations per iteration: both rollouts relabelled, their solves summed
+    # two expert-gated DAgger demonstrations per iteration: both rollouts relabelled, their
+    # solves and the gate's own (the NMPC flying where the policy left its tube) summed
     logs.clear()
-    b2 = replace(b, dagger_rollouts=2, name="quick+r2")
+    b2 = replace(b, dagger_rollouts=2, dagger_gate=1.0, name="quick+r2+g100")
     rep2 = train(ref, hidden=16, budget=b2, executor=SerialExecutor(),
                  out=tmp_path / "policies2", runs=tmp_path / "runs", threads=1,
                  progress=False, log=logs.append)
-    per_rollout = [int(m.group(1)) for line in logs
-                   if (m := re.match(r"dagger 1\.[01]: .*; (\d+) solves", line))]
-    assert len(per_rollout) == 2 and all(n > 0 for n in per_rollout)
+    pat = r"dagger 1\.[01]: .*; (\d+) solves .*take-overs \((\d+) solves\)"
+    per_rollout = [(int(m.group(1)), int(m.group(2))) for line in logs
+                   if (m := re.match(pat, line))]
+    assert len(per_rollout) == 2 and all(n > 0 for n, _ in per_rollout)
     s2 = [c["expert_solves"] for c in rep2.candidates]
-    assert s2[1] - s2[0] == sum(per_rollout)
-    assert load_policy(rep2.policy_path).provenance["budget"] == "quick+r2"
+    assert s2[1] - s2[0] == sum(n + g for n, g in per_rollout)
+    assert load_policy(rep2.policy_path).provenance["budget"] == "quick+r2+g100"
 
 
 def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
@@ -211,6 +213,11 @@ def test_command_line_overrides_name_the_budget() -> None:
     for bad in ("-0.1", "1.0"):
         with pytest.raises(SystemExit):
             budget_of(parser.parse_args(["train", "flip", "--tube-mapping-error", bad]))
+    b = budget_of(parser.parse_args(["train", "figure8", "--budget", "library",
+                                     "--dagger-gate", "1", "--ft-epochs", "200"]))
+    assert (b.name, b.dagger_gate, b.ft_epochs) == ("library+g100+f200", 1.0, 200)
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "flip", "--dagger-gate", "-1"]))
 
 
 def test_train_all_is_what_make_policies_ships() -> None:
@@ -233,6 +240,11 @@ def test_train_all_is_what_make_policies_ships() -> None:
         assert b.bc_epochs == BUDGETS["library"].bc_epochs
     rs = by[("repeated_saccade", 128)]
     assert rs.name == "library+m15" and rs.tube_mapping_error == 0.15
+    f8 = by[("figure8", 128)]
+    assert f8.name == "library+i4+g100+f200"
+    assert (f8.dagger_iterations, f8.dagger_gate, f8.ft_epochs) == (4, 1.0, 200)
+    assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
+               if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
                if t != "repeated_saccade")
     for h in (8, 16, 32, 64):

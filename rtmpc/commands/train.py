@@ -40,6 +40,12 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="per-module lift calibration error (fraction, < 1) the tube's W "
                         "covers; its rollouts fly the 16 corners of the box (default: the "
                         "budget's, none)")
+    p.add_argument("--ft-epochs", type=int, default=None, metavar="N",
+                   help="DAgger fine-tuning epochs per iteration (default: the budget's)")
+    p.add_argument("--dagger-gate", type=float, default=None, metavar="S",
+                   help="expert-gated DAgger rollouts: the NMPC takes over while the state is "
+                        "outside S x the policy's tube and hands the robot back inside half "
+                        "of that (default: the budget's, 0: the policy flies every rollout)")
     p.add_argument("--executor", default=None,
                    help="for the tube when none is cached: serial, process, process:N or "
                         "tcp://HOST:PORT (default: process pool)")
@@ -76,7 +82,8 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
 
 
 OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
-             ("dagger_iterations", "i", 0, 1), ("tube_mapping_error", "m", 0.0, 100))
+             ("dagger_iterations", "i", 0, 1), ("tube_mapping_error", "m", 0.0, 100),
+             ("dagger_gate", "g", 0.0, 100), ("ft_epochs", "f", 1, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error)."""
 
@@ -94,6 +101,11 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # and torque bias of a +-11.5 % split); with the [tube] W alone every lockstep flight on
     # that rig left the tube in theta_y, with this one none does (docs/results/findings.md)
     "repeated_saccade": {"tube_mapping_error": 0.15},
+    # the figure 8: with the policy flying every DAgger rollout alone they strayed 8-36 cm
+    # and no candidate stayed in its tube (20.7x the expert); expert-gated rollouts
+    # (rtmpc.gated) and fine-tuning up to 200 epochs per iteration (the 60 of the budget ended
+    # every iteration still improving) give DAgger 4 at 1.02x, 5/5 (docs/imitation.md)
+    "figure8": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
