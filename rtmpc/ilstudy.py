@@ -14,7 +14,10 @@ Every point is a policy (hidden 128) flown in lockstep (nominal scenario, seeds 
 every shipped policy (or those named, or those of another directory) and the NMPC expert on
 its trajectory, nominal scenario (rtmpc.evaluate): DIR/shipped.json (rows of earlier runs into
 DIR kept unless re-flown) and the table DIR/shipped.md.
-Both write JSON to DIR and the comparison a plot DIR/imitation_NAME.png.
+`python -m rtmpc.ilstudy merge DIR... [--into docs/results]`: the rows of those runs'
+shipped.json replace the same policies' rows of INTO/shipped.json, and INTO/shipped.md is
+rewritten (how docs/results/shipped.md is kept when policies are evaluated in parts).
+Both compare and shipped write JSON to DIR and the comparison a plot DIR/imitation_NAME.png.
 """
 
 from __future__ import annotations
@@ -235,6 +238,23 @@ def shipped_table(rows: list[dict[str, Any]], seeds: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def merge(runs: list[Path], into: Path, seeds: int = 5) -> list[dict[str, Any]]:
+    """Rows of runs' shipped.json over into/shipped.json (by policy); rewrites both files."""
+    f_json = into / "shipped.json"
+    rows = {r["policy"]: r for r in json.loads(f_json.read_text())} if f_json.exists() else {}
+    for d in runs:
+        f = d / "shipped.json" if d.is_dir() else d
+        if not f.exists():
+            raise SystemExit(f"ilstudy merge: no {f}")
+        for r in json.loads(f.read_text()):
+            rows[r["policy"]] = r
+    out = [rows[k] for k in sorted(rows)]
+    into.mkdir(parents=True, exist_ok=True)
+    f_json.write_text(json.dumps(out, indent=2) + "\n")
+    (into / "shipped.md").write_text(shipped_table(out, seeds))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m rtmpc.ilstudy", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -249,12 +269,18 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--out", type=Path, default=REPO / "runs" / "eval-shipped")
     s.add_argument("--policies", type=Path, default=REPO / "policies",
                    help="directory of the artifacts (default: the shipped ones)")
+    mg = sub.add_parser("merge", help="merge `shipped` runs into one table")
+    mg.add_argument("runs", nargs="+", type=Path, help="`shipped --out` directories")
+    mg.add_argument("--into", type=Path, default=REPO / "docs" / "results")
+    mg.add_argument("--seeds", type=int, default=5, help="seeds the runs flew (table header)")
     g = sub.add_parser("plot", help="redraw the comparison plot from its JSON")
     g.add_argument("json", type=Path)
     g.add_argument("--out", type=Path, default=None, help="PNG (default: beside the JSON)")
     a = p.parse_args(argv)
     if a.cmd == "compare":
         compare(a.traj, a.seeds, a.out)
+    elif a.cmd == "merge":
+        print(shipped_table(merge(a.runs, a.into, a.seeds), a.seeds), end="")
     elif a.cmd == "plot":
         res = json.loads(a.json.read_text())
         plot(res, a.out or a.json.with_suffix(".png"), res.get("expert_rms_cm"))

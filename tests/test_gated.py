@@ -3,18 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from flight_server.tube import TubeConfig, TubeMonitor
-from protocol.artifacts import ReferenceArtifact, load_reference
 from rtmpc.dagger import DaggerConfig
 from rtmpc.evaluate import fly, placeholder_policy
 from rtmpc.gated import GatedController, gated
+from tests.test_eval import head_reference
 
-REPO = Path(__file__).resolve().parent.parent
 Q1 = np.array([1.0, 0.0, 0.0, 0.0])
 
 
@@ -74,13 +72,6 @@ def test_gate_arguments_are_checked() -> None:
         DaggerConfig(gate=-1.0)
     with pytest.raises(ValueError):
         DaggerConfig(gate=1.0, gate_release=1.5)
-
-
-def head_reference(n: int = 241) -> ReferenceArtifact:
-    """The first 1.2 s of the saccade: resting, spin-up, liftoff."""
-    ref = load_reference(REPO / "references" / "saccade.npz")
-    return ReferenceArtifact(name="saccade_head", dt=ref.dt, t=ref.t[:n], x=ref.x[:n],
-                             u=ref.u[:n], segments=((0.6, 0.2 * (n - 1) / 40),), plane="xz")
 
 
 @pytest.mark.timeout(300)
