@@ -240,9 +240,10 @@ def test_train_all_is_what_make_policies_ships() -> None:
         assert b.bc_epochs == BUDGETS["library"].bc_epochs
     rs = by[("repeated_saccade", 128)]
     assert rs.name == "library+m15" and rs.tube_mapping_error == 0.15
-    f8 = by[("figure8", 128)]
-    assert f8.name == "library+i4+g100+f200"
-    assert (f8.dagger_iterations, f8.dagger_gate, f8.ft_epochs) == (4, 1.0, 200)
+    for name in ("figure8", "hover"):
+        b = by[(name, 128)]
+        assert b.name == "library+i4+g100+f200"
+        assert (b.dagger_iterations, b.dagger_gate, b.ft_epochs) == (4, 1.0, 200)
     assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
