@@ -107,7 +107,7 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # every iteration still improving) give DAgger 4 at 1.02x, 5/5 (docs/imitation.md)
     "figure8": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
     # the hover likewise (its 34 s BC is time-capped: 245 epochs in 15 min): DAgger 1-2 left
-    # the tube in the climb (9.7-10 cm), DAgger 3-4 fly 5/5 at 1.00x; the gate fired on 1-2 %
+    # the tube in selection (9.7-10 cm), DAgger 3-4 fly 5/5 at 1.00x; the gate fired on 1-2 %
     # of the rollouts' ticks only (docs/imitation.md)
     "hover": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
 }
