@@ -22,7 +22,7 @@ from protocol.artifacts import PolicyArtifact, ReferenceArtifact
 from rtmpc.augment import Dataset, demo_dataset
 from rtmpc.bc import BcConfig, FitResult, Weights, fit
 from rtmpc.evaluate import fly
-from rtmpc.gated import gated
+from rtmpc.gated import Gate
 
 
 @dataclass(frozen=True)
@@ -148,7 +148,7 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
         for r in range(max(1, cfg.rollouts)):
             seed = cfg.seed + i + 1000 * r
             art = artifact(cur)
-            make = (gated(nmpc, ref, art, cfg.gate, release=cfg.gate_release)
+            make = (Gate(nmpc, ref, art, cfg.gate, release=cfg.gate_release)
                     if cfg.gate > 0 else None)
             f = fly(ref, policy=art, controller=make, scenario=cfg.scenario, seed=seed,
                     tube=cfg.tube_in_rollouts)

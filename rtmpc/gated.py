@@ -77,26 +77,27 @@ class GatedController:
         return out
 
 
-def gated(nmpc: Any, ref: ReferenceArtifact, art: PolicyArtifact, gate: float, *,
-          release: float = 0.5, hold_s: float = 0.1) -> Any:
+class Gate:
     """`controller=` for rtmpc.evaluate.fly: wraps the core's policy runtime of `art` in a
     GatedController whose monitor is the core's tube monitor config at `gate` x its scale,
-    firing at once (the controller list is kept in `made`, an attribute of the callable)."""
-    if gate <= 0.0:
-        raise ValueError(f"gate must be > 0, got {gate}")
-    made: list[GatedController] = []
+    firing at once; `made` keeps the controllers built (one per flight)."""
 
-    def make(core: FlightCore) -> GatedController:
+    def __init__(self, nmpc: Any, ref: ReferenceArtifact, art: PolicyArtifact, gate: float, *,
+                 release: float = 0.5, hold_s: float = 0.1) -> None:
+        if gate <= 0.0:
+            raise ValueError(f"gate must be > 0, got {gate}")
+        self.nmpc, self.ref, self.art = nmpc, ref, art
+        self.gate, self.release, self.hold_s = gate, release, hold_s
+        self.made: list[GatedController] = []
+
+    def __call__(self, core: FlightCore) -> GatedController:
         cfg = core.ctrl_cfg.tube
-        mon = TubeMonitor.from_artifact(replace(cfg, scale=cfg.scale * gate, exit_after_s=0.0),
-                                        art)
+        mon = TubeMonitor.from_artifact(
+            replace(cfg, scale=cfg.scale * self.gate, exit_after_s=0.0), self.art)
         policy = core.flight.policy
         if policy is None:
             raise RuntimeError("gated rollout: the core has no policy runtime in TRACKING")
-        g = GatedController(policy, NmpcController(nmpc, ref), mon, release=release,
-                            hold_s=hold_s)
-        made.append(g)
+        g = GatedController(policy, NmpcController(self.nmpc, self.ref), mon,
+                            release=self.release, hold_s=self.hold_s)
+        self.made.append(g)
         return g
-
-    make.made = made  # type: ignore[attr-defined]
-    return make

@@ -10,7 +10,7 @@ import pytest
 from flight_server.tube import TubeConfig, TubeMonitor
 from rtmpc.dagger import DaggerConfig
 from rtmpc.evaluate import fly, placeholder_policy
-from rtmpc.gated import GatedController, gated
+from rtmpc.gated import Gate, GatedController
 from tests.test_eval import head_reference
 
 Q1 = np.array([1.0, 0.0, 0.0, 0.0])
@@ -89,7 +89,7 @@ def test_gated_rollout_keeps_a_policy_that_cannot_climb_on_the_reference() -> No
     art = replace(art, dxp=dxp)
     alone = fly(ref, policy=art, seed=1, tube=False)
     nmpc = Nmpc(load_nmpc_config(), load_robot_params())
-    make = gated(nmpc, ref, art, 1.0)
+    make = Gate(nmpc, ref, art, 1.0)
     f = fly(ref, policy=art, controller=make, seed=1, tube=False)
     g = make.made[-1]
     assert g.handovers >= 1 and 0.1 < g.expert_share < 1.0 and g.expert.solves > 0
