@@ -24,10 +24,14 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
+from host_witness import HostWitness  # noqa: E402
 from realtime_hover import Rig, hover_point  # noqa: E402
 
 from plant_emulator.truth import read_truth  # noqa: E402
 from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
+
+# a tick gap the server may cause itself (start-up aside): well below the DAC watchdogs' 50 ms
+GAP_ALLOWANCE = 0.020
 
 
 def host_froze(summary: dict[str, Any], t0: float, t1: float) -> bool:
@@ -38,6 +42,20 @@ def host_froze(summary: dict[str, Any], t0: float, t1: float) -> bool:
         if overlap >= 0.5 * (t1 - t0):
             return True
     return False
+
+
+def kept_off(summary: dict[str, Any], witness: HostWitness, t0: float, t1: float,
+             allowance: float = GAP_ALLOWANCE) -> str | None:
+    """Why the server's tick gap [t0, t1] (s) is the host's doing, or None where it is not:
+    the whole VM froze (the emulator stalled too), or the kernel's accounting of the server's
+    tick thread (run-queue wait, the hypervisor's steal) covers all of it but `allowance`."""
+    if host_froze(summary, t0, t1):
+        return "emulator stalled too"
+    e = witness.explained(t0, t1)
+    if e is not None and e.unexplained < allowance:
+        return f"wait {1e3 * e.wait:.1f} ms, steal {1e3 * e.steal:.0f} ms"
+    return None
+
 
 pytestmark = pytest.mark.integration
 FIFO = 20  # requested SCHED_FIFO priority (server; the emulator gets one less)
@@ -106,6 +124,8 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     rig = Rig(tmp_path, sched_fifo=FIFO, extra_config=LENIENT)
     try:
         st0 = rig.start()
+        assert rig.server is not None
+        witness = HostWitness(rig.server.pid).start()
         assert st0["mode"] == "IDLE" and st0["estimate"]["healthy"]
         with pytest.raises(Exception, match="mode"):
             rig.ctl("takeoff")  # refused: not armed, and the reply names the mode
@@ -122,10 +142,12 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
         rig.ctl("disarm")
         assert rig.mode() == "IDLE"
         time.sleep(0.5)  # resting on the ground in the truth log
+        witness.stop()
         codes = rig.stop()
     finally:
         rig.close()
     assert codes == (0, 0), rig.output("server")[-2000:]
+    assert witness.error is None and witness.samples > 1000, witness.error
 
     # -- status ---------------------------------------------------------------------------
     check_status_fields(st)
@@ -157,12 +179,15 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     # after the first 0.5 s (first calls of the start-up): no tick gap near the 50 ms the
     # DAC watchdogs allow (how often the VM's host stalls delay a tick by a few ms is a
     # timing figure: bench/realtime_hover.py measures it, docs/benchmarks.md); a longer gap is
-    # accepted only where the emulator froze at the same moment (the whole VM was descheduled,
-    # which no server code can cause or prevent)
+    # accepted only where the host kept the server off its CPU (the kernel's accounting of
+    # its tick thread, or the emulator frozen at the same moment), which no server code can
+    # cause or prevent: on this VM the hypervisor takes a vCPU away for ~35 ms at a time
     summary = json.loads(rig.summary_path.read_text())
     in_flight = t[1:] > t[0] + 0.5
-    for i in np.flatnonzero(in_flight & (gaps >= 0.020)):
-        assert host_froze(summary, t[i], t[i + 1]), f"tick gap {gaps[i]:.4f} s at t = {t[i]:.3f}"
+    for i in np.flatnonzero(in_flight & (gaps >= GAP_ALLOWANCE)):
+        assert kept_off(summary, witness, t[i], t[i + 1]), \
+            f"tick gap {gaps[i]:.4f} s at t = {t[i]:.3f}, not the host's: " \
+            f"{witness.explained(t[i], t[i + 1])}"
     # the operator's sequence; a mocap watchdog detour (RECOVERY, then LANDING again) is
     # accepted only where the log shows the stream really was silent past mocap_timeout (a
     # stall of the emulator on this shared machine)
@@ -196,10 +221,24 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     # a DAC watchdog trip while the whole VM was frozen (the emulator stalled too) lets the
     # robot sag: that second is not the controller's doing, the rest of the hover is judged
     stalls = summary["stalls"]["episodes"]
-    for t_ev, kind in zip(truth["event_t"], truth["event_kind"], strict=True):
-        froze = any(t_ev - 0.1 <= a <= t_ev and late >= 0.01 for a, late in stalls)
-        if kind == "watchdog_trip" and froze:
-            hov &= ~((tt >= t_ev - 0.1) & (tt < t_ev + 1.0))
+
+    def host_trip(t_ev: float) -> bool:
+        """A DAC watchdog trip at t_ev (s) while the host kept the server away: the emulator
+        stalled just before, or the server's longest tick gap in the 0.1 s before was the
+        host's."""
+        if any(t_ev - 0.1 <= a <= t_ev and late >= 0.01 for a, late in stalls):
+            return True
+        before = np.flatnonzero((t > t_ev - 0.1) & (t <= t_ev))
+        if before.size < 2:
+            return False
+        k = int(before[np.argmax(np.diff(t[before]))])
+        return kept_off(summary, witness, t[k], t[k + 1], allowance=0.5 * GAP_ALLOWANCE) \
+            is not None
+
+    host_trips = [t_ev for t_ev, kind in zip(truth["event_t"], truth["event_kind"], strict=True)
+                  if kind == "watchdog_trip" and host_trip(float(t_ev))]
+    for t_ev in host_trips:
+        hov &= ~((tt >= t_ev - 0.1) & (tt < t_ev + 1.0))
     err = np.linalg.norm(truth["p"][hov] - p_hold, axis=1)
     rms = float(np.sqrt(np.mean(err ** 2)))
     assert rms < 0.01, f"RMS hover error {100 * rms:.2f} cm"
@@ -215,9 +254,10 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
         assert isinstance(summary["dac"][k], int) and summary["dac"][k] >= 0
         assert final["dac"][k] <= summary["dac"][k]
     assert summary["dac"]["applied"] > 0.9 * 330 * (t_land - t_takeoff)
-    # the DAC watchdog only trips once the server has stopped sending
+    # the DAC watchdog only trips once the server has stopped sending (or the host kept it away)
     t_stop = max(e["t"] for e in log.events if e["kind"] == "stop")
-    assert all(ev["t"] > t_land for ev in summary["watchdog"]["events"])
+    assert all(ev["t"] > t_land or any(abs(ev["t"] - h) < 1e-3 for h in host_trips)
+               for ev in summary["watchdog"]["events"])
     assert t_stop > t_land
 
 
