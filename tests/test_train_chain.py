@@ -218,6 +218,16 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.dagger_gate, b.ft_epochs) == ("library+g100+f200", 1.0, 200)
     with pytest.raises(SystemExit):
         budget_of(parser.parse_args(["train", "flip", "--dagger-gate", "-1"]))
+    b = budget_of(parser.parse_args(["train", "saccade", "--hidden", "16", "--ft-lr", "2e-4"]))
+    assert (b.name, b.ft_lr) == ("full+l20", 2e-4)
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "saccade", "--ft-lr", "0"]))
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--bc-epochs", "6000", "--bc-minutes", "45"]))
+    assert (b.name, b.bc_epochs, b.bc_max_seconds) == ("library+e6000+t45", 6000, 2700.0)
+    b = budget_of(parser.parse_args(["train", "saccade", "--select-seeds", "5",
+                                     "--dagger-samples", "20"]))
+    assert (b.name, b.select_seeds, b.dagger_samples) == ("full+s5+d20", 5, 20)
 
 
 def test_train_all_is_what_make_policies_ships() -> None:

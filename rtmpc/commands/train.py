@@ -32,6 +32,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--budget", choices=("quick", "library", "full"), default="full")
     p.add_argument("--bc-epochs", type=int, default=None, metavar="N",
                    help="behaviour-cloning epochs (default: the budget's)")
+    p.add_argument("--bc-minutes", type=float, default=None, metavar="M",
+                   help="wall-clock cap of behaviour cloning (min; default: the budget's, "
+                        "library 15, full none)")
     p.add_argument("--dagger-rollouts", type=int, default=None, metavar="N",
                    help="DAgger demonstrations per iteration (default: the budget's)")
     p.add_argument("--dagger-iterations", type=int, default=None, metavar="N",
@@ -42,10 +45,19 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "budget's, none)")
     p.add_argument("--ft-epochs", type=int, default=None, metavar="N",
                    help="DAgger fine-tuning epochs per iteration (default: the budget's)")
+    p.add_argument("--ft-lr", type=float, default=None, metavar="LR",
+                   help="Adam step the DAgger fine-tuning starts from, decayed to a tenth "
+                        "(default: the budget's; full 1e-3, library 2e-4)")
     p.add_argument("--dagger-gate", type=float, default=None, metavar="S",
                    help="expert-gated DAgger rollouts: the NMPC takes over while the state is "
                         "outside S x the policy's tube and hands the robot back inside half "
                         "of that (default: the budget's, 0: the policy flies every rollout)")
+    p.add_argument("--dagger-samples", type=int, default=None, metavar="N",
+                   help="states drawn around each relabelled DAgger state with its "
+                        "sensitivity (default: the budget's; full 0, library 20)")
+    p.add_argument("--select-seeds", type=int, default=None, metavar="N",
+                   help="lockstep flights per candidate policy in the selection (default: the "
+                        "budget's, 2)")
     p.add_argument("--executor", default=None,
                    help="for the tube when none is cached: serial, process, process:N or "
                         "tcp://HOST:PORT (default: process pool)")
@@ -83,9 +95,12 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
 
 OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("dagger_iterations", "i", 0, 1), ("tube_mapping_error", "m", 0.0, 100),
-             ("dagger_gate", "g", 0.0, 100), ("ft_epochs", "f", 1, 1))
+             ("dagger_gate", "g", 0.0, 100), ("ft_epochs", "f", 1, 1),
+             ("ft_lr", "l", 1e-6, 1e5), ("bc_minutes", "t", 0.1, 1),
+             ("select_seeds", "s", 1, 1), ("dagger_samples", "d", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
-value in the tag: `m33` is a 0.33 mapping error)."""
+value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4; `bc_minutes`
+sets the budget's bc_max_seconds)."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
@@ -134,7 +149,10 @@ def overridden(b: Any, over: dict[str, float]) -> Any:
         return b
     tags = [f"{tag}{round(over[field] * scale)}" for field, tag, _, scale in OVERRIDES
             if field in over]
-    return replace(b, **over, name="+".join([b.name, *tags]))
+    fields = dict(over)
+    if "bc_minutes" in fields:  # the option in minutes, the budget's field in seconds
+        fields["bc_max_seconds"] = 60.0 * fields.pop("bc_minutes")
+    return replace(b, **fields, name="+".join([b.name, *tags]))
 
 
 def budget_of(args: argparse.Namespace) -> Any:
