@@ -68,6 +68,12 @@ class Weights:
     norm: Normalization
     activation: str
 
+    @classmethod
+    def from_artifact(cls, a: Any) -> Weights:
+        """The weights and normalisation of a protocol PolicyArtifact."""
+        return cls(tuple(a.weights), Normalization(a.in_mean, a.in_std, a.out_mean, a.out_std),
+                   a.activation)
+
     @property
     def hidden(self) -> int:
         return int(self.layers[0].shape[0])

@@ -294,12 +294,10 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
         from protocol.artifacts import load_policy
-        from rtmpc.bc import FitResult, Normalization
+        from rtmpc.bc import FitResult
 
-        a0 = load_policy(cached_bc)
-        w0 = Weights(a0.weights, Normalization(a0.in_mean, a0.in_std, a0.out_mean, a0.out_std),
-                     a0.activation)
-        res = FitResult(w0, 0, 0, math.nan, math.nan, 0.0)
+        res = FitResult(Weights.from_artifact(load_policy(cached_bc)), 0, 0, math.nan, math.nan,
+                        0.0)
         log(f"bc: cached {cached_bc}")
     else:
         res = fit(data.X, data.Y, data.step, bc_cfg, progress="bc" if progress else False)
