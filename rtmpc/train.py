@@ -30,6 +30,7 @@ from rtmpc.commands.expert import REPO, config_hash, run_dir
 from rtmpc.dagger import DaggerConfig, dagger
 from rtmpc.demos import Demonstration
 from rtmpc.export import build_artifact, export_policy
+from rtmpc.hemisphere import canonical_nominal
 
 SHIPPED_HIDDEN = 128
 ATTITUDE_DRAWS = "tilt"
@@ -49,7 +50,9 @@ class Budget:
     tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
     none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.commands.tube);
     dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
-    scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger)."""
+    scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger);
+    canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
+    from upside down) instead of the expert's continuous path (0)."""
 
     name: str
     tube_rollouts: int
@@ -68,6 +71,7 @@ class Budget:
     dagger_rollouts: int = 1
     tube_mapping_error: float = 0.0
     dagger_gate: float = 0.0
+    canonical_q: int = 0
 
 
 BUDGETS = {
@@ -273,7 +277,10 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                     duration, b.tube_mapping_error)
     t1 = lap("tube", t1)
     aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed)
+    # the trajectory the artifact carries for the network's alignment and quaternion sign
+    x_nom = canonical_nominal(demo.x_mpc) if b.canonical_q else demo.x_mpc
     data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale, aug_cfg,
+                   x_nominal=x_nom,
                    meta={"config_hash": digest, "seed": seed, "trajectory": ref.name})
     data.save(rd / "dataset.npz")
     log(f"augmentation: {data.size} rows ({b.samples_per_step} per step, "
@@ -290,6 +297,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                "attitude_draws": ATTITUDE_DRAWS}
     if b.tube_mapping_error > 0:
         bc_opts["tube_mapping_error"] = b.tube_mapping_error
+    if b.canonical_q:
+        bc_opts["canonical_q"] = b.canonical_q
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
     cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
@@ -312,7 +321,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
         prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
                 "budget": b.name, **(extra or {})}
-        return build_artifact(ref.name, w, demo.dt, demo.x_mpc, demo.u_mpc, tube["dxp"], prov,
+        return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
                               env, env_seeds)
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
@@ -342,7 +351,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         from rtmpc.sensitivity import KktSensitivity
 
         sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
-    dres = dagger(ref, nmpc, res.weights, artifact, demo.x_mpc, u_set, u_scale, dcfg, bc_cfg,
+    dres = dagger(ref, nmpc, res.weights, artifact, x_nom, u_set, u_scale, dcfg, bc_cfg,
                   on_step=keep, log=log, progress=progress, tube_dx=tube["dx"],
                   sensitivity=sens)
     t1 = lap("dagger", t1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from flight_server.alignment import torque_to_body
 from flight_server.policy import PolicyRuntime
@@ -83,15 +84,21 @@ def test_numpy_forward_matches_torch() -> None:
     np.testing.assert_allclose(w(x), ref, rtol=1e-4, atol=1e-5)
 
 
-def test_training_conventions_match_the_flight_server_runtime(tmp_path: object) -> None:
+@pytest.mark.parametrize("canonical", [False, True])
+def test_training_conventions_match_the_flight_server_runtime(tmp_path: object,
+                                                              canonical: bool) -> None:
     """What rtmpc trains on (nn_inputs, torques in the NN frame) is what PolicyRuntime feeds
-    the network and how it reads the output, yaw and quaternion sign included."""
+    the network and how it reads the output, yaw and quaternion sign included; with the
+    canonical hemispheres (rtmpc.hemisphere) as the artifact's nominal too."""
     from pathlib import Path
+
+    from rtmpc.hemisphere import canonical_nominal
 
     rng = np.random.default_rng(9)
     T = 40
     dt = 0.005
-    pitch = np.linspace(0.0, 2.5, T)  # up to a large pitch, as in a flip
+    # up to a large pitch, as in a flip; the canonical case a whole flip (the sign jumps)
+    pitch = np.linspace(0.0, 2 * np.pi if canonical else 2.5, T)
     x_mpc = np.zeros((T, 13))
     x_mpc[:, 0] = np.linspace(0, 0.2, T)
     x_mpc[:, 2] = 0.1
@@ -107,11 +114,14 @@ def test_training_conventions_match_the_flight_server_runtime(tmp_path: object) 
     norm = Normalization(rng.normal(size=14) * 0.01, np.full(14, 0.7), np.array([7.8e-3, 0, 0]),
                          np.array([1e-3, 1e-6, 1e-6]))
     w = Weights(tuple(layers), norm, "tanh")
-    art = build_artifact("t", w, dt, x_mpc, u_mpc, np.ones(12), {})
+    x_nom = canonical_nominal(x_mpc) if canonical else x_mpc
+    if canonical:
+        assert np.any(np.sum(x_nom[1:, 6:10] * x_nom[:-1, 6:10], axis=1) < 0)  # a jump
+    art = build_artifact("t", w, dt, x_nom, u_mpc, np.ones(12), {})
     p = Path(str(tmp_path)) / "t.npz"
     save_policy(p, art)
     rt = PolicyRuntime(decode_policy(p.read_bytes()))
-    r1 = body_x_axes(x_mpc[:, 6:10])
+    r1 = body_x_axes(x_nom[:, 6:10])
     for k in rng.integers(0, T, 25):
         yaw = rng.uniform(-np.pi, np.pi)
         q = quat_mul(quat_exp(np.array([0.0, 0.0, yaw])),
@@ -119,7 +129,7 @@ def test_training_conventions_match_the_flight_server_runtime(tmp_path: object) 
         q = q * (1 if rng.uniform() < 0.5 else -1)  # either sign
         x = np.r_[x_mpc[k, 0:6] + rng.normal(size=6) * 0.01, q, rng.normal(size=3)]
         got = rt(x[0:3], x[3:6], x[6:10], x[10:13], k * dt)
-        X, rm = nn_inputs(x[None], np.array([k * dt]), r1[k:k + 1], x_mpc[k:k + 1, 6:10])
+        X, rm = nn_inputs(x[None], np.array([k * dt]), r1[k:k + 1], x_nom[k:k + 1, 6:10])
         y = w(X)[0]
         tau = torque_to_body(y[1:3], rm[0])
         np.testing.assert_allclose(got, [y[0], tau[0], tau[1]], rtol=1e-9, atol=1e-15)

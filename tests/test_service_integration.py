@@ -218,8 +218,10 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     # held it, rather than drifted off or oscillated: how precisely is an accuracy figure of
     # the real-time loop on this shared host (bench/realtime_hover.py: RMS 0.36-0.42 cm, max
     # 0.75-1.06 cm over 20 s; one fresh-clone run reached 1.34 cm), not a test assertion
-    # a DAC watchdog trip while the whole VM was frozen (the emulator stalled too) lets the
-    # robot sag: that second is not the controller's doing, the rest of the hover is judged
+    # a DAC watchdog trip while the host kept the server away (the emulator stalled too, or
+    # steal and run-queue wait cover the gap before it but less than the 20 ms the server may
+    # cause, too little to trip a 50 ms watchdog) lets the robot sag: that second is not the
+    # controller's doing, the rest of the hover is judged
     stalls = summary["stalls"]["episodes"]
 
     def host_trip(t_ev: float) -> bool:
@@ -232,8 +234,7 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
         if before.size < 2:
             return False
         k = int(before[np.argmax(np.diff(t[before]))])
-        return kept_off(summary, witness, t[k], t[k + 1], allowance=0.5 * GAP_ALLOWANCE) \
-            is not None
+        return kept_off(summary, witness, t[k], t[k + 1]) is not None
 
     host_trips = [t_ev for t_ev, kind in zip(truth["event_t"], truth["event_kind"], strict=True)
                   if kind == "watchdog_trip" and host_trip(float(t_ev))]

@@ -228,6 +228,9 @@ def test_command_line_overrides_name_the_budget() -> None:
     b = budget_of(parser.parse_args(["train", "saccade", "--select-seeds", "5",
                                      "--dagger-samples", "20"]))
     assert (b.name, b.select_seeds, b.dagger_samples) == ("full+s5+d20", 5, 20)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--canonical-q"]))
+    assert (b.name, b.canonical_q) == ("library+c1", 1)
 
 
 def test_train_all_is_what_make_policies_ships() -> None:

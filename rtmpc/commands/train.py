@@ -32,7 +32,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--budget", choices=("quick", "library", "full"), default="full")
     p.add_argument("--bc-epochs", type=int, default=None, metavar="N",
                    help="behaviour-cloning epochs (default: the budget's)")
-    p.add_argument("--bc-minutes", type=float, default=None, metavar="M",
+    p.add_argument("--bc-minutes", type=int, default=None, metavar="M",
                    help="wall-clock cap of behaviour cloning (min; default: the budget's, "
                         "library 15, full none)")
     p.add_argument("--dagger-rollouts", type=int, default=None, metavar="N",
@@ -55,6 +55,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--dagger-samples", type=int, default=None, metavar="N",
                    help="states drawn around each relabelled DAgger state with its "
                         "sensitivity (default: the budget's; full 0, library 20)")
+    p.add_argument("--canonical-q", action="store_const", const=1, default=None,
+                   help="the network's quaternion sign from rtmpc.hemisphere (w >= 0 away from "
+                        "upside down: every flip alike) instead of the expert's continuous path")
     p.add_argument("--select-seeds", type=int, default=None, metavar="N",
                    help="lockstep flights per candidate policy in the selection (default: the "
                         "budget's, 2)")
@@ -96,11 +99,12 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any]]:
 OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("dagger_iterations", "i", 0, 1), ("tube_mapping_error", "m", 0.0, 100),
              ("dagger_gate", "g", 0.0, 100), ("ft_epochs", "f", 1, 1),
-             ("ft_lr", "l", 1e-6, 1e5), ("bc_minutes", "t", 0.1, 1),
-             ("select_seeds", "s", 1, 1), ("dagger_samples", "d", 0, 1))
+             ("ft_lr", "l", 1e-5, 1e5), ("bc_minutes", "t", 1, 1),
+             ("select_seeds", "s", 1, 1), ("dagger_samples", "d", 0, 1),
+             ("canonical_q", "c", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
-value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4; `bc_minutes`
-sets the budget's bc_max_seconds)."""
+value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
+1e-5; `bc_minutes` sets the budget's bc_max_seconds)."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
