@@ -19,7 +19,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from host_witness import HostWitness
-from realtime_hover import Rig, machine_load
+from realtime_hover import Rig, fly_hover, machine_load
 
 from protocol.flightlog import read_flight_log
 
@@ -59,13 +58,7 @@ def fly(workdir: Path, seconds: float, sched_fifo: int, load: int,
         rig.start()
         assert rig.server is not None
         witness = HostWitness(rig.server.pid).start()
-        rig.ctl("arm")
-        rig.ctl("takeoff")
-        rig.wait_mode("HOVER", timeout=10.0, poll=0.05)
-        time.sleep(seconds)
-        rig.ctl("land")
-        rig.wait_mode("LANDED", timeout=15.0, poll=0.05)
-        rig.ctl("disarm")
+        timeline = fly_hover(rig, seconds)
         witness.stop()
         codes = rig.stop()
     finally:
@@ -87,7 +80,8 @@ def fly(workdir: Path, seconds: float, sched_fifo: int, load: int,
     long_ = [r for r in rows if r["gap_ms"] >= 20.0]
     left = [float(r["unexplained_ms"]) for r in long_ if r["unexplained_ms"] is not None]
     return {"seconds": seconds, "load": load, "io": io, "sched_fifo": sched_fifo,
-            "exit_codes": list(codes), "ticks": int(t.size), "witness_samples": witness.samples,
+            "exit_codes": list(codes), "failure": timeline.failure, "ticks": int(t.size),
+            "witness_samples": witness.samples,
             "gaps_ge_20ms": len(long_),
             "unattributed_gaps": len(long_) - len(left),
             "max_unexplained_ms_of_those": max(left, default=None),
@@ -114,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{ns.seconds:g} s hover, {ns.load} busy processes{' and a writer' if ns.io else ''} "
           f"beside it, SCHED_FIFO "
           f"{ns.sched_fifo}: {r['ticks']} ticks, {r['witness_samples']} witness samples, "
-          f"exit codes {r['exit_codes']}")
+          f"exit codes {r['exit_codes']}" +
+          (f"; the hover ended early: {r['failure']}" if r["failure"] else ""))
     print("| t (s) | gap (ms) | run-queue wait (ms) | steal (ms) | the server's own (ms) |")
     print("|---|---|---|---|---|")
     for row in r["rows"][:ns.top]:
