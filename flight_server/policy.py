@@ -7,8 +7,10 @@ u = out_mean + out_std * y = [F (N), tau_x, tau_y (N m)].
 Frame alignment (flight_server.alignment): q and omega are replaced by q_nn and omega_nn
 (the NN frame built from the current body z and the expert's body x-axis r1_mpc(t)); q_nn is
 put in the hemisphere of the expert's quaternion x_mpc(t); the torques come back to the body
-frame with R_match^T. p, v and t enter unchanged, t clamped to [0, duration] (the range the
-policy was trained on). The normalisations are folded into W1, b1, W3, b3 at load time, and
+frame with R_match^T. p and v enter unchanged, t clamped to [0, duration] (the range the
+policy was trained on) and, when the artifact carries a PhaseMap (a trajectory of identical
+repeated blocks), mapped onto the first block for the network's time input only (alignment,
+hemisphere and tube keep t). The normalisations are folded into W1, b1, W3, b3 at load time, and
 every intermediate lives in a preallocated buffer, so one call allocates nothing but its
 (optional) result.
 """
@@ -72,6 +74,7 @@ class PolicyRuntime:
         self._dt = float(artifact.dt)
         self._last = int(np.asarray(artifact.t).size) - 1
         self.duration = float(artifact.t[-1])
+        self.phase = artifact.phase
         self._r1 = np.asarray(artifact.r1_mpc, dtype=float).tolist()
         self._qmpc = np.asarray(artifact.x_mpc[:, 6:10], dtype=float).tolist()
         # the aligned q_nn and omega_nn are written straight into the network input
@@ -115,7 +118,7 @@ class PolicyRuntime:
         else:            # q_nn, omega_nn are q, omega (the aligner's buffers are x[6:13])
             x[6:10] = q
             x[10:13] = omega
-        x[13] = t
+        x[13] = t if self.phase is None else self.phase(t)
         h1, h2, y = self._h1, self._h2, self._y
         dot = np.dot
         dot(self._w1, x, h1)

@@ -15,12 +15,15 @@ Policy artifact (written by `rtmpc train`, in policies/):
   t (T,) s; x_mpc (T, 13), u_mpc (T, 3): the expert's nominal trajectory;
   xp_mpc (T, 12): tube centre in x' = [p, v, theta, omega_nn]; dxp (12,): tube half-width;
   r1_mpc (T, 3): body x-axis of x_mpc in the world frame (frame alignment).
+  meta.phase (optional): {"start", "period", "repeats"}, the network's time input of a
+  trajectory made of identical repeated blocks (PhaseMap); absent: the time input is t.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +57,43 @@ class ReferenceArtifact:
 
 
 @dataclass(frozen=True)
+class PhaseMap:
+    """The network's time input of a trajectory whose block [start, start + period) (s) is
+    repeated `repeats` (>= 2) times back to back: every repeat is mapped onto the first,
+    t_nn = t - m period with m = min(floor((t - start) / period), repeats - 1) for t >= start
+    (m = 0 before), so what follows the last repeat continues from the first one's end."""
+
+    start: float
+    period: float
+    repeats: int
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.start) and self.start >= 0.0):
+            raise ValueError(f"phase start must be >= 0 s, got {self.start}")
+        if not (math.isfinite(self.period) and self.period > 0.0):
+            raise ValueError(f"phase period must be > 0 s, got {self.period}")
+        if isinstance(self.repeats, bool) or not isinstance(self.repeats, int) \
+                or self.repeats < 2:
+            raise ValueError(f"phase repeats must be an integer >= 2, got {self.repeats!r}")
+
+    def __call__(self, t: float) -> float:
+        """t_nn (s) of trajectory time t (s)."""
+        if t < self.start + self.period:
+            return t
+        m = min(int((t - self.start) / self.period), self.repeats - 1)
+        return t - m * self.period
+
+    def array(self, t: np.ndarray) -> np.ndarray:
+        """t_nn (N,) of trajectory times t (N,), s."""
+        t = np.asarray(t, dtype=float)
+        m = np.clip(np.floor((t - self.start) / self.period), 0, self.repeats - 1)
+        return t - m * self.period
+
+    def as_json(self) -> dict[str, float | int]:
+        return {"start": self.start, "period": self.period, "repeats": self.repeats}
+
+
+@dataclass(frozen=True)
 class PolicyArtifact:
     name: str
     hidden: int
@@ -71,6 +111,7 @@ class PolicyArtifact:
     dxp: np.ndarray
     r1_mpc: np.ndarray
     provenance: dict[str, Any] = field(default_factory=dict)
+    phase: PhaseMap | None = None
 
     @property
     def duration(self) -> float:
@@ -209,6 +250,8 @@ def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
     meta = {"kind": "policy", "version": VERSION, "name": pol.name, "hidden": pol.hidden,
             "activation": pol.activation, "dt": pol.dt, "duration": pol.duration,
             "provenance": pol.provenance}
+    if pol.phase is not None:
+        meta["phase"] = pol.phase.as_json()
     w1, b1, w2, b2, w3, b3 = pol.weights
     _save(path, meta, {"w1": w1, "b1": b1, "w2": w2, "b2": b2, "w3": w3, "b3": b3,
                        "in_mean": pol.in_mean, "in_std": pol.in_std,
@@ -248,14 +291,30 @@ def decode_policy(data: bytes) -> PolicyArtifact:
     if np.any(np.abs(np.linalg.norm(r1, axis=1) - 1.0) > 1e-6):
         raise DecodeError("bad_field", "r1_mpc rows must be unit vectors")
     prov = meta.get("provenance", {})
+    phase = _phase(meta, float(t[-1]))
     return PolicyArtifact(
         name=name, hidden=n, activation=act, weights=weights,
         in_mean=_arr(arrays, "in_mean", (14,)), in_std=in_std,
         out_mean=_arr(arrays, "out_mean", (3,)), out_std=out_std, dt=dt, t=t,
         x_mpc=x_mpc, u_mpc=_arr(arrays, "u_mpc", (t.size, 3)),
         xp_mpc=_arr(arrays, "xp_mpc", (t.size, 12)), dxp=dxp, r1_mpc=r1,
-        provenance=prov if isinstance(prov, dict) else {},
+        provenance=prov if isinstance(prov, dict) else {}, phase=phase,
     )
+
+
+def _phase(meta: dict[str, Any], duration: float) -> PhaseMap | None:
+    """meta.phase as a PhaseMap (None when absent), starting within the duration (s)."""
+    ph = meta.get("phase")
+    if ph is None:
+        return None
+    if not isinstance(ph, dict) or set(ph) != {"start", "period", "repeats"}:
+        raise DecodeError("bad_field", "meta.phase must be {start, period, repeats}")
+    try:
+        pm = PhaseMap(_meta_float(ph, "start", 0.0, duration),
+                      _meta_float(ph, "period", 1e-3, duration), ph["repeats"])
+    except ValueError as exc:
+        raise DecodeError("bad_field", f"meta.phase: {exc}") from exc
+    return pm
 
 
 def load_policy(path: str | Path) -> PolicyArtifact:

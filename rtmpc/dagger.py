@@ -6,8 +6,8 @@ rollout, tube monitor off so the policy's own state distribution is visited to t
 the true states every 0.005 s of trajectory time while TRACKING, relabel them with the NMPC
 (one full solve per state, sequential along the rollout so each solve is warm-started from
 the previous), and fine-tune the policy on all DAgger demonstrations so far (the augmented
-initial set is discarded, as the paper), keeping the normalisation. Every intermediate policy
-is kept; selection is the caller's (rtmpc.train).
+initial set is discarded, as the paper, unless keep_initial), keeping the normalisation.
+Every intermediate policy is kept; selection is the caller's (rtmpc.train).
 """
 
 from __future__ import annotations
@@ -18,11 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from protocol.artifacts import PolicyArtifact, ReferenceArtifact
+from protocol.artifacts import PhaseMap, PolicyArtifact, ReferenceArtifact
 from rtmpc.augment import Dataset, demo_dataset
 from rtmpc.bc import BcConfig, FitResult, Weights, fit
 from rtmpc.evaluate import fly
 from rtmpc.gated import Gate
+from rtmpc.periodic import phased
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,9 @@ class DaggerConfig:
     rollout is one DAgger demonstration (the paper's), more give each fine-tuning the states
     of several disturbance draws instead of one. gate: when > 0, the rollouts are expert-gated
     (rtmpc.gated): the NMPC takes over while the state is outside gate x the policy's tube and
-    hands back inside gate_release x that (the expert's solves there count as spent)."""
+    hands back inside gate_release x that (the expert's solves there count as spent).
+    keep_initial: fine-tune on the initial (augmented) set too, beside every DAgger
+    demonstration so far (Ross et al.'s aggregation; the paper discards it: False)."""
 
     iterations: int = 6
     epochs: int = 100
@@ -55,6 +58,7 @@ class DaggerConfig:
     rollouts: int = 1
     gate: float = 0.0
     gate_release: float = 0.5
+    keep_initial: bool = False
 
     def __post_init__(self) -> None:
         if self.gate < 0.0:
@@ -129,13 +133,19 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
            bc_cfg: BcConfig, *, on_step: Callable[[DaggerStep], None] | None = None,
            log: Callable[[str], None] = print, progress: bool = True,
            tube_dx: np.ndarray | None = None,
-           sensitivity: Callable[[Any], Any] | None = None) -> DaggerResult:
+           sensitivity: Callable[[Any], Any] | None = None,
+           phase: PhaseMap | None = None,
+           initial: Dataset | None = None) -> DaggerResult:
     """Run cfg.iterations DAgger iterations from `init`; artifact(w) builds a flyable policy.
-    cfg.samples_per_step > 0 needs tube_dx (13,), the sampling box, and `sensitivity`."""
+    cfg.samples_per_step > 0 needs tube_dx (13,), the sampling box, and `sensitivity`;
+    phase: the time map of the policy's input (the artifacts carry it), applied to the rows;
+    initial: the initial set, which cfg.keep_initial needs."""
     from tqdm import tqdm
 
     if cfg.samples_per_step > 0 and (tube_dx is None or sensitivity is None):
         raise ValueError("DAgger with sampling augmentation needs tube_dx and sensitivity")
+    if cfg.keep_initial and initial is None:
+        raise ValueError("DAgger with keep_initial needs the initial set")
 
     out = DaggerResult()
     cur = init
@@ -183,9 +193,10 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
         if not added:
             log(f"dagger {i}: no rollout tracked; stopping")
             break
-        data = Dataset.concat(parts)
-        res = fit(data.X, data.Y, data.step, replace(ft, seed=bc_cfg.seed + i), init=cur,
-                  progress=f"dagger {i} fine-tune" if progress else False)
+        data = Dataset.concat([initial, *parts] if cfg.keep_initial and initial is not None
+                              else parts)
+        res = fit(phased(data.X, phase), data.Y, data.step, replace(ft, seed=bc_cfg.seed + i),
+                  init=cur, progress=f"dagger {i} fine-tune" if progress else False)
         cur = res.weights
         step = DaggerStep(i, cur, res, _mean_metrics(metrics), rows, solves)
         out.steps.append(step)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.artifacts import PolicyArtifact, save_policy
+from protocol.artifacts import PhaseMap, PolicyArtifact, save_policy
 from rtmpc.augment import body_x_axes
 from rtmpc.bc import Weights
 from rtmpc.tube import to_tube_coordinates
@@ -131,9 +131,11 @@ def package_versions() -> dict[str, str]:
 def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
                    u_mpc: np.ndarray, dxp: np.ndarray, provenance: dict[str, Any],
                    envelope: np.ndarray | None = None,
-                   envelope_seeds: list[int] | None = None) -> PolicyArtifact:
+                   envelope_seeds: list[int] | None = None,
+                   phase: PhaseMap | None = None) -> PolicyArtifact:
     """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3);
-    envelope (12,): the expert's excursions on the emulator over `envelope_seeds`."""
+    envelope (12,): the expert's excursions on the emulator over `envelope_seeds`; phase:
+    the time map of the network's input (None: trajectory time)."""
     T = x_mpc.shape[0]
     x = x_mpc.copy()
     x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
@@ -151,7 +153,7 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
         out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
         t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
         xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope),
-        r1_mpc=r1, provenance=prov)
+        r1_mpc=r1, provenance=prov, phase=phase)
 
 
 def export_policy(path: str | Path, art: PolicyArtifact) -> Path:

@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.artifacts import PhaseMap
 from rtmpc.bc import Weights
+from rtmpc.periodic import phased
 
 OUTPUTS = ("F", "tau_x_nn", "tau_y_nn")
 
@@ -34,13 +36,15 @@ class FitReport:
 
 
 def fit_report(w: Weights, X: np.ndarray, Y: np.ndarray, bin_s: float = 0.5,
-               chunk: int = 50_000) -> FitReport:
-    """The report of policy `w` on inputs X (N, 14) against labels Y (N, 3)."""
+               chunk: int = 50_000, phase: PhaseMap | None = None) -> FitReport:
+    """The report of policy `w` on inputs X (N, 14) against labels Y (N, 3), binned by the
+    trajectory time X[:, 13]; phase: the policy's time map (its network sees phase(t))."""
     if bin_s <= 0:
         raise ValueError(f"bin must be > 0 s, got {bin_s}")
     if X.ndim != 2 or X.shape[1] != 14 or Y.shape != (X.shape[0], 3):
         raise ValueError(f"X (N, 14) and Y (N, 3) expected, got {X.shape} and {Y.shape}")
-    P = np.concatenate([w(X[i:i + chunk]) for i in range(0, len(X), chunk)]) if len(X) \
+    Xn = phased(X, phase)
+    P = np.concatenate([w(Xn[i:i + chunk]) for i in range(0, len(X), chunk)]) if len(X) \
         else np.zeros((0, 3))
     E = ((P - Y) / w.norm.out_std) ** 2
     t = X[:, 13]
@@ -85,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         X, Y = np.asarray(z["X"]), np.asarray(z["Y"])
     a = load_policy(pol)
     w = Weights.from_artifact(a)
-    r = fit_report(w, X, Y, ns.bin)
+    r = fit_report(w, X, Y, ns.bin, phase=a.phase)
     print(f"{pol}: squared error / out_std^2 per output over {len(X)} rows of {data}")
     print(format_report(r, ns.bin))
     return 0

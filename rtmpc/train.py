@@ -31,6 +31,7 @@ from rtmpc.dagger import DaggerConfig, dagger
 from rtmpc.demos import Demonstration
 from rtmpc.export import build_artifact, export_policy
 from rtmpc.hemisphere import canonical_nominal
+from rtmpc.periodic import phased
 
 SHIPPED_HIDDEN = 128
 ATTITUDE_DRAWS = "tilt"
@@ -72,6 +73,8 @@ class Budget:
     tube_mapping_error: float = 0.0
     dagger_gate: float = 0.0
     canonical_q: int = 0
+    phase_time: int = 0
+    ft_keep_initial: int = 0
 
 
 BUDGETS = {
@@ -253,6 +256,19 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
 
     b = BUDGETS[budget] if isinstance(budget, str) else budget
     ref = traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)
+    phase = None
+    if b.phase_time:
+        from rtmpc.periodic import find_phase_map
+
+        if ref.flips and not b.canonical_q:  # else each full turn flips the input's q sign
+            raise ValueError(f"{ref.name}: --phase-time on a trajectory with flips needs "
+                             "--canonical-q")
+        phase = find_phase_map(ref)
+        if phase is None:
+            raise ValueError(f"{ref.name}: --phase-time needs a reference of repeated blocks; "
+                             "it has none")
+        log(f"phase time: {phase.repeats} repeats of {phase.period:.3f} s from "
+            f"{phase.start:.3f} s share the first one's time input")
     params = load_robot_params()
     cfg = load_nmpc_config()
     sets = default_sets(params)
@@ -299,6 +315,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["tube_mapping_error"] = b.tube_mapping_error
     if b.canonical_q:
         bc_opts["canonical_q"] = b.canonical_q
+    if b.phase_time:
+        bc_opts["phase_time"] = b.phase_time
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
     cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
@@ -309,7 +327,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         0.0)
         log(f"bc: cached {cached_bc}")
     else:
-        res = fit(data.X, data.Y, data.step, bc_cfg, progress="bc" if progress else False)
+        res = fit(phased(data.X, phase), data.Y, data.step, bc_cfg,
+                  progress="bc" if progress else False)
         log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "
             f"{res.seconds:.0f} s")
     t1 = lap("bc", t1)
@@ -322,7 +341,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
                 "budget": b.name, **(extra or {})}
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
-                              env, env_seeds)
+                              env, env_seeds, phase)
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
         from rtmpc.export import expert_envelope
@@ -338,7 +357,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
                         patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
-                        rollouts=b.dagger_rollouts, gate=b.dagger_gate)
+                        rollouts=b.dagger_rollouts, gate=b.dagger_gate,
+                        keep_initial=bool(b.ft_keep_initial))
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)
@@ -353,7 +373,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
     dres = dagger(ref, nmpc, res.weights, artifact, x_nom, u_set, u_scale, dcfg, bc_cfg,
                   on_step=keep, log=log, progress=progress, tube_dx=tube["dx"],
-                  sensitivity=sens)
+                  sensitivity=sens, phase=phase, initial=data)
     t1 = lap("dagger", t1)
     rows: list[dict[str, Any]] = []
     seeds = [SELECT_SEED + 10 * seed + k for k in range(b.select_seeds)]

@@ -84,15 +84,19 @@ def test_numpy_forward_matches_torch() -> None:
     np.testing.assert_allclose(w(x), ref, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("canonical", [False, True])
+@pytest.mark.parametrize(("canonical", "phase"), [(False, False), (True, False), (True, True)])
 def test_training_conventions_match_the_flight_server_runtime(tmp_path: object,
-                                                              canonical: bool) -> None:
+                                                              canonical: bool,
+                                                              phase: bool) -> None:
     """What rtmpc trains on (nn_inputs, torques in the NN frame) is what PolicyRuntime feeds
     the network and how it reads the output, yaw and quaternion sign included; with the
-    canonical hemispheres (rtmpc.hemisphere) as the artifact's nominal too."""
+    canonical hemispheres (rtmpc.hemisphere) as the artifact's nominal too, and with a phase
+    map (rtmpc.periodic.phased on the training rows, the artifact's PhaseMap in flight)."""
     from pathlib import Path
 
+    from protocol.artifacts import PhaseMap
     from rtmpc.hemisphere import canonical_nominal
+    from rtmpc.periodic import phased
 
     rng = np.random.default_rng(9)
     T = 40
@@ -117,7 +121,8 @@ def test_training_conventions_match_the_flight_server_runtime(tmp_path: object,
     x_nom = canonical_nominal(x_mpc) if canonical else x_mpc
     if canonical:
         assert np.any(np.sum(x_nom[1:, 6:10] * x_nom[:-1, 6:10], axis=1) < 0)  # a jump
-    art = build_artifact("t", w, dt, x_nom, u_mpc, np.ones(12), {})
+    ph = PhaseMap(start=0.02, period=0.05, repeats=3) if phase else None
+    art = build_artifact("t", w, dt, x_nom, u_mpc, np.ones(12), {}, phase=ph)
     p = Path(str(tmp_path)) / "t.npz"
     save_policy(p, art)
     rt = PolicyRuntime(decode_policy(p.read_bytes()))
@@ -130,7 +135,7 @@ def test_training_conventions_match_the_flight_server_runtime(tmp_path: object,
         x = np.r_[x_mpc[k, 0:6] + rng.normal(size=6) * 0.01, q, rng.normal(size=3)]
         got = rt(x[0:3], x[3:6], x[6:10], x[10:13], k * dt)
         X, rm = nn_inputs(x[None], np.array([k * dt]), r1[k:k + 1], x_nom[k:k + 1, 6:10])
-        y = w(X)[0]
+        y = w(phased(X, ph))[0]
         tau = torque_to_body(y[1:3], rm[0])
         np.testing.assert_allclose(got, [y[0], tau[0], tau[1]], rtol=1e-9, atol=1e-15)
         assert abs(tau[2]) < 1e-15

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from flight_server.policy import PolicyRuntime
-from protocol.artifacts import PolicyArtifact, load_policy, save_policy
+from protocol.artifacts import PhaseMap, PolicyArtifact, load_policy, save_policy
 from robot_model.attitude import quat_exp, quat_mul, quat_normalize, quat_to_rotmat, rotmat_to_quat
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,8 +40,14 @@ def make_artifact(rng: np.random.Generator, n: int, activation: str = "tanh",
 
 
 def reference_policy(art: PolicyArtifact, p, v, q, omega, t) -> np.ndarray:
-    """The paper's formulas written out plainly."""
+    """The paper's formulas written out plainly (the network's time input through the
+    artifact's phase map, when it has one)."""
     t = min(max(t, 0.0), float(art.t[-1]))
+    t_nn = t
+    if art.phase is not None:
+        ph = art.phase
+        m = int(np.clip(np.floor((t - ph.start) / ph.period), 0, ph.repeats - 1))
+        t_nn = t - m * ph.period
     # r1_mpc(t) by linear interpolation; the expert quaternion at the nearest sample
     r1 = np.array([np.interp(t, art.t, art.r1_mpc[:, k]) for k in range(3)])
     q_mpc = art.x_mpc[int(np.argmin(np.abs(art.t - t))), 6:10]
@@ -56,7 +63,7 @@ def reference_policy(art: PolicyArtifact, p, v, q, omega, t) -> np.ndarray:
     if q_nn @ q_mpc < 0:
         q_nn = -q_nn
     w_nn = r_match @ omega
-    xin = np.concatenate((p, v, q_nn, w_nn, [t]))
+    xin = np.concatenate((p, v, q_nn, w_nn, [t_nn]))
     w1, b1, w2, b2, w3, b3 = art.weights
     act = np.tanh if art.activation == "tanh" else (lambda a: np.maximum(a, 0.0))
     xn = (xin - art.in_mean) / art.in_std
@@ -136,6 +143,25 @@ def test_time_is_clamped_to_the_trained_range() -> None:
     p, v, q, w, _ = next(_states(rng, 1))
     np.testing.assert_array_equal(pol(p, v, q, w, 5.0), pol(p, v, q, w, art.duration))
     np.testing.assert_array_equal(pol(p, v, q, w, -1.0), pol(p, v, q, w, 0.0))
+
+
+def test_phase_map_feeds_the_network_the_first_repeats_time() -> None:
+    """With a PhaseMap only the network's time input changes: alignment, hemisphere and
+    clamping keep trajectory time, and a state at t in the k-th repeat gives what the same
+    network gives with time t - k period (the alignment fixed by align=False)."""
+    rng = np.random.default_rng(12)
+    art = replace(make_artifact(rng, 16), phase=PhaseMap(start=0.2, period=0.25, repeats=3))
+    pol = PolicyRuntime(art)
+    for p, v, q, w, t in _states(rng, 200):
+        np.testing.assert_allclose(pol(p, v, q, w, t), reference_policy(art, p, v, q, w, t),
+                                   rtol=1e-10, atol=1e-16)
+    plain = PolicyRuntime(replace(art, phase=None), align=False)
+    phased_pol = PolicyRuntime(art, align=False)
+    p, v, q, w, _ = next(_states(rng, 1))
+    for t, t_nn in ((0.1, 0.1), (0.3, 0.3), (0.5, 0.25), (0.64, 0.39), (0.8, 0.3), (1.0, 0.5)):
+        np.testing.assert_allclose(phased_pol(p, v, q, w, t), plain(p, v, q, w, t_nn),
+                                   rtol=1e-12, atol=1e-18)
+    assert not np.allclose(phased_pol(p, v, q, w, 0.5), plain(p, v, q, w, 0.5))
 
 
 def test_loads_a_saved_artifact(tmp_path: Path) -> None:

@@ -231,18 +231,44 @@ def test_command_line_overrides_name_the_budget() -> None:
     b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
                                      "--canonical-q"]))
     assert (b.name, b.canonical_q) == ("library+c1", 1)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--canonical-q", "--phase-time"]))
+    assert (b.name, b.canonical_q, b.phase_time) == ("library+c1+p1", 1, 1)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--ft-keep-initial"]))
+    assert (b.name, b.ft_keep_initial) == ("full+k1", 1)
+
+
+def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:
+    """Before any expert solve: no repeats (the saccade), or flips without the canonical
+    quaternion sign (each full turn would negate the network's q between repeats)."""
+    with pytest.raises(ValueError, match="repeated blocks"):
+        train("saccade", budget=replace(BUDGETS["quick"], phase_time=1), runs=tmp_path,
+              out=tmp_path, progress=False, log=lambda _s: None)
+    with pytest.raises(ValueError, match="--canonical-q"):
+        train("flips_10", budget=replace(BUDGETS["quick"], phase_time=1), runs=tmp_path,
+              out=tmp_path, progress=False, log=lambda _s: None)
+    assert not any(tmp_path.iterdir())
 
 
 def test_train_all_is_what_make_policies_ships() -> None:
     import argparse
 
-    from rtmpc.commands.train import SHIPPED_OVERRIDES, SWEEP_BC_EPOCHS, jobs, register
+    from rtmpc.commands.train import (
+        SHIPPED_OVERRIDES,
+        SHIPPED_SEEDS,
+        SWEEP_BC_EPOCHS,
+        jobs,
+        register,
+    )
     from rtmpc.trajectories import library_names
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
     todo = jobs(parser.parse_args(["train", "--all"]))
-    by = {(n, h): b for n, h, b in todo}
+    by = {(n, h): b for n, h, b, _ in todo}
+    seeds = {(n, h): s for n, h, _, s in todo}
+    assert seeds[("saccade", 16)] == SHIPPED_SEEDS[("saccade", 16)] == 1
+    assert all(s == 0 for k, s in seeds.items() if k not in SHIPPED_SEEDS)
     assert len(by) == len(todo) == len(library_names()) + 4
     assert by[("saccade", 128)] is BUDGETS["full"]
     assert all(by[(t, 128)] is BUDGETS["library"] for t in library_names()
@@ -259,12 +285,18 @@ def test_train_all_is_what_make_policies_ships() -> None:
         assert (b.dagger_iterations, b.dagger_gate, b.ft_epochs) == (4, 1.0, 200)
     assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
+    f10 = by[("flips_10", 128)]
+    assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1"
+    assert (f10.canonical_q, f10.phase_time, f10.bc_max_seconds) == (1, 1, 1500.0)
+    assert all(by[(t, 128)].phase_time == 0 for t in library_names() if t != "flips_10")
     assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
                if t != "repeated_saccade")
     for h in (8, 16, 32, 64):
         assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS
         assert by[("saccade", h)].name == f"full+e{SWEEP_BC_EPOCHS}"
     # named trajectories come first, with the command line's budget; no job twice
-    todo = jobs(parser.parse_args(["train", "flip", "--all", "--budget", "quick"]))
+    todo = jobs(parser.parse_args(["train", "flip", "--all", "--budget", "quick",
+                                   "--seed", "3"]))
     assert todo[0][:2] == ("flip", 128) and todo[0][2] is BUDGETS["quick"]
-    assert sum(1 for n, h, _ in todo if (n, h) == ("flip", 128)) == 1
+    assert todo[0][3] == 3
+    assert sum(1 for n, h, _, _ in todo if (n, h) == ("flip", 128)) == 1
