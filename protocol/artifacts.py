@@ -15,8 +15,10 @@ Policy artifact (written by `rtmpc train`, in policies/):
   t (T,) s; x_mpc (T, 13), u_mpc (T, 3): the expert's nominal trajectory;
   xp_mpc (T, 12): tube centre in x' = [p, v, theta, omega_nn]; dxp (12,): tube half-width;
   r1_mpc (T, 3): body x-axis of x_mpc in the world frame (frame alignment).
-  meta.phase (optional): {"start", "period", "repeats"}, the network's time input of a
-  trajectory made of identical repeated blocks (PhaseMap); absent: the time input is t.
+  meta.phase (version 2 only): {"start", "period", "repeats"}, the network's time input of a
+  trajectory made of identical repeated blocks (PhaseMap); absent: the time input is t. A
+  policy with a phase map is written as version 2 (one without as version 1), so a reader
+  that knows only version 1 refuses it instead of flying it with the wrong time input.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import numpy as np
 from protocol.errors import DecodeError
 
 VERSION = 1
+POLICY_VERSIONS = (1, 2)  # 2: with meta.phase
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_SAMPLES = 2_000_000
 ACTIVATIONS = ("tanh", "relu")
@@ -157,7 +160,8 @@ def _load(data: bytes, kind: str) -> tuple[dict[str, Any], dict[str, np.ndarray]
         raise DecodeError("malformed", "metadata must be an object")
     if meta.get("kind") != kind:
         raise DecodeError("wrong_type", f"expected a {kind} artifact, got {meta.get('kind')!r}")
-    if type(meta.get("version")) is not int or meta.get("version") != VERSION:
+    versions = POLICY_VERSIONS if kind == "policy" else (VERSION,)
+    if type(meta.get("version")) is not int or meta.get("version") not in versions:
         raise DecodeError("wrong_version", f"version {meta.get('version')!r}")
     for k, a in arrays.items():
         if a.dtype.kind not in "fiu":
@@ -247,7 +251,8 @@ def load_reference(path: str | Path) -> ReferenceArtifact:
 
 
 def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
-    meta = {"kind": "policy", "version": VERSION, "name": pol.name, "hidden": pol.hidden,
+    meta = {"kind": "policy", "version": VERSION if pol.phase is None else 2,
+            "name": pol.name, "hidden": pol.hidden,
             "activation": pol.activation, "dt": pol.dt, "duration": pol.duration,
             "provenance": pol.provenance}
     if pol.phase is not None:
@@ -303,18 +308,20 @@ def decode_policy(data: bytes) -> PolicyArtifact:
 
 
 def _phase(meta: dict[str, Any], duration: float) -> PhaseMap | None:
-    """meta.phase as a PhaseMap (None when absent), starting within the duration (s)."""
+    """meta.phase as a PhaseMap (None when absent), starting within the duration (s); a
+    version 2 policy has one, a version 1 policy none."""
     ph = meta.get("phase")
+    if (ph is not None) != (meta["version"] == 2):
+        raise DecodeError("bad_field", "meta.phase comes with version 2 and only with it")
     if ph is None:
         return None
     if not isinstance(ph, dict) or set(ph) != {"start", "period", "repeats"}:
         raise DecodeError("bad_field", "meta.phase must be {start, period, repeats}")
     try:
-        pm = PhaseMap(_meta_float(ph, "start", 0.0, duration),
-                      _meta_float(ph, "period", 1e-3, duration), ph["repeats"])
+        return PhaseMap(_meta_float(ph, "start", 0.0, duration),
+                        _meta_float(ph, "period", 1e-3, duration), ph["repeats"])
     except ValueError as exc:
         raise DecodeError("bad_field", f"meta.phase: {exc}") from exc
-    return pm
 
 
 def load_policy(path: str | Path) -> PolicyArtifact:

@@ -48,9 +48,12 @@ def test_policy_artifact_carries_its_phase_map(tmp_path: Path,
     pol = _policy(rng)
     save_policy(tmp_path / "plain.npz", pol)
     assert load_policy(tmp_path / "plain.npz").phase is None   # absent: trajectory time
+    assert _parts((tmp_path / "plain.npz").read_bytes())[0]["version"] == 1
     ph = PhaseMap(start=0.1, period=0.12, repeats=3)
     save_policy(tmp_path / "phase.npz", replace(pol, phase=ph))
     assert load_policy(tmp_path / "phase.npz").phase == ph
+    # version 2, so a reader of version 1 refuses it rather than ignore the map
+    assert _parts((tmp_path / "phase.npz").read_bytes())[0]["version"] == 2
 
 
 @pytest.mark.parametrize(("phase", "why"), [
@@ -64,9 +67,20 @@ def test_policy_artifact_carries_its_phase_map(tmp_path: Path,
 def test_bad_phase_maps_are_decode_errors(tmp_path: Path, rng: np.random.Generator,
                                           phase: object, why: str) -> None:
     meta, arrays = _parts(_bytes_of(save_policy, _policy(rng), tmp_path))
-    meta["phase"] = phase
+    meta["phase"], meta["version"] = phase, 2
     with pytest.raises(DecodeError, match=why):
         decode_policy(_npz(meta, arrays))
+
+
+def test_phase_map_and_version_go_together(tmp_path: Path, rng: np.random.Generator) -> None:
+    meta, arrays = _parts(_bytes_of(save_policy, _policy(rng), tmp_path))
+    with pytest.raises(DecodeError, match="version 2"):
+        decode_policy(_npz({**meta, "version": 2}, arrays))   # 2 without a map
+    with pytest.raises(DecodeError, match="version 2"):
+        decode_policy(_npz({**meta, "phase": {"start": 0.1, "period": 0.1, "repeats": 2}},
+                           arrays))                          # a map in version 1
+    with pytest.raises(DecodeError, match="version"):
+        decode_policy(_npz({**meta, "version": 3}, arrays))
 
 
 def _reference(blocks: int, jitter: float = 0.0) -> ReferenceArtifact:
