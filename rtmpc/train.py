@@ -31,7 +31,7 @@ from rtmpc.dagger import DaggerConfig, dagger
 from rtmpc.demos import Demonstration
 from rtmpc.export import build_artifact, export_policy
 from rtmpc.hemisphere import canonical_nominal
-from rtmpc.periodic import phased
+from rtmpc.periodic import find_phase_map, phased
 
 SHIPPED_HIDDEN = 128
 ATTITUDE_DRAWS = "tilt"
@@ -258,8 +258,6 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     ref = traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)
     phase = None
     if b.phase_time:
-        from rtmpc.periodic import find_phase_map
-
         if ref.flips and not b.canonical_q:  # else each full turn flips the input's q sign
             raise ValueError(f"{ref.name}: --phase-time on a trajectory with flips needs "
                              "--canonical-q")
@@ -317,6 +315,15 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["canonical_q"] = b.canonical_q
     if b.phase_time:
         bc_opts["phase_time"] = b.phase_time
+    env: np.ndarray | None = None
+    env_seeds = list(range(b.envelope_seeds))
+
+    def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
+        prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
+                "budget": b.name, **(extra or {})}
+        return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
+                              env, env_seeds, phase)
+
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
     cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
@@ -331,17 +338,10 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                   progress="bc" if progress else False)
         log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "
             f"{res.seconds:.0f} s")
+        # cached at once (only its weights are read back), before any flight that could fail
+        export_policy(cached_bc, artifact(res.weights, {"stage": "bc"}))
     t1 = lap("bc", t1)
     solves = [int(demo.t.size)]  # expert solves spent up to each candidate
-
-    env: np.ndarray | None = None
-    env_seeds = list(range(b.envelope_seeds))
-
-    def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
-        prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
-                "budget": b.name, **(extra or {})}
-        return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
-                              env, env_seeds, phase)
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
         from rtmpc.export import expert_envelope
@@ -352,8 +352,6 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
 
     candidates: list[Weights] = [res.weights]
     export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))
-    if not cached_bc.exists():
-        export_policy(cached_bc, artifact(res.weights, {"stage": "bc"}))
     dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
                         patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,

@@ -219,9 +219,9 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     # the real-time loop on this shared host (bench/realtime_hover.py: RMS 0.36-0.42 cm, max
     # 0.75-1.06 cm over 20 s; one fresh-clone run reached 1.34 cm), not a test assertion
     # a DAC watchdog trip while the host kept the server away (the emulator stalled too, or
-    # steal and run-queue wait cover the gap before it but less than the 20 ms the server may
-    # cause, too little to trip a 50 ms watchdog) lets the robot sag: that second is not the
-    # controller's doing, the rest of the hover is judged
+    # steal and run-queue wait leave less than the 20 ms a server's own gap may take, too little
+    # to trip a 50 ms watchdog) lets the robot sag: that second is not the controller's doing,
+    # the rest of the hover is judged
     stalls = summary["stalls"]["episodes"]
 
     def host_trip(t_ev: float) -> bool:
