@@ -5,8 +5,13 @@ another process (`/proc/PID/task/TID/schedstat`: ns on a CPU, ns runnable but wa
 and the host's per-CPU steal time (`/proc/stat`, time the hypervisor ran something else on
 that virtual CPU). Over a stall [t0, t1] of that thread (CLOCK_MONOTONIC s, the clock of the
 flight log) `explained(t0, t1)` is the part the kernel or the hypervisor kept it off a CPU:
-run-queue wait plus the steal on the CPU it last ran on. What is left over is the process's own
-doing (its code ran, or it blocked, e.g. on a write).
+run-queue wait plus the steal on the CPU it last ran on, or else the witness's own lapse: where
+the witness (a thread of another process, asking for a sample every `period`) was itself kept
+from running over the stall while the watched process, all its threads together, ran less than
+half of that lapse, the host took the CPU from both (a hypervisor that takes a vCPU away without
+reporting steal looks like this: nothing in the guest runs or waits). The lapse counts only
+where the witness runs SCHED_FIFO, so that no ordinary load on the machine delays it. What is
+left over is the process's own doing (its code ran, or it blocked, e.g. on a write).
 
 Resolution: schedstat in ns; steal in the kernel's USER_HZ ticks (10 ms), so a stolen span is
 known to within one tick.
@@ -33,11 +38,13 @@ class Explained:
     wait: float
     steal: float
     window: float  # span of the bracketing samples (s), >= t1 - t0
+    lapse: float = 0.0  # the witness's own longest pause inside [t0, t1] that the host caused (s)
 
     @property
     def unexplained(self) -> float:
-        """The stall's part that neither run-queue wait nor steal covers (s)."""
-        return max(0.0, (self.t1 - self.t0) - self.wait - self.steal)
+        """The stall's part that neither run-queue wait and steal nor the host's lapse of the
+        witness covers (s)."""
+        return max(0.0, (self.t1 - self.t0) - max(self.wait + self.steal, self.lapse))
 
 
 def read_schedstat(pid: int, tid: int | None = None) -> tuple[int, int, int]:
@@ -50,6 +57,18 @@ def read_schedstat(pid: int, tid: int | None = None) -> tuple[int, int, int]:
         s = f.read()
     cpu = int(s[s.rindex(")") + 2:].split()[36])  # field 39, "processor"
     return run, wait, cpu
+
+
+def process_run_ns(pid: int) -> int:
+    """ns on a CPU of all threads of a process together (threads that ended aside)."""
+    total = 0
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                total += int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):  # the thread ended meanwhile
+            continue
+    return total
 
 
 def read_steal() -> np.ndarray:
@@ -66,14 +85,21 @@ def read_steal() -> np.ndarray:
 class HostWitness:
     """Samples a thread's schedstat and the per-CPU steal in a daemon thread.
 
-    pid: the process; tid: its thread to watch (default the main thread); period: s.
+    pid: the process; tid: its thread to watch (default the main thread); period: s;
+    sched_fifo: SCHED_FIFO priority the sampling thread asks for (give the watched process's,
+    so that no ordinary load on the machine delays a sample: then only the host, or a real-time
+    thread of at least that priority on every CPU, can); `fifo` tells whether the OS granted it.
     """
 
-    def __init__(self, pid: int, tid: int | None = None, period: float = 0.002) -> None:
+    def __init__(self, pid: int, tid: int | None = None, period: float = 0.002,
+                 sched_fifo: int | None = None) -> None:
         self.pid = pid
+        self.sched_fifo = sched_fifo
+        self.fifo = False
         self.tid = pid if tid is None else tid
         self.period = period
-        self._rows: list[tuple[float, int, int, int, np.ndarray]] = []
+        # (host s, thread run ns, thread wait ns, CPU, steal per CPU s, process run ns)
+        self._rows: list[tuple[float, int, int, int, np.ndarray, int]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: str | None = None
@@ -89,14 +115,21 @@ class HostWitness:
             self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
+        if self.sched_fifo is not None and hasattr(os, "sched_setscheduler"):
+            try:  # 0: this thread (Linux schedules threads)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.sched_fifo))
+                self.fifo = True
+            except (PermissionError, OSError):
+                self.fifo = False
         while not self._stop.is_set():
             try:
                 run, wait, cpu = read_schedstat(self.pid, self.tid)
                 steal = read_steal()
+                proc = process_run_ns(self.pid)
             except (OSError, ValueError, IndexError) as exc:  # the process ended
                 self.error = str(exc)
                 return
-            self._rows.append((time.monotonic(), run, wait, cpu, steal))
+            self._rows.append((time.monotonic(), run, wait, cpu, steal, proc))
             time.sleep(self.period)
 
     @property
@@ -105,7 +138,9 @@ class HostWitness:
 
     def explained(self, t0: float, t1: float) -> Explained | None:
         """Run-queue wait and steal over [t0, t1] (s, CLOCK_MONOTONIC), from the last sample
-        at or before t0 to the first at or after t1; None without samples on both sides."""
+        at or before t0 to the first at or after t1, and the witness's longest pause between
+        two samples (clipped to [t0, t1]) over which the process ran less than half of it,
+        where the witness runs SCHED_FIFO; None without samples on both sides."""
         rows = self._rows
         ts = np.array([r[0] for r in rows])
         i = int(np.searchsorted(ts, t0, side="right")) - 1
@@ -115,5 +150,10 @@ class HostWitness:
         a, b = rows[i], rows[j]
         cpus = {a[3], b[3]}  # the CPU it ran on before and after
         steal = max(float(b[4][c] - a[4][c]) for c in cpus if c < len(a[4]))
+        lapse = 0.0  # only a witness no ordinary load can delay tells the host's doing
+        for r0, r1 in zip(rows[i:j], rows[i + 1:j + 1], strict=True) if self.fifo else ():
+            pause = r1[0] - r0[0] - self.period  # beyond the sleep it asked for
+            if pause > lapse and (r1[5] - r0[5]) * 1e-9 < 0.5 * pause:
+                lapse = max(lapse, min(pause, min(t1, r1[0]) - max(t0, r0[0])))
         return Explained(t0=t0, t1=t1, wait=(b[2] - a[2]) * 1e-9, steal=steal,
-                         window=b[0] - a[0])
+                         window=b[0] - a[0], lapse=lapse)

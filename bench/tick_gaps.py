@@ -57,7 +57,7 @@ def fly(workdir: Path, seconds: float, sched_fifo: int, load: int,
     try:
         rig.start()
         assert rig.server is not None
-        witness = HostWitness(rig.server.pid).start()
+        witness = HostWitness(rig.server.pid, sched_fifo=sched_fifo).start()
         timeline = fly_hover(rig, seconds)
         witness.stop()
         codes = rig.stop()
@@ -76,12 +76,13 @@ def fly(workdir: Path, seconds: float, sched_fifo: int, load: int,
         rows.append({"t": float(t[i] - t[0]), "gap_ms": 1e3 * float(gaps[i]),
                      "wait_ms": None if e is None else 1e3 * e.wait,
                      "steal_ms": None if e is None else 1e3 * e.steal,
+                     "lapse_ms": None if e is None else 1e3 * e.lapse,
                      "unexplained_ms": None if e is None else 1e3 * e.unexplained})
     long_ = [r for r in rows if r["gap_ms"] >= 20.0]
     left = [float(r["unexplained_ms"]) for r in long_ if r["unexplained_ms"] is not None]
     return {"seconds": seconds, "load": load, "io": io, "sched_fifo": sched_fifo,
             "exit_codes": list(codes), "failure": timeline.failure, "ticks": int(t.size),
-            "witness_samples": witness.samples,
+            "witness_samples": witness.samples, "witness_fifo": witness.fifo,
             "gaps_ge_20ms": len(long_),
             "unattributed_gaps": len(long_) - len(left),
             "max_unexplained_ms_of_those": max(left, default=None),
@@ -110,11 +111,14 @@ def main(argv: list[str] | None = None) -> int:
           f"{ns.sched_fifo}: {r['ticks']} ticks, {r['witness_samples']} witness samples, "
           f"exit codes {r['exit_codes']}" +
           (f"; the hover ended early: {r['failure']}" if r["failure"] else ""))
-    print("| t (s) | gap (ms) | run-queue wait (ms) | steal (ms) | the server's own (ms) |")
-    print("|---|---|---|---|---|")
+    print(f"witness SCHED_FIFO: {'granted' if r['witness_fifo'] else 'refused'}")
+    print("| t (s) | gap (ms) | run-queue wait (ms) | steal (ms) | witness lapse (ms) "
+          "| the server's own (ms) |")
+    print("|---|---|---|---|---|---|")
     for row in r["rows"][:ns.top]:
         print(f"| {row['t']:.2f} | {row['gap_ms']:.2f} | {f(row['wait_ms'], 2)} | "
-              f"{f(row['steal_ms'], 0)} | {f(row['unexplained_ms'], 2)} |")
+              f"{f(row['steal_ms'], 0)} | {f(row['lapse_ms'], 1)} "
+              f"| {f(row['unexplained_ms'], 2)} |")
     print(f"gaps >= 20 ms: {r['gaps_ge_20ms']} ({r['unattributed_gaps']} without witness "
           f"samples around them); the most of one left to the server: "
           f"{f(r['max_unexplained_ms_of_those'])} ms")

@@ -8,6 +8,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
@@ -55,3 +56,60 @@ def test_no_samples_around_a_span() -> None:
     e = Explained(t0=1.0, t1=1.05, wait=0.01, steal=0.03, window=0.06)
     assert e.unexplained == pytest.approx(0.01)
     assert Explained(t0=1.0, t1=1.01, wait=0.0, steal=0.02, window=0.02).unexplained == 0.0
+
+
+def _rows(pauses: list[tuple[float, float]], period: float = 0.002,
+          ) -> list[tuple[float, int, int, int, np.ndarray, int]]:
+    """Witness samples every `period` s from t = 10 s, with (pause s, process run s over it)
+    inserted in turn every 50 samples; the watched thread neither waits nor loses steal."""
+    rows, t, proc = [], 10.0, 0
+    for k in range(50 * (len(pauses) + 1)):
+        rows.append((t, 0, 0, 0, np.zeros(2), proc))
+        if k % 50 == 49 and k // 50 < len(pauses):
+            pause, ran = pauses[k // 50]
+            t += period + pause
+            proc += int(ran * 1e9)
+        else:
+            t += period
+            proc += int(0.3 * period * 1e9)  # its usual duty
+    return rows
+
+
+def _span_of(rows: list[tuple[float, int, int, int, np.ndarray, int]], n: int) -> tuple[float,
+                                                                                      float]:
+    """The n-th inserted pause (s, host time), a little inside its bracketing samples."""
+    k = 50 * n + 49
+    return rows[k][0] + 0.0005, rows[k + 1][0] - 0.0005
+
+
+@pytest.mark.parametrize("fifo", [True, False])
+def test_a_lapse_of_the_witness_is_the_hosts_only_if_the_process_did_not_run(fifo: bool) -> None:
+    """A 22 ms pause of a SCHED_FIFO witness over which the process ran 1 ms: the host took the
+    CPU from both; over which the process ran 20 ms: the process's own (it may have kept the
+    witness off); a witness without SCHED_FIFO proves nothing (ordinary load delays it)."""
+    w = HostWitness(12345)
+    w.fifo = fifo
+    w._rows = _rows([(0.022, 0.001), (0.022, 0.020)])
+    froze, busy = w.explained(*_span_of(w._rows, 0)), w.explained(*_span_of(w._rows, 1))
+    assert froze is not None and busy is not None
+    assert froze.t1 - froze.t0 > 0.020 and busy.t1 - busy.t0 > 0.020
+    assert busy.lapse == 0.0 and busy.unexplained > 0.020
+    if fifo:
+        assert froze.lapse > 0.018 and froze.unexplained < 0.004, froze
+    else:
+        assert froze.lapse == 0.0 and froze.unexplained > 0.020
+
+
+def test_the_witness_asks_for_sched_fifo() -> None:
+    w = HostWitness(os.getpid(), sched_fifo=1).start()
+    time.sleep(0.02)
+    w.stop()
+    assert w.error is None and w.samples > 2
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (PermissionError, OSError):
+        granted = False
+    else:
+        granted = True
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    assert w.fifo == granted

@@ -48,12 +48,14 @@ def kept_off(summary: dict[str, Any], witness: HostWitness, t0: float, t1: float
              allowance: float = GAP_ALLOWANCE) -> str | None:
     """Why the server's tick gap [t0, t1] (s) is the host's doing, or None where it is not:
     the whole VM froze (the emulator stalled too), or the kernel's accounting of the server's
-    tick thread (run-queue wait, the hypervisor's steal) covers all of it but `allowance`."""
+    tick thread (run-queue wait, the hypervisor's steal) or the witness's own lapse (its
+    SCHED_FIFO thread kept off while the server hardly ran) covers all of it but `allowance`."""
     if host_froze(summary, t0, t1):
         return "emulator stalled too"
     e = witness.explained(t0, t1)
     if e is not None and e.unexplained < allowance:
-        return f"wait {1e3 * e.wait:.1f} ms, steal {1e3 * e.steal:.0f} ms"
+        return (f"wait {1e3 * e.wait:.1f} ms, steal {1e3 * e.steal:.0f} ms, "
+                f"witness lapse {1e3 * e.lapse:.1f} ms")
     return None
 
 
@@ -125,7 +127,7 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
     try:
         st0 = rig.start()
         assert rig.server is not None
-        witness = HostWitness(rig.server.pid).start()
+        witness = HostWitness(rig.server.pid, sched_fifo=FIFO).start()
         assert st0["mode"] == "IDLE" and st0["estimate"]["healthy"]
         with pytest.raises(Exception, match="mode"):
             rig.ctl("takeoff")  # refused: not armed, and the reply names the mode
