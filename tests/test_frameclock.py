@@ -153,13 +153,17 @@ def test_kernel_receive_stamps_are_monotonic_arrival_times() -> None:
         rx_sock.bind(("127.0.0.1", 0))
         assert rxstamp.enable(rx_sock)
         rx = rxstamp.RxStamper()
-        t_send = time.monotonic()
+        # the send bracketed on both sides: a stall of this process (the host's) between the
+        # first clock reading and the send moves the arrival, and the second reading with it
+        t_send0 = time.monotonic()
         tx.sendto(b"x", rx_sock.getsockname())
+        t_send1 = time.monotonic()
         time.sleep(0.05)  # read well after the arrival
-        data, t = rx.recv(rx_sock, 64)
         t_read = time.monotonic()
+        data, t = rx.recv(rx_sock, 64)
         assert data == b"x" and rx.kernel_stamps == 1
-        assert t_send - 1e-3 < t < t_send + 0.02 < t_read  # the arrival, not the read
+        assert t_send0 - 1e-3 < t < t_send1 + 0.02  # the arrival (loopback: during the send)
+        assert t < t_read - 0.02  # not the read
     finally:
         rx_sock.close()
         tx.close()
