@@ -47,12 +47,29 @@ from robot_model.state import NU, NX
 class AugmentConfig:
     """samples_per_step: N_k (paper: 100-200). seed: the sampling seed. tube_scale: factor on
     the tube half-widths used as the sampling box (1 = the Monte-Carlo tube). yaw: also draw
-    rotations about body z (the former sampling, kept for rtmpc.augment_check)."""
+    rotations about body z (the former sampling, kept for rtmpc.augment_check). wide_scale,
+    wide_share: with wide_scale > 1, that share of each step's N_k is drawn in the box
+    wide_scale x as wide instead (states the closed loop on a rig reaches beyond a tube of
+    few rollouts; labelled by the same tangential predictor)."""
 
     samples_per_step: int = 100
     seed: int = 0
     tube_scale: float = 1.0
     yaw: bool = False
+    wide_scale: float = 1.0
+    wide_share: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.wide_scale < 1.0 or not 0.0 <= self.wide_share <= 1.0:
+            raise ValueError(f"augment: wide_scale >= 1 and wide_share in [0, 1], got "
+                             f"{self.wide_scale}, {self.wide_share}")
+
+    @property
+    def wide_samples(self) -> int:
+        """Samples per step drawn in the wide box (0 unless wide_scale > 1)."""
+        if self.wide_scale <= 1.0:
+            return 0
+        return round(self.samples_per_step * self.wide_share)
 
 
 @dataclass(frozen=True)
@@ -203,7 +220,12 @@ def augment(t: np.ndarray, x_mpc: np.ndarray, u_mpc: np.ndarray, K: np.ndarray,
     xn = x_mpc if x_nominal is None else x_nominal
     n = cfg.samples_per_step
     G, h = u_set
-    xs = sample_tube_states(x_mpc, cfg.tube_scale * np.asarray(dx), n, rng, yaw=cfg.yaw)
+    m = cfg.wide_samples
+    xs = sample_tube_states(x_mpc, cfg.tube_scale * np.asarray(dx), n - m, rng, yaw=cfg.yaw)
+    if m:
+        xw = sample_tube_states(x_mpc, cfg.wide_scale * cfg.tube_scale * np.asarray(dx), m,
+                                rng, yaw=cfg.yaw)
+        xs = np.concatenate((xs, xw), axis=1)
     good = np.all(np.isfinite(K.reshape(T, -1)), axis=1)
     d = xs - x_mpc[:, None, :]
     Kz = np.where(good[:, None, None], K, 0.0)

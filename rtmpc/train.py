@@ -53,7 +53,9 @@ class Budget:
     dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
     scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger);
     canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
-    from upside down) instead of the expert's continuous path (0)."""
+    from upside down) instead of the expert's continuous path (0); wide_scale: with > 1, half
+    of each step's augmentation samples are drawn in the tube that many times as wide
+    (rtmpc.augment)."""
 
     name: str
     tube_rollouts: int
@@ -75,6 +77,7 @@ class Budget:
     canonical_q: int = 0
     phase_time: int = 0
     ft_keep_initial: int = 0
+    wide_scale: float = 1.0
 
 
 BUDGETS = {
@@ -290,7 +293,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
                     duration, b.tube_mapping_error)
     t1 = lap("tube", t1)
-    aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed)
+    aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed,
+                            wide_scale=b.wide_scale)
     # the trajectory the artifact carries for the network's alignment and quaternion sign
     x_nom = canonical_nominal(demo.x_mpc) if b.canonical_q else demo.x_mpc
     data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale, aug_cfg,
@@ -315,6 +319,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["canonical_q"] = b.canonical_q
     if b.phase_time:
         bc_opts["phase_time"] = b.phase_time
+    if b.wide_scale > 1.0:
+        bc_opts["wide_scale"] = b.wide_scale
     env: np.ndarray | None = None
     env_seeds = list(range(b.envelope_seeds))
 

@@ -168,3 +168,46 @@ def test_nn_inputs_put_the_quaternion_on_the_expert_hemisphere() -> None:
 def test_projection_rejects_nothing_inside() -> None:
     u = np.array([[PARAMS.weight, 0.0, 0.0]])
     np.testing.assert_array_equal(project_polytope(u, *U_SET, SCALE), u)
+
+
+def test_wide_share_of_the_samples_is_drawn_in_a_wider_box() -> None:
+    """wide_scale 2, share 0.25 of 40: per step 30 samples in the tube, then 10 in a box twice
+    as wide (beyond the tube, inside twice it), labelled by the same predictor; wide_scale 1
+    draws exactly what the default does."""
+    t, x, u = _traj()
+    rng = np.random.default_rng(4)
+    K = rng.normal(size=(30, 3, 13)) * np.array([1e-3, 1e-7, 1e-7])[:, None]
+    base = augment(t, x, u, K, DX, U_SET, SCALE, AugmentConfig(40, seed=7))
+    same = augment(t, x, u, K, DX, U_SET, SCALE, AugmentConfig(40, seed=7, wide_scale=1.0,
+                                                                  wide_share=0.25))
+    np.testing.assert_array_equal(base.X, same.X)
+    cfg = AugmentConfig(40, seed=7, wide_scale=2.0, wide_share=0.25)
+    assert cfg.wide_samples == 10
+    wide = augment(t, x, u, K, DX, U_SET, SCALE, cfg)
+    assert wide.size == base.size
+    # rebuild the draw: 30 in the tube, then 10 in twice the tube, from one generator
+    g = np.random.default_rng(7)
+    xs = np.concatenate((sample_tube_states(x, DX, 30, g),
+                         sample_tube_states(x, 2.0 * DX, 10, g)), axis=1)
+    d = np.abs(xs - x[:, None, :])
+    for sl in (slice(0, 3), slice(3, 6), slice(10, 13)):
+        assert np.all(d[:, :30, sl] <= DX[sl] + 1e-15)
+        assert np.all(d[:, 30:, sl] <= 2.0 * DX[sl] + 1e-15)
+        assert np.any(d[:, 30:, sl] > 1.5 * DX[sl])
+    ua = u[:, None, :] + np.einsum("tij,tnj->tni", K, xs - x[:, None, :])
+    ua = project_polytope(ua.reshape(-1, 3), *U_SET, SCALE)
+    steps = np.repeat(np.arange(30), 40)
+    r1 = np.stack([1 - 2 * (x[:, 8] ** 2 + x[:, 9] ** 2), 2 * (x[:, 7] * x[:, 8] + x[:, 6]
+                   * x[:, 9]), 2 * (x[:, 7] * x[:, 9] - x[:, 6] * x[:, 8])], axis=1)
+    X, rm = nn_inputs(xs.reshape(-1, 13), t[steps], r1[steps], x[steps, 6:10])
+    np.testing.assert_allclose(wide.X[30:], X, atol=1e-12)
+    np.testing.assert_allclose(wide.Y[30:], outputs_to_nn(ua, rm), atol=1e-15)
+    assert wide.meta["augment"]["wide_scale"] == 2.0
+
+
+def test_wide_sampling_options_are_checked() -> None:
+    import pytest
+
+    for bad in ({"wide_scale": 0.5}, {"wide_share": 1.5}, {"wide_share": -0.1}):
+        with pytest.raises(ValueError, match="wide_scale"):
+            AugmentConfig(**bad)  # type: ignore[arg-type]

@@ -236,6 +236,10 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.canonical_q, b.phase_time) == ("library+c1+p1", 1, 1)
     b = budget_of(parser.parse_args(["train", "flips_10", "--ft-keep-initial"]))
     assert (b.name, b.ft_keep_initial) == ("full+k1", 1)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--wide-scale", "2"]))
+    assert (b.name, b.wide_scale) == ("full+w20", 2.0)
+    with pytest.raises(SystemExit, match="wide-scale"):
+        budget_of(parser.parse_args(["train", "flip", "--wide-scale", "0.5"]))
 
 
 def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:

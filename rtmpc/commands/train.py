@@ -62,6 +62,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="for a trajectory of identical repeated blocks (the ten flips): the "
                         "network's time input maps every repeat onto the first "
                         "(rtmpc.periodic), so it learns the block once from all of them")
+    p.add_argument("--wide-scale", type=float, default=None, metavar="S",
+                   help="draw half of each step's augmentation samples in the tube S times as "
+                        "wide (S > 1; default: the budget's, 1: all in the tube)")
     p.add_argument("--ft-keep-initial", action="store_const", const=1, default=None,
                    help="fine-tune each DAgger iteration on the initial augmented set beside "
                         "the DAgger demonstrations (the paper discards it)")
@@ -122,10 +125,10 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("ft_lr", "l", 1e-5, 1e5), ("bc_minutes", "t", 1, 1),
              ("select_seeds", "s", 1, 1), ("dagger_samples", "d", 0, 1),
              ("canonical_q", "c", 0, 1), ("phase_time", "p", 0, 1),
-             ("ft_keep_initial", "k", 0, 1))
+             ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
-1e-5; `bc_minutes` sets the budget's bc_max_seconds)."""
+1e-5, `w20` a sampling box twice the tube; `bc_minutes` sets the budget's bc_max_seconds)."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
