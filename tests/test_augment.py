@@ -211,3 +211,29 @@ def test_wide_sampling_options_are_checked() -> None:
     for bad in ({"wide_scale": 0.5}, {"wide_share": 1.5}, {"wide_share": -0.1}):
         with pytest.raises(ValueError, match="wide_scale"):
             AugmentConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_the_ancillary_controller_is_the_label_law() -> None:
+    """rtmpc.ancillary at a sampled state gives the label augment gives it, in the body frame
+    (before the NN-frame rotation): clip(u_mpc + K dx); -q the same; no K, u_mpc."""
+    from rtmpc.ancillary import AncillaryController
+
+    t, x, u = _traj()
+    rng = np.random.default_rng(5)
+    K = rng.normal(size=(30, 3, 13)) * np.array([1e-3, 1e-7, 1e-7])[:, None]
+    K[7] = np.nan
+    ctl = AncillaryController(t, x, u, K, U_SET, SCALE)
+    xs = sample_tube_states(x, DX, 3, np.random.default_rng(6))
+    for k in (0, 7, 12, 29):
+        for j in range(3):
+            s = xs[k, j]
+            want = u[k] if k == 7 else project_polytope(
+                (u[k] + K[k] @ (s - x[k]))[None], *U_SET, SCALE)[0]
+            got = ctl(s[0:3], s[3:6], s[6:10], s[10:13], float(t[k]) + 0.001)
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(ctl(s[0:3], s[3:6], -s[6:10], s[10:13], float(t[k])),
+                                       want, rtol=1e-12, atol=1e-15)
+    # clamped at the ends of the demonstration
+    s = xs[29, 0]
+    np.testing.assert_array_equal(ctl(s[0:3], s[3:6], s[6:10], s[10:13], 99.0),
+                                  ctl(s[0:3], s[3:6], s[6:10], s[10:13], float(t[29])))

@@ -1,12 +1,17 @@
-"""`rtmpc eval POLICY | --expert TRAJ --scenario NAME --seeds N [--out DIR]`: lockstep metrics.
+"""`rtmpc eval`: lockstep metrics of a policy, of its labels' law or of the NMPC expert.
+
+    rtmpc eval POLICY [--ancillary DEMO_DIR] | --expert TRAJ --scenario NAME --seeds N [--out DIR]
 
 POLICY is a policy artifact (.npz) or a trajectory name (policies/NAME.npz). Each seed is one
 lockstep flight (rtmpc.evaluate: server core with the UKF, tube monitor and fallback against
 the emulator core of the scenario; seeds 0..N-1 drive the emulator's noise and disturbances).
 --expert flies the NMPC itself in the policy's slot of the same core at 200 Hz (the rate of
 its demonstrations), from the same estimate, through the same allocation and plant, without a
-tube monitor. Prints the paper's metrics; with --out, DIR/metrics.json holds the keys of
-DESIGN.md's flight metrics (top level: mean over seeds; `runs`: each flight).
+tube monitor. --ancillary DEMO_DIR flies, in POLICY's slot and with its tube monitor, the
+tangential predictor u_mpc + K (x - x_mpc) of that expert demonstration (rtmpc.ancillary: what
+the policy's augmented labels are). Prints the paper's metrics; with --out, DIR/metrics.json
+holds the keys of DESIGN.md's flight metrics (top level: mean over seeds; `runs`: each
+flight).
 """
 
 from __future__ import annotations
@@ -33,6 +38,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=5, help="flights (seeds 0..N-1)")
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--no-tube", action="store_true", help="policy without the tube monitor")
+    p.add_argument("--ancillary", type=Path, default=None, metavar="DEMO_DIR",
+                   help="fly the tangential predictor of this expert demonstration "
+                        "(runs/expert-NAME-<hash>-s<seed>/) in POLICY's slot instead of its "
+                        "network")
     p.add_argument("--out", type=Path, default=None, help="write DIR/metrics.json")
     p.set_defaults(func=run)
     return p
@@ -60,6 +69,12 @@ def run(args: argparse.Namespace) -> int:
     if (args.policy is None) == (args.expert is None):
         print("rtmpc eval: give POLICY or --expert TRAJ (one of them)")
         return 2
+    if args.ancillary is not None and args.policy is None:
+        print("rtmpc eval: --ancillary flies in a POLICY's slot: give POLICY")
+        return 2
+    if args.ancillary is not None and not (args.ancillary / "demo.npz").exists():
+        print(f"rtmpc eval: --ancillary: {args.ancillary / 'demo.npz'} not found")
+        return 2
     if args.seeds < 1:
         print("rtmpc eval: --seeds must be >= 1")
         return 2
@@ -75,8 +90,15 @@ def run(args: argparse.Namespace) -> int:
             path = REPO / "policies" / f"{args.policy}.npz"
         art = load_policy(path)
         ref = resolve_reference(art.name)
-        m = evaluate_policy(ref, art, scenario=args.scenario, seeds=seeds,
-                            tube=not args.no_tube, progress=lambda _s: bar.update(1))
+        if args.ancillary is not None:
+            from rtmpc.ancillary import evaluate_ancillary
+
+            m = evaluate_ancillary(ref, art, args.ancillary, scenario=args.scenario,
+                                   seeds=seeds, tube=not args.no_tube,
+                                   progress=lambda _s: bar.update(1))
+        else:
+            m = evaluate_policy(ref, art, scenario=args.scenario, seeds=seeds,
+                                tube=not args.no_tube, progress=lambda _s: bar.update(1))
         m["policy"] = str(path)
         m["hidden"] = art.hidden
     bar.close()
