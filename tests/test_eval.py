@@ -71,3 +71,17 @@ def test_eval_cli_rejects_bad_arguments(tmp_path: Path) -> None:
     save_reference(tmp_path / "r.npz", ref)
     assert main(["eval", "x.npz", "--expert", str(tmp_path / "r.npz")]) == 2
     assert main(["eval", "--expert", str(tmp_path / "r.npz"), "--seeds", "0"]) == 2
+
+
+def test_eval_cli_ancillary_needs_a_policy_and_a_demonstration(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str],
+                                                              ) -> None:
+    ref = head_reference()
+    save_reference(tmp_path / "r.npz", ref)
+    assert main(["eval", "--expert", str(tmp_path / "r.npz"), "--ancillary",
+                 str(tmp_path)]) == 2
+    assert "give POLICY" in capsys.readouterr().out
+    p = tmp_path / "saccade.npz"
+    save_policy(p, placeholder_policy(ref))
+    assert main(["eval", str(p), "--ancillary", str(tmp_path / "nowhere")]) == 2
+    assert "demo.npz not found" in capsys.readouterr().out
