@@ -5,13 +5,19 @@ another process (`/proc/PID/task/TID/schedstat`: ns on a CPU, ns runnable but wa
 and the host's per-CPU steal time (`/proc/stat`, time the hypervisor ran something else on
 that virtual CPU). Over a stall [t0, t1] of that thread (CLOCK_MONOTONIC s, the clock of the
 flight log) `explained(t0, t1)` is the part the kernel or the hypervisor kept it off a CPU:
-run-queue wait plus the steal on the CPU it last ran on, or else the witness's own lapse: where
-the witness (a thread of another process, asking for a sample every `period`) was itself kept
-from running over the stall while the watched process, all its threads together, ran less than
-half of that lapse, the host took the CPU from both (a hypervisor that takes a vCPU away without
-reporting steal looks like this: nothing in the guest runs or waits). The lapse counts only
-where the witness runs SCHED_FIFO, so that no ordinary load on the machine delays it. What is
-left over is the process's own doing (its code ran, or it blocked, e.g. on a write).
+run-queue wait plus the steal on the CPU it last ran on, or else the witness's own lapse.
+
+The witness thread (in another process, asking for a sample every `period`) runs SCHED_FIFO at
+the watched process's priority: no ordinary load delays it, and a CPU busy with one of the
+watched process's threads hands it over to the other CPU at once (the scheduler pushes a
+woken real-time thread to a CPU running something of lower priority). So where it was kept
+from sampling, no CPU was available to it: either the watched process held every CPU (its
+threads together ran about ncpu x the lapse), or the host took CPUs away. A lapse over which
+the process ran less than (ncpu - 1/2) x the lapse is the host's. (A vCPU the hypervisor takes
+away without reporting steal looks like this; the guest even charges the frozen time to the
+thread that was running on it, the watched one included.) Without SCHED_FIFO the lapse counts
+for nothing. What is left over is the process's own doing (its code ran, or it blocked, e.g.
+on a write).
 
 Resolution: schedstat in ns; steal in the kernel's USER_HZ ticks (10 ms), so a stolen span is
 known to within one tick.
@@ -39,6 +45,8 @@ class Explained:
     steal: float
     window: float  # span of the bracketing samples (s), >= t1 - t0
     lapse: float = 0.0  # the witness's own longest pause inside [t0, t1] that the host caused (s)
+    pause: float = 0.0  # the witness's longest pause between samples in the window (s)
+    pause_ran: float = 0.0  # CPU time of the process's threads together over that pause (s)
 
     @property
     def unexplained(self) -> float:
@@ -139,8 +147,9 @@ class HostWitness:
     def explained(self, t0: float, t1: float) -> Explained | None:
         """Run-queue wait and steal over [t0, t1] (s, CLOCK_MONOTONIC), from the last sample
         at or before t0 to the first at or after t1, and the witness's longest pause between
-        two samples (clipped to [t0, t1]) over which the process ran less than half of it,
-        where the witness runs SCHED_FIFO; None without samples on both sides."""
+        two samples (clipped to [t0, t1]) over which the process ran less than (ncpu - 1/2)
+        times it, where the witness runs SCHED_FIFO (the module docstring); None without
+        samples on both sides."""
         rows = self._rows
         ts = np.array([r[0] for r in rows])
         i = int(np.searchsorted(ts, t0, side="right")) - 1
@@ -150,10 +159,16 @@ class HostWitness:
         a, b = rows[i], rows[j]
         cpus = {a[3], b[3]}  # the CPU it ran on before and after
         steal = max(float(b[4][c] - a[4][c]) for c in cpus if c < len(a[4]))
-        lapse = 0.0  # only a witness no ordinary load can delay tells the host's doing
-        for r0, r1 in zip(rows[i:j], rows[i + 1:j + 1], strict=True) if self.fifo else ():
+        ncpu = max(1, len(a[4]))
+        lapse = longest = longest_ran = 0.0
+        for r0, r1 in zip(rows[i:j], rows[i + 1:j + 1], strict=True):
             pause = r1[0] - r0[0] - self.period  # beyond the sleep it asked for
-            if pause > lapse and (r1[5] - r0[5]) * 1e-9 < 0.5 * pause:
+            ran = (r1[5] - r0[5]) * 1e-9
+            if pause > longest:
+                longest, longest_ran = pause, ran
+            # only a witness no ordinary load can delay tells the host's doing
+            if self.fifo and pause > lapse and ran < (ncpu - 0.5) * pause:
                 lapse = max(lapse, min(pause, min(t1, r1[0]) - max(t0, r0[0])))
         return Explained(t0=t0, t1=t1, wait=(b[2] - a[2]) * 1e-9, steal=steal,
-                         window=b[0] - a[0], lapse=lapse)
+                         window=b[0] - a[0], lapse=lapse, pause=max(0.0, longest),
+                         pause_ran=longest_ran)

@@ -83,21 +83,28 @@ def _span_of(rows: list[tuple[float, int, int, int, np.ndarray, int]], n: int) -
 
 
 @pytest.mark.parametrize("fifo", [True, False])
-def test_a_lapse_of_the_witness_is_the_hosts_only_if_the_process_did_not_run(fifo: bool) -> None:
-    """A 22 ms pause of a SCHED_FIFO witness over which the process ran 1 ms: the host took the
-    CPU from both; over which the process ran 20 ms: the process's own (it may have kept the
-    witness off); a witness without SCHED_FIFO proves nothing (ordinary load delays it)."""
+def test_a_lapse_of_the_witness_is_the_hosts_unless_the_process_held_every_cpu(fifo: bool,
+                                                                             ) -> None:
+    """Two CPUs. 22 ms pauses of a SCHED_FIFO witness over which the process ran 1 ms (the host
+    froze both) or 22 ms (one CPU frozen while charging its time to the process's thread on it:
+    the witness would have been pushed to the other CPU had it been free) are the host's; one
+    over which the process ran 44 ms, both CPUs, is the process's own (it kept the witness
+    off). A witness without SCHED_FIFO proves nothing (ordinary load delays it)."""
     w = HostWitness(12345)
     w.fifo = fifo
-    w._rows = _rows([(0.022, 0.001), (0.022, 0.020)])
-    froze, busy = w.explained(*_span_of(w._rows, 0)), w.explained(*_span_of(w._rows, 1))
-    assert froze is not None and busy is not None
-    assert froze.t1 - froze.t0 > 0.020 and busy.t1 - busy.t0 > 0.020
+    w._rows = _rows([(0.022, 0.001), (0.022, 0.022), (0.022, 0.044)])
+    froze, charged, busy = (w.explained(*_span_of(w._rows, n)) for n in range(3))
+    assert froze is not None and charged is not None and busy is not None
+    for e in (froze, charged, busy):
+        assert e.t1 - e.t0 > 0.020 and e.pause == pytest.approx(0.022, abs=1e-9)
+    assert busy.pause_ran == pytest.approx(0.044)
     assert busy.lapse == 0.0 and busy.unexplained > 0.020
     if fifo:
-        assert froze.lapse > 0.018 and froze.unexplained < 0.004, froze
+        for e in (froze, charged):
+            assert e.lapse > 0.018 and e.unexplained < 0.004, e
     else:
-        assert froze.lapse == 0.0 and froze.unexplained > 0.020
+        for e in (froze, charged):
+            assert e.lapse == 0.0 and e.unexplained > 0.020
 
 
 def test_the_witness_asks_for_sched_fifo() -> None:

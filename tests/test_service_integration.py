@@ -49,7 +49,8 @@ def kept_off(summary: dict[str, Any], witness: HostWitness, t0: float, t1: float
     """Why the server's tick gap [t0, t1] (s) is the host's doing, or None where it is not:
     the whole VM froze (the emulator stalled too), or the kernel's accounting of the server's
     tick thread (run-queue wait, the hypervisor's steal) or the witness's own lapse (its
-    SCHED_FIFO thread kept off while the server hardly ran) covers all of it but `allowance`."""
+    SCHED_FIFO thread kept off every CPU while the server did not hold them all: bench/
+    host_witness.py) covers all of it but `allowance`."""
     if host_froze(summary, t0, t1):
         return "emulator stalled too"
     e = witness.explained(t0, t1)
