@@ -6,7 +6,9 @@ datagram on arrival (CLOCK_REALTIME); `RxStamper` maps the stamp to CLOCK_MONOTO
 offset refreshed once a second (the tightest of three back-to-back readings) and never
 returns a time later than the read. Shared by the flight server (mocap, DAC sync) and the
 plant emulator (DAC commands). Linux; elsewhere `enable` returns False and reads are stamped
-when read.
+when read. Where no socket of the host had stamping on, the kernel turns it on through a
+deferred work item: datagrams arriving before that are stamped when read (its own fallback),
+so the first few after `enable` may carry read times, as without stamps.
 """
 
 from __future__ import annotations

@@ -153,17 +153,24 @@ def test_kernel_receive_stamps_are_monotonic_arrival_times() -> None:
         rx_sock.bind(("127.0.0.1", 0))
         assert rxstamp.enable(rx_sock)
         rx = rxstamp.RxStamper()
-        # the send bracketed on both sides: a stall of this process (the host's) between the
-        # first clock reading and the send moves the arrival, and the second reading with it
-        t_send0 = time.monotonic()
-        tx.sendto(b"x", rx_sock.getsockname())
-        t_send1 = time.monotonic()
-        time.sleep(0.05)  # read well after the arrival
-        t_read = time.monotonic()
-        data, t = rx.recv(rx_sock, 64)
-        assert data == b"x" and rx.kernel_stamps == 1
-        assert t_send0 - 1e-3 < t < t_send1 + 0.02  # the arrival (loopback: during the send)
-        assert t < t_read - 0.02  # not the read
+        # Linux turns receive stamping on through a deferred work item when no socket had it
+        # (net_enable_timestamp); a datagram that arrives before is stamped when read (the
+        # kernel's own fallback). So the first datagrams may carry read times: up to 2 s of
+        # tries for one stamped on arrival. The send is bracketed by clock readings on both
+        # sides: a stall of this process between the first reading and the send moves both.
+        give_up = time.monotonic() + 2.0
+        while True:
+            t_send0 = time.monotonic()
+            tx.sendto(b"x", rx_sock.getsockname())
+            t_send1 = time.monotonic()
+            time.sleep(0.05)  # read well after the arrival
+            t_read = time.monotonic()
+            data, t = rx.recv(rx_sock, 64)
+            if t < t_read - 0.02 or time.monotonic() > give_up:
+                break
+        assert data == b"x" and rx.kernel_stamps >= 1
+        assert t < t_read - 0.02  # the arrival, not the read
+        assert t_send0 - 1e-3 < t < t_send1 + 0.02  # loopback: stamped during the send
     finally:
         rx_sock.close()
         tx.close()
