@@ -131,9 +131,10 @@ def test_hover_through_the_control_port(tmp_path: Path) -> None:
 @pytest.mark.timeout(120)
 def test_hover_tick_gaps_are_the_hosts(tmp_path: Path) -> None:
     """The same hover with every tick gap of 20 ms or more attributed to the host. On this VM
-    the host can take the server's vCPU away for 20-30 ms with no trace in steal, run-queue
-    wait or a witness on the other CPU (docs/benchmarks.md, "Tick gaps"), so this runs with
-    `make test-realtime` on a quiet host, not in `make test`."""
+    a gap of 20-30 ms has come with no trace in steal, run-queue wait or a witness on the other
+    CPU, which nothing the guest reads can tell from the server blocking itself
+    (docs/benchmarks.md, "Tick gaps"), so this runs with `make test-realtime` on a quiet host,
+    not in `make test`."""
     _hover(tmp_path, judge_gaps=True)
 
 
