@@ -121,6 +121,7 @@ def _settled_index(truth: dict[str, Any], t_landed: float, settle: float = 0.3) 
     assert t[i] > t_landed, "no ground truth after LANDED"
     return i
 
+
 @pytest.mark.timeout(120)
 def test_hover_through_the_control_port(tmp_path: Path) -> None:
     """The hover judged on function: the tick gaps are judged on a quiet host only (below)."""
