@@ -82,17 +82,10 @@ def evaluate_ancillary(ref: ReferenceArtifact, policy: PolicyArtifact, demo_dir:
                        progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """metrics.json contents of the tangential predictor of `demo_dir` flown in the slot of
     `policy` (its tube monitor on unless `tube` is False) over `seeds`."""
-    from rtmpc.evaluate import fly
-    from rtmpc.metrics import aggregate
+    from rtmpc.evaluate import evaluate_policy
 
     ctl = load_ancillary(demo_dir)
-    runs = []
-    for s in seeds:
-        runs.append(fly(ref, policy=policy, controller=lambda _c: ctl, scenario=scenario,
-                        seed=s, tube=tube).metrics)
-        if progress is not None:
-            progress(s)
-    out = aggregate(runs, trajectory=ref.name, scenario=scenario, controller="ancillary",
-                    rate_hz=1000.0)
+    out = evaluate_policy(ref, policy, scenario=scenario, seeds=seeds, tube=tube,
+                          progress=progress, controller=lambda _c: ctl, label="ancillary")
     out["demonstration"] = str(demo_dir)
     return out

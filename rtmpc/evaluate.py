@@ -180,14 +180,19 @@ def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
 
 def evaluate_policy(ref: ReferenceArtifact, policy: PolicyArtifact, *, scenario: str = "nominal",
                     seeds: list[int], tube: bool = True,
-                    progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """metrics.json contents (rtmpc.metrics.aggregate) of the policy over `seeds`."""
+                    progress: Callable[[int], None] | None = None,
+                    controller: Callable[[FlightCore], Any] | None = None,
+                    label: str = "nn") -> dict[str, Any]:
+    """metrics.json contents (rtmpc.metrics.aggregate) of the policy over `seeds`; with
+    `controller`, that controller flies in the policy's slot (with its tube monitor), named
+    `label` in the metrics."""
     runs = []
     for s in seeds:
-        runs.append(fly(ref, policy=policy, scenario=scenario, seed=s, tube=tube).metrics)
+        runs.append(fly(ref, policy=policy, controller=controller, scenario=scenario, seed=s,
+                        tube=tube).metrics)
         if progress is not None:
             progress(s)
-    return aggregate(runs, trajectory=ref.name, scenario=scenario, controller="nn",
+    return aggregate(runs, trajectory=ref.name, scenario=scenario, controller=label,
                      rate_hz=1000.0)
 
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from protocol.artifacts import ReferenceArtifact
-from rtmpc.augment import project_polytope, sample_tube_states
+from rtmpc.augment import sample_tube_states
 
 
 def compare(nmpc: Any, ref: ReferenceArtifact, t: np.ndarray, x_mpc: np.ndarray,
@@ -33,16 +33,18 @@ def compare(nmpc: Any, ref: ReferenceArtifact, t: np.ndarray, x_mpc: np.ndarray,
     """Per scale s: {"error": NMPC - label (T, 3), "feedback": NMPC - u_mpc (T, 3), "ok" (T,)}
     in scaled input units, at x_mpc + s (x_draw - x_mpc) (quaternion renormalised); t (T,),
     x_mpc (T, 13), u_mpc (T, 3), K (T, 3, 13) (NaN rows: no feedback), dx (13,)."""
+    from rtmpc.ancillary import AncillaryController
     from rtmpc.dagger import relabel
 
+    law = AncillaryController(t, x_mpc, u_mpc, K, u_set, u_scale)  # the label of a state
     draw = sample_tube_states(x_mpc, dx, 1, np.random.default_rng(seed))[:, 0, :] - x_mpc
-    Kz = np.where(np.all(np.isfinite(K.reshape(K.shape[0], -1)), axis=1)[:, None, None], K, 0.0)
     out: dict[float, dict[str, np.ndarray]] = {}
     for s in scales:
         x = x_mpc + s * draw
         x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
         lab = relabel(nmpc, ref, t, x)
-        label = project_polytope(u_mpc + np.einsum("tij,tj->ti", Kz, x - x_mpc), *u_set, u_scale)
+        label = np.array([law(xk[0:3], xk[3:6], xk[6:10], xk[10:13], float(tk))
+                          for tk, xk in zip(t, x, strict=True)])
         out[s] = {"error": (lab.u - label) / u_scale, "feedback": (lab.u - u_mpc) / u_scale,
                   "ok": lab.ok}
     return out
