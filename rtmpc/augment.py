@@ -124,6 +124,18 @@ def nn_inputs(x: np.ndarray, t: np.ndarray, r1: np.ndarray,
     return X, r_match
 
 
+def yaw_free(x: np.ndarray, r1: np.ndarray) -> np.ndarray:
+    """States x (N, 13) with the attitude and rates the network sees: the body turned about
+    its own z axis onto the expert's body x-axis r1 (N, 3) (flight_server.alignment), so
+    q, omega become q_nn, omega_nn and p, v stay. A copy; nn_inputs of it equals nn_inputs of x
+    (the alignment of an aligned state is the identity)."""
+    q_nn, w_nn, _ = align(x[:, 6:10], x[:, 10:13], r1)
+    out = np.array(x, dtype=float, copy=True)
+    out[:, 6:10] = q_nn
+    out[:, 10:13] = w_nn
+    return out
+
+
 def outputs_to_nn(u: np.ndarray, r_match: np.ndarray) -> np.ndarray:
     """[F, tau_x, tau_y] (N, 3) in the body frame -> [F, tau_x_nn, tau_y_nn] (N, 3)."""
     tau = np.concatenate((u[:, 1:3], np.zeros((u.shape[0], 1))), axis=1)

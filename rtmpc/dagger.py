@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from protocol.artifacts import PhaseMap, PolicyArtifact, ReferenceArtifact
-from rtmpc.augment import Dataset, demo_dataset
+from rtmpc.augment import Dataset, body_x_axes, demo_dataset, yaw_free
 from rtmpc.bc import BcConfig, FitResult, Weights, fit
 from rtmpc.evaluate import fly
 from rtmpc.gated import Gate
@@ -43,7 +43,12 @@ class DaggerConfig:
     (rtmpc.gated): the NMPC takes over while the state is outside gate x the policy's tube and
     hands back inside gate_release x that (the expert's solves there count as spent).
     keep_initial: fine-tune on the initial (augmented) set too, beside every DAgger
-    demonstration so far (Ross et al.'s aggregation; the paper discards it: False)."""
+    demonstration so far (Ross et al.'s aggregation; the paper discards it: False).
+    align: relabel each visited state turned about its body z onto the expert's body x-axis
+    (rtmpc.augment.yaw_free), the state the network sees, instead of the state itself: the
+    NMPC regulates yaw (its reference has one), the network cannot see yaw (the frame
+    alignment removes it), so a label taken at a yawed state holds a yaw correction that no
+    network input explains."""
 
     iterations: int = 6
     epochs: int = 100
@@ -59,6 +64,7 @@ class DaggerConfig:
     gate: float = 0.0
     gate_release: float = 0.5
     keep_initial: bool = False
+    align: bool = False
 
     def __post_init__(self) -> None:
         if self.gate < 0.0:
@@ -174,6 +180,9 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
             if t.size == 0:
                 log(f"dagger {i}: rollout {r} (seed {seed}) never tracked")
                 continue
+            if cfg.align:
+                k = np.clip(np.round(t / cfg.dt).astype(int), 0, x_nominal.shape[0] - 1)
+                x = yaw_free(x, body_x_axes(x_nominal[k, 6:10]))
             with tqdm(total=t.size, desc=f"dagger {i}.{r} relabel", unit="solve", leave=False,
                       disable=not progress) as bar:
                 lab = relabel(nmpc, ref, t, x, progress=lambda _k: bar.update(1),

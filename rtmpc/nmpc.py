@@ -370,6 +370,10 @@ class Nmpc:
         """Forget the warm start."""
         self._prev = None
 
+    def warm_from(self, sol: NmpcSolution | None) -> None:
+        """Warm start the next solve from `sol` (a solution of this problem; None: cold)."""
+        self._prev = sol
+
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.cfg.horizon
         X = w[: NX * (n + 1)].reshape(n + 1, NX)

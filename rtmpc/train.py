@@ -29,6 +29,7 @@ from rtmpc.bc import BcConfig, Weights, fit
 from rtmpc.commands.expert import REPO, config_hash, run_dir
 from rtmpc.dagger import DaggerConfig, dagger
 from rtmpc.demos import Demonstration
+from rtmpc.exact_labels import ExactConfig
 from rtmpc.export import build_artifact, export_policy
 from rtmpc.hemisphere import canonical_nominal
 from rtmpc.periodic import find_phase_map, phased
@@ -55,7 +56,10 @@ class Budget:
     canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
     from upside down) instead of the expert's continuous path (0); wide_scale: with > 1, half
     of each step's augmentation samples are drawn in the tube that many times as wide
-    (rtmpc.augment)."""
+    (rtmpc.augment); exact_samples: with > 0, the augmented draws are replaced by that many
+    NMPC-labelled draws per step (rtmpc.exact_labels), half of them in the box exact_scale x
+    the tube (their solves count as spent); dagger_align: 1 relabels the DAgger states with
+    the yaw the network sees (rtmpc.dagger.DaggerConfig.align)."""
 
     name: str
     tube_rollouts: int
@@ -78,6 +82,9 @@ class Budget:
     phase_time: int = 0
     ft_keep_initial: int = 0
     wide_scale: float = 1.0
+    exact_samples: int = 0
+    exact_scale: float = 1.0
+    dagger_align: int = 0
 
 
 BUDGETS = {
@@ -220,6 +227,45 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
 
 
+def exact_data(ref: ReferenceArtifact, nmpc_cfg: Any, params: Any, demo: Demonstration,
+               dx: np.ndarray, u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray,
+               cfg: ExactConfig, x_nom: np.ndarray, phase: Any, executor: Executor | None,
+               runs: Path, seed: int, meta: dict[str, Any], log: Callable[[str], None],
+               progress: bool = True) -> tuple[Dataset, int]:
+    """The NMPC-labelled dataset (rtmpc.exact_labels) and its expert solves: a cached run
+    folder of the same demonstration, tube, draws and network conventions, or a new one."""
+    from tqdm import tqdm
+
+    from rtmpc.exact_labels import exact_dataset
+    from rtmpc.executor import get_executor
+
+    key = {"exact": asdict(cfg), "dx": np.asarray(dx).tolist(), "demo_steps": int(demo.t.size),
+           "x_nominal": float(np.sum(x_nom)), "phase": None if phase is None else
+           [phase.start, phase.period, phase.repeats], "attitude_draws": ATTITUDE_DRAWS}
+    d = run_dir(runs, "exact", ref.name, config_hash(ref, key), seed)
+    f = d / "dataset.npz"
+    if f.exists():
+        data = Dataset.load(f)
+        log(f"nmpc-labelled draws: cached {d} ({data.size} rows)")
+        return data, int(data.meta["solves"])
+    own = executor is None
+    ex: Executor = get_executor(None) if executor is None else executor
+    try:
+        with tqdm(desc=f"nmpc labels {ref.name}", unit="solve", leave=False,
+                  disable=not progress) as bar:
+            data, solves = exact_dataset(ref, nmpc_cfg, params, demo.t, demo.x_mpc, demo.u_mpc,
+                                         dx, demo.dt, u_set, u_scale, cfg, ex, x_nominal=x_nom,
+                                         phase=phase, meta=meta, progress=bar.update)
+    finally:
+        if own:
+            ex.shutdown()
+    data.save(f)
+    log(f"nmpc-labelled draws: {data.meta['labelled_steps']} steps x {cfg.samples_per_step} "
+        f"(half in {cfg.scale:g} x the tube), {solves} solves, {data.meta['failed']} failed, "
+        f"{data.size} rows -> {d}")
+    return data, solves
+
+
 REFERENCE_ROWS = 100_000
 
 
@@ -297,12 +343,19 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                             wide_scale=b.wide_scale)
     # the trajectory the artifact carries for the network's alignment and quaternion sign
     x_nom = canonical_nominal(demo.x_mpc) if b.canonical_q else demo.x_mpc
-    data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale, aug_cfg,
-                   x_nominal=x_nom,
-                   meta={"config_hash": digest, "seed": seed, "trajectory": ref.name})
+    data_meta = {"config_hash": digest, "seed": seed, "trajectory": ref.name}
+    exact_solves = 0
+    if b.exact_samples > 0:
+        data, exact_solves = exact_data(ref, cfg, params, demo, tube["dx"], u_set, u_scale,
+                                        ExactConfig(b.exact_samples, b.exact_scale, seed),
+                                        x_nom, phase, executor, runs, seed, data_meta, log,
+                                        progress)
+    else:
+        data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale,
+                       aug_cfg, x_nominal=x_nom, meta=data_meta)
+        log(f"augmentation: {data.size} rows ({b.samples_per_step} per step, "
+            f"{data.meta['steps_with_K']}/{data.meta['steps']} steps with K)")
     data.save(rd / "dataset.npz")
-    log(f"augmentation: {data.size} rows ({b.samples_per_step} per step, "
-        f"{data.meta['steps_with_K']}/{data.meta['steps']} steps with K)")
     t1 = lap("augmentation", t1)
     epochs, patience = bc_schedule(b, data.size)
     bc_cfg = BcConfig(hidden=hidden, activation=activation, epochs=epochs, patience=patience,
@@ -321,6 +374,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["phase_time"] = b.phase_time
     if b.wide_scale > 1.0:
         bc_opts["wide_scale"] = b.wide_scale
+    if b.exact_samples > 0:
+        bc_opts["exact"] = [b.exact_samples, b.exact_scale]
     env: np.ndarray | None = None
     env_seeds = list(range(b.envelope_seeds))
 
@@ -347,7 +402,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         # cached at once (only its weights are read back), before any flight that could fail
         export_policy(cached_bc, artifact(res.weights, {"stage": "bc"}))
     t1 = lap("bc", t1)
-    solves = [int(demo.t.size)]  # expert solves spent up to each candidate
+    solves = [int(demo.t.size) + exact_solves]  # expert solves spent up to each candidate
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
         from rtmpc.export import expert_envelope
@@ -362,7 +417,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
                         rollouts=b.dagger_rollouts, gate=b.dagger_gate,
-                        keep_initial=bool(b.ft_keep_initial))
+                        keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align))
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)

@@ -237,3 +237,37 @@ def test_the_ancillary_controller_is_the_label_law() -> None:
     s = xs[29, 0]
     np.testing.assert_array_equal(ctl(s[0:3], s[3:6], s[6:10], s[10:13], 99.0),
                                   ctl(s[0:3], s[3:6], s[6:10], s[10:13], float(t[29])))
+
+
+def test_yaw_free_states_are_what_the_network_sees_without_the_yaw() -> None:
+    from flight_server.alignment import yaw_correction
+    from robot_model.attitude import quat_exp, quat_to_rotmat
+    from rtmpc.augment import yaw_free
+
+    rng = np.random.default_rng(4)
+    n = 50
+    q_ref = quat_exp(rng.normal(scale=0.8, size=(n, 3)))  # expert attitudes, through flips
+    q_ref /= np.linalg.norm(q_ref, axis=1, keepdims=True)
+    r1 = quat_to_rotmat(q_ref)[:, :, 0]
+    tilt = rng.normal(scale=0.1, size=(n, 3))
+    tilt[:, 2] = rng.choice([-1.0, 1.0], n) * rng.uniform(0.2, 1.0, n)  # yaw about body z
+    q = quat_mul(q_ref, quat_exp(0.5 * tilt))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    x = np.concatenate((rng.normal(size=(n, 6)), q, rng.normal(scale=5.0, size=(n, 3))), 1)
+    t = 0.005 * np.arange(n)
+    y = yaw_free(x, r1)
+    np.testing.assert_array_equal(y[:, 0:6], x[:, 0:6])
+    # the network's inputs are unchanged, and the state carries no yaw left to remove
+    np.testing.assert_allclose(nn_inputs(y, t, r1, q_ref)[0], nn_inputs(x, t, r1, q_ref)[0],
+                               atol=1e-12)
+    c, s = yaw_correction(y[:, 6:10], r1)
+    np.testing.assert_allclose(c, 1.0, atol=1e-12)
+    np.testing.assert_allclose(s, 0.0, atol=1e-12)
+    # the yaw removed was real: the states differ where yaw was drawn
+    c0, s0 = yaw_correction(x[:, 6:10], r1)
+    assert np.all(np.abs(np.arctan2(s0, c0)) > 0.05)
+    # same body z axis (a turn about it), rates turned with it (same magnitude)
+    np.testing.assert_allclose(quat_to_rotmat(y[:, 6:10])[:, :, 2],
+                               quat_to_rotmat(x[:, 6:10])[:, :, 2], atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(y[:, 10:13], axis=1),
+                               np.linalg.norm(x[:, 10:13], axis=1), rtol=1e-12)

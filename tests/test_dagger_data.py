@@ -23,27 +23,34 @@ DT = 0.005
 @dataclass
 class _Flight:
     t0: float
+    yaw: float = 0.0
     metrics: dict[str, Any] = field(default_factory=dict)
 
     def tracking_samples(self, dt: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
         t = np.arange(20) * dt + self.t0
         x = np.zeros((t.size, 13))
-        x[:, 6] = 1.0
+        x[:, 6] = np.cos(self.yaw / 2)  # level, turned by yaw about z
+        x[:, 9] = np.sin(self.yaw / 2)
         x[:, 0] = t
+        x[:, 10] = 1.0  # a roll rate, which the turn moves onto the other axis
         return t, x
 
 
 def _run(monkeypatch: pytest.MonkeyPatch, iterations: int, keep: bool,
-         phase: PhaseMap | None, initial: Dataset | None) -> list[np.ndarray]:
-    """Run dg.dagger with stand-ins; the X of every fine-tuning, in order."""
+         phase: PhaseMap | None, initial: Dataset | None, align: bool = False,
+         yaw: float = 0.0, relabelled: list[np.ndarray] | None = None) -> list[np.ndarray]:
+    """Run dg.dagger with stand-ins; the X of every fine-tuning, in order (and the states
+    handed to the NMPC in `relabelled`)."""
     seen: list[np.ndarray] = []
-    flights = iter(_Flight(0.1 * k) for k in range(iterations))
+    flights = iter(_Flight(0.1 * k, yaw) for k in range(iterations))
 
     def fake_fly(*_a: Any, **_k: Any) -> _Flight:
         return next(flights)
 
     def fake_relabel(_nmpc: Any, _ref: Any, t: np.ndarray, x: np.ndarray,
                      **_k: Any) -> dg.Relabelled:
+        if relabelled is not None:
+            relabelled.append(np.array(x))
         u = np.tile([7.4e-3, 0.0, 0.0], (t.size, 1))
         return dg.Relabelled(t=t, x=x, u=u, ok=np.ones(t.size, bool), solves=int(t.size))
 
@@ -59,7 +66,7 @@ def _run(monkeypatch: pytest.MonkeyPatch, iterations: int, keep: bool,
     x_nom[:, 6] = 1.0
     G = np.vstack((np.eye(3), -np.eye(3)))
     h = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
-    cfg = dg.DaggerConfig(iterations=iterations, keep_initial=keep)
+    cfg = dg.DaggerConfig(iterations=iterations, keep_initial=keep, align=align)
     ref: Any = SimpleNamespace(duration=T * DT)
     init: Any = "w0"
     dg.dagger(ref, None, init, lambda w: ref, x_nom, (G, h), np.ones(3), cfg,
@@ -99,3 +106,22 @@ def test_fine_tuning_sees_the_phase_mapped_time(monkeypatch: pytest.MonkeyPatch,
 def test_keep_initial_needs_the_initial_set(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ValueError, match="initial set"):
         _run(monkeypatch, 1, True, None, None)
+
+
+def test_align_relabels_the_state_the_network_sees(monkeypatch: pytest.MonkeyPatch,
+                                                   rng: np.random.Generator) -> None:
+    init = _initial(rng)
+    raw: list[np.ndarray] = []
+    al: list[np.ndarray] = []
+    fit_raw = _run(monkeypatch, 1, False, None, init, align=False, yaw=0.6, relabelled=raw)
+    fit_al = _run(monkeypatch, 1, False, None, init, align=True, yaw=0.6, relabelled=al)
+    # without: the yawed states as flown; with: the expert's heading (x_nom level, yaw 0),
+    # the roll rate turned with the body, positions unchanged
+    np.testing.assert_allclose(raw[0][:, 9], np.sin(0.3))
+    np.testing.assert_allclose(al[0][:, 6:10], np.tile([1.0, 0.0, 0.0, 0.0], (20, 1)),
+                               atol=1e-12)
+    np.testing.assert_allclose(al[0][:, 10:12], np.tile([np.cos(0.6), np.sin(0.6)], (20, 1)),
+                               atol=1e-12)
+    np.testing.assert_array_equal(al[0][:, 0:6], raw[0][:, 0:6])
+    # what the network is fitted on is the same either way (its inputs are aligned anyway)
+    np.testing.assert_allclose(fit_al[0], fit_raw[0], atol=1e-12)

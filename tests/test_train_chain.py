@@ -98,6 +98,23 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     s2 = [c["expert_solves"] for c in rep2.candidates]
     assert s2[1] - s2[0] == sum(n + g for n, g in per_rollout)
     assert load_policy(rep2.policy_path).provenance["budget"] == "quick+r2+g100"
+    # NMPC-labelled draws instead of the augmentation: one solve per draw plus one per step
+    # (the nominal warm start), all counted before the first candidate; cached for a rerun
+    b3 = replace(b, exact_samples=2, exact_scale=2.0, dagger_iterations=0,
+                 name="quick+i0+x2+z20")
+    rep3 = train(ref, hidden=16, budget=b3, executor=SerialExecutor(),
+                 out=tmp_path / "policies3", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    steps = ref.t.size - 1
+    d3 = Dataset.load(rep3.run_dir / "dataset.npz")
+    assert d3.meta["kind"] == "nmpc-labelled" and d3.meta["solves"] == steps * 3
+    assert d3.size == steps + steps * 2 - d3.meta["failed"]
+    assert d3.meta["failed"] < steps // 10
+    assert [c["expert_solves"] for c in rep3.candidates] == [steps + steps * 3]
+    logs.clear()
+    train(ref, hidden=16, budget=b3, executor=SerialExecutor(), out=tmp_path / "policies3",
+          runs=tmp_path / "runs", threads=1, progress=False, log=logs.append)
+    assert any(line.startswith("nmpc-labelled draws: cached") for line in logs)
 
 
 def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
@@ -238,6 +255,11 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.ft_keep_initial) == ("full+k1", 1)
     b = budget_of(parser.parse_args(["train", "flips_10", "--wide-scale", "2"]))
     assert (b.name, b.wide_scale) == ("full+w20", 2.0)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--exact-samples", "40",
+                                     "--exact-scale", "2"]))
+    assert (b.name, b.exact_samples, b.exact_scale) == ("full+x40+z20", 40, 2.0)
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "flips_10", "--exact-scale", "0.5"]))
     with pytest.raises(SystemExit, match="wide-scale"):
         budget_of(parser.parse_args(["train", "flip", "--wide-scale", "0.5"]))
 
@@ -290,8 +312,12 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     f10 = by[("flips_10", 128)]
-    assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1"
+    assert f10.name == "library+e6000+r2+i4+g100+f300+t25+s5+c1+p1+x40+z20+a1"
     assert (f10.canonical_q, f10.phase_time, f10.bc_max_seconds) == (1, 1, 1500.0)
+    assert (f10.exact_samples, f10.exact_scale, f10.dagger_rollouts, f10.dagger_align) == \
+        (40, 2.0, 2, 1)
+    assert all(by[(t, 128)].exact_samples == 0 and by[(t, 128)].dagger_align == 0
+               for t in library_names() if t != "flips_10")
     assert all(by[(t, 128)].phase_time == 0 for t in library_names() if t != "flips_10")
     assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
                if t != "repeated_saccade")

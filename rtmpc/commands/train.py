@@ -65,6 +65,17 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--wide-scale", type=float, default=None, metavar="S",
                    help="draw half of each step's augmentation samples in the tube S times as "
                         "wide (S > 1; default: the budget's, 1: all in the tube)")
+    p.add_argument("--exact-samples", type=int, default=None, metavar="N",
+                   help="replace the augmented draws by N NMPC-labelled draws per step "
+                        "(rtmpc.exact_labels; one expert solve each; with --phase-time only the "
+                        "steps of distinct network time; default: the budget's, 0: none)")
+    p.add_argument("--exact-scale", type=float, default=None, metavar="S",
+                   help="half of the NMPC-labelled draws in the tube S times as wide (S >= 1; "
+                        "default: the budget's, 1)")
+    p.add_argument("--dagger-align", action="store_const", const=1, default=None,
+                   help="relabel each DAgger state turned about its body z onto the expert's "
+                        "body x-axis, the attitude the network sees (the NMPC would otherwise "
+                        "label the yaw it regulates and the network cannot see)")
     p.add_argument("--ft-keep-initial", action="store_const", const=1, default=None,
                    help="fine-tune each DAgger iteration on the initial augmented set beside "
                         "the DAgger demonstrations (the paper discards it)")
@@ -125,10 +136,13 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("ft_lr", "l", 1e-5, 1e5), ("bc_minutes", "t", 1, 1),
              ("select_seeds", "s", 1, 1), ("dagger_samples", "d", 0, 1),
              ("canonical_q", "c", 0, 1), ("phase_time", "p", 0, 1),
-             ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10))
+             ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10),
+             ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
+             ("dagger_align", "a", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
-1e-5, `w20` a sampling box twice the tube; `bc_minutes` sets the budget's bc_max_seconds)."""
+1e-5, `w20` a sampling box twice the tube, `z20` NMPC-labelled draws in one; `bc_minutes`
+sets the budget's bc_max_seconds)."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
@@ -156,10 +170,15 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # the ten flips: one block (hover, flip, hover) flown ten times; with the canonical
     # quaternion sign and the phase map every flip has the first one's network inputs, BC
     # fits the flips 15-20x closer and flies all ten in 3 of 5 lockstep flights (none
-    # before); the DAgger candidates (gated rollouts) all leave the tube in selection, so the
-    # BC policy is selected (docs/imitation.md, "The ten flips: one block learnt once")
+    # before); DAgger relabelled at the visited (yawed) states made every candidate worse,
+    # relabelled at the yaw the network sees it improves them: with NMPC-labelled draws for
+    # the BC and two gated rollouts per iteration the selected DAgger 2 completes 8 of 10
+    # lockstep flights, the BC before it 5 (docs/imitation.md, "The ten flips: one block
+    # learnt once", "DAgger relabels at the yaw the network sees")
     "flips_10": {"bc_epochs": 6000, "bc_minutes": 25, "canonical_q": 1, "phase_time": 1,
-                 "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
+                 "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 300,
+                 "exact_samples": 40, "exact_scale": 2.0, "dagger_rollouts": 2,
+                 "dagger_align": 1, "select_seeds": 5},
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
