@@ -170,15 +170,12 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # the ten flips: one block (hover, flip, hover) flown ten times; with the canonical
     # quaternion sign and the phase map every flip has the first one's network inputs, BC
     # fits the flips 15-20x closer and flies all ten in 3 of 5 lockstep flights (none
-    # before); DAgger relabelled at the visited (yawed) states made every candidate worse,
-    # relabelled at the yaw the network sees it improves them: with NMPC-labelled draws for
-    # the BC and two gated rollouts per iteration the selected DAgger 2 completes 8 of 10
-    # lockstep flights, the BC before it 5 (docs/imitation.md, "The ten flips: one block
-    # learnt once", "DAgger relabels at the yaw the network sees")
+    # before); the DAgger candidates (gated rollouts) all leave the tube in selection, so the
+    # BC policy is selected (docs/imitation.md, "The ten flips: one block learnt once"; with
+    # --dagger-align the DAgger candidates fly 8-9 of 10, but selection still picks the BC:
+    # "DAgger relabels at the yaw the network sees")
     "flips_10": {"bc_epochs": 6000, "bc_minutes": 25, "canonical_q": 1, "phase_time": 1,
-                 "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 300,
-                 "exact_samples": 40, "exact_scale": 2.0, "dagger_rollouts": 2,
-                 "dagger_align": 1, "select_seeds": 5},
+                 "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
