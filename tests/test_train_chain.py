@@ -312,10 +312,11 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     f10 = by[("flips_10", 128)]
-    assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1"
+    assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1+a1"
     assert (f10.canonical_q, f10.phase_time, f10.bc_max_seconds) == (1, 1, 1500.0)
+    assert f10.dagger_align == 1 and f10.exact_samples == 0
     assert all(by[(t, 128)].exact_samples == 0 and by[(t, 128)].dagger_align == 0
-               for t in library_names())
+               for t in library_names() if t != "flips_10")
     assert all(by[(t, 128)].phase_time == 0 for t in library_names() if t != "flips_10")
     assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
                if t != "repeated_saccade")

@@ -171,11 +171,13 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # quaternion sign and the phase map every flip has the first one's network inputs, BC
     # fits the flips 15-20x closer and flies all ten in 3 of 5 lockstep flights (none
     # before); the DAgger candidates (gated rollouts) all leave the tube in selection, so the
-    # BC policy is selected (docs/imitation.md, "The ten flips: one block learnt once"; with
-    # --dagger-align the DAgger candidates fly 8-9 of 10, but selection still picks the BC:
-    # "DAgger relabels at the yaw the network sees")
+    # BC policy was selected (docs/imitation.md, "The ten flips: one block learnt once");
+    # relabelled at the yaw the network sees (the NMPC regulates yaw, the network cannot see
+    # it) DAgger improves it: DAgger 1 selected, 9 of 10 lockstep flights complete against the
+    # BC's 6 ("DAgger relabels at the yaw the network sees")
     "flips_10": {"bc_epochs": 6000, "bc_minutes": 25, "canonical_q": 1, "phase_time": 1,
-                 "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
+                 "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200,
+                 "dagger_align": 1},
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
