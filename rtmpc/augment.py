@@ -218,6 +218,20 @@ def sample_tube_states(x_mpc: np.ndarray, dx: np.ndarray, n: int,
     return xs
 
 
+def draw_states(x_mpc: np.ndarray, dx: np.ndarray, cfg: AugmentConfig,
+                rng: np.random.Generator) -> np.ndarray:
+    """cfg.samples_per_step states per row of x_mpc (T, 13): (T, N, 13), the first
+    N - cfg.wide_samples in the tube cfg.tube_scale x dx (13,), the rest in the box
+    cfg.wide_scale x as wide (sample_tube_states)."""
+    m = cfg.wide_samples
+    box = cfg.tube_scale * np.asarray(dx, dtype=float)
+    xs = sample_tube_states(x_mpc, box, cfg.samples_per_step - m, rng, yaw=cfg.yaw)
+    if m:
+        xw = sample_tube_states(x_mpc, cfg.wide_scale * box, m, rng, yaw=cfg.yaw)
+        xs = np.concatenate((xs, xw), axis=1)
+    return xs
+
+
 def augment(t: np.ndarray, x_mpc: np.ndarray, u_mpc: np.ndarray, K: np.ndarray,
             dx: np.ndarray, u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray,
             cfg: AugmentConfig, *, x_nominal: np.ndarray | None = None,
@@ -232,12 +246,7 @@ def augment(t: np.ndarray, x_mpc: np.ndarray, u_mpc: np.ndarray, K: np.ndarray,
     xn = x_mpc if x_nominal is None else x_nominal
     n = cfg.samples_per_step
     G, h = u_set
-    m = cfg.wide_samples
-    xs = sample_tube_states(x_mpc, cfg.tube_scale * np.asarray(dx), n - m, rng, yaw=cfg.yaw)
-    if m:
-        xw = sample_tube_states(x_mpc, cfg.wide_scale * cfg.tube_scale * np.asarray(dx), m,
-                                rng, yaw=cfg.yaw)
-        xs = np.concatenate((xs, xw), axis=1)
+    xs = draw_states(x_mpc, dx, cfg, rng)
     good = np.all(np.isfinite(K.reshape(T, -1)), axis=1)
     d = xs - x_mpc[:, None, :]
     Kz = np.where(good[:, None, None], K, 0.0)

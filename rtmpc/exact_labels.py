@@ -13,8 +13,8 @@ phase map only the steps whose network time input is not shared with an earlier 
 labelled (the later repeats of a block have the same inputs and the same NMPC law).
 
 Draws: half of each step's in the tube, half in the box `scale` x as wide (scale > 1; all in
-the tube when 1), tilt-only attitudes, as rtmpc.augment.sample_tube_states. Failed solves are
-dropped (their count is reported).
+the tube when 1), tilt-only attitudes, as the augmentation draws them
+(rtmpc.augment.draw_states). Failed solves are dropped (their count is reported).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 
 from protocol.artifacts import PhaseMap, ReferenceArtifact
 from robot_model.params import RobotParams
-from rtmpc.augment import Dataset, demo_dataset, sample_tube_states
+from rtmpc.augment import AugmentConfig, Dataset, demo_dataset, draw_states
 from rtmpc.nmpc import NmpcConfig
 
 CHUNK_STEPS = 40
@@ -125,14 +125,9 @@ def exact_dataset(ref: ReferenceArtifact, nmpc_cfg: NmpcConfig, params: RobotPar
     progress(solves) is called as chunks finish."""
     xn = x_mpc if x_nominal is None else x_nominal
     steps = labelled_steps(t, dt, phase)
-    rng = np.random.default_rng(cfg.seed)
     n = cfg.samples_per_step
-    wide = n // 2 if cfg.scale > 1.0 else 0
-    xs = sample_tube_states(x_mpc[steps], dx, n - wide, rng)
-    if wide:
-        xw = sample_tube_states(x_mpc[steps], cfg.scale * np.asarray(dx), wide, rng)
-        xs = np.concatenate((xs, xw), axis=1)
-    xs[:, :, 6:10] /= np.linalg.norm(xs[:, :, 6:10], axis=2, keepdims=True)
+    xs = draw_states(x_mpc[steps], dx, AugmentConfig(samples_per_step=n, wide_scale=cfg.scale),
+                     np.random.default_rng(cfg.seed))
     tasks = [ExactTask(i, nmpc_cfg, params, u_set, ref, t[steps[a:a + CHUNK_STEPS]],
                        x_mpc[steps[a:a + CHUNK_STEPS]], xs[a:a + CHUNK_STEPS])
              for i, a in enumerate(range(0, steps.size, CHUNK_STEPS))]

@@ -12,11 +12,13 @@ runs/train-NAME-h<N>-<hash>-s<seed>/ (dataset, every intermediate policy, report
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Executor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -173,6 +175,21 @@ def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed
     return demo, d
 
 
+@contextmanager
+def _executor(executor: Executor | None) -> Iterator[Executor]:
+    """`executor`, or a process pool made here and shut down on leaving."""
+    if executor is not None:
+        yield executor
+        return
+    from rtmpc.executor import get_executor
+
+    ex = get_executor(None)
+    try:
+        yield ex
+    finally:
+        ex.shutdown()
+
+
 def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollouts: int,
              executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
              progress: bool = True, duration: float | None = None,
@@ -184,7 +201,6 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     from tqdm import tqdm
 
     from rtmpc.commands.tube import tube_digest, tube_settings
-    from rtmpc.executor import get_executor
     from rtmpc.nmpc import load_nmpc_config
     from rtmpc.sets import default_sets
     from rtmpc.tube import build_tube
@@ -205,15 +221,9 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
         return tqdm(it, total=total, desc=f"tube {ref.name}", unit="rollout", leave=False,
                     disable=not progress)
 
-    own = executor is None
-    ex: Executor = get_executor(None) if executor is None else executor
-    try:
+    with _executor(executor) as ex:
         res = build_tube(load_nmpc_config(), tcfg, params, ref, ex, sets=sets,
-                         nominal=nominal, duration=duration,
-                         progress=bar)
-    finally:
-        if own:
-            ex.shutdown()
+                         nominal=nominal, duration=duration, progress=bar)
     d = run_dir(runs, "tube", ref.name, digest, seed)
     np.savez_compressed(d / "tube.npz", t=res.nominal.t, x_mpc=res.nominal.x_mpc,
                         u_mpc=res.nominal.u_mpc, xp_mpc=res.xp_nominal, dx=res.dx,
@@ -237,10 +247,10 @@ def exact_data(ref: ReferenceArtifact, nmpc_cfg: Any, params: Any, demo: Demonst
     from tqdm import tqdm
 
     from rtmpc.exact_labels import exact_dataset
-    from rtmpc.executor import get_executor
 
     key = {"exact": asdict(cfg), "dx": np.asarray(dx).tolist(), "demo_steps": int(demo.t.size),
-           "x_nominal": float(np.sum(x_nom)), "phase": None if phase is None else
+           "x_nominal": hashlib.sha256(np.ascontiguousarray(x_nom).tobytes()).hexdigest(),
+           "phase": None if phase is None else
            [phase.start, phase.period, phase.repeats], "attitude_draws": ATTITUDE_DRAWS}
     d = run_dir(runs, "exact", ref.name, config_hash(ref, key), seed)
     f = d / "dataset.npz"
@@ -248,17 +258,11 @@ def exact_data(ref: ReferenceArtifact, nmpc_cfg: Any, params: Any, demo: Demonst
         data = Dataset.load(f)
         log(f"nmpc-labelled draws: cached {d} ({data.size} rows)")
         return data, int(data.meta["solves"])
-    own = executor is None
-    ex: Executor = get_executor(None) if executor is None else executor
-    try:
-        with tqdm(desc=f"nmpc labels {ref.name}", unit="solve", leave=False,
-                  disable=not progress) as bar:
-            data, solves = exact_dataset(ref, nmpc_cfg, params, demo.t, demo.x_mpc, demo.u_mpc,
-                                         dx, demo.dt, u_set, u_scale, cfg, ex, x_nominal=x_nom,
-                                         phase=phase, meta=meta, progress=bar.update)
-    finally:
-        if own:
-            ex.shutdown()
+    with _executor(executor) as ex, tqdm(desc=f"nmpc labels {ref.name}", unit="solve",
+                                         leave=False, disable=not progress) as bar:
+        data, solves = exact_dataset(ref, nmpc_cfg, params, demo.t, demo.x_mpc, demo.u_mpc,
+                                     dx, demo.dt, u_set, u_scale, cfg, ex, x_nominal=x_nom,
+                                     phase=phase, meta=meta, progress=bar.update)
     data.save(f)
     log(f"nmpc-labelled draws: {data.meta['labelled_steps']} steps x {cfg.samples_per_step} "
         f"(half in {cfg.scale:g} x the tube), {solves} solves, {data.meta['failed']} failed, "
