@@ -77,8 +77,13 @@ class PolicyRuntime:
         self.phase = artifact.phase
         self._r1 = np.asarray(artifact.r1_mpc, dtype=float).tolist()
         self._qmpc = np.asarray(artifact.x_mpc[:, 6:10], dtype=float).tolist()
-        # the aligned q_nn and omega_nn are written straight into the network input
-        self.aligner = Aligner(self._x[6:10], self._x[10:13])
+        # an artifact that is not aligned takes the body's own q (in x_mpc's hemisphere) and
+        # omega and returns body torques; the alignment still runs, into its own buffers, for
+        # the tube monitor's omega_nn. Otherwise the aligned q_nn and omega_nn are written
+        # straight into the network input.
+        self.body_inputs = not artifact.aligned
+        self.aligner = (Aligner(np.zeros(4), np.zeros(3)) if self.body_inputs
+                        else Aligner(self._x[6:10], self._x[10:13]))
 
     @property
     def q_nn(self) -> np.ndarray:
@@ -112,7 +117,18 @@ class PolicyRuntime:
         x[0:3] = p
         x[3:6] = v
         al = self.aligner
-        if self.align:   # writes q_nn, omega_nn into x[6:13]
+        if self.body_inputs:
+            r1, q_ref = self._ref_axis(t)
+            al.update(q, omega, r1, q_ref)
+            qw, qx, qy, qz = q.tolist() if isinstance(q, np.ndarray) else q
+            sign = -1.0 if qw * q_ref[0] + qx * q_ref[1] + qy * q_ref[2] + qz * q_ref[3] < 0.0 \
+                else 1.0
+            x[6] = sign * qw
+            x[7] = sign * qx
+            x[8] = sign * qy
+            x[9] = sign * qz
+            x[10:13] = omega
+        elif self.align:   # writes q_nn, omega_nn into x[6:13]
             r1, q_ref = self._ref_axis(t)
             al.update(q, omega, r1, q_ref)
         else:            # q_nn, omega_nn are q, omega (the aligner's buffers are x[6:13])
@@ -133,7 +149,7 @@ class PolicyRuntime:
             np.tanh(h2, h2)
         dot(self._w3, self._h2a, y)
         f, tx, ty = y.tolist()
-        if self.align:
+        if self.align and not self.body_inputs:
             tx, ty = al.torque_to_body(tx, ty)
         if out is None:
             return np.array((f, tx, ty))

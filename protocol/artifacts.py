@@ -19,6 +19,11 @@ Policy artifact (written by `rtmpc train`, in policies/):
   trajectory made of identical repeated blocks (PhaseMap); absent: the time input is t. A
   policy with a phase map is written as version 2 (one without as version 1), so a reader
   that knows only version 1 refuses it instead of flying it with the wrong time input.
+  meta.aligned (version 3 only, always false): the network's attitude and rate inputs are the
+  body's own (q in x_mpc's hemisphere, omega in the body frame) and its torques body torques,
+  without the frame alignment onto r1_mpc (flight_server.alignment) every other policy gets.
+  Such a policy is written as version 3 (with or without a phase map), so an older reader
+  refuses it instead of aligning its inputs.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ import numpy as np
 from protocol.errors import DecodeError
 
 VERSION = 1
-POLICY_VERSIONS = (1, 2)  # 2: with meta.phase
+POLICY_VERSIONS = (1, 2, 3)  # 2: with meta.phase; 3: not aligned (meta.aligned false)
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_SAMPLES = 2_000_000
 ACTIVATIONS = ("tanh", "relu")
@@ -115,6 +120,7 @@ class PolicyArtifact:
     r1_mpc: np.ndarray
     provenance: dict[str, Any] = field(default_factory=dict)
     phase: PhaseMap | None = None
+    aligned: bool = True
 
     @property
     def duration(self) -> float:
@@ -251,12 +257,15 @@ def load_reference(path: str | Path) -> ReferenceArtifact:
 
 
 def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
-    meta = {"kind": "policy", "version": VERSION if pol.phase is None else 2,
+    version = 3 if not pol.aligned else VERSION if pol.phase is None else 2
+    meta = {"kind": "policy", "version": version,
             "name": pol.name, "hidden": pol.hidden,
             "activation": pol.activation, "dt": pol.dt, "duration": pol.duration,
             "provenance": pol.provenance}
     if pol.phase is not None:
         meta["phase"] = pol.phase.as_json()
+    if not pol.aligned:
+        meta["aligned"] = False
     w1, b1, w2, b2, w3, b3 = pol.weights
     _save(path, meta, {"w1": w1, "b1": b1, "w2": w2, "b2": b2, "w3": w3, "b3": b3,
                        "in_mean": pol.in_mean, "in_std": pol.in_std,
@@ -297,22 +306,26 @@ def decode_policy(data: bytes) -> PolicyArtifact:
         raise DecodeError("bad_field", "r1_mpc rows must be unit vectors")
     prov = meta.get("provenance", {})
     phase = _phase(meta, float(t[-1]))
+    aligned = meta.get("aligned", True)
+    if (meta["version"] == 3) != (aligned is False):
+        raise DecodeError("bad_field", "meta.aligned (false) comes with version 3 and only "
+                          f"with it, got {aligned!r} in version {meta['version']}")
     return PolicyArtifact(
         name=name, hidden=n, activation=act, weights=weights,
         in_mean=_arr(arrays, "in_mean", (14,)), in_std=in_std,
         out_mean=_arr(arrays, "out_mean", (3,)), out_std=out_std, dt=dt, t=t,
         x_mpc=x_mpc, u_mpc=_arr(arrays, "u_mpc", (t.size, 3)),
         xp_mpc=_arr(arrays, "xp_mpc", (t.size, 12)), dxp=dxp, r1_mpc=r1,
-        provenance=prov if isinstance(prov, dict) else {}, phase=phase,
+        provenance=prov if isinstance(prov, dict) else {}, phase=phase, aligned=aligned,
     )
 
 
 def _phase(meta: dict[str, Any], duration: float) -> PhaseMap | None:
     """meta.phase as a PhaseMap (None when absent), starting within the duration (s); a
-    version 2 policy has one, a version 1 policy none."""
+    version 2 policy has one, a version 1 policy none, a version 3 policy either."""
     ph = meta.get("phase")
-    if (ph is not None) != (meta["version"] == 2):
-        raise DecodeError("bad_field", "meta.phase comes with version 2 and only with it")
+    if meta["version"] != 3 and (ph is not None) != (meta["version"] == 2):
+        raise DecodeError("bad_field", "meta.phase comes with version 2 (or 3) and only with it")
     if ph is None:
         return None
     if not isinstance(ph, dict) or set(ph) != {"start", "period", "repeats"}:

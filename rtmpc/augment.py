@@ -113,11 +113,15 @@ def body_x_axes(q: np.ndarray) -> np.ndarray:
 
 
 def nn_inputs(x: np.ndarray, t: np.ndarray, r1: np.ndarray,
-              q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+              q_ref: np.ndarray, aligned: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(X (N, 14), R_match (N, 3, 3)) for states x (N, 13) at times t (N,) s.
 
     r1 (N, 3): the expert's body x-axis at t; q_ref (N, 4): the expert's quaternion at t.
+    aligned False: the network of a policy artifact that is not aligned (its meta.aligned):
+    the body's own q (in q_ref's hemisphere) and omega, R_match the identity.
     """
+    if not aligned:
+        r1 = body_x_axes(x[:, 6:10])  # aligning each state onto its own heading: identity
     q_nn, w_nn, r_match = align(x[:, 6:10], x[:, 10:13], r1)
     q_nn = same_hemisphere(q_nn, q_ref)
     X = np.concatenate((x[:, 0:6], q_nn, w_nn, np.asarray(t, dtype=float)[:, None]), axis=1)
@@ -235,11 +239,13 @@ def draw_states(x_mpc: np.ndarray, dx: np.ndarray, cfg: AugmentConfig,
 def augment(t: np.ndarray, x_mpc: np.ndarray, u_mpc: np.ndarray, K: np.ndarray,
             dx: np.ndarray, u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray,
             cfg: AugmentConfig, *, x_nominal: np.ndarray | None = None,
-            meta: dict[str, Any] | None = None, include_demo: bool = True) -> Dataset:
+            meta: dict[str, Any] | None = None, include_demo: bool = True,
+            aligned: bool = True) -> Dataset:
     """The augmented dataset of one demonstration (t (T,), x_mpc (T, 13), u_mpc (T, 3),
     K (T, 3, 13)) with tube half-widths dx (13,). Steps whose K is missing (NaN) contribute
     only their demonstration pair. x_nominal (T, 13): the trajectory the policy artifact
-    carries (alignment axis and quaternion hemisphere); default x_mpc.
+    carries (alignment axis and quaternion hemisphere); default x_mpc. aligned: the network's
+    conventions (nn_inputs).
     """
     rng = np.random.default_rng(cfg.seed)
     T = t.size
@@ -259,7 +265,7 @@ def augment(t: np.ndarray, x_mpc: np.ndarray, u_mpc: np.ndarray, K: np.ndarray,
         steps = np.concatenate((np.arange(T), steps))
     ua = project_polytope(ua, G, h, u_scale)
     r1 = body_x_axes(xn[:, 6:10])
-    X, rm = nn_inputs(xs, t[steps], r1[steps], xn[steps, 6:10])
+    X, rm = nn_inputs(xs, t[steps], r1[steps], xn[steps, 6:10], aligned)
     Y = outputs_to_nn(ua, rm)
     info = {"kind": "augmented", "augment": asdict(cfg), "steps": int(T),
             "steps_with_K": int(good.sum()), "rows": int(X.shape[0]), **(meta or {})}
@@ -268,12 +274,13 @@ def augment(t: np.ndarray, x_mpc: np.ndarray, u_mpc: np.ndarray, K: np.ndarray,
 
 def demo_dataset(t: np.ndarray, x: np.ndarray, u: np.ndarray, x_nominal: np.ndarray,
                  dt: float, u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray,
-                 meta: dict[str, Any] | None = None) -> Dataset:
+                 meta: dict[str, Any] | None = None, aligned: bool = True) -> Dataset:
     """State-action pairs (x (N, 13), u (N, 3) at trajectory times t (N,)) without
-    augmentation, in network conventions; alignment from x_nominal (T, 13) sampled every dt."""
+    augmentation, in network conventions (nn_inputs, `aligned`); alignment from x_nominal
+    (T, 13) sampled every dt."""
     idx = np.clip(np.round(np.asarray(t) / dt).astype(int), 0, x_nominal.shape[0] - 1)
     r1 = body_x_axes(x_nominal[idx, 6:10])
-    X, rm = nn_inputs(x, t, r1, x_nominal[idx, 6:10])
+    X, rm = nn_inputs(x, t, r1, x_nominal[idx, 6:10], aligned)
     Y = outputs_to_nn(project_polytope(u, u_set[0], u_set[1], u_scale), rm)
     return Dataset(X=X, Y=Y, step=idx, meta={"kind": "demonstration", "rows": int(t.size),
                                              **(meta or {})})

@@ -65,8 +65,12 @@ class DaggerConfig:
     gate_release: float = 0.5
     keep_initial: bool = False
     align: bool = False
+    body_inputs: bool = False
 
     def __post_init__(self) -> None:
+        if self.align and self.body_inputs:
+            raise ValueError("align (relabel at the yaw the network sees) needs an aligned "
+                             "network: not with body_inputs")
         if self.gate < 0.0:
             raise ValueError(f"gate must be >= 0 (0: no gate), got {self.gate}")
         if not 0.0 < self.gate_release <= 1.0:
@@ -228,9 +232,9 @@ def _demonstration(lab: Relabelled, cfg: DaggerConfig, x_nominal: np.ndarray,
         idx = np.clip(np.round(lab.t[good] / cfg.dt).astype(int), 0, x_nominal.shape[0] - 1)
         return augment(lab.t[good], lab.x[good], lab.u[good], lab.K[good], tube_dx, u_set,
                        u_scale, AugmentConfig(samples_per_step=cfg.samples_per_step, seed=seed),
-                       x_nominal=x_nominal[idx], meta=meta)
+                       x_nominal=x_nominal[idx], meta=meta, aligned=not cfg.body_inputs)
     return demo_dataset(lab.t[lab.ok], lab.x[lab.ok], lab.u[lab.ok], x_nominal, cfg.dt, u_set,
-                        u_scale, meta=meta)
+                        u_scale, meta=meta, aligned=not cfg.body_inputs)
 
 
 def _mean_metrics(runs: list[dict[str, Any]]) -> dict[str, Any]:

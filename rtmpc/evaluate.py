@@ -12,7 +12,13 @@ noise and timing, disturbance walks, wind gusts).
   (same estimate in, same wrench out, same allocation, delays and plant), solving the NMPC
   from the UKF estimate every `expert_period` s (0.005 s: the expert's 200 Hz rate, the one
   its demonstrations were recorded at) and holding u between solves, with no tube monitor.
-Both are measured with rtmpc.metrics over the trajectory's maneuver segments.
+- `AlignedNmpcController` is the same NMPC fed what the network is fed: the attitude and body
+  rates turned about body z onto the expert's heading (frame alignment), its torque turned
+  back into the body frame. A policy that imitated the expert perfectly flies like this one,
+  not like the NMPC that sees the yaw.
+Both are measured with rtmpc.metrics over the trajectory's maneuver segments; each flight's
+metrics also list the emulator's disturbance events (`plant_events`: tether wraps and snags,
+injected faults, a crash) at trajectory time, so a failure can be put next to its cause.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from flight_server.core import FlightCore, build_core
 from flight_server.modes import Mode
 from protocol.artifacts import PolicyArtifact, ReferenceArtifact
 from rtmpc.lockstep import DEFAULT_CONFIG, LockstepResult, Step, make_pair, run_lockstep
-from rtmpc.metrics import FlightRecord, aggregate, flight_metrics
+from rtmpc.metrics import FlightRecord, aggregate, flight_metrics, plant_events
 
 ARM_AT = 0.5
 FLY_AT = 1.0
@@ -77,6 +83,44 @@ class NmpcController:
         if out is None:
             out = np.empty(3)
         out[:] = self.u
+        return out
+
+
+class AlignedNmpcController(NmpcController):
+    """The NMPC in a policy's slot, beside the policy's tube monitor: `omega_nn` (what the
+    monitor checks) is the body rate turned about body z onto r1 (T, 3), the expert's body
+    x-axis on the grid of step `dt` s (a policy artifact's r1_mpc), as for the MLP. With
+    `aligned` (default) the NMPC is also fed that state (q, omega turned onto r1, as
+    flight_server.alignment does for the network) and its torque, in that frame, is turned
+    back into the body frame (tau = R_match^T tau_nn): it cannot see or regulate the yaw, as
+    the network cannot. Without, it is fed the state itself."""
+
+    def __init__(self, nmpc: Any, ref: ReferenceArtifact, r1: np.ndarray, dt: float,
+                 period: float = 0.005, aligned: bool = True) -> None:
+        super().__init__(nmpc, ref, period)
+        self.r1 = np.asarray(r1, dtype=float)
+        self.dt = float(dt)
+        self.aligned = aligned
+        self._u_nn = np.zeros(3)
+
+    def __call__(self, p: np.ndarray, v: np.ndarray, q: np.ndarray, omega: np.ndarray,
+                 t: float, out: np.ndarray | None = None) -> np.ndarray:
+        from flight_server.alignment import align
+
+        k = int(np.clip(round(t / self.dt), 0, self.r1.shape[0] - 1))
+        q_nn, w_nn, r_match = align(np.asarray(q, dtype=float)[None],
+                                    np.asarray(omega, dtype=float)[None], self.r1[k][None])
+        if out is None:
+            out = np.empty(3)
+        if not self.aligned:
+            super().__call__(p, v, q, omega, t, out)
+            self.omega_nn[:] = w_nn[0]
+            return out
+        super().__call__(p, v, q_nn[0], w_nn[0], t, self._u_nn)
+        tau = r_match[0].T @ np.array([self._u_nn[1], self._u_nn[2], 0.0])
+        out[0] = self._u_nn[0]
+        out[1] = tau[0]
+        out[2] = tau[1]
         return out
 
 
@@ -175,6 +219,7 @@ def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
              "tube_exits": rec.tube_exits, "fallback_engaged": rec.fallback_engaged,
              "tick_late_p99_us": None, "dac_missed": None, "flips_completed": 0,
              "crash": crash or "no maneuver flown"}
+    m["plant_events"] = plant_events(plant.drain_events(), ts)
     return Flight(ref.name, seed, scenario, m, res, ts)
 
 
@@ -238,6 +283,34 @@ def evaluate_expert(ref: ReferenceArtifact, *, scenario: str = "nominal", seeds:
             progress(s)
     out = aggregate(runs, trajectory=ref.name, scenario=scenario, controller="expert",
                     rate_hz=1.0 / period)
+    out["expert_solves"] = sum(c.solves for c in ctl)
+    out["expert_failures"] = sum(c.failures for c in ctl)
+    return out
+
+
+def evaluate_nmpc_in_slot(ref: ReferenceArtifact, policy: PolicyArtifact, *, aligned: bool,
+                          scenario: str = "nominal", seeds: list[int], tube: bool = True,
+                          period: float = 0.005,
+                          progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """metrics.json contents of the NMPC flown in `policy`'s slot with its tube monitor (unless
+    `tube` is false): seeing the full state, or with `aligned` the state the network sees
+    (AlignedNmpcController, on the policy's r1_mpc). Controller label "expert" or
+    "expert-aligned"; `expert_solves` / `expert_failures` count the solves."""
+    from robot_model.params import load_robot_params
+    from rtmpc.nmpc import Nmpc, load_nmpc_config
+
+    nmpc = Nmpc(load_nmpc_config(), load_robot_params())
+    ctl: list[NmpcController] = []
+
+    def make(_core: FlightCore) -> NmpcController:
+        c = AlignedNmpcController(nmpc, ref, policy.r1_mpc, policy.dt, period, aligned)
+        ctl.append(c)
+        return c
+
+    out = evaluate_policy(ref, policy, scenario=scenario, seeds=seeds, tube=tube,
+                          progress=progress, controller=make,
+                          label="expert-aligned" if aligned else "expert")
+    out["rate_hz"] = 1.0 / period
     out["expert_solves"] = sum(c.solves for c in ctl)
     out["expert_failures"] = sum(c.failures for c in ctl)
     return out

@@ -132,10 +132,11 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
                    u_mpc: np.ndarray, dxp: np.ndarray, provenance: dict[str, Any],
                    envelope: np.ndarray | None = None,
                    envelope_seeds: list[int] | None = None,
-                   phase: PhaseMap | None = None) -> PolicyArtifact:
+                   phase: PhaseMap | None = None, aligned: bool = True) -> PolicyArtifact:
     """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3);
     envelope (12,): the expert's excursions on the emulator over `envelope_seeds`; phase:
-    the time map of the network's input (None: trajectory time)."""
+    the time map of the network's input (None: trajectory time); aligned: the network's
+    inputs are frame-aligned (False: body attitude and rates, protocol.artifacts)."""
     T = x_mpc.shape[0]
     x = x_mpc.copy()
     x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
@@ -153,7 +154,7 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
         out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
         t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
         xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope),
-        r1_mpc=r1, provenance=prov, phase=phase)
+        r1_mpc=r1, provenance=prov, phase=phase, aligned=aligned)
 
 
 def export_policy(path: str | Path, art: PolicyArtifact) -> Path:

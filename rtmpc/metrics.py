@@ -122,3 +122,22 @@ def aggregate(runs: list[dict[str, Any]], *, trajectory: str, scenario: str, con
             out[key] = float(np.mean(vals)) if vals else None
     out["runs"] = runs
     return out
+
+
+PLANT_EVENTS = ("tether_wrap", "tether_snag", "fault", "crash")
+"""Emulator event kinds listed in a flight's metrics (`plant_events`): the disturbances a
+controller is not told about, and the crash."""
+
+
+def plant_events(events: list[dict[str, Any]], t_start: float | None) -> list[dict[str, Any]]:
+    """The emulator events of PLANT_EVENTS kinds, with `t_traj` (s, trajectory time: host time
+    minus the start of tracking; None before tracking began) in place of host time."""
+    out = []
+    for e in events:
+        if e.get("kind") not in PLANT_EVENTS:
+            continue
+        d = {k: v for k, v in e.items() if k != "t"}
+        t = float(e["t"])
+        d["t_traj"] = None if t_start is None or t < t_start else round(t - t_start, 4)
+        out.append(d)
+    return out

@@ -61,7 +61,9 @@ class Budget:
     (rtmpc.augment); exact_samples: with > 0, the augmented draws are replaced by that many
     NMPC-labelled draws per step (rtmpc.exact_labels), half of them in the box exact_scale x
     the tube (their solves count as spent); dagger_align: 1 relabels the DAgger states with
-    the yaw the network sees (rtmpc.dagger.DaggerConfig.align)."""
+    the yaw the network sees (rtmpc.dagger.DaggerConfig.align); body_inputs: 1 trains a network
+    without the frame alignment, seeing the body's attitude and yaw as the NMPC does
+    (protocol.artifacts meta.aligned false; not with dagger_align or exact_samples)."""
 
     name: str
     tube_rollouts: int
@@ -87,6 +89,7 @@ class Budget:
     exact_samples: int = 0
     exact_scale: float = 1.0
     dagger_align: int = 0
+    body_inputs: int = 0
 
 
 BUDGETS = {
@@ -308,6 +311,9 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     from rtmpc.sets import default_sets
 
     b = BUDGETS[budget] if isinstance(budget, str) else budget
+    if b.body_inputs and (b.dagger_align or b.exact_samples):
+        raise ValueError("--body-inputs (a network that sees the yaw) goes with neither "
+                         "--dagger-align nor --exact-samples (both label at aligned states)")
     ref = traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)
     phase = None
     if b.phase_time:
@@ -356,7 +362,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                                         progress)
     else:
         data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale,
-                       aug_cfg, x_nominal=x_nom, meta=data_meta)
+                       aug_cfg, x_nominal=x_nom, meta=data_meta, aligned=not b.body_inputs)
         log(f"augmentation: {data.size} rows ({b.samples_per_step} per step, "
             f"{data.meta['steps_with_K']}/{data.meta['steps']} steps with K)")
     data.save(rd / "dataset.npz")
@@ -378,6 +384,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["phase_time"] = b.phase_time
     if b.wide_scale > 1.0:
         bc_opts["wide_scale"] = b.wide_scale
+    if b.body_inputs:
+        bc_opts["body_inputs"] = b.body_inputs
     if b.exact_samples > 0:
         bc_opts["exact"] = [b.exact_samples, b.exact_scale]
     env: np.ndarray | None = None
@@ -387,7 +395,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
                 "budget": b.name, **(extra or {})}
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
-                              env, env_seeds, phase)
+                              env, env_seeds, phase, aligned=not b.body_inputs)
 
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
     cached_bc = bc_dir / "policy_0.npz"
@@ -421,7 +429,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
                         rollouts=b.dagger_rollouts, gate=b.dagger_gate,
-                        keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align))
+                        keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align),
+                        body_inputs=bool(b.body_inputs))
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)

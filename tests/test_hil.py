@@ -291,6 +291,23 @@ def test_cause_names_a_fallback_handover() -> None:
     assert "did not land upright at rest" in why
 
 
+def test_cause_names_the_disturbance_before_a_handover() -> None:
+    from rtmpc.hil.results import cause
+
+    m = _metrics("flips_10", "nn", rms=3.0, n=3)
+    wrap = {"kind": "tether_wrap", "module": 0, "duration": 0.216, "t_traj": 3.608}
+    m["runs"][0].update(success=False, fallback_engaged=True, tube_exits=1,
+                        fallback_at_s=3.935, plant_events=[wrap])
+    # a wrap long before the exit is not named with it
+    m["runs"][1].update(success=False, fallback_engaged=True, tube_exits=1,
+                        fallback_at_s=9.427, plant_events=[{**wrap, "t_traj": 6.767}])
+    m["fallback_engaged"] = True
+    why = cause(m)
+    assert "2 of 3 repeats failed" in why
+    assert "(3.94 s, 0.33 s after a tether wrap)" in why
+    assert "(9.43 s)" in why and why.count("tether wrap") == 1
+
+
 @pytest.mark.parametrize(("failed_at_50", "marked"), [(1, False), (2, True), (3, True)])
 def test_rate_trend_success_drop_at_50_hz(tmp_path: Path, failed_at_50: int,
                                           marked: bool) -> None:

@@ -115,6 +115,30 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     train(ref, hidden=16, budget=b3, executor=SerialExecutor(), out=tmp_path / "policies3",
           runs=tmp_path / "runs", threads=1, progress=False, log=logs.append)
     assert any(line.startswith("nmpc-labelled draws: cached") for line in logs)
+    # a network that sees the yaw: the same draws (same seed) in body conventions, exported
+    # as a version 3 artifact the server's runtime feeds body inputs
+    b4 = replace(b, body_inputs=1, name="quick+b1")
+    rep4 = train(ref, hidden=16, budget=b4, executor=SerialExecutor(),
+                 out=tmp_path / "policies4", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    art4 = load_policy(rep4.policy_path)
+    assert art4.aligned is False and art.aligned is True
+    assert PolicyRuntime(art4).body_inputs and not PolicyRuntime(art).body_inputs
+    d_al, d_body = data, Dataset.load(rep4.run_dir / "dataset.npz")
+    assert d_body.size == d_al.size
+    np.testing.assert_allclose(d_body.X[:, 0:6], d_al.X[:, 0:6])
+    np.testing.assert_allclose(d_body.X[:, 13], d_al.X[:, 13])
+    # the draws' yaw is in the body inputs: aligning them onto the nominal's heading gives the
+    # aligned dataset's inputs exactly, and it does change them
+    from flight_server.alignment import align, same_hemisphere
+    from rtmpc.augment import body_x_axes
+
+    xn = demo.x_mpc[d_body.step]
+    q_nn, w_nn, _ = align(d_body.X[:, 6:10], d_body.X[:, 10:13], body_x_axes(xn[:, 6:10]))
+    np.testing.assert_allclose(same_hemisphere(q_nn, xn[:, 6:10]), d_al.X[:, 6:10],
+                               atol=1e-9)
+    np.testing.assert_allclose(w_nn, d_al.X[:, 10:13], atol=1e-9)
+    assert np.abs(d_body.X[:, 6:13] - d_al.X[:, 6:13]).max() > 1e-3
 
 
 def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
@@ -260,6 +284,9 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.exact_samples, b.exact_scale) == ("full+x40+z20", 40, 2.0)
     with pytest.raises(SystemExit):
         budget_of(parser.parse_args(["train", "flips_10", "--exact-scale", "0.5"]))
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--body-inputs"]))
+    assert (b.name, b.body_inputs) == ("library+b1", 1)
     with pytest.raises(SystemExit, match="wide-scale"):
         budget_of(parser.parse_args(["train", "flip", "--wide-scale", "0.5"]))
 
@@ -273,6 +300,10 @@ def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="--canonical-q"):
         train("flips_10", budget=replace(BUDGETS["quick"], phase_time=1), runs=tmp_path,
               out=tmp_path, progress=False, log=lambda _s: None)
+    # a network that sees the yaw cannot take labels made at the aligned states
+    with pytest.raises(ValueError, match="--body-inputs"):
+        train("flips_10", budget=replace(BUDGETS["quick"], body_inputs=1, dagger_align=1),
+              runs=tmp_path, out=tmp_path, progress=False, log=lambda _s: None)
     assert not any(tmp_path.iterdir())
 
 
@@ -312,10 +343,11 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     f10 = by[("flips_10", 128)]
-    assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1+a1"
+    assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1+b1"
     assert (f10.canonical_q, f10.phase_time, f10.bc_max_seconds) == (1, 1, 1500.0)
-    assert f10.dagger_align == 1 and f10.exact_samples == 0
+    assert f10.body_inputs == 1 and f10.dagger_align == 0 and f10.exact_samples == 0
     assert all(by[(t, 128)].exact_samples == 0 and by[(t, 128)].dagger_align == 0
+               and by[(t, 128)].body_inputs == 0
                for t in library_names() if t != "flips_10")
     assert all(by[(t, 128)].phase_time == 0 for t in library_names() if t != "flips_10")
     assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()

@@ -1,6 +1,7 @@
 """`rtmpc eval`: lockstep metrics of a policy, of its labels' law or of the NMPC expert.
 
-    rtmpc eval POLICY [--ancillary DEMO_DIR] | --expert TRAJ --scenario NAME --seeds N [--out DIR]
+    rtmpc eval POLICY [--ancillary DEMO_DIR | --nmpc [--aligned]]
+    rtmpc eval --expert TRAJ --scenario NAME --seeds N [--out DIR]
 
 POLICY is a policy artifact (.npz) or a trajectory name (policies/NAME.npz). Each seed is one
 lockstep flight (rtmpc.evaluate: server core with the UKF, tube monitor and fallback against
@@ -9,9 +10,13 @@ the emulator core of the scenario; seeds 0..N-1 drive the emulator's noise and d
 its demonstrations), from the same estimate, through the same allocation and plant, without a
 tube monitor. --ancillary DEMO_DIR flies, in POLICY's slot and with its tube monitor, the
 tangential predictor u_mpc + K (x - x_mpc) of that expert demonstration (rtmpc.ancillary: what
-the policy's augmented labels are). Prints the paper's metrics; with --out, DIR/metrics.json
-holds the keys of DESIGN.md's flight metrics (top level: mean over seeds; `runs`: each
-flight).
+the policy's augmented labels are). --nmpc flies the NMPC in POLICY's slot with its tube
+monitor; with --aligned the NMPC is fed the state the network is fed (attitude and rates turned
+onto the expert's heading, frame alignment), so it cannot see the yaw: what a perfect imitation
+would fly (rtmpc.evaluate.AlignedNmpcController). Each flight lists the emulator's
+disturbance events (tether wraps and snags, faults) at trajectory time. Prints the paper's
+metrics; with --out, DIR/metrics.json holds the keys of DESIGN.md's flight metrics (top
+level: mean over seeds; `runs`: each flight).
 """
 
 from __future__ import annotations
@@ -42,6 +47,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="fly the tangential predictor of this expert demonstration "
                         "(runs/expert-NAME-<hash>-s<seed>/) in POLICY's slot instead of its "
                         "network")
+    p.add_argument("--nmpc", action="store_true",
+                   help="fly the NMPC expert in POLICY's slot with its tube monitor")
+    p.add_argument("--aligned", action="store_true",
+                   help="with --nmpc: feed the NMPC the yaw-free state the network sees")
     p.add_argument("--out", type=Path, default=None, help="write DIR/metrics.json")
     p.set_defaults(func=run)
     return p
@@ -56,7 +65,23 @@ def format_table(m: dict[str, Any]) -> str:
         per = ", ".join(f"{x:.3g}" if isinstance(x, float) else str(x) for x in runs)
         shown = f"{v:.3f}" if isinstance(v, float) else str(v)
         lines.append(f"  {k:<24}{shown:>12}   [{per}]")
+    for i, r in enumerate(m.get("runs", [])):
+        evs = [format_event(e) for e in r.get("plant_events", [])]
+        if evs:
+            lines.append(f"  flight {i + 1} events: " + "; ".join(evs))
     return "\n".join(lines)
+
+
+def format_event(e: dict[str, Any]) -> str:
+    """One emulator event (rtmpc.evaluate.plant_events) in a line: kind, trajectory time,
+    details (module, duration, fault kind)."""
+    t = e.get("t_traj")
+    at = "before tracking" if t is None else f"t={t:.3f} s"
+    det = [f"module {e['module']}" if "module" in e else "",
+           f"{float(e['duration']):.3f} s" if "duration" in e else "",
+           str(e.get("fault", "")), str(e.get("reason", ""))]
+    extra = ", ".join(d for d in det if d)
+    return f"{e.get('kind')} {at}" + (f" ({extra})" if extra else "")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,6 +96,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.ancillary is not None and args.policy is None:
         print("rtmpc eval: --ancillary flies in a POLICY's slot: give POLICY")
+        return 2
+    if args.nmpc and (args.policy is None or args.ancillary is not None):
+        print("rtmpc eval: --nmpc flies in a POLICY's slot: give POLICY, not --ancillary")
+        return 2
+    if args.aligned and not args.nmpc:
+        print("rtmpc eval: --aligned goes with --nmpc")
         return 2
     if args.ancillary is not None and not (args.ancillary / "demo.npz").exists():
         print(f"rtmpc eval: --ancillary: {args.ancillary / 'demo.npz'} not found")
@@ -96,6 +127,12 @@ def run(args: argparse.Namespace) -> int:
             m = evaluate_ancillary(ref, art, args.ancillary, scenario=args.scenario,
                                    seeds=seeds, tube=not args.no_tube,
                                    progress=lambda _s: bar.update(1))
+        elif args.nmpc:
+            from rtmpc.evaluate import evaluate_nmpc_in_slot
+
+            m = evaluate_nmpc_in_slot(ref, art, aligned=args.aligned, scenario=args.scenario,
+                                      seeds=seeds, tube=not args.no_tube,
+                                      progress=lambda _s: bar.update(1))
         else:
             m = evaluate_policy(ref, art, scenario=args.scenario, seeds=seeds,
                                 tube=not args.no_tube, progress=lambda _s: bar.update(1))

@@ -76,6 +76,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="relabel each DAgger state turned about its body z onto the expert's "
                         "body x-axis, the attitude the network sees (the NMPC would otherwise "
                         "label the yaw it regulates and the network cannot see)")
+    p.add_argument("--body-inputs", action="store_const", const=1, default=None,
+                   help="train the network without the frame alignment: it sees the body's "
+                        "attitude, yaw included, as the NMPC does, and can learn the NMPC's "
+                        "yaw regulation (policy artifact version 3)")
     p.add_argument("--ft-keep-initial", action="store_const", const=1, default=None,
                    help="fine-tune each DAgger iteration on the initial augmented set beside "
                         "the DAgger demonstrations (the paper discards it)")
@@ -138,7 +142,7 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("canonical_q", "c", 0, 1), ("phase_time", "p", 0, 1),
              ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10),
              ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
-             ("dagger_align", "a", 0, 1))
+             ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `z20` NMPC-labelled draws in one; `bc_minutes`
@@ -173,11 +177,14 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # before); the DAgger candidates (gated rollouts) all leave the tube in selection, so the
     # BC policy was selected (docs/imitation.md, "The ten flips: one block learnt once");
     # relabelled at the yaw the network sees (the NMPC regulates yaw, the network cannot see
-    # it) DAgger improves it: DAgger 1 selected, 9 of 10 lockstep flights complete against the
-    # BC's 6 ("DAgger relabels at the yaw the network sees")
+    # it) DAgger improves it to 9 of 10 lockstep flights ("DAgger relabels at the yaw the
+    # network sees"), and fails where the NMPC fed the same yaw-free state fails; a network
+    # that sees the yaw (no frame alignment) learns the NMPC's yaw hold: DAgger 3 selected,
+    # 10 of 10 on seeds 0-9, 25 of 30 on seeds 0-29 against the aligned policy's 21
+    # ("The ten flips: a network that sees the yaw")
     "flips_10": {"bc_epochs": 6000, "bc_minutes": 25, "canonical_q": 1, "phase_time": 1,
                  "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200,
-                 "dagger_align": 1},
+                 "body_inputs": 1},
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 

@@ -109,14 +109,34 @@ def successes(m: dict[str, Any]) -> tuple[int, int]:
     return sum(1 for r in runs if r.get("success")), len(runs)
 
 
+PRECEDING_S = 0.5
+"""s: an emulator disturbance this long or less before the fallback took over is named with it."""
+
+
+def handover(r: dict[str, Any]) -> str:
+    """A failed run's tube exit, with when it came (`fallback_at_s`, trajectory time) and the
+    emulator disturbance (`plant_events`) that began within PRECEDING_S before it, when the
+    run recorded them."""
+    at = r.get("fallback_at_s")
+    if at is None:
+        return "a tube exit handed it to the fallback"
+    before = [e for e in r.get("plant_events") or []
+              if e.get("t_traj") is not None and at - PRECEDING_S <= e["t_traj"] <= at]
+    if not before:
+        return f"a tube exit handed it to the fallback ({at:.2f} s)"
+    e = before[-1]
+    what = str(e.get("kind", "event")).replace("_", " ")
+    return (f"a tube exit handed it to the fallback ({at:.2f} s, "
+            f"{at - e['t_traj']:.2f} s after a {what})")
+
+
 def cause(m: dict[str, Any]) -> str:
     """What the runs say went wrong (empty when nothing did)."""
     parts: list[str] = []
     ok, n = successes(m)
     if ok < n:
         errs = [r.get("crash") or r.get("error")
-                or ("a tube exit handed it to the fallback" if r.get("fallback_engaged")
-                    else "did not land upright at rest")
+                or (handover(r) if r.get("fallback_engaged") else "did not land upright at rest")
                 for r in m.get("runs", []) if not r.get("success")]
         first = sorted(set(str(e).splitlines()[0][:120] for e in errs))
         parts.append(f"{n - ok} of {n} repeats failed ({'; '.join(first)})")

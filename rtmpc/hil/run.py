@@ -29,7 +29,7 @@ from rtmpc.hil.collect import estimate_lag, flight_record, truth_state
 from rtmpc.hil.flight import DEFAULT_RT_PRIORITY, FlightOutcome, FlightSpec, fly, read_summary
 from rtmpc.hil.plots import FlownRun, plot_flight, plot_path
 from rtmpc.hil.runconfig import BASE_CONFIG, REPO, policy_path
-from rtmpc.metrics import METRIC_KEYS, aggregate, flight_metrics
+from rtmpc.metrics import METRIC_KEYS, aggregate, flight_metrics, plant_events
 
 Progress = Callable[[str], None]
 RUN_KEYS = METRIC_KEYS[6:]
@@ -110,6 +110,9 @@ def evaluate(outcome: FlightOutcome, ref: ReferenceArtifact
     if outcome.error is not None:
         m["success"] = False
     m["error"] = outcome.error
+    # the emulator's disturbance events at trajectory time, and when the fallback took over
+    m["plant_events"] = plant_events([json.loads(e) for e in truth["event_json"]], win.t_start)
+    m["fallback_at_s"] = (round(win.duration, 3) if win.exit_mode == "RECOVERY" else None)
     t, x = truth_state(truth)
     seg = (min(a for a, _ in ref.segments) + win.t_start,
            max(b for _, b in ref.segments) + win.t_start)
