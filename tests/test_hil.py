@@ -304,8 +304,8 @@ def test_cause_names_the_disturbance_before_a_handover() -> None:
     m["fallback_engaged"] = True
     why = cause(m)
     assert "2 of 3 repeats failed" in why
-    assert "(3.94 s, 0.33 s after a tether wrap)" in why
-    assert "(9.43 s)" in why and why.count("tether wrap") == 1
+    assert "fallback at 3.94 s, 0.33 s after a tether wrap" in why
+    assert "fallback at 9.43 s" in why and why.count("tether wrap") == 1
 
 
 @pytest.mark.parametrize(("failed_at_50", "marked"), [(1, False), (2, True), (3, True)])

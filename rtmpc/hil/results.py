@@ -123,11 +123,11 @@ def handover(r: dict[str, Any]) -> str:
     before = [e for e in r.get("plant_events") or []
               if e.get("t_traj") is not None and at - PRECEDING_S <= e["t_traj"] <= at]
     if not before:
-        return f"a tube exit handed it to the fallback ({at:.2f} s)"
+        return f"a tube exit handed it to the fallback at {at:.2f} s"
     e = before[-1]
     what = str(e.get("kind", "event")).replace("_", " ")
-    return (f"a tube exit handed it to the fallback ({at:.2f} s, "
-            f"{at - e['t_traj']:.2f} s after a {what})")
+    return (f"a tube exit handed it to the fallback at {at:.2f} s, "
+            f"{at - e['t_traj']:.2f} s after a {what}")
 
 
 def cause(m: dict[str, Any]) -> str:
