@@ -262,30 +262,10 @@ def evaluate_expert(ref: ReferenceArtifact, *, scenario: str = "nominal", seeds:
                     period: float = 0.005,
                     progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """metrics.json contents of the NMPC expert flown in the policy's slot (see the module)."""
-    from robot_model.params import load_robot_params
-    from rtmpc.nmpc import Nmpc, load_nmpc_config
-
-    nmpc = Nmpc(load_nmpc_config(), load_robot_params())
-    runs = []
-    ctl: list[NmpcController] = []
-
-    def make(_core: FlightCore) -> NmpcController:
-        c = NmpcController(nmpc, ref, period)
-        ctl.append(c)
-        return c
-
-    for s in seeds:
-
-        f = fly(ref, policy=placeholder_policy(ref), controller=make, scenario=scenario,
-                seed=s, tube=False)
-        runs.append(f.metrics)
-        if progress is not None:
-            progress(s)
-    out = aggregate(runs, trajectory=ref.name, scenario=scenario, controller="expert",
-                    rate_hz=1.0 / period)
-    out["expert_solves"] = sum(c.solves for c in ctl)
-    out["expert_failures"] = sum(c.failures for c in ctl)
-    return out
+    return _nmpc_flights(ref, placeholder_policy(ref),
+                         lambda nmpc: NmpcController(nmpc, ref, period), label="expert",
+                         scenario=scenario, seeds=seeds, tube=False, period=period,
+                         progress=progress)
 
 
 def evaluate_nmpc_in_slot(ref: ReferenceArtifact, policy: PolicyArtifact, *, aligned: bool,
@@ -296,6 +276,19 @@ def evaluate_nmpc_in_slot(ref: ReferenceArtifact, policy: PolicyArtifact, *, ali
     `tube` is false): seeing the full state, or with `aligned` the state the network sees
     (AlignedNmpcController, on the policy's r1_mpc). Controller label "expert" or
     "expert-aligned"; `expert_solves` / `expert_failures` count the solves."""
+    return _nmpc_flights(
+        ref, policy,
+        lambda nmpc: AlignedNmpcController(nmpc, ref, policy.r1_mpc, policy.dt, period, aligned),
+        label="expert-aligned" if aligned else "expert", scenario=scenario, seeds=seeds,
+        tube=tube, period=period, progress=progress)
+
+
+def _nmpc_flights(ref: ReferenceArtifact, policy: PolicyArtifact,
+                  controller: Callable[[Any], NmpcController], *, label: str, scenario: str,
+                  seeds: list[int], tube: bool, period: float,
+                  progress: Callable[[int], None] | None) -> dict[str, Any]:
+    """Flights of one NMPC (default configuration) in `policy`'s slot, a fresh
+    `controller(nmpc)` per flight; metrics at the NMPC's rate with its solves counted."""
     from robot_model.params import load_robot_params
     from rtmpc.nmpc import Nmpc, load_nmpc_config
 
@@ -303,13 +296,11 @@ def evaluate_nmpc_in_slot(ref: ReferenceArtifact, policy: PolicyArtifact, *, ali
     ctl: list[NmpcController] = []
 
     def make(_core: FlightCore) -> NmpcController:
-        c = AlignedNmpcController(nmpc, ref, policy.r1_mpc, policy.dt, period, aligned)
-        ctl.append(c)
-        return c
+        ctl.append(controller(nmpc))
+        return ctl[-1]
 
     out = evaluate_policy(ref, policy, scenario=scenario, seeds=seeds, tube=tube,
-                          progress=progress, controller=make,
-                          label="expert-aligned" if aligned else "expert")
+                          progress=progress, controller=make, label=label)
     out["rate_hz"] = 1.0 / period
     out["expert_solves"] = sum(c.solves for c in ctl)
     out["expert_failures"] = sum(c.failures for c in ctl)
