@@ -114,13 +114,17 @@ class GeometricConfig:
 @dataclass(frozen=True)
 class ControllerFileConfig:
     """Everything in configs/controller.toml. feedback_rate_hz: policy/controller update
-    rate inside the 1 kHz tick. torque_priority: see flight_server.amplitudes."""
+    rate inside the 1 kHz tick. torque_priority: see flight_server.amplitudes.
+    force_compensation: show the policy the UKF's external-force estimate as a tilted gravity
+    (flight_server.compensation), tilted at most compensation_max_tilt_deg (deg)."""
 
     geometric: GeometricConfig
     reference: ReferenceConfig
     tube: TubeConfig
     feedback_rate_hz: int = 1000
     torque_priority: bool = True
+    force_compensation: bool = False
+    compensation_max_tilt_deg: float = 35.0
 
 
 def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> ControllerFileConfig:
@@ -128,7 +132,7 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
     root = Section(load_toml(path), str(path))
     root.unknown_keys(["geometric", "reference", "tube", "feedback", "allocation"])
     fb = root.sub("feedback")
-    fb.unknown_keys(["rate_hz"])
+    fb.unknown_keys(["rate_hz", "force_compensation", "compensation_max_tilt_deg"])
     al = root.sub("allocation")
     al.unknown_keys(["torque_priority"])
     return ControllerFileConfig(
@@ -137,6 +141,8 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
         tube=TubeConfig.from_section(root.sub("tube")),
         feedback_rate_hz=fb.int("rate_hz", lo=1, hi=1000),
         torque_priority=al.bool("torque_priority"),
+        force_compensation=fb.bool("force_compensation", False),
+        compensation_max_tilt_deg=fb.float("compensation_max_tilt_deg", 35.0, lo=1.0, hi=60.0),
     )
 
 

@@ -9,8 +9,10 @@ as (cmd, args) (`request`), and `tick(now)` advances the whole pipeline by one t
 2. watchdogs: mocap age, DAC sync lost, geofence, tube exit; they raise mode events;
 3. the mode decides who commands: nothing on the ground, the geometric controller for
    takeoff, hover, landing, recovery and the baseline, the MLP policy (frame-aligned, tube
-   monitored) for TRACKING with controller "nn"; the controller runs at the feedback rate
-   (zero-order hold between updates) while the estimator runs every tick;
+   monitored) for TRACKING with controller "nn"; the policy is shown the UKF's
+   external-force estimate as a tilted gravity (flight_server.compensation); the
+   controller runs at the feedback rate (zero-order hold between updates) while the
+   estimator runs every tick;
 4. the wrench is allocated to four amplitudes (non-negative unit forces, tau_ext
    compensation, f2v, V_max clamp);
 5. a DAC command for the next cycle whose send moment is still ahead (phase lock) is encoded.
@@ -30,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from flight_server.amplitudes import AmplitudeAllocator
+from flight_server.compensation import ForceCompensation
 from flight_server.controller import (
     ControllerFileConfig,
     GeometricController,
@@ -225,6 +228,9 @@ class FlightCore:
         self.geo = GeometricController(ctrl_cfg.geometric, robot, bank.f_max)
         self.alloc = AmplitudeAllocator(bank, robot, torque_priority=ctrl_cfg.torque_priority)
         self.rate = RateDivider(cfg.feedback_rate_hz, round(cfg.tick_hz))
+        self.comp = (ForceCompensation(robot.mass, robot.gravity,
+                                       math.radians(ctrl_cfg.compensation_max_tilt_deg))
+                     if ctrl_cfg.force_compensation else None)
         self.flight = _Flight()
         self.u = np.zeros(3)  # commanded wrench (held between controller updates)
         self.amps = np.zeros(4)
@@ -578,9 +584,16 @@ class FlightCore:
         t_traj = now - fl.t0
         tube: TubeStatus | None = None
         if mode is Mode.TRACKING and fl.policy is not None:
-            fl.policy(est.p, est.v, est.q, est.omega, t_traj, out=self.u)
+            comp = self.comp
+            q_in = est.q
+            if comp is not None:   # the external force as a tilted gravity
+                comp.update(est.f_ext)
+                q_in = comp.perceive(est.q)
+            fl.policy(est.p, est.v, q_in, est.omega, t_traj, out=self.u)
+            if comp is not None:
+                self.u[0] *= comp.scale
             if fl.tube is not None:
-                tube = fl.tube.update(t_traj, est.p, est.v, est.q, fl.policy.omega_nn, now)
+                tube = fl.tube.update(t_traj, est.p, est.v, q_in, fl.policy.omega_nn, now)
                 self._tube_status = tube
                 if tube.exit:
                     self.counters["tube_exits"] += 1
@@ -686,7 +699,7 @@ class FlightCore:
             "t_traj": (now - fl.t0) if st.mode is Mode.TRACKING else -1.0,
             "est_p": est.p.tolist(), "est_v": est.v.tolist(), "est_q": est.q.tolist(),
             "est_omega": est.omega.tolist(), "est_tau_ext": est.tau_ext.tolist(),
-            "est_healthy": est.healthy,
+            "est_f_ext": est.f_ext.tolist(), "est_healthy": est.healthy,
             "u": self.u.tolist(),
             "amps": self.amps.tolist(),
             "saturated": self.alloc.saturated,
@@ -723,7 +736,8 @@ class FlightCore:
             "latency_us": {"mocap_to_dac_p50": _us(lat50), "mocap_to_dac_p99": _us(lat99)},
             "estimate": {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),
                          "q": est.q.round(5).tolist(), "omega": est.omega.round(3).tolist(),
-                         "tau_ext": est.tau_ext.tolist(), "healthy": est.healthy},
+                         "tau_ext": est.tau_ext.tolist(), "f_ext": est.f_ext.tolist(),
+                         "healthy": est.healthy},
             "ukf": dict(self.ukf.counters),
             "counters": dict(self.counters),
             "events": self.events[-5:],

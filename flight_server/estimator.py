@@ -12,10 +12,17 @@ torque), re-expressed as MRPs w.r.t. the propagated central sigma point, weighte
 covariance plus Q = diag(density) dt. One update: z = [p_meas, mrp(q_pred^-1 ⊗ q_meas)],
 H = [I6 0], gain, NIS gate, Joseph form, state converted back with q_pred as reference.
 
+External force (beyond the paper's filter, which estimates tau_ext only): the velocity
+correction dv of every accepted update is integrated, a_ext += force_gain dv (m/s^2, world;
+|a_ext| <= max_accel_ext), and the prediction adds a_ext to every point's acceleration. In
+steady state the corrections per second equal the acceleration the model misses, so a_ext is
+a first-order estimate of F_ext / m (lag 1/force_gain s) and the velocity carries no bias.
+`Estimate.f_ext` = m a_ext (N). Reset with the state.
+
 Sigma-point integrator (`SigmaPropagator`), one step of dt <= 2 ms, inputs held:
     omega' = omega + dt/2 (f(omega) + f(omega + dt f(omega)))   (Heun; torque part exact)
     q'     = q ⊗ exp(dt (omega + omega') / 2)                     (exact exponential)
-    v'     = v + dt (F/m (bz(q) + bz(q')) / 2 - g e3 - c/m (v + v') / 2)
+    v'     = v + dt (F/m (bz(q) + bz(q')) / 2 - g e3 + a_ext - c/m (v + v') / 2)
     p'     = p + dt (v + v') / 2
 Every part is second order; the thrust direction is averaged over the step. Against RK4 at
 10 us, one 1 ms step in a 2000 deg/s flip at 1.6 m g with near-full torque errs by ~4e-8 m,
@@ -87,7 +94,8 @@ class UkfConfig:
     of gated. max_consecutive_gated: re-initialize after that many. max_coast_s (s),
     warmup_updates, max_position_std (m): health. max_abs_position (m), quat_norm_tol,
     max_future_s (s), max_queue: plausibility. ground_contact, ground_z (m),
-    ground_margin (m): ground support in the model.
+    ground_margin (m): ground support in the model. force_gain (1/s): bandwidth of the
+    external-force estimate (0: none); max_accel_ext (m/s^2): its bound, as an acceleration.
     """
 
     alpha: float = 1.0
@@ -124,6 +132,8 @@ class UkfConfig:
     ground_contact: bool = True
     ground_z: float = 0.0
     ground_margin: float = 0.005
+    force_gain: float = 0.0
+    max_accel_ext: float = 6.0
 
     def q_density(self) -> np.ndarray:
         """Diagonal of the continuous process noise (15,)."""
@@ -145,7 +155,8 @@ class UkfConfig:
 def ukf_config_from_table(sec: Section) -> UkfConfig:
     """Build UkfConfig from the `[ukf]` table, validating every key."""
     sec.unknown_keys(["alpha", "beta", "kappa", "latency_s", "max_dt_s", "process_noise",
-                      "measurement", "init", "gate", "health", "plausibility", "ground"])
+                      "measurement", "init", "gate", "health", "plausibility", "ground",
+                      "external_force"])
     qn = sec.sub("process_noise")
     qn.unknown_keys(["position", "attitude", "velocity", "angular_velocity", "tau_ext"])
     me = sec.sub("measurement")
@@ -163,6 +174,8 @@ def ukf_config_from_table(sec: Section) -> UkfConfig:
     pl.unknown_keys(["max_abs_position_m", "quat_norm_tol", "max_future_s", "max_queue"])
     gr = sec.sub("ground")
     gr.unknown_keys(["contact", "z", "margin"])
+    fe = sec.sub("external_force", default_empty=True)
+    fe.unknown_keys(["gain_per_s", "max_accel_ms2"])
     return UkfConfig(
         alpha=sec.float("alpha", lo=0.0, lo_open=True, hi=1.0),
         beta=sec.float("beta", lo=0.0),
@@ -199,6 +212,8 @@ def ukf_config_from_table(sec: Section) -> UkfConfig:
         ground_contact=gr.bool("contact"),
         ground_z=gr.float("z"),
         ground_margin=gr.float("margin", lo=0.0),
+        force_gain=fe.float("gain_per_s", 0.0, lo=0.0, hi=100.0),
+        max_accel_ext=fe.float("max_accel_ms2", 6.0, lo=0.0, lo_open=True, hi=20.0),
     )
 
 
@@ -217,9 +232,10 @@ class Estimate:
     """The state handed to the controller, propagated to time t (s).
 
     p (3,) m world; v (3,) m/s world; q (4,) [w,x,y,z] body-to-world; omega (3,) rad/s body;
-    tau_ext (3,) N m body; P_diag (15,) covariance diagonal of the lagged filter in error-state
-    units; healthy: initialized, warmed up, fresh and not diverged; age_s: t minus the stamp
-    of the last accepted pose (inf if none).
+    tau_ext (3,) N m body; f_ext (3,) N world, the external-force estimate (zeros when the
+    filter has none, force_gain 0); P_diag (15,) covariance diagonal of the lagged filter in
+    error-state units; healthy: initialized, warmed up, fresh and not diverged; age_s: t
+    minus the stamp of the last accepted pose (inf if none).
     """
 
     t: float
@@ -228,6 +244,7 @@ class Estimate:
     q: np.ndarray
     omega: np.ndarray
     tau_ext: np.ndarray
+    f_ext: np.ndarray
     P_diag: np.ndarray
     healthy: bool
     age_s: float
@@ -243,7 +260,8 @@ class Estimate:
         return np.concatenate((self.p, self.v, self.q, self.omega))
 
 
-_ESTIMATE_FIELDS = ("t", "p", "v", "q", "omega", "tau_ext", "P_diag", "healthy", "age_s")
+_ESTIMATE_FIELDS = ("t", "p", "v", "q", "omega", "tau_ext", "f_ext", "P_diag", "healthy",
+                    "age_s")
 
 
 def _estimate(*values: object) -> Estimate:
@@ -417,8 +435,9 @@ class SigmaPropagator:
     drag and gyroscopic products at omega and at the Heun midpoint, the averaged thrust
     direction). Every linear combination of them (the midpoint, the rotation vector, and
     p', v', omega', tau_ext' of the output) is one matrix product with coefficient matrices
-    that depend on dt and u only (filled per call from 12 scalars). Same equations as the
-    module docstring; results agree with a term-by-term evaluation to round-off.
+    that depend on dt, u and the external acceleration only (filled per call from 16
+    scalars). Same equations as the module docstring; results agree with a term-by-term
+    evaluation to round-off.
     """
 
     def __init__(self, robot: RobotParams, n_points: int = N_SIGMA) -> None:
@@ -475,7 +494,7 @@ class SigmaPropagator:
         self._rb2 = np.empty((3, 32))
         self._rb2_f = self._rb2.reshape(96)
         # coefficient matrices, views into one flat buffer; entries that change per call
-        # are filled from 12 scalars k (see `_coefficients`) as flat[idx] = k @ basis
+        # are filled from 16 scalars k (see `_coefficients`) as flat[idx] = k @ basis
         sizes = (3 * 16, 3 * 28, N_ERR * _WS_ROWS)
         self._flat = np.zeros(sum(sizes))
         self._m_mid = self._flat[:sizes[0]].reshape(3, 16)        # cols: ws rows 9..24
@@ -509,12 +528,13 @@ class SigmaPropagator:
         for j, k_dt, k_dt2 in ((0, 1, 4), (1, 2, 5)):   # the commanded torques (x, y)
             entries += [(0, j, 6, k_dt, inv_i[j]), (1, j, 6, k_dt2, 0.25 * inv_i[j]),
                         (2, 9 + j, _WS_ONE, k_dt, inv_i[j])]
-        entries += [(2, 8, _WS_ONE, 10, 1.0), (2, 2, _WS_ONE, 11, 1.0)]
+        for i in range(3):   # gravity and the external-force acceleration (world)
+            entries += [(2, 6 + i, _WS_ONE, 10 + i, 1.0), (2, i, _WS_ONE, 13 + i, 1.0)]
         offsets = (0, sizes[0], sizes[0] + sizes[1])
         cols = (16, 28, _WS_ROWS)
         self._idx = np.array([offsets[m] + r * cols[m] + c for m, r, c, _, _ in entries],
                              dtype=np.intp)
-        basis = np.zeros((12, len(entries)))
+        basis = np.zeros((16, len(entries)))
         for j, (_, _, _, k, base) in enumerate(entries):
             basis[k, j] = base
         self._basis = basis
@@ -524,32 +544,40 @@ class SigmaPropagator:
         self._leftc = np.ascontiguousarray(_CONJ[:, None] * LEFT)  # L(conj(a)) = a @ leftc
 
     def _coefficients(self, u: np.ndarray | Sequence[float], dt: float,
-                      supported: bool) -> None:
+                      supported: bool, acc: Sequence[float] | None) -> None:
         f, tx, ty = u.tolist() if isinstance(u, np.ndarray) else (float(v) for v in u)
         h = 0.5 * dt * self.c_tra_m
         beta = 1.0 / (1.0 + h)
         alpha = (1.0 - h) * beta
         dt2 = dt * dt
         if supported:
-            k_f = gz = 0.0
+            k_f = gx = gy = gz = 0.0
         else:
             k_f = 0.5 * f * self.inv_mass * beta * dt
-            gz = -self.g * beta * dt
+            bd = beta * dt
+            if acc is None:
+                gx = gy = 0.0
+                gz = -self.g * bd
+            else:
+                gx, gy, gz = bd * acc[0], bd * acc[1], bd * (acc[2] - self.g)
         hd = 0.5 * dt
         k = np.array((dt, dt * tx, dt * ty, dt2, dt2 * tx, dt2 * ty, hd * (1.0 + alpha), alpha,
-                      k_f, hd * k_f, gz, hd * gz))
+                      k_f, hd * k_f, gx, gy, gz, hd * gx, hd * gy, hd * gz))
         self._flat[self._idx] = np.dot(k, self._basis)
 
     def run(self, sig: np.ndarray, q_ref: np.ndarray, u: np.ndarray, dt: float,
-            supported: bool = False) -> np.ndarray:
+            supported: bool = False, acc: Sequence[float] | None = None) -> np.ndarray:
         np.copyto(self._sig, sig)
-        qw, qx, qy, qz = self.propagate(q_ref, u, dt, supported)
+        qw, qx, qy, qz = self.propagate(q_ref, u, dt, supported, acc)
         return np.array([qw, qx, qy, qz])
 
     def propagate(self, q_ref: np.ndarray, u: np.ndarray | Sequence[float], dt: float,
-                  supported: bool = False) -> tuple[float, float, float, float]:
-        """`run` on the points already in `ws[0:15]`; returns the new central quaternion."""
-        self._coefficients(u, dt, supported)
+                  supported: bool = False, acc: Sequence[float] | None = None
+                  ) -> tuple[float, float, float, float]:
+        """`run` on the points already in `ws[0:15]`; returns the new central quaternion.
+        acc: a known external acceleration (3,) m/s^2, world (the external-force estimate
+        over the mass), added to every point's; None for none."""
+        self._coefficients(u, dt, supported, acc)
         ws = self.ws
         mul = np.multiply
         dot = np.dot
@@ -696,6 +724,8 @@ class Ukf:
         self._p0 = np.diag(cfg.p0_diag())
         self._max_pos_var = cfg.max_position_std**2
         self._prop = SigmaPropagator(robot)
+        self._force_gain = float(cfg.force_gain)
+        self._max_acc = float(cfg.max_accel_ext)
         ixx, iyy, izz = (float(i) for i in robot.inertia)
         self._mean_consts = (ixx, iyy, izz, float(robot.drag_rotational), izz - iyy,
                              ixx - izz, iyy - ixx, float(robot.mass), float(robot.gravity),
@@ -734,6 +764,7 @@ class Ukf:
         self.x = np.zeros(N_ERR)        # error-state mean; x[EE] is always 0 between steps
         self.q = np.array([1.0, 0.0, 0.0, 0.0])
         self.P = self._p0.copy()
+        self.acc_ext = [0.0, 0.0, 0.0]  # external-force estimate / mass (m/s^2, world)
         self.t = -math.inf              # lagged filter time (s)
         self._queue: deque[_Meas] = deque()
         self._inputs: deque[tuple[float, tuple[float, float, float]]] = deque()
@@ -749,6 +780,7 @@ class Ukf:
         self.x = np.concatenate((p, np.zeros(3), v, omega, tau_ext)).astype(float)
         self.q = np.asarray(q, dtype=float) / float(np.linalg.norm(q))
         self.P = self._p0.copy() if P is None else np.array(P, dtype=float)
+        self.acc_ext = [0.0, 0.0, 0.0]
         self.t = float(t)
         self.initialized = True
         self._last_update_t = float(t)
@@ -767,7 +799,8 @@ class Ukf:
         np.multiply(_cholesky(self.P), self._sqrt_scale, self._off_plus)
         np.negative(self._off_plus, self._off_minus)
         np.add(self._offsets, self.x[:, None], prop.ws[0:N_ERR])
-        q_new = prop.propagate(self.q, u, dt, self._supported(u))
+        q_new = prop.propagate(self.q, u, dt, self._supported(u),
+                               self.acc_ext if self._force_gain > 0.0 else None)
         out = prop.out
         mean = np.dot(out, self.wm)
         np.subtract(out.T, mean, self._dev_t_top)
@@ -795,9 +828,26 @@ class Ukf:
             return UpdateResult(False, nis)
         self.q = _apply_mrp_f(self.q.tolist(), x_new[EE].tolist())
         x_new[EE] = 0.0
+        if self._force_gain > 0.0:
+            self._learn_force(x_new[EV] - self.x[EV])
         self.x = x_new
         self.P = p_new
         return UpdateResult(True, nis)
+
+    def _learn_force(self, dv: np.ndarray) -> None:
+        """Integrate the update's velocity correction dv (3,) m/s into the external
+        acceleration: in steady state the corrections per second equal the acceleration
+        the model misses, so acc' = force_gain (acc_true - acc), a first-order lag of
+        1/force_gain s; the norm is bounded by max_accel_ext."""
+        k = self._force_gain
+        d0, d1, d2 = dv.tolist()
+        a = self.acc_ext
+        a0, a1, a2 = a[0] + k * d0, a[1] + k * d1, a[2] + k * d2
+        n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        if n > self._max_acc:
+            r = self._max_acc / n
+            a0, a1, a2 = a0 * r, a1 * r, a2 * r
+        self.acc_ext = [a0, a1, a2]
 
     def _joseph(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """`joseph_update(self.x, self.P, y, R)` with preallocated factors:
@@ -914,10 +964,12 @@ class Ukf:
         """The lagged mean propagated to `now` with the logged inputs (mean only)."""
         if not self.initialized:
             return Estimate(float(now), np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]),
-                            np.zeros(3), np.zeros(3), self.P.diagonal().copy(), False, math.inf)
+                            np.zeros(3), np.zeros(3), np.zeros(3), self.P.diagonal().copy(),
+                            False, math.inf)
         xl = self.x.tolist()
         s = xl[0:3] + self.q.tolist() + xl[6:12]
         te = xl[12:15]
+        acc = self.acc_ext
         t = self.t
         horizon = now - t
         if horizon > 0.0:
@@ -926,11 +978,13 @@ class Ukf:
             supported = self._supported(self._inputs[-1][1]) if self._inputs else False
             for _ in range(n):
                 u = self._avg_input(t, t + dt)
-                s = self._mean_step(s, te, u, dt, supported)
+                s = self._mean_step(s, te, u, dt, supported, acc)
                 t += dt
         age = float(now) - self._last_update_t
-        a = np.array(s + te)   # [p, q, v, omega, tau_ext]; the fields are views
-        return _estimate(float(now), a[0:3], a[7:10], a[3:7], a[10:13], a[13:16],
+        m = self._mean_consts[7]
+        a = np.array(s + te + [m * acc[0], m * acc[1], m * acc[2]])
+        # a = [p, q, v, omega, tau_ext, f_ext]; the fields are views
+        return _estimate(float(now), a[0:3], a[7:10], a[3:7], a[10:13], a[13:16], a[16:19],
                          self.P.diagonal().copy(), self._healthy(age), age)
 
     def health(self, now: float) -> UkfHealth:
@@ -1069,8 +1123,9 @@ class Ukf:
             inputs.popleft()
 
     def _mean_step(self, s: list[float], te: Sequence[float], u: Sequence[float],
-                   dt: float, supported: bool) -> list[float]:
-        """The sigma-point integrator for one state in floats: s = [p, q, v, omega] (13)."""
+                   dt: float, supported: bool, acc: Sequence[float]) -> list[float]:
+        """The sigma-point integrator for one state in floats: s = [p, q, v, omega] (13),
+        te tau_ext (N m, body), acc the external acceleration (m/s^2, world)."""
         ixx, iyy, izz, c, gx, gy, gz, mass, grav, c_tra = self._mean_consts
         px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = s
         f, tx, ty = u
@@ -1105,7 +1160,7 @@ class Ukf:
             b1 = (qy * qz - qw * qx) + (ny * nz - nw * nx)
             b2 = 1.0 - (qx * qx + qy * qy) - (nx * nx + ny * ny)
             fm = f / mass
-            a0, a1, a2 = fm * b0, fm * b1, fm * b2 - grav
+            a0, a1, a2 = fm * b0 + acc[0], fm * b1 + acc[1], fm * b2 - grav + acc[2]
         hc = h * c_tra / mass
         beta = 1.0 / (1.0 + hc)
         alpha = (1.0 - hc) * beta

@@ -39,12 +39,17 @@ class TubeConfig:
     scale: factor on the artifact's half-widths dx' (1 = the tube as computed).
     ignore: names of x' components (COMPONENTS) left out of the check.
     min_height: m; while the tube centre's height is below this (the reference rests on or
-    leaves / reaches the floor) the state counts as inside (0: always checked)."""
+    leaves / reaches the floor) the state counts as inside (0: always checked).
+    wait_liftoff: after that, until the robot itself first rises to min_height, only the
+    height and vertical speed are checked (the floor holds a robot on its legs: it may
+    slide, in a wind, or rest tilted; a robot that does not take off still leaves the tube
+    in height)."""
 
     exit_after_s: float = 0.05
     scale: float = 1.0
     ignore: tuple[str, ...] = ()
     min_height: float = 0.0
+    wait_liftoff: bool = False
 
     def __post_init__(self) -> None:
         bad = [n for n in self.ignore if n not in COMPONENTS]
@@ -53,7 +58,7 @@ class TubeConfig:
 
     @staticmethod
     def from_section(sec: Section) -> TubeConfig:
-        sec.unknown_keys(["exit_after_s", "scale", "ignore", "min_height_m"])
+        sec.unknown_keys(["exit_after_s", "scale", "ignore", "min_height_m", "wait_liftoff"])
         ignore = sec.table.get("ignore", [])
         if not isinstance(ignore, list) or not all(n in COMPONENTS for n in ignore):
             raise ConfigError(f"{sec.where}.ignore: a list of names from {list(COMPONENTS)}, "
@@ -61,7 +66,8 @@ class TubeConfig:
         return TubeConfig(exit_after_s=sec.float("exit_after_s", lo=0.0, hi=10.0),
                           scale=sec.float("scale", 1.0, lo=0.0, lo_open=True, hi=100.0),
                           ignore=tuple(ignore),
-                          min_height=sec.float("min_height_m", 0.0, lo=0.0, hi=10.0))
+                          min_height=sec.float("min_height_m", 0.0, lo=0.0, hi=10.0),
+                          wait_liftoff=sec.bool("wait_liftoff", False))
 
 
 @dataclass(frozen=True)
@@ -118,6 +124,7 @@ class TubeMonitor:
         """Forget the current excursion and the counters."""
         self._out_since: float | None = None
         self._exited = False
+        self._lifted = False
         self.excursions = 0
         self.exits = 0
 
@@ -157,10 +164,16 @@ class TubeMonitor:
             a = s - i
             r0, r1 = self._xp_rows[i], self._xp_rows[i + 1]
             c = [(c1 - c0) * a + c0 for c0, c1 in zip(r0, r1, strict=True)]
-        if c[2] < self.cfg.min_height:  # on the ground in the reference: not checked
+        h_min = self.cfg.min_height
+        if c[2] < h_min:  # on the ground in the reference: not checked
             d = [0.0] * 12
         else:
             d = [abs(xk - ck) * hk for xk, ck, hk in zip(x, c, ih, strict=True)]
+            if not self._lifted:
+                if h_min <= 0.0 or not self.cfg.wait_liftoff or x[2] >= h_min:
+                    self._lifted = True
+                else:   # not yet off the floor: only the height and climb are checked
+                    d = [0.0, 0.0, d[2], 0.0, 0.0, d[5]] + [0.0] * 6
         worst = max(d)
         if math.isnan(sum(d)):   # as NumPy's max: a NaN anywhere makes the state outside
             worst = math.nan

@@ -458,3 +458,65 @@ def test_alternative_policy_files_are_not_loaded_as_the_shipped_one(tmp_path: Pa
     refs, pols = load_artifacts(tmp_path / "refs", tmp_path / "pols")
     assert set(refs) == {"saccade"} and set(pols) == {"saccade"}
     assert pols["saccade"].hidden == 16
+
+
+class _Recorder:
+    """A policy slot filler: thrust `f` N, no torque; records the attitude it is shown."""
+
+    def __init__(self, f: float) -> None:
+        self.f = f
+        self.q_seen: list[np.ndarray] = []
+        self.omega_nn = np.zeros(3)
+
+    def __call__(self, p: np.ndarray, v: np.ndarray, q: np.ndarray, omega: np.ndarray,
+                 t: float, out: np.ndarray) -> np.ndarray:
+        self.q_seen.append(np.array(q, dtype=float))
+        out[:] = (self.f, 0.0, 0.0)
+        return out
+
+
+def _fly_recorder(core: FlightCore, f: float, seconds: float,
+                  f_ext: np.ndarray | None = None) -> tuple[Rig, _Recorder, list[np.ndarray]]:
+    """Fly the saccade from rest with the recorder in the policy slot (no tube); returns
+    the rig, the recorder and the wrench commanded at each tracking tick."""
+    if f_ext is not None:
+        orig = core.ukf.estimate
+        core.ukf.estimate = lambda now: replace(orig(now), f_ext=f_ext)  # type: ignore
+    r = Rig(core)
+    r.run(0.3)
+    assert r.req("arm")[0]
+    r.run(0.05)
+    assert r.req("fly", name="saccade", controller="nn")[0]
+    rec = _Recorder(f)
+    core.flight.policy = rec  # type: ignore[assignment]
+    core.flight.tube = None
+    us: list[np.ndarray] = []
+    r.run(seconds, each=lambda rr: us.append(rr.core.u.copy()))
+    return r, rec, us
+
+
+def test_the_policy_is_shown_the_external_force_as_a_tilted_gravity() -> None:
+    """With the estimate reporting a 2 mN push in +x, the policy sees the attitude turned by
+    atan(2 mN / m g) about y (an upright robot looks tilted towards +x: the thrust that
+    cancels the push points to -x) and its thrust is scaled by |m g e3 - F| / m g."""
+    core = build_core(DEFAULT_CONFIG)
+    assert core.comp is not None
+    f_ext = np.array([2.0e-3, 0.0, 0.0])
+    weight = core.robot.weight
+    _, rec, us = _fly_recorder(core, weight, 0.8, f_ext=f_ext)
+    tilt = math.atan2(2.0e-3, weight)
+    q = rec.q_seen[-1]
+    bz = 2.0 * np.array([q[1] * q[3] + q[0] * q[2], q[2] * q[3] - q[0] * q[1], 0.0])
+    bz[2] = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)
+    # the robot rests upright: the perceived body z leans to +x by the tilt
+    assert math.degrees(math.atan2(bz[0], bz[2])) == pytest.approx(math.degrees(tilt),
+                                                                   abs=0.3)
+    assert abs(bz[1]) < 0.01
+    assert us[-1][0] == pytest.approx(weight * math.hypot(1.0, 2.0e-3 / weight), rel=1e-9)
+    # without compensation the policy sees the attitude the estimate has
+    plain = build_core(DEFAULT_CONFIG)
+    plain.comp = None
+    _, rec2, us2 = _fly_recorder(plain, weight, 0.8, f_ext=f_ext)
+    q2 = rec2.q_seen[-1]
+    assert 2.0 * math.degrees(math.acos(min(1.0, abs(float(q2[0]))))) < 0.5
+    assert us2[-1][0] == weight

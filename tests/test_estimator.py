@@ -52,6 +52,8 @@ from robot_model.params import RobotParams, load_robot_params
 
 ROBOT = load_robot_params()
 CFG = load_ukf_config()
+# the filter's equations alone: no external-force estimate (tested on its own below)
+CFG_NF = dataclasses.replace(CFG, force_gain=0.0)
 
 
 def assert_cov_close(a: np.ndarray, b: np.ndarray, tol: float) -> None:
@@ -140,7 +142,7 @@ def test_quaternion_ukf_agrees_with_filterpy_in_the_mrp_chart(rng: np.random.Gen
     central point; and the update equals filterpy's in the chart of the prediction."""
     dt = 0.001
     u = np.array([1.3 * ROBOT.weight, 3e-5, -2e-5])
-    f = _random_state_ukf(rng)
+    f = _random_state_ukf(rng, CFG_NF)
     prop = SigmaPropagator(ROBOT, 2)
 
     def make_fx(x_prior: np.ndarray, q_prior: np.ndarray) -> Callable[..., np.ndarray]:
@@ -838,10 +840,10 @@ def test_flip_flight_equals_the_reference_filter() -> None:
 
     for x_start, ctrl, seconds in ((x0, spin, 0.4),
                                    (hover_x0(), hover_controller(circle, ROBOT), 0.4)):
-        _, fast = simulate(CFG, np.random.default_rng(7), seconds, x0=x_start,
+        _, fast = simulate(CFG_NF, np.random.default_rng(7), seconds, x0=x_start,
                            controller=ctrl, init_truth=True)
-        ref_f = ReferenceUkf(CFG, ROBOT)
-        _, ref = simulate(CFG, np.random.default_rng(7), seconds, x0=x_start,
+        ref_f = ReferenceUkf(CFG_NF, ROBOT)
+        _, ref = simulate(CFG_NF, np.random.default_rng(7), seconds, x0=x_start,
                           controller=ctrl, init_truth=True, filt=ref_f)
         a, b = fast.arr("est"), ref.arr("est")
         for sl in (slice(0, 3), slice(3, 6), slice(10, 13)):
@@ -851,3 +853,102 @@ def test_flip_flight_equals_the_reference_filter() -> None:
                                                        strict=True)) < 1e-10
         np.testing.assert_allclose(fast.arr("p_diag"), ref.arr("p_diag"), rtol=1e-9)
         assert fast.reasons == ref.reasons
+
+
+# ----------------------------------------------------------------------------- external force
+def test_propagator_adds_the_external_acceleration_exactly(rng: np.random.Generator) -> None:
+    """acc enters v' as beta dt acc and p' as dt/2 beta dt acc (the drag's implicit
+    midpoint), on every point; acc = None is acc = 0; the attitude and rates do not see it."""
+    n = 5
+    sig = rng.normal(size=(N_ERR, n)) * 0.05
+    q_ref = quat_normalize(rng.normal(size=4))
+    u = np.array([1.2 * ROBOT.weight, 2e-5, -1e-5])
+    dt = 1e-3
+    acc = np.array([3.0, -2.0, 1.5])
+    a, b, c = SigmaPropagator(ROBOT, n), SigmaPropagator(ROBOT, n), SigmaPropagator(ROBOT, n)
+    qa = a.run(sig, q_ref, u, dt)
+    qb = b.run(sig, q_ref, u, dt, acc=acc)
+    qc = c.run(sig, q_ref, u, dt, acc=np.zeros(3))
+    np.testing.assert_array_equal(a.out, c.out)
+    h = 0.5 * dt * ROBOT.drag_translational / ROBOT.mass
+    beta = 1.0 / (1.0 + h)
+    dv = (b.out[EV] - a.out[EV]) - (beta * dt * acc)[:, None]
+    dp = (b.out[EP] - a.out[EP]) - (0.5 * dt * beta * dt * acc)[:, None]
+    assert np.max(np.abs(dv)) < 1e-15 and np.max(np.abs(dp)) < 1e-17
+    for sl in (EE, EW, ET):
+        np.testing.assert_array_equal(b.out[sl], a.out[sl])
+    np.testing.assert_array_equal(qa, qb)
+    np.testing.assert_array_equal(qa, qc)
+
+
+def test_mean_step_matches_the_propagator_with_an_external_acceleration(
+        rng: np.random.Generator) -> None:
+    f = _random_state_ukf(rng)
+    acc = [2.0, -1.0, 0.5]
+    u = (1.1 * ROBOT.weight, 3e-5, -2e-5)
+    dt = 1e-3
+    xl = f.x.tolist()
+    s = xl[0:3] + f.q.tolist() + xl[6:12]
+    out = f._mean_step(s, xl[12:15], u, dt, False, acc)
+    prop = SigmaPropagator(ROBOT, 1)
+    q1 = prop.run(f.x[:, None], f.q, np.array(u), dt, acc=acc)
+    np.testing.assert_allclose(out[0:3], prop.out[EP, 0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(out[7:10], prop.out[EV, 0], rtol=0, atol=1e-13)
+    assert angle_between(np.array(out[3:7]), q1) < 1e-12
+
+
+def _force_flight(cfg: UkfConfig, f_ext: np.ndarray, seconds: float) -> tuple[Ukf, SimLog]:
+    """Hover under a steady external force (the truth controller's PD absorbs it)."""
+    x0 = hover_x0()
+    target = lambda t: x0[0:3]  # noqa: E731
+    return simulate(cfg, np.random.default_rng(3), seconds, x0=x0,
+                    controller=hover_controller(target, ROBOT), f_ext=f_ext, init_truth=True)
+
+
+def test_a_steady_external_force_is_learnt_and_the_velocity_is_unbiased() -> None:
+    """A 2 mN push (27 % of the weight, a 1.1 m/s wind's drag) in x and 0.5 mN down: with the
+    force estimate the filter's f_ext converges to it within 1/force_gain-ish and its
+    velocity carries no bias; without it (force_gain 0) the velocity lags by ~cm/s and f_ext
+    stays zero."""
+    f_true = np.array([2.0e-3, 0.0, -0.5e-3])
+    cfg = dataclasses.replace(CFG, force_gain=6.0)
+    filt, log = _force_flight(cfg, f_true, 3.0)
+    est = filt.estimate(3.0)
+    np.testing.assert_allclose(est.f_ext, f_true, atol=0.15e-3)
+    truth, e = log.arr("truth"), log.arr("est")
+    late = slice(2000, None)
+    bias_with = np.abs(np.mean(e[late, 3:6] - truth[late, 3:6], axis=0))
+    filt0, log0 = _force_flight(CFG_NF, f_true, 3.0)
+    assert np.all(filt0.estimate(3.0).f_ext == 0.0)
+    e0, t0 = log0.arr("est"), log0.arr("truth")
+    bias_without = np.abs(np.mean(e0[late, 3:6] - t0[late, 3:6], axis=0))
+    assert bias_without[0] > 5.0 * bias_with[0]
+    assert bias_with[0] < 2e-3
+
+
+def test_the_force_estimate_is_bounded_and_reset() -> None:
+    cfg = dataclasses.replace(CFG, force_gain=6.0, max_accel_ext=1.0)
+    filt, _ = _force_flight(cfg, np.array([4.0e-3, 0.0, 0.0]), 2.0)
+    acc = np.linalg.norm(filt.estimate(2.0).f_ext) / ROBOT.mass
+    assert acc == pytest.approx(1.0, rel=1e-9)
+    filt.set_state(2.0, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3),
+                   np.zeros(3))
+    assert np.all(filt.estimate(2.0).f_ext == 0.0)
+
+
+def test_external_force_config_keys(tmp_path: Path) -> None:
+    from flight_server.estimator import DEFAULT_ESTIMATOR_TOML
+
+    text = DEFAULT_ESTIMATOR_TOML.read_text()
+    assert "gain_per_s = 6.0" in text
+    bad = tmp_path / "estimator.toml"
+    bad.write_text(text.replace("gain_per_s = 6.0", "gain_per_s = -1.0"))
+    with pytest.raises(ConfigError, match="gain_per_s"):
+        load_ukf_config(bad)
+    bad.write_text(text.replace("gain_per_s = 6.0", "gain_per_s = 6.0\nrate = 1"))
+    with pytest.raises(ConfigError, match="rate"):
+        load_ukf_config(bad)
+    # without the table the filter has no force estimate (older configs)
+    start = text.index("[ukf.external_force]")
+    bad.write_text(text[:start])
+    assert load_ukf_config(bad).force_gain == 0.0

@@ -141,3 +141,50 @@ def test_not_checked_while_the_reference_is_on_the_floor() -> None:
     p = np.array([0.15, 0.05, 0.1])  # on the moving centre in x and z, 5 cm off in y
     st = mon.update(0.5, p, np.array([0.3, 0, 0]), Q0, np.zeros(3), now=0.1)
     assert st.exit and st.violated == ("py",)
+
+
+def test_before_liftoff_only_height_and_climb_are_checked() -> None:
+    """After the reference leaves the floor and until the robot first rises to min_height,
+    a slide or a tilt on the floor is not an excursion; staying on the floor while the
+    reference climbs is (pz); once up, every component is checked again, for good."""
+    t, xp, dxp = _upright_xp()
+    xp[:, 2] = np.where(t < 0.3, 0.0, 0.005 + 0.1 * (t - 0.3))   # climbs 10 cm/s from 0.3 s
+    xp[:, 5] = np.where(t < 0.3, 0.0, 0.1)
+    dxp[2] = 0.02
+    mon = TubeMonitor(TubeConfig(exit_after_s=0.0, min_height=0.01, wait_liftoff=True), t, xp,
+                      dxp)
+    tilted = quat_exp(np.array([0.0, 0.5, 0.0]))
+    slid = np.array([0.0, 0.05, 0.0])
+    # the reference at 0.4 s is 1.5 cm up; the robot still on the floor, slid 5 cm and tilted
+    st = mon.update(0.4, slid, np.zeros(3), tilted, np.array([3.0, 0, 0]), now=0.0)
+    assert st.inside and st.violated == ()
+    # the reference at 0.6 s is 3.5 cm up: the robot left on the floor is outside in height
+    st = mon.update(0.6, slid, np.zeros(3), tilted, np.zeros(3), now=0.1)
+    assert st.exit and st.violated == ("pz",)
+    # once it has been up, the slide counts again, even back below min_height
+    mon.reset()
+    p_up = np.array([0.3 * 0.4, 0.0, 0.015])
+    st = mon.update(0.4, p_up, np.array([0.3, 0, 0.1]), Q0, np.zeros(3), now=0.2)
+    assert st.inside
+    st = mon.update(0.41, np.array([0.123, 0.05, 0.005]), np.array([0.3, 0, 0.1]), Q0,
+                    np.zeros(3), now=0.21)
+    assert not st.inside and "py" in st.violated
+    # reset forgets the liftoff
+    mon.reset()
+    st = mon.update(0.4, slid, np.zeros(3), Q0, np.zeros(3), now=0.3)
+    assert st.inside
+
+
+def test_without_min_height_or_the_switch_the_liftoff_rule_is_off() -> None:
+    mon = _monitor(exit_after=0.0)
+    st = mon.update(0.0, np.array([0.0, 0.05, -0.001]), np.zeros(3), Q0, np.zeros(3), now=0.0)
+    assert st.exit and "py" in st.violated
+    t, xp, dxp = _upright_xp()
+    xp[:, 2] = 0.05
+    mon = TubeMonitor(TubeConfig(exit_after_s=0.0, min_height=0.01), t, xp, dxp)
+    st = mon.update(0.0, np.array([0.0, 0.05, 0.05]), np.array([0.3, 0, 0]), Q0, np.zeros(3),
+                    now=0.0)
+    assert st.exit and st.violated == ("py",)
+    st = mon.update(0.1, np.array([0.03, 0.05, 0.0]), np.array([0.3, 0, 0]), Q0, np.zeros(3),
+                    now=0.1)
+    assert not st.inside and st.violated == ("py", "pz")
