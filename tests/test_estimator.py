@@ -949,6 +949,6 @@ def test_external_force_config_keys(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="rate"):
         load_ukf_config(bad)
     # without the table the filter has no force estimate (older configs)
-    start = text.index("[ukf.external_force]")
+    start = text.index("\n[ukf.external_force]\n")
     bad.write_text(text[:start])
     assert load_ukf_config(bad).force_gain == 0.0

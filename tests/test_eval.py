@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 from pathlib import Path
 
@@ -52,16 +54,21 @@ def test_expert_flies_liftoff_in_lockstep_and_samples_on_the_expert_grid(tmp_pat
 def test_eval_cli_writes_the_design_metrics(tmp_path: Path) -> None:
     ref = load_reference(REPO / "references" / "saccade.npz")
     p = tmp_path / "saccade.npz"
-    save_policy(p, placeholder_policy(ref))
+    pol = placeholder_policy(ref)
+    dxp = np.array(pol.dxp, dtype=float)
+    dxp[2] = 0.05   # 5 cm in height (the placeholder's tube is 1 m / 1 m/s / 1 rad wide)
+    save_policy(p, dataclasses.replace(pol, dxp=dxp))
     out = tmp_path / "eval"
     rc = main(["eval", str(p), "--seeds", "1", "--out", str(out)])
     m = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(m) and m["repeats"] == 1 and len(m["runs"]) == 1
     assert m["controller"] == "nn" and m["hidden"] == 8
-    # the placeholder stays on the ground as the reference climbs: the tube monitor sees it
-    # leave the tube and the fallback takes over; the saccade's traverse is missed
+    # the placeholder stays on the ground as the reference climbs 15 cm: the tube monitor sees
+    # it leave the tube in height (until a robot lifts off, only its height and climb are
+    # checked) and the fallback takes over; the saccade's traverse is missed
     assert m["tube_exits"] >= 1 and m["fallback_engaged"] is True
-    assert m["rms_position_cm"] > 5.0
+    # handed over in the climb, it lands before the maneuver segment: no error over it
+    assert m["success"] is False and np.isnan(m["rms_position_cm"])
     assert rc in (0, 1)
 
 
