@@ -638,12 +638,15 @@ def test_config_loads_and_rejects_bad_values(tmp_path: Path) -> None:
     from flight_server.estimator import DEFAULT_ESTIMATOR_TOML
 
     text = DEFAULT_ESTIMATOR_TOML.read_text()
+    _refused(tmp_path, text.replace("latency_s = 0.003", "latency_s = -1.0"), "latency_s")
+    _refused(tmp_path, text.replace("velocity = 0.02", "velocty = 0.02"), "velocty")
+
+
+def _refused(tmp_path: Path, text: str, match: str) -> None:
+    """The estimator config `text` is refused with an error naming `match`."""
     bad = tmp_path / "bad.toml"
-    bad.write_text(text.replace("latency_s = 0.003", "latency_s = -1.0"))
-    with pytest.raises(ConfigError, match="latency_s"):
-        load_ukf_config(bad)
-    bad.write_text(text.replace("velocity = 0.02", "velocty = 0.02"))
-    with pytest.raises(ConfigError, match="velocty"):
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match=match):
         load_ukf_config(bad)
 
 
@@ -941,14 +944,10 @@ def test_external_force_config_keys(tmp_path: Path) -> None:
 
     text = DEFAULT_ESTIMATOR_TOML.read_text()
     assert "gain_per_s = 6.0" in text
-    bad = tmp_path / "estimator.toml"
-    bad.write_text(text.replace("gain_per_s = 6.0", "gain_per_s = -1.0"))
-    with pytest.raises(ConfigError, match="gain_per_s"):
-        load_ukf_config(bad)
-    bad.write_text(text.replace("gain_per_s = 6.0", "gain_per_s = 6.0\nrate = 1"))
-    with pytest.raises(ConfigError, match="rate"):
-        load_ukf_config(bad)
+    _refused(tmp_path, text.replace("gain_per_s = 6.0", "gain_per_s = -1.0"), "gain_per_s")
+    _refused(tmp_path, text.replace("gain_per_s = 6.0", "gain_per_s = 6.0\nrate = 1"), "rate")
     # without the table the filter has no force estimate (older configs)
     start = text.index("\n[ukf.external_force]\n")
+    bad = tmp_path / "estimator.toml"
     bad.write_text(text[:start])
     assert load_ukf_config(bad).force_gain == 0.0
