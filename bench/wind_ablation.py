@@ -3,11 +3,13 @@
 Variants, each flying the shipped repeated-saccade policy with its tube monitor over the same
 seeds of the `wind_160` scenario (and, with --nominal, of `nominal`):
 - full: the configuration as shipped (the UKF's external-force estimate, the policy shown it
-  as a tilted gravity, the tube's lateral check waiting for the robot's liftoff);
+  as a tilted gravity, the tube's lateral check waiting for the robot's liftoff, the policy's
+  horizontal state anchored where the robot lifts off);
+- no anchor: the same without the takeoff anchoring (flight_server.anchor);
 - tube at once: the tube checked in full from the reference's liftoff;
 - no compensation: the force-aware UKF, the policy shown the estimated attitude as it is;
-- none: the UKF without the force estimate, no compensation, the tube at once (the flight
-  stack before these were added).
+- none: the UKF without the force estimate, no compensation, the tube at once, no anchor (the
+  flight stack before these were added).
 
     .venv/bin/python bench/wind_ablation.py [--seeds 16] [--first-seed 0] [--nominal]
         [--out docs/results/wind_ablation.md]
@@ -58,6 +60,10 @@ def _tube_at_once(core: FlightCore) -> FlightCore:
         c, tube=dataclasses.replace(c.tube, wait_liftoff=False)))
 
 
+def _no_anchor(core: FlightCore) -> FlightCore:
+    return _rebuilt(core, ctrl=dataclasses.replace(core.ctrl_cfg, anchor=None))
+
+
 def _no_comp(core: FlightCore) -> FlightCore:
     return _rebuilt(core, ctrl=dataclasses.replace(core.ctrl_cfg, force_compensation=False))
 
@@ -65,13 +71,14 @@ def _no_comp(core: FlightCore) -> FlightCore:
 def _none(core: FlightCore) -> FlightCore:
     c = core.ctrl_cfg
     return _rebuilt(core, ukf=dataclasses.replace(core.ukf.cfg, force_gain=0.0),
-                    ctrl=dataclasses.replace(c, force_compensation=False,
+                    ctrl=dataclasses.replace(c, force_compensation=False, anchor=None,
                                              tube=dataclasses.replace(c.tube,
                                                                       wait_liftoff=False)))
 
 
 VARIANTS: dict[str, Callable[[FlightCore], FlightCore]] = {
     "full": lambda core: core,
+    "no anchor": _no_anchor,
     "tube at once": _tube_at_once,
     "no compensation": _no_comp,
     "none": _none,

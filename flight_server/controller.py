@@ -38,6 +38,7 @@ from typing import Protocol
 import numpy as np
 
 from flight_server.alignment import yaw_cs
+from flight_server.anchor import AnchorConfig
 from flight_server.reference import ReferenceConfig
 from flight_server.tube import TubeConfig
 from robot_model.configio import ConfigError, Section, load_toml
@@ -116,7 +117,9 @@ class ControllerFileConfig:
     """Everything in configs/controller.toml. feedback_rate_hz: policy/controller update
     rate inside the 1 kHz tick. torque_priority: see flight_server.amplitudes.
     force_compensation: show the policy the UKF's external-force estimate as a tilted gravity
-    (flight_server.compensation), tilted at most compensation_max_tilt_deg (deg)."""
+    (flight_server.compensation), tilted at most compensation_max_tilt_deg (deg).
+    anchor: the takeoff anchoring of the policy's horizontal state (flight_server.anchor),
+    None when off."""
 
     geometric: GeometricConfig
     reference: ReferenceConfig
@@ -125,12 +128,13 @@ class ControllerFileConfig:
     torque_priority: bool = True
     force_compensation: bool = False
     compensation_max_tilt_deg: float = 35.0
+    anchor: AnchorConfig | None = None
 
 
 def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> ControllerFileConfig:
     """Load configs/controller.toml into frozen dataclasses (errors name key and value)."""
     root = Section(load_toml(path), str(path))
-    root.unknown_keys(["geometric", "reference", "tube", "feedback", "allocation"])
+    root.unknown_keys(["geometric", "reference", "tube", "feedback", "allocation", "anchor"])
     fb = root.sub("feedback")
     fb.unknown_keys(["rate_hz", "force_compensation", "compensation_max_tilt_deg"])
     al = root.sub("allocation")
@@ -143,7 +147,21 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
         torque_priority=al.bool("torque_priority"),
         force_compensation=fb.bool("force_compensation", False),
         compensation_max_tilt_deg=fb.float("compensation_max_tilt_deg", 35.0, lo=1.0, hi=60.0),
+        anchor=_anchor(root),
     )
+
+
+def _anchor(root: Section) -> AnchorConfig | None:
+    """[anchor] (optional): enabled, lift_height_m, blend_s, min_blend_s."""
+    if not root.has("anchor"):
+        return None
+    sec = root.sub("anchor")
+    sec.unknown_keys(["enabled", "lift_height_m", "blend_s", "min_blend_s"])
+    if not sec.bool("enabled"):
+        return None
+    return AnchorConfig(lift_height=sec.float("lift_height_m", lo=0.0, lo_open=True, hi=0.5),
+                        blend_s=sec.float("blend_s", lo=0.0, lo_open=True, hi=5.0),
+                        min_blend_s=sec.float("min_blend_s", 0.2, lo=0.0, lo_open=True, hi=5.0))
 
 
 def _floats(a: np.ndarray | Sequence[float]) -> list[float]:

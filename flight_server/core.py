@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from flight_server.amplitudes import AmplitudeAllocator
+from flight_server.anchor import TakeoffAnchor
 from flight_server.compensation import ForceCompensation
 from flight_server.controller import (
     ControllerFileConfig,
@@ -231,6 +232,8 @@ class FlightCore:
         self.comp = (ForceCompensation(robot.mass, robot.gravity,
                                        math.radians(ctrl_cfg.compensation_max_tilt_deg))
                      if ctrl_cfg.force_compensation else None)
+        self.anchor = (TakeoffAnchor(ctrl_cfg.anchor) if ctrl_cfg.anchor is not None
+                       else None)
         self.flight = _Flight()
         self.u = np.zeros(3)  # commanded wrench (held between controller updates)
         self.amps = np.zeros(4)
@@ -403,6 +406,8 @@ class FlightCore:
             self.rate = RateDivider(rate, self.rate.base_hz)
         self.rate.reset()
         fl = _Flight(controller=controller)
+        if self.anchor is not None:
+            self.anchor.cancel()
         p = est.p.copy() if est.healthy else np.zeros(3)
         rc = self.ctrl_cfg.reference
         if mode is Mode.TAKEOFF:
@@ -421,6 +426,8 @@ class FlightCore:
             if controller == "nn":
                 fl.policy, fl.tube = self._runtime(name)
                 fl.tube.reset()
+                if self.anchor is not None:   # the blend ends before the maneuver segment
+                    self.anchor.reset(min(a for a, _ in fl.track.segments) - 0.2)
         elif mode is Mode.LANDING:
             fl.track = ReferenceTrack(landing_reference(p, 0.0, self.robot, rc), self.robot)
         elif mode is Mode.RECOVERY and tr.event is Event.TUBE_EXIT:
@@ -586,14 +593,19 @@ class FlightCore:
         if mode is Mode.TRACKING and fl.policy is not None:
             comp = self.comp
             q_in = est.q
+            p_in, v_in = est.p, est.v
+            anchor = self.anchor
+            if anchor is not None and anchor.active:   # horizontal state from the liftoff
+                x_ref = track.sample(t_traj)[0]
+                p_in, v_in = anchor.shift(t_traj, est.p, est.v, x_ref[0:3])
             if comp is not None:   # the external force as a tilted gravity
                 comp.update(est.f_ext)
                 q_in = comp.perceive(est.q)
-            fl.policy(est.p, est.v, q_in, est.omega, t_traj, out=self.u)
+            fl.policy(p_in, v_in, q_in, est.omega, t_traj, out=self.u)
             if comp is not None:
                 self.u[0] *= comp.scale
             if fl.tube is not None:
-                tube = fl.tube.update(t_traj, est.p, est.v, q_in, fl.policy.omega_nn, now)
+                tube = fl.tube.update(t_traj, p_in, v_in, q_in, fl.policy.omega_nn, now)
                 self._tube_status = tube
                 if tube.exit:
                     self.counters["tube_exits"] += 1
@@ -708,6 +720,14 @@ class FlightCore:
             "mocap_age": min(self.mocap.age_s(now), 1e3),
         }
 
+    def _anchor_status(self) -> dict[str, Any] | None:
+        """The takeoff anchor's last liftoff (None when the anchor is off)."""
+        a = self.anchor
+        if a is None:
+            return None
+        return {"active": a.active, "lifted_at_s": a.lifted_at,
+                "offset_at_lift_m": a.offset_at_lift.round(5).tolist()}
+
     def status(self, now: float) -> dict[str, Any]:
         """Status for the control port (the service adds tick and compute timing)."""
         est = self._estimate(now)
@@ -739,6 +759,7 @@ class FlightCore:
                          "tau_ext": est.tau_ext.tolist(), "f_ext": est.f_ext.tolist(),
                          "healthy": est.healthy},
             "ukf": dict(self.ukf.counters),
+            "anchor": self._anchor_status(),
             "counters": dict(self.counters),
             "events": self.events[-5:],
         }

@@ -466,23 +466,27 @@ class _Recorder:
     def __init__(self, f: float) -> None:
         self.f = f
         self.q_seen: list[np.ndarray] = []
+        self.pv_seen: list[np.ndarray] = []   # (6,) position and velocity shown
         self.omega_nn = np.zeros(3)
 
     def __call__(self, p: np.ndarray, v: np.ndarray, q: np.ndarray, omega: np.ndarray,
                  t: float, out: np.ndarray) -> np.ndarray:
         self.q_seen.append(np.array(q, dtype=float))
+        self.pv_seen.append(np.concatenate((p, v)))
         out[:] = (self.f, 0.0, 0.0)
         return out
 
 
 def _fly_recorder(core: FlightCore, f: float, seconds: float,
-                  f_ext: np.ndarray | None = None) -> tuple[Rig, _Recorder, list[np.ndarray]]:
-    """Fly the saccade from rest with the recorder in the policy slot (no tube); returns
-    the rig, the recorder and the wrench commanded at each tracking tick."""
+                  f_ext: np.ndarray | None = None, p0: tuple[float, float, float] = (0, 0, 0),
+                  each: Any = None) -> tuple[Rig, _Recorder, list[np.ndarray]]:
+    """Fly the saccade from rest at p0 with the recorder in the policy slot (no tube); returns
+    the rig, the recorder and the wrench commanded at each tracking tick (`each(rig)` runs
+    after every tracking tick)."""
     if f_ext is not None:
         orig = core.ukf.estimate
         core.ukf.estimate = lambda now: replace(orig(now), f_ext=f_ext)  # type: ignore
-    r = Rig(core)
+    r = Rig(core, p=p0)
     r.run(0.3)
     assert r.req("arm")[0]
     r.run(0.05)
@@ -491,7 +495,13 @@ def _fly_recorder(core: FlightCore, f: float, seconds: float,
     core.flight.policy = rec  # type: ignore[assignment]
     core.flight.tube = None
     us: list[np.ndarray] = []
-    r.run(seconds, each=lambda rr: us.append(rr.core.u.copy()))
+
+    def step(rr: Rig) -> None:
+        us.append(rr.core.u.copy())
+        if each is not None:
+            each(rr)
+
+    r.run(seconds, each=step)
     return r, rec, us
 
 
@@ -520,3 +530,56 @@ def test_the_policy_is_shown_the_external_force_as_a_tilted_gravity() -> None:
     q2 = rec2.q_seen[-1]
     assert 2.0 * math.degrees(math.acos(min(1.0, abs(float(q2[0]))))) < 0.5
     assert us2[-1][0] == weight
+
+
+def test_the_policy_is_shown_its_reference_horizontally_until_liftoff() -> None:
+    """A robot set down 2 cm off the start: on the floor the policy is shown the reference's
+    horizontal position (not the 2 cm error) and the estimate's velocity; from the robot's
+    liftoff the shown position goes smoothly to the estimate, which it equals 0.8 s later
+    (the anchor's blend_s)."""
+    core = build_core(DEFAULT_CONFIG)
+    assert core.anchor is not None and core.ctrl_cfg.anchor is not None
+    blend = core.ctrl_cfg.anchor.blend_s
+    est_p: list[np.ndarray] = []
+    est_v: list[np.ndarray] = []
+    ref_p: list[np.ndarray] = []
+
+    def climb(rr: Rig) -> None:   # the Vicon sees the robot rise 5 cm/s from t = 0.6 s
+        t = len(est_p) * 1e-3
+        rr.p[2] = max(0.0, 0.05 * (t - 0.6))
+        e = rr.core.ukf.estimate(rr.now)
+        est_p.append(e.p.copy())
+        est_v.append(e.v.copy())
+        fl = rr.core.flight
+        assert fl.track is not None
+        ref_p.append(fl.track.sample(rr.now - fl.t0)[0][0:3])
+
+    rig, rec, _ = _fly_recorder(core, core.robot.weight, 0.6 + 0.4 + blend + 0.2,
+                                p0=(0.02, 0.0, 0.0), each=climb)
+    seen = np.asarray(rec.pv_seen)[:, 0:3]
+    est = np.asarray(est_p)[: len(seen)]
+    assert abs(est[500, 0] - 0.02) < 1e-3             # the estimate has the robot 2 cm off
+    ref = np.asarray(ref_p)[: len(seen)]
+    # the policy sees the reference's own horizontal position, not the 2 cm error
+    np.testing.assert_allclose(seen[:500, 0:2], ref[:500, 0:2], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(rec.pv_seen)[:500, 3:6], est_v[:500], atol=1e-12)
+    lift = core.anchor.lifted_at
+    assert lift is not None and 0.6 < lift < 0.95
+    k = round(lift * 1e3)
+    off = est[:, 0:2] - seen[:, 0:2]                  # the anchor's offset
+    # at liftoff: the 2 cm the robot was set off less the reference's own advance
+    np.testing.assert_allclose(off[k - 1], est[k - 1, 0:2] - ref[k - 1, 0:2], atol=1e-9)
+    assert np.linalg.norm(off[k - 1]) > 0.015
+    d = np.linalg.norm(np.diff(off[k - 5: k + round(blend * 1e3) + 5], axis=0), axis=1)
+    assert d.max() < 1e-3                             # m per tick: no jump at or after liftoff
+    assert not core.anchor.active
+    st = core.status(rig.now)["anchor"]
+    assert st["lifted_at_s"] == lift
+    np.testing.assert_allclose(st["offset_at_lift_m"], off[k - 1], atol=1e-3)
+    np.testing.assert_allclose(seen[-50:, 0:2], est[-50:, 0:2], atol=1e-12)
+    np.testing.assert_allclose(seen[:, 2], est[:, 2], atol=1e-12)   # height never shifted
+    # without the anchor the policy is shown the estimate from the first tick
+    plain = build_core(DEFAULT_CONFIG)
+    plain.anchor = None
+    _, rec2, _ = _fly_recorder(plain, plain.robot.weight, 0.5, p0=(0.02, 0.0, 0.0))
+    assert abs(rec2.pv_seen[-1][0] - 0.02) < 1e-3
