@@ -6,7 +6,9 @@ shown that error on the floor commands torques the floor resists; once airborne 
 back at speeds its tube does not contain. `TakeoffAnchor` shows the policy (and its tube) the
 robot's horizontal position relative to an offset o(t) (world, m), and its velocity less o':
 
-- on the floor (estimated height below `lift_height`) o follows the robot's position error, so
+- on the floor (estimated height below `lift_height`, until `floor_until` s of trajectory time
+  at the latest: a robot that has not lifted by then is shown its error) o follows the
+  robot's position error, so
   the policy sees its reference's horizontal position, and o' = 0: it still sees the robot's
   own velocity and brakes a slide (shown the reference's velocity too, it let the robot slide
   30 cm in the 160 cm/s wind: docs/results/findings.md);
@@ -20,6 +22,7 @@ Height, attitude and rates are never shifted. All vectors are world frame, SI.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,15 +34,20 @@ FLOOR, BLEND, DONE = 0, 1, 2
 class AnchorConfig:
     """lift_height: m, the robot counts as airborne from this estimated height.
     blend_s: s, duration of the offset's return to zero after liftoff (> 0).
-    min_blend_s: s, shortest return when `end_before` leaves less."""
+    min_blend_s: s, shortest return when `end_before` leaves less.
+    max_wait_s: s, how long after the reference reaches lift_height the robot may stay on
+    the floor before the return starts anyway."""
 
     lift_height: float = 0.01
     blend_s: float = 0.8
     min_blend_s: float = 0.2
+    max_wait_s: float = 0.3
 
     def __post_init__(self) -> None:
-        if not (self.lift_height > 0.0 and self.blend_s > 0.0 and 0.0 < self.min_blend_s):
-            raise ValueError(f"anchor: lift_height, blend_s, min_blend_s must be > 0: {self}")
+        if not (self.lift_height > 0.0 and self.blend_s > 0.0 and 0.0 < self.min_blend_s
+                and self.max_wait_s >= 0.0):
+            raise ValueError(f"anchor: lift_height, blend_s, min_blend_s must be > 0 and "
+                             f"max_wait_s >= 0: {self}")
 
 
 class TakeoffAnchor:
@@ -52,6 +60,7 @@ class TakeoffAnchor:
         self.dp = np.zeros(3)   # m, current offset (z always 0)
         self.dv = np.zeros(3)   # m/s, its rate
         self._end_before = 0.0
+        self._floor_until = 0.0
         self._t_lift = 0.0
         self._T = 1.0
         self.lifted_at: float | None = None
@@ -61,12 +70,15 @@ class TakeoffAnchor:
     def active(self) -> bool:
         return self.phase != DONE
 
-    def reset(self, end_before: float) -> None:
-        """Start a takeoff: the blend ends by trajectory time end_before (s) at the latest."""
+    def reset(self, end_before: float, ref_liftoff: float = math.inf) -> None:
+        """Start a takeoff: the blend ends by trajectory time end_before (s) at the latest and
+        starts by ref_liftoff + max_wait_s (ref_liftoff: s, when the reference reaches
+        lift_height) even if the robot is still on the floor."""
         self.phase = FLOOR
         self.dp[:] = 0.0
         self.dv[:] = 0.0
         self._end_before = float(end_before)
+        self._floor_until = float(ref_liftoff) + self.cfg.max_wait_s
         self.lifted_at = None
         self.offset_at_lift[:] = 0.0
 
@@ -81,7 +93,7 @@ class TakeoffAnchor:
         """(p - o, v - o') at trajectory time t (s) for estimate p, v (3,) and the reference's
         position p_ref (3,); copies, the inputs are not modified."""
         if self.phase == FLOOR:
-            if float(p[2]) < self.cfg.lift_height:
+            if float(p[2]) < self.cfg.lift_height and t < self._floor_until:
                 self.dp[0:2] = p[0:2] - p_ref[0:2]
             else:
                 self._start_blend(t)

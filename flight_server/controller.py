@@ -152,16 +152,17 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
 
 
 def _anchor(root: Section) -> AnchorConfig | None:
-    """[anchor] (optional): enabled, lift_height_m, blend_s, min_blend_s."""
+    """[anchor] (optional): enabled, lift_height_m, blend_s, min_blend_s, max_wait_s."""
     if not root.has("anchor"):
         return None
     sec = root.sub("anchor")
-    sec.unknown_keys(["enabled", "lift_height_m", "blend_s", "min_blend_s"])
+    sec.unknown_keys(["enabled", "lift_height_m", "blend_s", "min_blend_s", "max_wait_s"])
     if not sec.bool("enabled"):
         return None
     return AnchorConfig(lift_height=sec.float("lift_height_m", lo=0.0, lo_open=True, hi=0.5),
                         blend_s=sec.float("blend_s", lo=0.0, lo_open=True, hi=5.0),
-                        min_blend_s=sec.float("min_blend_s", 0.2, lo=0.0, lo_open=True, hi=5.0))
+                        min_blend_s=sec.float("min_blend_s", 0.2, lo=0.0, lo_open=True, hi=5.0),
+                        max_wait_s=sec.float("max_wait_s", 0.3, lo=0.0, hi=5.0))
 
 
 def _floats(a: np.ndarray | Sequence[float]) -> list[float]:

@@ -79,6 +79,12 @@ class ReferenceTrack:
     def duration(self) -> float:
         return float(self._t[-1])
 
+    def liftoff_time(self, height: float) -> float:
+        """First sample time (s) at which the reference's height reaches `height` (m); 0 if
+        it starts there, inf if it never does."""
+        up = np.flatnonzero(self._x[:, 2] >= height)
+        return float(self._t[up[0]]) if up.size else math.inf
+
     @property
     def x_end(self) -> np.ndarray:
         """The last reference state (13,) (a copy)."""

@@ -97,6 +97,24 @@ def test_the_blend_ends_before_the_maneuver() -> None:
     assert t[-1] - t[1] == pytest.approx(0.2, abs=1.5 * DT)
 
 
+def test_a_robot_that_does_not_lift_is_shown_its_error_after_max_wait() -> None:
+    """Still on the floor max_wait_s after the reference reached lift_height: the return
+    starts anyway and the error is shown in full blend_s later."""
+    cfg = AnchorConfig(blend_s=0.5, max_wait_s=0.3)
+    a = TakeoffAnchor(cfg)
+    a.reset(10.0, ref_liftoff=0.6)
+    p = np.array([0.04, 0.0, 0.0])              # resting 4 cm off, never lifting
+    t = 0.0
+    while t < 0.9 - 1e-9:
+        pp, _ = a.shift(t, p, ZERO, ZERO)
+        assert pp[0] == pytest.approx(0.0)       # hidden on the floor
+        t += DT
+    pp, _ = a.shift(0.9, p, ZERO, ZERO)
+    assert a.lifted_at == pytest.approx(0.9) and pp[0] == pytest.approx(0.0)
+    pp, _ = a.shift(1.4 + DT, p, ZERO, ZERO)
+    assert not a.active and pp[0] == pytest.approx(0.04)
+
+
 def test_cancel_and_reset() -> None:
     a = TakeoffAnchor(AnchorConfig())
     assert not a.active                  # nothing shifted before a takeoff
@@ -109,6 +127,8 @@ def test_cancel_and_reset() -> None:
     assert pp[0] == pytest.approx(0.03)
     with pytest.raises(ValueError, match="blend_s"):
         AnchorConfig(blend_s=0.0)
+    with pytest.raises(ValueError, match="max_wait_s"):
+        AnchorConfig(max_wait_s=-1.0)
 
 
 def test_config_table(tmp_path: Path) -> None:

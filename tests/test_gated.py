@@ -78,19 +78,28 @@ def test_gate_arguments_are_checked() -> None:
 def test_gated_rollout_keeps_a_policy_that_cannot_climb_on_the_reference() -> None:
     """A policy holding u_ref(0) (no thrust: the reference rests at t = 0) never lifts off:
     alone it stays behind the climbing reference; gated at a 2 cm tube, the NMPC takes over
-    each time it falls out and the flight follows the reference to its end."""
+    each time it falls out and the flight follows the reference to its end. The server's
+    takeoff anchor is off here: it shows a robot on the floor no horizontal error by design
+    (tests/test_anchor.py), and this robot stays on the floor for as long as the gate lets it."""
+    from flight_server.core import FlightCore, build_core
     from robot_model.params import load_robot_params
+    from rtmpc.lockstep import DEFAULT_CONFIG
     from rtmpc.nmpc import Nmpc, load_nmpc_config
+
+    def core_without_anchor() -> FlightCore:
+        core = build_core(DEFAULT_CONFIG)
+        core.anchor = None
+        return core
 
     ref = head_reference()
     art = placeholder_policy(ref)
     dxp = np.full(12, 100.0)
     dxp[0:3] = 0.02
     art = replace(art, dxp=dxp)
-    alone = fly(ref, policy=art, seed=1, tube=False)
+    alone = fly(ref, policy=art, seed=1, tube=False, core=core_without_anchor())
     nmpc = Nmpc(load_nmpc_config(), load_robot_params())
     make = Gate(nmpc, ref, art, 1.0)
-    f = fly(ref, policy=art, controller=make, seed=1, tube=False)
+    f = fly(ref, policy=art, controller=make, seed=1, tube=False, core=core_without_anchor())
     g = make.made[-1]
     assert g.handovers >= 1 and 0.1 < g.expert_share < 1.0 and g.expert.solves > 0
 

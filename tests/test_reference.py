@@ -126,3 +126,14 @@ def test_landing_from_low_height_shortens_the_ramp() -> None:
     art = landing_reference(np.array([0.0, 0.0, 0.0]), 0.0, ROBOT, CFG)
     assert art.x[-1, 2] == pytest.approx(-CFG.touchdown_sink, abs=CFG.descent_speed * CFG.dt)
     assert np.all(np.isfinite(art.x))
+
+
+def test_liftoff_time() -> None:
+    """The first sample at or above a height; 0 when it starts there, inf when never."""
+    art = _artifact()
+    x = art.x.copy()
+    x[:, 2] = np.clip(art.t - 0.35, 0.0, None) * 0.1   # rests, then climbs 0.1 m/s
+    tr = ReferenceTrack(ReferenceArtifact("c", art.dt, art.t, x, art.u, art.segments))
+    assert tr.liftoff_time(0.01) == pytest.approx(0.5)
+    assert tr.liftoff_time(0.0) == 0.0
+    assert tr.liftoff_time(1.0) == float("inf")
