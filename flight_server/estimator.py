@@ -961,7 +961,9 @@ class Ukf:
         self._prune_inputs()
 
     def estimate(self, now: float) -> Estimate:
-        """The lagged mean propagated to `now` with the logged inputs (mean only)."""
+        """The lagged mean propagated to `now` with the logged inputs (mean only). The
+        propagation covers at most max_coast_s (a bounded cost whatever `now` is): an estimate
+        older than that is unhealthy and its mean is held there."""
         if not self.initialized:
             return Estimate(float(now), np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]),
                             np.zeros(3), np.zeros(3), np.zeros(3), self.P.diagonal().copy(),
@@ -971,7 +973,7 @@ class Ukf:
         te = xl[12:15]
         acc = self.acc_ext
         t = self.t
-        horizon = now - t
+        horizon = min(now - t, self.cfg.max_coast_s)
         if horizon > 0.0:
             n = max(1, math.ceil(horizon / self.cfg.max_dt_s - 1e-9))
             dt = horizon / n

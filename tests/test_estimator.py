@@ -583,6 +583,33 @@ def test_uninitialized_estimate_is_unhealthy_and_first_pose_initializes() -> Non
     assert not f.initialized and not f.estimate(0.003).healthy
 
 
+def test_an_estimate_far_ahead_is_unhealthy_and_bounded_in_work() -> None:
+    """Asked for a time long after its last update (a stalled caller), the filter propagates at
+    most max_coast_s (the work stays a few hundred mean steps) and reports unhealthy; within
+    max_coast_s the answer is unchanged by the bound."""
+    f = Ukf(CFG, ROBOT)
+    for k in range(200):   # a robot at rest seen at 400 Hz
+        if k % 5 in (0, 3):
+            f.add_measurement(np.array([0.1, 0.2, 0.0]), quat_exp(np.zeros(3)), k * 1e-3)
+        f.step(np.array([ROBOT.weight, 0.0, 0.0]), k * 1e-3)
+    near = f.estimate(0.2)
+    assert near.healthy
+    calls = 0
+    orig = f._mean_step
+
+    def counted(*a: object) -> object:
+        nonlocal calls
+        calls += 1
+        return orig(*a)   # type: ignore[arg-type]
+
+    f._mean_step = counted  # type: ignore[method-assign]
+    far = f.estimate(1e4)
+    assert not far.healthy and far.age_s > 1e3
+    assert calls <= math.ceil(CFG.max_coast_s / CFG.max_dt_s) + 1
+    assert np.all(np.isfinite(far.p))
+    np.testing.assert_array_equal(f.estimate(0.2).p, near.p)
+
+
 def test_one_prediction_per_tick_and_the_filter_lags_by_the_latency() -> None:
     f = _started()
     calls = 0
