@@ -6,15 +6,15 @@ shown that error on the floor commands torques the floor resists; once airborne 
 back at speeds its tube does not contain. `TakeoffAnchor` shows the policy (and its tube) the
 robot's horizontal position relative to an offset o(t) (world, m), and its velocity less o':
 
-- on the floor (estimated height below `lift_height`, until `floor_until` s of trajectory time
-  at the latest: a robot that has not lifted by then is shown its error) o follows the
-  robot's position error, so
-  the policy sees its reference's horizontal position, and o' = 0: it still sees the robot's
-  own velocity and brakes a slide (shown the reference's velocity too, it let the robot slide
-  30 cm in the 160 cm/s wind: docs/results/findings.md);
+- on the floor (estimated height below `lift_height`; at most until `max_wait_s` after the
+  reference reached that height: a robot that has not lifted by then is shown its error) o
+  follows the robot's position error, so the policy sees its reference's horizontal
+  position, and o' = 0: it still sees the robot's own velocity and brakes a slide (shown the
+  reference's velocity too, it let the robot slide 30 cm in the 160 cm/s wind:
+  docs/results/findings.md);
 - from the robot's liftoff o goes to zero along the quintic o0 (1 - 10 s^3 + 15 s^4 - 6 s^5),
-  s = (t - t_lift) / T, T = `blend_s` (shortened so it ends `end_before` s of trajectory time
-  at the latest: before the maneuver segment), zero rate and acceleration at both ends;
+  s = (t - t_lift) / T, T = `blend_s` (shortened so it ends END_MARGIN_S before the first
+  maneuver segment at the latest), zero rate and acceleration at both ends;
 - after that o = 0 and nothing is shifted.
 
 Height, attitude and rates are never shifted. All vectors are world frame, SI.
@@ -27,7 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flight_server.reference import ReferenceTrack
+
 FLOOR, BLEND, DONE = 0, 1, 2
+END_MARGIN_S = 0.2   # s between the end of the return and the first maneuver segment
 
 
 @dataclass(frozen=True)
@@ -51,8 +54,8 @@ class AnchorConfig:
 
 
 class TakeoffAnchor:
-    """The horizontal offset of one takeoff. `reset(end_before)` at the start of a flight,
-    then `shift(t, p, v, p_ref, v_ref)` every control update until `active` is False."""
+    """The horizontal offset of one takeoff. `start(track)` (or `reset`) at the start of a
+    flight, then `shift(t, p, v, p_ref)` every control update until `active` is False."""
 
     def __init__(self, cfg: AnchorConfig) -> None:
         self.cfg = cfg
@@ -69,6 +72,13 @@ class TakeoffAnchor:
     @property
     def active(self) -> bool:
         return self.phase != DONE
+
+    def start(self, track: ReferenceTrack) -> None:
+        """Start the takeoff of `track`: the return ends END_MARGIN_S before its first
+        maneuver segment (its end when it has none) and waits for the robot at most until
+        max_wait_s after the reference reaches lift_height."""
+        seg0 = min((a for a, _ in track.segments), default=track.duration)
+        self.reset(seg0 - END_MARGIN_S, track.liftoff_time(self.cfg.lift_height))
 
     def reset(self, end_before: float, ref_liftoff: float = math.inf) -> None:
         """Start a takeoff: the blend ends by trajectory time end_before (s) at the latest and

@@ -139,27 +139,32 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
     fb.unknown_keys(["rate_hz", "force_compensation", "compensation_max_tilt_deg"])
     al = root.sub("allocation")
     al.unknown_keys(["torque_priority"])
+    tube = TubeConfig.from_section(root.sub("tube"))
     return ControllerFileConfig(
         geometric=GeometricConfig.from_section(root.sub("geometric")),
         reference=ReferenceConfig.from_section(root.sub("reference")),
-        tube=TubeConfig.from_section(root.sub("tube")),
+        tube=tube,
         feedback_rate_hz=fb.int("rate_hz", lo=1, hi=1000),
         torque_priority=al.bool("torque_priority"),
         force_compensation=fb.bool("force_compensation", False),
         compensation_max_tilt_deg=fb.float("compensation_max_tilt_deg", 35.0, lo=1.0, hi=60.0),
-        anchor=_anchor(root),
+        anchor=_anchor(root, tube.min_height),
     )
 
 
-def _anchor(root: Section) -> AnchorConfig | None:
-    """[anchor] (optional): enabled, lift_height_m, blend_s, min_blend_s, max_wait_s."""
+def _anchor(root: Section, lift_height: float) -> AnchorConfig | None:
+    """[anchor] (optional): enabled, blend_s, min_blend_s, max_wait_s; the robot counts as
+    airborne from the tube's min_height_m, as for the tube's liftoff rule."""
     if not root.has("anchor"):
         return None
     sec = root.sub("anchor")
-    sec.unknown_keys(["enabled", "lift_height_m", "blend_s", "min_blend_s", "max_wait_s"])
+    sec.unknown_keys(["enabled", "blend_s", "min_blend_s", "max_wait_s"])
     if not sec.bool("enabled"):
         return None
-    return AnchorConfig(lift_height=sec.float("lift_height_m", lo=0.0, lo_open=True, hi=0.5),
+    if lift_height <= 0.0:
+        raise ConfigError(f"{sec.where}: the anchor needs [tube] min_height_m > 0 (the height "
+                          f"from which the robot counts as airborne)")
+    return AnchorConfig(lift_height=lift_height,
                         blend_s=sec.float("blend_s", lo=0.0, lo_open=True, hi=5.0),
                         min_blend_s=sec.float("min_blend_s", 0.2, lo=0.0, lo_open=True, hi=5.0),
                         max_wait_s=sec.float("max_wait_s", 0.3, lo=0.0, hi=5.0))

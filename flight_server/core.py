@@ -426,10 +426,8 @@ class FlightCore:
             if controller == "nn":
                 fl.policy, fl.tube = self._runtime(name)
                 fl.tube.reset()
-                if self.anchor is not None:   # the blend ends before the maneuver segment
-                    self.anchor.reset(min((a for a, _ in fl.track.segments),
-                                          default=fl.track.duration) - 0.2,
-                                      fl.track.liftoff_time(self.anchor.cfg.lift_height))
+                if self.anchor is not None:
+                    self.anchor.start(fl.track)
         elif mode is Mode.LANDING:
             fl.track = ReferenceTrack(landing_reference(p, 0.0, self.robot, rc), self.robot)
         elif mode is Mode.RECOVERY and tr.event is Event.TUBE_EXIT:

@@ -555,11 +555,8 @@ class SigmaPropagator:
         else:
             k_f = 0.5 * f * self.inv_mass * beta * dt
             bd = beta * dt
-            if acc is None:
-                gx = gy = 0.0
-                gz = -self.g * bd
-            else:
-                gx, gy, gz = bd * acc[0], bd * acc[1], bd * (acc[2] - self.g)
+            ax, ay, az = (0.0, 0.0, 0.0) if acc is None else acc
+            gx, gy, gz = bd * ax, bd * ay, bd * (az - self.g)
         hd = 0.5 * dt
         k = np.array((dt, dt * tx, dt * ty, dt2, dt2 * tx, dt2 * ty, hd * (1.0 + alpha), alpha,
                       k_f, hd * k_f, gx, gy, gz, hd * gx, hd * gy, hd * gz))
@@ -799,8 +796,7 @@ class Ukf:
         np.multiply(_cholesky(self.P), self._sqrt_scale, self._off_plus)
         np.negative(self._off_plus, self._off_minus)
         np.add(self._offsets, self.x[:, None], prop.ws[0:N_ERR])
-        q_new = prop.propagate(self.q, u, dt, self._supported(u),
-                               self.acc_ext if self._force_gain > 0.0 else None)
+        q_new = prop.propagate(self.q, u, dt, self._supported(u), self.acc_ext)
         out = prop.out
         mean = np.dot(out, self.wm)
         np.subtract(out.T, mean, self._dev_t_top)

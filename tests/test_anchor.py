@@ -153,3 +153,7 @@ def test_config_table(tmp_path: Path) -> None:
     with_anchor(body.replace("blend_s = 0.8", "blend_s = -1.0"))
     with pytest.raises(ConfigError, match="blend_s"):
         load_controller_config(bad)
+    # the airborne height is the tube's min_height_m: the anchor needs one
+    bad.write_text(text.replace("min_height_m = 0.01", "min_height_m = 0.0"))
+    with pytest.raises(ConfigError, match="min_height_m"):
+        load_controller_config(bad)
