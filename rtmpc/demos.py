@@ -30,6 +30,14 @@ if TYPE_CHECKING:
 
 CONTROL_DT = 0.005  # s, the paper's control / simulation step
 
+WRAP_DURATION = 0.5
+"""s, mean time a wrapped tether stays on the airframe (configs/scenarios/nominal.toml)."""
+WRAP_LIFT_LOSS = 0.15
+"""Lift fraction one module loses to wing-tether collisions while wrapped (nominal.toml)."""
+WRAP_TORQUE = 3.0e-6
+"""N m, the wrapped wire's pull at the airframe's edge: ~0.2 mN (the ~17 mg of wire the robot
+carries plus its drag) at the 1.5 cm wrap lever of nominal.toml."""
+
 
 class Plant(Protocol):
     """A simulated robot advanced in lockstep with the controller."""
@@ -45,14 +53,21 @@ class Plant(Protocol):
 
 @dataclass(frozen=True)
 class DisturbanceSet:
-    """W: bounded random walks of F_ext (world, N) and tau_ext (body, N m), per axis, and a
-    bound on the per-module lift calibration error.
+    """W: bounded random walks of F_ext (world, N) and tau_ext (body, N m), per axis, a bound
+    on the per-module lift calibration error, and tether wraps after body flips.
 
     Each wrench component walks with std sigma (per sqrt(s)) and is reflected at +-max, as the
     emulator's disturbances (plant_emulator.scenario.DisturbanceScenario). mapping_error
     (dimensionless, >= 0): each module's true lift may be (1 + e_i) x the calibrated one with
     |e_i| <= mapping_error, as the emulator's actuator mapping error; the tube's rollouts fly
     the corners of that box (`mapping_vertex`).
+
+    Tether wraps (the paper's power tether "wrapped around the airframe during the second and
+    sixth flips"; the emulator's [tether] wraps): each completed body flip (body z through
+    inverted and back upright) starts a wrap with probability wrap_probability; for an
+    exponential time of mean wrap_duration (s) a random module loses wrap_lift_loss of its
+    lift and the wire, pulling at the airframe's edge, adds a body torque of wrap_torque (N m)
+    about a random horizontal body axis.
     """
 
     force_max: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -60,10 +75,22 @@ class DisturbanceSet:
     torque_max: tuple[float, float, float] = (0.0, 0.0, 0.0)
     torque_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
     mapping_error: float = 0.0
+    wrap_probability: float = 0.0
+    wrap_duration: float = WRAP_DURATION
+    wrap_lift_loss: float = WRAP_LIFT_LOSS
+    wrap_torque: float = WRAP_TORQUE
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.mapping_error < 1.0:
             raise ValueError(f"mapping_error must be in [0, 1), got {self.mapping_error}")
+        if not 0.0 <= self.wrap_probability <= 1.0:
+            raise ValueError(f"wrap_probability must be in [0, 1], got {self.wrap_probability}")
+        if not self.wrap_duration > 0.0:
+            raise ValueError(f"wrap_duration must be > 0 s, got {self.wrap_duration}")
+        if not 0.0 <= self.wrap_lift_loss < 1.0:
+            raise ValueError(f"wrap_lift_loss must be in [0, 1), got {self.wrap_lift_loss}")
+        if not self.wrap_torque >= 0.0:
+            raise ValueError(f"wrap_torque must be >= 0 N m, got {self.wrap_torque}")
 
     def mapping_vertex(self, index: int) -> np.ndarray:
         """Per-module lift errors e (4,) of corner `index` mod 16 of the box |e_i| <=
@@ -98,7 +125,9 @@ class ModelPlant:
     attitude kept): a resting robot on its legs. `substeps` RK4 steps per control step.
     lift_error (4,) or None: per-module calibration errors e_i; the command u is split into
     unit forces as the flight server's allocator does (robot_model.allocation), each module
-    delivers (1 + e_i) x its force, and the plant feels the wrench of those.
+    delivers (1 + e_i) x its force, and the plant feels the wrench of those. W's tether wraps
+    (DisturbanceSet) act likewise on the wrapped module, and their edge pull as a body torque;
+    `wraps` lists them as (t, module, duration) (s, index, s).
     """
 
     def __init__(self, params: RobotParams, disturbance: DisturbanceSet | None = None,
@@ -117,32 +146,71 @@ class ModelPlant:
         self.x = np.zeros(NX)
         self.w = np.zeros(6)
         self._rng = np.random.default_rng(0)
+        self._reset_wraps()
+
+    def _reset_wraps(self) -> None:
+        self.t = 0.0
+        self._inverted = False
+        self._wrap_until = -np.inf
+        self._wrap_module = -1
+        self._wrap_tau = np.zeros(3)
+        self.wraps: list[tuple[float, int, float]] = []
 
     def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         self.x = np.asarray(x0, dtype=float).copy()
         self._rng = rng
         self.w = self.disturbance.sample_start(rng)
+        self._reset_wraps()
         return self.x.copy()
 
     @property
     def wrench(self) -> np.ndarray:
-        """Current [F_ext (world, N), tau_ext (body, N m)] (6,)."""
-        return self.w.copy()
+        """Current [F_ext (world, N), tau_ext (body, N m)] (6,), a wrap's edge pull included."""
+        w = self.w.copy()
+        if self.wrapped:
+            w[3:] += self._wrap_tau
+        return w
+
+    @property
+    def wrapped(self) -> bool:
+        """Whether a tether wrap acts now."""
+        return self.t < self._wrap_until
 
     def delivered(self, u: np.ndarray) -> np.ndarray:
         """The wrench [F, tau_x, tau_y] the modules deliver for the command u (3,)."""
-        if self.lift_gain is None:
+        gain = self.lift_gain
+        if self.wrapped:
+            gain = (np.ones(4) if gain is None else gain.copy())
+            gain[self._wrap_module] *= 1.0 - self.disturbance.wrap_lift_loss
+        if gain is None:
             return np.asarray(u, dtype=float)
         p = self.params
-        f = allocate_unit_forces(u, p.arm_x, p.arm_y) * self.lift_gain
+        f = allocate_unit_forces(u, p.arm_x, p.arm_y) * gain
         return forces_to_wrench(f, p.arm_x, p.arm_y)
+
+    def _flip_events(self) -> None:
+        """A completed flip (body z through inverted and back upright) may start a wrap."""
+        d = self.disturbance
+        bzz = 1.0 - 2.0 * (self.x[7] ** 2 + self.x[8] ** 2)  # world z of body z
+        if not self._inverted and bzz < -0.5:
+            self._inverted = True
+        elif self._inverted and bzz > 0.5:
+            self._inverted = False
+            if d.wrap_probability > 0.0 and self._rng.random() < d.wrap_probability:
+                dur = float(self._rng.exponential(d.wrap_duration))
+                ang = float(self._rng.uniform(0.0, 2.0 * np.pi))
+                self._wrap_module = int(self._rng.integers(0, 4))
+                self._wrap_tau = d.wrap_torque * np.array([np.cos(ang), np.sin(ang), 0.0])
+                self._wrap_until = self.t + dur
+                self.wraps.append((self.t, self._wrap_module, dur))
 
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:
         h = dt / self.substeps
         x = self.x
         u = self.delivered(u)
         for _ in range(self.substeps):
-            x = rk4_step(x, u, h, self.params, f_ext=self.w[:3], tau_ext=self.w[3:])
+            w = self.wrench
+            x = rk4_step(x, u, h, self.params, f_ext=w[:3], tau_ext=w[3:])
             if not self.disturbance.is_zero:
                 self.w = self.disturbance.walk(self.w, h, self._rng)
         if self.ground and x[2] < 0.0:
@@ -151,6 +219,8 @@ class ModelPlant:
             x[3:6] = 0.0
             x[10:13] = 0.0
         self.x = x
+        self.t += dt
+        self._flip_events()
         return x.copy()
 
 

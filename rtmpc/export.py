@@ -163,11 +163,14 @@ def export_policy(path: str | Path, art: PolicyArtifact) -> Path:
     return p
 
 
-def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None) -> np.ndarray:
+def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
+                    add: bool = False, measured: np.ndarray | None = None) -> np.ndarray:
     """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
     (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); with `expert_seeds`, the expert's
-    envelope on the emulator (expert_envelope) is measured anew, else the stored one is kept.
-    The file is rewritten. Returns the new dx' (12,)."""
+    envelope on the emulator (expert_envelope) is measured anew over those flights (or taken
+    from `measured` (12,), an envelope of exactly them measured before), else the stored one
+    is kept; with `add`, the new flights widen the stored envelope instead of replacing it
+    (the envelope of both sets of flights). The file is rewritten. Returns the new dx' (12,)."""
     from dataclasses import replace
 
     from protocol.artifacts import load_policy
@@ -181,8 +184,14 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None) -> 
     env = mm.get("expert_emulator")
     seeds = mm.get("expert_seeds")
     if expert_seeds:
-        env = expert_envelope(resolve_reference(art.name), art, expert_seeds).tolist()
-        seeds = list(expert_seeds)
+        new = (np.asarray(measured, dtype=float) if measured is not None else
+               expert_envelope(resolve_reference(art.name), art, expert_seeds))
+        if add and env is not None:
+            env = np.maximum(np.asarray(env, dtype=float), new).tolist()
+            seeds = [*(seeds or []), *expert_seeds]
+        else:
+            env = new.tolist()
+            seeds = list(expert_seeds)
     dxp = monitor_half_widths(mc, art.xp_mpc, art.dt,
                               None if env is None else np.asarray(env, dtype=float))
     prov = {**art.provenance, "monitor_margins": monitor_margins(
@@ -199,10 +208,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--refresh-monitor", nargs="+", type=Path, required=True, metavar="NPZ")
     ap.add_argument("--expert-seeds", type=int, default=0, metavar="N",
                     help="measure the expert's envelope on the emulator anew over N lockstep "
-                         "flights (seeds 0..N-1); 0 keeps the stored one")
+                         "flights (seeds S..S+N-1); 0 keeps the stored one")
+    ap.add_argument("--expert-first-seed", type=int, default=0, metavar="S",
+                    help="first seed of those flights (default 0; seeds apart from the "
+                         "evaluation's keep the monitor's calibration out of its test)")
+    ap.add_argument("--add", action="store_true",
+                    help="the new flights widen the stored envelope (both sets of flights) "
+                         "instead of replacing it")
     args = ap.parse_args(argv)
+    if args.expert_seeds < 0 or args.expert_first_seed < 0:
+        ap.error("--expert-seeds and --expert-first-seed must be >= 0")
+    seeds = list(range(args.expert_first_seed, args.expert_first_seed + args.expert_seeds))
     for p in args.refresh_monitor:
-        dxp = refresh_monitor(p, list(range(args.expert_seeds)) or None)
+        dxp = refresh_monitor(p, seeds or None, add=args.add)
         print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
     return 0
 

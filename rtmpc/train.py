@@ -53,6 +53,8 @@ class Budget:
     dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration;
     tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
     none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.commands.tube);
+    tube_wraps: probability per completed flip of a tether wrap in the tube's W (0: none;
+    rtmpc.demos.DisturbanceSet, at least 16 rollouts);
     dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
     scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger);
     canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
@@ -81,6 +83,7 @@ class Budget:
     envelope_seeds: int = 3
     dagger_rollouts: int = 1
     tube_mapping_error: float = 0.0
+    tube_wraps: float = 0.0
     dagger_gate: float = 0.0
     canonical_q: int = 0
     phase_time: int = 0
@@ -196,11 +199,12 @@ def _executor(executor: Executor | None) -> Iterator[Executor]:
 def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollouts: int,
              executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
              progress: bool = True, duration: float | None = None,
-             mapping_error: float = 0.0) -> dict[str, np.ndarray]:
+             mapping_error: float = 0.0, wraps: float = 0.0) -> dict[str, np.ndarray]:
     """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
     first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
     W also holds per-module calibration errors up to it and at least
-    rtmpc.commands.tube.MAPPING_ROLLOUTS rollouts fly the corners of that box."""
+    rtmpc.commands.tube.MAPPING_ROLLOUTS rollouts fly the corners of that box; with wraps
+    (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet)."""
     from tqdm import tqdm
 
     from rtmpc.commands.tube import tube_digest, tube_settings
@@ -208,16 +212,18 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     from rtmpc.sets import default_sets
     from rtmpc.tube import build_tube
 
-    _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error)
-    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error)
+    _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps)
+    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps)
     for n in dict.fromkeys((default.rollouts, tcfg.rollouts)):
-        digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error)
+        digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error,
+                             wraps=wraps)
         f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
         if f.exists():
             with np.load(f) as z:
                 log(f"tube: cached {f.parent} ({n} rollouts)")
                 return {k: z[k] for k in ("dx", "dxp", "du")}
-    digest = tube_digest(ref, tcfg.rollouts, seed, duration, mapping_error=mapping_error)
+    digest = tube_digest(ref, tcfg.rollouts, seed, duration, mapping_error=mapping_error,
+                         wraps=wraps)
     sets = default_sets(params)
 
     def bar(it: Any, total: int) -> Any:
@@ -235,6 +241,7 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     (d / "tube.json").write_text(json.dumps({"trajectory": ref.name, "seed": seed,
                                              "config_hash": digest,
                                              "mapping_error": mapping_error,
+                                             "wraps": wraps,
                                              **res.summary()}, indent=2))
     log(f"tube: {tcfg.rollouts} rollouts, {len(res.violations)} violations -> {d}")
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
@@ -347,7 +354,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration)
     t1 = lap("demonstration", t0)
     tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
-                    duration, b.tube_mapping_error)
+                    duration, b.tube_mapping_error, b.tube_wraps)
     t1 = lap("tube", t1)
     aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed,
                             wide_scale=b.wide_scale)
@@ -378,6 +385,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                "attitude_draws": ATTITUDE_DRAWS}
     if b.tube_mapping_error > 0:
         bc_opts["tube_mapping_error"] = b.tube_mapping_error
+    if b.tube_wraps > 0:
+        bc_opts["tube_wraps"] = b.tube_wraps
     if b.canonical_q:
         bc_opts["canonical_q"] = b.canonical_q
     if b.phase_time:

@@ -289,6 +289,12 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.body_inputs) == ("library+b1", 1)
     with pytest.raises(SystemExit, match="wide-scale"):
         budget_of(parser.parse_args(["train", "flip", "--wide-scale", "0.5"]))
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--tube-wraps", "0.4"]))
+    assert (b.name, b.tube_wraps) == ("library+o40", 0.4)
+    for bad in ("-0.1", "1.5"):
+        with pytest.raises(SystemExit, match="tube-wraps"):
+            budget_of(parser.parse_args(["train", "flips_10", "--tube-wraps", bad]))
 
 
 def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:
@@ -361,3 +367,27 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert todo[0][:2] == ("flip", 128) and todo[0][2] is BUDGETS["quick"]
     assert todo[0][3] == 3
     assert sum(1 for n, h, _, _ in todo if (n, h) == ("flip", 128)) == 1
+
+
+def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    import rtmpc.export as export
+
+    flown: list[list[int]] = []
+
+    def fake_envelope(ref: object, art: object, seeds: list[int],
+                      scenario: str = "nominal") -> np.ndarray:
+        flown.append(list(seeds))
+        return np.zeros(12)
+
+    monkeypatch.setattr(export, "expert_envelope", fake_envelope)
+    shutil.copy(REPO / "policies" / "saccade.npz", tmp_path / "p.npz")
+    assert export.main(["--refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "3",
+                        "--expert-first-seed", "100"]) == 0
+    assert flown == [[100, 101, 102]]
+    assert load_policy(tmp_path / "p.npz").provenance["monitor_margins"]["expert_seeds"] == [
+        100, 101, 102]
+    with pytest.raises(SystemExit):
+        export.main(["--refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "-1"])

@@ -97,6 +97,78 @@ def test_model_plant_delivers_the_mis_calibrated_modules_wrench() -> None:
         ModelPlant(PARAMS, lift_error=np.array([0.1, 0.1, 0.1]))
 
 
+def _flipping_plant(w: DisturbanceSet, seed: int) -> ModelPlant:
+    """A model plant hovering at 0.5 m, about to roll through a flip at 40 rad/s."""
+    plant = ModelPlant(PARAMS, w)
+    x0 = hover_reference(PARAMS, 0.1).x[0].copy()
+    x0[2] = 0.5
+    x0[10] = 40.0
+    plant.reset(x0, np.random.default_rng(seed))
+    return plant
+
+
+def test_a_completed_flip_wraps_the_tether_with_the_set_probability() -> None:
+    hover = np.array([PARAMS.weight, 0.0, 0.0])
+    always = DisturbanceSet(wrap_probability=1.0)
+    plant = _flipping_plant(always, 3)
+    assert not plant.wrapped and plant.wraps == []
+    flipped_at = None
+    while plant.t < 0.5 and not plant.wraps:
+        x = plant.step(hover, 0.005)
+        if flipped_at is None and 1.0 - 2.0 * (x[7] ** 2 + x[8] ** 2) < -0.5:
+            flipped_at = plant.t
+    assert flipped_at is not None and plant.wraps, "one roll at 40 rad/s completes a flip"
+    t, module, duration = plant.wraps[0]
+    assert t > flipped_at and plant.wrapped and 0 <= module < 4 and duration > 0.0
+    # while wrapped the module loses 15 % of its lift, the edge pull is a horizontal torque
+    from robot_model.allocation import allocate_unit_forces, forces_to_wrench
+
+    f = allocate_unit_forces(hover, PARAMS.arm_x, PARAMS.arm_y)
+    f[module] *= 1.0 - always.wrap_lift_loss
+    np.testing.assert_allclose(plant.delivered(hover),
+                               forces_to_wrench(f, PARAMS.arm_x, PARAMS.arm_y), rtol=1e-12)
+    tau = plant.wrench[3:]
+    assert np.linalg.norm(tau) == pytest.approx(always.wrap_torque) and tau[2] == 0.0
+    while plant.wrapped:
+        plant.step(hover, 0.005)
+    assert plant.t >= t + duration - 1e-9
+    np.testing.assert_array_equal(plant.delivered(hover), hover)
+    np.testing.assert_array_equal(plant.wrench, np.zeros(6))
+    # the same flip without wraps in W: no event, and the random stream is untouched
+    plain = _flipping_plant(DisturbanceSet(), 3)
+    for _ in range(100):
+        plain.step(hover, 0.005)
+    fresh = np.random.default_rng(3)
+    DisturbanceSet().sample_start(fresh)  # the draws reset() makes
+    assert plain.wraps == [] and plain._rng.random() == fresh.random()
+    # over many flips the share that wraps is the probability
+    hits = 0
+    for seed in range(200):
+        p = _flipping_plant(DisturbanceSet(wrap_probability=0.3), seed)
+        while p.t < 0.25:  # the flip completes at ~0.2 s
+            p.step(hover, 0.005)
+        hits += len(p.wraps)
+    assert 0.2 < hits / 200 < 0.4
+    for bad in ({"wrap_probability": 1.5}, {"wrap_probability": -0.1},
+                {"wrap_duration": 0.0}, {"wrap_lift_loss": 1.0}, {"wrap_torque": -1e-6}):
+        with pytest.raises(ValueError):
+            DisturbanceSet(**bad)  # type: ignore[arg-type]
+
+
+def test_wraps_in_w_name_their_own_tube_with_at_least_16_rollouts() -> None:
+    from rtmpc.commands.tube import WRAP_ROLLOUTS, tube_digest, tube_settings
+
+    ref, plain = tube_settings("flip", rollouts=3)
+    _, wrapped = tube_settings("flip", rollouts=3, wraps=0.4)
+    assert plain.rollouts == 3 and wrapped.rollouts == WRAP_ROLLOUTS == 16
+    assert plain.disturbance.wrap_probability == 0.0
+    assert wrapped.disturbance.wrap_probability == 0.4
+    assert (tube_digest(ref, 16, 0, None, wraps=0.4) != tube_digest(ref, 16, 0, None)
+            == tube_digest(ref, 16, 0, None, wraps=0.0))
+    with pytest.raises(SystemExit, match="wraps"):
+        tube_settings("flip", wraps=2.0)
+
+
 def test_a_calibration_error_in_w_widens_the_tube() -> None:
     ref = hover_reference(PARAMS, 0.3)
     still = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,

@@ -43,6 +43,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="per-module lift calibration error (fraction, < 1) the tube's W "
                         "covers; its rollouts fly the 16 corners of the box (default: the "
                         "budget's, none)")
+    p.add_argument("--tube-wraps", type=float, default=None, metavar="P",
+                   help="the tube's W also wraps the tether after a completed body flip with "
+                        "probability P (rtmpc.demos.DisturbanceSet; default: the budget's, "
+                        "none)")
     p.add_argument("--ft-epochs", type=int, default=None, metavar="N",
                    help="DAgger fine-tuning epochs per iteration (default: the budget's)")
     p.add_argument("--ft-lr", type=float, default=None, metavar="LR",
@@ -142,10 +146,12 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("canonical_q", "c", 0, 1), ("phase_time", "p", 0, 1),
              ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10),
              ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
-             ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1))
+             ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
+             ("tube_wraps", "o", 0.0, 100))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
-1e-5, `w20` a sampling box twice the tube, `z20` NMPC-labelled draws in one; `bc_minutes`
+1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of
+the flips, `z20` NMPC-labelled draws in one; `bc_minutes`
 sets the budget's bc_max_seconds)."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
@@ -237,6 +243,13 @@ def budget_of(args: argparse.Namespace) -> Any:
             DisturbanceSet(mapping_error=over["tube_mapping_error"])
         except ValueError as e:
             raise SystemExit(f"rtmpc train: --tube-mapping-error: {e}") from None
+    if "tube_wraps" in over:
+        from rtmpc.demos import DisturbanceSet
+
+        try:
+            DisturbanceSet(wrap_probability=over["tube_wraps"])
+        except ValueError as e:
+            raise SystemExit(f"rtmpc train: --tube-wraps: {e}") from None
     return overridden(BUDGETS[args.budget], over)
 
 

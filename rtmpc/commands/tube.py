@@ -38,6 +38,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="W also holds per-module lift calibration errors up to E (fraction, "
                         "< 1); rollout i flies corner i mod 16 of that box, at least 16 "
                         "rollouts (default: 0)")
+    p.add_argument("--wraps", type=float, default=0.0, metavar="P",
+                   help="W also holds tether wraps: each completed body flip wraps the tether "
+                        "with probability P (rtmpc.demos.DisturbanceSet), at least 16 rollouts "
+                        "(default: 0)")
     p.add_argument("--no-sensitivity", action="store_true",
                    help="skip K along the nominal closed loop")
     p.add_argument("--out", type=Path, default=REPO / "runs", help="parent of the run folder")
@@ -47,22 +51,27 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 MAPPING_ROLLOUTS = 16
 """Fewest tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
+WRAP_ROLLOUTS = 16
+"""Fewest tube rollouts when W holds tether wraps (random events: a few per rollout)."""
 
 
 def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
-                sensitivity: bool = True, mapping_error: float = 0.0) -> str:
+                sensitivity: bool = True, mapping_error: float = 0.0,
+                wraps: float = 0.0) -> str:
     """The config hash of a tube run folder (configs, reference, options; the mapping error
-    only when there is one, so tubes without it keep their hashes)."""
+    and the wraps only when there are any, so tubes without them keep their hashes)."""
     extra: dict[str, Any] = {"rollouts": rollouts, "duration": duration, "seed": seed}
     if not sensitivity:
         extra["sensitivity"] = False
     if mapping_error > 0:
         extra["mapping_error"] = mapping_error
+    if wraps > 0:
+        extra["wraps"] = wraps
     return config_hash(ref, extra)
 
 
 def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None = None,
-                  mapping_error: float = 0.0) -> tuple[Any, Any]:
+                  mapping_error: float = 0.0, wraps: float = 0.0) -> tuple[Any, Any]:
     """(reference, TubeConfig) for a tube of `traj` (a name, path or ReferenceArtifact) with
     [tube] overridden by the arguments."""
     from rtmpc.tube import load_tube_config
@@ -76,21 +85,31 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
         except ValueError as e:
             raise SystemExit(f"--mapping-error: {e}") from None
         tcfg = replace(tcfg, disturbance=w)
+    if wraps:
+        try:
+            w = replace(tcfg.disturbance, wrap_probability=wraps)
+        except ValueError as e:
+            raise SystemExit(f"--wraps: {e}") from None
+        tcfg = replace(tcfg, disturbance=w)
     if rollouts is not None:
         if rollouts < 1:
             raise SystemExit("--rollouts must be >= 1")
         tcfg = replace(tcfg, rollouts=rollouts)
     if mapping_error > 0:  # every corner of the calibration box flown at least once
         tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, MAPPING_ROLLOUTS))
+    if wraps > 0:
+        tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, WRAP_ROLLOUTS))
     return (traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)), tcfg
 
 
 def tube_folder(traj: str, *, rollouts: int | None = None, seed: int | None = None,
                 duration: float | None = None, sensitivity: bool = True,
-                out: Path = REPO / "runs", mapping_error: float = 0.0) -> Path:
+                out: Path = REPO / "runs", mapping_error: float = 0.0,
+                wraps: float = 0.0) -> Path:
     """Where the tube run of these settings lives (it may not exist yet)."""
-    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error)
-    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps)
+    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error,
+                         wraps)
     return out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
 
 
@@ -117,7 +136,8 @@ def nominal_job(traj: str, control_dt: float, duration: float | None,
 def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | None = None,
                 seed: int | None = None, duration: float | None = None,
                 sensitivity: bool = True, out: Path = REPO / "runs",
-                progress: bool = True, mapping_error: float = 0.0) -> tuple[Path, dict[str, Any]]:
+                progress: bool = True, mapping_error: float = 0.0,
+                wraps: float = 0.0) -> tuple[Path, dict[str, Any]]:
     """Rollouts around a computed nominal through `executor`; writes the run folder."""
     from tqdm import tqdm
 
@@ -126,8 +146,9 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
     from rtmpc.sets import default_sets
     from rtmpc.tube import build_tube, save_tube_run
 
-    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error)
-    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps)
+    digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error,
+                         wraps)
     params = load_robot_params()
     sets = default_sets(params)
 
@@ -140,14 +161,16 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
                      nominal=nominal, progress=bar)
     d = out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
     summary = save_tube_run(d, res, ref, seed=tcfg.seed, config_hash=digest,
-                            extra={"duration": duration, "mapping_error": mapping_error})
+                            extra={"duration": duration, "mapping_error": mapping_error,
+                                   "wraps": wraps})
     return d, summary
 
 
 def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
              duration: float | None = None, executor: str | None = None,
              sensitivity: bool = True, out: Path = REPO / "runs", force: bool = False,
-             progress: bool = True, mapping_error: float = 0.0) -> tuple[Path, dict[str, Any]]:
+             progress: bool = True, mapping_error: float = 0.0,
+             wraps: float = 0.0) -> tuple[Path, dict[str, Any]]:
     """Build (or reuse, unless `force`) runs/tube-NAME-<hash>-s<seed>/.
 
     Returns (folder, summary of tube.json).
@@ -156,21 +179,22 @@ def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
     from rtmpc.tube import TUBE_JSON, TUBE_NPZ, load_tube_config
 
     d = tube_folder(traj, rollouts=rollouts, seed=seed, duration=duration,
-                    sensitivity=sensitivity, out=out, mapping_error=mapping_error)
+                    sensitivity=sensitivity, out=out, mapping_error=mapping_error,
+                    wraps=wraps)
     if not force and (d / TUBE_JSON).exists() and (d / TUBE_NPZ).exists():
         return d, json.loads((d / TUBE_JSON).read_text())
     nominal = nominal_job(traj, load_tube_config().control_dt, duration, sensitivity)
     with get_executor(executor) as ex:
         return finish_tube(traj, nominal, ex, rollouts=rollouts, seed=seed, duration=duration,
                            sensitivity=sensitivity, out=out, progress=progress,
-                           mapping_error=mapping_error)
+                           mapping_error=mapping_error, wraps=wraps)
 
 
 def run(args: argparse.Namespace) -> int:
     d, summary = run_tube(args.traj, rollouts=args.rollouts, seed=args.seed,
                           duration=args.duration, executor=args.executor,
                           sensitivity=not args.no_sensitivity, out=args.out, force=True,
-                          mapping_error=args.mapping_error)
+                          mapping_error=args.mapping_error, wraps=args.wraps)
     disp = summary["dxp_display"]
     assert isinstance(disp, dict)
     print("tube half-widths dx' (cm, cm/s, deg, deg/s): "
