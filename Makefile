@@ -43,6 +43,10 @@ references: install
 # about 2 hours on 2 cores
 policies: install
 	$(VENV)/bin/rtmpc train --all --out policies
+	# the ten flips' monitor holds the expert's envelope over 16 more emulator flights
+	# (docs/results/findings.md, "Ten flips")
+	$(PY) -m rtmpc.export --refresh-monitor policies/flips_10.npz --expert-seeds 16 \
+		--expert-first-seed 100 --add
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

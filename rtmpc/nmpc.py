@@ -28,6 +28,7 @@ from robot_model.state import NU, NX
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 NE = 12  # error coordinates [p, v, mrp, omega]
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+INEQ_ROWS_PER_NODE = 8  # rows of U_mpc (G u <= h) per node: a lower and an upper bound per module
 
 
 DEFAULT_CONFIG = CONFIG_DIR / "rtmpc.toml"
@@ -229,8 +230,8 @@ class NlpProblem:
 
     def ineq_rows(self, node: int) -> np.ndarray:
         """Rows of g holding the input constraints of node `node`."""
-        base = self.n_eq + 8 * node
-        return np.arange(base, base + 8)
+        base = self.n_eq + INEQ_ROWS_PER_NODE * node
+        return np.arange(base, base + INEQ_ROWS_PER_NODE)
 
 
 def build_problem(params: RobotParams, cfg: NmpcConfig,
@@ -245,7 +246,8 @@ def build_problem(params: RobotParams, cfg: NmpcConfig,
     us = input_scale(params)
     G, h = u_set if u_set is not None else default_input_set(params)
     G, h = np.asarray(G, dtype=float), np.asarray(h, dtype=float)
-    if G.shape != (8, NU) or h.shape != (8,) or np.any(h[:4] <= 0):
+    rows = INEQ_ROWS_PER_NODE
+    if G.shape != (rows, NU) or h.shape != (rows,) or np.any(h[:4] <= 0):
         raise ValueError(f"U_mpc must be 8 module rows G (8, 3), h (8,) with f_max > 0, got "
                          f"{G.shape}, {h.shape}")
     # rows scaled to O(1): divide each module row by that module's f_max
@@ -274,7 +276,7 @@ def build_problem(params: RobotParams, cfg: NmpcConfig,
     f = f + ca.bilin(P, e_n, e_n)
     g = ca.vertcat(*geq, *gin)
     n_eq = NX * (n + 1)
-    lbg = np.concatenate((np.zeros(n_eq), np.full(8 * n, -np.inf)))
+    lbg = np.concatenate((np.zeros(n_eq), np.full(INEQ_ROWS_PER_NODE * n, -np.inf)))
     # tightened by 10 tol (1e-7 of f_max): ipopt meets g <= ubg only to its tolerance, and the
     # applied input must lie in U_mpc itself
     ubg = np.concatenate((np.zeros(n_eq), np.tile(hs - 10.0 * cfg.tol, n)))
@@ -396,7 +398,7 @@ class Nmpc:
             X = _interp_rows(prev.X, s)
             U = _interp_rows(prev.U, s)
             lam_eq = _interp_rows(prev.lam_g[: pb.n_eq].reshape(n + 1, NX), s)
-            lam_in = _interp_rows(prev.lam_g[pb.n_eq:].reshape(n, 8), s)
+            lam_in = _interp_rows(prev.lam_g[pb.n_eq:].reshape(n, INEQ_ROWS_PER_NODE), s)
             if float(np.dot(X[0, 6:10], x0[6:10])) < 0.0:  # same attitude, other sign
                 X[:, 6:10] *= -1.0
                 lam_eq[:, 6:10] *= -1.0

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from robot_model.state import NU, NX
-from rtmpc.nmpc import NlpProblem, NmpcSolution
+from rtmpc.nmpc import INEQ_ROWS_PER_NODE, NlpProblem, NmpcSolution
 
 
 class SensitivityError(ValueError):
@@ -83,6 +83,15 @@ class KktSensitivity:
         h, j, lwp, gp = self._fun(sol.w, sol.lam_g, x0, pref)
         h, j, lwp, gp = _to_scipy(h), _to_scipy(j), _to_scipy(lwp), _to_scipy(gp)
         active = self.active_set(sol)
+        # more active rows at a node than it has inputs cannot be linearly independent (LICQ
+        # fails, the KKT matrix is singular): refused here, before SuperLU, which may crash
+        # on such a matrix instead of reporting it
+        per_node = np.bincount((active - pb.n_eq) // INEQ_ROWS_PER_NODE,
+                               minlength=pb.horizon)
+        if per_node.size and per_node.max() > NU:
+            raise SensitivityError(f"KKT matrix singular at t={sol.t:.4f} s with "
+                                   f"{active.size} active input rows ({per_node.max()} at "
+                                   f"node {int(np.argmax(per_node))}, on {NU} inputs)")
         rows = np.concatenate((np.arange(pb.n_eq), active))
         ja = j[rows]
         kkt = sp.bmat([[h, ja.T], [ja, None]], format="csc")

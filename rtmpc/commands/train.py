@@ -190,7 +190,8 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # ("The ten flips: a network that sees the yaw"); the shipped artifact's monitor then
     # holds the expert's envelope over 16 more emulator flights (`python -m rtmpc.export
     # --refresh-monitor policies/flips_10.npz --expert-seeds 16 --expert-first-seed 100
-    # --add`): in tether wraps the expert itself left the three-flight bound
+    # --add`, which `make policies` runs after training): in tether wraps the expert itself
+    # left the three-flight bound
     # (docs/results/findings.md, "Ten flips")
     "flips_10": {"bc_epochs": 6000, "bc_minutes": 25, "canonical_q": 1, "phase_time": 1,
                  "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200,
