@@ -79,18 +79,15 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
     tcfg = load_tube_config()
     if seed is not None:
         tcfg = replace(tcfg, seed=seed)
-    if mapping_error:
-        try:
-            w = replace(tcfg.disturbance, mapping_error=mapping_error)
-        except ValueError as e:
-            raise SystemExit(f"--mapping-error: {e}") from None
-        tcfg = replace(tcfg, disturbance=w)
-    if wraps:
-        try:
-            w = replace(tcfg.disturbance, wrap_probability=wraps)
-        except ValueError as e:
-            raise SystemExit(f"--wraps: {e}") from None
-        tcfg = replace(tcfg, disturbance=w)
+    for option, field, value in (("--mapping-error", "mapping_error", mapping_error),
+                                 ("--wraps", "wrap_probability", wraps)):
+        if value:
+            change: dict[str, Any] = {field: value}
+            try:
+                w = replace(tcfg.disturbance, **change)
+            except ValueError as e:
+                raise SystemExit(f"{option}: {e}") from None
+            tcfg = replace(tcfg, disturbance=w)
     if rollouts is not None:
         if rollouts < 1:
             raise SystemExit("--rollouts must be >= 1")
