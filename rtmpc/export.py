@@ -164,13 +164,13 @@ def export_policy(path: str | Path, art: PolicyArtifact) -> Path:
 
 
 def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
-                    add: bool = False, measured: np.ndarray | None = None) -> np.ndarray:
+                    add: bool = False) -> np.ndarray:
     """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
     (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); with `expert_seeds`, the expert's
-    envelope on the emulator (expert_envelope) is measured anew over those flights (or taken
-    from `measured` (12,), an envelope of exactly them measured before), else the stored one
-    is kept; with `add`, the new flights widen the stored envelope instead of replacing it
-    (the envelope of both sets of flights). The file is rewritten. Returns the new dx' (12,)."""
+    envelope on the emulator (expert_envelope) is measured anew over those flights, else the
+    stored one is kept; with `add`, the new flights widen the stored envelope instead of
+    replacing it (the envelope of both sets of flights). The file is rewritten. Returns the new
+    dx' (12,)."""
     from dataclasses import replace
 
     from protocol.artifacts import load_policy
@@ -184,8 +184,7 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
     env = mm.get("expert_emulator")
     seeds = mm.get("expert_seeds")
     if expert_seeds:
-        new = (np.asarray(measured, dtype=float) if measured is not None else
-               expert_envelope(resolve_reference(art.name), art, expert_seeds))
+        new = expert_envelope(resolve_reference(art.name), art, expert_seeds)
         if add and env is not None:
             env = np.maximum(np.asarray(env, dtype=float), new).tolist()
             seeds = [*(seeds or []), *expert_seeds]

@@ -210,7 +210,7 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     from rtmpc.commands.tube import tube_digest, tube_settings
     from rtmpc.nmpc import load_nmpc_config
     from rtmpc.sets import default_sets
-    from rtmpc.tube import build_tube
+    from rtmpc.tube import build_tube, save_tube_run
 
     _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps)
     _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps)
@@ -234,15 +234,8 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
         res = build_tube(load_nmpc_config(), tcfg, params, ref, ex, sets=sets,
                          nominal=nominal, duration=duration, progress=bar)
     d = run_dir(runs, "tube", ref.name, digest, seed)
-    np.savez_compressed(d / "tube.npz", t=res.nominal.t, x_mpc=res.nominal.x_mpc,
-                        u_mpc=res.nominal.u_mpc, xp_mpc=res.xp_nominal, dx=res.dx,
-                        dxp=res.dxp, du=res.du, per_rollout_dx=res.per_rollout_dx,
-                        per_rollout_dxp=res.per_rollout_dxp, per_rollout_du=res.per_rollout_du)
-    (d / "tube.json").write_text(json.dumps({"trajectory": ref.name, "seed": seed,
-                                             "config_hash": digest,
-                                             "mapping_error": mapping_error,
-                                             "wraps": wraps,
-                                             **res.summary()}, indent=2))
+    save_tube_run(d, res, ref, seed=seed, config_hash=digest,
+                  extra={"duration": duration, "mapping_error": mapping_error, "wraps": wraps})
     log(f"tube: {tcfg.rollouts} rollouts, {len(res.violations)} violations -> {d}")
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
 
