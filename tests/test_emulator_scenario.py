@@ -10,7 +10,7 @@ from plant_emulator.scenario import DEFAULT_SCENARIOS_DIR, load_scenario
 from robot_model.configio import ConfigError
 
 SHIPPED = ["nominal", "mapping_error_33", "wind_160", "mapping_error_33_wind_160", "ideal",
-           "model_error"]
+           "model_error", "latency_plus_10ms"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -31,6 +31,13 @@ def test_nominal_carries_the_imperfections_of_the_issue() -> None:
     assert max(abs(e) for e in sc.actuator.mapping_error) <= 0.05
     assert len(set(sc.actuator.mapping_error)) == 4
     assert max(sc.disturbance.force_max) > 0.0 and max(sc.disturbance.torque_max) > 0.0
+
+
+def test_latency_scenario_is_nominal_with_10_ms_more_delay() -> None:
+    nom, slow = load_scenario("nominal"), load_scenario("latency_plus_10ms")
+    assert slow.actuator.delay == pytest.approx(nom.actuator.delay + 0.010)
+    assert slow.actuator.cutoff_hz == nom.actuator.cutoff_hz
+    assert slow.vicon == nom.vicon and slow.dac == nom.dac and slow.tether == nom.tether
 
 
 def test_paper_scenarios() -> None:

@@ -327,6 +327,30 @@ def test_rate_trend_success_drop_at_50_hz(tmp_path: Path, failed_at_50: int,
     assert f"{5 - failed_at_50}/5 succeeded" in trend
 
 
+def test_delay_rate_section_has_its_own_trend(tmp_path: Path) -> None:
+    """The rate sweep on the slower rig gets its own table and trend line, independent of
+    the nominal one's; without it the section is left out."""
+    root = tmp_path / "sweep"
+    for r in sweep_mod.RATES:
+        for prefix, e50 in (("rate", 1.1), ("delay_rate", 6.0)):
+            d = root / f"{prefix}_{r}_nn"
+            d.mkdir(parents=True)
+            m = _metrics("saccade", "nn", rms=e50 if r == 50 else 1.0, rate=float(r),
+                         scenario="nominal" if prefix == "rate" else
+                         sweep_mod.DELAY_SCENARIO)
+            (d / "metrics.json").write_text(json.dumps(m))
+    entries = load_sweep(root)
+    assert rate_trend(entries, "nn").startswith("The trend does not match")
+    slow = rate_trend(entries, "nn", "delay_rate")
+    assert slow.startswith("The trend matches") and "6.00x" in slow
+    text = render_results(entries)
+    head = f"### The same on a rig with 10 ms more loop delay (`{sweep_mod.DELAY_SCENARIO}`)"
+    assert head in text and slow in text
+    assert text.index("## Feedback rate") < text.index(head) < text.index("## Hidden")
+    nominal_only = {k: v for k, v in entries.items() if not k.startswith("delay_")}
+    assert head not in render_results(nominal_only)
+
+
 def test_render_results_writes_tables_and_plots(tmp_path: Path) -> None:
     _write_sweep(tmp_path / "sweep")
     entries = load_sweep(tmp_path / "sweep")
@@ -350,6 +374,11 @@ def test_sweep_items_select_and_resume(tmp_path: Path, monkeypatch: pytest.Monke
     ids = [it.id for it in items]
     assert len(ids) == len(set(ids))
     assert {f"rate_{r}_nn" for r in (1000, 500, 330, 200, 100, 50)} <= set(ids)
+    slow = [it for it in items if it.group == "delay_rate"]
+    assert {it.id for it in slow} == {f"delay_rate_{r}_{c}" for r in sweep_mod.RATES
+                                      for c in ("nn", "baseline")}
+    assert {it.exp.scenario for it in slow} == {"latency_plus_10ms"}
+    assert not any(it.group == "delay_rate" for it in select(items, ["rate"]))
     assert {f"hidden_{n}" for n in (8, 16, 32, 64, 128)} <= set(ids)
     assert {"robust_mapping_error_33_nn", "robust_wind_160_baseline"} <= set(ids)
     assert all(it.exp.repeats == 5 for it in items)

@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sweep", help="the paper's experiments, then docs/RESULTS.md")
     s.add_argument("--repeats", type=int, default=5)
     s.add_argument("--only", nargs="+", metavar="ID", help="experiment ids, groups (rate, "
-                   "hidden, robust, library) or fnmatch patterns, e.g. lib_*_baseline")
+                   "delay_rate, hidden, robust, library) or fnmatch patterns, e.g. "
+                   "lib_*_baseline")
     s.add_argument("--force", action="store_true", help="fly experiments already done")
     s.add_argument("--controllers", default="nn",
                    help="who flies the rate and robustness experiments: nn, baseline or "

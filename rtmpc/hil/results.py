@@ -17,7 +17,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from rtmpc.hil.sweep import HIDDEN, LIBRARY, RATES, ROBUST_SCENARIOS
+from rtmpc.hil.sweep import DELAY_SCENARIO, HIDDEN, LIBRARY, RATES, ROBUST_SCENARIOS
 
 REGENERATE = "hil sweep --repeats 5 --controllers nn,baseline"
 
@@ -206,22 +206,25 @@ def _success_rate(entries: dict[str, dict[str, Any]], eid: str) -> float:
     return ok / n if n else 0.0
 
 
-def rate_trend(entries: dict[str, dict[str, Any]], controller: str) -> str:
-    """The paper's rate trend checked on our rate sweep for one controller."""
-    errs = {r: _metric(entries, f"rate_{r}_{controller}", "rms_position_cm") for r in RATES}
+def rate_trend(entries: dict[str, dict[str, Any]], controller: str,
+               prefix: str = "rate") -> str:
+    """The paper's rate trend checked on our rate sweep (ids PREFIX_<Hz>_<controller>) for one
+    controller."""
+    errs = {r: _metric(entries, f"{prefix}_{r}_{controller}", "rms_position_cm")
+            for r in RATES}
     base = errs[1000]
     if base is None or base <= 0:
         return "not evaluated: the 1000 Hz run is missing"
     high = [errs[r] for r in RATES if r >= 200 and errs[r] is not None]
     flat = all(e <= RATE_FLAT_FACTOR * base for e in high)
-    all_ok = all(_succ(entries, f"rate_{r}_{controller}").split("/")[0]
-                 == _succ(entries, f"rate_{r}_{controller}").split("/")[-1]
+    all_ok = all(_succ(entries, f"{prefix}_{r}_{controller}").split("/")[0]
+                 == _succ(entries, f"{prefix}_{r}_{controller}").split("/")[-1]
                  for r in RATES if r >= 200)
     e50 = errs[50]
-    s50 = _succ(entries, f"rate_50_{controller}")
+    s50 = _succ(entries, f"{prefix}_50_{controller}")
     lost = (e50 is not None and e50 >= RATE_LOSS_FACTOR * base) or \
-        _success_rate(entries, f"rate_1000_{controller}") - \
-        _success_rate(entries, f"rate_50_{controller}") >= RATE_LOSS_SUCCESS_DROP - 1e-9
+        _success_rate(entries, f"{prefix}_1000_{controller}") - \
+        _success_rate(entries, f"{prefix}_50_{controller}") >= RATE_LOSS_SUCCESS_DROP - 1e-9
     worst = max(high) / base if high else float("nan")
     parts = [f"200-1000 Hz: worst error {worst:.2f}x the 1000 Hz one "
              f"({'within' if flat else 'beyond'} the paper's 2.19x), "
@@ -250,6 +253,30 @@ def _copy_plots(entry: dict[str, Any], exp_id: str, out_dir: Path) -> list[str]:
             shutil.copyfile(src, dst)
             names.append(dst.name)
     return names
+
+
+def _delay_rate_section(entries: dict[str, dict[str, Any]]) -> list[str]:
+    """The rate sweep on DELAY_SCENARIO (ids delay_rate_<Hz>_<ctrl>), when it was flown."""
+    ctrls = sorted({k.rsplit("_", 1)[1] for k in entries if k.startswith("delay_rate_")},
+                   key=lambda c: c != "nn")
+    if not ctrls:
+        return []
+    L = [f"### The same on a rig with 10 ms more loop delay (`{DELAY_SCENARIO}`)", "",
+         "Where the cliff lies depends on the loop's delay, which the paper does not give "
+         "(its simulation's t_d). The nominal rig's adds up to ~11 ms (Vicon 3 ms + frame "
+         "age 1.25 ms + tick 0.5 ms + DAC cycle 1.8 ms + actuator 2.5 ms + filter 2.25 ms); in "
+         "lockstep the loss at 50 Hz appears with 7.5-10 ms more "
+         "([results/rate_delay.md](results/rate_delay.md)). This rig has 10 ms more, "
+         "everything else nominal.", ""]
+    for c in ctrls:
+        rows = [[f"{r}", _f(_metric(entries, f"delay_rate_{r}_{c}", "rms_position_cm")),
+                 _f(_metric(entries, f"delay_rate_{r}_{c}", "rms_lateral_cm")),
+                 _f(_metric(entries, f"delay_rate_{r}_{c}", "rms_altitude_cm")),
+                 _succ(entries, f"delay_rate_{r}_{c}")] for r in RATES]
+        L += [f"Controller: {c}", ""]
+        L += _table(["rate (Hz)", "RMS position (cm)", "lateral", "altitude", "success"], rows)
+        L += ["", rate_trend(entries, c, "delay_rate"), ""]
+    return L
 
 
 def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = None,
@@ -301,6 +328,7 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
         L += [f"Controller: {c}", ""]
         L += _table(["rate (Hz)", "RMS position (cm)", "lateral", "altitude", "success"], rows)
         L += ["", rate_trend(entries, c), ""]
+    L += _delay_rate_section(entries)
     # ---- hidden
     L += ["## Hidden layer size (saccade)", "",
           "Paper: flies stably with as few as 8 neurons (+126% RMS position error).", ""]

@@ -2,6 +2,8 @@
 
 Experiments (ids are the folder names under the sweep directory):
 - rate_<Hz>_<ctrl>: the saccade at feedback rates 1000/500/330/200/100/50 Hz;
+- delay_rate_<Hz>_<ctrl>: the same on DELAY_SCENARIO, the rig with 10 ms more loop delay
+  (where the cliff of our loop lies at 50 Hz, as the paper's robot's did);
 - hidden_<n>: the saccade with 8/16/32/64/128 hidden neurons (nn only);
 - robust_<scenario>_<ctrl>: the repeated saccade under mapping_error_33 and wind_160;
 - lib_<trajectory>_<ctrl>: every trajectory of the paper under nominal, nn and baseline.
@@ -23,6 +25,7 @@ from rtmpc.hil.run import Experiment, run_experiment
 Progress = Callable[[str], None]
 RATES = (1000, 500, 330, 200, 100, 50)
 HIDDEN = (8, 16, 32, 64, 128)
+DELAY_SCENARIO = "latency_plus_10ms"
 ROBUST_SCENARIOS = ("mapping_error_33", "wind_160")
 LIBRARY = ("saccade", "repeated_saccade", "x_shape", "plus_shape", "figure8", "circle",
            "flip", "flips_10")
@@ -31,7 +34,8 @@ LIBRARY = ("saccade", "repeated_saccade", "x_shape", "plus_shape", "figure8", "c
 
 @dataclass(frozen=True)
 class SweepItem:
-    """id: folder name; group: rate | hidden | robust | library; exp: what to fly."""
+    """id: folder name; group: rate | delay_rate | hidden | robust | library; exp: what to
+    fly."""
 
     id: str
     group: str
@@ -47,6 +51,10 @@ def sweep_items(repeats: int = 5, controllers: Sequence[str] = ("nn",),
         for r in RATES:
             items.append(SweepItem(f"rate_{r}_{c}", "rate",
                                    Experiment("saccade", "nominal", c, r)))
+    for c in controllers:
+        for r in RATES:
+            items.append(SweepItem(f"delay_rate_{r}_{c}", "delay_rate",
+                                   Experiment("saccade", DELAY_SCENARIO, c, r)))
     for n in HIDDEN:
         items.append(SweepItem(f"hidden_{n}", "hidden",
                                Experiment("saccade", "nominal", "nn", hidden=n)))
