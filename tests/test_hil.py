@@ -349,6 +349,11 @@ def test_delay_rate_section_has_its_own_trend(tmp_path: Path) -> None:
     assert text.index("## Feedback rate") < text.index(head) < text.index("## Hidden")
     nominal_only = {k: v for k, v in entries.items() if not k.startswith("delay_")}
     assert head not in render_results(nominal_only)
+    (root / "delay_rate_500_nn" / "metrics.json").write_text(json.dumps(
+        _metrics("saccade", "nn", rms=1.0, rate=500.0, ok=False)))
+    slow = rate_trend(load_sweep(root), "nn", "delay_rate")
+    assert slow.startswith("The trend does not match")
+    assert "some flights failed (500 Hz 1/2)" in slow
 
 
 def test_render_results_writes_tables_and_plots(tmp_path: Path) -> None:

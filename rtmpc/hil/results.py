@@ -217,18 +217,20 @@ def rate_trend(entries: dict[str, dict[str, Any]], controller: str,
         return "not evaluated: the 1000 Hz run is missing"
     high = [errs[r] for r in RATES if r >= 200 and errs[r] is not None]
     flat = all(e <= RATE_FLAT_FACTOR * base for e in high)
-    all_ok = all(_succ(entries, f"{prefix}_{r}_{controller}").split("/")[0]
-                 == _succ(entries, f"{prefix}_{r}_{controller}").split("/")[-1]
-                 for r in RATES if r >= 200)
+    succ = {r: _succ(entries, f"{prefix}_{r}_{controller}") for r in RATES}
+    failed = [f"{r} Hz {succ[r]}" for r in RATES
+              if r >= 200 and succ[r].split("/")[0] != succ[r].split("/")[-1]]
+    all_ok = not failed
     e50 = errs[50]
-    s50 = _succ(entries, f"{prefix}_50_{controller}")
+    s50 = succ[50]
     lost = (e50 is not None and e50 >= RATE_LOSS_FACTOR * base) or \
         _success_rate(entries, f"{prefix}_1000_{controller}") - \
         _success_rate(entries, f"{prefix}_50_{controller}") >= RATE_LOSS_SUCCESS_DROP - 1e-9
     worst = max(high) / base if high else float("nan")
     parts = [f"200-1000 Hz: worst error {worst:.2f}x the 1000 Hz one "
              f"({'within' if flat else 'beyond'} the paper's 2.19x), "
-             f"{'all flights succeeded' if all_ok else 'some flights failed'}"]
+             + ("all flights succeeded" if all_ok else
+                "some flights failed (" + ", ".join(failed) + ")")]
     if e50 is None:
         parts.append(f"50 Hz: {s50}")
     else:
@@ -262,7 +264,9 @@ def _delay_rate_section(entries: dict[str, dict[str, Any]]) -> list[str]:
     if not ctrls:
         return []
     L = [f"### The same on a rig with 10 ms more loop delay (`{DELAY_SCENARIO}`)", "",
-         "Where the cliff lies depends on the loop's delay, which the paper does not give "
+         "On the nominal rig the saccade keeps flying at 50 Hz: its loop still has delay "
+         "margin at a 20 ms hold. Where the cliff lies depends on the loop's delay, which the "
+         "paper does not give "
          "(its simulation's t_d). The nominal rig's adds up to ~11 ms (Vicon 3 ms + frame "
          "age 1.25 ms + tick 0.5 ms + DAC cycle 1.8 ms + actuator 2.5 ms + filter 2.25 ms); in "
          "lockstep the loss at 50 Hz appears with 7.5-10 ms more "
