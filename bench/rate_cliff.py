@@ -8,8 +8,8 @@ actuator delay (the paper's simulation t_d on the filtered forces) lengthened by
 
     .venv/bin/python bench/rate_cliff.py [--rates 1000 50 40 33 25 20] [--seeds 5]
         [--scenario nominal] [--extra-delay-ms 0] [--out docs/results/rate_cliff.md]
-    .venv/bin/python bench/rate_cliff.py --rates 1000 200 100 50 \
-        --extra-delay-ms 0 2.5 5 7.5 10 --out docs/results/rate_delay.md
+    .venv/bin/python bench/rate_cliff.py --rates 1000 500 200 100 50 \
+        --extra-delay-ms 0 2.5 5 7.5 10 12.5 15 --out docs/results/rate_delay.md
 
 Prints one row per (extra delay, rate): flights that met the issue's success test, RMS
 position over the maneuver segment (mean over the successful flights, per flight), tube

@@ -273,14 +273,18 @@ def _delay_rate_section(entries: dict[str, dict[str, Any]]) -> list[str]:
          "([results/rate_delay.md](results/rate_delay.md)). This rig has 10 ms more, "
          "everything else nominal.", ""]
     for c in ctrls:
-        rows = [[f"{r}", _f(_metric(entries, f"delay_rate_{r}_{c}", "rms_position_cm")),
-                 _f(_metric(entries, f"delay_rate_{r}_{c}", "rms_lateral_cm")),
-                 _f(_metric(entries, f"delay_rate_{r}_{c}", "rms_altitude_cm")),
-                 _succ(entries, f"delay_rate_{r}_{c}")] for r in RATES]
-        L += [f"Controller: {c}", ""]
-        L += _table(["rate (Hz)", "RMS position (cm)", "lateral", "altitude", "success"], rows)
-        L += ["", rate_trend(entries, c, "delay_rate"), ""]
+        L += _rate_table(entries, c, "delay_rate")
     return L
+
+
+def _rate_table(entries: dict[str, dict[str, Any]], controller: str, prefix: str) -> list[str]:
+    """One controller's rate sweep (ids PREFIX_<Hz>_<controller>): table and trend line."""
+    rows = [[f"{r}", *(_f(_metric(entries, f"{prefix}_{r}_{controller}", k)) for k in
+                       ("rms_position_cm", "rms_lateral_cm", "rms_altitude_cm")),
+             _succ(entries, f"{prefix}_{r}_{controller}")] for r in RATES]
+    table = _table(["rate (Hz)", "RMS position (cm)", "lateral", "altitude", "success"], rows)
+    return [f"Controller: {controller}", "", *table, "", rate_trend(entries, controller, prefix),
+            ""]
 
 
 def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = None,
@@ -325,13 +329,7 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
     ctrls = sorted({k.rsplit("_", 1)[1] for k in entries if k.startswith("rate_")},
                    key=lambda c: c != "nn")
     for c in ctrls or ["nn"]:
-        rows = [[f"{r}", _f(_metric(entries, f"rate_{r}_{c}", "rms_position_cm")),
-                 _f(_metric(entries, f"rate_{r}_{c}", "rms_lateral_cm")),
-                 _f(_metric(entries, f"rate_{r}_{c}", "rms_altitude_cm")),
-                 _succ(entries, f"rate_{r}_{c}")] for r in RATES]
-        L += [f"Controller: {c}", ""]
-        L += _table(["rate (Hz)", "RMS position (cm)", "lateral", "altitude", "success"], rows)
-        L += ["", rate_trend(entries, c), ""]
+        L += _rate_table(entries, c, "rate")
     L += _delay_rate_section(entries)
     # ---- hidden
     L += ["## Hidden layer size (saccade)", "",
