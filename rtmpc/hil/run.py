@@ -216,7 +216,8 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json) + "\n")
     title = (f"{exp.trajectory}, {exp.scenario}, {exp.controller} @ {rate} Hz"
              + (f", {exp.hidden} neurons" if exp.hidden else "")
-             + f" ({len(flown)} of {exp.repeats} flights)")
+             + f" ({len(flown)} of {exp.repeats} flights plotted, "
+               f"{sum(bool(r['success']) for r in runs)} succeeded)")
     if flown:
         plot_flight(ref, flown, out_dir / "flight.png", title)
         plot_path(ref, flown, out_dir / "path.png", title)
