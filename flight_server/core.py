@@ -749,6 +749,7 @@ class FlightCore:
             "mocap": {"received": c.get("datagrams", 0), "accepted": c.get("accepted", 0),
                       "rejected": rejected, "duplicates": c.get("duplicate", 0),
                       "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
+                      "resyncs": c.get("resync", 0),
                       "rate_hz": round(self.mocap.rate_hz(now), 1),
                       "age_ms": _ms(self.mocap.age_s(now)),
                       "frame_clock": self.mocap.clock.status()},

@@ -9,11 +9,16 @@ frames that follow missing ones), "frames_missed", "resync" (the frame counter r
 
 Frame numbers are uint32 and wrap: the difference to the newest frame seen is taken modulo
 2^32 as a signed number. A frame more than `resync_frames` behind is a Tracker restart, not a
-reordering: the stream is re-synchronised on it. Vicon sends an all-zero pose for an occluded
-object; an object absent from the packet is "body_missing". A pose farther from the last
-accepted one than `max_jump_m + max_speed_ms * dt` (or rotated more than `max_jump_rad +
-max_rate_rads * dt`) is a "jump"; after `relock_after` jumps in a row the new place is
-believed (the body really moved, or the old reference was the wrong one).
+reordering: the stream is re-synchronised on it. So is the `resync_after`-th frame in a row
+that is behind the newest and counts up from the one before it: a counter that restarted a
+short while after the stream began (fewer than `resync_frames` back), not packets overtaken
+on the way (a reordered frame is one late frame among newer ones).
+
+Vicon sends an all-zero pose for an occluded object; an object absent from the packet is
+"body_missing". A pose farther from the last accepted one than `max_jump_m + max_speed_ms *
+dt` (or rotated more than `max_jump_rad + max_rate_rads * dt`) is a "jump"; after
+`relock_after` jumps in a row the new place is believed (the body really moved, or the old
+reference was the wrong one).
 
 Every new frame (not a duplicate or reordered one) goes through the stream's frame clock
 (`flight_server.frameclock`): a frame that arrives late of the line its number predicts is
@@ -78,14 +83,17 @@ class MocapIngest:
     rotation plausibility (all assumed: the paper's robot peaks at ~2 m/s and 2030 deg/s =
     35 rad/s, so 5 m/s and 60 rad/s plus a floor for noise and one lost frame are generous).
     relock_after: consecutive jumps after which the new pose is believed. resync_frames: a
-    frame this far behind the newest is a counter restart. rate_window_s: window of `rate_hz`.
+    frame this far behind the newest is a counter restart; resync_after: so is this many
+    frames in a row behind the newest, each one after the last (8 at 400 Hz: 20 ms of a new
+    stream). rate_window_s: window of `rate_hz`.
     frame_clock: the stream's frame clock settings (None: the defaults).
     """
 
     def __init__(self, body: str = "robot", *, max_speed_ms: float = 5.0,
                  max_jump_m: float = 0.02, max_rate_rads: float = 60.0,
                  max_jump_rad: float = 0.5, relock_after: int = 10,
-                 resync_frames: int = 1000, rate_window_s: float = 1.0,
+                 resync_frames: int = 1000, resync_after: int = 8,
+                 rate_window_s: float = 1.0,
                  frame_clock: FrameClockConfig | None = None) -> None:
         self.body = body
         self.clock = FrameClock(frame_clock)
@@ -95,6 +103,9 @@ class MocapIngest:
         self.max_jump_rad = max_jump_rad
         self.relock_after = relock_after
         self.resync_frames = resync_frames
+        if resync_after < 2:
+            raise ValueError("mocap: resync_after must be >= 2 (one behind frame is a reorder)")
+        self.resync_after = resync_after
         self.rate_window_s = rate_window_s
         self.counters: dict[str, int] = dict.fromkeys(OUTCOMES + INFO, 0)
         self.last_outcome: str | None = None
@@ -108,6 +119,8 @@ class MocapIngest:
         self.clock.reset()
         self._last: MocapSample | None = None
         self._jumps_in_row = 0
+        self._behind_last: int | None = None  # the last frame behind the newest, in a row
+        self._behind_run = 0
         self._accepted_times: deque[float] = deque()
         self._last_time = -math.inf
 
@@ -145,7 +158,13 @@ class MocapIngest:
             if d == 0:
                 return self._out("duplicate", f"frame {frame}")
             if d < 0:
-                if -d <= self.resync_frames:
+                step = None if self._behind_last is None else \
+                    frame_delta(frame, self._behind_last)
+                if step == 0:
+                    return self._out("duplicate", f"frame {frame}")
+                self._behind_run = self._behind_run + 1 if step is not None and step > 0 else 1
+                self._behind_last = frame
+                if -d <= self.resync_frames and self._behind_run < self.resync_after:
                     return self._out("out_of_order", f"frame {frame} after {self._newest_frame}")
                 self.counters["resync"] += 1
                 self._last = None
@@ -154,6 +173,7 @@ class MocapIngest:
                 self.clock.reset()
             else:
                 gap = d - 1
+            self._behind_last, self._behind_run = None, 0
         self._newest_frame = frame
         t_arrival = float(t_arrival)
         if self._clock_ref is None:

@@ -247,6 +247,17 @@ def test_emulator_restart_in_place_mid_flight_relocks_and_lands() -> None:
     f.landed_upright()
 
 
+def test_emulator_restart_soon_after_start_keeps_mocap() -> None:
+    """A restart 1 s into the flight, 2 s into the emulator's stream: the new Vicon frame
+    numbers are only ~800 behind the newest, within the reordering window, yet the stream is
+    re-synchronised on them and the fallback lands on mocap (no mocap loss)."""
+    f = Flown([Fault("emulator_restart", at=1.0, name="sighup")])
+    assert f.modes == ["TRACKING", "RECOVERY", "LANDING", "LANDED"], f.modes
+    assert f.after["mocap"]["resyncs"] == f.before["mocap"]["resyncs"] + 1
+    assert f.after["mocap"]["age_ms"] < 10.0
+    f.landed_upright()
+
+
 # --------------------------------------------------------------------------- flip
 
 

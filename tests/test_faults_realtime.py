@@ -395,7 +395,9 @@ def test_emulator_restart_in_place_mid_flight_lands(rig: Session) -> None:
     fl = r["flight"]
     c1 = dac_counters(rig)
     assert c1["relocks"] >= c0["relocks"] + 1 or r["attempts"] > 1
-    assert r["modes"] == ["TRACKING", "RECOVERY", "LANDING", "LANDED"], r["modes"]
+    assert r["modes"] == ["TRACKING", "RECOVERY", "LANDING", "LANDED"], \
+        "; ".join(f"{e['t'] - fl.t_fly:.3f} s {e['detail']}" for e in r["log"].events
+                  if e["kind"] == "mode" and e["t"] > fl.t_fly)
     why = [e["detail"].get("why") for e in r["log"].events if e["kind"] == "mode"
            and e["t"] > fl.t_fly and base_mode(e["detail"]["mode"]) == "RECOVERY"]
     assert why and "DAC restarted" in str(why[0])
@@ -496,17 +498,25 @@ def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
     check_log_complete(r["log"])
 
 
+NN_IMPULSE_GAIN = 1.5
+"""The nn flip's jerk is IMPULSE times this. With IMPULSE itself the policy rode the jerk
+out in 2 of ~35 real-time flights: back inside its tube before exit_after_s (50 ms), so no
+hand-over to test; at 1.5x all of 12 measured flights left the tube for good (deepest margin
+-1.6 to -3.3, against -0.6 to -1.7) and landed on the fallback."""
+
+
 @pytest.mark.realtime
 @pytest.mark.skipif(not (ROOT / "policies" / "flip.npz").exists(),
                     reason="policies/flip.npz not trained yet (rtmpc train flip): the nn "
                            "flip with the tube monitor needs it")
-@pytest.mark.realtime
 def test_flip_impulse_nn_tube_exit_falls_back_and_lands(rig: Session) -> None:
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     t_inv = inverted_time(FLIP)
     c0 = rig.status()["counters"]
-    fl = rig.fly("flip", controller="nn", duration=FLIP.duration, at_start=inject(
-        rig, {**IMPULSE, "at": t_inv - 0.02}))
+    jerk = {**IMPULSE, "at": t_inv - 0.02,
+            "force": [NN_IMPULSE_GAIN * f for f in IMPULSE["force"]],
+            "torque": [NN_IMPULSE_GAIN * m for m in IMPULSE["torque"]]}
+    fl = rig.fly("flip", controller="nn", duration=FLIP.duration, at_start=inject(rig, jerk))
     c1 = rig.status()["counters"]
     r = evaluate(rig, fl, FLIP)
     assert c1["fallback_engaged"] > c0["fallback_engaged"]

@@ -94,6 +94,48 @@ def test_counter_restart_resynchronises() -> None:
     assert m.ingest(robot(4), 0.0075) is not None
 
 
+def test_counter_restart_soon_after_start_resynchronises_on_a_run() -> None:
+    """A Tracker that restarts 500 frames (1.25 s) into its stream sends frames fewer than
+    resync_frames behind: the resync_after-th of them in a row, counting up, is the new
+    stream; the ones before it are rejected as reordered (and a repeat of one is a
+    duplicate, not a break of the run)."""
+    m = MocapIngest(resync_frames=1000, resync_after=4)
+    t = 0.0
+    for f in range(1, 501):
+        t += 0.0025
+        assert m.ingest(robot(f), t) is not None
+    outcomes = []
+    for f in (1, 2, 2, 3, 4, 5):
+        t += 0.0025
+        s = m.ingest(robot(f), t)
+        outcomes.append(m.last_outcome)
+    assert outcomes == ["out_of_order", "out_of_order", "duplicate", "out_of_order",
+                        "accepted", "accepted"]
+    assert s is not None and s.frame == 5 and s.gap == 0 and m.counters["resync"] == 1
+
+
+def test_reordered_frames_do_not_resynchronise() -> None:
+    """Late frames among newer ones (each followed by a frame ahead of them, or not counting
+    up) never make a run, however many there are."""
+    m = MocapIngest(resync_frames=1000, resync_after=3)
+    t = 0.0
+    for f in range(1, 101):
+        t += 0.0025
+        m.ingest(robot(f), t)
+    newest = 100
+    for _ in range(20):          # one late frame, then the stream goes on
+        t += 0.0025
+        assert m.ingest(robot(newest - 3), t) is None and m.last_outcome == "out_of_order"
+        newest += 1
+        assert m.ingest(robot(newest), t + 0.0001) is not None
+    for f in (newest - 2, newest - 4, newest - 6, newest - 8):   # a burst, counting down
+        t += 0.0001
+        assert m.ingest(robot(f), t) is None and m.last_outcome == "out_of_order"
+    assert m.counters["resync"] == 0
+    with pytest.raises(ValueError):
+        MocapIngest(resync_after=1)
+
+
 def test_body_missing_and_occluded() -> None:
     m = MocapIngest()
     assert m.ingest(pkt(1, ("other", (1.0, 2.0, 3.0), (0, 0, 0))), 0.0) is None

@@ -71,7 +71,7 @@ STATUS_FIELDS: dict[str, tuple[str, ...]] = {
     "tick": ("count", "late_p50_us", "late_p99_us", "late_p999_us", "late_max_us", "overruns"),
     "compute_us": ("p50", "p99", "max"),
     "mocap": ("received", "accepted", "rejected", "duplicates", "out_of_order", "gaps",
-              "rate_hz"),
+              "resyncs", "rate_hz"),
     "dac": ("sent", "late", "missed", "phase_err_p99_us"),
     "latency_us": ("mocap_to_dac_p50", "mocap_to_dac_p99"),
     "estimate": ("p", "v", "q", "omega", "tau_ext"),
