@@ -29,11 +29,15 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from soak import Flight, Flood, Session, tick_continuity  # noqa: E402
 
-from plant_emulator.truth import read_truth  # noqa: E402
-from protocol.artifacts import load_reference  # noqa: E402
-from protocol.flightlog import read_flight_log  # noqa: E402
-from rtmpc.hil.collect import flight_record  # noqa: E402
-from rtmpc.metrics import flight_metrics  # noqa: E402
+from hil import (  # noqa: E402
+    flight_metrics,
+    flight_record,
+)
+from plant_emulator import read_truth  # noqa: E402
+from protocol import (  # noqa: E402
+    load_reference,
+    read_flight_log,
+)
 
 SACCADE = load_reference(ROOT / "references" / "saccade.npz")
 FIGURES = ("late_p50_us", "late_p99_us", "late_p999_us", "skipped_share", "rms_cm")

@@ -33,10 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from flight_server.amplitudes import AmplitudeAllocator
-from flight_server.policy import PolicyRuntime
-from flight_server.tube import TubeMonitor
-from rtmpc.lockstep import Step, make_pair, run_lockstep, synthetic_policy
+from flight_server.control import AmplitudeAllocator, PolicyRuntime, TubeMonitor
+from hil import Step, make_pair, run_lockstep, synthetic_policy
 
 POLICIES = Path(__file__).resolve().parent.parent / "policies"
 
@@ -71,7 +69,7 @@ def _stats(xs: list[float]) -> dict[str, float]:
 
 def mlp_us(hidden: int, seed: int, n: int = 20000) -> dict[str, float]:
     """PolicyRuntime (no alignment: the bare normalised MLP) and with alignment, per call."""
-    from protocol.artifacts import load_reference
+    from protocol import load_reference
     ref = load_reference(Path(__file__).resolve().parent.parent / "references" / "saccade.npz")
     art = synthetic_policy(ref, np.random.default_rng(seed), hidden=hidden)
     out = np.empty(3)

@@ -27,12 +27,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from plant_emulator.core import PlantCore, SyncDelivery  # noqa: E402
-from plant_emulator.scenario import load_scenario  # noqa: E402
-from protocol.dac import DacCommand, decode_dac_sync, encode_dac_command  # noqa: E402
-from robot_model.actuators import load_actuators  # noqa: E402
-from robot_model.params import load_robot_params  # noqa: E402
-from rtmpc.hil.runconfig import free_udp_ports as _free_ports  # noqa: E402
+from hil import free_udp_ports as _free_ports  # noqa: E402
+from plant_emulator import (  # noqa: E402
+    PlantCore,
+    SyncDelivery,
+    load_scenario,
+)
+from protocol import DacCommand, decode_dac_sync, encode_dac_command  # noqa: E402
+from robot_model import (  # noqa: E402
+    load_actuators,
+    load_robot_params,
+)
 
 AMPS = (1100.0, 1100.0, 1100.0, 1100.0)  # drives the modules, robot stays on the floor
 

@@ -62,7 +62,7 @@ def _via_file(load: Callable[[Path], object]) -> Callable[[bytes], object]:
 
 
 def _control_request(data: bytes) -> object:
-    from protocol.control import ReplayGuard, decode_request, verify_request
+    from protocol import ReplayGuard, decode_request, verify_request
 
     req = decode_request(data)
     verify_request(SECRET, req)
@@ -111,7 +111,7 @@ def _emulator_control_seeds() -> list[bytes]:
 
 def _flight_log(data: bytes) -> object:
     """protocol.flightlog.read_flight_log on arbitrary bytes (a corrupt or truncated log)."""
-    from protocol.flightlog import read_flight_log
+    from protocol import read_flight_log
 
     p = _tmp_file().with_suffix(".mcap")
     p.write_bytes(data)
@@ -119,7 +119,7 @@ def _flight_log(data: bytes) -> object:
 
 
 def _flight_log_seeds() -> list[bytes]:
-    from protocol.flightlog import FlightLogConfig, FlightLogWriter
+    from protocol import FlightLogConfig, FlightLogWriter
 
     out = []
     with tempfile.TemporaryDirectory() as d:
@@ -141,7 +141,7 @@ def _flight_log_seeds() -> list[bytes]:
 
 def _scenario(data: bytes) -> object:
     """plant_emulator.scenario.load_scenario on a file (a copy of nominal.toml beside it)."""
-    from plant_emulator.scenario import load_scenario
+    from plant_emulator import load_scenario
 
     d = _tmp_file().parent
     base = d / "nominal.toml"  # what the seeds' `extends = "nominal"` names, beside them
@@ -153,7 +153,7 @@ def _scenario(data: bytes) -> object:
 
 
 def _vicon_seeds() -> list[bytes]:
-    from protocol.vicon import ViconObject, ViconPacket, encode_vicon
+    from protocol import ViconObject, ViconPacket, encode_vicon
 
     robot = ViconObject("robot", (12.5, -300.0, 150.0), (0.1, -0.2, 3.0))
     wand = ViconObject("wand", (1.0, 2.0, 3.0), (0.0, 1.5, 0.0))
@@ -163,21 +163,21 @@ def _vicon_seeds() -> list[bytes]:
 
 
 def _dac_command_seeds() -> list[bytes]:
-    from protocol.dac import DacCommand, encode_dac_command
+    from protocol import DacCommand, encode_dac_command
 
     return [encode_dac_command(DacCommand(5, 1000, (1500.0, 1400.0, 0.0, 1850.0), 1, 12.5)),
             encode_dac_command(DacCommand(0, 0, (0.0, 0.0, 0.0, 0.0), 2, 0.0))]
 
 
 def _dac_sync_seeds() -> list[bytes]:
-    from protocol.dac import DacSync, encode_dac_sync
+    from protocol import DacSync, encode_dac_sync
 
     return [encode_dac_sync(DacSync(1000, 3.0303, 990, 3, 7, 0, 5)),
             encode_dac_sync(DacSync(0, 0.0))]
 
 
 def _request_seeds() -> list[bytes]:
-    from protocol.control import encode_request, make_request
+    from protocol import encode_request, make_request
 
     return [encode_request(make_request(SECRET, "fly", {"name": "saccade_x", "n": 2}, ts=1.7e9,
                                         nonce="0123456789abcdef")),
@@ -185,7 +185,7 @@ def _request_seeds() -> list[bytes]:
 
 
 def _reply_seeds() -> list[bytes]:
-    from protocol.control import ControlReply, encode_reply
+    from protocol import ControlReply, encode_reply
 
     return [encode_reply(ControlReply(True, "status", "ab" * 8, result={"mode": "HOVER"})),
             encode_reply(ControlReply(False, "fly", "cd" * 8, error="no policy"))]
@@ -194,7 +194,7 @@ def _reply_seeds() -> list[bytes]:
 def _artifact_seeds(kind: str) -> list[bytes]:
     import numpy as np
 
-    from protocol.artifacts import PolicyArtifact, ReferenceArtifact, save_policy, save_reference
+    from protocol import PolicyArtifact, ReferenceArtifact, save_policy, save_reference
 
     rng = np.random.default_rng(0)
     n, hid = 6, 4
@@ -232,14 +232,17 @@ def _config_seeds(name: str) -> list[bytes]:
 
 def targets() -> dict[str, Target]:
     """Every decoder that exists, by name (imports are local so the child can instrument)."""
-    from protocol.artifacts import decode_policy, decode_reference
-    from protocol.control import decode_reply
-    from protocol.dac import decode_dac_command, decode_dac_sync
-    from protocol.errors import DecodeError
-    from protocol.vicon import decode_vicon
-    from robot_model.actuators import load_actuators
-    from robot_model.configio import ConfigError
-    from robot_model.params import load_robot_params
+    from protocol import (
+        ConfigError,
+        DecodeError,
+        decode_dac_command,
+        decode_dac_sync,
+        decode_policy,
+        decode_reference,
+        decode_reply,
+        decode_vicon,
+    )
+    from robot_model import load_actuators, load_robot_params
 
     ts = [
         Target("vicon", decode_vicon, DecodeError, _vicon_seeds, 2048),

@@ -14,10 +14,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from robot_model.dynamics import rk4_step
-from robot_model.params import load_robot_params
-from rtmpc.nmpc import Nmpc, lateral_move_reference, load_nmpc_config
-from rtmpc.sensitivity import KktSensitivity
+from robot_model import load_robot_params, rk4_step
+from rtmpc.expert import KktSensitivity, Nmpc, lateral_move_reference, load_nmpc_config
 
 
 def main() -> None:

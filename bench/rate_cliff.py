@@ -32,10 +32,10 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from flight_server.core import build_core  # noqa: E402
-from plant_emulator.scenario import DEFAULT_SCENARIOS_DIR, load_scenario  # noqa: E402
-from protocol.artifacts import load_policy, load_reference  # noqa: E402
-from rtmpc.evaluate import fly  # noqa: E402
-from rtmpc.lockstep import DEFAULT_CONFIG  # noqa: E402
+from hil import DEFAULT_CONFIG  # noqa: E402
+from hil.evaluate import fly  # noqa: E402
+from plant_emulator import DEFAULT_SCENARIOS_DIR, load_scenario  # noqa: E402
+from protocol import load_policy, load_reference  # noqa: E402
 
 
 def delayed_scenario(scenario: str, extra_s: float, folder: Path) -> str:

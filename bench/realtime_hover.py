@@ -48,10 +48,10 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from flight_server.controlport import ControlConfig  # noqa: E402
-from flight_server.flightctl import NoReply, call  # noqa: E402
-from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
-from rtmpc.hil.runconfig import free_udp_ports  # noqa: E402
+from flight_server.client import NoReply, call  # noqa: E402
+from flight_server.shell import ControlConfig  # noqa: E402
+from hil import free_udp_ports  # noqa: E402
+from protocol import FlightLog, read_flight_log  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "emulator.toml"
 DOCS = ROOT / "docs" / "benchmarks.md"
@@ -239,7 +239,7 @@ class Rig:
             stdout=(self.workdir / "emulator.out").open("wb"),
             stderr=subprocess.STDOUT)
         self.server = subprocess.Popen(
-            [sys.executable, "-m", "flight_server.cli", "--config", str(self.server_config),
+            [sys.executable, "-m", "flight_server.shell.cli", "--config", str(self.server_config),
              "--log", str(self.log_path), "--log-level", "INFO"],
             cwd=ROOT, env=env, stdout=(self.workdir / "server.out").open("wb"),
             stderr=subprocess.STDOUT)
@@ -406,7 +406,7 @@ def fly_hover(rig: Rig, seconds: float) -> HoverTimeline:
 def hover_point(truth: dict[str, np.ndarray], t_takeoff: float) -> np.ndarray:
     """Where the server holds the hover: the resting position at takeoff plus the
     configured takeoff height (configs/controller.toml [reference])."""
-    from flight_server.controller import load_controller_config
+    from flight_server.control import load_controller_config
 
     rc = load_controller_config(ROOT / "configs" / "controller.toml").reference
     i = int(np.searchsorted(truth["t"], t_takeoff))
@@ -584,7 +584,7 @@ def main(argv: list[str] | None = None) -> int:
         rig.close()
     load = machine_load()
     summary = json.loads(rig.summary_path.read_text())
-    from plant_emulator.truth import read_truth
+    from plant_emulator import read_truth
 
     r = analyse(read_flight_log(rig.log_path), read_truth(rig.truth_path), summary, tl)
     r.update(sched_fifo=ns.sched_fifo, scenario=ns.scenario, exit_codes=list(codes),

@@ -44,12 +44,18 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from flight_server.controlport import ControlConfig  # noqa: E402
-from flight_server.flightctl import NoReply, call  # noqa: E402
-from protocol.control import encode_request, make_request  # noqa: E402
-from rtmpc.hil.collect import base_mode  # noqa: E402
-from rtmpc.hil.flight import DEFAULT_RT_PRIORITY, FlightError, _Procs, _realtime  # noqa: E402
-from rtmpc.hil.runconfig import dumps_toml, free_udp_ports, write_run_config  # noqa: E402
+from flight_server.client import NoReply, call  # noqa: E402
+from flight_server.shell import ControlConfig  # noqa: E402
+from hil import (  # noqa: E402  # noqa: E402
+    DEFAULT_RT_PRIORITY,
+    FlightError,
+    base_mode,
+    dumps_toml,
+    free_udp_ports,
+    write_run_config,
+)
+from hil.live import _Procs, _realtime  # noqa: E402
+from protocol import encode_request, make_request  # noqa: E402
 
 DOCS = REPO / "docs" / "benchmarks.md"
 END_MODES = frozenset({"LANDED", "KILLED", "IDLE"})
@@ -140,7 +146,7 @@ class Session:
         self.server_started = time.monotonic()
         self.server = self.procs.start(
             f"flight-server-{len(self.procs.procs)}",
-            [sys.executable, "-m", "flight_server.cli", "--config", str(self.files.config),
+            [sys.executable, "-m", "flight_server.shell.cli", "--config", str(self.files.config),
              "--log", str(self.flight_log)], self.server_out)
 
     def start_emulator(self, scenario: str = "nominal", *, seed: int = 1,
@@ -488,8 +494,8 @@ def _slope_kb_per_min(t: list[float], v: list[int]) -> float | None:
 
 def soak(minutes: float, workdir: Path, say: Any = print, controller: str = "auto"
          ) -> dict[str, Any]:
-    from plant_emulator.truth import read_truth
-    from protocol.flightlog import read_flight_log
+    from plant_emulator import read_truth
+    from protocol import read_flight_log
 
     if controller == "auto":
         controller = "nn" if (REPO / "policies" / "saccade.npz").exists() else "baseline"

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from host_witness import HostWitness
 from realtime_hover import Rig, fly_hover, machine_load
 
-from protocol.flightlog import read_flight_log
+from protocol import read_flight_log
 
 HOG = "while True: pass"
 WRITER = """

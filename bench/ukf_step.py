@@ -19,8 +19,7 @@ import time
 import numpy as np
 
 from flight_server.estimator import Ukf, UpdateResult, load_ukf_config
-from robot_model.attitude import quat_exp, quat_mul
-from robot_model.params import load_robot_params
+from robot_model import load_robot_params, quat_exp, quat_mul
 
 
 def _pct(samples: list[float]) -> dict[str, float]:

@@ -37,12 +37,12 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from flight_server.controller import ControllerFileConfig  # noqa: E402
+from flight_server.control import ControllerFileConfig  # noqa: E402
 from flight_server.core import FlightCore, build_core  # noqa: E402
 from flight_server.estimator import UkfConfig  # noqa: E402
-from protocol.artifacts import load_policy, load_reference  # noqa: E402
-from rtmpc.evaluate import fly  # noqa: E402
-from rtmpc.lockstep import DEFAULT_CONFIG  # noqa: E402
+from hil import DEFAULT_CONFIG  # noqa: E402
+from hil.evaluate import fly  # noqa: E402
+from protocol import load_policy, load_reference  # noqa: E402
 
 
 def _rebuilt(core: FlightCore, *, ukf: UkfConfig | None = None,

@@ -18,10 +18,8 @@ from plant_emulator.core import PlantCore
 from plant_emulator.scenario import load_scenario
 from plant_emulator.shell import EmulatorShell
 from plant_emulator.truth import TruthWriter, read_truth
-from robot_model.actuators import load_actuators
-from robot_model.configio import ConfigError
-from robot_model.params import load_robot_params
-from robot_model.state import make_state
+from protocol import ConfigError
+from robot_model import load_actuators, load_robot_params, make_state
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from robot_model.configio import ConfigError, Section, load_toml
+from protocol import ConfigError, Section, load_toml
 
 
 def parse_endpoint(text: str, where: str) -> tuple[str, int]:

@@ -34,25 +34,28 @@ from typing import Any
 
 import numpy as np
 
-from plant_emulator.actuators import ActuatorFilterBank, LiftMaps
-from plant_emulator.aero import AeroModel
-from plant_emulator.amplifier import AmplifierChain
-from plant_emulator.dac import DacModel
-from plant_emulator.disturbance import DisturbanceProcess
-from plant_emulator.fastdyn import ScalarDynamics
+from plant_emulator.actuation import (
+    ActuatorFilterBank,
+    AmplifierChain,
+    DacModel,
+    LiftMaps,
+    RippleModel,
+)
+from plant_emulator.body import ScalarDynamics
+from plant_emulator.environment import AeroModel, DisturbanceProcess, TetherModel
 from plant_emulator.faults import MOCAP_KINDS, Fault, FaultSchedule
 from plant_emulator.quatfast import quat_mul_exp
-from plant_emulator.ripple import RippleModel
 from plant_emulator.scenario import Scenario
-from plant_emulator.tether import TetherModel
-from plant_emulator.vicon import ViconModel
-from protocol.dac import FLAG_ENABLE, FLAG_KILL, decode_dac_command, encode_dac_sync
-from protocol.errors import DecodeError
-from protocol.vicon import ViconObject
-from robot_model.actuators import ActuatorBank, DacParams
-from robot_model.allocation import standard_map
-from robot_model.params import RobotParams
-from robot_model.state import make_state
+from plant_emulator.sensors import ViconModel
+from protocol import (
+    FLAG_ENABLE,
+    FLAG_KILL,
+    DecodeError,
+    ViconObject,
+    decode_dac_command,
+    encode_dac_sync,
+)
+from robot_model import ActuatorBank, DacParams, RobotParams, make_state, standard_map
 
 _EPS_T = 1e-12
 

@@ -32,7 +32,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from robot_model.configio import ConfigError, Section
+from protocol import ConfigError, Section
 
 KINDS = ("mocap_outage", "mocap_loss", "mocap_delay", "mocap_duplicate", "mocap_reorder",
          "second_body", "dac_sync_lost", "impulse", "emulator_restart")

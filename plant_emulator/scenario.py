@@ -7,123 +7,38 @@ key below is required, so each value of a flown scenario stands in a file with i
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from plant_emulator.aero import AeroScenario
-from plant_emulator.amplifier import AmplifierScenario
+from plant_emulator.actuation import (
+    ActuatorScenario,
+    AmplifierScenario,
+    DacScenario,
+    RippleScenario,
+)
+from plant_emulator.body import GroundScenario
+from plant_emulator.environment import (
+    AeroScenario,
+    DisturbanceScenario,
+    TetherScenario,
+    WindScenario,
+)
 from plant_emulator.faults import Fault, fault_from_dict
-from plant_emulator.ripple import RippleScenario
-from plant_emulator.tether import TetherScenario
-from robot_model.configio import ConfigError, Section, load_toml
+from plant_emulator.sensors import ViconScenario
+from protocol import CONFIG_DIR, ConfigError, Section, load_toml
 
-DEFAULT_SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
-
-
-@dataclass(frozen=True)
-class ActuatorScenario:
-    """Per-module actuator chain after the DAC (Supplement, Simulation).
-
-    cutoff_hz: Butterworth cut-off f_c (Hz), omega_c = 2 pi f_c.
-    delay: transport delay t_d (s) between the DAC latch and the filtered lift.
-    mapping_error: err_i (dimensionless); the true lift map is (1 + err_i) x the calibration.
-    """
-
-    cutoff_hz: float
-    delay: float
-    mapping_error: tuple[float, float, float, float]
-
-    @property
-    def omega_c(self) -> float:
-        """rad/s."""
-        return 2.0 * math.pi * self.cutoff_hz
+DEFAULT_SCENARIOS_DIR = CONFIG_DIR / "scenarios"
 
 
-@dataclass(frozen=True)
-class DacScenario:
-    """The DAC: its clock and its command handling.
-
-    DAC time = clock_offset + (1 + drift_ppm 1e-6) * host time (s). sync_latency and
-    sync_jitter (s, mean and standard deviation) delay each sync message. watchdog_timeout (s):
-    no valid command for this long trips the watchdog; watchdog_ramp (s): amplitudes then fall
-    linearly to zero over this time. max_lead_cycles: commands for cycles further ahead are
-    refused.
-    """
-
-    clock_offset: float
-    drift_ppm: float
-    sync_latency: float
-    sync_jitter: float
-    watchdog_timeout: float
-    watchdog_ramp: float
-    max_lead_cycles: int
 
 
-@dataclass(frozen=True)
-class ViconScenario:
-    """The motion-capture feed.
-
-    rate_hz: camera frame rate. latency (s): capture to datagram departure; jitter (s, std)
-    added per frame. burst_rate (1/s): rate of communication stalls; burst_duration (s, mean of
-    an exponential): frames captured during a stall leave together at its end, burst_spacing
-    (s) apart. drop, duplicate, reorder: per-frame probabilities; a duplicate follows its
-    original after duplicate_delay (s); a reordered frame is held back by reorder_delay (s).
-    position_noise (m) and attitude_noise (rad): white Gaussian, per axis. object_name: the
-    robot's rigid body. second_body: name of a second, static rigid body ("" for none) at
-    second_body_position (m), placed before the robot in the packet if second_body_first.
-    frame_start: first frame number.
-    """
-
-    rate_hz: float
-    latency: float
-    jitter: float
-    burst_rate: float
-    burst_duration: float
-    burst_spacing: float
-    drop: float
-    duplicate: float
-    duplicate_delay: float
-    reorder: float
-    reorder_delay: float
-    position_noise: float
-    attitude_noise: float
-    object_name: str
-    second_body: str
-    second_body_position: tuple[float, float, float]
-    second_body_first: bool
-    frame_start: int
 
 
-@dataclass(frozen=True)
-class DisturbanceScenario:
-    """Bounded random walks (reflected at +-max), per axis.
-
-    force_sigma (N/sqrt(s)), force_max (N): F_ext in the world frame.
-    torque_sigma (N m/sqrt(s)), torque_max (N m): tau_ext in the body frame.
-    """
-
-    force_sigma: tuple[float, float, float]
-    force_max: tuple[float, float, float]
-    torque_sigma: tuple[float, float, float]
-    torque_max: tuple[float, float, float]
 
 
-@dataclass(frozen=True)
-class WindScenario:
-    """Air velocity v_air (world frame) acting through the translational drag.
 
-    speed (m/s) from azimuth_deg (direction the air moves to, from world x towards y) and
-    elevation_deg; gusts: Ornstein-Uhlenbeck per axis with std gust_std (m/s) and correlation
-    time gust_tau (s).
-    """
 
-    speed: float
-    azimuth_deg: float
-    elevation_deg: float
-    gust_std: float
-    gust_tau: float
 
 
 @dataclass(frozen=True)
@@ -135,25 +50,6 @@ class PlantScenario:
     arm_scale: float
 
 
-@dataclass(frozen=True)
-class GroundScenario:
-    """Floor (z = 0) and arena.
-
-    friction: Coulomb coefficient. foot_radius (m): lever of the legs; the legs hold the
-    attitude while |tau| <= N * foot_radius. crash_speed (m/s): touchdown speed above which the
-    impact is a crash; crash_tilt_deg: touchdown tilt above which it is a crash. arena_min,
-    arena_max (m): leaving this box is a crash. settle_time (s): a robot resting on its legs
-    with a tilt below crash_tilt_deg settles flat with this time constant (gravity tips it onto
-    all four feet).
-    """
-
-    friction: float
-    foot_radius: float
-    crash_speed: float
-    crash_tilt_deg: float
-    arena_min: tuple[float, float, float]
-    arena_max: tuple[float, float, float]
-    settle_time: float = 0.03
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,7 @@ from plant_emulator.config import ShellConfig
 from plant_emulator.core import MocapDelivery, PlantCore
 from plant_emulator.faults import Fault, fault_from_dict
 from plant_emulator.truth import TruthWriter
-from realtime import rxstamp
-from realtime.timerfd import TimerFd
+from realtime import TimerFd, rxstamp
 
 
 @dataclass

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from robot_model.configio import ConfigError, Section, load_toml
+from protocol import CONFIG_DIR, ConfigError, Section, load_toml
 
-DEFAULT_ACTUATORS_TOML = Path(__file__).resolve().parent.parent / "configs" / "actuators.toml"
+DEFAULT_ACTUATORS_TOML = CONFIG_DIR / "actuators.toml"
 
 
 @dataclass(frozen=True)

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from robot_model.configio import Section, load_toml
+from protocol import CONFIG_DIR, Section, load_toml
 
-DEFAULT_ROBOT_TOML = Path(__file__).resolve().parent.parent / "configs" / "robot.toml"
+DEFAULT_ROBOT_TOML = CONFIG_DIR / "robot.toml"
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ def robot_params_from_table(sec: Section) -> RobotParams:
 
 
 def raise_cfg(sec: Section, key: str, value: object, why: str) -> None:
-    from robot_model.configio import ConfigError
+    from protocol import ConfigError
 
     raise ConfigError(f"{sec.where}.{key}: {why}, got {value!r}")
 

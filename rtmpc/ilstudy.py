@@ -31,13 +31,12 @@ from typing import Any
 
 import numpy as np
 
-from protocol.artifacts import load_policy
-from rtmpc.commands.expert import REPO, resolve_reference
+from protocol import REPO, load_policy
+from rtmpc.reference import resolve_reference
 
 
 def _disturbed_demos(ref: Any, params: Any, nmpc: Any, k: int, seed: int) -> list[Any]:
-    from rtmpc.demos import ModelPlant, run_demonstration
-    from rtmpc.tube import load_tube_config, perturbed_start
+    from rtmpc.expert import ModelPlant, load_tube_config, perturbed_start, run_demonstration
 
     tcfg = load_tube_config()
     out = []
@@ -51,14 +50,14 @@ def _disturbed_demos(ref: Any, params: Any, nmpc: Any, k: int, seed: int) -> lis
 
 
 def compare(traj: str, seeds: int, out: Path, budget: str = "full") -> dict[str, Any]:
-    from robot_model.params import load_robot_params
-    from rtmpc.bc import BcConfig, fit
-    from rtmpc.dagger import DaggerConfig, dagger
-    from rtmpc.evaluate import evaluate_policy
-    from rtmpc.export import build_artifact
-    from rtmpc.nmpc import Nmpc, input_scale, load_nmpc_config
-    from rtmpc.sets import default_sets
-    from rtmpc.train import BUDGETS, dataset_from_demos, expert_demo, get_tube
+    from hil import evaluate_policy
+    from robot_model import load_robot_params
+    from rtmpc.artifact import build_artifact
+    from rtmpc.chain import BUDGETS, dataset_from_demos, expert_demo, get_tube
+    from rtmpc.expert import Nmpc, input_scale, load_nmpc_config
+    from rtmpc.imitation import BcConfig, DaggerConfig, fit
+    from rtmpc.imitation.dagger import dagger
+    from rtmpc.problem import default_sets
 
     out.mkdir(parents=True, exist_ok=True)
     b = BUDGETS[budget]
@@ -173,7 +172,8 @@ def plot(res: dict[str, Any], path: Path, expert_rms: float | None = None) -> No
 
 def shipped(seeds: int, out: Path, names: list[str] | None = None,
             policies: Path = REPO / "policies") -> list[dict[str, Any]]:
-    from rtmpc.evaluate import evaluate_expert, evaluate_policy
+    from hil import evaluate_policy
+    from rtmpc.evaluation import evaluate_expert
 
     out.mkdir(parents=True, exist_ok=True)
     rows = []

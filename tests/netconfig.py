@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rtmpc.hil.runconfig import free_udp_ports
+from hil import free_udp_ports
 
 
 def write_service_config(path: Path, secret: str) -> tuple[int, int, int, int]:

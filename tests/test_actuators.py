@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_model.actuators import (
+from protocol import ConfigError
+from robot_model import (
     ActuatorBank,
     DacParams,
     ForceVoltageMap,
     drive_waveform,
     load_actuators,
+    load_robot_params,
 )
-from robot_model.configio import ConfigError
-from robot_model.params import load_robot_params
 
 BANK, DAC = load_actuators()
 QUAD = ForceVoltageMap("quadratic", v0=500.0, gain=2.3e-9, v_max=1900.0)

@@ -10,10 +10,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hil import plant_events
 from rtmpc.cli import main
 from rtmpc.commands.eval import format_event
-from rtmpc.evaluate import AlignedNmpcController, NmpcController
-from rtmpc.metrics import plant_events
+from rtmpc.expert import AlignedNmpcController, NmpcController
 
 
 class StandIn:

@@ -5,14 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flight_server.alignment import (
-    Aligner,
-    align,
-    same_hemisphere,
-    torque_to_body,
-    yaw_cs,
-)
-from robot_model.attitude import quat_exp, quat_mul, quat_normalize, quat_to_rotmat
+from flight_server.control import Aligner, align, same_hemisphere, torque_to_body, yaw_cs
+from robot_model import quat_exp, quat_mul, quat_normalize, quat_to_rotmat
 
 
 def _rz_quat(a: float) -> np.ndarray:

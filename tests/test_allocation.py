@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_model.allocation import (
+from robot_model import (
     A_PRIME,
     allocate_unit_forces,
     forces_to_wrench,
+    load_robot_params,
     standard_map,
 )
-from robot_model.params import load_robot_params
 
 PARAMS = load_robot_params()
 LX, LY = PARAMS.arm_x, PARAMS.arm_y

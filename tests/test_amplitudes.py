@@ -5,10 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flight_server.amplitudes import AmplitudeAllocator
-from robot_model.actuators import load_actuators
-from robot_model.allocation import allocate_unit_forces, forces_to_wrench
-from robot_model.params import RobotParams
+from flight_server.control import AmplitudeAllocator
+from robot_model import RobotParams, allocate_unit_forces, forces_to_wrench, load_actuators
 
 ROBOT = RobotParams()
 BANK, _ = load_actuators()

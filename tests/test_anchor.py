@@ -7,9 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flight_server.anchor import AnchorConfig, TakeoffAnchor
-from flight_server.controller import load_controller_config
-from robot_model.configio import ConfigError
+from flight_server.control import AnchorConfig, TakeoffAnchor, load_controller_config
+from protocol import ConfigError
 
 ZERO = np.zeros(3)
 DT = 1e-3

@@ -13,8 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.artifacts import (
+from protocol import (
     MAX_FILE_BYTES,
+    DecodeError,
     PolicyArtifact,
     ReferenceArtifact,
     decode_policy,
@@ -24,7 +25,6 @@ from protocol.artifacts import (
     save_policy,
     save_reference,
 )
-from protocol.errors import DecodeError
 
 DT = 0.01
 T = 51

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_model.attitude import (
+from robot_model import (
     apply_mrp,
     body_deviation_angle,
     body_z,

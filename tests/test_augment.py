@@ -4,19 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from robot_model.attitude import quat_conj, quat_mul
-from robot_model.limits import input_polytope
-from robot_model.params import load_robot_params
-from rtmpc.augment import (
+from robot_model import input_polytope, load_robot_params, quat_conj, quat_mul
+from rtmpc.expert import input_scale
+from rtmpc.imitation import (
     AugmentConfig,
     Dataset,
-    augment,
     nn_inputs,
     outputs_to_nn,
     project_polytope,
     sample_tube_states,
 )
-from rtmpc.nmpc import input_scale
+from rtmpc.imitation.augment import augment
 
 PARAMS = load_robot_params()
 FMAX = np.array([3.0e-3, 3.1e-3, 2.9e-3, 3.2e-3])
@@ -81,7 +79,7 @@ def test_samples_lie_inside_the_tube() -> None:
 
 
 def test_tilt_only_labels_are_locally_a_function_of_the_network_inputs() -> None:
-    from rtmpc.augment_check import unexplained
+    from rtmpc.evaluation import unexplained
 
     t, x, u = _traj()
     x[:, 9] = np.sin(0.3)  # a yawed, pitched reference: the alignment acts
@@ -216,7 +214,7 @@ def test_wide_sampling_options_are_checked() -> None:
 def test_the_ancillary_controller_is_the_label_law() -> None:
     """rtmpc.ancillary at a sampled state gives the label augment gives it, in the body frame
     (before the NN-frame rotation): clip(u_mpc + K dx); -q the same; no K, u_mpc."""
-    from rtmpc.ancillary import AncillaryController
+    from rtmpc.evaluation import AncillaryController
 
     t, x, u = _traj()
     rng = np.random.default_rng(5)
@@ -240,9 +238,9 @@ def test_the_ancillary_controller_is_the_label_law() -> None:
 
 
 def test_yaw_free_states_are_what_the_network_sees_without_the_yaw() -> None:
-    from flight_server.alignment import yaw_correction
-    from robot_model.attitude import quat_exp, quat_to_rotmat
-    from rtmpc.augment import yaw_free
+    from flight_server.control import yaw_correction
+    from robot_model import quat_exp, quat_to_rotmat
+    from rtmpc.imitation import yaw_free
 
     rng = np.random.default_rng(4)
     n = 50

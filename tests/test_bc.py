@@ -7,13 +7,20 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from flight_server.alignment import torque_to_body
-from flight_server.policy import PolicyRuntime
-from protocol.artifacts import decode_policy, save_policy
-from robot_model.attitude import quat_exp, quat_mul
-from rtmpc.augment import body_x_axes, nn_inputs
-from rtmpc.bc import IN_STD_FLOOR, BcConfig, Normalization, Weights, fit, make_mlp
-from rtmpc.export import build_artifact
+from flight_server.control import PolicyRuntime, torque_to_body
+from protocol import decode_policy, save_policy
+from robot_model import quat_exp, quat_mul
+from rtmpc.artifact import build_artifact
+from rtmpc.imitation import (
+    IN_STD_FLOOR,
+    BcConfig,
+    Normalization,
+    Weights,
+    body_x_axes,
+    fit,
+    make_mlp,
+    nn_inputs,
+)
 
 
 def _data(n: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -94,9 +101,8 @@ def test_training_conventions_match_the_flight_server_runtime(tmp_path: object,
     map (rtmpc.periodic.phased on the training rows, the artifact's PhaseMap in flight)."""
     from pathlib import Path
 
-    from protocol.artifacts import PhaseMap
-    from rtmpc.hemisphere import canonical_nominal
-    from rtmpc.periodic import phased
+    from protocol import PhaseMap
+    from rtmpc.imitation import canonical_nominal, phased
 
     rng = np.random.default_rng(9)
     T = 40

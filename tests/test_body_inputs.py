@@ -10,13 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flight_server.alignment import align, same_hemisphere
-from flight_server.policy import PolicyRuntime
-from protocol.artifacts import PolicyArtifact, load_policy, save_policy
-from protocol.errors import DecodeError
-from robot_model.attitude import quat_normalize
-from rtmpc.augment import body_x_axes, nn_inputs, outputs_to_nn
-from rtmpc.dagger import DaggerConfig
+from flight_server.control import PolicyRuntime, align, same_hemisphere
+from protocol import DecodeError, PolicyArtifact, load_policy, save_policy
+from robot_model import quat_normalize
+from rtmpc.imitation import DaggerConfig, body_x_axes, nn_inputs, outputs_to_nn
 from tests.test_policy import make_artifact
 
 

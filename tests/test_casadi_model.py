@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_model.dynamics import dynamics, rk4_step
-from robot_model.params import RobotParams, load_robot_params
-from rtmpc.casadi_model import casadi_dynamics, casadi_rk4
+from robot_model import RobotParams, load_robot_params, rk4_step
+from robot_model.dynamics import dynamics
+from rtmpc.problem import casadi_dynamics, casadi_rk4
 
 
 def _random_states(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:

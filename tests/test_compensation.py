@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from flight_server.compensation import ForceCompensation
-from robot_model.attitude import quat_exp, quat_mul, quat_normalize, quat_to_rotmat
+from flight_server.control import ForceCompensation
+from robot_model import quat_exp, quat_mul, quat_normalize, quat_to_rotmat
 
 M, G = 7.5e-4, 9.81
 MG = M * G

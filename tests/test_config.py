@@ -14,9 +14,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from robot_model.actuators import DEFAULT_ACTUATORS_TOML, load_actuators
-from robot_model.configio import ConfigError, Section
-from robot_model.params import DEFAULT_ROBOT_TOML, RobotParams, load_robot_params
+from protocol import ConfigError, Section
+from robot_model import (
+    DEFAULT_ACTUATORS_TOML,
+    DEFAULT_ROBOT_TOML,
+    RobotParams,
+    load_actuators,
+    load_robot_params,
+)
 
 ROBOT_TEXT = DEFAULT_ROBOT_TOML.read_text()
 ACT_TEXT = DEFAULT_ACTUATORS_TOML.read_text()

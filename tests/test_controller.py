@@ -11,29 +11,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flight_server.controller import (
+from flight_server.control import (
     GeometricConfig,
     GeometricController,
     RateDivider,
+    ReferenceTrack,
+    hover_reference,
     load_controller_config,
     project_to_polytope,
 )
-from flight_server.reference import ReferenceTrack, hover_reference
-from protocol.artifacts import ReferenceArtifact
-from robot_model.actuators import load_actuators
-from robot_model.attitude import (
+from protocol import ConfigError, ReferenceArtifact
+from robot_model import (
+    RobotParams,
     body_deviation_angle,
+    input_polytope,
+    load_actuators,
     quat_conj,
     quat_exp,
     quat_log,
     quat_mul,
     quat_normalize,
     quat_to_rotmat,
+    rk4_step,
 )
-from robot_model.configio import ConfigError
-from robot_model.dynamics import rk4_step
-from robot_model.limits import input_polytope
-from robot_model.params import RobotParams
 
 ROBOT = RobotParams()
 BANK, _ = load_actuators()
@@ -334,7 +334,7 @@ LIBRARY = sorted((Path(__file__).resolve().parent.parent / "references").glob("*
 def test_baseline_flies_the_shipped_references(path: Path) -> None:
     """The prior controller alone, true state: the library trajectories within 1 cm RMS
     over their maneuver segments, ending upright where they end."""
-    from protocol.artifacts import load_reference
+    from protocol import load_reference
 
     art = load_reference(path)
     ref = ReferenceTrack(art, ROBOT)

@@ -9,9 +9,8 @@ from typing import Any
 
 import pytest
 
-from flight_server.controlport import ControlConfig, ControlPort, ControlServer, TokenBucket
-from protocol.control import decode_reply, encode_request, make_request
-from robot_model.configio import ConfigError
+from flight_server.shell import ControlConfig, ControlPort, ControlServer, TokenBucket
+from protocol import ConfigError, decode_reply, encode_request, make_request
 
 SECRET = b"test-secret-0123456789abcdef"
 WALL = 1_700_000_000.0

@@ -18,27 +18,21 @@ from typing import Any
 import numpy as np
 import pytest
 
-from flight_server.core import FlightCore, build_core
-from flight_server.modes import Mode
-from plant_emulator.core import MocapDelivery, SyncDelivery
-from protocol.dac import (
+from flight_server.core import FlightCore, Mode, build_core
+from hil import DEFAULT_CONFIG, LockstepResult, Step, make_pair, run_lockstep, synthetic_policy
+from plant_emulator import MocapDelivery, SyncDelivery
+from protocol import (
     FLAG_ENABLE,
     FLAG_KILL,
     FLAG_LAND,
     DacSync,
+    ViconObject,
+    ViconPacket,
     decode_dac_command,
     encode_dac_sync,
+    encode_vicon,
 )
-from protocol.vicon import ViconObject, ViconPacket, encode_vicon
-from robot_model.allocation import forces_to_wrench
-from rtmpc.lockstep import (
-    DEFAULT_CONFIG,
-    LockstepResult,
-    Step,
-    make_pair,
-    run_lockstep,
-    synthetic_policy,
-)
+from robot_model import forces_to_wrench
 
 PERIOD = 1.0 / 330.0
 
@@ -446,8 +440,8 @@ def test_tube_exit_engages_the_fallback_which_lands() -> None:
 
 def test_alternative_policy_files_are_not_loaded_as_the_shipped_one(tmp_path: Path) -> None:
     from flight_server.core import load_artifacts
-    from protocol.artifacts import load_reference, save_policy, save_reference
-    from rtmpc.lockstep import synthetic_policy
+    from hil import synthetic_policy
+    from protocol import load_reference, save_policy, save_reference
 
     ref = load_reference(DEFAULT_CONFIG.parent.parent / "references" / "saccade.npz")
     save_reference(tmp_path / "refs" / "saccade.npz", ref)

@@ -11,10 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-import rtmpc.dagger as dg
-from protocol.artifacts import PhaseMap
-from rtmpc.augment import Dataset
-from rtmpc.bc import BcConfig, FitResult
+import rtmpc.imitation.dagger as dg
+from protocol import PhaseMap
+from rtmpc.imitation import BcConfig, Dataset, FitResult
 
 T = 60
 DT = 0.005

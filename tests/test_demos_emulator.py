@@ -10,11 +10,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flight_server.amplitudes import AmplitudeAllocator
-from robot_model.params import load_robot_params
-from rtmpc.demos import Demonstration, EmulatorPlant, run_demonstration
-from rtmpc.nmpc import Nmpc, lateral_move_reference, load_nmpc_config
-from rtmpc.sensitivity import KktSensitivity
+from flight_server.control import AmplitudeAllocator
+from robot_model import load_robot_params
+from rtmpc.expert import (
+    Demonstration,
+    EmulatorPlant,
+    KktSensitivity,
+    Nmpc,
+    lateral_move_reference,
+    load_nmpc_config,
+    run_demonstration,
+)
 
 PARAMS = load_robot_params()
 REF = lateral_move_reference(PARAMS, distance=0.1, move=0.3, hold=0.1)  # 0.5 s, 10 cm
@@ -49,7 +55,7 @@ def test_nmpc_tracks_a_short_move_on_the_emulator(flown) -> None:
     assert demo.x_final[0] > 0.09  # it did move
     assert plant.crash is None
     # the emulator is not the model: its states differ from an RK4 step of the model
-    from robot_model.dynamics import rk4_step
+    from robot_model import rk4_step
 
     pred = np.array([rk4_step(demo.x_mpc[k], demo.u_mpc[k], demo.dt, PARAMS)
                      for k in range(demo.t.size - 1)])

@@ -7,10 +7,24 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from robot_model.attitude import quat_exp, quat_mul, quat_normalize, quat_to_rotmat
-from robot_model.dynamics import dynamics, rk4_step, simulate
-from robot_model.params import RobotParams, load_robot_params
-from robot_model.state import NX, P, Q, V, W, hover_input, make_state
+from robot_model import (
+    NX,
+    P,
+    Q,
+    RobotParams,
+    V,
+    W,
+    hover_input,
+    load_robot_params,
+    make_state,
+    quat_exp,
+    quat_mul,
+    quat_normalize,
+    quat_to_rotmat,
+    rk4_step,
+    simulate,
+)
+from robot_model.dynamics import dynamics
 
 PARAMS = load_robot_params()
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from plant_emulator.actuators import ActuatorFilterBank, butterworth_step, butterworth_transition
+from plant_emulator.actuation import ActuatorFilterBank, butterworth_step, butterworth_transition
 from tests.test_emulator_helpers import Driver, airborne, make_core, scenario, volts_for
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant_emulator.core import SyncDelivery
-from protocol.dac import FLAG_ENABLE, FLAG_KILL, decode_dac_sync
+from plant_emulator import SyncDelivery
+from protocol import FLAG_ENABLE, FLAG_KILL, decode_dac_sync
 from tests.test_emulator_helpers import Driver, airborne, make_core, scenario
 
 A = np.array([1400.0, 1410.0, 1420.0, 1430.0])

@@ -24,15 +24,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from plant_emulator.actuators import LiftMaps
-from plant_emulator.amplifier import AmplifierChain, AmplifierScenario
+from plant_emulator.actuation import AmplifierChain, AmplifierScenario, LiftMaps
 from plant_emulator.quatfast import quat_mul_exp, quat_to_euler_xyz
-from protocol.dac import FLAG_ENABLE, DacCommand, decode_dac_sync, encode_dac_command
-from protocol.vicon import decode_vicon
-from robot_model import attitude
-from robot_model.actuators import load_actuators
-from robot_model.allocation import allocate_unit_forces
-from robot_model.params import load_robot_params
+from protocol import FLAG_ENABLE, DacCommand, decode_dac_sync, decode_vicon, encode_dac_command
+from robot_model import allocate_unit_forces, attitude, load_actuators, load_robot_params
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "tests" / "data" / "emulator_fastpath_reference.npz"

@@ -12,16 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from plant_emulator import (
+    Fault,
+    MocapDelivery,
+    PlantCore,
+    SyncDelivery,
+    TruthWriter,
+    fault_from_dict,
+    load_scenario,
+)
 from plant_emulator.cli import build_parser, start_state
 from plant_emulator.config import ShellConfig
-from plant_emulator.core import MocapDelivery, PlantCore, SyncDelivery
-from plant_emulator.faults import Fault, fault_from_dict
-from plant_emulator.scenario import load_scenario
 from plant_emulator.shell import EmulatorShell
-from plant_emulator.truth import TruthWriter
-from protocol.dac import decode_dac_sync
-from protocol.vicon import decode_vicon
-from robot_model.configio import ConfigError
+from protocol import ConfigError, decode_dac_sync, decode_vicon
 from tests.test_emulator_helpers import Driver, airborne, make_core, scenario, volts_for
 
 G = 9.81

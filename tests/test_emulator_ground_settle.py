@@ -6,12 +6,16 @@ import math
 
 import numpy as np
 
-from plant_emulator.core import PlantCore, _settle
-from plant_emulator.scenario import load_scenario
-from robot_model.actuators import load_actuators
-from robot_model.attitude import body_deviation_angle, euler_xyz_to_quat, quat_to_rotmat
-from robot_model.params import load_robot_params
-from robot_model.state import make_state
+from plant_emulator import PlantCore, load_scenario
+from plant_emulator.core import _settle
+from robot_model import (
+    body_deviation_angle,
+    euler_xyz_to_quat,
+    load_actuators,
+    load_robot_params,
+    make_state,
+    quat_to_rotmat,
+)
 
 
 def _heading(q: np.ndarray) -> float:

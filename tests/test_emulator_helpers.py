@@ -7,11 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from plant_emulator.core import PlantCore
-from plant_emulator.scenario import Scenario, load_scenario
-from protocol.dac import FLAG_ENABLE, DacCommand, encode_dac_command
-from robot_model.actuators import load_actuators
-from robot_model.params import load_robot_params
+from plant_emulator import PlantCore, Scenario, load_scenario
+from protocol import FLAG_ENABLE, DacCommand, encode_dac_command
+from robot_model import load_actuators, load_robot_params
 
 ROBOT = load_robot_params()
 BANK, DACP = load_actuators()

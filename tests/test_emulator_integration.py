@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant_emulator.truth import read_truth
-from protocol.dac import FLAG_ENABLE, DacCommand, decode_dac_sync, encode_dac_command
-from protocol.vicon import decode_vicon
-from rtmpc.hil.runconfig import free_udp_ports as _free_udp_ports
+from hil import free_udp_ports as _free_udp_ports
+from plant_emulator import read_truth
+from protocol import FLAG_ENABLE, DacCommand, decode_dac_sync, decode_vicon, encode_dac_command
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,9 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from plant_emulator.actuators import butterworth_step
-from plant_emulator.disturbance import DisturbanceProcess
-from plant_emulator.scenario import DisturbanceScenario, WindScenario
+from plant_emulator.actuation import butterworth_step
+from plant_emulator.environment import DisturbanceProcess, DisturbanceScenario, WindScenario
 from tests.test_emulator_helpers import Driver, airborne, make_core, scenario, volts_for
 
 G = 9.81
@@ -242,7 +241,7 @@ def test_random_walks_are_bounded_with_configured_diffusion() -> None:
 
 
 def test_scalar_dynamics_equals_robot_model() -> None:
-    from plant_emulator.fastdyn import ScalarDynamics
+    from plant_emulator.body import ScalarDynamics
     from robot_model.dynamics import dynamics
     from tests.test_emulator_helpers import ROBOT
 

@@ -9,10 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from plant_emulator.aero import AeroModel, ground_gain
-from plant_emulator.amplifier import AmplifierChain, AmplifierScenario
-from plant_emulator.scenario import load_scenario
-from plant_emulator.tether import TetherModel, catenary_end_force
+from plant_emulator import load_scenario
+from plant_emulator.actuation import AmplifierChain, AmplifierScenario
+from plant_emulator.environment import AeroModel, TetherModel, catenary_end_force, ground_gain
 from tests.test_emulator_helpers import Driver, airborne, make_core, scenario, volts_for
 
 G = 9.81

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from plant_emulator.scenario import DEFAULT_SCENARIOS_DIR, load_scenario
-from robot_model.configio import ConfigError
+from plant_emulator import DEFAULT_SCENARIOS_DIR, load_scenario
+from protocol import ConfigError
 
 SHIPPED = ["nominal", "mapping_error_33", "wind_160", "mapping_error_33_wind_160", "ideal",
            "model_error", "latency_plus_10ms"]

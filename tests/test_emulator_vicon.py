@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from plant_emulator.core import MocapDelivery
-from plant_emulator.vicon import ViconModel
-from protocol.vicon import decode_vicon
-from robot_model.attitude import euler_xyz_to_quat, quat_conj, quat_log, quat_mul
+from plant_emulator import MocapDelivery
+from plant_emulator.sensors import ViconModel
+from protocol import decode_vicon
+from robot_model import euler_xyz_to_quat, quat_conj, quat_log, quat_mul
 from tests.test_emulator_helpers import make_core, scenario
 
 P_TRUE = np.array([0.1, -0.2, 0.3])

@@ -15,7 +15,6 @@ import pytest
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from flight_server.estimator import (
-    _CONJ,
     EE,
     EP,
     ET,
@@ -28,27 +27,26 @@ from flight_server.estimator import (
     SigmaPropagator,
     Ukf,
     UkfConfig,
-    _cholesky,
-    _left_matrix,
-    _qmul,
     joseph_update,
     load_ukf_config,
     merwe_weights,
     sigma_points,
     weighted_mean_cov,
 )
-from robot_model.attitude import (
+from flight_server.estimator.ukf import _CONJ, _cholesky, _left_matrix, _qmul
+from protocol import ConfigError
+from robot_model import (
+    RobotParams,
     apply_mrp,
+    load_robot_params,
     mrp_error,
     quat_conj,
     quat_exp,
     quat_log,
     quat_mul,
     quat_normalize,
+    rk4_step,
 )
-from robot_model.configio import ConfigError
-from robot_model.dynamics import rk4_step
-from robot_model.params import RobotParams, load_robot_params
 
 ROBOT = load_robot_params()
 CFG = load_ukf_config()

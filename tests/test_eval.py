@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.artifacts import ReferenceArtifact, load_reference, save_policy, save_reference
+from hil import METRIC_KEYS
+from hil.evaluate import fly
+from protocol import ReferenceArtifact, load_reference, save_policy, save_reference
 from rtmpc.cli import main
-from rtmpc.evaluate import evaluate_expert, fly, placeholder_policy
-from rtmpc.metrics import METRIC_KEYS
+from rtmpc.evaluation import evaluate_expert, placeholder_policy
 
 REPO = Path(__file__).resolve().parent.parent
 

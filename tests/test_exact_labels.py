@@ -8,13 +8,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol.artifacts import PhaseMap
-from robot_model.limits import input_polytope
-from robot_model.params import load_robot_params
-from rtmpc.augment import demo_dataset
-from rtmpc.exact_labels import ExactConfig, exact_dataset, labelled_steps
-from rtmpc.executor import SerialExecutor
-from rtmpc.nmpc import input_scale
+from protocol import PhaseMap
+from robot_model import input_polytope, load_robot_params
+from rtmpc.expert import input_scale
+from rtmpc.imitation import ExactConfig, demo_dataset, exact_dataset, labelled_steps
+from rtmpc.workspace import SerialExecutor
 
 PARAMS = load_robot_params()
 U_SET = input_polytope(PARAMS.arm_x, PARAMS.arm_y, np.full(4, 3.0e-3))
@@ -66,17 +64,17 @@ def _demo() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _run(nmpc: StandIn, cfg: ExactConfig, phase: PhaseMap | None = None) -> tuple[Any, int]:
-    import rtmpc.tube
+    import rtmpc.expert.montecarlo as montecarlo
 
     t, x, u, dx = _demo()
     ref = SimpleNamespace(duration=float(t[-1]))
-    orig = rtmpc.tube._nmpc_for
-    rtmpc.tube._nmpc_for = lambda *a: nmpc  # type: ignore[assignment]
+    orig = montecarlo._nmpc_for
+    montecarlo._nmpc_for = lambda *a: nmpc  # type: ignore[assignment]
     try:
         return exact_dataset(ref, None, PARAMS, t, x, u, dx, DT, U_SET, SCALE,  # type: ignore[arg-type]
                              cfg, SerialExecutor(), phase=phase)
     finally:
-        rtmpc.tube._nmpc_for = orig
+        montecarlo._nmpc_for = orig
 
 
 def test_every_draw_is_labelled_by_the_nmpc_at_it_warm_from_the_nominal() -> None:
@@ -107,7 +105,7 @@ def test_every_draw_is_labelled_by_the_nmpc_at_it_warm_from_the_nominal() -> Non
 
 def _states(x: np.ndarray) -> list[np.ndarray]:
     """Re-draw the states exactly as exact_dataset does (same seed and split)."""
-    from rtmpc.augment import sample_tube_states
+    from rtmpc.imitation import sample_tube_states
 
     _, _, _, dx = _demo()
     rng = np.random.default_rng(3)

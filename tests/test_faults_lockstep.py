@@ -21,10 +21,9 @@ import numpy as np
 import pytest
 from faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time
 
-from plant_emulator.core import PlantCore
-from plant_emulator.faults import Fault, fault_from_dict
-from protocol.artifacts import load_reference
-from rtmpc.lockstep import LockstepResult, Step, make_pair, run_lockstep
+from hil import LockstepResult, Step, make_pair, run_lockstep
+from plant_emulator import Fault, PlantCore, fault_from_dict
+from protocol import load_reference
 
 ROOT = Path(__file__).resolve().parent.parent
 T_FLY = 1.0  # s: the fly request (armed at 0.5 s)

@@ -37,11 +37,17 @@ sys.path.insert(0, str(ROOT / "bench"))
 from faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time  # noqa: E402
 from soak import Flight, Flood, Session, tick_continuity  # noqa: E402
 
-from plant_emulator.truth import read_truth  # noqa: E402
-from protocol.artifacts import load_reference  # noqa: E402
-from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
-from rtmpc.hil.collect import base_mode, flight_record  # noqa: E402
-from rtmpc.metrics import flight_metrics  # noqa: E402
+from hil import (  # noqa: E402
+    base_mode,
+    flight_metrics,
+    flight_record,
+)
+from plant_emulator import read_truth  # noqa: E402
+from protocol import (  # noqa: E402
+    FlightLog,
+    load_reference,
+    read_flight_log,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 LENIENT = {("server.phaselock", "lost_timeout_ms"): 200.0}

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtmpc.bc import Normalization, Weights
-from rtmpc.fit_report import fit_report, format_report
+from rtmpc.evaluation import format_report
+from rtmpc.evaluation.fit_report import fit_report
+from rtmpc.imitation import Normalization, Weights
 
 
 def constant_policy(out_mean: np.ndarray, out_std: np.ndarray, hidden: int = 4) -> Weights:

@@ -15,8 +15,8 @@ from typing import Any
 import pytest
 from netconfig import write_service_config
 
-from flight_server import flightctl
-from flight_server.controlport import ControlConfig, ControlPort
+from flight_server.client import flightctl
+from flight_server.shell import ControlConfig, ControlPort
 
 SECRET = "flightctl-test-secret-0123"
 
@@ -262,8 +262,8 @@ def test_service_shell_status_commands_and_sigint_landing(tmp_path: Path) -> Non
 
     import uvloop
 
-    from flight_server.service import FlightService, ServiceConfig
-    from protocol.flightlog import read_flight_log
+    from flight_server.shell import FlightService, ServiceConfig
+    from protocol import read_flight_log
 
     cfgp = tmp_path / "svc.toml"
     mocap, _, _, _ = write_service_config(cfgp, SECRET)
@@ -313,7 +313,7 @@ async def asyncio_wait(coro: Any, timeout: float) -> Any:
 
 
 def test_json_flag_is_accepted_before_and_after_the_command() -> None:
-    from flight_server.flightctl import build_parser
+    from flight_server.client import build_parser
 
     p = build_parser()
     assert p.parse_args(["--config", "c.toml", "status", "--json"]).json is True

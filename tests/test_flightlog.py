@@ -8,13 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.flightlog import (
-    FlightLogConfig,
-    FlightLogWriter,
-    encode_json,
-    json_schema_of,
-    read_flight_log,
-)
+from protocol import FlightLogConfig, FlightLogWriter, encode_json, json_schema_of, read_flight_log
 
 
 def row(i: int, rng: np.random.Generator) -> dict:

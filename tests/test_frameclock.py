@@ -6,9 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flight_server.frameclock import FrameClock, FrameClockConfig
-from flight_server.mocap import MocapIngest
-from protocol.vicon import ViconObject, ViconPacket, encode_vicon
+from flight_server.sync import FrameClock, FrameClockConfig, MocapIngest
+from protocol import ViconObject, ViconPacket, encode_vicon
 
 PERIOD = 1.0 / 400.0
 LATENCY = 0.003
@@ -127,7 +126,7 @@ def test_ingest_stamps_late_frames_and_restarts_the_clock_on_resync(
 
 def test_mocap_section_of_the_server_config() -> None:
     from flight_server.core import core_config_from
-    from robot_model.configio import ConfigError, Section
+    from protocol import ConfigError, Section
 
     def cfg(table: dict[str, object]) -> FrameClockConfig:
         return core_config_from(Section({"mocap": table}, "lab.toml"), 1000).frame_clock

@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from flight_server.tube import TubeConfig, TubeMonitor
-from rtmpc.dagger import DaggerConfig
-from rtmpc.evaluate import fly, placeholder_policy
-from rtmpc.gated import Gate, GatedController
+from flight_server.control import TubeConfig, TubeMonitor
+from hil.evaluate import fly
+from rtmpc.evaluation import placeholder_policy
+from rtmpc.imitation import DaggerConfig, Gate, GatedController
 from tests.test_eval import head_reference
 
 Q1 = np.array([1.0, 0.0, 0.0, 0.0])
@@ -82,9 +82,9 @@ def test_gated_rollout_keeps_a_policy_that_cannot_climb_on_the_reference() -> No
     takeoff anchor is off here: it shows a robot on the floor no horizontal error by design
     (tests/test_anchor.py), and this robot stays on the floor for as long as the gate lets it."""
     from flight_server.core import FlightCore, build_core
-    from robot_model.params import load_robot_params
-    from rtmpc.lockstep import DEFAULT_CONFIG
-    from rtmpc.nmpc import Nmpc, load_nmpc_config
+    from hil import DEFAULT_CONFIG
+    from robot_model import load_robot_params
+    from rtmpc.expert import Nmpc, load_nmpc_config
 
     def core_without_anchor() -> FlightCore:
         core = build_core(DEFAULT_CONFIG)

@@ -20,20 +20,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol.artifacts import ReferenceArtifact, load_reference
-from robot_model.params import load_robot_params
-from rtmpc.executor import SerialExecutor
-from rtmpc.nmpc import load_nmpc_config
-from rtmpc.plan import plan_named
-from rtmpc.sets import default_sets
-from rtmpc.tube import (
+from protocol import ReferenceArtifact, load_reference
+from robot_model import load_robot_params
+from rtmpc.expert import (
     TubeResult,
     build_tube,
     find_tube_runs,
+    load_nmpc_config,
     load_tube_config,
     load_tube_run,
     save_tube_run,
 )
+from rtmpc.problem import default_sets
+from rtmpc.reference import plan_named
+from rtmpc.workspace import SerialExecutor
 
 REPO = Path(__file__).resolve().parent.parent
 GOLDEN = Path(__file__).resolve().parent / "golden" / "saccade.json"

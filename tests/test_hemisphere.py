@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.artifacts import load_reference
-from rtmpc.hemisphere import canonical_hemispheres, canonical_nominal
+from protocol import load_reference
+from rtmpc.imitation import canonical_hemispheres, canonical_nominal
 
 REF = Path(__file__).resolve().parent.parent / "references" / "flips_10.npz"
 

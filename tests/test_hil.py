@@ -13,23 +13,33 @@ from typing import Any
 import numpy as np
 import pytest
 
-from flight_server.tube import tube_coordinates
-from protocol.artifacts import PolicyArtifact, load_policy, load_reference, save_policy
-from robot_model.attitude import quat_to_rotmat
-from rtmpc.hil import sweep as sweep_mod
-from rtmpc.hil.collect import (
+from flight_server.control import tube_coordinates
+from hil import (
+    METRIC_KEYS,
+    PAPER_TARGETS,
     active_mask,
+    aggregate,
+    dumps_toml,
     estimate_lag,
+    flight_metrics,
     flight_record,
+    load_sweep,
     mode_sequence,
+    policy_path,
+    rate_trend,
+    render_results,
+    run_sweep,
+    select,
+    source_version,
+    sweep_items,
     tick_late_p99,
     tracking_window,
+    verdict,
+    write_run_config,
 )
-from rtmpc.hil.results import PAPER_TARGETS, load_sweep, rate_trend, render_results, verdict
-from rtmpc.hil.run import source_version
-from rtmpc.hil.runconfig import dumps_toml, policy_path, write_run_config
-from rtmpc.hil.sweep import run_sweep, select, sweep_items
-from rtmpc.metrics import METRIC_KEYS, aggregate, flight_metrics
+from hil import sweep as sweep_mod
+from protocol import PolicyArtifact, load_policy, load_reference, save_policy
+from robot_model import quat_to_rotmat
 
 ROOT = Path(__file__).resolve().parent.parent
 SACCADE = load_reference(ROOT / "references" / "saccade.npz")
@@ -279,7 +289,7 @@ def test_rate_trend_flags_a_flat_curve(tmp_path: Path) -> None:
 
 
 def test_cause_names_a_fallback_handover() -> None:
-    from rtmpc.hil.results import cause
+    from hil import cause
 
     m = _metrics("flip", "nn", rms=2.0, n=3)
     m["runs"][0].update(success=False, fallback_engaged=True, tube_exits=1)
@@ -292,7 +302,7 @@ def test_cause_names_a_fallback_handover() -> None:
 
 
 def test_cause_names_the_disturbance_before_a_handover() -> None:
-    from rtmpc.hil.results import cause
+    from hil import cause
 
     m = _metrics("flips_10", "nn", rms=3.0, n=3)
     wrap = {"kind": "tether_wrap", "module": 0, "duration": 0.216, "t_traj": 3.608}
@@ -425,7 +435,7 @@ OVERLOADED_US = 2000.0
 
 
 def _hil(args: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "rtmpc.hil.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -488,7 +498,7 @@ def test_hil_run_nn_with_synthetic_policy_falls_back(tmp_path: Path) -> None:
 
 
 def test_results_keep_what_a_partial_sweep_did_not_fly(tmp_path: Path) -> None:
-    from rtmpc.hil.results import write_results
+    from hil import write_results
 
     _write_sweep(tmp_path / "sweep")
     docs = tmp_path / "docs"

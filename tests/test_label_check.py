@@ -7,10 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from robot_model.limits import input_polytope
-from robot_model.params import load_robot_params
-from rtmpc.label_check import compare, rms_by_bin
-from rtmpc.nmpc import input_scale
+from robot_model import input_polytope, load_robot_params
+from rtmpc.evaluation import compare, rms_by_bin
+from rtmpc.expert import input_scale
 
 PARAMS = load_robot_params()
 U_SET = input_polytope(PARAMS.arm_x, PARAMS.arm_y, np.full(4, 3.0e-3))

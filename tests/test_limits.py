@@ -5,10 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_model.actuators import load_actuators
-from robot_model.allocation import allocate_unit_forces, forces_to_wrench, standard_map
-from robot_model.limits import input_polytope, torque_limits_at, unit_force_matrix
-from robot_model.params import load_robot_params
+from robot_model import (
+    allocate_unit_forces,
+    forces_to_wrench,
+    input_polytope,
+    load_actuators,
+    load_robot_params,
+    standard_map,
+    torque_limits_at,
+    unit_force_matrix,
+)
 
 PARAMS = load_robot_params()
 LX, LY = PARAMS.arm_x, PARAMS.arm_y

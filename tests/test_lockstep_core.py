@@ -15,8 +15,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from plant_emulator.core import MocapDelivery, PlantCore, SyncDelivery
-from rtmpc.lockstep import LockstepResult, Step, make_pair, run_lockstep
+from hil import LockstepResult, Step, make_pair, run_lockstep
+from plant_emulator import MocapDelivery, PlantCore, SyncDelivery
 
 HOLD = np.array([0.0, 0.0, 0.10])  # the takeoff reference ends 10 cm above the start
 

@@ -5,11 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_model.attitude import body_z
-from robot_model.dynamics import rk4_step
-from robot_model.params import RobotParams
-from rtmpc.flatness import flat_to_state
-from rtmpc.minsnap import min_snap
+from robot_model import RobotParams, body_z, rk4_step
+from rtmpc.reference import flat_to_state, min_snap
 
 P = RobotParams()
 

@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flight_server.mocap import MocapIngest, MocapSample, frame_delta
-from protocol.vicon import ViconObject, ViconPacket, encode_vicon
-from robot_model.attitude import euler_xyz_to_quat
+from flight_server.sync import MocapIngest, MocapSample, frame_delta
+from protocol import ViconObject, ViconPacket, encode_vicon
+from robot_model import euler_xyz_to_quat
 
 
 def pkt(frame: int, *objs: tuple[str, tuple[float, float, float], tuple[float, float, float]],

@@ -6,7 +6,7 @@ import itertools
 
 import pytest
 
-from flight_server.modes import (
+from flight_server.core import (
     FLYING,
     TABLE,
     Conditions,

@@ -8,12 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.artifacts import ReferenceArtifact
-from robot_model.attitude import mrp_error, quat_exp
-from robot_model.configio import ConfigError, Section
-from robot_model.dynamics import rk4_step
-from robot_model.params import RobotParams, load_robot_params
-from rtmpc.nmpc import (
+from protocol import ConfigError, ReferenceArtifact, Section
+from robot_model import RobotParams, load_robot_params, mrp_error, quat_exp, rk4_step
+from rtmpc.expert import (
     Nmpc,
     hover_reference,
     load_nmpc_config,

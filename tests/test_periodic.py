@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.artifacts import (
+from protocol import (
+    DecodeError,
     PhaseMap,
     ReferenceArtifact,
     decode_policy,
@@ -16,8 +17,7 @@ from protocol.artifacts import (
     load_reference,
     save_policy,
 )
-from protocol.errors import DecodeError
-from rtmpc.periodic import find_phase_map, phased
+from rtmpc.imitation import find_phase_map, phased
 from tests.test_artifacts import _bytes_of, _npz, _parts, _policy
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -131,7 +131,7 @@ def test_the_ten_flips_are_ten_repeats_of_one_block() -> None:
     # inside the repeats every time holds the reference state its mapped time holds in the
     # first repeat (canonical sign); what follows the repeats maps past the first repeat's
     # end, in order, so no two different reference stretches share a time input
-    from rtmpc.hemisphere import canonical_nominal
+    from rtmpc.imitation import canonical_nominal
 
     x = canonical_nominal(ref.x)
     end = ph.start + ph.repeats * ph.period

@@ -8,8 +8,8 @@ from statistics import NormalDist
 import numpy as np
 import pytest
 
-from flight_server.phaselock import PhaseLock, PhaseLockConfig, robust_line
-from protocol.dac import DacSync
+from flight_server.sync import PhaseLock, PhaseLockConfig, robust_line
+from protocol import DacSync
 
 NOMINAL = 1.0 / 330.0
 

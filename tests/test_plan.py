@@ -11,14 +11,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol.artifacts import decode_reference
-from robot_model.actuators import load_actuators
-from robot_model.attitude import body_deviation_angle
-from robot_model.params import load_robot_params
+from protocol import decode_reference
+from robot_model import body_deviation_angle, load_actuators, load_robot_params
 from rtmpc.cli import main
-from rtmpc.plan import PlannedReference, build_reference, plan_named, write_reference
-from rtmpc.sets import ReferenceViolation, load_rtmpc_config
-from rtmpc.trajectories import parse_trajectory
+from rtmpc.problem import ReferenceViolation, load_rtmpc_config
+from rtmpc.reference import (
+    PlannedReference,
+    build_reference,
+    parse_trajectory,
+    plan_named,
+    write_reference,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 SMOOTH = ("hover", "saccade", "repeated_saccade", "x_shape", "plus_shape", "figure8", "circle")
@@ -163,10 +166,9 @@ def test_shipped_flip_references(name: str) -> None:
 
 @pytest.mark.slow
 def test_flip_optimisation_is_dynamically_consistent() -> None:
-    from robot_model.dynamics import rk4_step
-    from rtmpc.flipopt import optimize_flip
-    from rtmpc.sets import TrajectoryLimits, default_sets
-    from rtmpc.trajectories import FlipSpec
+    from robot_model import rk4_step
+    from rtmpc.problem import TrajectoryLimits, default_sets
+    from rtmpc.reference import FlipSpec, optimize_flip
 
     params = load_robot_params()
     sets = default_sets(params, TrajectoryLimits(rate_max_dps=2000.0))
@@ -277,7 +279,7 @@ end = "b"
 
 
 def test_reference_sets_lie_inside_the_mpc_sets() -> None:
-    from rtmpc.sets import default_sets
+    from rtmpc.problem import default_sets
 
     params = load_robot_params()
     s = default_sets(params)
@@ -294,7 +296,7 @@ def test_reference_sets_lie_inside_the_mpc_sets() -> None:
 
 
 def test_bad_rtmpc_config_names_the_key(tmp_path: Path) -> None:
-    from robot_model.configio import ConfigError
+    from protocol import ConfigError
 
     text = (REPO / "configs" / "rtmpc.toml").read_text()
     bad = tmp_path / "rtmpc.toml"

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flight_server.policy import PolicyRuntime
-from protocol.artifacts import PhaseMap, PolicyArtifact, load_policy, save_policy
-from robot_model.attitude import quat_exp, quat_mul, quat_normalize, quat_to_rotmat, rotmat_to_quat
+from flight_server.control import PolicyRuntime
+from protocol import PhaseMap, PolicyArtifact, load_policy, save_policy
+from robot_model import quat_exp, quat_mul, quat_normalize, quat_to_rotmat, rotmat_to_quat
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -8,12 +8,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.control import (
+from protocol import (
     COMMANDS,
     MAX_REPLY,
     MAX_REQUEST,
     ControlReply,
     ControlRequest,
+    DecodeError,
     ReplayGuard,
     compute_mac,
     decode_reply,
@@ -23,7 +24,6 @@ from protocol.control import (
     make_request,
     verify_request,
 )
-from protocol.errors import DecodeError
 
 SECRET = b"lab-secret-for-tests"
 NOW = 1_700_000_000.0

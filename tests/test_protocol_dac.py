@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.dac import (
+from protocol import (
     FLAG_ENABLE,
     FLAG_KILL,
     FLAG_LAND,
@@ -18,15 +18,15 @@ from protocol.dac import (
     MAX_AMPLITUDE_V,
     MAX_MESSAGE,
     U32,
-    VERSION,
     DacCommand,
     DacSync,
+    DecodeError,
     decode_dac_command,
     decode_dac_sync,
     encode_dac_command,
     encode_dac_sync,
 )
-from protocol.errors import DecodeError
+from protocol.dac import VERSION
 
 amps = st.floats(0.0, MAX_AMPLITUDE_V)
 commands = st.builds(

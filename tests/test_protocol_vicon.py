@@ -10,8 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.errors import DecodeError
-from protocol.vicon import (
+from protocol import (
     DEFAULT_BLOCK,
     HEADER,
     ITEM_HEADER,
@@ -19,12 +18,13 @@ from protocol.vicon import (
     MAX_ROTATION_RAD,
     MAX_TRANSLATION_MM,
     OBJECT,
+    DecodeError,
     ViconObject,
     ViconPacket,
     decode_vicon,
     encode_vicon,
 )
-from robot_model.attitude import euler_xyz_to_quat, quat_to_euler_xyz, quat_to_rotmat
+from robot_model import euler_xyz_to_quat, quat_to_euler_xyz, quat_to_rotmat
 
 ROBOT = ViconObject("robot", (12.5, -300.25, 1000.0), (0.1, -0.2, 3.0))
 WAND = ViconObject("wand", (-1.0, 2.0, 3.0), (0.0, 0.0, -1.5))

@@ -5,17 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flight_server.reference import (
+from flight_server.control import (
     ReferenceConfig,
     ReferenceTrack,
     hover_reference,
     landing_reference,
     takeoff_reference,
 )
-from protocol.artifacts import ReferenceArtifact
-from robot_model.attitude import quat_exp
+from protocol import ReferenceArtifact
+from robot_model import RobotParams, quat_exp
 from robot_model.dynamics import dynamics
-from robot_model.params import RobotParams
 
 ROBOT = RobotParams()
 CFG = ReferenceConfig()

@@ -9,14 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from flight_server.scheduler import (
-    RingStats,
-    Scheduler,
-    SchedulerConfig,
-    TickStats,
-    next_deadline,
-)
-from robot_model.configio import ConfigError, Section
+from flight_server.shell import Scheduler, SchedulerConfig, TickStats, next_deadline
+from protocol import ConfigError, Section
+from realtime import RingStats
 
 
 def test_ring_percentiles_over_window_and_alltime_max() -> None:

@@ -23,12 +23,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from soak import Session  # noqa: E402
 
-from flight_server.controlport import ControlConfig  # noqa: E402
-from protocol.control import (  # noqa: E402
-    decode_reply,
-    encode_request,
-    make_request,
-)
+from flight_server.shell import ControlConfig  # noqa: E402
+from protocol import decode_reply, encode_request, make_request  # noqa: E402
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
@@ -159,7 +155,7 @@ def test_shipped_configs_keep_the_port_on_loopback_and_the_secret_out_of_line() 
 def test_valid_flood_from_a_few_sources_leaves_room_for_the_operator() -> None:
     """Signed, fresh requests (an insider's flood) from 4 sources cannot fill the request
     queue: each source holds at most an eighth of it, so the operator is still served."""
-    from flight_server.controlport import ControlPort
+    from flight_server.shell import ControlPort
 
     cfg = ControlConfig(address=("127.0.0.1", 0), bind=("127.0.0.1", 0),
                         secret=b"queue-share-secret-0123456789", queue=64, burst=40)

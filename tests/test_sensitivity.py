@@ -7,9 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from robot_model.params import load_robot_params
-from rtmpc.nmpc import Nmpc, hover_reference, load_nmpc_config
-from rtmpc.sensitivity import KktSensitivity, SensitivityError
+from robot_model import load_robot_params
+from rtmpc.expert import KktSensitivity, Nmpc, SensitivityError, hover_reference, load_nmpc_config
 
 PARAMS = load_robot_params()
 # Re-solves converge to ipopt tol 1e-11; with a step H the central difference carries
@@ -124,8 +123,7 @@ def test_k_along_a_demonstration_matches_finite_differences(setup) -> None:
     (not O(H^2)) error in the tau_x row (2e-6 relative at H = 1e-5, 2e-7 at 1e-6, measured).
     Hence the smaller step here; the other rows then agree to ~3e-11 (solver noise is not
     visible at tol 1e-11)."""
-    from rtmpc.demos import ModelPlant, run_demonstration
-    from rtmpc.nmpc import lateral_move_reference
+    from rtmpc.expert import ModelPlant, lateral_move_reference, run_demonstration
 
     m, sens = setup
     ref = lateral_move_reference(PARAMS, distance=0.3, move=0.4, hold=0.1)

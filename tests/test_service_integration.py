@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 from host_witness import HostWitness  # noqa: E402
 from realtime_hover import Rig, hover_point  # noqa: E402
 
-from plant_emulator.truth import read_truth  # noqa: E402
-from protocol.flightlog import FlightLog, read_flight_log  # noqa: E402
+from plant_emulator import read_truth  # noqa: E402
+from protocol import FlightLog, read_flight_log  # noqa: E402
 
 # a tick gap the server may cause itself (start-up aside): well below the DAC watchdogs' 50 ms
 GAP_ALLOWANCE = 0.020
@@ -150,7 +150,7 @@ def _hover(tmp_path: Path, judge_gaps: bool) -> None:
             rig.ctl("takeoff")  # refused: not armed, and the reply names the mode
         t_takeoff, t_hover = takeoff_to_hover(rig)
         time.sleep(max(0.0, t_hover + 20.0 - time.monotonic()))
-        cli = subprocess.run([sys.executable, "-m", "flight_server.flightctl", "--config",
+        cli = subprocess.run([sys.executable, "-m", "flight_server.client.flightctl", "--config",
                               str(rig.server_config), "--json", "status"],
                              cwd=ROOT, capture_output=True, text=True, timeout=20)
         assert cli.returncode == 0, cli.stderr

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from netconfig import write_service_config
 
-from flight_server.core import READ_HORIZON_MAX_S, FlightCore
-from flight_server.service import HORIZON_MARGIN, FlightService, ServiceConfig
-from rtmpc.lockstep import DEFAULT_CONFIG, build_core
+from flight_server.core import READ_HORIZON_MAX_S, FlightCore, build_core
+from flight_server.shell import HORIZON_MARGIN, FlightService, ServiceConfig
+from hil import DEFAULT_CONFIG
 
 
 class _Core:

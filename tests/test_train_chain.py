@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flight_server.policy import PolicyRuntime
-from protocol.artifacts import ReferenceArtifact, load_policy, load_reference
-from rtmpc.augment import Dataset
-from rtmpc.executor import SerialExecutor
-from rtmpc.export import DXP_FLOOR, monitor_half_widths
-from rtmpc.train import BUDGETS, bc_schedule, expert_demo, get_tube, policy_file, score, train
+from flight_server.control import PolicyRuntime
+from protocol import ReferenceArtifact, load_policy, load_reference
+from rtmpc.artifact import DXP_FLOOR, monitor_half_widths
+from rtmpc.chain import BUDGETS, bc_schedule, expert_demo, get_tube, policy_file, score, train
+from rtmpc.imitation import Dataset
+from rtmpc.workspace import SerialExecutor
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -75,7 +75,7 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     u = rt(ref.x[0, 0:3], ref.x[0, 3:6], ref.x[0, 6:10], ref.x[0, 10:13], 0.0)
     assert np.all(np.isfinite(u))
     # caches: a second run reuses the demonstration and the tube
-    from robot_model.params import load_robot_params
+    from robot_model import load_robot_params
 
     logs.clear()
     demo, _ = expert_demo(ref, load_robot_params(), None, tmp_path / "runs", 0, logs.append)
@@ -130,8 +130,8 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     np.testing.assert_allclose(d_body.X[:, 13], d_al.X[:, 13])
     # the draws' yaw is in the body inputs: aligning them onto the nominal's heading gives the
     # aligned dataset's inputs exactly, and it does change them
-    from flight_server.alignment import align, same_hemisphere
-    from rtmpc.augment import body_x_axes
+    from flight_server.control import align, same_hemisphere
+    from rtmpc.imitation import body_x_axes
 
     xn = demo.x_mpc[d_body.step]
     q_nn, w_nn, _ = align(d_body.X[:, 6:10], d_body.X[:, 10:13], body_x_axes(xn[:, 6:10]))
@@ -152,8 +152,9 @@ def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
 def test_refresh_monitor_rederives_the_half_widths(tmp_path: Path) -> None:
     import dataclasses
 
-    from protocol.artifacts import save_policy
-    from rtmpc.export import LAG, refresh_monitor
+    from protocol import save_policy
+    from rtmpc.artifact import LAG
+    from rtmpc.evaluation import refresh_monitor
 
     art = load_policy(REPO / "policies" / "saccade.npz")
     mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
@@ -177,8 +178,8 @@ def test_refresh_monitor_rederives_the_half_widths(tmp_path: Path) -> None:
 def test_relabel_records_sensitivities_where_asked() -> None:
     from types import SimpleNamespace
 
-    from rtmpc.dagger import relabel
-    from rtmpc.sensitivity import SensitivityError
+    from rtmpc.expert import SensitivityError
+    from rtmpc.imitation import relabel
 
     ref = head_reference()
 
@@ -209,8 +210,8 @@ def test_relabel_records_sensitivities_where_asked() -> None:
 def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
     import dataclasses
 
-    from protocol.artifacts import save_policy
-    from rtmpc.export import refresh_monitor
+    from protocol import save_policy
+    from rtmpc.evaluation import refresh_monitor
 
     art = load_policy(REPO / "policies" / "saccade.npz")
     mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
@@ -233,7 +234,8 @@ def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
 def test_command_line_overrides_name_the_budget() -> None:
     import argparse
 
-    from rtmpc.commands.train import budget_of, register
+    from rtmpc.budgets import budget_of
+    from rtmpc.commands.train import register
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
@@ -316,14 +318,9 @@ def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:
 def test_train_all_is_what_make_policies_ships() -> None:
     import argparse
 
-    from rtmpc.commands.train import (
-        SHIPPED_OVERRIDES,
-        SHIPPED_SEEDS,
-        SWEEP_BC_EPOCHS,
-        jobs,
-        register,
-    )
-    from rtmpc.trajectories import library_names
+    from rtmpc.budgets import SHIPPED_OVERRIDES, SHIPPED_SEEDS, SWEEP_BC_EPOCHS, jobs
+    from rtmpc.commands.train import register
+    from rtmpc.reference import library_names
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
@@ -373,7 +370,7 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     import shutil
 
-    import rtmpc.export as export
+    import rtmpc.evaluation.monitor as export
 
     flown: list[list[int]] = []
 

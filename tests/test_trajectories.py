@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from robot_model.configio import ConfigError
-from rtmpc.trajectories import (
+from protocol import ConfigError
+from rtmpc.reference import (
     library_names,
     load_library_trajectory,
     load_trajectory,

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flight_server.tube import COMPONENTS, TubeConfig, TubeMonitor, tube_coordinates
-from robot_model.attitude import quat_exp, quat_mul, quat_normalize, tilt_angles
+from flight_server.control import COMPONENTS, TubeConfig, TubeMonitor, tube_coordinates
+from robot_model import quat_exp, quat_mul, quat_normalize, tilt_angles
 
 T = 51
 DT = 0.02

@@ -7,14 +7,22 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from robot_model.dynamics import rk4_step
-from robot_model.params import load_robot_params
-from rtmpc.demos import DisturbanceSet, ModelPlant, run_demonstration
-from rtmpc.executor import SerialExecutor, get_executor
-from rtmpc.nmpc import Nmpc, hover_reference, lateral_move_reference, load_nmpc_config
-from rtmpc.sensitivity import KktSensitivity
-from rtmpc.sets import StateSet, default_sets
-from rtmpc.tube import build_tube, deviations, load_tube_config
+from robot_model import load_robot_params, rk4_step
+from rtmpc.expert import (
+    DisturbanceSet,
+    KktSensitivity,
+    ModelPlant,
+    Nmpc,
+    build_tube,
+    deviations,
+    hover_reference,
+    lateral_move_reference,
+    load_nmpc_config,
+    load_tube_config,
+    run_demonstration,
+)
+from rtmpc.problem import StateSet, default_sets
+from rtmpc.workspace import SerialExecutor, get_executor
 
 PARAMS = load_robot_params()
 W = DisturbanceSet(force_max=(4e-4, 4e-4, 4e-4), force_sigma=(2e-3, 2e-3, 2e-3),
@@ -69,7 +77,7 @@ def test_mapping_vertices_are_the_sixteen_corners_of_the_box() -> None:
 
 
 def test_model_plant_delivers_the_mis_calibrated_modules_wrench() -> None:
-    from robot_model.allocation import allocate_unit_forces
+    from robot_model import allocate_unit_forces
 
     x0 = hover_reference(PARAMS, 0.1).x[0]
     u = np.array([PARAMS.weight, 2e-6, -1e-6])
@@ -121,7 +129,7 @@ def test_a_completed_flip_wraps_the_tether_with_the_set_probability() -> None:
     t, module, duration = plant.wraps[0]
     assert t > flipped_at and plant.wrapped and 0 <= module < 4 and duration > 0.0
     # while wrapped the module loses 15 % of its lift, the edge pull is a horizontal torque
-    from robot_model.allocation import allocate_unit_forces, forces_to_wrench
+    from robot_model import allocate_unit_forces, forces_to_wrench
 
     f = allocate_unit_forces(hover, PARAMS.arm_x, PARAMS.arm_y)
     f[module] *= 1.0 - always.wrap_lift_loss
@@ -156,7 +164,7 @@ def test_a_completed_flip_wraps_the_tether_with_the_set_probability() -> None:
 
 
 def test_wraps_in_w_name_their_own_tube_with_at_least_16_rollouts() -> None:
-    from rtmpc.commands.tube import WRAP_ROLLOUTS, tube_digest, tube_settings
+    from rtmpc.expert import WRAP_ROLLOUTS, tube_digest, tube_settings
 
     ref, plain = tube_settings("flip", rollouts=3)
     _, wrapped = tube_settings("flip", rollouts=3, wraps=0.4)
@@ -264,7 +272,7 @@ def test_expert_and_tube_commands_write_run_folders(tmp_path) -> None:
     import argparse
     import json
 
-    from protocol.artifacts import save_reference
+    from protocol import save_reference
     from rtmpc.commands import expert, tube
 
     ref_path = tmp_path / "hover_point.npz"
@@ -290,7 +298,7 @@ def test_expert_and_tube_commands_write_run_folders(tmp_path) -> None:
 
 
 def test_tube_settings_carry_the_mapping_error_into_w_and_the_hash() -> None:
-    from rtmpc.commands.tube import tube_digest, tube_settings
+    from rtmpc.expert import tube_digest, tube_settings
 
     ref = hover_reference(PARAMS, 0.2)
     same, plain = tube_settings(ref)

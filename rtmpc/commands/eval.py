@@ -26,7 +26,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from rtmpc.commands.expert import REPO
+from protocol import REPO
 
 SHOWN = ("success", "rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_speed_cms",
          "mean_speed_cms", "max_accel_ms2", "max_body_angle_deg", "max_angular_speed_dps",
@@ -87,9 +87,10 @@ def format_event(e: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from protocol.artifacts import load_policy
-    from rtmpc.commands.expert import resolve_reference
-    from rtmpc.evaluate import evaluate_expert, evaluate_policy
+    from hil import evaluate_policy
+    from protocol import load_policy
+    from rtmpc.evaluation import evaluate_expert
+    from rtmpc.reference import resolve_reference
 
     if (args.policy is None) == (args.expert is None):
         print("rtmpc eval: give POLICY or --expert TRAJ (one of them)")
@@ -122,13 +123,13 @@ def run(args: argparse.Namespace) -> int:
         art = load_policy(path)
         ref = resolve_reference(art.name)
         if args.ancillary is not None:
-            from rtmpc.ancillary import evaluate_ancillary
+            from rtmpc.evaluation import evaluate_ancillary
 
             m = evaluate_ancillary(ref, art, args.ancillary, scenario=args.scenario,
                                    seeds=seeds, tube=not args.no_tube,
                                    progress=lambda _s: bar.update(1))
         elif args.nmpc:
-            from rtmpc.evaluate import evaluate_nmpc_in_slot
+            from rtmpc.evaluation import evaluate_nmpc_in_slot
 
             m = evaluate_nmpc_in_slot(ref, art, aligned=args.aligned, scenario=args.scenario,
                                       seeds=seeds, tube=not args.no_tube,

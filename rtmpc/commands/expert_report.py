@@ -20,8 +20,8 @@ from concurrent.futures import Executor, Future
 from pathlib import Path
 from typing import Any
 
-from rtmpc.commands.expert import REPO, expert_folder, run_expert
-from rtmpc.commands.tube import finish_tube, nominal_job, tube_folder
+from protocol import REPO
+from rtmpc.expert import expert_folder, finish_tube, nominal_job, run_expert, tube_folder
 
 LIBRARY = ("hover", "saccade", "repeated_saccade", "x_shape", "plus_shape", "figure8",
            "circle", "flip", "flips_10")
@@ -56,7 +56,7 @@ PARTS = ("emulator", "disturbed", "tube", "horizon")
 def run_all(trajs: Sequence[str], rollouts: dict[str, int], executor: Executor, *,
             seed: int, out: Path, parts: Sequence[str] = PARTS, log: Any = print) -> None:
     """Submit every missing expert run and tube nominal, then finish the tubes in order."""
-    from rtmpc.tube import TUBE_JSON, load_tube_config
+    from rtmpc.expert import TUBE_JSON, load_tube_config
 
     futs: list[tuple[str, Future[Any]]] = []
     jobs: list[tuple[str, dict[str, Any]]] = []
@@ -276,7 +276,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtmpc.executor import get_executor
+    from rtmpc.workspace import get_executor
 
     trajs = tuple(args.only) if args.only else LIBRARY
     bad = [t for t in trajs if t not in LIBRARY]

@@ -10,10 +10,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from robot_model.actuators import DEFAULT_ACTUATORS_TOML
-from robot_model.configio import ConfigError
-from robot_model.params import DEFAULT_ROBOT_TOML
-from rtmpc.sets import DEFAULT_RTMPC_TOML, ReferenceViolation
+from protocol import ConfigError
+from robot_model import DEFAULT_ACTUATORS_TOML, DEFAULT_ROBOT_TOML
+from rtmpc.problem import DEFAULT_RTMPC_TOML, ReferenceViolation
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _resolve(items: list[str], use_all: bool, library: Path | None) -> list[Path]:
-    from rtmpc.trajectories import LIBRARY_DIR, library_names, library_path
+    from rtmpc.reference import LIBRARY_DIR, library_names, library_path
 
     lib = library or LIBRARY_DIR
     names = list(items)
@@ -49,7 +48,7 @@ def _resolve(items: list[str], use_all: bool, library: Path | None) -> list[Path
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from rtmpc.plan import file_hash, plan_file, write_reference
+    from rtmpc.reference import file_hash, plan_file, write_reference
 
     try:
         paths = _resolve(args.traj, args.all, args.library)

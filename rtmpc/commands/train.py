@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rtmpc.commands.expert import REPO
+from protocol import REPO
+from rtmpc.budgets import jobs
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
@@ -102,165 +103,24 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-SWEEP_BC_EPOCHS = 2000
-"""BC epochs of the size sweep: at the full budget's 250 the 8-neuron saccade policy's BC
-was still improving (validation 0.11 at epoch 248) and flew at 6.8 cm with tube exits; with up
-to 2000 it stopped early at 672 epochs (validation 0.06, 99 s) and flew at 0.87 cm."""
 
 
-SHIPPED_SEEDS: dict[tuple[str, int], int] = {
-    # the 16-neuron saccade: seed 0's chain ends at 1.12x the expert over the five lockstep
-    # seeds (and three more tries with other budgets at 1.12-1.21x), seed 1's at 1.00x
-    # (docs/imitation.md, "The 16-neuron saccade")
-    ("saccade", 16): 1,
-}
-"""Training seed of `rtmpc train --all` per (trajectory, hidden); the rest train with 0."""
 
 
-def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any, int]]:
-    """(trajectory, hidden, Budget, seed) to train, in order, without repeats; the named
-    trajectories with the command line's budget and seed, --all's with the shipped ones."""
-
-    from rtmpc.train import BUDGETS
-    from rtmpc.trajectories import library_names
-
-    b = budget_of(args)
-    out = [(t, args.hidden, b, args.seed) for t in args.traj]
-    if args.all:
-        sweep = overridden(BUDGETS["full"], {"bc_epochs": SWEEP_BC_EPOCHS})
-        out += [(t, 128, library_budget(t), SHIPPED_SEEDS.get((t, 128), 0))
-                for t in library_names()]
-        out += [("saccade", h, sweep, SHIPPED_SEEDS.get(("saccade", h), 0))
-                for h in (8, 16, 32, 64)]
-    first: dict[tuple[str, int], tuple[Any, int]] = {}
-    for name, hidden, budget, seed in out:
-        first.setdefault((name, hidden), (budget, seed))
-    return [(name, hidden, budget, seed) for (name, hidden), (budget, seed) in first.items()]
 
 
-OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
-             ("dagger_iterations", "i", 0, 1), ("tube_mapping_error", "m", 0.0, 100),
-             ("dagger_gate", "g", 0.0, 100), ("ft_epochs", "f", 1, 1),
-             ("ft_lr", "l", 1e-5, 1e5), ("bc_minutes", "t", 1, 1),
-             ("select_seeds", "s", 1, 1), ("dagger_samples", "d", 0, 1),
-             ("canonical_q", "c", 0, 1), ("phase_time", "p", 0, 1),
-             ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10),
-             ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
-             ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
-             ("tube_wraps", "o", 0.0, 100))
-"""(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
-value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
-1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of
-the flips, `z20` NMPC-labelled draws in one; `bc_minutes`
-sets the budget's bc_max_seconds)."""
-
-SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
-    # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
-    # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md)
-    "plus_shape": {"dagger_iterations": 4},
-    # the x-shape likewise: DAgger 1 of two left its tube in 3 of 5 lockstep flights (12.8x);
-    # with the tilt-only sampling DAgger 3 of four flies 5 of 5 inside it, 1.03x the expert,
-    # where DAgger 2 and 4 leave it (docs/imitation.md)
-    "x_shape": {"dagger_iterations": 4},
-    # the repeated saccade is the policy the robustness experiments fly: its tube's W also
-    # holds per-module calibration errors up to +-15 % (three times the nominal rig's), whose
-    # wrench biases contain the mapping_error_33 scenario's (+33/-33/+20/-10 % gives the thrust
-    # and torque bias of a +-11.5 % split); with the [tube] W alone every lockstep flight on
-    # that rig left the tube in theta_y, with this one none does (docs/results/findings.md)
-    "repeated_saccade": {"tube_mapping_error": 0.15},
-    # the figure 8: with the policy flying every DAgger rollout alone they strayed 8-36 cm
-    # and no candidate stayed in its tube (20.7x the expert); expert-gated rollouts
-    # (rtmpc.gated) and fine-tuning up to 200 epochs per iteration (the 60 of the budget ended
-    # every iteration still improving) give DAgger 4 at 1.02x, 5/5 (docs/imitation.md)
-    "figure8": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
-    # the hover likewise (its 34 s BC is time-capped: 245 epochs in 15 min): DAgger 1-2 left
-    # the tube in selection (9.7-10 cm), DAgger 3-4 fly 5/5 at 1.00x; the gate fired on 1-2 %
-    # of the rollouts' ticks only (docs/imitation.md)
-    "hover": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
-    # the ten flips: one block (hover, flip, hover) flown ten times; with the canonical
-    # quaternion sign and the phase map every flip has the first one's network inputs, BC
-    # fits the flips 15-20x closer and flies all ten in 3 of 5 lockstep flights (none
-    # before); the DAgger candidates (gated rollouts) all leave the tube in selection, so the
-    # BC policy was selected (docs/imitation.md, "The ten flips: one block learnt once");
-    # relabelled at the yaw the network sees (the NMPC regulates yaw, the network cannot see
-    # it) DAgger improves it to 9 of 10 lockstep flights ("DAgger relabels at the yaw the
-    # network sees"), and fails where the NMPC fed the same yaw-free state fails; a network
-    # that sees the yaw (no frame alignment) learns the NMPC's yaw hold: DAgger 3 selected,
-    # 10 of 10 on seeds 0-9, 25 of 30 on seeds 0-29 against the aligned policy's 21
-    # ("The ten flips: a network that sees the yaw"); the shipped artifact's monitor then
-    # holds the expert's envelope over 16 more emulator flights (`python -m rtmpc.export
-    # --refresh-monitor policies/flips_10.npz --expert-seeds 16 --expert-first-seed 100
-    # --add`, which `make policies` runs after training): in tether wraps the expert itself
-    # left the three-flight bound
-    # (docs/results/findings.md, "Ten flips")
-    "flips_10": {"bc_epochs": 6000, "bc_minutes": 25, "canonical_q": 1, "phase_time": 1,
-                 "dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200,
-                 "body_inputs": 1},
-}
-"""Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
 
-def library_budget(name: str) -> Any:
-    """The budget `make policies` trains library trajectory `name` with: the full budget for
-    the saccade, the library budget for the rest, with SHIPPED_OVERRIDES, named as the
-    command line would name them (e.g. `library+i4`)."""
-
-    from rtmpc.train import BUDGETS
-
-    return overridden(BUDGETS["full" if name == "saccade" else "library"],
-                      SHIPPED_OVERRIDES.get(name, {}))
 
 
-def overridden(b: Any, over: dict[str, float]) -> Any:
-    """Budget b with the OVERRIDES fields in `over` replaced, named after them (e.g.
-    `library+i4`, `library+m33`); b itself when `over` is empty."""
-    from dataclasses import replace
-
-    if not over:
-        return b
-    tags = [f"{tag}{round(over[field] * scale)}" for field, tag, _, scale in OVERRIDES
-            if field in over]
-    fields = dict(over)
-    if "bc_minutes" in fields:  # the option in minutes, the budget's field in seconds
-        fields["bc_max_seconds"] = 60.0 * fields.pop("bc_minutes")
-    return replace(b, **fields, name="+".join([b.name, *tags]))
 
 
-def budget_of(args: argparse.Namespace) -> Any:
-    """The named budget with the command line's overrides; an overridden budget is
-    named e.g. `full+e2000` or `library+r3` (BC epochs, DAgger rollouts) so its
-    artifacts say so."""
 
-    from rtmpc.train import BUDGETS
-
-    over = {}
-    for field, _, lowest, _ in OVERRIDES:
-        value = getattr(args, field)
-        if value is None:
-            continue
-        if value < lowest:
-            raise SystemExit(f"rtmpc train: --{field.replace('_', '-')} must be >= {lowest}")
-        over[field] = value
-    if "tube_mapping_error" in over:
-        from rtmpc.demos import DisturbanceSet
-
-        try:
-            DisturbanceSet(mapping_error=over["tube_mapping_error"])
-        except ValueError as e:
-            raise SystemExit(f"rtmpc train: --tube-mapping-error: {e}") from None
-    if "tube_wraps" in over:
-        from rtmpc.demos import DisturbanceSet
-
-        try:
-            DisturbanceSet(wrap_probability=over["tube_wraps"])
-        except ValueError as e:
-            raise SystemExit(f"rtmpc train: --tube-wraps: {e}") from None
-    return overridden(BUDGETS[args.budget], over)
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtmpc.executor import get_executor
-    from rtmpc.train import train
+    from rtmpc.chain import train
+    from rtmpc.workspace import get_executor
 
     todo = jobs(args)
     if not todo:

@@ -1,0 +1,283 @@
+"""flightctl: the operator CLI over the control port.
+
+    flightctl --config configs/emulator.toml status|list|arm|disarm|takeoff|hover|
+              fly NAME|land|abort|kill|reset|watch  [--json]
+
+The control address and shared secret come from the same config file as the server's.
+A readable table by default, `--json` for scripts (one JSON object; `watch --json`: one per
+line). A request unanswered within `--timeout` is re-sent with a fresh nonce and timestamp
+(up to `--retries` times); a late reply to an earlier attempt is accepted too.
+Exit codes: 0 ok, 1 the server answered with an error, 2 usage or configuration error,
+3 no reply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import socket
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any, TextIO
+
+from flight_server.shell import Address, ControlConfig
+from protocol import (
+    ConfigError,
+    ControlReply,
+    DecodeError,
+    decode_reply,
+    encode_request,
+    make_request,
+)
+
+EXIT_OK = 0
+EXIT_ERROR_REPLY = 1
+EXIT_USAGE = 2
+EXIT_NO_REPLY = 3
+
+STATUS_ORDER = ("tick", "compute_us", "mocap", "dac", "latency_us", "estimate")
+
+
+class NoReply(Exception):
+    """The server did not answer any attempt."""
+
+
+def call(address: Address, secret: bytes, cmd: str, args: dict[str, Any] | None = None, *,
+         timeout: float = 0.5, retries: int = 2) -> ControlReply:
+    """Send one request; retry with a fresh nonce on timeout. Raises NoReply."""
+    host, port = address
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    nonces: set[str] = set()
+    with socket.socket(fam, socket.SOCK_DGRAM) as sock:
+        sock.connect((host, port))
+        for _ in range(retries + 1):
+            req = make_request(secret, cmd, args or {})
+            nonces.add(req.nonce)
+            try:
+                sock.send(encode_request(req))
+            except OSError:
+                time.sleep(timeout)
+                continue
+            end = time.monotonic() + timeout
+            while (left := end - time.monotonic()) > 0:
+                sock.settimeout(left)
+                try:
+                    data = sock.recv(70000)
+                except TimeoutError:
+                    break
+                except OSError:  # ICMP port unreachable: nobody listens (yet)
+                    time.sleep(max(0.0, min(left, 0.05)))
+                    continue
+                try:
+                    rep = decode_reply(data)
+                except DecodeError:
+                    continue
+                if rep.nonce in nonces:
+                    return rep
+    raise NoReply(f"no reply from {host}:{port} to {cmd!r} after {retries + 1} attempt(s)")
+
+
+# --------------------------------------------------------------------------- formatting
+
+
+def fmt_value(v: Any) -> str:
+    """A compact human-readable value: floats to 4 significant digits, lists inline."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        if v != 0.0 and (abs(v) >= 1e6 or abs(v) < 1e-3):
+            return f"{v:.3e}"
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        if all((isinstance(x, int | float) and not isinstance(x, bool)) or x is None
+               for x in v):
+            return "[" + ", ".join(fmt_value(x) for x in v) + "]"
+        return ", ".join(fmt_value(x) for x in v)
+    if isinstance(v, dict):
+        return ", ".join(f"{k}={fmt_value(x)}" for k, x in v.items())
+    return str(v)
+
+
+def table(rows: Sequence[Sequence[str]], indent: str = "") -> list[str]:
+    """Left-aligned columns separated by two spaces."""
+    if not rows:
+        return []
+    width = [max(len(r[i]) for r in rows if i < len(r)) for i in range(max(map(len, rows)))]
+    out = []
+    for r in rows:
+        cells = [c.ljust(width[i]) if i < len(r) - 1 else c for i, c in enumerate(r)]
+        out.append(indent + "  ".join(cells).rstrip())
+    return out
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.extend(_flat(v, f"{prefix}{k}."))
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
+
+
+def format_mapping(result: dict[str, Any], order: Sequence[str] = ()) -> str:
+    """Scalars first as `key  value`, then one titled block per nested object."""
+    scalars = [(k, v) for k, v in result.items() if not isinstance(v, dict)]
+    blocks = [k for k in order if isinstance(result.get(k), dict)]
+    blocks += [k for k, v in result.items() if isinstance(v, dict) and k not in blocks]
+    lines = table([[k, fmt_value(v)] for k, v in scalars])
+    for k in blocks:
+        lines.append("")
+        lines.append(k)
+        lines.extend(table([[sk, fmt_value(sv)] for sk, sv in _flat(result[k])], "  "))
+    return "\n".join(lines)
+
+
+def format_list(result: dict[str, Any]) -> str:
+    """`list` reply: a table of trajectories (dicts) or names, then anything else."""
+    key = next((k for k, v in result.items() if isinstance(v, list)), None)
+    if key is None:
+        return format_mapping(result)
+    items = result[key]
+    lines: list[str] = []
+    if items and all(isinstance(x, dict) for x in items):
+        cols: list[str] = []
+        for x in items:
+            cols.extend(c for c in x if c not in cols)
+        lines = table([cols] + [[fmt_value(x.get(c)) for c in cols] for x in items])
+    else:
+        lines = [fmt_value(x) for x in items] or [f"(no {key})"]
+    rest = {k: v for k, v in result.items() if k != key}
+    if rest:
+        lines += ["", format_mapping(rest)]
+    return "\n".join(lines)
+
+
+def format_reply(cmd: str, rep: ControlReply) -> str:
+    if not rep.ok:
+        return f"error: {rep.error}"
+    result = rep.result or {}
+    if cmd in ("status", "watch"):
+        return format_mapping(result, STATUS_ORDER)
+    if cmd == "list":
+        return format_list(result)
+    body = format_mapping(result)
+    return f"ok: {cmd}" + (f"\n{body}" if body else "")
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="flightctl", description="Operate the flight server.")
+    p.add_argument("--config", required=True, help="the server's TOML config")
+    p.add_argument("--json", action="store_true", help="print the reply as JSON")
+    p.add_argument("--timeout", type=float, default=0.5, help="per attempt (s)")
+    p.add_argument("--retries", type=int, default=2, help="re-sends on timeout")
+    p.add_argument("--address", help="override the control address (host:port)")
+    # `--json` after the command too (`flightctl status --json`); SUPPRESS keeps a global
+    # `--json` given before the command when the sub-command does not repeat it
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                        help="print the reply as JSON")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    for name, text in [("status", "mode, timing, mocap, DAC, estimate"),
+                       ("list", "available trajectories"),
+                       ("arm", "enable the actuators at zero thrust"),
+                       ("disarm", "back to IDLE"),
+                       ("takeoff", "take off and hover"),
+                       ("hover", "hold position"),
+                       ("land", "land and stop"),
+                       ("abort", "fall back: recover upright, then land (disarm on the ground)"),
+                       ("kill", "zero the actuators now"),
+                       ("reset", "leave KILLED (back to IDLE)")]:
+        sub.add_parser(name, help=text, parents=[common])
+    fly = sub.add_parser("fly", help="fly a trajectory", parents=[common])
+    fly.add_argument("name")
+    fly.add_argument("--rate", type=int, help="controller rate (Hz), e.g. 500")
+    fly.add_argument("--controller", choices=("nn", "baseline"), help="policy or fallback")
+    w = sub.add_parser("watch", help="status, refreshed", parents=[common])
+    w.add_argument("--interval", type=float, default=0.5, help="s between updates")
+    w.add_argument("--count", type=int, default=0, help="stop after N updates (0: never)")
+    return p
+
+
+def _args_for(ns: argparse.Namespace) -> dict[str, Any]:
+    if ns.cmd != "fly":
+        return {}
+    args: dict[str, Any] = {"name": ns.name}
+    if ns.rate is not None:
+        args["rate_hz"] = ns.rate
+    if ns.controller is not None:
+        args["controller"] = ns.controller
+    return args
+
+
+def _emit(ns: argparse.Namespace, cmd: str, rep: ControlReply, out: TextIO) -> None:
+    if ns.json:
+        obj: dict[str, Any] = (rep.result or {}) if rep.ok else \
+            {"ok": False, "error": rep.error}
+        out.write(json.dumps(obj, sort_keys=False) + "\n")
+    else:
+        out.write(format_reply(cmd, rep) + "\n")
+    out.flush()
+
+
+def main(argv: Sequence[str] | None = None, out: TextIO | None = None,
+         err: TextIO | None = None) -> int:
+    out = out or sys.stdout
+    err = err or sys.stderr
+    ns = build_parser().parse_args(argv)
+    try:
+        cfg = ControlConfig.load(ns.config)
+        address = cfg.address
+        if ns.address:
+            from flight_server.shell import parse_address
+
+            address = parse_address(ns.address, "--address")
+    except ConfigError as exc:
+        err.write(f"flightctl: {exc}\n")
+        return EXIT_USAGE
+    if address[0] in ("0.0.0.0", "::"):
+        address = ("127.0.0.1", address[1])
+    try:
+        if ns.cmd == "watch":
+            return _watch(ns, address, cfg.secret, out)
+        rep = call(address, cfg.secret, ns.cmd, _args_for(ns), timeout=ns.timeout,
+                   retries=ns.retries)
+    except NoReply as exc:
+        err.write(f"flightctl: {exc}\n")
+        return EXIT_NO_REPLY
+    _emit(ns, ns.cmd, rep, out if rep.ok or ns.json else err)
+    return EXIT_OK if rep.ok else EXIT_ERROR_REPLY
+
+
+def _watch(ns: argparse.Namespace, address: Address, secret: bytes, out: TextIO) -> int:
+    clear = not ns.json and out.isatty()
+    n = 0
+    code = EXIT_OK
+    try:
+        while True:
+            rep = call(address, secret, "status", timeout=ns.timeout, retries=ns.retries)
+            if clear:
+                out.write("\x1b[H\x1b[2J")
+            _emit(ns, "watch", rep, out)
+            code = EXIT_OK if rep.ok else EXIT_ERROR_REPLY
+            n += 1
+            if ns.count and n >= ns.count:
+                return code
+            if not ns.json:
+                out.write("\n")
+            time.sleep(ns.interval)
+    except KeyboardInterrupt:
+        return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Who commands the wrench and how it reaches the DAC: the policy runtime
+with frame alignment, the tube monitor, the geometric fallback, the
+reference tracks, and the allocation to four amplitudes."""
+
+from flight_server.control.alignment import (
+    DEGENERATE_SIN,
+    Aligner,
+    align,
+    same_hemisphere,
+    torque_to_body,
+    yaw_correction,
+    yaw_cs,
+)
+from flight_server.control.amplitudes import (
+    AmplitudeAllocator,
+)
+from flight_server.control.anchor import (
+    END_MARGIN_S,
+    AnchorConfig,
+    TakeoffAnchor,
+)
+from flight_server.control.compensation import (
+    ForceCompensation,
+)
+from flight_server.control.controller import (
+    DEFAULT_CONTROLLER_TOML,
+    ControllerFileConfig,
+    GeometricConfig,
+    GeometricController,
+    RateDivider,
+    StateLike,
+    load_controller_config,
+    project_to_polytope,
+)
+from flight_server.control.monitor import (
+    COMPONENTS,
+    TubeConfig,
+    TubeMonitor,
+    TubeStatus,
+    tube_coordinates,
+)
+from flight_server.control.policy import (
+    PolicyRuntime,
+)
+from flight_server.control.reference import (
+    ReferenceConfig,
+    ReferenceTrack,
+    hover_reference,
+    landing_reference,
+    takeoff_reference,
+)
+
+__all__ = [
+    "COMPONENTS",
+    "DEFAULT_CONTROLLER_TOML",
+    "DEGENERATE_SIN",
+    "END_MARGIN_S",
+    "Aligner",
+    "AmplitudeAllocator",
+    "AnchorConfig",
+    "ControllerFileConfig",
+    "ForceCompensation",
+    "GeometricConfig",
+    "GeometricController",
+    "PolicyRuntime",
+    "RateDivider",
+    "ReferenceConfig",
+    "ReferenceTrack",
+    "StateLike",
+    "TakeoffAnchor",
+    "TubeConfig",
+    "TubeMonitor",
+    "TubeStatus",
+    "align",
+    "hover_reference",
+    "landing_reference",
+    "load_controller_config",
+    "project_to_polytope",
+    "same_hemisphere",
+    "takeoff_reference",
+    "torque_to_body",
+    "tube_coordinates",
+    "yaw_correction",
+    "yaw_cs",
+]

@@ -1,0 +1,85 @@
+"""Build a FlightCore from the files a server config names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from flight_server.control import (
+    load_controller_config,
+)
+from flight_server.core.config import core_config_from
+from flight_server.core.flight import FlightCore
+from flight_server.estimator import load_ukf_config
+from flight_server.sync import PhaseLockConfig
+from protocol import (
+    ConfigError,
+    DecodeError,
+    PolicyArtifact,
+    ReferenceArtifact,
+    Section,
+    load_policy,
+    load_reference,
+    load_toml,
+)
+from robot_model import load_actuators, load_robot_params
+
+
+def load_artifacts(ref_dir: Path, pol_dir: Path) -> tuple[dict[str, ReferenceArtifact],
+                                                          dict[str, PolicyArtifact]]:
+    """Every references/NAME.npz and policies/NAME.npz (a file that fails to decode is an
+    error naming it: the operator must know what cannot be flown). Policy files whose stem
+    is not their trajectory's name (policies/saccade_h8.npz) are alternatives, not loaded."""
+    refs: dict[str, ReferenceArtifact] = {}
+    pols: dict[str, PolicyArtifact] = {}
+    for path in sorted(ref_dir.glob("*.npz")) if ref_dir.is_dir() else []:
+        try:
+            art = load_reference(path)
+        except DecodeError as exc:
+            raise ConfigError(f"{path}: not a valid reference artifact: {exc}") from exc
+        refs[art.name] = art
+    for path in sorted(pol_dir.glob("*.npz")) if pol_dir.is_dir() else []:
+        try:
+            pol = load_policy(path)
+        except DecodeError as exc:
+            raise ConfigError(f"{path}: not a valid policy artifact: {exc}") from exc
+        if path.stem != pol.name:
+            # an alternative policy for pol.name (e.g. saccade_h8.npz of the size sweep):
+            # flown only when named explicitly (build_core(policy_override=...))
+            continue
+        pols[pol.name] = pol
+    return refs, pols
+
+
+def build_core(config_path: str | Path, *, policy_override: str | Path | None = None,
+               feedback_rate_hz: int | None = None) -> FlightCore:
+    """Load every file a server config names and build the core.
+
+    policy_override: a policy artifact to fly for its trajectory instead of the shipped one.
+    feedback_rate_hz: overrides configs/controller.toml's [feedback].rate_hz.
+    """
+    path = Path(config_path)
+    root = Section(load_toml(path), str(path))
+    paths = root.sub("paths")
+    base = path.resolve().parent
+
+    def rel(key: str, default: str) -> Path:
+        return (base / paths.str(key, default)).resolve()
+
+    robot = load_robot_params(rel("robot", "robot.toml"))
+    bank, dac = load_actuators(rel("actuators", "actuators.toml"))
+    ukf_cfg = load_ukf_config(rel("estimator", "estimator.toml"))
+    ctrl = load_controller_config(rel("controller", "controller.toml"))
+    rate = feedback_rate_hz if feedback_rate_hz is not None else ctrl.feedback_rate_hz
+    cfg = core_config_from(root, rate)
+    srv = root.sub("server", default_empty=True)
+    phase = PhaseLockConfig.from_section(srv.sub("phaselock", default_empty=True),
+                                         dac.flap_frequency)
+    refs, pols = load_artifacts(rel("references", "../references"),
+                                rel("policies", "../policies"))
+    if policy_override is not None:
+        try:
+            pol = load_policy(policy_override)
+        except DecodeError as exc:
+            raise ConfigError(f"{policy_override}: not a valid policy artifact: {exc}") from exc
+        pols[pol.name] = pol
+    return FlightCore(cfg, robot, bank, dac, ukf_cfg, ctrl, phase, refs, pols)

@@ -1,0 +1,118 @@
+"""Settings of the flight core ([core] and [watchdogs] of a server config file)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from flight_server.sync import FrameClockConfig
+from protocol import (
+    ConfigError,
+    Section,
+)
+
+CONTROLLERS = ("nn", "baseline")
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """Settings of the core ([core] and [watchdogs] of the server config; times in s).
+
+    tick_hz: base rate. body: Vicon object name. actuation_delay: s from a DAC cycle start
+    until its amplitude acts (amplifier + actuator response), used for the wrench the UKF
+    is told. send_every_tick: send a command for the upcoming cycle on every tick (the DAC
+    keeps the newest per cycle), else once per cycle at the last tick before its deadline.
+    mocap_timeout: no accepted pose this long while flying -> RECOVERY; mocap_land_after:
+    still none -> blind descent; mocap_kill_after: still none -> KILLED.
+    geofence_min/max: m, world box. start_tolerance: m, how far from a trajectory's start
+    the robot may rest for `fly` to be accepted. landed_height (m) and landed_speed (m/s,
+    vertical): touchdown detection, held for landed_hold. default_controller: "nn" or "baseline".
+    settle_timeout: s after a trajectory that ends on the ground without touchdown -> LAND.
+    recovery_timeout: s in RECOVERY without recovering (upright, rates damped) -> KILLED: a
+    robot that cannot be uprighted that long is tipped over, tangled or crashed.
+    crash_height (m), crash_tilt_deg, crash_hold (s): a flying robot below crash_height and
+    tilted beyond crash_tilt_deg for crash_hold lies tipped over: the drive is killed.
+    hover_hold: s of hover reference generated at a time (renewed). frame_clock: the mocap
+    stream's frame clock ([mocap], `flight_server.frameclock`).
+    """
+
+    tick_hz: float = 1000.0
+    body: str = "robot"
+    actuation_delay: float = 0.003
+    send_every_tick: bool = True
+    mocap_timeout: float = 0.1
+    mocap_land_after: float = 0.5
+    mocap_kill_after: float = 2.0
+    geofence_min: tuple[float, float, float] = (-1.0, -1.0, -0.05)
+    geofence_max: tuple[float, float, float] = (1.0, 1.0, 1.5)
+    start_tolerance: float = 0.03
+    landed_height: float = 0.01
+    landed_speed: float = 0.08
+    landed_hold: float = 0.15
+    default_controller: str = "nn"
+    feedback_rate_hz: int = 1000
+    settle_timeout: float = 2.0
+    recovery_timeout: float = 3.0
+    crash_height: float = 0.02
+    crash_tilt_deg: float = 60.0
+    crash_hold: float = 0.05
+    frame_clock: FrameClockConfig = field(default_factory=FrameClockConfig)
+
+    @property
+    def tick_period(self) -> float:
+        return 1.0 / self.tick_hz
+
+
+def _frame_clock_config(root: Section) -> FrameClockConfig:
+    """[mocap] of a server config file: the frame clock (`FrameClockConfig.from_section`)."""
+    sec = root.sub("mocap", default_empty=True)
+    sec.unknown_keys(["frame_clock", "frame_clock_window", "frame_clock_fit_every",
+                      "frame_clock_min_frames", "frame_clock_reject_sigmas",
+                      "frame_clock_reject_floor_ms", "frame_clock_max_correction_ms",
+                      "frame_clock_relock_after"])
+    try:
+        return FrameClockConfig.from_section(sec)
+    except ValueError as exc:
+        raise ConfigError(f"{sec.where}: {exc}") from exc
+
+
+def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
+    """[core] and [watchdogs] of a server config file."""
+    core = root.sub("core", default_empty=True)
+    core.unknown_keys(["body", "actuation_delay_ms", "send_every_tick", "start_tolerance_m",
+                       "landed_height_m", "landed_speed_ms", "landed_hold_s",
+                       "default_controller", "mocap_kill_after_ms", "recovery_timeout_s"])
+    wd = root.sub("watchdogs", default_empty=True)
+    wd.unknown_keys(["mocap_timeout_ms", "mocap_land_after_ms", "geofence_min",
+                     "geofence_max"])
+    srv = root.sub("server", default_empty=True)
+    gmin = wd.floats("geofence_min", 3, [-1.0, -1.0, -0.05])
+    gmax = wd.floats("geofence_max", 3, [1.0, 1.0, 1.5])
+    if any(a >= b for a, b in zip(gmin, gmax, strict=True)):
+        raise ConfigError(f"{wd.where}: geofence_min must be below geofence_max, got "
+                          f"{gmin} and {gmax}")
+    cfg = CoreConfig(
+        tick_hz=srv.float("tick_hz", 1000.0, lo=100.0, hi=10000.0),
+        body=core.str("body", "robot"),
+        actuation_delay=core.float("actuation_delay_ms", 3.0, lo=0.0, hi=100.0) * 1e-3,
+        send_every_tick=core.bool("send_every_tick", True),
+        mocap_timeout=wd.float("mocap_timeout_ms", 100.0, lo=1.0) * 1e-3,
+        mocap_land_after=wd.float("mocap_land_after_ms", 500.0, lo=1.0) * 1e-3,
+        mocap_kill_after=core.float("mocap_kill_after_ms", 2000.0, lo=1.0) * 1e-3,
+        geofence_min=(gmin[0], gmin[1], gmin[2]),
+        geofence_max=(gmax[0], gmax[1], gmax[2]),
+        start_tolerance=core.float("start_tolerance_m", 0.03, lo=0.0, hi=1.0),
+        landed_height=core.float("landed_height_m", 0.01, lo=0.0, hi=0.2),
+        landed_speed=core.float("landed_speed_ms", 0.08, lo=0.0, hi=1.0),
+        landed_hold=core.float("landed_hold_s", 0.15, lo=0.0, hi=5.0),
+        default_controller=core.str("default_controller", "nn", choices=CONTROLLERS),
+        feedback_rate_hz=feedback_rate_hz,
+        # assumed: the fallback uprights from any attitude in well under a second in the
+        # lockstep tests; 3 s also covers a 2 s blind descent entered 0.1 s into an outage
+        recovery_timeout=core.float("recovery_timeout_s", 3.0, lo=0.1, hi=60.0),
+        frame_clock=_frame_clock_config(root),
+    )
+    if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
+        raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "
+                          f"mocap_kill_after, got {cfg.mocap_timeout}, "
+                          f"{cfg.mocap_land_after}, {cfg.mocap_kill_after} s")
+    return cfg

@@ -1,0 +1,673 @@
+"""The flight server's sans-I/O core: everything that happens in one 1 kHz tick.
+
+Inputs arrive as bytes with their arrival time (`on_mocap`, `on_dac_sync`), operator requests
+as (cmd, args) (`request`), and `tick(now)` advances the whole pipeline by one tick:
+
+1. the UKF predicts to `now` with the wrench the actuators are believed to apply (the
+   commanded wrench, delayed to the DAC cycle it was sent for plus the actuation delay) and
+   applies the mocap poses that are due;
+2. watchdogs: mocap age, DAC sync lost, geofence, tube exit; they raise mode events;
+3. the mode decides who commands: nothing on the ground, the geometric controller for
+   takeoff, hover, landing, recovery and the baseline, the MLP policy (frame-aligned, tube
+   monitored) for TRACKING with controller "nn"; the policy is shown the UKF's
+   external-force estimate as a tilted gravity (flight_server.compensation); the
+   controller runs at the feedback rate (zero-order hold between updates) while the
+   estimator runs every tick;
+4. the wrench is allocated to four amplitudes (non-negative unit forces, tau_ext
+   compensation, f2v, V_max clamp);
+5. a DAC command for the next cycle whose send moment is still ahead (phase lock) is encoded.
+
+The core never reads a clock or touches a socket: the same object runs in the real-time
+service, in lockstep tests and in offline evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flight_server.control import (
+    AmplitudeAllocator,
+    ControllerFileConfig,
+    ForceCompensation,
+    GeometricController,
+    PolicyRuntime,
+    RateDivider,
+    ReferenceTrack,
+    TakeoffAnchor,
+    TubeMonitor,
+    TubeStatus,
+    hover_reference,
+    landing_reference,
+    takeoff_reference,
+)
+from flight_server.core.config import CONTROLLERS, CoreConfig
+from flight_server.core.modes import FLYING, Conditions, Event, Mode, ModeMachine, Transition
+from flight_server.estimator import Estimate, Ukf, UkfConfig
+from flight_server.sync import MocapIngest, PhaseLock, PhaseLockConfig
+from protocol import (
+    FLAG_ENABLE,
+    FLAG_KILL,
+    FLAG_LAND,
+    DacCommand,
+    DecodeError,
+    PolicyArtifact,
+    ReferenceArtifact,
+    decode_dac_sync,
+    encode_dac_command,
+)
+from realtime import RingStats
+from robot_model import ActuatorBank, DacParams, RobotParams
+
+READ_HORIZON_MAX_S = 0.005
+"""s: a mocap read horizon older than this is ignored (the filter runs to the tick time)."""
+
+
+
+
+
+
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """What one tick produced: `dac` the encoded DAC command to send now (or None), and
+    `record` one flight-log row (flat dict of numbers, short strings and lists)."""
+
+    dac: bytes | None
+    record: dict[str, Any]
+
+
+@dataclass
+class _Flight:
+    """What the current mode is following: a reference track and, for TRACKING with the
+    policy, its runtime and tube monitor. t0: core time at which the track's t = 0 is."""
+
+    track: ReferenceTrack | None = None
+    t0: float = 0.0
+    policy: PolicyRuntime | None = None
+    tube: TubeMonitor | None = None
+    controller: str = "baseline"
+    hold: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class FlightCore:
+    """The 1 kHz core. Build it with `build_core(config_path)` or directly for lockstep."""
+
+    def __init__(
+        self,
+        cfg: CoreConfig,
+        robot: RobotParams,
+        bank: ActuatorBank,
+        dac: DacParams,
+        ukf_cfg: UkfConfig,
+        ctrl_cfg: ControllerFileConfig,
+        phase_cfg: PhaseLockConfig,
+        references: dict[str, ReferenceArtifact] | None = None,
+        policies: dict[str, PolicyArtifact] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.robot = robot
+        self.bank = bank
+        self.dac_params = dac
+        self.ctrl_cfg = ctrl_cfg
+        self.references = dict(references or {})
+        self.policies = dict(policies or {})
+        self.ukf = Ukf(ukf_cfg, robot)
+        self.mocap = MocapIngest(cfg.body, frame_clock=cfg.frame_clock)
+        self.phase = PhaseLock(phase_cfg)
+        self.modes = ModeMachine(0.0)
+        self.geo = GeometricController(ctrl_cfg.geometric, robot, bank.f_max)
+        self.alloc = AmplitudeAllocator(bank, robot, torque_priority=ctrl_cfg.torque_priority)
+        self.rate = RateDivider(cfg.feedback_rate_hz, round(cfg.tick_hz))
+        self.comp = (ForceCompensation(robot.mass, robot.gravity,
+                                       math.radians(ctrl_cfg.compensation_max_tilt_deg))
+                     if ctrl_cfg.force_compensation else None)
+        self.anchor = (TakeoffAnchor(ctrl_cfg.anchor) if ctrl_cfg.anchor is not None
+                       else None)
+        self.flight = _Flight()
+        self.u = np.zeros(3)  # commanded wrench (held between controller updates)
+        self.amps = np.zeros(4)
+        self._applied: deque[tuple[float, np.ndarray]] = deque()
+        self._u_applied = np.zeros(3)
+        self._seq = 0
+        self._last_sample_arrival: float | None = None
+        self._sample_pending_send = False
+        self.latency = RingStats(4096)
+        self.events: list[dict[str, Any]] = []
+        self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
+                         "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
+                         "refused": 0, "ticks": 0, "dac_restarts": 0}
+        self._last_sync_cycle: int | None = None
+        self._dac_restarted = False
+        self._landed_since: float | None = None
+        self._last_tick: float | None = None
+        self._mocap_read_until: float | None = None
+        self._last_est: Estimate | None = None
+        self._tube_status: TubeStatus | None = None
+        self._mocap_lost_at: float | None = None
+        self._crash_since: float | None = None
+        self._flight_rate = cfg.feedback_rate_hz
+        self._cos_crash = math.cos(math.radians(cfg.crash_tilt_deg))
+        # built once: a library reference's track and its policy runtime and tube monitor
+        self._tracks = {n: ReferenceTrack(r, robot) for n, r in self.references.items()}
+        self._runtimes: dict[str, tuple[PolicyRuntime, TubeMonitor, PolicyArtifact]] = {
+            n: (PolicyRuntime(a), TubeMonitor.from_artifact(ctrl_cfg.tube, a), a)
+            for n, a in self.policies.items()}
+        self._outside_fence = False
+        self._f_max = [float(m.f_max) for m in bank.maps]
+        self._lx, self._ly = float(robot.arm_x), float(robot.arm_y)
+
+    @property
+    def u_applied(self) -> np.ndarray:
+        """[F, tau_x, tau_y] (3,) the UKF was told acts now (a copy)."""
+        return self._u_applied.copy()
+
+    def applied_queue(self) -> list[tuple[float, np.ndarray]]:
+        """Commanded wrenches not yet acting: (host time from which it acts, wrench (3,))."""
+        return [(t, w.copy()) for t, w in self._applied]
+
+    # ------------------------------------------------------------------ inputs
+    def on_mocap(self, data: bytes, t_arrival: float) -> None:
+        """A Vicon datagram received at t_arrival (s, host monotonic)."""
+        s = self.mocap.ingest(data, t_arrival)
+        if s is None:
+            return
+        reason = self.ukf.add_measurement(s.p, s.q, s.t)
+        if reason is None:
+            self._last_sample_arrival = s.t_arrival
+            self._sample_pending_send = True
+
+    def mocap_read_until(self, t: float) -> None:
+        """Every mocap datagram that arrived before t (s, host monotonic) has been handed to
+        `on_mocap`: the filter may run up to t (less its latency) without passing a pose still
+        unread. Unset (lockstep, where datagrams are handed over as they arrive), the filter
+        runs up to the tick time."""
+        self._mocap_read_until = float(t)
+
+    def on_dac_sync(self, data: bytes, t_arrival: float) -> None:
+        """A DacSync datagram received at t_arrival (s, host monotonic)."""
+        try:
+            sync = decode_dac_sync(data)
+        except DecodeError:
+            self.counters["dac_decode_errors"] += 1
+            return
+        k, last = sync.cycle, self._last_sync_cycle
+        if last is None or k > last:
+            self._last_sync_cycle = k
+        elif last - k > self.phase.cfg.max_reorder:  # the cycle count went back: restarted
+            self._last_sync_cycle = k
+            self._dac_restarted = True
+        self.phase.on_sync(sync, t_arrival)
+
+    # ------------------------------------------------------------------ operator
+    def flyable(self, controller: str) -> frozenset[str]:
+        """Trajectory names that can be flown now with `controller`."""
+        if controller == "nn":
+            return frozenset(n for n in self.policies if n in self.references)
+        return frozenset(self.references)
+
+    def _conditions(self, est: Estimate, controller: str) -> Conditions:
+        return Conditions(estimate_healthy=est.healthy, flyable=self.flyable(controller))
+
+    def request(self, cmd: str, args: dict[str, Any], now: float) -> tuple[bool, dict | str]:
+        """An operator request. Returns (True, result) or (False, reason)."""
+        if cmd == "status":
+            return True, self.status(now)
+        if cmd == "list":
+            return True, {"trajectories": [
+                {"name": n, "duration_s": round(r.duration, 3), "policy": n in self.policies,
+                 "segments": [list(s) for s in r.segments], "flips": r.flips}
+                for n, r in sorted(self.references.items())]}
+        est = self._estimate(now)
+        try:
+            event = Event(cmd)
+        except ValueError:
+            return False, f"unknown command {cmd!r}"
+        name: str | None = None
+        controller = self.cfg.default_controller
+        if event is Event.FLY:
+            name = args.get("name") or args.get("trajectory")
+            controller = str(args.get("controller", controller))
+            if controller not in CONTROLLERS:
+                return False, f"controller must be one of {', '.join(CONTROLLERS)}, " \
+                              f"got {controller!r}"
+            rate = args.get("rate_hz", self.cfg.feedback_rate_hz)
+            base = self.rate.base_hz
+            if isinstance(rate, bool) or not isinstance(rate, int | float) \
+                    or not float(rate).is_integer() or not 1 <= rate <= base:
+                return False, f"rate_hz must be a whole number of Hz in [1, {base}], " \
+                              f"got {rate!r}"
+            flight_rate = int(rate)
+            if isinstance(name, str) and name in self.references and est.healthy:
+                start = self.references[name].x[0, 0:3]
+                dist = float(np.linalg.norm(est.p - start))
+                if self.modes.mode in (Mode.ARMED, Mode.LANDED) \
+                        and dist > self.cfg.start_tolerance:
+                    self.counters["refused"] += 1
+                    return False, (f"fly refused in mode {self.modes.state}: robot is "
+                                   f"{100 * dist:.1f} cm from the start of {name!r} "
+                                   f"(tolerance {100 * self.cfg.start_tolerance:.1f} cm)")
+        tr = self.modes.handle(event, self._conditions(est, controller), now, name)
+        if not tr.accepted:
+            self.counters["refused"] += 1
+            return False, tr.reason
+        if event is Event.FLY:
+            # the feedback rate of this flight (the paper's rate experiment); the estimator
+            # stays at the tick rate, the other modes at the configured rate
+            self._flight_rate = flight_rate
+        self._enter(tr, est, now, controller)
+        return True, {"mode": str(self.modes.state), "from": str(tr.before)}
+
+    def _track(self, name: str) -> ReferenceTrack:
+        """The library reference's track (built at start-up; on first use if added later)."""
+        art = self.references[name]
+        tr = self._tracks.get(name)
+        if tr is None or tr.artifact is not art:
+            tr = self._tracks[name] = ReferenceTrack(art, self.robot)
+        return tr
+
+    def _runtime(self, name: str) -> tuple[PolicyRuntime, TubeMonitor]:
+        """The policy runtime and tube monitor of a trajectory (cached like `_track`)."""
+        art = self.policies[name]
+        rt = self._runtimes.get(name)
+        if rt is None or rt[2] is not art:
+            rt = self._runtimes[name] = (PolicyRuntime(art),
+                                         TubeMonitor.from_artifact(self.ctrl_cfg.tube, art), art)
+        return rt[0], rt[1]
+
+    # ------------------------------------------------------------------ mode entry
+    def _event(self, event: Event, est: Estimate, now: float, why: str = "") -> bool:
+        tr = self.modes.handle(event, self._conditions(est, self.flight.controller), now,
+                               self.modes.state.trajectory)
+        if tr.accepted:
+            self._enter(tr, est, now, self.flight.controller, why)
+        return tr.accepted
+
+    def _enter(self, tr: Transition, est: Estimate, now: float, controller: str,
+               why: str = "") -> None:
+        mode = tr.after.mode
+        self.events.append({"t": now, "event": tr.event.value, "from": str(tr.before),
+                            "to": str(tr.after), "why": why})
+        if not tr.changed:
+            return
+        self.geo.reset()
+        rate = self._flight_rate if mode is Mode.TRACKING else self.cfg.feedback_rate_hz
+        if rate != self.rate.rate_hz:
+            self.rate = RateDivider(rate, self.rate.base_hz)
+        self.rate.reset()
+        fl = _Flight(controller=controller)
+        if self.anchor is not None:
+            self.anchor.cancel()
+        p = est.p.copy() if est.healthy else np.zeros(3)
+        rc = self.ctrl_cfg.reference
+        if mode is Mode.TAKEOFF:
+            fl.track = ReferenceTrack(takeoff_reference(p, self.robot, rc), self.robot)
+        elif mode is Mode.HOVER:
+            prev = self.flight
+            hold = p
+            if prev.track is not None and tr.before.mode in (Mode.TAKEOFF, Mode.TRACKING):
+                hold = prev.track.x_end[0:3]
+            fl.hold = np.asarray(hold, dtype=float).copy()
+            fl.track = ReferenceTrack(hover_reference(fl.hold, 1.0, self.robot, rc.dt),
+                                      self.robot)
+        elif mode is Mode.TRACKING:
+            name = tr.after.trajectory or ""
+            fl.track = self._track(name)
+            if controller == "nn":
+                fl.policy, fl.tube = self._runtime(name)
+                fl.tube.reset()
+                if self.anchor is not None:
+                    self.anchor.start(fl.track)
+        elif mode is Mode.LANDING:
+            fl.track = ReferenceTrack(landing_reference(p, 0.0, self.robot, rc), self.robot)
+        elif mode is Mode.RECOVERY and tr.event is Event.TUBE_EXIT:
+            self.counters["fallback_engaged"] += 1
+        fl.t0 = now
+        self.flight = fl
+        self._landed_since = None
+
+    # ------------------------------------------------------------------ tick
+    def _estimate(self, now: float) -> Estimate:
+        if self._last_est is not None and self._last_est.t == now:
+            return self._last_est
+        return self.ukf.estimate(now)
+
+    def _read_horizon(self, now: float) -> float | None:
+        """How far the mocap stream has been read (s), for the filter; None (up to `now`)
+        when unknown or older than READ_HORIZON_MAX_S (the shell stopped reading: the filter
+        must not stall with it)."""
+        t = self._mocap_read_until
+        if t is None or t >= now or now - t > READ_HORIZON_MAX_S:
+            return None
+        return t
+
+    def tick(self, now: float) -> TickOutput:
+        """Advance one tick at time `now` (s)."""
+        self.counters["ticks"] += 1
+        cfg = self.cfg
+        dt = cfg.tick_period if self._last_tick is None else max(now - self._last_tick, 0.0)
+        self._last_tick = now
+        # the wrench that reaches the robot now: commanded for a cycle, acting after it starts
+        applied = self._applied
+        while applied and applied[0][0] <= now:
+            self._u_applied = applied.popleft()[1]
+        self.ukf.step(self._u_applied, now, self._read_horizon(now))
+        est = self.ukf.estimate(now)
+        self._last_est = est
+        self._watchdogs(est, now)
+        mode = self.modes.mode
+        tube: TubeStatus | None = None
+        if mode in FLYING:
+            if self.rate.tick():
+                tube = self._control(est, now, dt)
+            else:
+                tube = self._tube_status
+        else:
+            self.u[:] = 0.0
+        mode = self.modes.mode  # the controller may have raised an event
+        if mode in FLYING:
+            self.alloc(self.u, est.tau_ext if est.healthy else None, out=self.amps)
+        else:
+            self.alloc.zero(out=self.amps)
+        dac = self._dac_command(now, mode)
+        return TickOutput(dac, self._record(now, est, tube))
+
+    def _watchdogs(self, est: Estimate, now: float) -> None:
+        mode = self.modes.mode
+        cfg = self.cfg
+        if self.phase.lost(now) and mode not in (Mode.IDLE, Mode.KILLED):
+            self._event(Event.DAC_LOST, est, now, "DAC sync lost")
+            return
+        if self._dac_restarted:
+            # the DAC restarted (its cycle count went back): no command reached it while the
+            # phase lock was rebuilt and its state is unknown, so a flight does not go on
+            # with the maneuver; the fallback lands (docs/operations.md). A relock for sync
+            # jitter alone (a stalled host) does not abort.
+            self._dac_restarted = False
+            self.counters["dac_restarts"] += 1
+            if mode in FLYING and mode is not Mode.RECOVERY:
+                self._event(Event.ABORT, est, now, "DAC restarted (cycle count back): fallback")
+                mode = self.modes.mode
+        if mode not in FLYING:
+            self._mocap_lost_at = None
+            self._outside_fence = False
+            return
+        age = self.mocap.age_s(now)
+        if age > cfg.mocap_kill_after:
+            self._event(Event.KILL, est, now, f"no mocap for {age:.2f} s")
+            return
+        if age > cfg.mocap_timeout:
+            if self._mocap_lost_at is None:
+                self._mocap_lost_at = now
+                self.counters["mocap_lost"] += 1
+                self._event(Event.MOCAP_LOST, est, now, f"no mocap for {1000 * age:.0f} ms")
+            elif age > cfg.mocap_land_after and self.modes.mode is Mode.RECOVERY:
+                self._event(Event.MOCAP_BLIND, est, now,
+                            f"no mocap for {1000 * age:.0f} ms: blind descent")
+            return
+        self._mocap_lost_at = None
+        if self._crashed(now):
+            self._event(Event.CRASH, est, now, "robot tipped over on the floor")
+            return
+        if est.healthy:
+            p = est.p
+            lo, hi = cfg.geofence_min, cfg.geofence_max
+            inside = lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
+            # raised once per excursion: the fallback's landing must not be re-aborted on
+            # every tick while it brings the robot back inside
+            if not inside and not self._outside_fence:
+                self._outside_fence = True
+                sideways = not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1]
+                                and p[2] <= hi[2])
+                if mode is Mode.RECOVERY and sideways:
+                    # the fallback has no position control: it cannot bring the robot back
+                    # (below the floor bound is only the estimate; the floor holds the robot)
+                    self.counters["geofence"] += 1
+                    self._event(Event.KILL, est, now,
+                                f"left the geofence at {p.round(3)} while recovering")
+                elif self._event(Event.GEOFENCE, est, now,
+                                 f"left the geofence at {p.round(3)}"):
+                    self.counters["geofence"] += 1
+            elif inside:
+                self._outside_fence = False
+
+    def _crashed(self, now: float) -> bool:
+        """Low and tilted beyond crash_tilt for crash_hold: lying on its side or back.
+
+        Judged on the newest mocap pose (fresh: the mocap watchdog runs first), not on the
+        estimate: the filter's model has no ground torques, so a robot lying on its side
+        while driven is the one case where its attitude is wrong (seen: the estimate's tilt
+        jumping between 6 and 168 deg for a robot at 61 deg)."""
+        s = self.mocap.last_sample
+        if s is None:
+            return False
+        q = s.q
+        r33 = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
+        if float(s.p[2]) < self.cfg.crash_height and r33 < self._cos_crash:
+            if self._crash_since is None:
+                self._crash_since = now
+            return now - self._crash_since >= self.cfg.crash_hold
+        self._crash_since = None
+        return False
+
+    def _blind(self) -> bool:
+        """Mocap has been silent past mocap_land_after: fly without an estimate."""
+        return self._mocap_lost_at is not None and \
+            self.mocap.age_s(self._last_tick or 0.0) > self.cfg.mocap_land_after
+
+    def _control(self, est: Estimate, now: float, dt: float) -> TubeStatus | None:
+        """Compute self.u for the current flying mode; may raise mode events."""
+        mode = self.modes.mode
+        fl = self.flight
+        dt_ctrl = dt * self.rate.base_hz / self.rate.rate_hz
+        if self._blind():
+            # no pose for too long: the estimate cannot be trusted; sink gently upright
+            self.u[:] = (0.85 * self.robot.weight, 0.0, 0.0)
+            return None
+        if mode is Mode.RECOVERY:
+            if now - fl.t0 > self.cfg.recovery_timeout:
+                self.u[:] = 0.0
+                self._event(Event.KILL, est, now, f"not recovered within "
+                            f"{self.cfg.recovery_timeout:.1f} s")
+                return None
+            self.u[:] = self.geo.recover(est, dt_ctrl)
+            if est.healthy and self.geo.is_recovered(est):
+                self._event(Event.RECOVERED, est, now, "upright and rates damped")
+            return None
+        track = fl.track
+        if track is None:
+            self.u[:] = self.geo.recover(est, dt_ctrl)
+            return None
+        t_traj = now - fl.t0
+        tube: TubeStatus | None = None
+        if mode is Mode.TRACKING and fl.policy is not None:
+            comp = self.comp
+            q_in = est.q
+            p_in, v_in = est.p, est.v
+            anchor = self.anchor
+            if anchor is not None and anchor.active:   # horizontal state from the liftoff
+                x_ref = track.sample(t_traj)[0]
+                p_in, v_in = anchor.shift(t_traj, est.p, est.v, x_ref[0:3])
+            if comp is not None:   # the external force as a tilted gravity
+                comp.update(est.f_ext)
+                q_in = comp.perceive(est.q)
+            fl.policy(p_in, v_in, q_in, est.omega, t_traj, out=self.u)
+            if comp is not None:
+                self.u[0] *= comp.scale
+            if fl.tube is not None:
+                tube = fl.tube.update(t_traj, p_in, v_in, q_in, fl.policy.omega_nn, now)
+                self._tube_status = tube
+                if tube.exit:
+                    self.counters["tube_exits"] += 1
+                    self._event(Event.TUBE_EXIT, est, now,
+                                "outside the tube: " + ",".join(tube.violated))
+                    self.u[:] = self.geo.recover(est, dt_ctrl)
+                    return tube
+        else:
+            x_ref, u_ref, _ = track.sample(t_traj)
+            self.u[:] = self.geo.track(est, x_ref, u_ref, dt_ctrl)
+        if mode is Mode.TAKEOFF and t_traj >= track.duration:
+            self._event(Event.TAKEOFF_DONE, est, now, "takeoff reference complete")
+        elif mode is Mode.TRACKING and t_traj >= track.duration:
+            end = track.x_end
+            if t_traj >= track.duration + self.cfg.settle_timeout:
+                self._event(Event.LAND, est, now, "trajectory over without touchdown")
+            elif end[2] <= self.cfg.landed_height:
+                self._check_landed(est, now, force=True)
+            else:
+                self._event(Event.TRAJECTORY_DONE, est, now, "trajectory complete")
+        elif mode in (Mode.LANDING, Mode.TRACKING):
+            self._check_landed(est, now)
+        return tube
+
+    def _check_landed(self, est: Estimate, now: float, force: bool = False) -> None:
+        """Touchdown (TRACKING only near its end): low and no longer sinking, and either the
+        reference has reached the floor (cut the drive at once: a sub-gram robot left sitting
+        on its legs in the position loop skids and hops, in wind especially) or that for
+        landed_hold."""
+        cfg = self.cfg
+        fl = self.flight
+        t = now - fl.t0
+        if self.modes.mode is Mode.TRACKING and fl.track is not None and not force:
+            if t < fl.track.duration - 0.5:
+                return
+        # an unhealthy estimate (no pose for too long: zeros) says nothing about touchdown
+        if not est.healthy or est.p[2] > cfg.landed_height:
+            self._landed_since = None
+            return
+        if abs(float(est.v[2])) > cfg.landed_speed:  # still sinking: not on the floor yet
+            self._landed_since = None
+            return
+        if fl.track is not None and fl.track.sample(t)[0][2] <= 0.5 * cfg.landed_height:
+            self._event(Event.LANDED, est, now, "touchdown (reference on the floor)")
+            return
+        if self._landed_since is None:
+            self._landed_since = now
+        if now - self._landed_since >= cfg.landed_hold:
+            self._event(Event.LANDED, est, now, "touchdown")
+
+    # ------------------------------------------------------------------ DAC
+    def _dac_command(self, now: float, mode: Mode) -> bytes | None:
+        if self.cfg.send_every_tick:
+            k = self.phase.next_cycle(now)
+        else:
+            k = self.phase.due(now, self.cfg.tick_period)
+        if k is None:
+            return None
+        flags = 0
+        if mode is Mode.KILLED:
+            flags = FLAG_KILL
+        elif mode not in (Mode.IDLE,):
+            flags = FLAG_ENABLE
+            if mode is Mode.LANDING:
+                flags |= FLAG_LAND
+        amps = self.amps
+        cmd = DacCommand(self._seq & 0xFFFFFFFF, k,
+                         (float(amps[0]), float(amps[1]), float(amps[2]), float(amps[3])),
+                         flags, now)
+        self._seq += 1
+        self.counters["dac_sent"] += 1
+        # what the actuators will produce, from the calibration, once the cycle has started:
+        # f2v^-1(f2v(f)) = f clamped to [0, f_max] (the allocator's unit forces), so the
+        # wrench follows from the standard allocation without inverting the maps again
+        if mode in FLYING:
+            fs = self.alloc.forces.tolist()
+            fm = self._f_max
+            f0 = min(max(fs[0], 0.0), fm[0])
+            f1 = min(max(fs[1], 0.0), fm[1])
+            f2 = min(max(fs[2], 0.0), fm[2])
+            f3 = min(max(fs[3], 0.0), fm[3])
+            wrench = np.array((f0 + f1 + f2 + f3, self._lx * (-f0 + f1 + f2 - f3),
+                               self._ly * (-f0 - f1 + f2 + f3)))
+        else:
+            wrench = np.zeros(3)
+        t_act = self.phase.cycle_time(k) + self.cfg.actuation_delay
+        applied = self._applied
+        while applied and applied[-1][0] >= t_act:
+            applied.pop()  # a newer command for the same (or an earlier) cycle replaces it
+        applied.append((t_act, wrench))
+        if self._sample_pending_send and self._last_sample_arrival is not None:
+            self.latency.add(now - self._last_sample_arrival)
+            self._sample_pending_send = False
+        return encode_dac_command(cmd)
+
+    # ------------------------------------------------------------------ reports
+    def _record(self, now: float, est: Estimate, tube: TubeStatus | None) -> dict[str, Any]:
+        fl = self.flight
+        st = self.modes.state
+        return {
+            "t": now,
+            "mode": str(st),
+            "t_traj": (now - fl.t0) if st.mode is Mode.TRACKING else -1.0,
+            "est_p": est.p.tolist(), "est_v": est.v.tolist(), "est_q": est.q.tolist(),
+            "est_omega": est.omega.tolist(), "est_tau_ext": est.tau_ext.tolist(),
+            "est_f_ext": est.f_ext.tolist(), "est_healthy": est.healthy,
+            "u": self.u.tolist(),
+            "amps": self.amps.tolist(),
+            "saturated": self.alloc.saturated,
+            "tube_inside": None if tube is None else tube.inside,
+            "tube_margin": None if tube is None else tube.margin,
+            "mocap_age": min(self.mocap.age_s(now), 1e3),
+        }
+
+    def _anchor_status(self) -> dict[str, Any] | None:
+        """The takeoff anchor's last liftoff (None when the anchor is off)."""
+        a = self.anchor
+        if a is None:
+            return None
+        return {"active": a.active, "lifted_at_s": a.lifted_at,
+                "offset_at_lift_m": a.offset_at_lift.round(5).tolist()}
+
+    def status(self, now: float) -> dict[str, Any]:
+        """Status for the control port (the service adds tick and compute timing)."""
+        est = self._estimate(now)
+        c = self.mocap.counters
+        rejected = sum(v for k, v in c.items() if k not in ("accepted", "datagrams", "gap",
+                                                            "frames_missed", "resync",
+                                                            "relock", "other_bodies",
+                                                            "late"))
+        lat50, lat99 = self.latency.percentiles((50.0, 99.0))
+        st = self.modes.state
+        dac = self.phase.status(now)
+        dac["lost"] = bool(dac["lost"])
+        if self.cfg.send_every_tick:  # the phase lock counts only the sends it scheduled
+            dac["sent"] = self.counters["dac_sent"]
+        return {
+            "mode": str(st),
+            "trajectory": st.trajectory,
+            "controller": self.flight.controller if st.mode is Mode.TRACKING else None,
+            "mocap": {"received": c.get("datagrams", 0), "accepted": c.get("accepted", 0),
+                      "rejected": rejected, "duplicates": c.get("duplicate", 0),
+                      "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
+                      "resyncs": c.get("resync", 0),
+                      "rate_hz": round(self.mocap.rate_hz(now), 1),
+                      "age_ms": _ms(self.mocap.age_s(now)),
+                      "frame_clock": self.mocap.clock.status()},
+            "dac": dac,
+            "latency_us": {"mocap_to_dac_p50": _us(lat50), "mocap_to_dac_p99": _us(lat99)},
+            "estimate": {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),
+                         "q": est.q.round(5).tolist(), "omega": est.omega.round(3).tolist(),
+                         "tau_ext": est.tau_ext.tolist(), "f_ext": est.f_ext.tolist(),
+                         "healthy": est.healthy},
+            "ukf": dict(self.ukf.counters),
+            "anchor": self._anchor_status(),
+            "counters": dict(self.counters),
+            "events": self.events[-5:],
+        }
+
+
+def _us(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(1e6 * x, 1)
+
+
+def _ms(x: float) -> float | None:
+    return None if not math.isfinite(x) else round(1e3 * x, 1)
+
+
+
+

@@ -1,0 +1,67 @@
+"""flight-server: run the real-time flight service.
+
+    flight-server --config configs/emulator.toml [--log FILE | --no-log] [--log-level INFO]
+    flight-server --config configs/lab.toml --check     # validate the config and exit
+    flight-server --config ... [--policy FILE.npz] [--feedback-rate HZ]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from protocol import ConfigError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="flight-server", description=__doc__.splitlines()[0])
+    p.add_argument("--config", required=True, type=Path, help="TOML config (emulator or lab)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--log", type=Path, help="flight log file (default: [server].log_dir)")
+    g.add_argument("--no-log", action="store_true", help="write no flight log")
+    p.add_argument("--log-level", default="INFO",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--check", action="store_true", help="load the config and the core, exit")
+    p.add_argument("--policy", type=Path,
+                   help="fly this policy artifact for its trajectory instead of the shipped one")
+    p.add_argument("--feedback-rate", type=int, metavar="HZ",
+                   help="controller/policy update rate (the estimator stays at the tick rate)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ns = build_parser().parse_args(argv)
+    logging.basicConfig(level=ns.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from flight_server.shell.service import FlightService, ServiceConfig
+
+    try:
+        cfg = ServiceConfig.load(ns.config)
+        from flight_server.core import build_core
+
+        core = build_core(ns.config, policy_override=ns.policy,
+                          feedback_rate_hz=ns.feedback_rate)
+    except ConfigError as exc:
+        print(f"flight-server: {exc}", file=sys.stderr)
+        return 2
+    if ns.check:
+        print(f"flight-server: {ns.config} OK")
+        return 0
+    if ns.no_log:
+        cfg = dataclasses.replace(cfg, log_dir=None)
+    service = FlightService(cfg, core, log_path=ns.log)
+    try:
+        import uvloop
+
+        return uvloop.run(service.run())
+    except ImportError:
+        return asyncio.run(service.run())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

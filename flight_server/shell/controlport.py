@@ -1,0 +1,391 @@
+"""Operator control port: authenticated JSON requests over UDP (protocol.control).
+
+Every datagram is answered unless its source floods: each source has a token bucket for
+requests (`rate_per_s`, `burst`); a request over it is answered "rate limited" while a
+second, slower bucket for error replies lasts, then dropped and counted. Accepted datagrams
+wait in a bounded queue and `process` handles at most `max_per_tick` of them per tick, so
+a flood costs the loop a few microseconds per datagram and never a tick. The order of checks
+is decode -> MAC (constant time, `verify_request`) -> freshness and replay (`ReplayGuard`,
+wall clock) -> the handler, whose refusal message (e.g. naming the current mode) is sent
+back as the error. The secret is never logged or put in a repr.
+
+The port binds to loopback unless `[control].bind` names another address explicitly.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import os
+import re
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from protocol import (
+    MAX_REPLY,
+    ConfigError,
+    ControlReply,
+    DecodeError,
+    ReplayGuard,
+    Section,
+    decode_request,
+    encode_json,
+    encode_reply,
+    load_toml,
+    verify_request,
+)
+
+log = logging.getLogger(__name__)
+
+Address = tuple[str, int]
+Handler = Callable[[str, dict[str, Any], float], tuple[bool, "dict[str, Any] | str"]]
+MIN_SECRET = 16
+_NONCE_RE = re.compile(rb'"nonce"\s*:\s*"([0-9a-f]{16,64})"')
+_CMD_RE = re.compile(rb'"cmd"\s*:\s*"([a-z_]{1,16})"')
+LOOPBACK = ("127.", "::1", "localhost")
+
+
+def parse_address(text: str, where: str) -> Address:
+    """'host:port' -> (host, port); errors name the key."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"{where}: expected 'host:port', got {text!r}")
+    return host.strip("[]"), int(port)
+
+
+def is_loopback(host: str) -> bool:
+    return host.startswith(LOOPBACK)
+
+
+def load_secret(s: Section, base_dir: Path) -> bytes:
+    """The shared secret from exactly one of `secret`, `secret_file`, `secret_env`."""
+    given = [k for k in ("secret", "secret_file", "secret_env") if s.has(k)]
+    if len(given) != 1:
+        raise ConfigError(f"{s.where}: set exactly one of secret, secret_file, secret_env "
+                          f"(found {', '.join(given) or 'none'})")
+    key = given[0]
+    raw = s.table[key]
+    if not isinstance(raw, str) or not raw:
+        raise ConfigError(f"{s.where}.{key}: expected a non-empty string")
+    if key == "secret":
+        secret = raw.encode()
+    elif key == "secret_file":
+        p = Path(raw) if Path(raw).is_absolute() else base_dir / raw
+        try:
+            secret = p.read_bytes().strip()
+        except OSError as exc:
+            raise ConfigError(f"{s.where}.secret_file: cannot read {p}: "
+                              f"{exc.strerror}") from exc
+    else:
+        env = os.environ.get(raw)
+        if env is None:
+            raise ConfigError(f"{s.where}.secret_env: environment variable {raw} is not set")
+        secret = env.encode()
+    if len(secret) < MIN_SECRET:
+        raise ConfigError(f"{s.where}.{key}: secret too short ({len(secret)} bytes, "
+                          f"need at least {MIN_SECRET})")
+    return secret
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Control port settings ([network].control and [control]).
+
+    address: where operators send requests (host, port). bind: where the server listens
+    (defaults to `address`; non-loopback only when `bind` is set explicitly). secret: the
+    shared HMAC key (never shown). replay_window: accepted |ts - server wall clock| (s).
+    rate_per_s / burst: request token bucket per source. error_replies_per_s: error-reply
+    bucket per source once rate limited. queue: accepted requests waiting. max_per_tick:
+    requests handled per tick. max_sources: sources tracked (oldest forgotten).
+    """
+
+    address: Address
+    bind: Address
+    secret: bytes = field(repr=False)
+    replay_window: float = 5.0
+    rate_per_s: float = 20.0
+    burst: int = 40
+    error_replies_per_s: float = 5.0
+    queue: int = 64
+    max_per_tick: int = 4
+    max_sources: int = 1024
+
+    @classmethod
+    def load(cls, config_path: str | Path) -> ControlConfig:
+        path = Path(config_path)
+        doc = load_toml(path)
+        root = Section(doc, path.name)
+        net = root.sub("network")
+        address = parse_address(net.str("control"), f"{net.where}.control")
+        s = root.sub("control")
+        s.unknown_keys(["bind", "secret", "secret_file", "secret_env", "replay_window_s",
+                        "rate_per_s", "burst", "error_replies_per_s", "queue", "max_per_tick",
+                        "max_sources"])
+        bind = parse_address(s.str("bind"), f"{s.where}.bind") if s.has("bind") else address
+        if not s.has("bind") and not is_loopback(address[0]):
+            raise ConfigError(f"{net.where}.control: {address[0]} is not loopback; set "
+                              f"[control].bind explicitly to listen on another interface")
+        return cls(
+            address=address,
+            bind=bind,
+            secret=load_secret(s, path.parent),
+            replay_window=s.float("replay_window_s", 5.0, lo=0.5, hi=300.0),
+            rate_per_s=s.float("rate_per_s", 20.0, lo=0.1),
+            burst=s.int("burst", 40, lo=1),
+            error_replies_per_s=s.float("error_replies_per_s", 5.0, lo=0.0),
+            queue=s.int("queue", 64, lo=1),
+            max_per_tick=s.int("max_per_tick", 4, lo=1),
+            max_sources=s.int("max_sources", 1024, lo=1),
+        )
+
+
+class TokenBucket:
+    """`rate` tokens per second up to `burst`; time is an argument (s)."""
+
+    __slots__ = ("burst", "rate", "t", "tokens")
+
+    def __init__(self, rate: float, burst: float, now: float) -> None:
+        self.rate = rate
+        self.burst = burst
+        self.tokens = float(burst)
+        self.t = now
+
+    def take(self, now: float) -> bool:
+        dt = now - self.t
+        if dt > 0:
+            self.tokens = min(self.burst, self.tokens + dt * self.rate)
+            self.t = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+@dataclass
+class ControlStats:
+    received: int = 0
+    accepted: int = 0
+    answered: int = 0
+    rate_limited: int = 0
+    dropped: int = 0
+    queue_full: int = 0
+    send_errors: int = 0
+    refused: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"received": self.received, "accepted": self.accepted,
+                "answered": self.answered, "rate_limited": self.rate_limited,
+                "dropped": self.dropped, "queue_full": self.queue_full,
+                "send_errors": self.send_errors, "refused": dict(self.refused)}
+
+
+def jsonable(obj: Any) -> Any:
+    """numpy values -> lists/numbers, NaN/inf -> null: safe for `encode_reply`."""
+    return json.loads(encode_json(obj))
+
+
+class ControlPort:
+    """Request handling without sockets: feed datagrams, call `process` once per tick.
+
+    handler(cmd, args, now) -> (True, result dict) | (False, reason). send(data, addr).
+    `now` is the monotonic clock (buckets), `wall` the Unix clock (request timestamps).
+    """
+
+    def __init__(self, cfg: ControlConfig, handler: Handler,
+                 send: Callable[[bytes, Any], None]) -> None:
+        self.cfg = cfg
+        self.handler = handler
+        self.send = send
+        self.guard = ReplayGuard(window=cfg.replay_window)
+        self.stats = ControlStats()
+        self._queue: collections.deque[tuple[bytes, Any]] = collections.deque()
+        self._queued: dict[Any, int] = {}  # queued requests per source
+        self._rate_limited = (f"rate limited: more than {cfg.rate_per_s:g} requests/s from "
+                              "this source")  # formatted once: a flood must cost little
+        self._buckets: collections.OrderedDict[Any, tuple[TokenBucket, TokenBucket]] = \
+            collections.OrderedDict()
+        self._last_log: dict[str, float] = {}
+
+    # -- ingress (cheap, from the socket reader) -------------------------------------------
+    def on_datagram(self, data: bytes, addr: Any, now: float) -> None:
+        self.stats.received += 1
+        req_bucket, err_bucket = self._bucket(addr, now)
+        if not req_bucket.take(now):
+            self.stats.rate_limited += 1
+            self._quick_error(data, addr, now, err_bucket, self._rate_limited)
+            return
+        mine = self._queued.get(addr, 0)
+        # one source may hold at most an eighth of the queue: a flood of (even valid)
+        # requests from a few sources leaves room for the operator's
+        if len(self._queue) >= self.cfg.queue or mine >= max(1, self.cfg.queue // 8):
+            self.stats.queue_full += 1
+            self._quick_error(data, addr, now, err_bucket, "busy: request queue full, retry")
+            return
+        self._queue.append((data, addr))
+        self._queued[addr] = mine + 1
+
+    def _bucket(self, addr: Any, now: float) -> tuple[TokenBucket, TokenBucket]:
+        b = self._buckets.get(addr)
+        if b is None:
+            b = (TokenBucket(self.cfg.rate_per_s, self.cfg.burst, now),
+                 TokenBucket(self.cfg.error_replies_per_s,
+                             max(1.0, self.cfg.error_replies_per_s), now))
+            self._buckets[addr] = b
+            if len(self._buckets) > self.cfg.max_sources:
+                self._buckets.popitem(last=False)
+        return b
+
+    def _quick_error(self, data: bytes, addr: Any, now: float, bucket: TokenBucket,
+                     reason: str) -> None:
+        if not bucket.take(now):
+            self.stats.dropped += 1
+            return
+        m = _NONCE_RE.search(data)
+        c = _CMD_RE.search(data)
+        self._reply(ControlReply(False, c.group(1).decode() if c else "",
+                                 m.group(1).decode() if m else "", error=reason), addr)
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
+    # -- per tick ----------------------------------------------------------------------------
+    def process(self, now: float, wall: float, max_n: int | None = None,
+                until: float | None = None,
+                clock: Callable[[], float] | None = None) -> int:
+        """Handle up to max_n (default max_per_tick) queued requests; returns how many.
+        With `until` and `clock`: after the first request, no further one once clock()
+        has passed until (a status reply costs a few hundred us; a flood of valid
+        requests must not push the next tick late)."""
+        n = 0
+        limit = self.cfg.max_per_tick if max_n is None else max_n
+        while self._queue and n < limit:
+            if n and until is not None and clock is not None and clock() >= until:
+                break
+            data, addr = self._queue.popleft()
+            left = self._queued.get(addr, 1) - 1
+            if left > 0:
+                self._queued[addr] = left
+            else:
+                self._queued.pop(addr, None)
+            self._handle(data, addr, now, wall)
+            n += 1
+        return n
+
+    def _refuse(self, addr: Any, cmd: str, nonce: str, tag: str, reason: str,
+                now: float) -> None:
+        self.stats.refused[tag] = self.stats.refused.get(tag, 0) + 1
+        if now - self._last_log.get(tag, -1e9) >= 1.0:
+            self._last_log[tag] = now
+            log.warning("control request from %s refused (%s): %s", _fmt(addr), tag, reason)
+        self._reply(ControlReply(False, cmd, nonce, error=reason), addr)
+
+    def _handle(self, data: bytes, addr: Any, now: float, wall: float) -> None:
+        try:
+            req = decode_request(data)
+        except DecodeError as exc:
+            c = _CMD_RE.search(data)
+            m = _NONCE_RE.search(data)
+            self._refuse(addr, c.group(1).decode() if c else "",
+                         m.group(1).decode() if m else "", exc.reason, str(exc), now)
+            return
+        if not verify_request(self.cfg.secret, req):
+            self._refuse(addr, req.cmd, req.nonce, "unauthenticated",
+                         "unauthenticated: bad MAC (wrong secret?)", now)
+            return
+        stale = self.guard.check(req, wall)
+        if stale is not None:
+            self._refuse(addr, req.cmd, req.nonce,
+                         "replayed" if stale.startswith("replayed") else "stale", stale, now)
+            return
+        self.stats.accepted += 1
+        try:
+            ok, result = self.handler(req.cmd, dict(req.args), now)
+        except Exception as exc:
+            log.exception("control handler failed for %s", req.cmd)
+            ok, result = False, f"internal error: {type(exc).__name__}: {exc}"
+        if req.cmd not in ("status", "list"):
+            log.info("control %s %s from %s -> %s", req.cmd, req.args or "", _fmt(addr),
+                     "ok" if ok else result)
+        if ok:
+            rep = ControlReply(True, req.cmd, req.nonce,
+                               result=jsonable(result if isinstance(result, dict) else {}))
+        else:
+            rep = ControlReply(False, req.cmd, req.nonce, error=str(result))
+        self._reply(rep, addr)
+
+    def _reply(self, rep: ControlReply, addr: Any) -> None:
+        data = encode_reply(rep)
+        if len(data) > MAX_REPLY:
+            data = encode_reply(ControlReply(False, rep.cmd, rep.nonce,
+                                             error=f"reply too large ({len(data)} bytes)"))
+        self.stats.answered += 1
+        try:
+            self.send(data, addr)
+        except OSError:
+            self.stats.send_errors += 1
+
+
+def _fmt(addr: Any) -> str:
+    if isinstance(addr, tuple) and len(addr) >= 2:
+        return f"{addr[0]}:{addr[1]}"
+    return str(addr)
+
+
+class ControlServer:
+    """The UDP socket of a `ControlPort`, read by the flight server in the slack after a
+    tick (`read`), never by a loop reader: a flood of datagrams then costs at most the slack
+    it is given, never the tick's schedule, and what the slack cannot read the kernel drops
+    once the socket buffer (`rcvbuf` bytes; None: the system default) is full."""
+
+    def __init__(self, port: ControlPort, clock: Callable[[], float] = time.monotonic,
+                 max_per_read: int = 16, rcvbuf: int | None = None) -> None:
+        self.port = port
+        self.clock = clock
+        self.max_per_read = max_per_read
+        host, p = port.cfg.bind
+        fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.sock = socket.socket(fam, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        if rcvbuf is not None:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        self.sock.bind((host, p))
+        port.send = self._send
+
+    def _send(self, data: bytes, addr: Any) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except BlockingIOError:
+            self.port.stats.send_errors += 1
+
+    def read(self, until: float = math.inf) -> int:
+        """Read queued datagrams into the port: at most `max_per_read`, and after the first
+        none once clock() has passed `until` (s). Returns how many were read."""
+        sock = self.sock
+        clock = self.clock
+        n = 0
+        for i in range(self.max_per_read):
+            if i and clock() >= until:
+                break
+            try:
+                data, addr = sock.recvfrom(8192)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable from an earlier reply
+                continue
+            n += 1
+            self.port.on_datagram(data, addr, clock())
+        return n
+
+    def readable(self) -> None:
+        """`read` without a time limit (for a loop reader or a test)."""
+        self.read()
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,13 @@
+"""The motion-capture feed as the server receives it."""
+
+from plant_emulator.sensors.vicon import (
+    ViconCounters,
+    ViconModel,
+    ViconScenario,
+)
+
+__all__ = [
+    "ViconCounters",
+    "ViconModel",
+    "ViconScenario",
+]

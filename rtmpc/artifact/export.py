@@ -1,0 +1,133 @@
+"""Policy export: the artifact the flight server loads (protocol.artifacts.PolicyArtifact).
+
+Weights and normalisation from rtmpc.bc; the expert's nominal trajectory (t, x_mpc, u_mpc on
+the 0.005 s grid); the tube centre x'_mpc and half-widths dx' for the tube monitor; r1_mpc,
+the body x-axis of x_mpc, for frame alignment (dx' grown by the estimation error and the
+loop lag the Monte-Carlo tube does not model: ESTIMATE_MARGIN, LAG); provenance (config
+hash, seed, package versions, expert solves spent).
+"""
+
+from __future__ import annotations
+
+import platform
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol import PhaseMap, PolicyArtifact, save_policy
+from rtmpc.expert import to_tube_coordinates
+from rtmpc.imitation import Weights, body_x_axes
+
+DXP_FLOOR = np.array([1e-3] * 3 + [1e-2] * 3 + [1e-2] * 3 + [0.1] * 3)
+"""Smallest tube half-width per x' component (1 mm, 1 cm/s, 0.6 deg, 6 deg/s): a component
+the Monte-Carlo tube saw (nearly) constant must not make the monitor fire on estimator noise
+(assumed: the UKF's errors are of this order, flight_server.estimator)."""
+
+
+ESTIMATE_MARGIN = np.array([1e-3] * 3 + [0.03] * 3 + [0.025] * 3 + [1.5, 2.5, 0.8])
+"""Added to the Monte-Carlo half-widths dx' in the artifact: the monitor checks the UKF's
+estimate, not the true state, so its tube is the true-state tube grown by the estimation error
+(per-sample 99th percentile of |x'_est - x'_true| over lockstep saccade flights, nominal
+scenario, rounded up: 0.3-0.4 mm, 2 cm/s, 1 deg, 1.0 / 2.0 / 0.5 rad/s; rates are the UKF's
+least observed states). Without it a rate component of a few tenths of a rad/s (yaw on an
+xz-plane trajectory) fires the fallback on estimator noise alone."""
+
+
+LAG = 0.020
+"""s: the loop lag the Monte-Carlo tube does not see. The tube's rollouts fly the model plant,
+where u acts at once on the true state; on the rig (and in the emulator) the robot acts on a
+pose ~3 ms old, through a DAC that waits for the next cycle (~1.5 ms on average), a 2.5 ms
+actuator delay and a 100 Hz actuator filter (~2.3 ms group delay): ~9 ms before the feedback
+itself. Measured: the UKF's body rates of lockstep policy flights (nominal scenario, tube
+monitor off, seeds 0-2) match x_mpc's best when x_mpc is delayed by 13-17 ms on the saccade
+and 11-23 ms on the flip. A flight that lags the nominal by LAG stays within
+max_t |x'_mpc(t) - x'_mpc(t - LAG)| of it, so that envelope is added to the monitor's tube."""
+
+
+def lag_margin(xp_mpc: np.ndarray, dt: float, lag: float = LAG) -> np.ndarray:
+    """max over t of |x'_mpc(t) - x'_mpc(t - lag)| per component (12,), xp_mpc (T, 12)."""
+    k = max(1, round(lag / dt))
+    if xp_mpc.shape[0] <= k:
+        return np.zeros(xp_mpc.shape[1])
+    return np.max(np.abs(xp_mpc[k:] - xp_mpc[:-k]), axis=0)
+
+
+def monitor_half_widths(dxp: np.ndarray, xp_mpc: np.ndarray | None = None,
+                        dt: float = 0.005, envelope: np.ndarray | None = None) -> np.ndarray:
+    """dx' of the artifact: Monte-Carlo dx' (12,) + ESTIMATE_MARGIN (+ the lag envelope of
+    xp_mpc (T, 12) when given), at least DXP_FLOOR and at least `envelope` (12,), the
+    expert's own excursions on the emulator (expert_envelope)."""
+    lagm = np.zeros(12) if xp_mpc is None else lag_margin(xp_mpc, dt)
+    out = np.maximum(np.asarray(dxp, dtype=float) + ESTIMATE_MARGIN + lagm, DXP_FLOOR)
+    if envelope is not None:
+        out = np.maximum(out, np.asarray(envelope, dtype=float))
+    return out
+
+
+
+
+
+
+def monitor_margins(dxp: np.ndarray, xp_mpc: np.ndarray, dt: float,
+                    envelope: np.ndarray | None = None,
+                    envelope_seeds: list[int] | None = None) -> dict[str, Any]:
+    """The parts of dx' for the artifact's provenance (monitor_margins)."""
+    out: dict[str, Any] = {
+        "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
+        "lag": lag_margin(xp_mpc, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()}
+    if envelope is not None:
+        out.update(expert_emulator=np.asarray(envelope).tolist(),
+                   expert_seeds=list(envelope_seeds or []))
+    return out
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("numpy", "torch", "casadi", "scipy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
+                   u_mpc: np.ndarray, dxp: np.ndarray, provenance: dict[str, Any],
+                   envelope: np.ndarray | None = None,
+                   envelope_seeds: list[int] | None = None,
+                   phase: PhaseMap | None = None, aligned: bool = True) -> PolicyArtifact:
+    """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3);
+    envelope (12,): the expert's excursions on the emulator over `envelope_seeds`; phase:
+    the time map of the network's input (None: trajectory time); aligned: the network's
+    inputs are frame-aligned (False: body attitude and rates, protocol.artifacts)."""
+    T = x_mpc.shape[0]
+    x = x_mpc.copy()
+    x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
+    r1 = body_x_axes(x[:, 6:10])
+    r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
+    n = weights.norm
+    xp = to_tube_coordinates(x, x)
+    prov = {"versions": package_versions(),
+            "monitor_margins": monitor_margins(dxp, xp, dt, envelope, envelope_seeds),
+            **provenance}
+    return PolicyArtifact(
+        name=name, hidden=weights.hidden, activation=weights.activation,
+        weights=tuple(np.asarray(w, dtype=float) for w in weights.layers),
+        in_mean=n.in_mean.astype(float), in_std=n.in_std.astype(float),
+        out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
+        t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
+        xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope),
+        r1_mpc=r1, provenance=prov, phase=phase, aligned=aligned)
+
+
+def export_policy(path: str | Path, art: PolicyArtifact) -> Path:
+    p = Path(path)
+    save_policy(p, art)
+    return p
+
+
+
+
+

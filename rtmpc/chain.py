@@ -1,0 +1,493 @@
+"""The imitation-learning chain of one trajectory (what `rtmpc train TRAJ` runs).
+
+reference -> expert demonstration with sensitivities (nominal model, no disturbance: the tube
+centre) -> Monte-Carlo tube (reused from runs/tube-NAME-<hash>-s<seed>/ when `rtmpc tube` made
+it with the same configuration, else built with the budget's rollouts and written there in
+the same format) -> sampling augmentation -> behaviour cloning -> DAgger -> selection of the
+policy to deploy by lockstep evaluation under the nominal scenario's disturbances (seeds apart
+from the rollouts' and from `rtmpc eval`'s 0..N-1) -> export to OUT/NAME.npz (or
+OUT/NAME_hN.npz for a hidden size other than 128). Everything intermediate goes to
+runs/train-NAME-h<N>-<hash>-s<seed>/ (dataset, every intermediate policy, report.json).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol import REPO, PolicyArtifact, ReferenceArtifact
+from rtmpc.artifact import build_artifact, export_policy
+from rtmpc.expert import Demonstration
+from rtmpc.imitation import (
+    AugmentConfig,
+    BcConfig,
+    DaggerConfig,
+    Dataset,
+    ExactConfig,
+    Weights,
+    canonical_nominal,
+    demo_dataset,
+    find_phase_map,
+    fit,
+    phased,
+)
+from rtmpc.imitation.augment import augment
+from rtmpc.imitation.dagger import dagger
+from rtmpc.workspace import config_hash, run_dir
+
+SHIPPED_HIDDEN = 128
+ATTITUDE_DRAWS = "tilt"
+"""How the augmentation draws attitudes (rtmpc.augment: tilts only), in the run hashes so no
+BC cached from the former yaw-and-tilt draws is reused."""
+SELECT_SEED = 500
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much of everything one chain spends. tube_rollouts: used only when no cached tube
+    exists; select_seeds: lockstep flights per candidate policy in the selection; ft_lr: the
+    Adam step the DAgger fine-tuning starts from (decayed to a tenth); dagger_samples: states
+    drawn around each relabelled DAgger state with its sensitivity (0: none); envelope_seeds:
+    lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export);
+    dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration;
+    tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
+    none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.commands.tube);
+    tube_wraps: probability per completed flip of a tether wrap in the tube's W (0: none;
+    rtmpc.demos.DisturbanceSet, at least 16 rollouts);
+    dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
+    scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger);
+    canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
+    from upside down) instead of the expert's continuous path (0); wide_scale: with > 1, half
+    of each step's augmentation samples are drawn in the tube that many times as wide
+    (rtmpc.augment); exact_samples: with > 0, the augmented draws are replaced by that many
+    NMPC-labelled draws per step (rtmpc.exact_labels), half of them in the box exact_scale x
+    the tube (their solves count as spent); dagger_align: 1 relabels the DAgger states with
+    the yaw the network sees (rtmpc.dagger.DaggerConfig.align); body_inputs: 1 trains a network
+    without the frame alignment, seeing the body's attitude and yaw as the NMPC does
+    (protocol.artifacts meta.aligned false; not with dagger_align or exact_samples)."""
+
+    name: str
+    tube_rollouts: int
+    samples_per_step: int
+    bc_epochs: int
+    bc_patience: int
+    bc_max_seconds: float | None
+    dagger_iterations: int
+    ft_epochs: int
+    ft_patience: int
+    select_seeds: int
+    batch: int = 1024
+    ft_lr: float = 1e-3
+    dagger_samples: int = 0
+    envelope_seeds: int = 3
+    dagger_rollouts: int = 1
+    tube_mapping_error: float = 0.0
+    tube_wraps: float = 0.0
+    dagger_gate: float = 0.0
+    canonical_q: int = 0
+    phase_time: int = 0
+    ft_keep_initial: int = 0
+    wide_scale: float = 1.0
+    exact_samples: int = 0
+    exact_scale: float = 1.0
+    dagger_align: int = 0
+    body_inputs: int = 0
+
+
+BUDGETS = {
+    # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
+    "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=250,
+                   bc_patience=30, bc_max_seconds=None, dagger_iterations=5, ft_epochs=60,
+                   ft_patience=15, select_seeds=2),
+    # the library beyond the saccade on 2 cores in hours, not days: the tube that
+    # `rtmpc expert-report` cached (3 rollouts), two DAgger iterations, BC for up to 8x the
+    # full budget's gradient steps, capped at 15 min (measured: with the saccade's steps the
+    # repeated saccade's BC ended at 2.4x the saccade's validation loss and flew at 5 cm RMS;
+    # with 2.4x the steps the x-shape's BC still missed the labels u_mpc + K dx it was trained
+    # on by 0.35 m g of thrust where its flight strayed 2.4 cm, and was still improving;
+    # a patience of 200 epochs: while the step is still large the validation loss jitters by
+    # +-20 %, and a patience of 60 stopped the plus-shape's BC after 243 epochs at 7 cm RMS);
+    # a fine-tuning step a fifth of the full budget's (measured on the flip: at 1e-3 the
+    # first fine-tuning on one rollout's 775 rows made the policy crash in the next rollout)
+    "library": Budget("library", tube_rollouts=3, samples_per_step=100, bc_epochs=2000,
+                      bc_patience=200, bc_max_seconds=900.0, dagger_iterations=2, ft_epochs=60,
+                      ft_patience=15, select_seeds=2, ft_lr=2e-4, dagger_samples=20),
+    # a smoke test of the whole chain (tests, CI): tiny everything
+    "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
+                    bc_patience=5, bc_max_seconds=20.0, dagger_iterations=1, ft_epochs=5,
+                    ft_patience=3, select_seeds=1, batch=256, envelope_seeds=0),
+}
+
+
+@dataclass
+class TrainReport:
+    name: str
+    hidden: int
+    budget: str
+    policy_path: Path
+    run_dir: Path
+    selected: int
+    expert_solves: int
+    seconds: dict[str, float]
+    candidates: list[dict[str, Any]]
+
+    def as_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["policy_path"] = str(self.policy_path)
+        d["run_dir"] = str(self.run_dir)
+        return d
+
+
+def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed: int,
+                log: Callable[[str], None], progress: bool = True,
+                duration: float | None = None) -> tuple[Demonstration, Path]:
+    """The nominal expert demonstration with K, cached as `rtmpc expert` writes it."""
+    from tqdm import tqdm
+
+    from rtmpc.expert import KktSensitivity, ModelPlant, demo_summary, run_demonstration
+
+    opts = {"plant": "model", "scenario": None, "disturbed": False, "duration": duration,
+            "sensitivity": True}
+    digest = config_hash(ref, opts)
+    d = runs / f"expert-{ref.name}-{digest}-s{seed}"
+    f = d / "demo.npz"
+    if f.exists():
+        with np.load(f) as z:
+            demo = Demonstration(name=ref.name, dt=0.005, t=z["t"], x_mpc=z["x_mpc"],
+                                 u_mpc=z["u_mpc"], K=z["K"], iterations=z["iterations"],
+                                 solve_time=z["solve_time"], success=z["success"] > 0.5,
+                                 x_final=z["x_final"], wrench=z["wrench"])
+        log(f"expert demonstration: cached {d}")
+        return demo, d
+    sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
+    total = ref.duration if duration is None else duration
+    steps = int(np.floor(total / 0.005 + 1e-9))
+    with tqdm(total=steps, desc=f"expert {ref.name}", unit="step", leave=False,
+              disable=not progress) as bar:
+        demo = run_demonstration(nmpc, ref, ModelPlant(params), np.random.default_rng(seed),
+                                 sensitivity=sens, duration=duration,
+                                 progress=lambda _k: bar.update(1))
+    d = run_dir(runs, "expert", ref.name, digest, seed)
+    arrays: dict[str, Any] = {**demo.arrays(), "ref_t": ref.t, "ref_x": ref.x, "ref_u": ref.u}
+    np.savez_compressed(d / "demo.npz", **arrays)
+    summary = {"trajectory": ref.name, "seed": seed, "config_hash": digest, **opts,
+               **demo_summary(demo, ref)}
+    (d / "summary.json").write_text(json.dumps(summary, indent=2))
+    log(f"expert demonstration: {demo.t.size} steps, {demo.failures} failed solves, "
+        f"rms {summary['rms_position_cm']:.2f} cm -> {d}")
+    return demo, d
+
+
+@contextmanager
+def _executor(executor: Executor | None) -> Iterator[Executor]:
+    """`executor`, or a process pool made here and shut down on leaving."""
+    if executor is not None:
+        yield executor
+        return
+    from rtmpc.workspace import get_executor
+
+    ex = get_executor(None)
+    try:
+        yield ex
+    finally:
+        ex.shutdown()
+
+
+def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollouts: int,
+             executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
+             progress: bool = True, duration: float | None = None,
+             mapping_error: float = 0.0, wraps: float = 0.0) -> dict[str, np.ndarray]:
+    """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
+    first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
+    W also holds per-module calibration errors up to it and at least
+    rtmpc.commands.tube.MAPPING_ROLLOUTS rollouts fly the corners of that box; with wraps
+    (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet)."""
+    from tqdm import tqdm
+
+    from rtmpc.expert import build_tube, load_nmpc_config, save_tube_run, tube_digest, tube_settings
+    from rtmpc.problem import default_sets
+
+    _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps)
+    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps)
+    for n in dict.fromkeys((default.rollouts, tcfg.rollouts)):
+        digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error,
+                             wraps=wraps)
+        f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
+        if f.exists():
+            with np.load(f) as z:
+                log(f"tube: cached {f.parent} ({n} rollouts)")
+                return {k: z[k] for k in ("dx", "dxp", "du")}
+    digest = tube_digest(ref, tcfg.rollouts, seed, duration, mapping_error=mapping_error,
+                         wraps=wraps)
+    sets = default_sets(params)
+
+    def bar(it: Any, total: int) -> Any:
+        return tqdm(it, total=total, desc=f"tube {ref.name}", unit="rollout", leave=False,
+                    disable=not progress)
+
+    with _executor(executor) as ex:
+        res = build_tube(load_nmpc_config(), tcfg, params, ref, ex, sets=sets,
+                         nominal=nominal, duration=duration, progress=bar)
+    d = run_dir(runs, "tube", ref.name, digest, seed)
+    save_tube_run(d, res, ref, seed=seed, config_hash=digest,
+                  extra={"duration": duration, "mapping_error": mapping_error, "wraps": wraps})
+    log(f"tube: {tcfg.rollouts} rollouts, {len(res.violations)} violations -> {d}")
+    return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
+
+
+def exact_data(ref: ReferenceArtifact, nmpc_cfg: Any, params: Any, demo: Demonstration,
+               dx: np.ndarray, u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray,
+               cfg: ExactConfig, x_nom: np.ndarray, phase: Any, executor: Executor | None,
+               runs: Path, seed: int, meta: dict[str, Any], log: Callable[[str], None],
+               progress: bool = True) -> tuple[Dataset, int]:
+    """The NMPC-labelled dataset (rtmpc.exact_labels) and its expert solves: a cached run
+    folder of the same demonstration, tube, draws and network conventions, or a new one."""
+    from tqdm import tqdm
+
+    from rtmpc.imitation import exact_dataset
+
+    key = {"exact": asdict(cfg), "dx": np.asarray(dx).tolist(), "demo_steps": int(demo.t.size),
+           "x_nominal": hashlib.sha256(np.ascontiguousarray(x_nom).tobytes()).hexdigest(),
+           "phase": None if phase is None else
+           [phase.start, phase.period, phase.repeats], "attitude_draws": ATTITUDE_DRAWS}
+    d = run_dir(runs, "exact", ref.name, config_hash(ref, key), seed)
+    f = d / "dataset.npz"
+    if f.exists():
+        data = Dataset.load(f)
+        log(f"nmpc-labelled draws: cached {d} ({data.size} rows)")
+        return data, int(data.meta["solves"])
+    with _executor(executor) as ex, tqdm(desc=f"nmpc labels {ref.name}", unit="solve",
+                                         leave=False, disable=not progress) as bar:
+        data, solves = exact_dataset(ref, nmpc_cfg, params, demo.t, demo.x_mpc, demo.u_mpc,
+                                     dx, demo.dt, u_set, u_scale, cfg, ex, x_nominal=x_nom,
+                                     phase=phase, meta=meta, progress=bar.update)
+    data.save(f)
+    log(f"nmpc-labelled draws: {data.meta['labelled_steps']} steps x {cfg.samples_per_step} "
+        f"(half in {cfg.scale:g} x the tube), {solves} solves, {data.meta['failed']} failed, "
+        f"{data.size} rows -> {d}")
+    return data, solves
+
+
+REFERENCE_ROWS = 100_000
+
+
+def bc_schedule(b: Budget, rows: int) -> tuple[int, int]:
+    """(epochs, patience) for a dataset of `rows`: the budget's figures up to REFERENCE_ROWS
+    (a 5 s trajectory at 100 samples per step), then scaled down so the number of gradient
+    steps stays the budget's (a 34 s hover has 6.7x the rows per epoch)."""
+    f = min(1.0, REFERENCE_ROWS / max(rows, 1))
+    return max(min(30, b.bc_epochs), round(b.bc_epochs * f)), max(min(10, b.bc_patience),
+                                                                   round(b.bc_patience * f))
+
+
+def policy_file(out: Path, name: str, hidden: int) -> Path:
+    return out / (f"{name}.npz" if hidden == SHIPPED_HIDDEN else f"{name}_h{hidden}.npz")
+
+
+def score(metrics: dict[str, Any]) -> tuple[int, float]:
+    """Selection order: successful flights first, then the smaller RMS position error."""
+    rms = metrics.get("rms_position_cm")
+    rms = math.inf if rms is None or not math.isfinite(rms) else float(rms)
+    return (0 if metrics.get("success") else 1, rms)
+
+
+def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
+          budget: str | Budget = "full", executor: Executor | None = None,
+          out: Path = REPO / "policies", runs: Path = REPO / "runs", seed: int = 0,
+          activation: str = "tanh", duration: float | None = None, threads: int = 2,
+          progress: bool = True, log: Callable[[str], None] = print) -> TrainReport:
+    """Run the whole chain for one trajectory and export the selected policy."""
+    from tqdm import tqdm
+
+    from hil import evaluate_policy
+    from robot_model import load_robot_params
+    from rtmpc.expert import Nmpc, input_scale, load_nmpc_config
+    from rtmpc.problem import default_sets
+    from rtmpc.reference import resolve_reference
+
+    b = BUDGETS[budget] if isinstance(budget, str) else budget
+    if b.body_inputs and (b.dagger_align or b.exact_samples):
+        raise ValueError("--body-inputs (a network that sees the yaw) goes with neither "
+                         "--dagger-align nor --exact-samples (both label at aligned states)")
+    ref = traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)
+    phase = None
+    if b.phase_time:
+        if ref.flips and not b.canonical_q:  # else each full turn flips the input's q sign
+            raise ValueError(f"{ref.name}: --phase-time on a trajectory with flips needs "
+                             "--canonical-q")
+        phase = find_phase_map(ref)
+        if phase is None:
+            raise ValueError(f"{ref.name}: --phase-time needs a reference of repeated blocks; "
+                             "it has none")
+        log(f"phase time: {phase.repeats} repeats of {phase.period:.3f} s from "
+            f"{phase.start:.3f} s share the first one's time input")
+    params = load_robot_params()
+    cfg = load_nmpc_config()
+    sets = default_sets(params)
+    u_set = (sets.u_mpc.G, sets.u_mpc.h)
+    u_scale = input_scale(params)
+    nmpc = Nmpc(cfg, params, u_set)
+    opts = {"hidden": hidden, "budget": asdict(b), "activation": activation, "seed": seed,
+            "duration": duration, "attitude_draws": ATTITUDE_DRAWS}
+    digest = config_hash(ref, opts)
+    rd = run_dir(runs, "train", f"{ref.name}-h{hidden}", digest, seed)
+    secs: dict[str, float] = {}
+    t0 = time.monotonic()
+
+    def lap(key: str, start: float) -> float:
+        now = time.monotonic()
+        secs[key] = round(now - start, 1)
+        return now
+
+    demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration)
+    t1 = lap("demonstration", t0)
+    tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
+                    duration, b.tube_mapping_error, b.tube_wraps)
+    t1 = lap("tube", t1)
+    aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed,
+                            wide_scale=b.wide_scale)
+    # the trajectory the artifact carries for the network's alignment and quaternion sign
+    x_nom = canonical_nominal(demo.x_mpc) if b.canonical_q else demo.x_mpc
+    data_meta = {"config_hash": digest, "seed": seed, "trajectory": ref.name}
+    exact_solves = 0
+    if b.exact_samples > 0:
+        data, exact_solves = exact_data(ref, cfg, params, demo, tube["dx"], u_set, u_scale,
+                                        ExactConfig(b.exact_samples, b.exact_scale, seed),
+                                        x_nom, phase, executor, runs, seed, data_meta, log,
+                                        progress)
+    else:
+        data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale,
+                       aug_cfg, x_nominal=x_nom, meta=data_meta, aligned=not b.body_inputs)
+        log(f"augmentation: {data.size} rows ({b.samples_per_step} per step, "
+            f"{data.meta['steps_with_K']}/{data.meta['steps']} steps with K)")
+    data.save(rd / "dataset.npz")
+    t1 = lap("augmentation", t1)
+    epochs, patience = bc_schedule(b, data.size)
+    bc_cfg = BcConfig(hidden=hidden, activation=activation, epochs=epochs, patience=patience,
+                      batch=b.batch, seed=seed, max_seconds=b.bc_max_seconds, threads=threads)
+    # BC depends on the demonstration, the tube and these options only, not on what follows
+    bc_opts = {"hidden": hidden, "activation": activation, "seed": seed, "duration": duration,
+               "tube_rollouts": b.tube_rollouts, "samples_per_step": b.samples_per_step,
+               "bc_epochs": b.bc_epochs, "bc_patience": b.bc_patience,
+               "bc_max_seconds": b.bc_max_seconds, "batch": b.batch,
+               "attitude_draws": ATTITUDE_DRAWS}
+    if b.tube_mapping_error > 0:
+        bc_opts["tube_mapping_error"] = b.tube_mapping_error
+    if b.tube_wraps > 0:
+        bc_opts["tube_wraps"] = b.tube_wraps
+    if b.canonical_q:
+        bc_opts["canonical_q"] = b.canonical_q
+    if b.phase_time:
+        bc_opts["phase_time"] = b.phase_time
+    if b.wide_scale > 1.0:
+        bc_opts["wide_scale"] = b.wide_scale
+    if b.body_inputs:
+        bc_opts["body_inputs"] = b.body_inputs
+    if b.exact_samples > 0:
+        bc_opts["exact"] = [b.exact_samples, b.exact_scale]
+    env: np.ndarray | None = None
+    env_seeds = list(range(b.envelope_seeds))
+
+    def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
+        prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
+                "budget": b.name, **(extra or {})}
+        return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
+                              env, env_seeds, phase, aligned=not b.body_inputs)
+
+    bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
+    cached_bc = bc_dir / "policy_0.npz"
+    if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
+        from protocol import load_policy
+        from rtmpc.imitation import FitResult
+
+        res = FitResult(Weights.from_artifact(load_policy(cached_bc)), 0, 0, math.nan, math.nan,
+                        0.0)
+        log(f"bc: cached {cached_bc}")
+    else:
+        res = fit(phased(data.X, phase), data.Y, data.step, bc_cfg,
+                  progress="bc" if progress else False)
+        log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "
+            f"{res.seconds:.0f} s")
+        # cached at once (only its weights are read back), before any flight that could fail
+        export_policy(cached_bc, artifact(res.weights, {"stage": "bc"}))
+    t1 = lap("bc", t1)
+    solves = [int(demo.t.size) + exact_solves]  # expert solves spent up to each candidate
+
+    if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
+        from rtmpc.evaluation import expert_envelope
+
+        env = expert_envelope(ref, artifact(res.weights), env_seeds)
+        log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
+            f"{np.array2string(env, precision=3)}")
+
+    candidates: list[Weights] = [res.weights]
+    export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))
+    dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
+                        patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
+                        lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
+                        rollouts=b.dagger_rollouts, gate=b.dagger_gate,
+                        keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align),
+                        body_inputs=bool(b.body_inputs))
+
+    def keep(step: Any) -> None:
+        candidates.append(step.weights)
+        solves.append(solves[-1] + step.solves)
+        export_policy(rd / f"policy_{step.index}.npz",
+                      artifact(step.weights, {"stage": f"dagger {step.index}"}))
+
+    sens = None
+    if dcfg.samples_per_step > 0:
+        from rtmpc.expert import KktSensitivity
+
+        sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
+    dres = dagger(ref, nmpc, res.weights, artifact, x_nom, u_set, u_scale, dcfg, bc_cfg,
+                  on_step=keep, log=log, progress=progress, tube_dx=tube["dx"],
+                  sensitivity=sens, phase=phase, initial=data)
+    t1 = lap("dagger", t1)
+    rows: list[dict[str, Any]] = []
+    seeds = [SELECT_SEED + 10 * seed + k for k in range(b.select_seeds)]
+    for i, w in enumerate(tqdm(candidates, desc="selection", unit="policy", leave=False,
+                               disable=not progress)):
+        m = evaluate_policy(ref, artifact(w), seeds=seeds)
+        roll = dres.steps[i].rollout_metrics if i < len(dres.steps) else {}
+        rows.append({"index": i, "stage": "bc" if i == 0 else f"dagger {i}",
+                     "expert_solves": solves[i], "success": m["success"],
+                     "rms_position_cm": m["rms_position_cm"],
+                     "tube_exits": m["tube_exits"],
+                     "rollout_rms_position_cm": roll.get("rms_position_cm")})
+        log(f"candidate {i}: success {m['success']}, rms {m['rms_position_cm']} cm, "
+            f"tube exits {m['tube_exits']} ({solves[i]} expert solves)")
+    best = min(range(len(rows)), key=lambda i: score(rows[i]))
+    t1 = lap("selection", t1)
+    path = policy_file(out, ref.name, hidden)
+    total_solves = solves[-1]
+    export_policy(path, artifact(candidates[best], {
+        "stage": rows[best]["stage"], "selected": best, "expert_solves_total": total_solves,
+        "expert_solves_selected": solves[best], "selection_seeds": seeds,
+        "selection_rms_position_cm": rows[best]["rms_position_cm"]}))
+    lap("total", t0)
+    rep = TrainReport(ref.name, hidden, b.name, path, rd, best, total_solves, secs, rows)
+    (rd / "report.json").write_text(json.dumps(rep.as_json(), indent=2, default=float))
+    log(f"selected candidate {best} ({rows[best]['stage']}) -> {path} "
+        f"[{secs['total']:.0f} s, {total_solves} expert solves]")
+    return rep
+
+
+def dataset_from_demos(demos: list[Demonstration], x_nominal: np.ndarray,
+                       u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray) -> Dataset:
+    """Plain demonstration pairs (no augmentation) of several demonstrations."""
+    parts = []
+    for j, d in enumerate(demos):
+        ds = demo_dataset(d.t, d.x_mpc, d.u_mpc, x_nominal, d.dt, u_set, u_scale)
+        parts.append(Dataset(ds.X, ds.Y, ds.step + 100_000 * j, ds.meta))
+    return Dataset.concat(parts, {"kind": "demonstrations", "count": len(demos)})

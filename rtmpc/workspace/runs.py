@@ -1,0 +1,31 @@
+"""Run folders of the offline pipeline and the hash of the configuration they ran with."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol import REPO, ReferenceArtifact
+
+CONFIG_FILES = ("configs/rtmpc.toml", "configs/robot.toml", "configs/actuators.toml")
+
+
+def config_hash(ref: ReferenceArtifact, extra: dict[str, Any]) -> str:
+    """sha256 (12 hex digits) over the config files, the reference arrays and the options."""
+    h = hashlib.sha256()
+    for f in CONFIG_FILES:
+        h.update((REPO / f).read_bytes())
+    for a in (ref.t, ref.x, ref.u):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    h.update(json.dumps(extra, sort_keys=True).encode())
+    return h.hexdigest()[:12]
+
+
+def run_dir(out: Path, kind: str, name: str, digest: str, seed: int) -> Path:
+    d = out / f"{kind}-{name}-{digest}-s{seed}"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
