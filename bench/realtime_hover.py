@@ -56,7 +56,6 @@ from protocol import FlightLog, read_flight_log  # noqa: E402
 BASE_CONFIG = ROOT / "configs" / "emulator.toml"
 DOCS = ROOT / "docs" / "benchmarks.md"
 SECTION = "Real-time hover"
-FLYING = ("TAKEOFF", "HOVER", "TRACKING", "RECOVERY", "LANDING")
 
 
 # --------------------------------------------------------------------------- config

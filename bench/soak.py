@@ -56,6 +56,7 @@ from hil import (  # noqa: E402  # noqa: E402
 )
 from hil.live import _Procs, _realtime  # noqa: E402
 from protocol import encode_request, make_request  # noqa: E402
+from realtime import percentile_summary  # noqa: E402
 
 DOCS = REPO / "docs" / "benchmarks.md"
 END_MODES = frozenset({"LANDED", "KILLED", "IDLE"})
@@ -588,8 +589,7 @@ def soak(minutes: float, workdir: Path, say: Any = print, controller: str = "aut
                      for m in sorted({f["final"] for f in flights})},
         "ticks": int(t.size),
         "tick_late_us": {
-            "p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
-            "p999": float(np.percentile(late, 99.9)), "max": float(late.max()),
+            **percentile_summary(late),
             "over_1ms": int(np.sum(late > 1000.0)),
             "over_1ms_flying": int(np.sum(late[flying] > 1000.0)),
             "max_flying": float(late[flying].max()) if flying.any() else None,

@@ -44,7 +44,6 @@ from plant_emulator.actuation import (
 from plant_emulator.body import ScalarDynamics
 from plant_emulator.environment import AeroModel, DisturbanceProcess, TetherModel
 from plant_emulator.faults import MOCAP_KINDS, Fault, FaultSchedule
-from plant_emulator.quatfast import quat_mul_exp
 from plant_emulator.scenario import Scenario
 from plant_emulator.sensors import ViconModel
 from protocol import (
@@ -55,7 +54,14 @@ from protocol import (
     decode_dac_command,
     encode_dac_sync,
 )
-from robot_model import ActuatorBank, DacParams, RobotParams, make_state, standard_map
+from robot_model import (
+    ActuatorBank,
+    DacParams,
+    RobotParams,
+    make_state,
+    quat_mul_exp1,
+    standard_map,
+)
 
 _EPS_T = 1e-12
 
@@ -506,7 +512,7 @@ class PlantCore:
         x[3] += r00 * dv[0] + r01 * dv[1] + r02 * dv[2]
         x[4] += r10 * dv[0] + r11 * dv[1] + r12 * dv[2]
         x[5] += r20 * dv[0] + r21 * dv[1] + r22 * dv[2]
-        x[6:10] = quat_mul_exp((qw, qx, qy, qz), dth[0], dth[1], dth[2])
+        x[6:10] = quat_mul_exp1((qw, qx, qy, qz), dth[0], dth[1], dth[2])
         x[10] += dom[0]
         x[11] += dom[1]
         x[12] += dom[2]
@@ -531,7 +537,7 @@ class PlantCore:
         tau = s * h
         c = tau * tau / (2.0 * h)
         wx, wy, wz = a[10], a[11], a[12]
-        q = quat_mul_exp(a[6:10], wx * tau + (b[10] - wx) * c, wy * tau + (b[11] - wy) * c,
+        q = quat_mul_exp1(a[6:10], wx * tau + (b[10] - wx) * c, wy * tau + (b[11] - wy) * c,
                          wz * tau + (b[12] - wz) * c)
         return [h00 * a[0] + g10 * a[3] + h01 * b[0] + g11 * b[3],
                 h00 * a[1] + g10 * a[4] + h01 * b[1] + g11 * b[4],

@@ -33,7 +33,7 @@ from plant_emulator.config import ShellConfig
 from plant_emulator.core import MocapDelivery, PlantCore
 from plant_emulator.faults import Fault, fault_from_dict
 from plant_emulator.truth import TruthWriter
-from realtime import TimerFd, rxstamp
+from realtime import TimerFd, percentile_summary, rxstamp
 
 
 @dataclass
@@ -48,14 +48,6 @@ class ShellStats:
 STALL_S = 1e-3
 """A send later than this (s) is a stall of the emulator's process (host scheduling)."""
 MAX_STALLS_REPORTED = 1000
-
-
-def _percentiles_us(a: array.array) -> dict[str, float | None]:
-    if len(a) == 0:
-        return {"p50": None, "p99": None, "p999": None, "max": None}
-    x = np.frombuffer(a, dtype=float) * 1e6
-    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
-            "p999": float(np.percentile(x, 99.9)), "max": float(np.max(x))}
 
 
 class EmulatorShell:
@@ -310,7 +302,7 @@ class EmulatorShell:
         s["cpu_fraction"] = cpu / wall if wall > 0 else None
         s["busy_fraction"] = self.busy / wall if wall > 0 else None
         s["max_real_time_factor"] = sim / self.busy if self.busy > 0 else None
-        s["send_lateness_us"] = _percentiles_us(self.lateness)
+        s["send_lateness_us"] = percentile_summary(np.frombuffer(self.lateness, dtype=float), 1e6)
         s["stalls"] = {"over_us": STALL_S * 1e6, "count": len(self.stalls),
                        "episodes": self.stalls[-MAX_STALLS_REPORTED:]}
         s["wakeups"] = self.stats.wakeups

@@ -20,6 +20,9 @@ from realtime.settings import (
 )
 from realtime.stats import (
     RingStats,
+    percentile_summary,
+    to_ms,
+    to_us,
 )
 from realtime.timerfd import (
     CLOCK_MONOTONIC,
@@ -49,5 +52,8 @@ __all__ = [
     "freeze_gc",
     "kernel_time",
     "log",
+    "percentile_summary",
     "realtime_offset",
+    "to_ms",
+    "to_us",
 ]

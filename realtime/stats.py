@@ -1,8 +1,13 @@
-"""Statistics of timing samples: a fixed-size ring with percentiles and a log histogram."""
+"""Statistics of timing samples: a ring with percentiles, summaries, and units for reports.
+
+Samples are in seconds. Reports show microseconds (or milliseconds) rounded to 0.1, with None
+for a value that is missing or not finite, so a JSON status never carries NaN or inf.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -76,3 +81,25 @@ class RingStats:
 def _finite(x: float, digits: int = 1) -> float | None:
     """Round for reports; None for NaN/inf (JSON-safe)."""
     return round(x, digits) if math.isfinite(x) else None
+
+
+
+def to_us(x: float | None) -> float | None:
+    """x s in us rounded to 0.1 us; None when x is None, NaN or infinite."""
+    return None if x is None or not math.isfinite(x) else round(1e6 * x, 1)
+
+
+def to_ms(x: float | None) -> float | None:
+    """x s in ms rounded to 0.1 ms; None when x is None, NaN or infinite."""
+    return None if x is None or not math.isfinite(x) else round(1e3 * x, 1)
+
+
+def percentile_summary(samples: Sequence[float] | np.ndarray, scale: float = 1.0
+                       ) -> dict[str, float | None]:
+    """p50, p99, p99.9 and max of `samples` times `scale` (1e6: s to us); None when empty."""
+    x = np.asarray(samples, dtype=float)
+    if x.size == 0:
+        return {"p50": None, "p99": None, "p999": None, "max": None}
+    x = x * scale
+    p50, p99, p999 = (float(v) for v in np.percentile(x, (50.0, 99.0, 99.9)))
+    return {"p50": p50, "p99": p99, "p999": p999, "max": float(np.max(x))}

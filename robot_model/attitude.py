@@ -1,12 +1,18 @@
-"""Attitude math, batched over leading dimensions.
+"""Attitude math in two forms: batched arrays, and scalars for one quaternion.
 
 Quaternions are scalar-first [w, x, y, z], Hamilton product, body-to-world (v_w = R(q) v_b).
-MRPs are e = q_vec / (1 + q_w) (|e| <= 1 on the principal set, e = tan(angle/4) * axis).
+MRPs are e = q_vec / (1 + q_w): |e| <= 1 on the principal set, and e = tan(angle/4) * axis.
+The array functions broadcast over leading dimensions. The scalar forms (names ending in 1)
+take and return plain numbers for the per-step paths, where NumPy's per-call overhead
+dominates on 3- and 4-element arrays. They do the same operations in the same order as the
+array forms, so the two agree to the bit.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -246,3 +252,44 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.stack((np.stack((z, -v[..., 2], v[..., 1]), -1),
                      np.stack((v[..., 2], z, -v[..., 0]), -1),
                      np.stack((-v[..., 1], v[..., 0], z), -1)), -2)
+
+
+# ----------------------------------------------------------------------------- scalar forms
+Quat = tuple[float, float, float, float]
+
+
+def quat_mul1(a: Sequence[Any], b: Sequence[Any]) -> tuple[Any, Any, Any, Any]:
+    """`quat_mul` of two quaternions given as 4 numbers each (floats, or CasADi symbols)."""
+    aw, ax, ay, az = a[0], a[1], a[2], a[3]
+    bw, bx, by, bz = b[0], b[1], b[2], b[3]
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+def quat_mul_exp1(q: Sequence[float], rx: float, ry: float, rz: float) -> Quat:
+    """q ⊗ exp(r): the unit quaternion q (4 floats) turned by the body-frame rotation vector
+    r = (rx, ry, rz) in rad. The scalar form of `quat_mul(q, quat_exp(r))`."""
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if angle < 1e-8:
+        k = 0.5 - angle * angle / 48.0
+    else:
+        k = math.sin(0.5 * angle) / angle
+    return quat_mul1(q, (math.cos(0.5 * angle), k * rx, k * ry, k * rz))
+
+
+def quat_to_euler_xyz1(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Vicon Euler XYZ angles (a, b, c) in rad of the quaternion (w, x, y, z). The scalar form
+    of `quat_to_euler_xyz`, with the same gimbal-lock branch and libm's hypot."""
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    r00 = 1 - 2 * (yy + zz)
+    r01 = 2 * (xy - wz)
+    r02 = 2 * (xz + wy)
+    cb = float(np.hypot(r00, r01))
+    b = math.atan2(r02, cb)
+    if cb < 1e-8:
+        return math.atan2(2 * (yz + wx), 1 - 2 * (xx + zz)), b, 0.0
+    return math.atan2(-(2 * (yz - wx)), 1 - 2 * (xx + yy)), b, math.atan2(-r01, r00)

@@ -25,9 +25,15 @@ import numpy as np
 import pytest
 
 from plant_emulator.actuation import AmplifierChain, AmplifierScenario, LiftMaps
-from plant_emulator.quatfast import quat_mul_exp, quat_to_euler_xyz
 from protocol import FLAG_ENABLE, DacCommand, decode_dac_sync, decode_vicon, encode_dac_command
-from robot_model import allocate_unit_forces, attitude, load_actuators, load_robot_params
+from robot_model import (
+    allocate_unit_forces,
+    attitude,
+    load_actuators,
+    load_robot_params,
+    quat_mul_exp1,
+    quat_to_euler_xyz1,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "tests" / "data" / "emulator_fastpath_reference.npz"
@@ -223,8 +229,8 @@ def test_quaternion_helpers_match_robot_model_to_the_bit() -> None:
         q /= np.linalg.norm(q)
         r = rng.standard_normal(3) * 10.0 ** rng.uniform(-10.0, 0.5)  # small-angle branch too
         ref = attitude.quat_mul(q, attitude.quat_exp(r))
-        assert np.array_equal(np.array(quat_mul_exp(q.tolist(), *r.tolist())), ref)
-        assert np.array_equal(np.array(quat_to_euler_xyz(*q.tolist())),
+        assert np.array_equal(np.array(quat_mul_exp1(q.tolist(), *r.tolist())), ref)
+        assert np.array_equal(np.array(quat_to_euler_xyz1(*q.tolist())),
                               attitude.quat_to_euler_xyz(q))
 
 

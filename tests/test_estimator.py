@@ -33,7 +33,7 @@ from flight_server.estimator import (
     sigma_points,
     weighted_mean_cov,
 )
-from flight_server.estimator.ukf import _CONJ, _cholesky, _left_matrix, _qmul
+from flight_server.estimator.ukf import _CONJ, _cholesky, _left_matrix
 from protocol import ConfigError
 from robot_model import (
     RobotParams,
@@ -44,6 +44,7 @@ from robot_model import (
     quat_exp,
     quat_log,
     quat_mul,
+    quat_mul1,
     quat_normalize,
     rk4_step,
 )
@@ -771,7 +772,7 @@ class ReferencePropagator:
         np.multiply(rel[1:], k, out=out[EE])
         a = q_ref.tolist()
         b = dq1[:, 0].tolist()
-        qn = _qmul(a, b)
+        qn = quat_mul1(a, b)
         s = 1.0 / math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
         return np.array([qn[0] * s, qn[1] * s, qn[2] * s, qn[3] * s])
 

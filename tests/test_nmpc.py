@@ -12,7 +12,7 @@ from protocol import ConfigError, ReferenceArtifact, Section
 from robot_model import RobotParams, load_robot_params, mrp_error, quat_exp, rk4_step
 from rtmpc.expert import (
     Nmpc,
-    hover_reference,
+    hover_point_reference,
     load_nmpc_config,
     nmpc_config_from_table,
     reference_window,
@@ -91,7 +91,7 @@ def test_reference_window_samples_and_holds_the_end() -> None:
 
 
 def test_hover_is_an_equilibrium(nmpc: Nmpc) -> None:
-    ref = hover_reference(PARAMS, 1.0)
+    ref = hover_point_reference(PARAMS, 1.0)
     nmpc.reset()
     sol = nmpc.solve(ref.x[0], 0.0, ref)
     assert sol.stats.success and not sol.stats.warm
@@ -101,7 +101,7 @@ def test_hover_is_an_equilibrium(nmpc: Nmpc) -> None:
 
 
 def test_input_polytope_respected_and_reached(nmpc: Nmpc) -> None:
-    ref = hover_reference(PARAMS, 1.0)
+    ref = hover_point_reference(PARAMS, 1.0)
     x0 = ref.x[0].copy()
     x0[2] -= 0.3          # far below the set point: wants more thrust than the modules give
     x0[0] += 0.1
@@ -116,7 +116,7 @@ def test_input_polytope_respected_and_reached(nmpc: Nmpc) -> None:
 
 
 def test_warm_start_reaches_the_cold_solution(nmpc: Nmpc) -> None:
-    ref = hover_reference(PARAMS, 1.0)
+    ref = hover_point_reference(PARAMS, 1.0)
     x0 = ref.x[0].copy()
     x0[0] += 0.02
     nmpc.reset()
@@ -156,7 +156,7 @@ def test_closed_loop_tracks_a_moving_reference(nmpc: Nmpc) -> None:
 def test_longer_steps_via_config(nmpc: Nmpc) -> None:
     cfg = replace(load_nmpc_config(), horizon=5, step=0.05, substeps=2)
     short = Nmpc(cfg, PARAMS)
-    ref = hover_reference(PARAMS, 1.0)
+    ref = hover_point_reference(PARAMS, 1.0)
     sol = short.solve(ref.x[0], 0.0, ref)
     assert sol.X.shape == (6, 13)
     np.testing.assert_allclose(sol.u0, [PARAMS.weight, 0.0, 0.0], atol=1e-9 * PARAMS.weight)

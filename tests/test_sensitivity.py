@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from robot_model import load_robot_params
-from rtmpc.expert import KktSensitivity, Nmpc, SensitivityError, hover_reference, load_nmpc_config
+from rtmpc.expert import (
+    KktSensitivity,
+    Nmpc,
+    SensitivityError,
+    hover_point_reference,
+    load_nmpc_config,
+)
 
 PARAMS = load_robot_params()
 # Re-solves converge to ipopt tol 1e-11; with a step H the central difference carries
@@ -55,7 +61,7 @@ def _state(rng: np.random.Generator, ref, pos: float) -> np.ndarray:
 @pytest.mark.parametrize("seed", [0, 1])
 def test_k_matches_finite_differences_unconstrained(setup, seed: int) -> None:
     m, sens = setup
-    ref = hover_reference(PARAMS, 2.0)
+    ref = hover_point_reference(PARAMS, 2.0)
     x = _state(np.random.default_rng(seed), ref, 0.01)
     m.reset()
     sol = m.solve(x, 0.0, ref)
@@ -73,7 +79,7 @@ def test_k_matches_finite_differences_unconstrained(setup, seed: int) -> None:
 
 def test_k_with_an_active_input_constraint(setup) -> None:
     m, sens = setup
-    ref = hover_reference(PARAMS, 2.0)
+    ref = hover_point_reference(PARAMS, 2.0)
     x = _state(np.random.default_rng(2), ref, 0.2)
     m.reset()
     sol = m.solve(x, 0.0, ref)
@@ -90,7 +96,7 @@ def test_k_with_an_active_input_constraint(setup) -> None:
 
 def test_tiny_multipliers_are_not_active(setup) -> None:
     m, sens = setup
-    ref = hover_reference(PARAMS, 2.0)
+    ref = hover_point_reference(PARAMS, 2.0)
     x = _state(np.random.default_rng(0), ref, 0.01)
     m.reset()
     sol = m.solve(x, 0.0, ref)

@@ -15,7 +15,7 @@ from rtmpc.expert import (
     Nmpc,
     build_tube,
     deviations,
-    hover_reference,
+    hover_point_reference,
     lateral_move_reference,
     load_nmpc_config,
     load_tube_config,
@@ -52,7 +52,7 @@ def test_random_walk_stays_in_w_and_moves() -> None:
 
 def test_model_plant_is_the_nominal_model_and_has_a_floor() -> None:
     plant = ModelPlant(PARAMS)
-    x0 = hover_reference(PARAMS, 0.1).x[0]
+    x0 = hover_point_reference(PARAMS, 0.1).x[0]
     x = plant.reset(x0, np.random.default_rng(1))
     u = np.array([1.1 * PARAMS.weight, 1e-6, -2e-6])
     np.testing.assert_array_equal(plant.step(u, 0.005), rk4_step(x, u, 0.005, PARAMS))
@@ -79,7 +79,7 @@ def test_mapping_vertices_are_the_sixteen_corners_of_the_box() -> None:
 def test_model_plant_delivers_the_mis_calibrated_modules_wrench() -> None:
     from robot_model import allocate_unit_forces
 
-    x0 = hover_reference(PARAMS, 0.1).x[0]
+    x0 = hover_point_reference(PARAMS, 0.1).x[0]
     u = np.array([PARAMS.weight, 2e-6, -1e-6])
     same = ModelPlant(PARAMS, lift_error=np.zeros(4))
     same.reset(x0, np.random.default_rng(1))
@@ -108,7 +108,7 @@ def test_model_plant_delivers_the_mis_calibrated_modules_wrench() -> None:
 def _flipping_plant(w: DisturbanceSet, seed: int) -> ModelPlant:
     """A model plant hovering at 0.5 m, about to roll through a flip at 40 rad/s."""
     plant = ModelPlant(PARAMS, w)
-    x0 = hover_reference(PARAMS, 0.1).x[0].copy()
+    x0 = hover_point_reference(PARAMS, 0.1).x[0].copy()
     x0[2] = 0.5
     x0[10] = 40.0
     plant.reset(x0, np.random.default_rng(seed))
@@ -178,7 +178,7 @@ def test_wraps_in_w_name_their_own_tube_with_at_least_16_rollouts() -> None:
 
 
 def test_a_calibration_error_in_w_widens_the_tube() -> None:
-    ref = hover_reference(PARAMS, 0.3)
+    ref = hover_point_reference(PARAMS, 0.3)
     still = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
                     x0_tilt=0.0)
     nmpc_cfg = load_nmpc_config()
@@ -194,7 +194,7 @@ def test_a_calibration_error_in_w_widens_the_tube() -> None:
 
 
 def test_demonstration_records_states_inputs_and_sensitivities(nmpc: Nmpc) -> None:
-    ref = hover_reference(PARAMS, 0.2)
+    ref = hover_point_reference(PARAMS, 0.2)
     x0 = ref.x[0].copy()
     x0[0] += 0.01
     plant = ModelPlant(PARAMS)
@@ -240,7 +240,7 @@ def test_tube_is_reproducible_and_executor_independent() -> None:
 
 
 def test_no_disturbance_no_spread_gives_a_zero_tube() -> None:
-    ref = hover_reference(PARAMS, 0.2)
+    ref = hover_point_reference(PARAMS, 0.2)
     cfg = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
                   x0_tilt=0.0)
     r = build_tube(load_nmpc_config(), cfg, PARAMS, ref, SerialExecutor(), duration=0.05,
@@ -260,7 +260,7 @@ def test_violations_of_x_mpc_are_reported() -> None:
 
 
 def test_deviations_ignore_the_quaternion_sign() -> None:
-    x = np.tile(hover_reference(PARAMS, 0.01).x[0], (3, 1))
+    x = np.tile(hover_point_reference(PARAMS, 0.01).x[0], (3, 1))
     xf = x.copy()
     xf[:, 6:10] *= -1.0
     dx, dxp, _ = deviations(xf, np.zeros((3, 3)), x, np.zeros((3, 3)))
@@ -276,7 +276,7 @@ def test_expert_and_tube_commands_write_run_folders(tmp_path) -> None:
     from rtmpc.commands import expert, tube
 
     ref_path = tmp_path / "hover_point.npz"
-    save_reference(ref_path, hover_reference(PARAMS, 0.2))
+    save_reference(ref_path, hover_point_reference(PARAMS, 0.2))
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers(required=True)
     expert.register(sub)
@@ -300,7 +300,7 @@ def test_expert_and_tube_commands_write_run_folders(tmp_path) -> None:
 def test_tube_settings_carry_the_mapping_error_into_w_and_the_hash() -> None:
     from rtmpc.expert import tube_digest, tube_settings
 
-    ref = hover_reference(PARAMS, 0.2)
+    ref = hover_point_reference(PARAMS, 0.2)
     same, plain = tube_settings(ref)
     assert same is ref and plain.disturbance.mapping_error == 0.0
     _, mis = tube_settings(ref, rollouts=16, mapping_error=0.15)

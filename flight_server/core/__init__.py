@@ -17,6 +17,7 @@ from flight_server.core.flight import (
 )
 from flight_server.core.modes import (
     FLYING,
+    FLYING_NAMES,
     OPERATOR_EVENTS,
     TABLE,
     Conditions,
@@ -32,6 +33,7 @@ from flight_server.core.modes import (
 __all__ = [
     "CONTROLLERS",
     "FLYING",
+    "FLYING_NAMES",
     "OPERATOR_EVENTS",
     "READ_HORIZON_MAX_S",
     "TABLE",

@@ -60,7 +60,7 @@ from protocol import (
     decode_dac_sync,
     encode_dac_command,
 )
-from realtime import RingStats
+from realtime import RingStats, to_ms, to_us
 from robot_model import ActuatorBank, DacParams, RobotParams
 
 READ_HORIZON_MAX_S = 0.005
@@ -646,10 +646,10 @@ class FlightCore:
                       "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
                       "resyncs": c.get("resync", 0),
                       "rate_hz": round(self.mocap.rate_hz(now), 1),
-                      "age_ms": _ms(self.mocap.age_s(now)),
+                      "age_ms": to_ms(self.mocap.age_s(now)),
                       "frame_clock": self.mocap.clock.status()},
             "dac": dac,
-            "latency_us": {"mocap_to_dac_p50": _us(lat50), "mocap_to_dac_p99": _us(lat99)},
+            "latency_us": {"mocap_to_dac_p50": to_us(lat50), "mocap_to_dac_p99": to_us(lat99)},
             "estimate": {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),
                          "q": est.q.round(5).tolist(), "omega": est.omega.round(3).tolist(),
                          "tau_ext": est.tau_ext.tolist(), "f_ext": est.f_ext.tolist(),
@@ -659,14 +659,6 @@ class FlightCore:
             "counters": dict(self.counters),
             "events": self.events[-5:],
         }
-
-
-def _us(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else round(1e6 * x, 1)
-
-
-def _ms(x: float) -> float | None:
-    return None if not math.isfinite(x) else round(1e3 * x, 1)
 
 
 

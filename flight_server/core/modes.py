@@ -52,6 +52,8 @@ class Mode(Enum):
 
 FLYING = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.RECOVERY, Mode.LANDING})
 """Modes in which the actuators are driven by a controller."""
+FLYING_NAMES = frozenset(m.value for m in FLYING)
+"""The flying modes by name, as a status or a flight log spells them (without a trajectory)."""
 
 
 class Event(Enum):

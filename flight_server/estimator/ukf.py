@@ -57,7 +57,7 @@ from typing import NamedTuple
 import numpy as np
 
 from protocol import CONFIG_DIR, Section, load_toml
-from robot_model import RobotParams
+from robot_model import RobotParams, quat_mul1
 
 DEFAULT_ESTIMATOR_TOML = CONFIG_DIR / "estimator.toml"
 
@@ -629,7 +629,7 @@ class SigmaPropagator:
         np.copysign(self._ones_n, rel[0], rb)
         np.add(rb, rel[0], rb)
         np.divide(rel[1:4], rb, out[EE])
-        qn = _qmul(q_ref.tolist(), c0.tolist())
+        qn = quat_mul1(q_ref.tolist(), c0.tolist())
         s = 1.0 / math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
         return qn[0] * s, qn[1] * s, qn[2] * s, qn[3] * s
 
@@ -677,28 +677,19 @@ def _cholesky(a: np.ndarray) -> np.ndarray:
     return np.linalg.cholesky(a)
 
 
-def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
-
-
 def _apply_mrp_f(q: Sequence[float], e: Sequence[float]) -> np.ndarray:
     """q ⊗ quat(e), normalized, from floats (4,)."""
     e0, e1, e2 = e
     n2 = e0 * e0 + e1 * e1 + e2 * e2
     d = 1.0 / (1.0 + n2)
-    r = _qmul(q, ((1.0 - n2) * d, 2.0 * e0 * d, 2.0 * e1 * d, 2.0 * e2 * d))
+    r = quat_mul1(q, ((1.0 - n2) * d, 2.0 * e0 * d, 2.0 * e1 * d, 2.0 * e2 * d))
     s = 1.0 / math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3])
     return np.array([r[0] * s, r[1] * s, r[2] * s, r[3] * s])
 
 
 def _mrp_rel_f(q_ref: Sequence[float], q: Sequence[float]) -> tuple[float, float, float]:
     """mrp(q_ref^-1 ⊗ q) on the principal set, from floats."""
-    w, x, y, z = _qmul((q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3]), q)
+    w, x, y, z = quat_mul1((q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3]), q)
     d = 1.0 + w if w >= 0.0 else -(1.0 - w)
     return x / d, y / d, z / d
 
@@ -1144,7 +1135,7 @@ class Ukf:
             ew, ex, ey, ez = math.cos(0.5 * ang), k * rx, k * ry, k * rz
         else:
             ew, ex, ey, ez = 1.0, 0.0, 0.0, 0.0
-        # q ⊗ exp, as _qmul
+        # q ⊗ exp, as quat_mul1
         nw = qw * ew - qx * ex - qy * ey - qz * ez
         nx = qw * ex + qx * ew + qy * ez - qz * ey
         ny = qw * ey - qx * ez + qy * ew + qz * ex

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from flight_server.core import FLYING_NAMES
 from flight_server.shell.controlport import (
     Address,
     ControlConfig,
@@ -39,7 +40,7 @@ from flight_server.shell.controlport import (
 from flight_server.shell.scheduler import Scheduler, SchedulerConfig
 from flight_server.shell.telemetry import LiveView, TelemetryConfig
 from protocol import COMPRESSIONS, FlightLogConfig, FlightLogWriter, Section, load_toml
-from realtime import RingStats, rxstamp
+from realtime import RingStats, rxstamp, to_us
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +50,6 @@ HORIZON_MARGIN = 50e-6
 CONTROL_GUARD = 400e-6  # s; control requests stop this long before the next timer arm
 CONTROL_READ_GUARD = 50e-6  # s; control datagram reads stop this long before it
 CONTROL_READS_PER_TICK = 256  # datagrams; a rate-limited one costs ~5-10 us, so time bounds it
-FLYING = frozenset({"TAKEOFF", "HOVER", "TRACKING", "RECOVERY", "LANDING"})
 SERVER_KEYS = ("tick_hz", "timer_arm_early_us", "cpus", "sched_fifo_priority", "lock_memory",
                "stats_window", "gc_slack_us", "gc_every_ticks", "log_dir", "log_chunk_kb",
                "log_flush_s", "log_fsync_s", "log_compression", "log_budget_us",
@@ -194,7 +194,7 @@ class FlightService:
         st = dict(self.core.status(now))
         st["tick"] = self.scheduler.stats.summary()
         p50, p99 = self.compute.percentiles((50.0, 99.0))
-        st["compute_us"] = {"p50": _us(p50), "p99": _us(p99), "max": _us(self.compute.max)}
+        st["compute_us"] = {"p50": to_us(p50), "p99": to_us(p99), "max": to_us(self.compute.max)}
         fl = self.flightlog
         st["server"] = {
             "uptime_s": round(now - self._started, 3) if self._started else 0.0,
@@ -389,7 +389,7 @@ class FlightService:
             self.flightlog.log_event(now, "signal", signal=name, count=self._signals,
                                      mode=mode)
         if self._signals == 1:
-            if mode in FLYING:
+            if mode in FLYING_NAMES:
                 ok, res = self.core.request("land", {}, now)
                 log.warning("%s while %s: landing (%s)", name, mode, "ok" if ok else res)
                 self._land_requested_at = now
@@ -407,7 +407,7 @@ class FlightService:
     def _shutdown_step(self, now: float) -> None:
         if self._land_requested_at is not None and now >= self._next_mode_poll:
             self._next_mode_poll = now + 0.02
-            if self._current_mode(now) not in FLYING:
+            if self._current_mode(now) not in FLYING_NAMES:
                 self._land_requested_at = None
                 self._stop_at = now + 0.05
             elif now - self._land_requested_at > self.cfg.land_timeout:
@@ -528,10 +528,6 @@ class FlightService:
                 loop.remove_signal_handler(sig)
             self._close(loop)
         return self._exit_code
-
-
-def _us(x: float) -> float | None:
-    return round(x * 1e6, 1) if x == x and abs(x) != float("inf") else None
 
 
 def _addr(a: Address) -> str:

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from protocol import DacSync, Section
-from realtime import RingStats
+from realtime import RingStats, to_us
 
 MAD_TO_SIGMA = 1.4826
 
@@ -440,10 +440,10 @@ class PhaseLock:
             "missed": c["missed"],
             "applied": c["applied"],
             "watchdog": c["watchdog"],
-            "phase_err_p50_us": _us(p50),
-            "phase_err_p99_us": _us(p99),
-            "lead_p50_us": _us(m50),
-            "lead_p1_us": _us(m01),
+            "phase_err_p50_us": to_us(p50),
+            "phase_err_p99_us": to_us(p99),
+            "lead_p50_us": to_us(m50),
+            "lead_p1_us": to_us(m01),
             "period_us": round(self._b * 1e6, 4),
             "drift_ppm": round(self.drift_ppm, 2),
             "syncs": self.syncs,
@@ -454,10 +454,6 @@ class PhaseLock:
             "relocks": self.relocks,
             "refused_fits": self.refused_fits,
         }
-
-
-def _us(x: float) -> float | None:
-    return round(x * 1e6, 1) if math.isfinite(x) else None
 
 
 def _pow2(n: int) -> int:

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant_emulator.quatfast import quat_mul_exp, quat_to_euler_xyz
 from protocol import ViconObject, ViconPacket, encode_vicon
+from robot_model import quat_mul_exp1, quat_to_euler_xyz1
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ class ViconModel:
         noisy)."""
         robot = ViconObject(self.sc.object_name,
                             (float(p[0]) * 1e3, float(p[1]) * 1e3, float(p[2]) * 1e3),
-                            quat_to_euler_xyz(float(q[0]), float(q[1]), float(q[2]),
+                            quat_to_euler_xyz1(float(q[0]), float(q[1]), float(q[2]),
                                               float(q[3])))
         objs: tuple[ViconObject, ...] = (robot,)
         if self._second is not None:
@@ -142,7 +142,7 @@ class ViconModel:
             return []
         sp, sa = sc.position_noise, sc.attitude_noise
         p_meas = (p[0] + sp * noise[1], p[1] + sp * noise[2], p[2] + sp * noise[3])
-        q_meas = quat_mul_exp(q, sa * noise[4], sa * noise[5], sa * noise[6])
+        q_meas = quat_mul_exp1(q, sa * noise[4], sa * noise[5], sa * noise[6])
         data = self.encode(frame, p_meas, q_meas)
         out = []
         if u[1] < sc.reorder:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from protocol import CONFIG_DIR, ConfigError, ReferenceArtifact, Section, load_toml
-from robot_model import NU, NX, RobotParams
+from robot_model import NU, NX, RobotParams, quat_mul1
 
 NE = 12  # error coordinates [p, v, mrp, omega]
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -139,19 +139,10 @@ class NmpcSolution:
 
 # ---------------------------------------------------------------- symbolic helpers (CasADi)
 
-def _quat_mul(ca: Any, a: Any, b: Any) -> Any:
-    aw, ax, ay, az = a[0], a[1], a[2], a[3]
-    bw, bx, by, bz = b[0], b[1], b[2], b[3]
-    return ca.vertcat(aw * bw - ax * bx - ay * by - az * bz,
-                      aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx,
-                      aw * bz + ax * by - ay * bx + az * bw)
-
-
 def _mrp_error(ca: Any, q: Any, q_ref: Any) -> Any:
     """mrp(q_ref^-1 ⊗ q) as robot_model.attitude.mrp_error (for q_ref aligned with q)."""
     qc = ca.vertcat(q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3])
-    qe = _quat_mul(ca, qc, q)
+    qe = ca.vertcat(*quat_mul1(qc, q))
     return qe[1:4] / (1.0 + qe[0])
 
 
@@ -305,7 +296,7 @@ def reference_window(ref: ReferenceArtifact, t: float, horizon: int,
     return x, u[:horizon]
 
 
-def hover_reference(params: RobotParams, duration: float, dt: float = 0.005,
+def hover_point_reference(params: RobotParams, duration: float, dt: float = 0.005,
                     p: tuple[float, float, float] = (0.0, 0.0, 0.1),
                     name: str = "hover_point") -> ReferenceArtifact:
     """A constant hover reference at p (m): x = [p, 0, identity, 0], u = [m g, 0, 0]."""
