@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: install
-	$(PY) -m hil.demo
+	$(VENV)/bin/hil demo
 
 test: install
 	$(PY) -m pytest -q
@@ -45,7 +45,7 @@ policies: install
 	$(VENV)/bin/rtmpc train --all --out policies
 	# the ten flips' monitor holds the expert's envelope over 16 more emulator flights
 	# (docs/results/findings.md, "Ten flips")
-	$(PY) -m rtmpc.evaluation.monitor --refresh-monitor policies/flips_10.npz --expert-seeds 16 \
+	$(VENV)/bin/rtmpc refresh-monitor policies/flips_10.npz --expert-seeds 16 \
 		--expert-first-seed 100 --add
 
 clean:

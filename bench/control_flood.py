@@ -27,7 +27,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from soak import Flight, Flood, Session, tick_continuity  # noqa: E402
+from figures import tick_continuity  # noqa: E402
+from flood import Flood  # noqa: E402
+from session import Flight, Session  # noqa: E402
 
 from hil import (  # noqa: E402
     flight_metrics,

@@ -28,15 +28,15 @@ import json
 import os
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from flight_server.control import AmplitudeAllocator, PolicyRuntime, TubeMonitor
 from hil import Step, make_pair, run_lockstep, synthetic_policy
+from protocol import REPO, load_reference
 
-POLICIES = Path(__file__).resolve().parent.parent / "policies"
+POLICIES = REPO / "policies"
 
 
 class Timer:
@@ -69,8 +69,7 @@ def _stats(xs: list[float]) -> dict[str, float]:
 
 def mlp_us(hidden: int, seed: int, n: int = 20000) -> dict[str, float]:
     """PolicyRuntime (no alignment: the bare normalised MLP) and with alignment, per call."""
-    from protocol import load_reference
-    ref = load_reference(Path(__file__).resolve().parent.parent / "references" / "saccade.npz")
+    ref = load_reference(REPO / "references" / "saccade.npz")
     art = synthetic_policy(ref, np.random.default_rng(seed), hidden=hidden)
     out = np.empty(3)
     p, v, q, w = np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import select
 import socket
 import subprocess
@@ -131,8 +132,6 @@ def main() -> None:
     out.update(bench_core(args.scenario, min(args.seconds, 5.0)))
     out.update(bench_shell(args.scenario, args.seconds))
     try:
-        import os
-
         out["load_average_1min"] = os.getloadavg()[0]
     except OSError:
         pass

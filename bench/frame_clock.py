@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from control_flood import flight_figures  # noqa: E402
-from soak import Session  # noqa: E402
+from session import Session  # noqa: E402
 
 SPIKE = {"kind": "mocap_delay", "at": 2.1, "duration": 0.02, "delay": 0.02}
 

@@ -5,9 +5,11 @@
 
 Each target runs in its own process for the given time, seeded with valid encodings, with
 the protocol and robot_model modules instrumented. An input that raises anything other than
-the allowed error (protocol.errors.DecodeError; robot_model.configio.ConfigError for the
+the allowed error (protocol.errors.DecodeError; protocol.config.ConfigError for the
 config loaders) is counted as a failure and saved under runs/fuzz/<target>/; fuzzing goes
 on. The figures (executions, rate, failures) are written to docs/fuzz.md with the command.
+The targets import the project's modules inside their functions: the fuzzing child must
+import them first, under atheris' instrumentation.
 
 The same targets and seeds drive the bounded hypothesis pass in tests/test_fuzz_decoders.py.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib
 import io
 import json
 import os
@@ -28,6 +31,8 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
@@ -62,7 +67,7 @@ def _via_file(load: Callable[[Path], object]) -> Callable[[bytes], object]:
 
 
 def _control_request(data: bytes) -> object:
-    from protocol import ReplayGuard, decode_request, verify_request
+    from protocol import ReplayGuard, decode_request, verify_request  # atheris: instrumented first
 
     req = decode_request(data)
     verify_request(SECRET, req)
@@ -92,7 +97,7 @@ class _StubShell:
 def _emulator_control(data: bytes) -> object:
     """plant_emulator.shell.EmulatorShell.handle_control: every datagram gets a JSON reply
     {"ok": ...}; nothing may escape."""
-    from plant_emulator.shell import EmulatorShell
+    from plant_emulator.shell import EmulatorShell  # atheris: instrumented first
 
     rep = EmulatorShell.handle_control(_StubShell(), data, 1.0)  # type: ignore[arg-type]
     if not isinstance(rep, dict) or "ok" not in rep:
@@ -111,7 +116,7 @@ def _emulator_control_seeds() -> list[bytes]:
 
 def _flight_log(data: bytes) -> object:
     """protocol.flightlog.read_flight_log on arbitrary bytes (a corrupt or truncated log)."""
-    from protocol import read_flight_log
+    from protocol import read_flight_log  # atheris: instrumented first
 
     p = _tmp_file().with_suffix(".mcap")
     p.write_bytes(data)
@@ -119,7 +124,7 @@ def _flight_log(data: bytes) -> object:
 
 
 def _flight_log_seeds() -> list[bytes]:
-    from protocol import FlightLogConfig, FlightLogWriter
+    from protocol import FlightLogConfig, FlightLogWriter  # atheris: instrumented first
 
     out = []
     with tempfile.TemporaryDirectory() as d:
@@ -141,7 +146,7 @@ def _flight_log_seeds() -> list[bytes]:
 
 def _scenario(data: bytes) -> object:
     """plant_emulator.scenario.load_scenario on a file (a copy of nominal.toml beside it)."""
-    from plant_emulator import load_scenario
+    from plant_emulator import load_scenario  # atheris: instrumented first
 
     d = _tmp_file().parent
     base = d / "nominal.toml"  # what the seeds' `extends = "nominal"` names, beside them
@@ -153,7 +158,7 @@ def _scenario(data: bytes) -> object:
 
 
 def _vicon_seeds() -> list[bytes]:
-    from protocol import ViconObject, ViconPacket, encode_vicon
+    from protocol import ViconObject, ViconPacket, encode_vicon  # atheris: instrumented first
 
     robot = ViconObject("robot", (12.5, -300.0, 150.0), (0.1, -0.2, 3.0))
     wand = ViconObject("wand", (1.0, 2.0, 3.0), (0.0, 1.5, 0.0))
@@ -163,21 +168,21 @@ def _vicon_seeds() -> list[bytes]:
 
 
 def _dac_command_seeds() -> list[bytes]:
-    from protocol import DacCommand, encode_dac_command
+    from protocol import DacCommand, encode_dac_command  # atheris: instrumented first
 
     return [encode_dac_command(DacCommand(5, 1000, (1500.0, 1400.0, 0.0, 1850.0), 1, 12.5)),
             encode_dac_command(DacCommand(0, 0, (0.0, 0.0, 0.0, 0.0), 2, 0.0))]
 
 
 def _dac_sync_seeds() -> list[bytes]:
-    from protocol import DacSync, encode_dac_sync
+    from protocol import DacSync, encode_dac_sync  # atheris: instrumented first
 
     return [encode_dac_sync(DacSync(1000, 3.0303, 990, 3, 7, 0, 5)),
             encode_dac_sync(DacSync(0, 0.0))]
 
 
 def _request_seeds() -> list[bytes]:
-    from protocol import encode_request, make_request
+    from protocol import encode_request, make_request  # atheris: instrumented first
 
     return [encode_request(make_request(SECRET, "fly", {"name": "saccade_x", "n": 2}, ts=1.7e9,
                                         nonce="0123456789abcdef")),
@@ -185,16 +190,19 @@ def _request_seeds() -> list[bytes]:
 
 
 def _reply_seeds() -> list[bytes]:
-    from protocol import ControlReply, encode_reply
+    from protocol import ControlReply, encode_reply  # atheris: instrumented first
 
     return [encode_reply(ControlReply(True, "status", "ab" * 8, result={"mode": "HOVER"})),
             encode_reply(ControlReply(False, "fly", "cd" * 8, error="no policy"))]
 
 
 def _artifact_seeds(kind: str) -> list[bytes]:
-    import numpy as np
-
-    from protocol import PolicyArtifact, ReferenceArtifact, save_policy, save_reference
+    from protocol import (  # atheris: instrumented first
+        PolicyArtifact,
+        ReferenceArtifact,
+        save_policy,
+        save_reference,
+    )
 
     rng = np.random.default_rng(0)
     n, hid = 6, 4
@@ -232,7 +240,7 @@ def _config_seeds(name: str) -> list[bytes]:
 
 def targets() -> dict[str, Target]:
     """Every decoder that exists, by name (imports are local so the child can instrument)."""
-    from protocol import (
+    from protocol import (  # atheris: instrumented first
         ConfigError,
         DecodeError,
         decode_dac_command,
@@ -242,7 +250,7 @@ def targets() -> dict[str, Target]:
         decode_reply,
         decode_vicon,
     )
-    from robot_model import load_actuators, load_robot_params
+    from robot_model import load_actuators, load_robot_params  # atheris: instrumented first
 
     ts = [
         Target("vicon", decode_vicon, DecodeError, _vicon_seeds, 2048),
@@ -270,14 +278,12 @@ def targets() -> dict[str, Target]:
 # --- child: one target under atheris --------------------------------------------------------
 
 def _child(name: str, seconds: float, stats_path: Path, crash_dir: Path) -> None:
-    import importlib
-
-    import atheris
+    import atheris  # atheris: only the fuzzing child needs it
 
     with atheris.instrument_imports(include=["protocol", "robot_model", "plant_emulator"]):
         for mod in ("plant_emulator.scenario", "plant_emulator.faults", "protocol.artifacts",
                     "protocol.control", "protocol.dac", "protocol.vicon",
-                    "protocol.flightlog", "robot_model.actuators", "robot_model.configio",
+                    "protocol.flightlog", "robot_model.actuators", "protocol.config",
                     "robot_model.params"):
             importlib.import_module(mod)
 
@@ -356,7 +362,7 @@ def _write_markdown(path: Path, command: str, rows: list[dict[str, object]]) -> 
         "",
         "Coverage-guided fuzzing with atheris (libFuzzer) of every decoder, seeded with valid",
         "encodings; protocol/ and robot_model/ are instrumented. A failure is any exception",
-        "other than `protocol.errors.DecodeError` (decoders) or `robot_model.configio.ConfigError`",
+        "other than `protocol.errors.DecodeError` (decoders) or `protocol.config.ConfigError`",
         "(config loaders). The bounded hypothesis pass over the same targets runs in the test",
         "suite (`tests/test_fuzz_decoders.py`).",
         "",

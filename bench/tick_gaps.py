@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/tick_gaps.py [--seconds 25] [--load N] [--io] [--sched-fifo 20] [--top 8]
 
-Flies the service test's hover (bench/realtime_hover.py's `Rig`, SCHED_FIFO, the DAC-sync
+Flies the service test's hover (bench/hover_rig.py's `Rig`, SCHED_FIFO, the DAC-sync
 timeout widened to 200 ms) with a `HostWitness` (bench/host_witness.py) sampling the server's
 tick thread, and prints the `--top` longest gaps between consecutive ticks after start-up with
 what the kernel says of them: run-queue wait (runnable, no CPU given) and the hypervisor's steal
@@ -27,7 +27,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from host_witness import HostWitness
-from realtime_hover import Rig, fly_hover, machine_load
+from hover_flight import fly_hover
+from hover_rig import Rig
+from procstat import machine_load
 
 from protocol import read_flight_log
 

@@ -1,5 +1,5 @@
 """Hardware-in-the-loop harness: the flight core against the emulator core in lockstep,
-the real processes on loopback, flight metrics, `hil run/sweep/results`, plots."""
+the real processes on loopback, flight metrics, `hil run/sweep/results/demo`, plots."""
 
 from hil.collect import (
     TrackingWindow,
@@ -13,6 +13,10 @@ from hil.collect import (
     tick_late_p99,
     tracking_window,
     truth_state,
+)
+from hil.demo import (
+    demo_controller,
+    lockstep_demo,
 )
 from hil.evaluate import (
     ARM_AT,
@@ -57,6 +61,7 @@ from hil.plots import (
     plot_path,
 )
 from hil.results import (
+    DOCS,
     FINDINGS,
     PAPER_TARGETS,
     PRECEDING_S,
@@ -66,6 +71,7 @@ from hil.results import (
     REGENERATE,
     Target,
     cause,
+    generated_note,
     handover,
     load_archive,
     load_sweep,
@@ -99,6 +105,7 @@ from hil.runconfig import (
     write_run_config,
 )
 from hil.sweep import (
+    DEFAULT_SWEEP,
     DELAY_SCENARIO,
     HIDDEN,
     LIBRARY,
@@ -115,7 +122,9 @@ __all__ = [
     "BASE_CONFIG",
     "DEFAULT_CONFIG",
     "DEFAULT_RT_PRIORITY",
+    "DEFAULT_SWEEP",
     "DELAY_SCENARIO",
+    "DOCS",
     "END_MODES",
     "FINDINGS",
     "FLY_AT",
@@ -160,6 +169,7 @@ __all__ = [
     "count_flips",
     "crash_of",
     "default_rate_hz",
+    "demo_controller",
     "dumps_toml",
     "estimate_lag",
     "evaluate_policy",
@@ -168,11 +178,13 @@ __all__ = [
     "flight_record",
     "format_table",
     "free_udp_ports",
+    "generated_note",
     "handover",
     "last_counters",
     "load_archive",
     "load_library_reference",
     "load_sweep",
+    "lockstep_demo",
     "make_pair",
     "mode_sequence",
     "plant_events",

@@ -40,10 +40,6 @@ FLY_AT = 1.0
 SETTLE = 0.3  # s on the ground after LANDED before the flight is judged
 
 
-
-
-
-
 @dataclass
 class Flight:
     """One lockstep flight and its metrics (rtmpc.metrics keys + flips, crash)."""
@@ -94,8 +90,14 @@ def _install(core: FlightCore, make: Callable[[FlightCore], Any] | None, tube: b
 def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
         controller: Callable[[FlightCore], Any] | None = None, scenario: str = "nominal",
         seed: int = 0, tube: bool = True, config: Path = DEFAULT_CONFIG,
-        core: FlightCore | None = None) -> Flight:
-    """One lockstep flight of `ref` with a policy artifact (or a controller in its slot)."""
+        core: FlightCore | None = None, rig_seed: int | None = None,
+        flown_by: str = "nn") -> Flight:
+    """One lockstep flight of `ref` with a policy artifact (or a controller in its slot).
+
+    rig_seed: member of the scenario's rig family, None for the rig as written.
+    flown_by: the `fly` request's controller, "nn" (the policy slot) or "baseline" (the
+    server's geometric controller, as an operator would pick it).
+    """
     if core is None:
         core = build_core(config)
     core.references[ref.name] = ref
@@ -105,8 +107,11 @@ def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
         raise ValueError(f"no policy for {ref.name!r}: give policy= (controller= replaces it "
                          "after takeoff, but `fly` needs one to accept)")
     _install(core, controller, tube)
-    core, plant = make_pair(scenario, seed, core=core)
-    steps = [Step(ARM_AT, "arm"), Step(FLY_AT, "fly", {"name": ref.name, "controller": "nn"})]
+    core, plant = make_pair(scenario, seed, core=core, rig_seed=rig_seed)
+    if flown_by not in ("nn", "baseline"):
+        raise ValueError(f"flown_by must be 'nn' or 'baseline', got {flown_by!r}")
+    steps = [Step(ARM_AT, "arm"),
+             Step(FLY_AT, "fly", {"name": ref.name, "controller": flown_by})]
 
     landed_at: list[float] = []
 
@@ -159,11 +164,5 @@ def evaluate_policy(ref: ReferenceArtifact, policy: PolicyArtifact, *, scenario:
             progress(s)
     return aggregate(runs, trajectory=ref.name, scenario=scenario, controller=label,
                      rate_hz=1000.0)
-
-
-
-
-
-
 
 

@@ -51,6 +51,7 @@ class FlightError(RuntimeError):
 class FlightSpec:
     """What to fly. rate_hz: feedback rate (None: the controller config's). policy: artifact
     to fly with controller "nn" (None: the shipped policies/NAME.npz). seed: emulator seed.
+    rig_seed: member of the scenario's rig family (None: the rig as written).
     settle_s: time allowed after the trajectory's end for the touchdown (s). rt_priority:
     SCHED_FIFO priority of both processes, each pinned to its own core when there are two
     (as on a lab PC; 0: ordinary scheduling; refused quietly without the permission)."""
@@ -61,9 +62,14 @@ class FlightSpec:
     rate_hz: int | None = None
     policy: Path | None = None
     seed: int = 1
+    rig_seed: int | None = None
     settle_s: float = 8.0
     startup_timeout_s: float = 20.0
     rt_priority: int = DEFAULT_RT_PRIORITY
+
+
+def _rig_args(rig_seed: int | None) -> list[str]:
+    return [] if rig_seed is None else ["--rig-seed", str(rig_seed)]
 
 
 @dataclass(frozen=True)
@@ -182,7 +188,8 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
         emu = procs.start("plant-emulator", [py, "-m", "plant_emulator.cli", "--config",
                                              str(files.config), "--scenario", spec.scenario,
                                              "--summary", str(files.summary), "--truth",
-                                             str(files.truth), "--seed", str(spec.seed)],
+                                             str(files.truth), "--seed", str(spec.seed),
+                                             *_rig_args(spec.rig_seed)],
                           files.emulator_out)
         if spec.rt_priority > 0:
             _realtime(emu.pid, spec.rt_priority - 1 if spec.rt_priority > 1 else 1,

@@ -65,14 +65,19 @@ def make_pair(scenario: str = "nominal", seed: int = 0, *,
               config: Path = DEFAULT_CONFIG, x0: np.ndarray | None = None,
               policy_override: Path | None = None,
               feedback_rate_hz: int | None = None,
-              core: FlightCore | None = None) -> tuple[FlightCore, PlantCore]:
-    """A server core (from the config) and a plant core (scenario, seeded)."""
+              core: FlightCore | None = None,
+              rig_seed: int | None = None) -> tuple[FlightCore, PlantCore]:
+    """A server core (from the config) and a plant core (scenario, seeded).
+
+    rig_seed: member of the scenario's rig family (plant_emulator.rig), None for the rig as
+    written. seed drives the disturbances and the sensor noise of that rig.
+    """
     if core is None:
         core = build_core(config, policy_override=policy_override,
                           feedback_rate_hz=feedback_rate_hz)
     robot = load_robot_params(REPO / "configs" / "robot.toml")
     bank, dac = load_actuators(REPO / "configs" / "actuators.toml")
-    sc = load_scenario(scenario)
+    sc = load_scenario(scenario, rig_seed=rig_seed)
     plant = PlantCore(robot, bank, dac, sc, np.random.default_rng(seed), x0=x0)
     return core, plant
 

@@ -1,4 +1,6 @@
-"""Flight metrics (DESIGN.md "Flight metrics"): one definition for `hil run` and `rtmpc eval`.
+"""Flight metrics: one definition for `hil run` and `rtmpc eval`.
+
+docs/architecture.md, "Flight metrics", defines them.
 
 Errors are ground truth against the reference over the maneuver segments. Inputs are in SI;
 the reported figures are in cm, cm/s, m/s^2 and degrees as the paper reports them.
@@ -66,7 +68,9 @@ def count_flips(q: np.ndarray) -> int:
 
 
 def flight_metrics(rec: FlightRecord, ref: ReferenceArtifact) -> dict[str, Any]:
-    """The per-run metric keys of DESIGN.md (without the what-was-flown keys)."""
+    """The per-run metric keys of docs/architecture.md, "Flight metrics".
+
+    The what-was-flown keys are left out."""
     tau = rec.t - rec.t_start
     mask = np.zeros(tau.shape, dtype=bool)
     for a, b in ref.segments:

@@ -36,7 +36,7 @@ def _accel(tau: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def _lighter(color: str, k: int, n: int) -> tuple[float, float, float, float]:
     """The k-th of n repeats: the first in full colour, later ones paler."""
-    from matplotlib.colors import to_rgba
+    from matplotlib.colors import to_rgba  # matplotlib: loaded only when a plot is drawn
 
     r, g, b, _ = to_rgba(color)
     f = 0.0 if n <= 1 else 0.6 * k / (n - 1)
@@ -50,10 +50,10 @@ def _window(ref: ReferenceArtifact, pad: float = 0.3) -> tuple[float, float]:
 def plot_flight(ref: ReferenceArtifact, runs: list[FlownRun], path: Path,
                 title: str = "") -> Path:
     """Time series PNG (see module docstring). Returns path."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded only when a plot is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: likewise
 
     lo, hi = _window(ref)
     fig, axes = plt.subplots(4, 1, figsize=(9, 9.5), sharex=True, constrained_layout=True)
@@ -119,10 +119,10 @@ def plot_flight(ref: ReferenceArtifact, runs: list[FlownRun], path: Path,
 
 def plot_path(ref: ReferenceArtifact, runs: list[FlownRun], path: Path, title: str = "") -> Path:
     """The flown path in the trajectory's plane (cm) over the desired one. Returns path."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded only when a plot is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: likewise
 
     plane = ref.plane if ref.plane in ("xy", "xz", "yz") else "xz"
     i, j = _AXES[plane[0]], _AXES[plane[1]]

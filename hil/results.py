@@ -18,8 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from hil.sweep import DELAY_SCENARIO, HIDDEN, LIBRARY, RATES, ROBUST_SCENARIOS
+from protocol import REPO
 
 REGENERATE = "hil sweep --repeats 5 --controllers nn,baseline"
+DOCS = REPO / "docs"
+"""Where RESULTS.md goes (its plots and archived metrics in DOCS/results/)."""
 
 
 @dataclass(frozen=True)
@@ -295,7 +298,8 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
     L += ["Every figure here comes from the real `flight-server` flying the `plant-emulator` "
           "through the real UDP path in real time (emulator jitter, delays and noise on, "
           "scenario files in `configs/scenarios/`), errors from the emulator's ground truth "
-          "against the reference over the maneuver segments (DESIGN.md, Flight metrics), "
+          "against the reference over the maneuver segments (docs/architecture.md, Flight "
+          "metrics), "
           "mean over the repeats.", "",
           f"Regenerate (resumable; `--force` flies again): `{command}`; `hil results` "
           "rewrites this file from the sweep directory without flying.", ""]
@@ -418,6 +422,11 @@ def load_archive(archive: Path) -> dict[str, dict[str, Any]]:
         return {}
     return {f.stem: {"metrics": json.loads(f.read_text()), "skipped": None,
                      "dir": archive, "archived": True} for f in sorted(archive.glob("*.json"))}
+
+
+def generated_note() -> str:
+    """The line of RESULTS.md that says when and where it was generated (now, this host)."""
+    return f"Generated {datetime.now().isoformat(timespec='minutes')} on this machine."
 
 
 def write_results(sweep_dir: Path, docs_dir: Path, command: str = REGENERATE,

@@ -1,7 +1,7 @@
 """`hil run`: N repeats of one experiment, their metrics (DIR/metrics.json) and plots.
 
-DIR/metrics.json holds the DESIGN.md flight-metric keys: the top level the mean over the
-repeats (`success` only if every repeat succeeded), `runs` the same keys per repeat (plus
+DIR/metrics.json holds the flight-metric keys of docs/architecture.md. The top level is the mean
+over the repeats (`success` only if every repeat succeeded), `runs` the same keys per repeat (plus
 `flips_completed`, `crash` and `error`: why a repeat could not be evaluated or flown).
 DIR/experiment.json records what was flown (policy file, hidden size, seeds, command);
 DIR/runK/ holds each repeat's config, logs, truth, emulator summary and diagnostics.json
@@ -28,6 +28,7 @@ from hil.live import DEFAULT_RT_PRIORITY, FlightOutcome, FlightSpec, fly, read_s
 from hil.metrics import METRIC_KEYS, aggregate, flight_metrics, plant_events
 from hil.plots import FlownRun, plot_flight, plot_path
 from hil.runconfig import BASE_CONFIG, policy_path
+from plant_emulator import read_truth
 from protocol import REPO, ReferenceArtifact, load_reference, read_flight_log
 
 Progress = Callable[[str], None]
@@ -39,8 +40,9 @@ RUN_KEYS = METRIC_KEYS[6:]
 class Experiment:
     """One `hil run`: trajectory, scenario, controller ("nn" or "baseline"), feedback rate
     (Hz, None: the controller config's), policy file or hidden size (nn only), repeats and
-    the first emulator seed (repeat k flies seed + k); rt_priority: SCHED_FIFO priority of
-    the two processes (0: ordinary scheduling)."""
+    the first emulator seed (repeat k flies seed + k); rig_seed: the first member of the
+    scenario's rig family (repeat k flies rig rig_seed + k, None: the rig as written);
+    rt_priority: SCHED_FIFO priority of the two processes (0: ordinary scheduling)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -51,6 +53,7 @@ class Experiment:
     repeats: int = 1
     seed: int = 1
     rt_priority: int = DEFAULT_RT_PRIORITY
+    rig_seed: int | None = None
 
 
 def default_rate_hz() -> int:
@@ -96,8 +99,6 @@ def evaluate(outcome: FlightOutcome, ref: ReferenceArtifact
     if not files.flight_log.exists() or not files.truth.exists():
         return failed_run(outcome.error or "no flight log or truth log"), None, diag
     try:
-        from plant_emulator import read_truth
-
         log = read_flight_log(files.flight_log)
         truth = read_truth(files.truth)
         rec, win = flight_record(log.ticks, log.status, truth, summary, ref)
@@ -195,11 +196,13 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
         def tell(s: str, k: int = k) -> None:
             say(f"[{exp.trajectory} {k + 1}/{exp.repeats}] {s}")
 
+        rig_seed = None if exp.rig_seed is None else exp.rig_seed + k
         spec = FlightSpec(exp.trajectory, exp.scenario, exp.controller, exp.rate_hz, policy,
-                          seed, rt_priority=exp.rt_priority)
+                          seed, rig_seed=rig_seed, rt_priority=exp.rt_priority)
         outcome = fly(spec, out_dir / f"run{k + 1}", ref.duration, tell)
         m, fr, diag = evaluate(outcome, ref)
         diag["seed"] = seed
+        diag["rig_seed"] = rig_seed
         (outcome.files.dir / "diagnostics.json").write_text(
             json.dumps(diag, indent=2, default=str) + "\n")
         runs.append(m)

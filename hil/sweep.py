@@ -6,7 +6,10 @@ Experiments (ids are the folder names under the sweep directory):
   (where the cliff of our loop lies at 50 Hz, as the paper's robot's did);
 - hidden_<n>: the saccade with 8/16/32/64/128 hidden neurons (nn only);
 - robust_<scenario>_<ctrl>: the repeated saccade under mapping_error_33 and wind_160;
-- lib_<trajectory>_<ctrl>: every trajectory of the paper under nominal, nn and baseline.
+- lib_<trajectory>_<ctrl>: every trajectory of the paper under nominal, nn and baseline;
+- heldout_<experiment>_<ctrl>: HELDOUT_EXPERIMENTS on HELDOUT_REPEATS held-out rigs, one rig
+  and one emulator seed per repeat from hil.seeds (rigs no training step saw). The breadth of
+  the held-out evaluation (every experiment, the expert beside) is `rtmpc heldout`, in lockstep.
 An experiment whose metrics.json exists is skipped unless forced, so an interrupted sweep
 resumes where it stopped; one that needs a policy artifact that does not exist is recorded
 as not flown (DIR/skipped.json) and RESULTS.md says so.
@@ -21,8 +24,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hil.run import Experiment, run_experiment
+from hil.seeds import check_heldout, heldout_flights
+from protocol import REPO
 
 Progress = Callable[[str], None]
+DEFAULT_SWEEP = REPO / "runs" / "hil" / "sweep"
+"""The sweep directory of `hil sweep` and `hil results`: one folder per experiment."""
 RATES = (1000, 500, 330, 200, 100, 50)
 HIDDEN = (8, 16, 32, 64, 128)
 DELAY_SCENARIO = "latency_plus_10ms"
@@ -34,8 +41,8 @@ LIBRARY = ("saccade", "repeated_saccade", "x_shape", "plus_shape", "figure8", "c
 
 @dataclass(frozen=True)
 class SweepItem:
-    """id: folder name; group: rate | delay_rate | hidden | robust | library; exp: what to
-    fly."""
+    """id: folder name; group: rate | delay_rate | hidden | robust | library | heldout;
+    exp: what to fly."""
 
     id: str
     group: str
@@ -66,7 +73,30 @@ def sweep_items(repeats: int = 5, controllers: Sequence[str] = ("nn",),
         for c in ("nn", "baseline"):
             items.append(SweepItem(f"lib_{traj}_{c}", "library",
                                    Experiment(traj, "nominal", c)))
-    return [replace(it, exp=replace(it.exp, repeats=repeats, seed=seed)) for it in items]
+    items = [replace(it, exp=replace(it.exp, repeats=repeats, seed=seed)) for it in items]
+    return items + heldout_items(controllers)
+
+
+HELDOUT_EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
+    ("repeated_saccade_mapping_error_33", "repeated_saccade", "mapping_error_33"),
+    ("repeated_saccade_wind_160", "repeated_saccade", "wind_160"),
+    ("figure8", "figure8", "nominal"),
+)
+"""(id, trajectory, scenario) flown through the real processes on held-out rigs."""
+HELDOUT_REPEATS = 20
+"""Held-out rigs per experiment through the real processes (one flight each)."""
+
+
+def heldout_items(controllers: Sequence[str] = ("nn",),
+                  repeats: int = HELDOUT_REPEATS) -> list[SweepItem]:
+    """The held-out group: repeat k flies held-out rig k with held-out emulator seed k."""
+    first = heldout_flights(1)[0]
+    for f in heldout_flights(repeats):  # every repeat's rig and seed is held out
+        check_heldout(f.rig_seed, f.seed)
+    return [SweepItem(f"heldout_{eid}_{c}", "heldout",
+                      Experiment(traj, sc, c, repeats=repeats, seed=first.seed,
+                                 rig_seed=first.rig_seed))
+            for eid, traj, sc in HELDOUT_EXPERIMENTS for c in controllers]
 
 
 def select(items: list[SweepItem], only: Sequence[str] | None) -> list[SweepItem]:

@@ -1,7 +1,9 @@
 """The simulated rig: physics, actuators, amplifiers, DAC, disturbances and Vicon feed."""
 
-from plant_emulator.core import (
+from plant_emulator.body import (
     CrashInfo,
+)
+from plant_emulator.core import (
     MocapDelivery,
     PlantCore,
     SyncDelivery,
@@ -12,6 +14,7 @@ from plant_emulator.faults import (
     TRIGGERS,
     ActiveFault,
     Fault,
+    FaultFirer,
     FaultSchedule,
     fault_from_dict,
 )
@@ -43,6 +46,7 @@ __all__ = [
     "ActiveFault",
     "CrashInfo",
     "Fault",
+    "FaultFirer",
     "FaultSchedule",
     "MocapDelivery",
     "PlantCore",

@@ -1,6 +1,6 @@
 """`plant-emulator --config configs/emulator.toml --scenario NAME [--summary PATH]
-[--truth PATH] [--seed N] [--duration S] [--start-position X Y Z] [--start-state TRUTH.mcap]
-[--control HOST:PORT]`: the simulated rig in real time on UDP."""
+[--truth PATH] [--seed N] [--rig-seed N] [--duration S] [--start-position X Y Z]
+[--start-state TRUTH.mcap] [--control HOST:PORT]`: the simulated rig in real time on UDP."""
 
 from __future__ import annotations
 
@@ -30,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--summary", type=Path, help="write the JSON summary here at exit")
     ap.add_argument("--truth", type=Path, help="write the ground-truth MCAP log here")
     ap.add_argument("--seed", type=int, help="RNG seed (default: [emulator].seed)")
+    ap.add_argument("--rig-seed", type=int, metavar="N",
+                    help="fly member N of the scenario's rig family (its [rig] table); "
+                         "default: the rig as written")
     ap.add_argument("--duration", type=float, help="stop after this many seconds")
     ap.add_argument("--start-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
                     help="initial position (m, world); Z = 0 rests on the floor")
@@ -60,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = load_emulator_config(args.config)
-        scenario = load_scenario(args.scenario, cfg.scenarios)
+        scenario = load_scenario(args.scenario, cfg.scenarios, rig_seed=args.rig_seed)
         robot = load_robot_params(cfg.robot)
         bank, dac = load_actuators(cfg.actuators)
         x0 = start_state(args)
@@ -70,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     seed = cfg.shell.seed if args.seed is None else args.seed
     try:
-        import uvloop
+        import uvloop  # optional: not on every platform (pyproject.toml)
 
         uvloop.install()
     except ImportError:  # pragma: no cover - non-Linux fallback
@@ -81,16 +84,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.truth is not None:
         truth = TruthWriter(args.truth, cfg.shell.truth_chunk_bytes,
                             {"scenario": scenario.name, "seed": str(seed),
+                             "rig_seed": str(args.rig_seed),
                              "config": str(Path(args.config).resolve())})
     try:
         shell = EmulatorShell(core, cfg.shell, cfg.mocap, cfg.dac_command, cfg.dac_sync,
                               truth, args.summary,
                               {"seed": seed, "truth": None if args.truth is None
-                               else str(args.truth)}, control)
+                               else str(args.truth),
+                               "rig": None if scenario.rig is None else scenario.rig.as_dict()},
+                              control)
     except OSError as exc:
         print(f"plant-emulator: cannot bind {cfg.dac_command}: {exc}", file=sys.stderr)
         return 1
-    print(f"plant-emulator: scenario {scenario.name}, seed {seed}; mocap -> "
+    rig = "" if args.rig_seed is None else f", rig seed {args.rig_seed}"
+    print(f"plant-emulator: scenario {scenario.name}{rig}, seed {seed}; mocap -> "
           f"{cfg.mocap[0]}:{cfg.mocap[1]}, sync -> {cfg.dac_sync[0]}:{cfg.dac_sync[1]}, "
           f"commands on {cfg.dac_command[0]}:{cfg.dac_command[1]}", file=sys.stderr, flush=True)
     summary = asyncio.run(shell.run(args.duration))

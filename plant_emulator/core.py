@@ -1,25 +1,19 @@
-"""The plant emulator's sans-I/O core: robot, actuators, DAC, disturbances, ground, Vicon.
+"""The plant emulator's sans-I/O core: the event heap and the composer of its deliveries.
 
 Time is host time in seconds, always an argument; randomness comes from the Generator given
 at construction (split into independent streams for Vicon, DAC, disturbances). The rigid body
-is integrated on a fixed grid t0 + n h (h = scenario.substep) with RK4 over the equations of
-`robot_model.dynamics` (in the scalar form of plant_emulator.fastdyn), the stage inputs
-taken from the exactly propagated actuator filters.
-Discrete events (DAC cycle starts, command arrivals, Vicon captures) are processed at their
-exact times; a capture between grid points interpolates the state. The grid may run up to one
-substep ahead of the core clock `t`: this is causal because every command acts on the forces
-only t_d later (when t_d < h, a change lands at most one substep late).
+is integrated on a fixed grid t0 + n h (h = scenario.substep) by
+`plant_emulator.body.integrator`, the floor and the crash judge are
+`plant_emulator.body.ground`, and faults fire by `plant_emulator.faults.FaultFirer`.
+Discrete events (DAC cycle starts, command arrivals, Vicon captures, restarts) are processed at
+their exact times; a capture between grid points interpolates the state. The grid may run up to
+one substep ahead of the core clock `t`: this is causal because every command acts on the
+forces only t_d later (when t_d < h, a change lands at most one substep late).
 
 Actuator chain per module (Supplement, Simulation): the DAC latches V_amp at a cycle start;
 V_sat = min(V_amp, V_max,i); f_sat = f2v_true,i^-1(V_sat) with f2v_true,i the server's
 calibration scaled by (1 + err_i); f_sat enters the Butterworth filter t_d later; the filtered
 forces give [F, tau_x, tau_y] through the standard allocation with the true arms.
-
-Ground: z = 0 is the floor, a unilateral constraint. In contact the robot is held (p_z = 0,
-v_z = 0) while the free vertical acceleration is not upward; Coulomb friction holds it
-horizontally while the horizontal force is within mu N, and the legs hold its attitude while
-|tau| <= N * foot_radius, settling it flat onto its feet (settle_time) when it rests
-tilted. Touchdown is perfectly inelastic (no bounce). A crash freezes the robot where it is.
 """
 
 from __future__ import annotations
@@ -28,9 +22,7 @@ import dataclasses
 import heapq
 import math
 from collections import deque
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -41,9 +33,9 @@ from plant_emulator.actuation import (
     LiftMaps,
     RippleModel,
 )
-from plant_emulator.body import ScalarDynamics
+from plant_emulator.body import BodyIntegrator, CrashInfo, GroundContact, SubstepInputs
 from plant_emulator.environment import AeroModel, DisturbanceProcess, TetherModel
-from plant_emulator.faults import MOCAP_KINDS, Fault, FaultSchedule
+from plant_emulator.faults import MOCAP_KINDS, Fault, FaultFirer
 from plant_emulator.scenario import Scenario
 from plant_emulator.sensors import ViconModel
 from protocol import (
@@ -60,34 +52,7 @@ from robot_model import (
     RobotParams,
     make_state,
     quat_mul_exp1,
-    standard_map,
 )
-
-_EPS_T = 1e-12
-
-
-def _settle(q: Sequence[float], a: float) -> list[float]:
-    """Rotate q (4 floats) towards the flat attitude of the same heading by the fraction a of
-    its tilt (a world-frame rotation about the horizontal axis body z x world z)."""
-    w, x, y, z = (float(v) for v in q)
-    bx, by, bz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
-    s = math.hypot(bx, by)
-    if s < 1e-12:
-        return [w, x, y, z]
-    half = 0.5 * a * math.atan2(s, bz)
-    c, sn = math.cos(half), math.sin(half) / s
-    rx, ry = by * sn, -bx * sn  # axis (b3 x e_z) / |.|, scaled by sin(half)
-    ow, ox = c * w - rx * x - ry * y, c * x + rx * w + ry * z
-    oy, oz = c * y - rx * z + ry * w, c * z + rx * y - ry * x
-    n = math.sqrt(ow * ow + ox * ox + oy * oy + oz * oz)
-    return [ow / n, ox / n, oy / n, oz / n]
-
-
-def _tilt_deg(x: Sequence[float]) -> float:
-    """Angle (deg) between body z and world z of state x (13)."""
-    qx, qy = float(x[7]), float(x[8])
-    r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
-    return math.degrees(math.acos(max(-1.0, min(1.0, r33))))
 
 
 @dataclass(frozen=True)
@@ -105,23 +70,6 @@ class SyncDelivery:
 
     deliver_at: float
     data: bytes
-
-
-@dataclass(frozen=True)
-class CrashInfo:
-    """When (host time, s) and why the robot crashed, and its state then (m, m/s, deg)."""
-
-    t: float
-    reason: str  # "hard_impact", "tilted_impact", "tipped_over" or "left_arena"
-    position: tuple[float, float, float]
-    velocity: tuple[float, float, float]
-    tilt_deg: float
-    detail: str
-
-    def as_dict(self) -> dict[str, object]:
-        return {"t": self.t, "reason": self.reason, "position": list(self.position),
-                "velocity": list(self.velocity), "tilt_deg": self.tilt_deg,
-                "detail": self.detail}
 
 
 class PlantCore:
@@ -144,17 +92,7 @@ class PlantCore:
         self.dac_params = dac
         self.h = scenario.substep
         self.delay = scenario.actuator.delay
-        self._alloc = standard_map(self.params.arm_x, self.params.arm_y)
-        lx, ly = self.params.arm_x, self.params.arm_y
-        self._lx, self._ly = lx, ly
-        # rate-dependent lift: per-module products of the torque arms a_i (tau_x), b_i (tau_y)
-        a = (-lx, lx, lx, -lx)
-        b = (-ly, -ly, ly, ly)
-        self._arms = (a, b, tuple(v * v for v in a),
-                      tuple(u * v for u, v in zip(a, b, strict=True)), tuple(v * v for v in b))
-        self._dyn = ScalarDynamics(self.params, scenario.aero.rate_damping)
-        g = scenario.ground
-        self._arena = (g.arena_min, g.arena_max)
+        self.events: list[dict[str, object]] = []
         # independent streams; the first three are those of earlier versions (spawn order)
         r_vicon, r_dac, r_dist, r_tether, r_fault, r_ripple = rng.spawn(6)
         self._rng_vicon = r_vicon
@@ -166,21 +104,16 @@ class PlantCore:
         self.tether = (TetherModel(scenario.tether, self.params.gravity, r_tether, t0)
                        if scenario.tether.enabled else None)
         self.ripple = RippleModel(scenario.ripple, self.params.mass, self.params.inertia,
-                                  self._lx, self._ly, dac.flap_frequency, r_ripple)
-        self.faults = FaultSchedule(scenario.faults, t0)
+                                  self.params.arm_x, self.params.arm_y, dac.flap_frequency,
+                                  r_ripple)
+        self.firer = FaultFirer(scenario.faults, t0, self._emit)
+        self.faults = self.firer.schedule
         self.fault_counters: dict[str, int] = {}
         self._impulse_f = [0.0, 0.0, 0.0]
         self._impulse_t = [0.0, 0.0, 0.0]
-        self._down_until = -math.inf
         self._last_mocap_depart = -math.inf
         self.restarts: list[dict[str, object]] = []
-        self._actions: list[tuple[float, int, str, Fault]] = []
         self.thrust_factor = 1.0
-        self._scale = [1.0, 1.0, 1.0, 1.0]
-        self._uniform = True
-        self._fe: list[float] = [0.0, 0.0, 0.0]
-        self._te: list[float] = [0.0, 0.0, 0.0]
-        self._va: list[float] = [0.0, 0.0, 0.0]
         self.t0 = float(t0)
         self.t = float(t0)
         self.dac = DacModel(scenario.dac, dac.period, dac.v_limit, t0)
@@ -188,34 +121,30 @@ class PlantCore:
         self.disturbance = DisturbanceProcess(scenario.disturbance, scenario.wind, r_dist)
         self.filters = ActuatorFilterBank(scenario.actuator.omega_c, t0)
         self.filters.precompute(0.5 * self.h)
-        # split a step at input changes when the filter settles within a fraction of a step
-        self._split = scenario.actuator.omega_c * self.h > 1.0
         x = make_state() if x0 is None else np.array(x0, dtype=float)
         x[6:10] /= np.linalg.norm(x[6:10])
-        # integrated states (13 floats) at the end and the start of the last substep
-        self._x: list[float] = x.tolist()
-        self._x_prev: list[float] = x.tolist()
-        self._tp = float(t0)
-        self._tp_prev = float(t0)
-        self._n = 0
-        self.contact = bool(x[2] <= 1e-9 and x[5] <= 0.0)
-        if self.contact:
-            self._x[2] = 0.0
-            self._x[5] = 0.0
-        self._forces = [0.0, 0.0, 0.0, 0.0]  # filtered (and delayed) lift per module, N
+        self.ground = GroundContact(scenario.ground, self.params.mass,
+                                    bool(x[2] <= 1e-9 and x[5] <= 0.0), self._emit,
+                                    self.firer.on_takeoff)
+        self.body = BodyIntegrator(
+            self.params, self.filters, self.ground, x.tolist(), t0, self.h,
+            # split a step at input changes when the filter settles within a fraction of one
+            scenario.actuator.omega_c * self.h > 1.0,
+            scenario.aero.rate_damping, scenario.aero.rate_lift_sensitivity,
+            self._external, self.disturbance.step)
+        if self.ground.contact:
+            self.body.x[2] = 0.0
+            self.body.x[5] = 0.0
         self._f_sat = [0.0, 0.0, 0.0, 0.0]  # saturated lift per module at the latest latch, N
-        self._u = [0.0, 0.0, 0.0]  # applied [F, tau_x, tau_y], N and N m
-        self.crash: CrashInfo | None = None
         self._heap: list[tuple[float, int, MocapDelivery | SyncDelivery]] = []
         self._seq = 0
         self._inbox: deque[tuple[float, bytes]] = deque()
         self.bad_commands: dict[str, int] = {}
-        self.events: list[dict[str, object]] = []
-        self.takeoffs = 0
-        self.touchdowns = 0
         self._n_trips = 0
         self._vicon_frame_start = scenario.vicon.frame_start
-        self._started([a for ws in self.faults.windows.values() for a in ws])
+
+    def _emit(self, event: dict[str, object]) -> None:
+        self.events.append(event)
 
     # ---------------------------------------------------------------- properties
     @property
@@ -226,12 +155,12 @@ class PlantCore:
     @property
     def x_mean(self) -> np.ndarray:
         """Integrated, cycle-averaged state (13,) at the end of the last substep."""
-        return np.array(self._x)
+        return np.array(self.body.x)
 
     @property
     def forces(self) -> np.ndarray:
         """Filtered (and delayed) lift per module (4,), N."""
-        return np.array(self._forces)
+        return np.array(self.body.forces)
 
     @property
     def f_sat(self) -> np.ndarray:
@@ -241,7 +170,7 @@ class PlantCore:
     @property
     def wrench(self) -> np.ndarray:
         """Applied [F, tau_x, tau_y] (3,), N and N m."""
-        return np.array(self._u)
+        return np.array(self.body.u)
 
     @property
     def amplitudes(self) -> np.ndarray:
@@ -266,7 +195,25 @@ class PlantCore:
 
     @property
     def substeps(self) -> int:
-        return self._n
+        return self.body.n
+
+    @property
+    def contact(self) -> bool:
+        """Whether the robot is on the floor."""
+        return self.ground.contact
+
+    @property
+    def crash(self) -> CrashInfo | None:
+        """The crash, None while the robot has not crashed."""
+        return self.ground.crash
+
+    @property
+    def takeoffs(self) -> int:
+        return self.ground.takeoffs
+
+    @property
+    def touchdowns(self) -> int:
+        return self.ground.touchdowns
 
     def next_event_time(self) -> float:
         """Earliest host time (s) at which an output can become due."""
@@ -286,7 +233,7 @@ class PlantCore:
         self._inbox.append((max(float(now), self.t), data))
 
     def _process_command(self, t: float, data: bytes) -> None:
-        if t < self._down_until:
+        if t < self.firer.down_until:
             self._count("commands_lost_down")
             return
         try:
@@ -294,8 +241,8 @@ class PlantCore:
         except DecodeError as exc:
             self.bad_commands[exc.reason] = self.bad_commands.get(exc.reason, 0) + 1
             return
-        if cmd.flags & FLAG_ENABLE and self.faults.enable_time is None:
-            self._started(self.faults.on_enable(t))
+        if cmd.flags & FLAG_ENABLE:
+            self.firer.on_enable(t)
         changed = self.dac.on_command(cmd, t)
         if cmd.flags & FLAG_KILL and self.dac.state == "killed":
             self.events.append({"t": t, "kind": "kill", "seq": cmd.seq})
@@ -315,29 +262,34 @@ class PlantCore:
         dac = self.dac
         vicon = self.vicon
         inbox = self._inbox
+        body = self.body
+        firer = self.firer
         while True:
             dac = self.dac
             t_cyc = dac.next_cycle_time
             t_cap = vicon.next_capture_time
             t_in = inbox[0][0] if inbox else math.inf
-            t_act = self._actions[0][0] if self._actions else math.inf
+            t_act = firer.next_action_time()
             if t_act <= t_cyc and t_act <= t_cap and t_act <= t_in and t_act <= until:
-                self._physics_to(t_act)
-                _, _, what, fault = heapq.heappop(self._actions)
-                self._action(t_act, what, fault)
+                body.run_to(t_act)
+                what = firer.pop_action()
+                if what == "down":
+                    self._go_down(t_act)
+                elif what == "up":
+                    self.restart(t_act)
             elif t_in <= t_cyc and t_in <= t_cap and t_in <= until:
-                self._physics_to(t_in)
+                body.run_to(t_in)
                 _, data = inbox.popleft()
                 self._process_command(t_in, data)
             elif t_cyc <= t_cap and t_cyc <= until:
-                self._physics_to(t_cyc)
+                body.run_to(t_cyc)
                 self._cycle()
             elif t_cap <= until:
-                self._physics_to(t_cap)
+                body.run_to(t_cap)
                 self._capture(t_cap)
             else:
                 break
-        self._physics_to(until)
+        body.run_to(until)
         self.t = until
         out: list[MocapDelivery | SyncDelivery] = []
         heap = self._heap
@@ -359,36 +311,19 @@ class PlantCore:
     # ---------------------------------------------------------------- faults
     def inject(self, fault: Fault, now: float) -> None:
         """Start `fault` at host time now + fault.at (s), whatever its trigger."""
-        self._started([self.faults.start(fault, max(float(now), self.t) + fault.at)])
+        self.firer.inject(fault, max(float(now), self.t))
 
     def fire(self, name: str, now: float) -> int:
         """Fire the scenario's waiting manual faults called name ("" = all); returns how many."""
-        act = self.faults.fire(name, max(float(now), self.t))
-        self._started(act)
-        return len(act)
+        return self.firer.fire(name, max(float(now), self.t))
 
-    def _started(self, actives: list[Any]) -> None:
-        for a in actives:
-            self.events.append({"t": a.start, "kind": "fault", "fault": a.fault.kind,
-                                "name": a.fault.name, "end": a.end})
-            if a.fault.kind == "emulator_restart":
-                self._seq += 1
-                heapq.heappush(self._actions, (a.start, self._seq, "down", a.fault))
-                self._seq += 1
-                heapq.heappush(self._actions, (a.end, self._seq, "up", a.fault))
-
-    def _action(self, t: float, what: str, fault: Fault) -> None:
-        if what == "down":
-            self._down_until = max(self._down_until, t + fault.duration)
-            self._inbox.clear()
-            self.dac.amplitudes = np.zeros(4)
-            self.dac.pending.clear()
-            self._latch(t)
-            self.events.append({"t": t, "kind": "emulator_down", "until": self._down_until})
-            return
-        if t < self._down_until - _EPS_T:
-            return  # a later restart extended the downtime
-        self.restart(t)
+    def _go_down(self, t: float) -> None:
+        """The emulator goes down at host time t (s): commands lost, DAC outputs zero."""
+        self._inbox.clear()
+        self.dac.amplitudes = np.zeros(4)
+        self.dac.pending.clear()
+        self._latch(t)
+        self.events.append({"t": t, "kind": "emulator_down", "until": self.firer.down_until})
 
     def restart(self, t: float) -> None:
         """The emulator comes back at host time t (s): a fresh DAC (cycle counter from 0 at
@@ -413,7 +348,8 @@ class PlantCore:
         vicon = self.vicon
         xc = self._state(t_cap)
         fs = self.faults
-        if not fs.windows or (not fs.any_started(MOCAP_KINDS) and t_cap >= self._down_until):
+        down_until = self.firer.down_until
+        if not fs.windows or (not fs.any_started(MOCAP_KINDS) and t_cap >= down_until):
             for when, data, frame in vicon.capture(xc[0:3], xc[6:10], self._rng_vicon):
                 self._push(MocapDelivery(when, data, frame))
             return
@@ -426,7 +362,7 @@ class PlantCore:
         else:
             vicon.extra = None
         outs = vicon.capture(xc[0:3], xc[6:10], self._rng_vicon)
-        if t_cap < self._down_until:
+        if t_cap < down_until:
             self._count("mocap_down", len(outs))
             return
         if fs.active("mocap_outage", t_cap):
@@ -465,7 +401,7 @@ class PlantCore:
 
     def _cycle(self) -> None:
         dac = self.dac
-        down = dac.next_cycle_time < self._down_until
+        down = dac.next_cycle_time < self.firer.down_until
         k, t_k, changed = dac.start_cycle()
         if down:
             dac.amplitudes = np.zeros(4)
@@ -493,12 +429,13 @@ class PlantCore:
 
     def _state(self, t: float) -> list[float]:
         """`state_at` as 13 floats."""
-        x = self._mean_state_at(t)
+        x = self.body.mean_state_at(t)
         rp = self.ripple
-        if not rp.active or self.contact or self.crash is not None:
+        ground = self.ground
+        if not rp.active or ground.contact or ground.crash is not None:
             return x
         phase = 2.0 * math.pi * self.dac_params.flap_frequency * self.dac.dac_time(t)
-        dp, dv, dth, dom = rp.offsets(phase, self._forces)
+        dp, dv, dth, dom = rp.offsets(phase, self.body.forces)
         qw, qx, qy, qz = x[6], x[7], x[8], x[9]
         # body to world rotation of the mean attitude
         r00, r01 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz)
@@ -518,66 +455,12 @@ class PlantCore:
         x[12] += dom[2]
         return x
 
-    def _mean_state_at(self, t: float) -> list[float]:
-        """Cycle-averaged state (13 floats, a new list) at host time t within the last
-        substep (interpolated)."""
-        if t >= self._tp - _EPS_T or self._tp <= self._tp_prev:
-            return list(self._x)
-        h = self._tp - self._tp_prev
-        s = (t - self._tp_prev) / h
-        if s <= 0.0:
-            return list(self._x_prev)
-        a, b = self._x_prev, self._x
-        # cubic Hermite for position (uses the velocities as end slopes)
-        s2, s3 = s * s, s * s * s
-        h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
-        h01, h11 = -2 * s3 + 3 * s2, s3 - s2
-        g10, g11 = h10 * h, h11 * h
-        # attitude: integrate the linearly interpolated body rate from the start of the step
-        tau = s * h
-        c = tau * tau / (2.0 * h)
-        wx, wy, wz = a[10], a[11], a[12]
-        q = quat_mul_exp1(a[6:10], wx * tau + (b[10] - wx) * c, wy * tau + (b[11] - wy) * c,
-                         wz * tau + (b[12] - wz) * c)
-        return [h00 * a[0] + g10 * a[3] + h01 * b[0] + g11 * b[3],
-                h00 * a[1] + g10 * a[4] + h01 * b[1] + g11 * b[4],
-                h00 * a[2] + g10 * a[5] + h01 * b[2] + g11 * b[5],
-                a[3] + s * (b[3] - a[3]), a[4] + s * (b[4] - a[4]), a[5] + s * (b[5] - a[5]),
-                q[0], q[1], q[2], q[3],
-                wx + s * (b[10] - wx), wy + s * (b[11] - wy), wz + s * (b[12] - wz)]
-
-    def _physics_to(self, t: float) -> None:
-        while self._tp < t - _EPS_T:
-            self._substep()
-
-    def _substep(self) -> None:
-        t = self._tp
-        t1 = self.t0 + (self._n + 1) * self.h
-        x = self._x
-        if self.crash is None:
-            xn = x
-            self._external(x, t, t1 - t)
-            ts = self.filters.next_change_time()
-            if self._split and t < ts < t1:
-                # a filter much faster than the step is a near-discontinuity: step to it
-                xn = self._rk4(xn, t, ts)
-                t = ts
-            xn = self._rk4(xn, t, t1)
-        else:
-            self._forces = self.filters.advance(t1)
-            self._u = (self._alloc @ np.array(self._forces)).tolist()
-            xn = x
-        self.disturbance.step(t1 - self._tp)
-        self._x_prev = x
-        self._tp_prev = self._tp
-        self._x = xn
-        self._tp = t1
-        self._n += 1
-
-    def _external(self, x: list[float], t: float, h: float) -> None:
-        """Inputs held over the substep [t, t + h] from its start state x (13 floats): the
-        thrust factor (downwash, ground effect), a wrapped tether's lift loss, and the external
-        force (world) and torque (body) of the random walks, the tether and impulse faults."""
+    # ---------------------------------------------------------------- inputs of the body
+    def _external(self, x: list[float], t: float, h: float) -> SubstepInputs:
+        """Inputs held over the substep [t, t + h] (s) from its start state x (13 floats): the
+        per-module lift scale of the thrust factor (downwash, ground effect) and a wrapped
+        tether's lift loss, the external force (world) and torque (body) of the random walks,
+        the tether and impulse faults, and the air velocity."""
         fe, te, va = self.disturbance.state()
         k = self.aero.thrust_factor(x, va, h) if self.aero.active else 1.0
         scale = [k, k, k, k]
@@ -603,136 +486,8 @@ class PlantCore:
             self._impulse_f, self._impulse_t = imp_f, imp_t
             fe = [fe[j] + imp_f[j] for j in range(3)]
             te = [te[j] + imp_t[j] for j in range(3)]
-        kap = self.scenario.aero.rate_lift_sensitivity
-        if kap > 0.0:
-            f0, f1, f2, f3 = self._forces
-            g0, g1 = max(0.0, f0) * scale[0], max(0.0, f1) * scale[1]
-            g2, g3 = max(0.0, f2) * scale[2], max(0.0, f3) * scale[3]
-            a, b, aa, ab, bb = self._arms
-            dyn = self._dyn
-            dyn.mxx = kap * (aa[0] * g0 + aa[1] * g1 + aa[2] * g2 + aa[3] * g3)
-            dyn.mxy = dyn.myx = kap * (ab[0] * g0 + ab[1] * g1 + ab[2] * g2 + ab[3] * g3)
-            dyn.myy = kap * (bb[0] * g0 + bb[1] * g1 + bb[2] * g2 + bb[3] * g3)
-            dyn.cfx = kap * (a[0] * g0 + a[1] * g1 + a[2] * g2 + a[3] * g3)
-            dyn.cfy = kap * (b[0] * g0 + b[1] * g1 + b[2] * g2 + b[3] * g3)
         self.thrust_factor = k
-        self._scale = scale
-        self._uniform = scale[0] == scale[1] == scale[2] == scale[3]
-        self._fe, self._te, self._va = fe, te, va
-
-    def _wrench(self, f: list[float]) -> list[float]:
-        """[F, tau_x, tau_y] of unit forces f (4 floats) by the standard allocation, true
-        arms, each module's lift scaled by the substep's thrust factors."""
-        f0, f1, f2, f3 = f
-        sc = self._scale
-        if self._uniform:
-            k = sc[0]
-            if k != 1.0:
-                f0, f1, f2, f3 = k * f0, k * f1, k * f2, k * f3
-        else:
-            f0, f1, f2, f3 = sc[0] * f0, sc[1] * f1, sc[2] * f2, sc[3] * f3
-        return [f0 + f1 + f2 + f3, self._lx * (-f0 + f1 + f2 - f3),
-                self._ly * (-f0 - f1 + f2 + f3)]
-
-    def _rk4(self, x: list[float], t: float, t1: float) -> list[float]:
-        """One RK4 step from t to t1 with the stage inputs from the exact filter."""
-        h = t1 - t
-        filt = self.filters
-        u0 = self._wrench(self._forces)
-        um = self._wrench(filt.advance(t + 0.5 * h))
-        f1 = filt.advance(t1)
-        u1 = self._wrench(f1)
-        te = self._te
-        xn, k1 = self._dyn.rk4(x, u0, um, u1, h, self._fe, te, self._va)
-        self._forces = f1
-        self._u = u1
-        xn = self._ground(x, xn, k1, u0, te, t1, h)
-        self._check_arena(xn, t1)
-        return xn
-
-    # ---------------------------------------------------------------- ground and crashes
-    def _ground(self, x: list[float], xn: list[float], k1: list[float], u0: list[float],
-                te: list[float], t1: float, h: float) -> list[float]:
-        """Floor contact over the step x -> xn (13 floats each; xn is changed in place) with
-        k1 the derivative at its start, u0 [F, tau_x, tau_y] and te tau_ext there."""
-        g = self.scenario.ground
-        if self.contact:
-            if k1[5] > 0.0:
-                self.contact = False
-                self.takeoffs += 1
-                self.events.append({"t": t1, "kind": "takeoff"})
-                if self.faults.takeoff_time is None:
-                    self._started(self.faults.on_takeoff(t1))
-                if xn[2] < 0.0:
-                    xn[2] = 0.0
-                return xn
-            m = self.params.mass
-            normal = -m * k1[5]
-            xn[2] = 0.0
-            xn[5] = 0.0
-            vx, vy = x[3], x[4]
-            fx, fy = m * k1[3], m * k1[4]
-            speed = math.hypot(vx, vy)
-            fmag = math.hypot(fx, fy)
-            fric = g.friction * normal
-            if speed < 1e-6 and fmag <= fric:
-                xn[0], xn[1] = x[0], x[1]
-                xn[3] = xn[4] = 0.0
-            else:
-                dx, dy = (vx / speed, vy / speed) if speed >= 1e-6 else (fx / fmag, fy / fmag)
-                c = h / m
-                nx, ny = vx + (fx - fric * dx) * c, vy + (fy - fric * dy) * c
-                if nx * dx + ny * dy < 0.0 and fmag <= fric:
-                    nx = ny = 0.0
-                xn[3], xn[4] = nx, ny
-                xn[0] = x[0] + 0.5 * (vx + nx) * h
-                xn[1] = x[1] + 0.5 * (vy + ny) * h
-            if math.hypot(u0[1] + te[0], u0[2] + te[1]) <= normal * g.foot_radius:
-                xn[6:10] = _settle(x[6:10], min(1.0, h / g.settle_time))
-                xn[10] = xn[11] = xn[12] = 0.0
-            tilt = _tilt_deg(xn)
-            if tilt > g.crash_tilt_deg:
-                self._crash(t1, "tipped_over", xn, tilt, "tipped over while on the floor")
-            return xn
-        if xn[2] < 0.0:
-            vz = xn[5]
-            tilt = _tilt_deg(xn)
-            speed = max(0.0, -vz)
-            xn[2] = 0.0
-            self.contact = True
-            self.touchdowns += 1
-            self.events.append({"t": t1, "kind": "touchdown", "speed": speed, "tilt_deg": tilt})
-            if speed > g.crash_speed:
-                self._crash(t1, "hard_impact", xn, tilt,
-                            f"touchdown at {speed:.2f} m/s > {g.crash_speed} m/s")
-            elif tilt > g.crash_tilt_deg:
-                self._crash(t1, "tilted_impact", xn, tilt,
-                            f"touchdown tilted {tilt:.1f} deg > {g.crash_tilt_deg} deg")
-            xn[5] = 0.0
-            xn[10] = xn[11] = xn[12] = 0.0
-        return xn
-
-    def _check_arena(self, xn: list[float], t1: float) -> None:
-        if self.crash is not None:
-            return
-        lo, hi = self._arena
-        x, y, z = xn[0], xn[1], xn[2]
-        if (lo[0] <= x <= hi[0]) and (lo[1] <= y <= hi[1]) and (lo[2] <= z <= hi[2]):
-            return
-        self._crash(t1, "left_arena", xn, _tilt_deg(xn),
-                    f"position {np.round(np.array(xn[0:3]), 3).tolist()} m outside the arena")
-        for i in range(3):
-            xn[i] = min(hi[i], max(lo[i], xn[i]))
-
-    def _crash(self, t: float, reason: str, xn: list[float], tilt: float,
-               detail: str) -> None:
-        if self.crash is not None:
-            return
-        self.crash = CrashInfo(t, reason, (float(xn[0]), float(xn[1]), float(xn[2])),
-                               (float(xn[3]), float(xn[4]), float(xn[5])), tilt, detail)
-        self.events.append({"t": t, "kind": "crash", "reason": reason, "detail": detail})
-        for i in (3, 4, 5, 10, 11, 12):
-            xn[i] = 0.0
+        return scale, fe, te, va
 
     # ---------------------------------------------------------------- reporting
     def drain_events(self) -> list[dict[str, object]]:
@@ -747,7 +502,7 @@ class PlantCore:
         return {
             "scenario": self.scenario.name,
             "sim_time": self.t - self.t0,
-            "substeps": self._n,
+            "substeps": self.body.n,
             "vicon": {"frames": v.frames, "sent": v.sent, "dropped": v.dropped,
                       "duplicated": v.duplicated, "reordered": v.reordered,
                       "stalls": v.stalls, "stalled_frames": v.stalled_frames},

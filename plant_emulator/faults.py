@@ -1,4 +1,5 @@
-"""Fault injection: a schedule of faults, their triggers and the windows in which they act.
+"""Fault injection: a schedule of faults, their triggers, the windows in which they act and
+their firing.
 
 A `Fault` (frozen) says what goes wrong (`kind`), when relative to its trigger (`at`, s) and for
 how long (`duration`, s; `inf` is for good). Triggers:
@@ -28,7 +29,9 @@ Kinds and their parameters (unused parameters keep their defaults):
 
 from __future__ import annotations
 
+import heapq
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +42,7 @@ KINDS = ("mocap_outage", "mocap_loss", "mocap_delay", "mocap_duplicate", "mocap_
 TRIGGERS = ("time", "enable", "takeoff", "manual")
 MOCAP_KINDS = frozenset({"mocap_outage", "mocap_loss", "mocap_delay", "mocap_duplicate",
                          "mocap_reorder", "second_body"})
+_EPS_T = 1e-12  # s: a restart ending within it of the downtime's end ends the downtime
 
 
 @dataclass(frozen=True)
@@ -202,3 +206,72 @@ class FaultSchedule:
         """Latest window end of `kind` (s), -inf if none."""
         ws = self.windows.get(kind)
         return max((a.end for a in ws), default=-math.inf) if ws else -math.inf
+
+
+class FaultFirer:
+    """Fires the faults of a scenario and times the emulator restarts.
+
+    Every fault started is announced to emit as a "fault" event (a dict). An emulator_restart
+    queues two actions: "down" at the start of its window and "up" at its end. down_until
+    (host time, s) is the end of the downtime, -inf before the first one. t0: host time (s)
+    from which the "time" faults count.
+    """
+
+    def __init__(self, faults: tuple[Fault, ...], t0: float,
+                 emit: Callable[[dict[str, object]], None]) -> None:
+        self.schedule = FaultSchedule(faults, t0)
+        self.down_until = -math.inf
+        self._emit = emit
+        self._actions: list[tuple[float, int, str, Fault]] = []
+        self._seq = 0
+        self.started([a for ws in self.schedule.windows.values() for a in ws])
+
+    def started(self, actives: list[ActiveFault]) -> None:
+        """Announce the faults just started and queue the actions of the restarts among them."""
+        for a in actives:
+            self._emit({"t": a.start, "kind": "fault", "fault": a.fault.kind,
+                        "name": a.fault.name, "end": a.end})
+            if a.fault.kind == "emulator_restart":
+                self._seq += 1
+                heapq.heappush(self._actions, (a.start, self._seq, "down", a.fault))
+                self._seq += 1
+                heapq.heappush(self._actions, (a.end, self._seq, "up", a.fault))
+
+    def inject(self, fault: Fault, t: float) -> None:
+        """Start `fault` at host time t + fault.at (s), whatever its trigger."""
+        self.started([self.schedule.start(fault, t + fault.at)])
+
+    def fire(self, name: str, t: float) -> int:
+        """Fire the waiting manual faults called name ("" = all) at host time t (s).
+        Returns how many started."""
+        act = self.schedule.fire(name, t)
+        self.started(act)
+        return len(act)
+
+    def on_enable(self, t: float) -> None:
+        """A command with FLAG_ENABLE arrived at host time t (s)."""
+        if self.schedule.enable_time is None:
+            self.started(self.schedule.on_enable(t))
+
+    def on_takeoff(self, t: float) -> None:
+        """The robot lifted off the floor at host time t (s)."""
+        if self.schedule.takeoff_time is None:
+            self.started(self.schedule.on_takeoff(t))
+
+    def next_action_time(self) -> float:
+        """Host time (s) of the next queued action, inf if none."""
+        return self._actions[0][0] if self._actions else math.inf
+
+    def pop_action(self) -> str:
+        """Take the next queued action, due at next_action_time().
+
+        Returns "down" when the emulator goes down (down_until extended), "up" when it comes
+        back, and "" for the end of a downtime a later restart extended.
+        """
+        t, _, what, fault = heapq.heappop(self._actions)
+        if what == "down":
+            self.down_until = max(self.down_until, t + fault.duration)
+            return "down"
+        if t < self.down_until - _EPS_T:
+            return ""
+        return "up"

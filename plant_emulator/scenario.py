@@ -7,7 +7,7 @@ key below is required, so each value of a flown scenario stands in a file with i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,20 +25,11 @@ from plant_emulator.environment import (
     WindScenario,
 )
 from plant_emulator.faults import Fault, fault_from_dict
+from plant_emulator.rig import RigDraw, RigFamily, draw_rig, family_from_dict
 from plant_emulator.sensors import ViconScenario
 from protocol import CONFIG_DIR, ConfigError, Section, load_toml
 
 DEFAULT_SCENARIOS_DIR = CONFIG_DIR / "scenarios"
-
-
-
-
-
-
-
-
-
-
 
 
 @dataclass(frozen=True)
@@ -50,12 +41,11 @@ class PlantScenario:
     arm_scale: float
 
 
-
-
 @dataclass(frozen=True)
 class Scenario:
     """Every imperfection of one scenario. substep: physics step (s). faults: the schedule
-    of [[fault]] tables (plant_emulator.faults)."""
+    of [[fault]] tables (plant_emulator.faults). family: the scenario's `[rig]` table
+    (plant_emulator.rig). rig: the member drawn from it, None for the rig as written."""
 
     name: str
     description: str
@@ -72,13 +62,19 @@ class Scenario:
     ripple: RippleScenario
     amplifier: AmplifierScenario
     faults: tuple[Fault, ...] = ()
+    family: RigFamily = field(default_factory=RigFamily)
+    rig: RigDraw | None = None
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = ()
+           ) -> dict[str, Any]:
+    """`over` merged key by key into `base`. A rig variation (`rig.SECTION.KEY`) is replaced
+    whole, so a child scenario can change its kind."""
     out = dict(base)
     for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
+        atomic = len(path) == 2 and path[0] == "rig"
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and not atomic:
+            out[k] = _merge(out[k], v, (*path, k))
         else:
             out[k] = v
     return out
@@ -117,12 +113,21 @@ def _three(sec: Section, key: str, lo: float | None = None) -> tuple[float, floa
     return (v[0], v[1], v[2])
 
 
-def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
-    """Validate a merged scenario table; errors name the key and value."""
+def scenario_from_dict(data: dict[str, Any], where: str, rig_seed: int | None = None
+                       ) -> Scenario:
+    """Validate a merged scenario table. Errors name the key and value.
+
+    rig_seed: draw that member of the table's `[rig]` family (None: the table as written).
+    """
+    family = family_from_dict(data.get("rig"), f"{where}.rig")
+    rig: RigDraw | None = None
+    if rig_seed is not None:
+        data, rig = draw_rig(data, family, rig_seed, where)
+        where = f"{where} (rig seed {rig_seed})"
     root = Section(data, where)
     root.unknown_keys(["name", "description", "sim", "actuator", "dac", "vicon", "disturbance",
                        "wind", "plant", "ground", "tether", "aero", "ripple", "amplifier",
-                       "fault"])
+                       "fault", "rig"])
     sim = root.sub("sim")
     sim.unknown_keys(["substep"])
     a = root.sub("actuator")
@@ -268,6 +273,8 @@ def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
             offset=(go[0], go[1], go[2], go[3]),
         ),
         faults=faults,
+        family=family,
+        rig=rig,
     )
     if any(lo >= hi for lo, hi in zip(sc.ground.arena_min, sc.ground.arena_max, strict=True)):
         raise ConfigError(f"{where}.ground: arena_min must be below arena_max, got "
@@ -281,8 +288,13 @@ def scenario_from_dict(data: dict[str, Any], where: str) -> Scenario:
     return sc
 
 
-def load_scenario(name_or_path: str, scenarios_dir: Path = DEFAULT_SCENARIOS_DIR) -> Scenario:
-    """Load a scenario by name (a file in `scenarios_dir`) or by path, resolving `extends`."""
+def load_scenario(name_or_path: str, scenarios_dir: Path = DEFAULT_SCENARIOS_DIR,
+                  rig_seed: int | None = None) -> Scenario:
+    """Load a scenario by name (a file in `scenarios_dir`) or by path, resolving `extends`.
+
+    rig_seed: one member of the scenario's rig family (plant_emulator.rig), None for the
+    rig as written.
+    """
     path = _resolve(name_or_path, Path(scenarios_dir))
     data = _load_merged(path)
-    return scenario_from_dict(data, str(path))
+    return scenario_from_dict(data, str(path), rig_seed)

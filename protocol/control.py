@@ -17,6 +17,7 @@ import json
 import math
 import os
 import re
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,8 +63,6 @@ def compute_mac(secret: bytes, cmd: str, args: dict[str, Any], ts: float, nonce:
 def make_request(secret: bytes, cmd: str, args: dict[str, Any] | None = None,
                  ts: float | None = None, nonce: str | None = None) -> ControlRequest:
     """A signed request (ts defaults to the caller's wall clock, nonce to 16 random bytes)."""
-    import time
-
     a = dict(args or {})
     t = time.time() if ts is None else ts
     n = os.urandom(16).hex() if nonce is None else nonce

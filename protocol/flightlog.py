@@ -204,7 +204,7 @@ class FlightLogWriter:
     def __init__(self, path: str | Path, cfg: FlightLogConfig | None = None, *,
                  metadata: dict[str, str] | None = None, epoch_offset: float | None = None,
                  threaded: bool = True) -> None:
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import CompressionType, Writer  # start-up: 0.07 s, writers only
 
         self.cfg = cfg or FlightLogConfig()
         if self.cfg.compression not in COMPRESSIONS:
@@ -432,11 +432,11 @@ def _records(buf: memoryview, pos: int, end: int) -> Iterator[tuple[int, memoryv
 
 def _decompress(kind: str, data: memoryview, size: int) -> bytes:
     if kind == "zstd":
-        import zstandard
+        import zstandard  # optional: only for logs written with zstd
 
         return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
     if kind == "lz4":
-        import lz4.frame
+        import lz4.frame  # optional: only for logs written with lz4
 
         return bytes(lz4.frame.decompress(bytes(data)))
     raise ValueError(f"unknown chunk compression {kind!r}")

@@ -83,7 +83,6 @@ def _finite(x: float, digits: int = 1) -> float | None:
     return round(x, digits) if math.isfinite(x) else None
 
 
-
 def to_us(x: float | None) -> float | None:
     """x s in us rounded to 0.1 us; None when x is None, NaN or infinite."""
     return None if x is None or not math.isfinite(x) else round(1e6 * x, 1)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import CONFIG_DIR, Section, load_toml
+from protocol import CONFIG_DIR, ConfigError, Section, load_toml
 
 DEFAULT_ROBOT_TOML = CONFIG_DIR / "robot.toml"
 
@@ -72,8 +72,6 @@ def robot_params_from_table(sec: Section) -> RobotParams:
 
 
 def raise_cfg(sec: Section, key: str, value: object, why: str) -> None:
-    from protocol import ConfigError
-
     raise ConfigError(f"{sec.where}.{key}: {why}, got {value!r}")
 
 

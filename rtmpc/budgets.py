@@ -1,9 +1,92 @@
-"""Training budgets: the library's defaults and the jobs of `rtmpc train --all`."""
+"""Training budgets: what one chain spends, the library's defaults and the jobs of
+`rtmpc train --all`."""
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, replace
 from typing import Any
+
+from rtmpc.expert import DisturbanceSet
+from rtmpc.reference import library_names
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much of everything one chain spends. tube_rollouts: used only when no cached tube
+    exists; select_seeds: lockstep flights per candidate policy in the selection; ft_lr: the
+    Adam step the DAgger fine-tuning starts from (decayed to a tenth); dagger_samples: states
+    drawn around each relabelled DAgger state with its sensitivity (0: none); envelope_seeds:
+    lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export);
+    dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration;
+    tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
+    none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.expert.tube_settings);
+    tube_wraps: probability per completed flip of a tether wrap in the tube's W (0: none;
+    rtmpc.demos.DisturbanceSet, at least 16 rollouts);
+    dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
+    scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger);
+    canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
+    from upside down) instead of the expert's continuous path (0); wide_scale: with > 1, half
+    of each step's augmentation samples are drawn in the tube that many times as wide
+    (rtmpc.augment); exact_samples: with > 0, the augmented draws are replaced by that many
+    NMPC-labelled draws per step (rtmpc.exact_labels), half of them in the box exact_scale x
+    the tube (their solves count as spent); dagger_align: 1 relabels the DAgger states with
+    the yaw the network sees (rtmpc.dagger.DaggerConfig.align); body_inputs: 1 trains a network
+    without the frame alignment, seeing the body's attitude and yaw as the NMPC does
+    (protocol.artifacts meta.aligned false; not with dagger_align or exact_samples)."""
+
+    name: str
+    tube_rollouts: int
+    samples_per_step: int
+    bc_epochs: int
+    bc_patience: int
+    bc_max_seconds: float | None
+    dagger_iterations: int
+    ft_epochs: int
+    ft_patience: int
+    select_seeds: int
+    batch: int = 1024
+    ft_lr: float = 1e-3
+    dagger_samples: int = 0
+    envelope_seeds: int = 3
+    dagger_rollouts: int = 1
+    tube_mapping_error: float = 0.0
+    tube_wraps: float = 0.0
+    dagger_gate: float = 0.0
+    canonical_q: int = 0
+    phase_time: int = 0
+    ft_keep_initial: int = 0
+    wide_scale: float = 1.0
+    exact_samples: int = 0
+    exact_scale: float = 1.0
+    dagger_align: int = 0
+    body_inputs: int = 0
+
+
+BUDGETS = {
+    # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
+    "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=250,
+                   bc_patience=30, bc_max_seconds=None, dagger_iterations=5, ft_epochs=60,
+                   ft_patience=15, select_seeds=2),
+    # the library beyond the saccade on 2 cores in hours, not days: the tube that
+    # `rtmpc expert-report` cached (3 rollouts), two DAgger iterations, BC for up to 8x the
+    # full budget's gradient steps, capped at 15 min (measured: with the saccade's steps the
+    # repeated saccade's BC ended at 2.4x the saccade's validation loss and flew at 5 cm RMS;
+    # with 2.4x the steps the x-shape's BC still missed the labels u_mpc + K dx it was trained
+    # on by 0.35 m g of thrust where its flight strayed 2.4 cm, and was still improving;
+    # a patience of 200 epochs: while the step is still large the validation loss jitters by
+    # +-20 %, and a patience of 60 stopped the plus-shape's BC after 243 epochs at 7 cm RMS);
+    # a fine-tuning step a fifth of the full budget's (measured on the flip: at 1e-3 the
+    # first fine-tuning on one rollout's 775 rows made the policy crash in the next rollout)
+    "library": Budget("library", tube_rollouts=3, samples_per_step=100, bc_epochs=2000,
+                      bc_patience=200, bc_max_seconds=900.0, dagger_iterations=2, ft_epochs=60,
+                      ft_patience=15, select_seeds=2, ft_lr=2e-4, dagger_samples=20),
+    # a smoke test of the whole chain (tests, CI): tiny everything
+    "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
+                    bc_patience=5, bc_max_seconds=20.0, dagger_iterations=1, ft_epochs=5,
+                    ft_patience=3, select_seeds=1, batch=256, envelope_seeds=0),
+}
+
 
 SWEEP_BC_EPOCHS = 2000
 """BC epochs of the size sweep: at the full budget's 250 the 8-neuron saccade policy's BC
@@ -18,12 +101,9 @@ SHIPPED_SEEDS: dict[tuple[str, int], int] = {
 """Training seed of `rtmpc train --all` per (trajectory, hidden); the rest train with 0."""
 
 
-def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any, int]]:
+def jobs(args: argparse.Namespace) -> list[tuple[str, int, Budget, int]]:
     """(trajectory, hidden, Budget, seed) to train, in order, without repeats; the named
     trajectories with the command line's budget and seed, --all's with the shipped ones."""
-
-    from rtmpc.chain import BUDGETS
-    from rtmpc.reference import library_names
 
     b = budget_of(args)
     out = [(t, args.hidden, b, args.seed) for t in args.traj]
@@ -33,7 +113,7 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Any, int]]:
                 for t in library_names()]
         out += [("saccade", h, sweep, SHIPPED_SEEDS.get(("saccade", h), 0))
                 for h in (8, 16, 32, 64)]
-    first: dict[tuple[str, int], tuple[Any, int]] = {}
+    first: dict[tuple[str, int], tuple[Budget, int]] = {}
     for name, hidden, budget, seed in out:
         first.setdefault((name, hidden), (budget, seed))
     return [(name, hidden, budget, seed) for (name, hidden), (budget, seed) in first.items()]
@@ -88,8 +168,8 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # that sees the yaw (no frame alignment) learns the NMPC's yaw hold: DAgger 3 selected,
     # 10 of 10 on seeds 0-9, 25 of 30 on seeds 0-29 against the aligned policy's 21
     # ("The ten flips: a network that sees the yaw"); the shipped artifact's monitor then
-    # holds the expert's envelope over 16 more emulator flights (`python -m rtmpc.export
-    # --refresh-monitor policies/flips_10.npz --expert-seeds 16 --expert-first-seed 100
+    # holds the expert's envelope over 16 more emulator flights (`rtmpc refresh-monitor
+    # policies/flips_10.npz --expert-seeds 16 --expert-first-seed 100
     # --add`, which `make policies` runs after training): in tether wraps the expert itself
     # left the three-flight bound
     # (docs/results/findings.md, "Ten flips")
@@ -100,38 +180,32 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
 
-def library_budget(name: str) -> Any:
+def library_budget(name: str) -> Budget:
     """The budget `make policies` trains library trajectory `name` with: the full budget for
     the saccade, the library budget for the rest, with SHIPPED_OVERRIDES, named as the
     command line would name them (e.g. `library+i4`)."""
-
-    from rtmpc.chain import BUDGETS
 
     return overridden(BUDGETS["full" if name == "saccade" else "library"],
                       SHIPPED_OVERRIDES.get(name, {}))
 
 
-def overridden(b: Any, over: dict[str, float]) -> Any:
+def overridden(b: Budget, over: dict[str, float]) -> Budget:
     """Budget b with the OVERRIDES fields in `over` replaced, named after them (e.g.
     `library+i4`, `library+m33`); b itself when `over` is empty."""
-    from dataclasses import replace
-
     if not over:
         return b
     tags = [f"{tag}{round(over[field] * scale)}" for field, tag, _, scale in OVERRIDES
             if field in over]
-    fields = dict(over)
+    fields: dict[str, Any] = dict(over)  # int and float fields alike
     if "bc_minutes" in fields:  # the option in minutes, the budget's field in seconds
         fields["bc_max_seconds"] = 60.0 * fields.pop("bc_minutes")
     return replace(b, **fields, name="+".join([b.name, *tags]))
 
 
-def budget_of(args: argparse.Namespace) -> Any:
+def budget_of(args: argparse.Namespace) -> Budget:
     """The named budget with the command line's overrides; an overridden budget is
     named e.g. `full+e2000` or `library+r3` (BC epochs, DAgger rollouts) so its
     artifacts say so."""
-
-    from rtmpc.chain import BUDGETS
 
     over = {}
     for field, _, lowest, _ in OVERRIDES:
@@ -142,15 +216,11 @@ def budget_of(args: argparse.Namespace) -> Any:
             raise SystemExit(f"rtmpc train: --{field.replace('_', '-')} must be >= {lowest}")
         over[field] = value
     if "tube_mapping_error" in over:
-        from rtmpc.expert import DisturbanceSet
-
         try:
             DisturbanceSet(mapping_error=over["tube_mapping_error"])
         except ValueError as e:
             raise SystemExit(f"rtmpc train: --tube-mapping-error: {e}") from None
     if "tube_wraps" in over:
-        from rtmpc.expert import DisturbanceSet
-
         try:
             DisturbanceSet(wrap_probability=over["tube_wraps"])
         except ValueError as e:

@@ -24,109 +24,55 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
-from protocol import REPO, PolicyArtifact, ReferenceArtifact
+from hil import evaluate_policy
+from hil.seeds import check_training
+from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy
+from robot_model import load_robot_params
 from rtmpc.artifact import build_artifact, export_policy
-from rtmpc.expert import Demonstration
+from rtmpc.budgets import BUDGETS, Budget
+from rtmpc.evaluation import expert_envelope
+from rtmpc.expert import (
+    Demonstration,
+    KktSensitivity,
+    ModelPlant,
+    Nmpc,
+    build_tube,
+    demo_summary,
+    input_scale,
+    load_nmpc_config,
+    run_demonstration,
+    save_tube_run,
+    tube_digest,
+    tube_settings,
+)
 from rtmpc.imitation import (
     AugmentConfig,
     BcConfig,
     DaggerConfig,
     Dataset,
     ExactConfig,
+    FitResult,
     Weights,
     canonical_nominal,
     demo_dataset,
+    exact_dataset,
     find_phase_map,
     fit,
     phased,
 )
 from rtmpc.imitation.augment import augment
 from rtmpc.imitation.dagger import dagger
-from rtmpc.workspace import config_hash, run_dir
+from rtmpc.problem import default_sets
+from rtmpc.reference import resolve_reference
+from rtmpc.workspace import config_hash, get_executor, run_dir
 
 SHIPPED_HIDDEN = 128
 ATTITUDE_DRAWS = "tilt"
 """How the augmentation draws attitudes (rtmpc.augment: tilts only), in the run hashes so no
 BC cached from the former yaw-and-tilt draws is reused."""
 SELECT_SEED = 500
-
-
-@dataclass(frozen=True)
-class Budget:
-    """How much of everything one chain spends. tube_rollouts: used only when no cached tube
-    exists; select_seeds: lockstep flights per candidate policy in the selection; ft_lr: the
-    Adam step the DAgger fine-tuning starts from (decayed to a tenth); dagger_samples: states
-    drawn around each relabelled DAgger state with its sensitivity (0: none); envelope_seeds:
-    lockstep expert flights whose excursions widen the monitor's tube (rtmpc.export);
-    dagger_rollouts: rollouts (DAgger demonstrations) relabelled per DAgger iteration;
-    tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
-    none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.commands.tube);
-    tube_wraps: probability per completed flip of a tether wrap in the tube's W (0: none;
-    rtmpc.demos.DisturbanceSet, at least 16 rollouts);
-    dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
-    scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger);
-    canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
-    from upside down) instead of the expert's continuous path (0); wide_scale: with > 1, half
-    of each step's augmentation samples are drawn in the tube that many times as wide
-    (rtmpc.augment); exact_samples: with > 0, the augmented draws are replaced by that many
-    NMPC-labelled draws per step (rtmpc.exact_labels), half of them in the box exact_scale x
-    the tube (their solves count as spent); dagger_align: 1 relabels the DAgger states with
-    the yaw the network sees (rtmpc.dagger.DaggerConfig.align); body_inputs: 1 trains a network
-    without the frame alignment, seeing the body's attitude and yaw as the NMPC does
-    (protocol.artifacts meta.aligned false; not with dagger_align or exact_samples)."""
-
-    name: str
-    tube_rollouts: int
-    samples_per_step: int
-    bc_epochs: int
-    bc_patience: int
-    bc_max_seconds: float | None
-    dagger_iterations: int
-    ft_epochs: int
-    ft_patience: int
-    select_seeds: int
-    batch: int = 1024
-    ft_lr: float = 1e-3
-    dagger_samples: int = 0
-    envelope_seeds: int = 3
-    dagger_rollouts: int = 1
-    tube_mapping_error: float = 0.0
-    tube_wraps: float = 0.0
-    dagger_gate: float = 0.0
-    canonical_q: int = 0
-    phase_time: int = 0
-    ft_keep_initial: int = 0
-    wide_scale: float = 1.0
-    exact_samples: int = 0
-    exact_scale: float = 1.0
-    dagger_align: int = 0
-    body_inputs: int = 0
-
-
-BUDGETS = {
-    # the paper's ranges at the low end, sized for `rtmpc train saccade` <= 15 min on 2 cores
-    "full": Budget("full", tube_rollouts=16, samples_per_step=100, bc_epochs=250,
-                   bc_patience=30, bc_max_seconds=None, dagger_iterations=5, ft_epochs=60,
-                   ft_patience=15, select_seeds=2),
-    # the library beyond the saccade on 2 cores in hours, not days: the tube that
-    # `rtmpc expert-report` cached (3 rollouts), two DAgger iterations, BC for up to 8x the
-    # full budget's gradient steps, capped at 15 min (measured: with the saccade's steps the
-    # repeated saccade's BC ended at 2.4x the saccade's validation loss and flew at 5 cm RMS;
-    # with 2.4x the steps the x-shape's BC still missed the labels u_mpc + K dx it was trained
-    # on by 0.35 m g of thrust where its flight strayed 2.4 cm, and was still improving;
-    # a patience of 200 epochs: while the step is still large the validation loss jitters by
-    # +-20 %, and a patience of 60 stopped the plus-shape's BC after 243 epochs at 7 cm RMS);
-    # a fine-tuning step a fifth of the full budget's (measured on the flip: at 1e-3 the
-    # first fine-tuning on one rollout's 775 rows made the policy crash in the next rollout)
-    "library": Budget("library", tube_rollouts=3, samples_per_step=100, bc_epochs=2000,
-                      bc_patience=200, bc_max_seconds=900.0, dagger_iterations=2, ft_epochs=60,
-                      ft_patience=15, select_seeds=2, ft_lr=2e-4, dagger_samples=20),
-    # a smoke test of the whole chain (tests, CI): tiny everything
-    "quick": Budget("quick", tube_rollouts=2, samples_per_step=10, bc_epochs=15,
-                    bc_patience=5, bc_max_seconds=20.0, dagger_iterations=1, ft_epochs=5,
-                    ft_patience=3, select_seeds=1, batch=256, envelope_seeds=0),
-}
 
 
 @dataclass
@@ -148,14 +94,25 @@ class TrainReport:
         return d
 
 
+def dagger_base_seed(seed: int) -> int:
+    """DaggerConfig.seed of the chain for training seed `seed` (the rollouts' base)."""
+    return 1000 + 100 * seed
+
+
+def selection_seeds(n: int, seed: int) -> list[int]:
+    """The emulator seeds of the policy selection's n flights for training seed `seed`.
+
+    Raises hil.seeds.SeedLeak if one of them is held out for evaluation.
+    """
+    seeds = [SELECT_SEED + 10 * seed + k for k in range(n)]
+    check_training([None], seeds)
+    return seeds
+
+
 def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed: int,
                 log: Callable[[str], None], progress: bool = True,
                 duration: float | None = None) -> tuple[Demonstration, Path]:
     """The nominal expert demonstration with K, cached as `rtmpc expert` writes it."""
-    from tqdm import tqdm
-
-    from rtmpc.expert import KktSensitivity, ModelPlant, demo_summary, run_demonstration
-
     opts = {"plant": "model", "scenario": None, "disturbed": False, "duration": duration,
             "sensitivity": True}
     digest = config_hash(ref, opts)
@@ -194,7 +151,6 @@ def _executor(executor: Executor | None) -> Iterator[Executor]:
     if executor is not None:
         yield executor
         return
-    from rtmpc.workspace import get_executor
 
     ex = get_executor(None)
     try:
@@ -210,13 +166,8 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
     first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
     W also holds per-module calibration errors up to it and at least
-    rtmpc.commands.tube.MAPPING_ROLLOUTS rollouts fly the corners of that box; with wraps
+    rtmpc.expert.MAPPING_ROLLOUTS rollouts fly the corners of that box; with wraps
     (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet)."""
-    from tqdm import tqdm
-
-    from rtmpc.expert import build_tube, load_nmpc_config, save_tube_run, tube_digest, tube_settings
-    from rtmpc.problem import default_sets
-
     _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps)
     _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps)
     for n in dict.fromkeys((default.rollouts, tcfg.rollouts)):
@@ -252,10 +203,6 @@ def exact_data(ref: ReferenceArtifact, nmpc_cfg: Any, params: Any, demo: Demonst
                progress: bool = True) -> tuple[Dataset, int]:
     """The NMPC-labelled dataset (rtmpc.exact_labels) and its expert solves: a cached run
     folder of the same demonstration, tube, draws and network conventions, or a new one."""
-    from tqdm import tqdm
-
-    from rtmpc.imitation import exact_dataset
-
     key = {"exact": asdict(cfg), "dx": np.asarray(dx).tolist(), "demo_steps": int(demo.t.size),
            "x_nominal": hashlib.sha256(np.ascontiguousarray(x_nom).tobytes()).hexdigest(),
            "phase": None if phase is None else
@@ -307,14 +254,6 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
           activation: str = "tanh", duration: float | None = None, threads: int = 2,
           progress: bool = True, log: Callable[[str], None] = print) -> TrainReport:
     """Run the whole chain for one trajectory and export the selected policy."""
-    from tqdm import tqdm
-
-    from hil import evaluate_policy
-    from robot_model import load_robot_params
-    from rtmpc.expert import Nmpc, input_scale, load_nmpc_config
-    from rtmpc.problem import default_sets
-    from rtmpc.reference import resolve_reference
-
     b = BUDGETS[budget] if isinstance(budget, str) else budget
     if b.body_inputs and (b.dagger_align or b.exact_samples):
         raise ValueError("--body-inputs (a network that sees the yaw) goes with neither "
@@ -407,9 +346,6 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
     cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
-        from protocol import load_policy
-        from rtmpc.imitation import FitResult
-
         res = FitResult(Weights.from_artifact(load_policy(cached_bc)), 0, 0, math.nan, math.nan,
                         0.0)
         log(f"bc: cached {cached_bc}")
@@ -424,8 +360,6 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     solves = [int(demo.t.size) + exact_solves]  # expert solves spent up to each candidate
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
-        from rtmpc.evaluation import expert_envelope
-
         env = expert_envelope(ref, artifact(res.weights), env_seeds)
         log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
             f"{np.array2string(env, precision=3)}")
@@ -433,7 +367,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     candidates: list[Weights] = [res.weights]
     export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))
     dcfg = DaggerConfig(iterations=b.dagger_iterations, epochs=b.ft_epochs,
-                        patience=b.ft_patience, seed=1000 + 100 * seed, lr=b.ft_lr,
+                        patience=b.ft_patience, seed=dagger_base_seed(seed), lr=b.ft_lr,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
                         rollouts=b.dagger_rollouts, gate=b.dagger_gate,
                         keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align),
@@ -447,15 +381,13 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
 
     sens = None
     if dcfg.samples_per_step > 0:
-        from rtmpc.expert import KktSensitivity
-
         sens = KktSensitivity(nmpc.problem, nmpc.cfg.active_tol)
     dres = dagger(ref, nmpc, res.weights, artifact, x_nom, u_set, u_scale, dcfg, bc_cfg,
                   on_step=keep, log=log, progress=progress, tube_dx=tube["dx"],
                   sensitivity=sens, phase=phase, initial=data)
     t1 = lap("dagger", t1)
     rows: list[dict[str, Any]] = []
-    seeds = [SELECT_SEED + 10 * seed + k for k in range(b.select_seeds)]
+    seeds = selection_seeds(b.select_seeds, seed)
     for i, w in enumerate(tqdm(candidates, desc="selection", unit="policy", leave=False,
                                disable=not progress)):
         m = evaluate_policy(ref, artifact(w), seeds=seeds)

@@ -1,6 +1,6 @@
 """The paper's imitation-learning claim, measured (docs/imitation.md).
 
-`python -m rtmpc.ilstudy compare [--traj saccade] [--seeds 3] [--out DIR]`: expert NMPC solves
+`rtmpc ilstudy compare [--traj saccade] [--seeds 3] [--out DIR]`: expert NMPC solves
 spent versus closed-loop tracking error reached, for three ways of distilling the expert:
 
 - SA + DAgger: BC on one demonstration + sampling augmentation, then DAgger (the candidates of
@@ -10,11 +10,11 @@ spent versus closed-loop tracking error reached, for three ways of distilling th
 - DAgger alone: BC on the one nominal demonstration without augmentation, then DAgger.
 Every point is a policy (hidden 128) flown in lockstep (nominal scenario, seeds 0..N-1).
 
-`python -m rtmpc.ilstudy shipped [--seeds 5] [--only NAME...] [--policies DIR] [--out DIR]`:
+`rtmpc ilstudy shipped [--seeds 5] [--only NAME...] [--policies DIR] [--out DIR]`:
 every shipped policy (or those named, or those of another directory) and the NMPC expert on
 its trajectory, nominal scenario (rtmpc.evaluate): DIR/shipped.json (rows of earlier runs into
 DIR kept unless re-flown) and the table DIR/shipped.md.
-`python -m rtmpc.ilstudy merge DIR... [--into docs/results]`: the rows of those runs'
+`rtmpc ilstudy merge DIR... [--into docs/results]`: the rows of those runs'
 shipped.json replace the same policies' rows of INTO/shipped.json, and INTO/shipped.md is
 rewritten (how docs/results/shipped.md is kept when policies are evaluated in parts).
 Both compare and shipped write JSON to DIR and the comparison a plot DIR/imitation_NAME.png.
@@ -22,7 +22,6 @@ Both compare and shipped write JSON to DIR and the comparison a plot DIR/imitati
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import replace
@@ -31,12 +30,28 @@ from typing import Any
 
 import numpy as np
 
+from hil import evaluate_policy
 from protocol import REPO, load_policy
+from robot_model import load_robot_params
+from rtmpc.artifact import build_artifact
+from rtmpc.chain import BUDGETS, dataset_from_demos, expert_demo, get_tube
+from rtmpc.evaluation import evaluate_expert
+from rtmpc.expert import (
+    ModelPlant,
+    Nmpc,
+    input_scale,
+    load_nmpc_config,
+    load_tube_config,
+    perturbed_start,
+    run_demonstration,
+)
+from rtmpc.imitation import BcConfig, DaggerConfig, fit
+from rtmpc.imitation.dagger import dagger
+from rtmpc.problem import default_sets
 from rtmpc.reference import resolve_reference
 
 
 def _disturbed_demos(ref: Any, params: Any, nmpc: Any, k: int, seed: int) -> list[Any]:
-    from rtmpc.expert import ModelPlant, load_tube_config, perturbed_start, run_demonstration
 
     tcfg = load_tube_config()
     out = []
@@ -50,14 +65,6 @@ def _disturbed_demos(ref: Any, params: Any, nmpc: Any, k: int, seed: int) -> lis
 
 
 def compare(traj: str, seeds: int, out: Path, budget: str = "full") -> dict[str, Any]:
-    from hil import evaluate_policy
-    from robot_model import load_robot_params
-    from rtmpc.artifact import build_artifact
-    from rtmpc.chain import BUDGETS, dataset_from_demos, expert_demo, get_tube
-    from rtmpc.expert import Nmpc, input_scale, load_nmpc_config
-    from rtmpc.imitation import BcConfig, DaggerConfig, fit
-    from rtmpc.imitation.dagger import dagger
-    from rtmpc.problem import default_sets
 
     out.mkdir(parents=True, exist_ok=True)
     b = BUDGETS[budget]
@@ -132,10 +139,10 @@ def compare(traj: str, seeds: int, out: Path, budget: str = "full") -> dict[str,
 def plot(res: dict[str, Any], path: Path, expert_rms: float | None = None) -> None:
     """Two panels against expert solves spent: RMS position error of the policies whose
     flights all ended (failed flights marked), and the share of successful flights."""
-    import matplotlib
+    import matplotlib  # matplotlib: only the study's plot draws
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: only the study's plot draws
 
     fig, (ax, bx) = plt.subplots(2, 1, figsize=(6.5, 5.6), sharex=True,
                                  gridspec_kw={"height_ratios": [2, 1]})
@@ -172,8 +179,6 @@ def plot(res: dict[str, Any], path: Path, expert_rms: float | None = None) -> No
 
 def shipped(seeds: int, out: Path, names: list[str] | None = None,
             policies: Path = REPO / "policies") -> list[dict[str, Any]]:
-    from hil import evaluate_policy
-    from rtmpc.evaluation import evaluate_expert
 
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -253,41 +258,3 @@ def merge(runs: list[Path], into: Path, seeds: int = 5) -> list[dict[str, Any]]:
     f_json.write_text(json.dumps(out, indent=2) + "\n")
     (into / "shipped.md").write_text(shipped_table(out, seeds))
     return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rtmpc.ilstudy", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("compare")
-    c.add_argument("--traj", default="saccade")
-    c.add_argument("--seeds", type=int, default=3)
-    c.add_argument("--out", type=Path, default=REPO / "runs" / "ilstudy")
-    s = sub.add_parser("shipped")
-    s.add_argument("--seeds", type=int, default=5)
-    s.add_argument("--only", nargs="*", default=None)
-    s.add_argument("--out", type=Path, default=REPO / "runs" / "eval-shipped")
-    s.add_argument("--policies", type=Path, default=REPO / "policies",
-                   help="directory of the artifacts (default: the shipped ones)")
-    mg = sub.add_parser("merge", help="merge `shipped` runs into one table")
-    mg.add_argument("runs", nargs="+", type=Path, help="`shipped --out` directories")
-    mg.add_argument("--into", type=Path, default=REPO / "docs" / "results")
-    mg.add_argument("--seeds", type=int, default=5, help="seeds the runs flew (table header)")
-    g = sub.add_parser("plot", help="redraw the comparison plot from its JSON")
-    g.add_argument("json", type=Path)
-    g.add_argument("--out", type=Path, default=None, help="PNG (default: beside the JSON)")
-    a = p.parse_args(argv)
-    if a.cmd == "compare":
-        compare(a.traj, a.seeds, a.out)
-    elif a.cmd == "merge":
-        print(shipped_table(merge(a.runs, a.into, a.seeds), a.seeds), end="")
-    elif a.cmd == "plot":
-        res = json.loads(a.json.read_text())
-        plot(res, a.out or a.json.with_suffix(".png"), res.get("expert_rms_cm"))
-    else:
-        shipped(a.seeds, a.out, a.only, a.policies)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

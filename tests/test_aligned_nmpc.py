@@ -12,7 +12,7 @@ import pytest
 
 from hil import plant_events
 from rtmpc.cli import main
-from rtmpc.commands.eval import format_event
+from rtmpc.evaluation import format_event
 from rtmpc.expert import AlignedNmpcController, NmpcController
 
 

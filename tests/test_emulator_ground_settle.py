@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from plant_emulator import PlantCore, load_scenario
-from plant_emulator.core import _settle
+from plant_emulator.body.ground import _settle
 from robot_model import (
     body_deviation_angle,
     euler_xyz_to_quat,

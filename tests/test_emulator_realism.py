@@ -190,7 +190,7 @@ def test_ripple_vibration_amplitude_and_zero_mean() -> None:
     off = []
     for k in range(1, 65):
         core.advance(t + k * period / 64)
-        off.append(core.x - core._mean_state_at(core.t))
+        off.append(core.x - core.body.mean_state_at(core.t))
     dev = np.array(off)
     dz = dev[:, 2]
     w = 2 * math.pi * 330

@@ -33,7 +33,8 @@ from flight_server.estimator import (
     sigma_points,
     weighted_mean_cov,
 )
-from flight_server.estimator.ukf import _CONJ, _cholesky, _left_matrix
+from flight_server.estimator.sigma import _cholesky
+from flight_server.estimator.tensors import _CONJ, _left_matrix
 from protocol import ConfigError
 from robot_model import (
     RobotParams,

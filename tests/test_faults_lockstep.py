@@ -260,7 +260,6 @@ def test_emulator_restart_soon_after_start_keeps_mocap() -> None:
 # --------------------------------------------------------------------------- flip
 
 
-
 def test_flip_impulse_baseline_lands_upright() -> None:
     """The jerk of fault_flip_impulse while inverted; the baseline (no tube check)."""
     t_inv = inverted_time(FLIP)

@@ -6,7 +6,7 @@ marked `realtime` and left out of `make test`; `make test-realtime` runs them (o
 host). `make test` flies the same faults in lockstep (tests/test_faults_lockstep.py), which
 judges the mode logic, estimator, frame clock and phase lock on a virtual clock.
 
-One flight server runs for the whole module (bench/soak.py's `Session`); the plant emulator
+One flight server runs for the whole module (bench/session.py's `Session`); the plant emulator
 is restarted per case (a fresh robot resting at the start point, its own truth log and
 summary) and faults are injected through its control socket during a saccade (at 2.1 s
 after `fly`, inside the maneuver segment 2.07-2.54 s) or by signals. After every case the
@@ -35,7 +35,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
 from faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time  # noqa: E402
-from soak import Flight, Flood, Session, tick_continuity  # noqa: E402
+from figures import tick_continuity  # noqa: E402
+from flood import Flood  # noqa: E402
+from session import Flight, Session  # noqa: E402
 
 from hil import (  # noqa: E402
     base_mode,
@@ -488,7 +490,6 @@ def test_control_port_flood_keeps_schedule_and_accuracy(rig: Session,
 
 
 # --------------------------------------------------------------------------- flip
-
 
 
 @pytest.mark.realtime

@@ -396,7 +396,9 @@ def test_sweep_items_select_and_resume(tmp_path: Path, monkeypatch: pytest.Monke
     assert not any(it.group == "delay_rate" for it in select(items, ["rate"]))
     assert {f"hidden_{n}" for n in (8, 16, 32, 64, 128)} <= set(ids)
     assert {"robust_mapping_error_33_nn", "robust_wind_160_baseline"} <= set(ids)
-    assert all(it.exp.repeats == 5 for it in items)
+    assert all(it.exp.repeats == 5 for it in items if it.group != "heldout")
+    held = [it for it in items if it.group == "heldout"]
+    assert held and all(it.exp.repeats == sweep_mod.HELDOUT_REPEATS for it in held)
     assert [it.id for it in select(items, ["hidden"])] == [f"hidden_{n}" for n in
                                                            (8, 16, 32, 64, 128)]
     assert {it.id for it in select(items, ["lib_*_baseline"])} == \

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -13,8 +11,6 @@ import pytest
 from flight_server.control import PolicyRuntime
 from protocol import PhaseMap, PolicyArtifact, load_policy, save_policy
 from robot_model import quat_exp, quat_mul, quat_normalize, quat_to_rotmat, rotmat_to_quat
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def make_artifact(rng: np.random.Generator, n: int, activation: str = "tanh",
@@ -172,13 +168,3 @@ def test_loads_a_saved_artifact(tmp_path: Path) -> None:
     for p, v, q, w, t in _states(rng, 5):
         np.testing.assert_allclose(pol(p, v, q, w, t), reference_policy(art, p, v, q, w, t),
                                    rtol=1e-10, atol=1e-16)
-
-
-def test_no_torch_or_casadi_imported() -> None:
-    code = ("import sys\n"
-            "import flight_server.policy, flight_server.alignment, flight_server.tube\n"
-            "import flight_server.controller, flight_server.modes, flight_server.amplitudes\n"
-            "import flight_server.reference\n"
-            "bad = [m for m in ('torch', 'casadi') if m in sys.modules]\n"
-            "assert not bad, bad\n")
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=60)

@@ -21,7 +21,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
-from soak import Session  # noqa: E402
+from session import Session  # noqa: E402
 
 from flight_server.shell import ControlConfig  # noqa: E402
 from protocol import decode_reply, encode_request, make_request  # noqa: E402

@@ -1,6 +1,6 @@
 """Loopback integration: the real `flight-server` and `plant-emulator` as separate processes.
 
-Flown through the control port as an operator would (bench/realtime_hover.py's `Rig`):
+Flown through the control port as an operator would (bench/hover_rig.py's `Rig`):
 a hover with every tick in the flight log, the status fields of `flightctl status --json`,
 the ground truth of the emulator; then the watchdogs and signals: a mocap outage, the DAC
 sync lost (both through UDP relays that can cut a stream), SIGINT while flying and a second
@@ -24,8 +24,9 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
+from figures import hover_point  # noqa: E402
 from host_witness import HostWitness  # noqa: E402
-from realtime_hover import Rig, hover_point  # noqa: E402
+from hover_rig import Rig  # noqa: E402
 
 from plant_emulator import read_truth  # noqa: E402
 from protocol import FlightLog, read_flight_log  # noqa: E402

@@ -370,7 +370,8 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     import shutil
 
-    import rtmpc.evaluation.monitor as export
+    import rtmpc.evaluation.monitor as monitor
+    from rtmpc.cli import main
 
     flown: list[list[int]] = []
 
@@ -379,12 +380,12 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
         flown.append(list(seeds))
         return np.zeros(12)
 
-    monkeypatch.setattr(export, "expert_envelope", fake_envelope)
+    monkeypatch.setattr(monitor, "expert_envelope", fake_envelope)
     shutil.copy(REPO / "policies" / "saccade.npz", tmp_path / "p.npz")
-    assert export.main(["--refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "3",
-                        "--expert-first-seed", "100"]) == 0
+    assert main(["refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "3",
+                 "--expert-first-seed", "100"]) == 0
     assert flown == [[100, 101, 102]]
     assert load_policy(tmp_path / "p.npz").provenance["monitor_margins"]["expert_seeds"] == [
         100, 101, 102]
     with pytest.raises(SystemExit):
-        export.main(["--refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "-1"])
+        main(["refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "-1"])

@@ -22,7 +22,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, TextIO
 
-from flight_server.shell import Address, ControlConfig
+from flight_server.shell import Address, ControlConfig, parse_address
 from protocol import (
     ConfigError,
     ControlReply,
@@ -238,8 +238,6 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None,
         cfg = ControlConfig.load(ns.config)
         address = cfg.address
         if ns.address:
-            from flight_server.shell import parse_address
-
             address = parse_address(ns.address, "--address")
     except ConfigError as exc:
         err.write(f"flightctl: {exc}\n")

@@ -1,5 +1,5 @@
-"""The flight core: one 1 kHz tick over explicit state (sans-I/O), its modes
-and watchdogs, and its construction from config files."""
+"""The flight core: one 1 kHz tick over explicit state (sans-I/O), its modes, watchdogs
+and reports, and its construction from config files."""
 
 from flight_server.core.build import (
     build_core,
@@ -29,6 +29,18 @@ from flight_server.core.modes import (
     Transition,
     transition,
 )
+from flight_server.core.report import (
+    anchor_status,
+    dac_status,
+    estimate_status,
+    latency_status,
+    mocap_status,
+    tick_record,
+)
+from flight_server.core.watchdogs import (
+    RaiseEvent,
+    Watchdogs,
+)
 
 __all__ = [
     "CONTROLLERS",
@@ -45,10 +57,18 @@ __all__ = [
     "Mode",
     "ModeMachine",
     "ModeState",
+    "RaiseEvent",
     "TickOutput",
     "Transition",
+    "Watchdogs",
+    "anchor_status",
     "build_core",
     "core_config_from",
+    "dac_status",
+    "estimate_status",
+    "latency_status",
     "load_artifacts",
+    "mocap_status",
+    "tick_record",
     "transition",
 ]

@@ -6,7 +6,8 @@ as (cmd, args) (`request`), and `tick(now)` advances the whole pipeline by one t
 1. the UKF predicts to `now` with the wrench the actuators are believed to apply (the
    commanded wrench, delayed to the DAC cycle it was sent for plus the actuation delay) and
    applies the mocap poses that are due;
-2. watchdogs: mocap age, DAC sync lost, geofence, tube exit; they raise mode events;
+2. watchdogs (flight_server.core.watchdogs): DAC sync lost or restarted, mocap age, crash,
+   geofence; they raise mode events, as does a tube exit;
 3. the mode decides who commands: nothing on the ground, the geometric controller for
    takeoff, hover, landing, recovery and the baseline, the MLP policy (frame-aligned, tube
    monitored) for TRACKING with controller "nn"; the policy is shown the UKF's
@@ -15,10 +16,12 @@ as (cmd, args) (`request`), and `tick(now)` advances the whole pipeline by one t
    estimator runs every tick;
 4. the wrench is allocated to four amplitudes (non-negative unit forces, tau_ext
    compensation, f2v, V_max clamp);
-5. a DAC command for the next cycle whose send moment is still ahead (phase lock) is encoded.
+5. a DAC command for the next cycle whose send moment is still ahead (phase lock) is encoded;
+6. a flight-log record of the tick is built (flight_server.core.report).
 
-The core never reads a clock or touches a socket: the same object runs in the real-time
-service, in lockstep tests and in offline evaluation.
+The core never reads a clock or a file and never touches a socket: the same object runs in
+the real-time service, in lockstep tests and in offline evaluation. Building it from config
+files is flight_server.core.build's.
 """
 
 from __future__ import annotations
@@ -47,6 +50,15 @@ from flight_server.control import (
 )
 from flight_server.core.config import CONTROLLERS, CoreConfig
 from flight_server.core.modes import FLYING, Conditions, Event, Mode, ModeMachine, Transition
+from flight_server.core.report import (
+    anchor_status,
+    dac_status,
+    estimate_status,
+    latency_status,
+    mocap_status,
+    tick_record,
+)
+from flight_server.core.watchdogs import Watchdogs
 from flight_server.estimator import Estimate, Ukf, UkfConfig
 from flight_server.sync import MocapIngest, PhaseLock, PhaseLockConfig
 from protocol import (
@@ -60,17 +72,11 @@ from protocol import (
     decode_dac_sync,
     encode_dac_command,
 )
-from realtime import RingStats, to_ms, to_us
+from realtime import RingStats
 from robot_model import ActuatorBank, DacParams, RobotParams
 
 READ_HORIZON_MAX_S = 0.005
 """s: a mocap read horizon older than this is ignored (the filter runs to the tick time)."""
-
-
-
-
-
-
 
 
 @dataclass(frozen=True)
@@ -142,23 +148,19 @@ class FlightCore:
         self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
                          "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
                          "refused": 0, "ticks": 0, "dac_restarts": 0}
-        self._last_sync_cycle: int | None = None
-        self._dac_restarted = False
         self._landed_since: float | None = None
         self._last_tick: float | None = None
         self._mocap_read_until: float | None = None
         self._last_est: Estimate | None = None
         self._tube_status: TubeStatus | None = None
-        self._mocap_lost_at: float | None = None
-        self._crash_since: float | None = None
         self._flight_rate = cfg.feedback_rate_hz
-        self._cos_crash = math.cos(math.radians(cfg.crash_tilt_deg))
+        self.watchdogs = Watchdogs(cfg, self.mocap, self.phase, self.modes, self.counters,
+                                   self._event)
         # built once: a library reference's track and its policy runtime and tube monitor
         self._tracks = {n: ReferenceTrack(r, robot) for n, r in self.references.items()}
         self._runtimes: dict[str, tuple[PolicyRuntime, TubeMonitor, PolicyArtifact]] = {
             n: (PolicyRuntime(a), TubeMonitor.from_artifact(ctrl_cfg.tube, a), a)
             for n, a in self.policies.items()}
-        self._outside_fence = False
         self._f_max = [float(m.f_max) for m in bank.maps]
         self._lx, self._ly = float(robot.arm_x), float(robot.arm_y)
 
@@ -196,12 +198,7 @@ class FlightCore:
         except DecodeError:
             self.counters["dac_decode_errors"] += 1
             return
-        k, last = sync.cycle, self._last_sync_cycle
-        if last is None or k > last:
-            self._last_sync_cycle = k
-        elif last - k > self.phase.cfg.max_reorder:  # the cycle count went back: restarted
-            self._last_sync_cycle = k
-            self._dac_restarted = True
+        self.watchdogs.on_sync_cycle(sync.cycle)
         self.phase.on_sync(sync, t_arrival)
 
     # ------------------------------------------------------------------ operator
@@ -359,7 +356,7 @@ class FlightCore:
         self.ukf.step(self._u_applied, now, self._read_horizon(now))
         est = self.ukf.estimate(now)
         self._last_est = est
-        self._watchdogs(est, now)
+        self.watchdogs.check(cfg, est, now)
         mode = self.modes.mode
         tube: TubeStatus | None = None
         if mode in FLYING:
@@ -377,95 +374,12 @@ class FlightCore:
         dac = self._dac_command(now, mode)
         return TickOutput(dac, self._record(now, est, tube))
 
-    def _watchdogs(self, est: Estimate, now: float) -> None:
-        mode = self.modes.mode
-        cfg = self.cfg
-        if self.phase.lost(now) and mode not in (Mode.IDLE, Mode.KILLED):
-            self._event(Event.DAC_LOST, est, now, "DAC sync lost")
-            return
-        if self._dac_restarted:
-            # the DAC restarted (its cycle count went back): no command reached it while the
-            # phase lock was rebuilt and its state is unknown, so a flight does not go on
-            # with the maneuver; the fallback lands (docs/operations.md). A relock for sync
-            # jitter alone (a stalled host) does not abort.
-            self._dac_restarted = False
-            self.counters["dac_restarts"] += 1
-            if mode in FLYING and mode is not Mode.RECOVERY:
-                self._event(Event.ABORT, est, now, "DAC restarted (cycle count back): fallback")
-                mode = self.modes.mode
-        if mode not in FLYING:
-            self._mocap_lost_at = None
-            self._outside_fence = False
-            return
-        age = self.mocap.age_s(now)
-        if age > cfg.mocap_kill_after:
-            self._event(Event.KILL, est, now, f"no mocap for {age:.2f} s")
-            return
-        if age > cfg.mocap_timeout:
-            if self._mocap_lost_at is None:
-                self._mocap_lost_at = now
-                self.counters["mocap_lost"] += 1
-                self._event(Event.MOCAP_LOST, est, now, f"no mocap for {1000 * age:.0f} ms")
-            elif age > cfg.mocap_land_after and self.modes.mode is Mode.RECOVERY:
-                self._event(Event.MOCAP_BLIND, est, now,
-                            f"no mocap for {1000 * age:.0f} ms: blind descent")
-            return
-        self._mocap_lost_at = None
-        if self._crashed(now):
-            self._event(Event.CRASH, est, now, "robot tipped over on the floor")
-            return
-        if est.healthy:
-            p = est.p
-            lo, hi = cfg.geofence_min, cfg.geofence_max
-            inside = lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
-            # raised once per excursion: the fallback's landing must not be re-aborted on
-            # every tick while it brings the robot back inside
-            if not inside and not self._outside_fence:
-                self._outside_fence = True
-                sideways = not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1]
-                                and p[2] <= hi[2])
-                if mode is Mode.RECOVERY and sideways:
-                    # the fallback has no position control: it cannot bring the robot back
-                    # (below the floor bound is only the estimate; the floor holds the robot)
-                    self.counters["geofence"] += 1
-                    self._event(Event.KILL, est, now,
-                                f"left the geofence at {p.round(3)} while recovering")
-                elif self._event(Event.GEOFENCE, est, now,
-                                 f"left the geofence at {p.round(3)}"):
-                    self.counters["geofence"] += 1
-            elif inside:
-                self._outside_fence = False
-
-    def _crashed(self, now: float) -> bool:
-        """Low and tilted beyond crash_tilt for crash_hold: lying on its side or back.
-
-        Judged on the newest mocap pose (fresh: the mocap watchdog runs first), not on the
-        estimate: the filter's model has no ground torques, so a robot lying on its side
-        while driven is the one case where its attitude is wrong (seen: the estimate's tilt
-        jumping between 6 and 168 deg for a robot at 61 deg)."""
-        s = self.mocap.last_sample
-        if s is None:
-            return False
-        q = s.q
-        r33 = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
-        if float(s.p[2]) < self.cfg.crash_height and r33 < self._cos_crash:
-            if self._crash_since is None:
-                self._crash_since = now
-            return now - self._crash_since >= self.cfg.crash_hold
-        self._crash_since = None
-        return False
-
-    def _blind(self) -> bool:
-        """Mocap has been silent past mocap_land_after: fly without an estimate."""
-        return self._mocap_lost_at is not None and \
-            self.mocap.age_s(self._last_tick or 0.0) > self.cfg.mocap_land_after
-
     def _control(self, est: Estimate, now: float, dt: float) -> TubeStatus | None:
         """Compute self.u for the current flying mode; may raise mode events."""
         mode = self.modes.mode
         fl = self.flight
         dt_ctrl = dt * self.rate.base_hz / self.rate.rate_hz
-        if self._blind():
+        if self.watchdogs.blind(self.cfg, self._last_tick or 0.0):
             # no pose for too long: the estimate cannot be trusted; sink gently upright
             self.u[:] = (0.85 * self.robot.weight, 0.0, 0.0)
             return None
@@ -598,68 +512,26 @@ class FlightCore:
 
     # ------------------------------------------------------------------ reports
     def _record(self, now: float, est: Estimate, tube: TubeStatus | None) -> dict[str, Any]:
-        fl = self.flight
-        st = self.modes.state
-        return {
-            "t": now,
-            "mode": str(st),
-            "t_traj": (now - fl.t0) if st.mode is Mode.TRACKING else -1.0,
-            "est_p": est.p.tolist(), "est_v": est.v.tolist(), "est_q": est.q.tolist(),
-            "est_omega": est.omega.tolist(), "est_tau_ext": est.tau_ext.tolist(),
-            "est_f_ext": est.f_ext.tolist(), "est_healthy": est.healthy,
-            "u": self.u.tolist(),
-            "amps": self.amps.tolist(),
-            "saturated": self.alloc.saturated,
-            "tube_inside": None if tube is None else tube.inside,
-            "tube_margin": None if tube is None else tube.margin,
-            "mocap_age": min(self.mocap.age_s(now), 1e3),
-        }
-
-    def _anchor_status(self) -> dict[str, Any] | None:
-        """The takeoff anchor's last liftoff (None when the anchor is off)."""
-        a = self.anchor
-        if a is None:
-            return None
-        return {"active": a.active, "lifted_at_s": a.lifted_at,
-                "offset_at_lift_m": a.offset_at_lift.round(5).tolist()}
+        """This tick's flight-log row."""
+        return tick_record(now, self.modes.state, self.flight.t0, est, self.u, self.amps,
+                           self.alloc.saturated, tube, self.mocap.age_s(now))
 
     def status(self, now: float) -> dict[str, Any]:
         """Status for the control port (the service adds tick and compute timing)."""
         est = self._estimate(now)
-        c = self.mocap.counters
-        rejected = sum(v for k, v in c.items() if k not in ("accepted", "datagrams", "gap",
-                                                            "frames_missed", "resync",
-                                                            "relock", "other_bodies",
-                                                            "late"))
-        lat50, lat99 = self.latency.percentiles((50.0, 99.0))
         st = self.modes.state
-        dac = self.phase.status(now)
-        dac["lost"] = bool(dac["lost"])
-        if self.cfg.send_every_tick:  # the phase lock counts only the sends it scheduled
-            dac["sent"] = self.counters["dac_sent"]
+        # the phase lock counts only the sends it scheduled
+        sent = self.counters["dac_sent"] if self.cfg.send_every_tick else None
         return {
             "mode": str(st),
             "trajectory": st.trajectory,
             "controller": self.flight.controller if st.mode is Mode.TRACKING else None,
-            "mocap": {"received": c.get("datagrams", 0), "accepted": c.get("accepted", 0),
-                      "rejected": rejected, "duplicates": c.get("duplicate", 0),
-                      "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
-                      "resyncs": c.get("resync", 0),
-                      "rate_hz": round(self.mocap.rate_hz(now), 1),
-                      "age_ms": to_ms(self.mocap.age_s(now)),
-                      "frame_clock": self.mocap.clock.status()},
-            "dac": dac,
-            "latency_us": {"mocap_to_dac_p50": to_us(lat50), "mocap_to_dac_p99": to_us(lat99)},
-            "estimate": {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),
-                         "q": est.q.round(5).tolist(), "omega": est.omega.round(3).tolist(),
-                         "tau_ext": est.tau_ext.tolist(), "f_ext": est.f_ext.tolist(),
-                         "healthy": est.healthy},
+            "mocap": mocap_status(self.mocap, now),
+            "dac": dac_status(self.phase, now, sent),
+            "latency_us": latency_status(self.latency),
+            "estimate": estimate_status(est),
             "ukf": dict(self.ukf.counters),
-            "anchor": self._anchor_status(),
+            "anchor": anchor_status(self.anchor),
             "counters": dict(self.counters),
             "events": self.events[-5:],
         }
-
-
-
-

@@ -15,6 +15,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from flight_server.core import build_core
+from flight_server.shell.service import FlightService, ServiceConfig
 from protocol import ConfigError
 
 
@@ -38,11 +40,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     logging.basicConfig(level=ns.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from flight_server.shell.service import FlightService, ServiceConfig
 
     try:
         cfg = ServiceConfig.load(ns.config)
-        from flight_server.core import build_core
 
         core = build_core(ns.config, policy_override=ns.policy,
                           feedback_rate_hz=ns.feedback_rate)
@@ -56,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg, log_dir=None)
     service = FlightService(cfg, core, log_path=ns.log)
     try:
-        import uvloop
+        import uvloop  # optional: not on every platform (pyproject.toml)
 
         return uvloop.run(service.run())
     except ImportError:

@@ -24,21 +24,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol import Section
+from protocol import ConfigError, Section
 from realtime import RingStats, TimerFd, apply_realtime, freeze_gc
 from realtime.stats import _finite
 
 log = logging.getLogger(__name__)
 
 
-
 # --------------------------------------------------------------------------- statistics
-
-
-
-
-
-
 
 
 @dataclass
@@ -127,8 +120,6 @@ class SchedulerConfig:
         cpus = tuple(int(c) for c in s.floats("cpus", default=[], lo=0))
         window = s.int("stats_window", 16384, lo=64, hi=1 << 22)
         if window & (window - 1):
-            from protocol import ConfigError
-
             raise ConfigError(f"{s.where}.stats_window: must be a power of two, got {window}")
         return cls(
             period=1.0 / rate,
@@ -143,10 +134,6 @@ class SchedulerConfig:
 
 
 # --------------------------------------------------------------------------- OS helpers
-
-
-
-
 
 
 # --------------------------------------------------------------------------- scheduler

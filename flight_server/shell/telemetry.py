@@ -50,7 +50,7 @@ class LiveView:
 
     def start(self) -> bool:
         try:
-            import foxglove
+            import foxglove  # foxglove: the optional viz extra, only with [telemetry] enabled
 
             self._server = foxglove.start_server(name="flight-server", host=self.cfg.host,
                                                  port=self.cfg.port)
@@ -71,7 +71,7 @@ class LiveView:
             return
         self._next = now + 1.0 / self.cfg.rate_hz
         try:
-            import foxglove
+            import foxglove  # foxglove: the optional viz extra, only with [telemetry] enabled
 
             if self._tick is None:
                 self._tick = foxglove.Channel("/tick", schema=json_schema_of(row))
@@ -86,8 +86,8 @@ class LiveView:
         est = row.get("estimate")
         if not isinstance(est, dict) or "p" not in est or "q" not in est:
             return
-        from foxglove.channels import FrameTransformChannel
-        from foxglove.messages import FrameTransform, Quaternion, Vector3
+        from foxglove.channels import FrameTransformChannel  # foxglove: the optional viz extra
+        from foxglove.messages import FrameTransform, Quaternion, Vector3  # foxglove: likewise
 
         p = [float(x) for x in est["p"]]
         q = [float(x) for x in est["q"]]  # [w, x, y, z]
@@ -102,7 +102,7 @@ class LiveView:
         if self._server is None or self.failed:
             return
         try:
-            import foxglove
+            import foxglove  # foxglove: the optional viz extra, only with [telemetry] enabled
 
             if self._status is None:
                 self._status = foxglove.Channel("/status", schema=json_schema_of(status))

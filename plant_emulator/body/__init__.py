@@ -1,13 +1,25 @@
-"""The rigid body of the emulated robot: its scalar dynamics and the floor."""
+"""The rigid body of the emulated robot: its scalar dynamics, its integration and the floor."""
 
 from plant_emulator.body.dynamics import (
     ScalarDynamics,
 )
 from plant_emulator.body.ground import (
+    CrashInfo,
+    GroundContact,
     GroundScenario,
+)
+from plant_emulator.body.integrator import (
+    BodyIntegrator,
+    ForceFilter,
+    SubstepInputs,
 )
 
 __all__ = [
+    "BodyIntegrator",
+    "CrashInfo",
+    "ForceFilter",
+    "GroundContact",
     "GroundScenario",
     "ScalarDynamics",
+    "SubstepInputs",
 ]

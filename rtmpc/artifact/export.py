@@ -66,10 +66,6 @@ def monitor_half_widths(dxp: np.ndarray, xp_mpc: np.ndarray | None = None,
     return out
 
 
-
-
-
-
 def monitor_margins(dxp: np.ndarray, xp_mpc: np.ndarray, dt: float,
                     envelope: np.ndarray | None = None,
                     envelope_seeds: list[int] | None = None) -> dict[str, Any]:
@@ -126,8 +122,5 @@ def export_policy(path: str | Path, art: PolicyArtifact) -> Path:
     p = Path(path)
     save_policy(p, art)
     return p
-
-
-
 
 

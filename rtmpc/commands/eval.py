@@ -26,11 +26,17 @@ import json
 from pathlib import Path
 from typing import Any
 
-from protocol import REPO
+from tqdm import tqdm
 
-SHOWN = ("success", "rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_speed_cms",
-         "mean_speed_cms", "max_accel_ms2", "max_body_angle_deg", "max_angular_speed_dps",
-         "tube_exits", "fallback_engaged")
+from hil import evaluate_policy
+from protocol import REPO, load_policy
+from rtmpc.evaluation import (
+    evaluate_ancillary,
+    evaluate_expert,
+    evaluate_nmpc_in_slot,
+    format_metrics,
+)
+from rtmpc.reference import resolve_reference
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
@@ -56,42 +62,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def format_table(m: dict[str, Any]) -> str:
-    lines = [f"{m['trajectory']} / {m['scenario']} / {m['controller']} "
-             f"({m['repeats']} flights)"]
-    for k in SHOWN:
-        v = m.get(k)
-        runs = [r.get(k) for r in m.get("runs", [])]
-        per = ", ".join(f"{x:.3g}" if isinstance(x, float) else str(x) for x in runs)
-        shown = f"{v:.3f}" if isinstance(v, float) else str(v)
-        lines.append(f"  {k:<24}{shown:>12}   [{per}]")
-    for i, r in enumerate(m.get("runs", [])):
-        evs = [format_event(e) for e in r.get("plant_events", [])]
-        if evs:
-            lines.append(f"  flight {i + 1} events: " + "; ".join(evs))
-    return "\n".join(lines)
-
-
-def format_event(e: dict[str, Any]) -> str:
-    """One emulator event (rtmpc.evaluate.plant_events) in a line: kind, trajectory time,
-    details (module, duration, fault kind)."""
-    t = e.get("t_traj")
-    at = "before tracking" if t is None else f"t={t:.3f} s"
-    det = [f"module {e['module']}" if "module" in e else "",
-           f"{float(e['duration']):.3f} s" if "duration" in e else "",
-           str(e.get("fault", "")), str(e.get("reason", ""))]
-    extra = ", ".join(d for d in det if d)
-    return f"{e.get('kind')} {at}" + (f" ({extra})" if extra else "")
-
-
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from hil import evaluate_policy
-    from protocol import load_policy
-    from rtmpc.evaluation import evaluate_expert
-    from rtmpc.reference import resolve_reference
-
     if (args.policy is None) == (args.expert is None):
         print("rtmpc eval: give POLICY or --expert TRAJ (one of them)")
         return 2
@@ -123,14 +94,10 @@ def run(args: argparse.Namespace) -> int:
         art = load_policy(path)
         ref = resolve_reference(art.name)
         if args.ancillary is not None:
-            from rtmpc.evaluation import evaluate_ancillary
-
             m = evaluate_ancillary(ref, art, args.ancillary, scenario=args.scenario,
                                    seeds=seeds, tube=not args.no_tube,
                                    progress=lambda _s: bar.update(1))
         elif args.nmpc:
-            from rtmpc.evaluation import evaluate_nmpc_in_slot
-
             m = evaluate_nmpc_in_slot(ref, art, aligned=args.aligned, scenario=args.scenario,
                                       seeds=seeds, tube=not args.no_tube,
                                       progress=lambda _s: bar.update(1))
@@ -140,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         m["policy"] = str(path)
         m["hidden"] = art.hidden
     bar.close()
-    print(format_table(m))
+    print(format_metrics(m))
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "metrics.json").write_text(json.dumps(m, indent=2, default=str))

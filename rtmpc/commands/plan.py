@@ -10,9 +10,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tqdm import tqdm
+
 from protocol import ConfigError
 from robot_model import DEFAULT_ACTUATORS_TOML, DEFAULT_ROBOT_TOML
 from rtmpc.problem import DEFAULT_RTMPC_TOML, ReferenceViolation
+from rtmpc.reference import (
+    LIBRARY_DIR,
+    file_hash,
+    library_names,
+    library_path,
+    plan_file,
+    write_reference,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,8 +42,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _resolve(items: list[str], use_all: bool, library: Path | None) -> list[Path]:
-    from rtmpc.reference import LIBRARY_DIR, library_names, library_path
-
     lib = library or LIBRARY_DIR
     names = list(items)
     if use_all:
@@ -46,10 +54,6 @@ def _resolve(items: list[str], use_all: bool, library: Path | None) -> list[Path
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from rtmpc.reference import file_hash, plan_file, write_reference
-
     try:
         paths = _resolve(args.traj, args.all, args.library)
     except ConfigError as exc:

@@ -16,6 +16,8 @@ from typing import Any
 
 from protocol import REPO
 from rtmpc.budgets import jobs
+from rtmpc.chain import train
+from rtmpc.workspace import get_executor
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
@@ -103,25 +105,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def run(args: argparse.Namespace) -> int:
-    from rtmpc.chain import train
-    from rtmpc.workspace import get_executor
-
     todo = jobs(args)
     if not todo:
         print("rtmpc train: give TRAJ names or --all")

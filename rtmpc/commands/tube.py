@@ -44,20 +44,6 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def run(args: argparse.Namespace) -> int:
     d, summary = run_tube(args.traj, rollouts=args.rollouts, seed=args.seed,
                           duration=args.duration, executor=args.executor,

@@ -28,9 +28,15 @@ from rtmpc.evaluation.monitor import (
     expert_envelope,
     refresh_monitor,
 )
+from rtmpc.evaluation.tables import (
+    EVAL_SHOWN,
+    format_event,
+    format_metrics,
+)
 
 __all__ = [
     "AIRBORNE_M",
+    "EVAL_SHOWN",
     "OUTPUTS",
     "AncillaryController",
     "FitReport",
@@ -40,6 +46,8 @@ __all__ = [
     "evaluate_expert",
     "evaluate_nmpc_in_slot",
     "expert_envelope",
+    "format_event",
+    "format_metrics",
     "format_report",
     "load_ancillary",
     "placeholder_policy",

@@ -16,8 +16,12 @@ from typing import Any
 
 import numpy as np
 
+from hil import evaluate_policy
 from protocol import PolicyArtifact, ReferenceArtifact
+from robot_model import load_robot_params
+from rtmpc.expert import input_scale
 from rtmpc.imitation import project_polytope
+from rtmpc.problem import default_sets
 
 
 class AncillaryController:
@@ -62,10 +66,6 @@ class AncillaryController:
 def load_ancillary(demo_dir: str | Path) -> AncillaryController:
     """The controller of the demonstration in `demo_dir` (its demo.npz), with the default
     actuator polytope and input scale of configs/robot.toml."""
-    from robot_model import load_robot_params
-    from rtmpc.expert import input_scale
-    from rtmpc.problem import default_sets
-
     f = Path(demo_dir) / "demo.npz"
     if not f.exists():
         raise FileNotFoundError(f"{f} not found (an expert demonstration folder, "
@@ -82,8 +82,6 @@ def evaluate_ancillary(ref: ReferenceArtifact, policy: PolicyArtifact, demo_dir:
                        progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """metrics.json contents of the tangential predictor of `demo_dir` flown in the slot of
     `policy` (its tube monitor on unless `tube` is False) over `seeds`."""
-    from hil import evaluate_policy
-
     ctl = load_ancillary(demo_dir)
     out = evaluate_policy(ref, policy, scenario=scenario, seeds=seeds, tube=tube,
                           progress=progress, controller=lambda _c: ctl, label="ancillary")

@@ -1,6 +1,6 @@
 """How much of the augmented labels no network input can explain, per trajectory.
 
-    python -m rtmpc.augment_check [TRAJ ...] [--runs runs] [--every 7] [--samples 100]
+    rtmpc augment-check [TRAJ ...] [--runs runs] [--every 7] [--samples 100]
 
 For each trajectory with a cached expert demonstration (runs/expert-NAME-*/demo.npz, with K)
 and tube (runs/tube-NAME-*-s0/tube.npz), the augmented set is drawn twice, with tilt-only
@@ -15,14 +15,16 @@ as a fraction of the label variance.
 
 from __future__ import annotations
 
-import argparse
 import glob
 from pathlib import Path
 
 import numpy as np
 
+from robot_model import load_robot_params
+from rtmpc.expert import input_scale
 from rtmpc.imitation import AugmentConfig
 from rtmpc.imitation.augment import augment
+from rtmpc.problem import default_sets
 
 
 def unexplained(X: np.ndarray, Y: np.ndarray, step: np.ndarray) -> tuple[np.ndarray,
@@ -46,9 +48,6 @@ def unexplained(X: np.ndarray, Y: np.ndarray, step: np.ndarray) -> tuple[np.ndar
 def check(traj: str, runs: Path, every: int, samples: int) -> dict[str, np.ndarray] | None:
     """Remainders of one trajectory with and without yaw draws and the tube folder used (the
     first in name order; None: nothing cached)."""
-    from robot_model import load_robot_params
-    from rtmpc.expert import input_scale
-    from rtmpc.problem import default_sets
 
     demos = sorted(glob.glob(str(runs / f"expert-{traj}-*" / "demo.npz")))
     tubes = sorted(glob.glob(str(runs / f"tube-{traj}-*-s0" / "tube.npz")))
@@ -68,34 +67,3 @@ def check(traj: str, runs: Path, every: int, samples: int) -> dict[str, np.ndarr
                     include_demo=False)
         out[f"{name}_var"], out[name] = unexplained(d.X, d.Y, d.step)
     return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    from rtmpc.reference import library_names
-
-    p = argparse.ArgumentParser(prog="python -m rtmpc.augment_check", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("traj", nargs="*", help="default: the library")
-    p.add_argument("--runs", type=Path, default=Path("runs"))
-    p.add_argument("--every", type=int, default=7, help="use every N-th step (default 7)")
-    p.add_argument("--samples", type=int, default=100, help="states per step (default 100)")
-    a = p.parse_args(argv)
-    if a.every < 1 or a.samples < 20:
-        p.error("--every must be >= 1 and --samples >= 20")
-    print("| trajectory | tube | within-step label variance | unexplained, yaw drawn | "
-          "unexplained, tilt only |")
-    print("|---|---|---|---|---|")
-    for traj in a.traj or library_names():
-        r = check(traj, a.runs, a.every, a.samples)
-        if r is None:
-            print(f"| {traj} | (no cached demonstration and tube) | | | |")
-            continue
-        fmt = " / ".join
-        print(f"| {traj} | {r['tube']} | {fmt(f'{v:.3f}' for v in r['tilt_var'])} | "
-              f"{fmt(f'{100 * v:.2f} %' for v in r['yaw'])} | "
-              f"{fmt(f'{100 * v:.2f} %' for v in r['tilt'])} |")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

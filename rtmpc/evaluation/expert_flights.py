@@ -12,16 +12,16 @@ from hil import (
     evaluate_policy,
 )
 from protocol import PolicyArtifact, ReferenceArtifact
-from rtmpc.expert import AlignedNmpcController, NmpcController
+from robot_model import load_robot_params
+from rtmpc.artifact import build_artifact
+from rtmpc.expert import AlignedNmpcController, Nmpc, NmpcController, load_nmpc_config
+from rtmpc.imitation import Normalization, Weights
 
 
 def placeholder_policy(ref: ReferenceArtifact, x_mpc: np.ndarray | None = None,
                        u_mpc: np.ndarray | None = None) -> PolicyArtifact:
     """A zero-weight artifact that outputs u_ref(0): lets `fly` accept before the expert
     takes the policy slot (it never commands: the expert is installed with the request)."""
-    from rtmpc.artifact import build_artifact
-    from rtmpc.imitation import Normalization, Weights
-
     n = 8
     x = ref.x if x_mpc is None else x_mpc
     u = ref.u if u_mpc is None else u_mpc
@@ -63,9 +63,6 @@ def _nmpc_flights(ref: ReferenceArtifact, policy: PolicyArtifact,
                   progress: Callable[[int], None] | None) -> dict[str, Any]:
     """Flights of one NMPC (default configuration) in `policy`'s slot, a fresh
     `controller(nmpc)` per flight; metrics at the NMPC's rate with its solves counted."""
-    from robot_model import load_robot_params
-    from rtmpc.expert import Nmpc, load_nmpc_config
-
     nmpc = Nmpc(load_nmpc_config(), load_robot_params())
     ctl: list[NmpcController] = []
 

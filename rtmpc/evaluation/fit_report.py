@@ -1,6 +1,6 @@
 """Where a behaviour-cloned policy misses its labels along the trajectory.
 
-    python -m rtmpc.fit_report RUN_DIR [--policy policy_0.npz] [--bin 0.5]
+    rtmpc fit-report RUN_DIR [--policy policy_0.npz] [--bin 0.5]
 
 RUN_DIR is a `rtmpc train` run folder (runs/train-NAME-hN-HASH-sS: dataset.npz, policy_K.npz).
 The policy is evaluated on every row of the augmented set and its squared error per output
@@ -11,9 +11,7 @@ network's last input) falls in each `--bin` s; printed as a table with the whole
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -67,32 +65,3 @@ def format_report(r: FitReport, bin_s: float) -> str:
     lines.append("| all | " + str(int(r.rows.sum())) + " | " +
                  " | ".join(f"{x:.4f}" for x in r.overall) + " |")
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    from protocol import load_policy
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", type=Path, help="rtmpc train run folder")
-    ap.add_argument("--policy", default="policy_0.npz",
-                    help="policy file in the run folder (policy_0.npz: the BC policy)")
-    ap.add_argument("--bin", type=float, default=0.5, help="time bin (s)")
-    ns = ap.parse_args(argv)
-    data, pol = ns.run / "dataset.npz", ns.run / ns.policy
-    for f in (data, pol):
-        if not f.exists():
-            ap.error(f"{f} not found")
-    if ns.bin <= 0:
-        ap.error("--bin must be > 0")
-    with np.load(data, allow_pickle=True) as z:
-        X, Y = np.asarray(z["X"]), np.asarray(z["Y"])
-    a = load_policy(pol)
-    w = Weights.from_artifact(a)
-    r = fit_report(w, X, Y, ns.bin, phase=a.phase)
-    print(f"{pol}: squared error / out_std^2 per output over {len(X)} rows of {data}")
-    print(format_report(r, ns.bin))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from protocol import PolicyArtifact, save_policy
+from flight_server.control import align, tube_coordinates
+from hil.evaluate import fly
+from hil.seeds import check_training
+from protocol import PolicyArtifact, load_policy, save_policy
+from robot_model import load_robot_params
 from rtmpc.artifact import monitor_half_widths, monitor_margins
+from rtmpc.evaluation.expert_flights import placeholder_policy
+from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
+from rtmpc.reference import resolve_reference
 
 AIRBORNE_M = 0.01
 """m: tube-centre height above which the envelope is measured (the monitor's min_height_m)."""
@@ -20,12 +28,8 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
     slot (rtmpc.evaluate, tube monitor off, one flight per seed), while the tube centre of
     `art` is airborne: what the monitor would see of the expert itself on the emulator, where
     the Monte-Carlo tube's model plant has no sensing, delay or actuator lag."""
-    from flight_server.control import align, tube_coordinates
-    from hil.evaluate import fly
-    from robot_model import load_robot_params
-    from rtmpc.evaluation.expert_flights import placeholder_policy
-    from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
 
+    check_training([None], seeds)
     nmpc = Nmpc(load_nmpc_config(), load_robot_params())
     env = np.zeros(12)
     for s in seeds:
@@ -56,10 +60,7 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
     stored one is kept; with `add`, the new flights widen the stored envelope instead of
     replacing it (the envelope of both sets of flights). The file is rewritten. Returns the new
     dx' (12,)."""
-    from dataclasses import replace
 
-    from protocol import load_policy
-    from rtmpc.reference import resolve_reference
 
     art = load_policy(path)
     mm = art.provenance.get("monitor_margins")
@@ -82,32 +83,3 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
         mc, art.xp_mpc, art.dt, None if env is None else np.asarray(env, dtype=float), seeds)}
     save_policy(Path(path), replace(art, dxp=dxp, provenance=prov))
     return dxp
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m rtmpc.export --refresh-monitor POLICY.npz... [--expert-seeds N]`"""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m rtmpc.export", description=main.__doc__)
-    ap.add_argument("--refresh-monitor", nargs="+", type=Path, required=True, metavar="NPZ")
-    ap.add_argument("--expert-seeds", type=int, default=0, metavar="N",
-                    help="measure the expert's envelope on the emulator anew over N lockstep "
-                         "flights (seeds S..S+N-1); 0 keeps the stored one")
-    ap.add_argument("--expert-first-seed", type=int, default=0, metavar="S",
-                    help="first seed of those flights (default 0; seeds apart from the "
-                         "evaluation's keep the monitor's calibration out of its test)")
-    ap.add_argument("--add", action="store_true",
-                    help="the new flights widen the stored envelope (both sets of flights) "
-                         "instead of replacing it")
-    args = ap.parse_args(argv)
-    if args.expert_seeds < 0 or args.expert_first_seed < 0:
-        ap.error("--expert-seeds and --expert-first-seed must be >= 0")
-    seeds = list(range(args.expert_first_seed, args.expert_first_seed + args.expert_seeds))
-    for p in args.refresh_monitor:
-        dxp = refresh_monitor(p, seeds or None, add=args.add)
-        print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,5 +1,5 @@
 """The expert RTMPC: ancillary NMPC, sensitivities, demonstrations, the
-Monte-Carlo tube and their run folders."""
+Monte-Carlo tube, their run folders and the report over the library."""
 
 from rtmpc.expert.demonstrations import (
     CONTROL_DT,
@@ -55,6 +55,15 @@ from rtmpc.expert.nmpc import (
     state_error,
     terminal_weight,
 )
+from rtmpc.expert.report import (
+    PAPER_HORIZON,
+    REPORT_LIBRARY,
+    REPORT_PARTS,
+    REPORT_ROLLOUTS,
+    build_report_runs,
+    collect_report,
+    render_report,
+)
 from rtmpc.expert.runs import (
     demo_summary,
     expert_folder,
@@ -87,6 +96,10 @@ __all__ = [
     "INEQ_ROWS_PER_NODE",
     "MAPPING_ROLLOUTS",
     "NE",
+    "PAPER_HORIZON",
+    "REPORT_LIBRARY",
+    "REPORT_PARTS",
+    "REPORT_ROLLOUTS",
     "SUCCESS",
     "TUBE_JSON",
     "TUBE_NPZ",
@@ -117,7 +130,9 @@ __all__ = [
     "TubeRun",
     "body_x_axis",
     "build_problem",
+    "build_report_runs",
     "build_tube",
+    "collect_report",
     "default_input_set",
     "demo_summary",
     "deviations",
@@ -135,6 +150,7 @@ __all__ = [
     "nominal_job",
     "perturbed_start",
     "reference_window",
+    "render_report",
     "run_demonstration",
     "run_expert",
     "run_rollout",

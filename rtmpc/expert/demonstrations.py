@@ -13,17 +13,25 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from protocol import ReferenceArtifact
-from robot_model import NU, NX, RobotParams, allocate_unit_forces, forces_to_wrench, rk4_step
+from flight_server.control import AmplitudeAllocator
+from plant_emulator import CrashInfo, PlantCore, load_scenario
+from protocol import FLAG_ENABLE, DacCommand, ReferenceArtifact, encode_dac_command
+from robot_model import (
+    DEFAULT_ACTUATORS_TOML,
+    NU,
+    NX,
+    RobotParams,
+    allocate_unit_forces,
+    forces_to_wrench,
+    load_actuators,
+    rk4_step,
+)
 from rtmpc.expert.nmpc import Nmpc, NmpcSolution
 from rtmpc.expert.sensitivity import KktSensitivity, SensitivityError
-
-if TYPE_CHECKING:
-    from plant_emulator import CrashInfo, PlantCore
 
 CONTROL_DT = 0.005  # s, the paper's control / simulation step
 
@@ -336,9 +344,6 @@ class EmulatorPlant:
 
     def __init__(self, params: RobotParams, scenario: str = "nominal",
                  actuators: str | None = None) -> None:
-        from plant_emulator import load_scenario
-        from robot_model import DEFAULT_ACTUATORS_TOML, load_actuators
-
         self.params = params
         self.scenario = load_scenario(scenario)
         self.bank, self.dac = load_actuators(actuators or DEFAULT_ACTUATORS_TOML)
@@ -357,9 +362,6 @@ class EmulatorPlant:
         return None if self.core is None else self.core.crash
 
     def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        from flight_server.control import AmplitudeAllocator
-        from plant_emulator import PlantCore
-
         self.core = PlantCore(self.params, self.bank, self.dac, self.scenario, rng,
                               x0=np.asarray(x0, dtype=float), t0=0.0)
         self._alloc = AmplitudeAllocator(self.bank, self.params)
@@ -369,8 +371,6 @@ class EmulatorPlant:
         return np.asarray(self.core.x, dtype=float).copy()
 
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:
-        from protocol import FLAG_ENABLE, DacCommand, encode_dac_command
-
         core = self.core
         if core is None:
             raise RuntimeError("EmulatorPlant.step before reset")

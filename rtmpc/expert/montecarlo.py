@@ -18,6 +18,7 @@ it ran.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterable
 from concurrent.futures import Executor, as_completed
 from dataclasses import dataclass, field
@@ -336,7 +337,6 @@ def save_tube_run(folder: Path, res: TubeResult, ref: ReferenceArtifact, *, seed
     summary: dict[str, object] = {"trajectory": ref.name, "seed": seed,
                                   "config_hash": config_hash, **(extra or {}),
                                   **res.summary()}
-    import json
 
     (folder / TUBE_JSON).write_text(json.dumps(summary, indent=2))
     return summary
@@ -344,8 +344,6 @@ def save_tube_run(folder: Path, res: TubeResult, ref: ReferenceArtifact, *, seed
 
 def load_tube_run(path: str | Path) -> TubeRun:
     """Load a tube run folder written by `rtmpc tube` (save_tube_run)."""
-    import json
-
     folder = Path(path)
     summary = json.loads((folder / TUBE_JSON).read_text())
     with np.load(folder / TUBE_NPZ) as z:
@@ -369,8 +367,6 @@ def find_tube_runs(trajectory: str, runs: str | Path, *, seed: int | None = None
     Filters on seed and config hash when given (the folder name is
     tube-NAME-<config hash>-s<seed>).
     """
-    import json
-
     found: list[tuple[int, Path]] = []
     for d in Path(runs).glob(f"tube-{trajectory}-*-s*"):
         j = d / TUBE_JSON

@@ -22,6 +22,7 @@ import numpy as np
 
 from protocol import CONFIG_DIR, ConfigError, ReferenceArtifact, Section, load_toml
 from robot_model import NU, NX, RobotParams, quat_mul1
+from rtmpc.problem import casadi_rk4, default_sets
 
 NE = 12  # error coordinates [p, v, mrp, omega]
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -91,8 +92,6 @@ def load_nmpc_config(path: str | Path = DEFAULT_CONFIG) -> NmpcConfig:
 
 def default_input_set(params: RobotParams) -> tuple[np.ndarray, np.ndarray]:
     """U_mpc of rtmpc.sets (configs/rtmpc.toml [sets] + calibration) as (G (8, 3), h (8,))."""
-    from rtmpc.problem import default_sets
-
     u = default_sets(params).u_mpc
     return u.G, u.h
 
@@ -158,10 +157,8 @@ def terminal_weight(params: RobotParams, cfg: NmpcConfig) -> np.ndarray:
     Yaw (MRP z, omega_z) is uncontrollable (no yaw torque), so the Riccati equation is solved
     on the other ten error coordinates.
     """
-    import casadi as ca
-    from scipy.linalg import solve_discrete_are
-
-    from rtmpc.problem import casadi_rk4
+    import casadi as ca  # casadi: loaded only when an NMPC is built
+    from scipy.linalg import solve_discrete_are  # scipy: likewise
 
     F = casadi_rk4(params, cfg.step, cfg.substeps)
     du = input_scale(params)
@@ -225,9 +222,7 @@ class NlpProblem:
 def build_problem(params: RobotParams, cfg: NmpcConfig,
                   u_set: tuple[np.ndarray, np.ndarray] | None = None) -> NlpProblem:
     """Assemble the multiple-shooting NLP; u_set = (G, h) of U_mpc (default: rtmpc.sets)."""
-    import casadi as ca
-
-    from rtmpc.problem import casadi_rk4
+    import casadi as ca  # casadi: loaded only when an NMPC is built
 
     n = cfg.horizon
     F = casadi_rk4(params, cfg.step, cfg.substeps)
@@ -332,7 +327,7 @@ class Nmpc:
 
     def __init__(self, cfg: NmpcConfig, params: RobotParams,
                  u_set: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        import casadi as ca
+        import casadi as ca  # casadi: loaded only when an NMPC is built
 
         self.cfg = cfg
         self.params = params

@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from hil import FlightRecord, flight_metrics
 from protocol import REPO, ReferenceArtifact
+from robot_model import load_robot_params
+from rtmpc.expert.demonstrations import EmulatorPlant, ModelPlant, Plant, run_demonstration
+from rtmpc.expert.montecarlo import load_tube_config
+from rtmpc.expert.nmpc import Nmpc, load_nmpc_config
+from rtmpc.expert.sensitivity import KktSensitivity
 from rtmpc.reference import resolve_reference
 from rtmpc.workspace import config_hash, run_dir
 
@@ -17,13 +25,11 @@ from rtmpc.workspace import config_hash, run_dir
 def demo_summary(demo: Any, ref: ReferenceArtifact, crashed: str | None = None) -> dict[str, Any]:
     """Tracking and solver figures of a demonstration.
 
-    RMS lateral / altitude / position error (cm) over the maneuver segments and the DESIGN.md
-    flight metrics (rtmpc.metrics.flight_metrics, flips counted), RMS / max position error
-    over the whole flight (cm), solve time p50 / p99 (ms, ipopt's), iterations, sensitivity
-    time p50 / p99 (ms), failures.
+    RMS lateral, altitude and position error (cm) over the maneuver segments. The flight
+    metrics of docs/architecture.md, from hil.metrics.flight_metrics with flips counted.
+    RMS and max position error over the whole flight (cm). Solve time p50 and p99 (ms,
+    ipopt's), iterations, sensitivity time p50 and p99 (ms), failures.
     """
-    from hil import FlightRecord, flight_metrics
-
     idx = np.minimum(np.round(demo.t / ref.dt).astype(int), ref.t.size - 1)
     err = np.linalg.norm(demo.x_mpc[:, 0:3] - ref.x[idx, 0:3], axis=1)
     tm = 1e3 * demo.solve_time
@@ -92,16 +98,6 @@ def run_expert(traj: str, *, seed: int = 0, plant: str = "model", scenario: str 
     (plant_emulator core, `scenario`). nmpc_overrides replace [nmpc] keys (e.g. horizon,
     step). An existing complete run folder is reused unless `force`. Returns (folder, summary).
     """
-    from dataclasses import replace
-
-    from tqdm import tqdm
-
-    from robot_model import load_robot_params
-    from rtmpc.expert.demonstrations import EmulatorPlant, ModelPlant, Plant, run_demonstration
-    from rtmpc.expert.montecarlo import load_tube_config
-    from rtmpc.expert.nmpc import Nmpc, load_nmpc_config
-    from rtmpc.expert.sensitivity import KktSensitivity
-
     ref = resolve_reference(traj)
     opts = expert_options(plant, scenario, disturbed, duration, sensitivity, nmpc_overrides)
     digest = config_hash(ref, opts)

@@ -44,7 +44,7 @@ class Sensitivity:
 
 
 def _to_scipy(m: Any) -> Any:
-    import scipy.sparse as sp
+    import scipy.sparse as sp  # scipy: loaded only when a sensitivity is computed
 
     sparsity = m.sparsity()
     rows, cols = sparsity.get_triplet()
@@ -56,7 +56,7 @@ class KktSensitivity:
     """Evaluates K from the KKT system of an NlpProblem (built once per problem)."""
 
     def __init__(self, problem: NlpProblem, active_tol: float = 1e-6) -> None:
-        import casadi as ca
+        import casadi as ca  # casadi: loaded only when a sensitivity is built
 
         self.problem = problem
         self.active_tol = active_tol
@@ -75,8 +75,8 @@ class KktSensitivity:
         return n_eq + np.nonzero(lam_in > self.active_tol)[0]
 
     def __call__(self, sol: NmpcSolution) -> Sensitivity:
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
+        import scipy.sparse as sp  # scipy: loaded only when a sensitivity is computed
+        import scipy.sparse.linalg as spla  # scipy: likewise
 
         pb = self.problem
         x0, pref = sol.p[:NX], sol.p[NX:]

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from flight_server.control import align
 from protocol import ReferenceArtifact
 
 
@@ -73,8 +74,6 @@ class AlignedNmpcController(NmpcController):
 
     def __call__(self, p: np.ndarray, v: np.ndarray, q: np.ndarray, omega: np.ndarray,
                  t: float, out: np.ndarray | None = None) -> np.ndarray:
-        from flight_server.control import align
-
         k = int(np.clip(round(t / self.dt), 0, self.r1.shape[0] - 1))
         q_nn, w_nn, r_match = align(np.asarray(q, dtype=float)[None],
                                     np.asarray(omega, dtype=float)[None], self.r1[k][None])

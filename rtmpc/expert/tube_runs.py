@@ -9,10 +9,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from protocol import REPO, ReferenceArtifact
+from robot_model import load_robot_params
+from rtmpc.expert.demonstrations import ModelPlant, run_demonstration
+from rtmpc.expert.montecarlo import (
+    TUBE_JSON,
+    TUBE_NPZ,
+    _nmpc_for,
+    build_tube,
+    load_tube_config,
+    save_tube_run,
+)
+from rtmpc.expert.nmpc import load_nmpc_config
+from rtmpc.expert.sensitivity import KktSensitivity
+from rtmpc.problem import default_sets
 from rtmpc.reference import resolve_reference
-from rtmpc.workspace import config_hash
+from rtmpc.workspace import config_hash, get_executor
 
 MAPPING_ROLLOUTS = 16
 """Fewest tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
@@ -39,8 +53,6 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
                   mapping_error: float = 0.0, wraps: float = 0.0) -> tuple[Any, Any]:
     """(reference, TubeConfig) for a tube of `traj` (a name, path or ReferenceArtifact) with
     [tube] overridden by the arguments."""
-    from rtmpc.expert.montecarlo import load_tube_config
-
     tcfg = load_tube_config()
     if seed is not None:
         tcfg = replace(tcfg, seed=seed)
@@ -78,13 +90,6 @@ def tube_folder(traj: str, *, rollouts: int | None = None, seed: int | None = No
 def nominal_job(traj: str, control_dt: float, duration: float | None,
                 sensitivity: bool) -> Any:
     """The tube centre: the undisturbed closed loop on the model plant, with K (a task)."""
-    from robot_model import load_robot_params
-    from rtmpc.expert.demonstrations import ModelPlant, run_demonstration
-    from rtmpc.expert.montecarlo import _nmpc_for
-    from rtmpc.expert.nmpc import load_nmpc_config
-    from rtmpc.expert.sensitivity import KktSensitivity
-    from rtmpc.problem import default_sets
-
     params = load_robot_params()
     cfg = load_nmpc_config()
     sets = default_sets(params)
@@ -101,13 +106,6 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
                 progress: bool = True, mapping_error: float = 0.0,
                 wraps: float = 0.0) -> tuple[Path, dict[str, Any]]:
     """Rollouts around a computed nominal through `executor`; writes the run folder."""
-    from tqdm import tqdm
-
-    from robot_model import load_robot_params
-    from rtmpc.expert.montecarlo import build_tube, save_tube_run
-    from rtmpc.expert.nmpc import load_nmpc_config
-    from rtmpc.problem import default_sets
-
     ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps)
     digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error,
                          wraps)
@@ -137,9 +135,6 @@ def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
 
     Returns (folder, summary of tube.json).
     """
-    from rtmpc.expert.montecarlo import TUBE_JSON, TUBE_NPZ, load_tube_config
-    from rtmpc.workspace import get_executor
-
     d = tube_folder(traj, rollouts=rollouts, seed=seed, duration=duration,
                     sensitivity=sensitivity, out=out, mapping_error=mapping_error,
                     wraps=wraps)

@@ -18,7 +18,7 @@ No rotation about body z is drawn, although the tube is wide in yaw (the robot c
 it): the network sees the attitude aligned to the expert's body x-axis (below), so a yaw
 offset changes nothing it sees but omega_nn, and the label K dx of a yawed state is the
 expert's first-order response to it, not a function of the network's inputs. Measured
-(`python -m rtmpc.augment_check`): with yaw drawn, 2-11 % of the torque labels' variance
+(`rtmpc augment-check`): with yaw drawn, 2-11 % of the torque labels' variance
 within a step was no function of the inputs (a floor under every fit's loss: figure 8 11 %,
 x-shape 5 %, saccade 2 %); tilt-only draws leave < 0.1 %.
 

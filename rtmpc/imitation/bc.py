@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 # smallest std per input, in the input's units: 1 cm, 5 cm/s, 0.02 (quaternion), 0.2 rad/s,
 # 0.1 s; and per output: 1 % of the weight-scale force, ~1e-7 N m (assumed: well below what
@@ -99,7 +100,7 @@ class FitResult:
 
 
 def _torch(threads: int) -> Any:
-    import torch
+    import torch  # torch: loaded only when a network is trained
 
     torch.set_num_threads(max(1, threads))
     return torch
@@ -149,7 +150,6 @@ def fit(X: np.ndarray, Y: np.ndarray, step: np.ndarray, cfg: BcConfig, *,
     progress: False, True or a tqdm description.
     """
     torch = _torch(cfg.threads)
-    from tqdm import tqdm
 
     t_start = time.monotonic()
     rng = np.random.default_rng(cfg.seed)

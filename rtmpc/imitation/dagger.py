@@ -17,10 +17,20 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from hil.evaluate import fly
+from hil.seeds import check_training
 from protocol import PhaseMap, PolicyArtifact, ReferenceArtifact
-from rtmpc.imitation.augment import Dataset, body_x_axes, demo_dataset, yaw_free
+from rtmpc.expert import SensitivityError
+from rtmpc.imitation.augment import (
+    AugmentConfig,
+    Dataset,
+    augment,
+    body_x_axes,
+    demo_dataset,
+    yaw_free,
+)
 from rtmpc.imitation.bc import BcConfig, FitResult, Weights, fit
 from rtmpc.imitation.gated import Gate
 from rtmpc.imitation.periodic import phased
@@ -115,8 +125,6 @@ def relabel(nmpc: Any, ref: ReferenceArtifact, t: np.ndarray, x: np.ndarray,
             sensitivity: Callable[[Any], Any] | None = None) -> Relabelled:
     """Solve the NMPC at every (t_k, x_k), in order (warm starts chain along the rollout);
     with `sensitivity` (rtmpc.sensitivity.KktSensitivity) also K at each successful solve."""
-    from rtmpc.expert import SensitivityError
-
     nmpc.reset()
     u = np.zeros((t.size, 3))
     ok = np.zeros(t.size, dtype=bool)
@@ -137,6 +145,17 @@ def relabel(nmpc: Any, ref: ReferenceArtifact, t: np.ndarray, x: np.ndarray,
     return Relabelled(t=t, x=x, u=u, ok=ok, solves=int(t.size), K=K)
 
 
+def rollout_seed(cfg: DaggerConfig, i: int, r: int) -> int:
+    """Emulator seed of rollout r of DAgger iteration i (1-based)."""
+    return cfg.seed + i + 1000 * r
+
+
+def rollout_seeds(cfg: DaggerConfig) -> list[int]:
+    """Every emulator seed the rollouts of `cfg` fly (training seeds, hil.seeds)."""
+    return [rollout_seed(cfg, i, r) for i in range(1, cfg.iterations + 1)
+            for r in range(max(1, cfg.rollouts))]
+
+
 def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
            artifact: Callable[[Weights], PolicyArtifact], x_nominal: np.ndarray,
            u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray, cfg: DaggerConfig,
@@ -150,13 +169,12 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
     cfg.samples_per_step > 0 needs tube_dx (13,), the sampling box, and `sensitivity`;
     phase: the time map of the policy's input (the artifacts carry it), applied to the rows;
     initial: the initial set, which cfg.keep_initial needs."""
-    from tqdm import tqdm
-
     if cfg.samples_per_step > 0 and (tube_dx is None or sensitivity is None):
         raise ValueError("DAgger with sampling augmentation needs tube_dx and sensitivity")
     if cfg.keep_initial and initial is None:
         raise ValueError("DAgger with keep_initial needs the initial set")
 
+    check_training([None], rollout_seeds(cfg))
     out = DaggerResult()
     cur = init
     parts: list[Dataset] = []
@@ -166,7 +184,7 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
         metrics: list[dict[str, Any]] = []
         solves = rows = added = 0
         for r in range(max(1, cfg.rollouts)):
-            seed = cfg.seed + i + 1000 * r
+            seed = rollout_seed(cfg, i, r)
             art = artifact(cur)
             make = (Gate(nmpc, ref, art, cfg.gate, release=cfg.gate_release)
                     if cfg.gate > 0 else None)
@@ -225,8 +243,6 @@ def _demonstration(lab: Relabelled, cfg: DaggerConfig, x_nominal: np.ndarray,
                    tube_dx: np.ndarray | None, meta: dict[str, Any], seed: int) -> Dataset:
     """One relabelled rollout as training rows: its pairs, or (cfg.samples_per_step > 0)
     its pairs augmented in the tube around each visited state with that state's K."""
-    from rtmpc.imitation.augment import AugmentConfig, augment
-
     if cfg.samples_per_step > 0 and lab.K is not None and tube_dx is not None:
         good = lab.ok
         idx = np.clip(np.round(lab.t[good] / cfg.dt).astype(int), 0, x_nominal.shape[0] - 1)

@@ -28,7 +28,7 @@ import numpy as np
 
 from protocol import PhaseMap, ReferenceArtifact
 from robot_model import RobotParams
-from rtmpc.expert import NmpcConfig
+from rtmpc.expert import NmpcConfig, montecarlo
 from rtmpc.imitation.augment import AugmentConfig, Dataset, demo_dataset, draw_states
 
 CHUNK_STEPS = 40
@@ -78,9 +78,7 @@ class ExactResult:
 
 def label_chunk(task: ExactTask) -> ExactResult:
     """Solve the NMPC at every draw of the chunk (a task for an executor)."""
-    from rtmpc.expert.montecarlo import _nmpc_for
-
-    nmpc = _nmpc_for(task.nmpc_cfg, task.params, task.u_set)
+    nmpc = montecarlo._nmpc_for(task.nmpc_cfg, task.params, task.u_set)
     nmpc.reset()
     n, m = task.draws.shape[:2]
     u = np.zeros((n, m, 3))

@@ -46,7 +46,7 @@ def _xdot(ca: Any, x: Any, u: Any, params: RobotParams) -> Any:
 
 def casadi_dynamics(params: RobotParams) -> Any:
     """casadi.Function 'f': (x (13), u (3)) -> x_dot (13)."""
-    import casadi as ca
+    import casadi as ca  # casadi: loaded only when a CasADi model is built
 
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
@@ -60,7 +60,7 @@ def casadi_rk4(params: RobotParams, dt: float, substeps: int = 1,
     u is held over dt. With `normalize` the quaternion is renormalised after every substep
     (as robot_model.dynamics.rk4_step does by default).
     """
-    import casadi as ca
+    import casadi as ca  # casadi: loaded only when a CasADi model is built
 
     if dt <= 0 or substeps < 1:
         raise ValueError(f"casadi_rk4 needs dt > 0 and substeps >= 1, got {dt}, {substeps}")

@@ -20,10 +20,10 @@ def _shade(ax: object, segments: tuple[tuple[float, float], ...]) -> None:
 def plot_reference(ref: ReferenceArtifact, path: str | Path) -> Path:
     """Write a PNG: position, speed, body deviation angle (and body rate), thrust and torques
     against time with the segments shaded, and the path in the trajectory's plane."""
-    import matplotlib
+    import matplotlib  # matplotlib: loaded only when a plot is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: likewise
 
     t, x, u = ref.t, ref.x, ref.u
     fig = plt.figure(figsize=(13, 8), constrained_layout=True)

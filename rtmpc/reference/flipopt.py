@@ -77,7 +77,7 @@ def _guess(center: np.ndarray, axis: str, n: int, duration: float) -> tuple[np.n
 def _stage(params: RobotParams, sets: ConstraintSets, spec: FlipSpec, center: np.ndarray,
            n: int, x0: np.ndarray, u0: np.ndarray, free: bool, t_guess: float,
            dt_fixed: float | None) -> tuple[np.ndarray, np.ndarray, float, dict[str, Any]]:
-    import casadi as ca
+    import casadi as ca  # casadi: loaded only when a flip is optimised
 
     opti = ca.Opti()
     weight = params.weight

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from protocol import REPO, ReferenceArtifact, load_reference
+from rtmpc.reference.planner import plan_named
 
 
 def resolve_reference(traj: str, references: Path = REPO / "references") -> ReferenceArtifact:
@@ -15,6 +16,5 @@ def resolve_reference(traj: str, references: Path = REPO / "references") -> Refe
     shipped = references / f"{traj}.npz"
     if shipped.exists():
         return load_reference(shipped)
-    from rtmpc.reference.planner import plan_named
 
     return plan_named(traj).artifact

@@ -27,6 +27,7 @@ from robot_model import (
     load_actuators,
     load_robot_params,
     quat_mul,
+    quat_to_rotmat,
 )
 from robot_model.dynamics import dynamics
 from rtmpc.problem import (
@@ -37,7 +38,9 @@ from rtmpc.problem import (
     check_reference,
     load_rtmpc_config,
 )
+from rtmpc.reference.figures import plot_reference
 from rtmpc.reference.flatness import flat_to_state
+from rtmpc.reference.flipopt import hover_state, optimize_flip
 from rtmpc.reference.minsnap import min_snap
 from rtmpc.reference.trajectories import TrajectorySpec, library_path, load_trajectory
 
@@ -73,8 +76,6 @@ def _smoothstep(s: np.ndarray) -> np.ndarray:
 
 def _yaw_rotate(x: np.ndarray, center: np.ndarray, q_head: np.ndarray) -> np.ndarray:
     """States x (N, 13) turned about the vertical through `center` by the heading q_head."""
-    from robot_model import quat_to_rotmat
-
     r = quat_to_rotmat(q_head)
     out = x.copy()
     out[:, 0:3] = center + (x[:, 0:3] - center) @ r.T
@@ -127,7 +128,6 @@ def build_reference(spec: TrajectorySpec, params: RobotParams, cfg: RtmpcConfig,
         if abs(k_f * dt - w.t) > 1e-9:
             raise ConfigError(f"{spec.source}: flip waypoint time {w.t!r} s must be a "
                               f"multiple of dt = {dt} s")
-        from rtmpc.reference.flipopt import hover_state, optimize_flip
 
         center = np.array(w.p)
         sol = optimize_flip(params, sets, center, spec.flip, dt)
@@ -267,7 +267,7 @@ def plan_named(name: str, dt: float = DT) -> PlannedReference:
 def _versions(kind: str) -> dict[str, str]:
     out = {"numpy": np.__version__}
     if kind == "flip":
-        import casadi
+        import casadi  # casadi: loaded only to record its version for a flip
 
         out["casadi"] = str(getattr(casadi, "__version__", "unknown"))
     return out
@@ -282,8 +282,6 @@ def write_reference(planned: PlannedReference, out_dir: str | Path,
     paths = [out / f"{name}.npz"]
     save_reference(paths[0], planned.artifact)
     if plot:
-        from rtmpc.reference.figures import plot_reference
-
         paths.append(out / f"{name}.png")
         plot_reference(planned.artifact, paths[1])
     return paths

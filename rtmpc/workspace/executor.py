@@ -33,7 +33,7 @@ class DaskExecutor(Executor):
     """A dask.distributed Client behind the Executor interface; closes the client on shutdown."""
 
     def __init__(self, address: str) -> None:
-        from distributed import Client
+        from distributed import Client  # start-up: 1 s to import, only with a dask address
 
         self.client = Client(address)
         self._inner = self.client.get_executor(pure=False)

@@ -1,0 +1,94 @@
+"""What the flight core reports: the per-tick flight-log record and the status sections.
+
+The record is one flat row of numbers, short strings and lists. The status sections are the
+blocks of the control port's status reply. Each is built from the parts it reports on.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flight_server.control import TakeoffAnchor, TubeStatus
+from flight_server.core.modes import Mode, ModeState
+from flight_server.estimator import Estimate
+from flight_server.sync import MocapIngest, PhaseLock
+from realtime import RingStats, to_ms, to_us
+
+_NOT_REJECTED = ("accepted", "datagrams", "gap", "frames_missed", "resync", "relock",
+                "other_bodies", "late")
+"""Mocap counters that are not rejections; every other counter is one."""
+
+
+def tick_record(now: float, state: ModeState, t0: float, est: Estimate, u: np.ndarray,
+                amps: np.ndarray, saturated: int, tube: TubeStatus | None,
+                mocap_age_s: float) -> dict[str, Any]:
+    """One flight-log row at `now` (s).
+
+    state: the mode. t0: core time of the track's t = 0 (s). u: the commanded wrench (3,).
+    amps: the four amplitudes (4,). saturated: the allocator's bitmask. tube: the tube status
+    (None without a tube). mocap_age_s: time since the last pose (s), capped at 1000 s.
+    """
+    return {
+        "t": now,
+        "mode": str(state),
+        "t_traj": (now - t0) if state.mode is Mode.TRACKING else -1.0,
+        "est_p": est.p.tolist(), "est_v": est.v.tolist(), "est_q": est.q.tolist(),
+        "est_omega": est.omega.tolist(), "est_tau_ext": est.tau_ext.tolist(),
+        "est_f_ext": est.f_ext.tolist(), "est_healthy": est.healthy,
+        "u": u.tolist(),
+        "amps": amps.tolist(),
+        "saturated": saturated,
+        "tube_inside": None if tube is None else tube.inside,
+        "tube_margin": None if tube is None else tube.margin,
+        "mocap_age": min(mocap_age_s, 1e3),
+    }
+
+
+def mocap_status(mocap: MocapIngest, now: float) -> dict[str, Any]:
+    """The `mocap` block: datagram counts, pose rate (Hz) and age (ms), the frame clock."""
+    c = mocap.counters
+    rejected = sum(v for k, v in c.items() if k not in _NOT_REJECTED)
+    return {"received": c.get("datagrams", 0), "accepted": c.get("accepted", 0),
+            "rejected": rejected, "duplicates": c.get("duplicate", 0),
+            "out_of_order": c.get("out_of_order", 0), "gaps": c.get("gap", 0),
+            "resyncs": c.get("resync", 0),
+            "rate_hz": round(mocap.rate_hz(now), 1),
+            "age_ms": to_ms(mocap.age_s(now)),
+            "frame_clock": mocap.clock.status()}
+
+
+def dac_status(phase: PhaseLock, now: float, sent: int | None) -> dict[str, Any]:
+    """The `dac` block: the phase lock's status at `now` (s).
+
+    sent: the commands sent, when the phase lock does not count them all (sending every
+    tick). None keeps the phase lock's own count.
+    """
+    dac = phase.status(now)
+    dac["lost"] = bool(dac["lost"])
+    if sent is not None:
+        dac["sent"] = sent
+    return dac
+
+
+def latency_status(latency: RingStats) -> dict[str, Any]:
+    """The `latency_us` block: mocap-arrival-to-DAC-send percentiles (us)."""
+    lat50, lat99 = latency.percentiles((50.0, 99.0))
+    return {"mocap_to_dac_p50": to_us(lat50), "mocap_to_dac_p99": to_us(lat99)}
+
+
+def estimate_status(est: Estimate) -> dict[str, Any]:
+    """The `estimate` block, rounded for display."""
+    return {"p": est.p.round(5).tolist(), "v": est.v.round(4).tolist(),
+            "q": est.q.round(5).tolist(), "omega": est.omega.round(3).tolist(),
+            "tau_ext": est.tau_ext.tolist(), "f_ext": est.f_ext.tolist(),
+            "healthy": est.healthy}
+
+
+def anchor_status(anchor: TakeoffAnchor | None) -> dict[str, Any] | None:
+    """The takeoff anchor's last liftoff (None when the anchor is off)."""
+    if anchor is None:
+        return None
+    return {"active": anchor.active, "lifted_at_s": anchor.lifted_at,
+            "offset_at_lift_m": anchor.offset_at_lift.round(5).tolist()}

@@ -1,0 +1,144 @@
+"""The flight core's watchdogs: DAC sync, DAC restart, mocap age, crash and geofence.
+
+They run once a tick, after the estimator and before the controller, and raise mode events
+through the core. The order of the checks is fixed: a lost DAC sync, a restarted DAC, the
+mocap age (kill, lost, blind descent), a robot tipped over on the floor, the geofence. Times
+are in s on the host's monotonic clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+from flight_server.core.config import CoreConfig
+from flight_server.core.modes import FLYING, Event, Mode, ModeMachine
+from flight_server.estimator import Estimate
+from flight_server.sync import MocapIngest, PhaseLock
+
+RaiseEvent = Callable[[Event, Estimate, float, str], bool]
+"""Raise a mode event: (event, estimate, now in s, reason) -> whether the machine accepted it."""
+
+
+class Watchdogs:
+    """The watchdogs of one flight core and the state they keep between ticks.
+
+    mocap, phase, modes and counters are the core's own objects. The counters dict gets
+    "dac_restarts", "mocap_lost" and "geofence" counted here. cfg.crash_tilt_deg is read
+    once, at construction. Every other setting is read from the `cfg` passed to each call.
+    """
+
+    def __init__(self, cfg: CoreConfig, mocap: MocapIngest, phase: PhaseLock,
+                 modes: ModeMachine, counters: dict[str, int], raise_event: RaiseEvent) -> None:
+        self.mocap = mocap
+        self.phase = phase
+        self.modes = modes
+        self.counters = counters
+        self._raise = raise_event
+        self._cos_crash = math.cos(math.radians(cfg.crash_tilt_deg))
+        self._last_sync_cycle: int | None = None
+        self._dac_restarted = False
+        self._mocap_lost_at: float | None = None
+        self._crash_since: float | None = None
+        self._outside_fence = False
+
+    def on_sync_cycle(self, k: int) -> None:
+        """Note the cycle count k of a decoded DacSync.
+
+        A count more than max_reorder behind the newest one means the DAC restarted.
+        """
+        last = self._last_sync_cycle
+        if last is None or k > last:
+            self._last_sync_cycle = k
+        elif last - k > self.phase.cfg.max_reorder:  # the cycle count went back: restarted
+            self._last_sync_cycle = k
+            self._dac_restarted = True
+
+    def check(self, cfg: CoreConfig, est: Estimate, now: float) -> None:
+        """Run every watchdog at `now` on the tick's estimate, raising the events due."""
+        mode = self.modes.mode
+        if self.phase.lost(now) and mode not in (Mode.IDLE, Mode.KILLED):
+            self._raise(Event.DAC_LOST, est, now, "DAC sync lost")
+            return
+        if self._dac_restarted:
+            # the DAC restarted (its cycle count went back): no command reached it while the
+            # phase lock was rebuilt and its state is unknown, so a flight does not go on
+            # with the maneuver; the fallback lands (docs/operations.md). A relock for sync
+            # jitter alone (a stalled host) does not abort.
+            self._dac_restarted = False
+            self.counters["dac_restarts"] += 1
+            if mode in FLYING and mode is not Mode.RECOVERY:
+                self._raise(Event.ABORT, est, now, "DAC restarted (cycle count back): fallback")
+                mode = self.modes.mode
+        if mode not in FLYING:
+            self._mocap_lost_at = None
+            self._outside_fence = False
+            return
+        age = self.mocap.age_s(now)
+        if age > cfg.mocap_kill_after:
+            self._raise(Event.KILL, est, now, f"no mocap for {age:.2f} s")
+            return
+        if age > cfg.mocap_timeout:
+            if self._mocap_lost_at is None:
+                self._mocap_lost_at = now
+                self.counters["mocap_lost"] += 1
+                self._raise(Event.MOCAP_LOST, est, now, f"no mocap for {1000 * age:.0f} ms")
+            elif age > cfg.mocap_land_after and self.modes.mode is Mode.RECOVERY:
+                self._raise(Event.MOCAP_BLIND, est, now,
+                            f"no mocap for {1000 * age:.0f} ms: blind descent")
+            return
+        self._mocap_lost_at = None
+        if self._crashed(cfg, now):
+            self._raise(Event.CRASH, est, now, "robot tipped over on the floor")
+            return
+        if est.healthy:
+            self._geofence(cfg, est, now, mode)
+
+    def blind(self, cfg: CoreConfig, now: float) -> bool:
+        """Mocap has been silent past mocap_land_after at `now`: fly without an estimate."""
+        return self._mocap_lost_at is not None and \
+            self.mocap.age_s(now) > cfg.mocap_land_after
+
+    def _crashed(self, cfg: CoreConfig, now: float) -> bool:
+        """Low and tilted beyond crash_tilt for crash_hold: lying on its side or back.
+
+        Judged on the newest mocap pose (fresh: the mocap watchdog runs first), not on the
+        estimate: the filter's model has no ground torques, so a robot lying on its side
+        while driven is the one case where its attitude is wrong (seen: the estimate's tilt
+        jumping between 6 and 168 deg for a robot at 61 deg)."""
+        s = self.mocap.last_sample
+        if s is None:
+            return False
+        q = s.q
+        r33 = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
+        if float(s.p[2]) < cfg.crash_height and r33 < self._cos_crash:
+            if self._crash_since is None:
+                self._crash_since = now
+            return now - self._crash_since >= cfg.crash_hold
+        self._crash_since = None
+        return False
+
+    def _geofence(self, cfg: CoreConfig, est: Estimate, now: float, mode: Mode) -> None:
+        """Leaving the geofence box (m, world) raises GEOFENCE, once per excursion.
+
+        In RECOVERY a sideways exit kills instead.
+        """
+        p = est.p
+        lo, hi = cfg.geofence_min, cfg.geofence_max
+        inside = lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
+        # raised once per excursion: the fallback's landing must not be re-aborted on
+        # every tick while it brings the robot back inside
+        if not inside and not self._outside_fence:
+            self._outside_fence = True
+            sideways = not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1]
+                            and p[2] <= hi[2])
+            if mode is Mode.RECOVERY and sideways:
+                # the fallback has no position control: it cannot bring the robot back
+                # (below the floor bound is only the estimate; the floor holds the robot)
+                self.counters["geofence"] += 1
+                self._raise(Event.KILL, est, now,
+                            f"left the geofence at {p.round(3)} while recovering")
+            elif self._raise(Event.GEOFENCE, est, now, f"left the geofence at {p.round(3)}"):
+                self.counters["geofence"] += 1
+        elif inside:
+            self._outside_fence = False

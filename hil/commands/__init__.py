@@ -1,0 +1,1 @@
+"""Subcommands of `hil`: each module here defines `register(subparsers)` (see hil.cli)."""

@@ -1,0 +1,73 @@
+"""`hil run`: fly one experiment through the real processes (N repeats), metrics and plots.
+
+    hil run --trajectory NAME --scenario NAME --controller nn|baseline [--rate HZ]
+            [--policy PATH] [--hidden N] [--repeat N] [--out DIR] [--seed N] [--rig-seed N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+from hil.live import DEFAULT_RT_PRIORITY, FlightError
+from hil.run import Experiment, format_table, run_experiment, stderr_progress
+from protocol import REPO
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    r: argparse.ArgumentParser = subparsers.add_parser(
+        "run", help="fly one experiment (N repeats), metrics and plots")
+    r.add_argument("--trajectory", required=True, help="library trajectory (references/)")
+    r.add_argument("--scenario", default="nominal", help="configs/scenarios/NAME.toml")
+    r.add_argument("--controller", choices=("nn", "baseline"), default="nn")
+    r.add_argument("--rate", type=int, help="feedback rate (Hz): 1000, 500, 330, 200, ...")
+    r.add_argument("--policy", type=Path, help="policy artifact (default policies/NAME.npz)")
+    r.add_argument("--hidden", type=int, help="hidden size: policies/NAME_hN.npz")
+    r.add_argument("--repeat", type=int, default=1, help="flights, each with its own seed")
+    r.add_argument("--seed", type=int, default=1, help="emulator seed of the first flight")
+    r.add_argument("--rig-seed", type=int, metavar="N",
+                   help="fly member N of the scenario's rig family, repeat k member N + k "
+                        "(default: the rig as written)")
+    r.add_argument("--out", type=Path, help="run folder (default runs/hil/NAME-...)")
+    r.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY,
+                   help="SCHED_FIFO priority of server and emulator, each on its own core "
+                        "(0: ordinary scheduling)")
+    r.set_defaults(func=run)
+    return r
+
+
+def run(ns: argparse.Namespace) -> int:
+    if ns.repeat < 1:
+        print("hil run: --repeat must be >= 1", file=sys.stderr)
+        return 2
+    if ns.controller == "baseline" and (ns.policy or ns.hidden):
+        print("hil run: --policy / --hidden need --controller nn", file=sys.stderr)
+        return 2
+    exp = Experiment(ns.trajectory, ns.scenario, ns.controller, ns.rate, ns.policy, ns.hidden,
+                     ns.repeat, ns.seed, ns.rt_priority, ns.rig_seed)
+    out = ns.out
+    if out is None:
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = REPO / "runs" / "hil" / f"{ns.trajectory}-{ns.scenario}-{ns.controller}-{stamp}"
+    command = shlex.join(["hil", "run", "--trajectory", ns.trajectory, "--scenario",
+                          ns.scenario, "--controller", ns.controller, "--repeat",
+                          str(ns.repeat), "--seed", str(ns.seed)]
+                         + (["--rig-seed", str(ns.rig_seed)] if ns.rig_seed is not None else [])
+                         + (["--rate", str(ns.rate)] if ns.rate else [])
+                         + (["--policy", str(ns.policy)] if ns.policy else [])
+                         + (["--hidden", str(ns.hidden)] if ns.hidden else []))
+    try:
+        metrics = run_experiment(exp, out, stderr_progress, command)
+    except (FileNotFoundError, FlightError) as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(metrics))
+    print(f"metrics: {Path(out) / 'metrics.json'}")
+    for name in ("flight.png", "path.png"):
+        if (Path(out) / name).exists():
+            print(f"plot: {Path(out) / name}")
+    return 0 if metrics["success"] else 1

@@ -1,0 +1,116 @@
+"""`rtmpc heldout`: every library experiment on rigs no training step saw, in lockstep.
+
+Flies each experiment (the library under nominal, the repeated saccade under 33 % mapping
+error and 160 cm/s wind) on --rigs held-out members of its scenario's rig family, by the NN as
+deployed, the model-based baseline and the NMPC expert without the monitor. Rig and emulator
+seeds come from hil.seeds (held out from training, DAgger, selection and monitor
+calibration). Flights are recorded one JSON file each under --out/flights/ and are not flown
+again when the command is re-run. The figures go to --out/summary.json and, with --docs, to
+docs/results/heldout.md, heldout.json and heldout_rms.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from protocol import REPO
+from rtmpc.evaluation.heldout import (
+    CONTROLLERS,
+    LIBRARY_EXPERIMENTS,
+    check_records,
+    paper_checks,
+    plan_jobs,
+    run_heldout,
+    summarise,
+)
+from rtmpc.evaluation.heldout_report import plot_heldout, render_heldout
+from rtmpc.workspace import get_executor
+
+DOCS = REPO / "docs" / "results"
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "heldout", help="the library on held-out rigs (lockstep)", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rigs", type=int, default=20, help="held-out rigs per experiment")
+    p.add_argument("--first-rig", type=int, default=0,
+                   help="start at this held-out rig (0: rig seed 1000)")
+    p.add_argument("--expert-rigs", type=int, default=None, metavar="N",
+                   help="the expert flies the first N rigs only (default: all)")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS),
+                   help="comma-separated subset of nn,baseline,expert")
+    p.add_argument("--only", nargs="+", metavar="EXP",
+                   help="experiments: " + ", ".join(e for e, _, _ in LIBRARY_EXPERIMENTS))
+    p.add_argument("--executor", default=None,
+                   help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
+    p.add_argument("--out", type=Path, default=REPO / "runs" / "heldout",
+                   help="folder of the flight records")
+    p.add_argument("--docs", action="store_true",
+                   help="also write docs/results/heldout.{md,json,png}")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    exps = LIBRARY_EXPERIMENTS
+    if args.only:
+        known = {e for e, _, _ in LIBRARY_EXPERIMENTS}
+        bad = sorted(set(args.only) - known)
+        if bad:
+            raise SystemExit(f"rtmpc heldout: unknown experiments {bad}; known: "
+                             f"{', '.join(sorted(known))}")
+        exps = tuple(e for e in LIBRARY_EXPERIMENTS if e[0] in args.only)
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    jobs = plan_jobs(exps, rigs=args.rigs, first_rig=args.first_rig,
+                     expert_rigs=args.expert_rigs, controllers=controllers)
+    executor = get_executor(args.executor)
+    bar = tqdm(total=len(jobs), desc="heldout", unit="flight")
+    last = [0]
+
+    def progress(done: int, total: int, key: str) -> None:
+        bar.update(done - last[0])
+        last[0] = done
+        bar.set_postfix_str(key)
+
+    try:
+        records = run_heldout(jobs, args.out, executor, progress)
+    finally:
+        bar.close()
+        executor.shutdown()
+    check_records(records)
+    summary = summarise(records)
+    checks = paper_checks(summary)
+    doc = {"command": "rtmpc heldout " + " ".join(_argv(args)), "rigs": args.rigs,
+           "first_rig": args.first_rig, "expert_rigs": args.expert_rigs,
+           "summary": summary, "paper": checks}
+    (args.out / "summary.json").write_text(json.dumps(doc, indent=1))
+    text = render_heldout(doc)
+    print(text)
+    if args.docs:
+        DOCS.mkdir(parents=True, exist_ok=True)
+        (DOCS / "heldout.json").write_text(json.dumps(doc, indent=1))
+        (DOCS / "heldout.md").write_text(text)
+        plot_heldout(records, DOCS / "heldout_rms.png")
+        print(f"wrote {DOCS / 'heldout.md'}, heldout.json, heldout_rms.png")
+    return 0
+
+
+def _argv(args: argparse.Namespace) -> list[str]:
+    out = [f"--rigs {args.rigs}"]
+    if args.first_rig:
+        out.append(f"--first-rig {args.first_rig}")
+    if args.expert_rigs is not None:
+        out.append(f"--expert-rigs {args.expert_rigs}")
+    if args.controllers != ",".join(CONTROLLERS):
+        out.append(f"--controllers {args.controllers}")
+    if args.only:
+        out.append("--only " + " ".join(args.only))
+    if args.docs:
+        out.append("--docs")
+    return out

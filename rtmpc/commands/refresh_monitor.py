@@ -1,0 +1,45 @@
+"""`rtmpc refresh-monitor POLICY.npz... [--expert-seeds N] [--expert-first-seed S] [--add]`.
+
+Re-derives each policy artifact's tube-monitor half-widths dx' from its provenance
+(rtmpc.evaluation.refresh_monitor) and rewrites the file. With --expert-seeds the expert's
+envelope on the emulator is measured anew over N lockstep flights.
+"""
+
+from __future__ import annotations
+
+import argparse
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtmpc.evaluation import refresh_monitor
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "refresh-monitor", help="re-derive the tube monitor's half-widths of policy artifacts",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("policies", nargs="+", type=Path, metavar="NPZ", help="policy artifacts")
+    p.add_argument("--expert-seeds", type=int, default=0, metavar="N",
+                   help="measure the expert's envelope on the emulator anew over N lockstep "
+                        "flights (seeds S..S+N-1); 0 keeps the stored one")
+    p.add_argument("--expert-first-seed", type=int, default=0, metavar="S",
+                   help="first seed of those flights (default 0; seeds apart from the "
+                        "evaluation's keep the monitor's calibration out of its test)")
+    p.add_argument("--add", action="store_true",
+                   help="the new flights widen the stored envelope (both sets of flights) "
+                        "instead of replacing it")
+    p.set_defaults(func=partial(run, parser=p))
+    return p
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if args.expert_seeds < 0 or args.expert_first_seed < 0:
+        parser.error("--expert-seeds and --expert-first-seed must be >= 0")
+    seeds = list(range(args.expert_first_seed, args.expert_first_seed + args.expert_seeds))
+    for p in args.policies:
+        dxp = refresh_monitor(p, seeds or None, add=args.add)
+        print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
+    return 0

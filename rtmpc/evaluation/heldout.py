@@ -1,0 +1,251 @@
+"""Held-out rigs: every library experiment flown on rigs no training step saw.
+
+Each experiment (a library trajectory under the nominal scenario, and the repeated saccade
+under 33 % mapping error and 160 cm/s wind) is flown in lockstep on held-out members of its
+scenario's rig family (hil.seeds): by the NN as deployed (tube monitor and fallback on), by the
+model-based baseline, and by the NMPC expert in the policy's slot without the monitor. The
+rig seeds and emulator seeds come from hil.seeds.heldout_flights only, so the figures judge
+rigs the policy was never trained, selected or calibrated on.
+
+`run_heldout` writes one JSON record per flight into a folder (resumable: a flight already
+recorded is not flown again) and `summarise` turns the records into per-experiment figures:
+success rate, RMS position mean and 90th percentile, NN/expert and NN/baseline.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, Future, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil import PAPER_TARGETS, ROBUST_SCENARIOS
+from hil.evaluate import fly
+from hil.seeds import check_heldout, heldout_flights
+from protocol import REPO, load_policy, load_reference
+from robot_model import load_robot_params
+from rtmpc.evaluation.expert_flights import placeholder_policy
+from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
+
+CONTROLLERS = ("nn", "baseline", "expert")
+LIBRARY_EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
+    ("saccade", "saccade", "nominal"),
+    ("repeated_saccade", "repeated_saccade", "nominal"),
+    ("x_shape", "x_shape", "nominal"),
+    ("plus_shape", "plus_shape", "nominal"),
+    ("figure8", "figure8", "nominal"),
+    ("circle", "circle", "nominal"),
+    ("flip", "flip", "nominal"),
+    ("flips_10", "flips_10", "nominal"),
+    *((f"repeated_saccade_{sc}", "repeated_saccade", sc) for sc in ROBUST_SCENARIOS),
+)
+"""(experiment id, trajectory, scenario) of every held-out experiment."""
+
+MEAN_KEYS = ("rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_speed_cms",
+             "mean_speed_cms")
+"""Metrics averaged over the successful flights (the paper's targets use them)."""
+
+EXPERT_PERIOD = 0.005
+"""s between NMPC solves of the expert in the policy's slot (as in `rtmpc eval`)."""
+
+
+@dataclass(frozen=True)
+class HeldoutJob:
+    """One held-out flight: experiment, who flies, rig and emulator seed, artifact paths."""
+
+    experiment: str
+    trajectory: str
+    scenario: str
+    controller: str
+    rig_seed: int
+    seed: int
+    reference: str
+    policy: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.experiment}-{self.controller}-r{self.rig_seed}"
+
+
+def plan_jobs(experiments: Sequence[tuple[str, str, str]] = LIBRARY_EXPERIMENTS, *,
+              rigs: int = 20, first_rig: int = 0, expert_rigs: int | None = None,
+              controllers: Sequence[str] = CONTROLLERS,
+              references: Path = REPO / "references",
+              policies: Path = REPO / "policies") -> list[HeldoutJob]:
+    """Every flight of a held-out run. expert_rigs: the expert flies the first that many
+    rigs only (None: all). The NMPC is the slow one."""
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ValueError(f"unknown controller {c!r}: choose from {', '.join(CONTROLLERS)}")
+    flights = heldout_flights(rigs, first_rig)
+    jobs: list[HeldoutJob] = []
+    for exp, traj, sc in experiments:
+        ref = references / f"{traj}.npz"
+        pol = policies / f"{traj}.npz"
+        for path in (ref, pol):
+            if not path.exists():
+                raise FileNotFoundError(f"{exp}: {path} is missing (rtmpc plan / rtmpc train)")
+        for c in controllers:
+            n = rigs if c != "expert" or expert_rigs is None else min(rigs, expert_rigs)
+            for f in flights[:n]:
+                jobs.append(HeldoutJob(exp, traj, sc, c, f.rig_seed, f.seed, str(ref),
+                                       str(pol)))
+    return jobs
+
+
+_NMPC: list[Nmpc] = []
+
+
+def _nmpc() -> Nmpc:
+    """The expert's NMPC (default configuration), built once per worker process."""
+    if not _NMPC:
+        _NMPC.append(Nmpc(load_nmpc_config(), load_robot_params()))
+    return _NMPC[0]
+
+
+def fly_job(job: HeldoutJob) -> dict[str, Any]:
+    """Fly one held-out job in lockstep and return its JSON record (metrics and rig)."""
+    check_heldout(job.rig_seed, job.seed)
+    ref = load_reference(job.reference)
+    policy = load_policy(job.policy)
+    extra: dict[str, Any] = {}
+    if job.controller == "expert":
+        nmpc = _nmpc()
+        ctl: list[Any] = []
+
+        def make(_core: Any) -> Any:
+            ctl.append(NmpcController(nmpc, ref, EXPERT_PERIOD))
+            return ctl[-1]
+
+        f = fly(ref, policy=placeholder_policy(ref), controller=make, scenario=job.scenario,
+                seed=job.seed, rig_seed=job.rig_seed, tube=False)
+        extra = {"expert_solves": sum(c.solves for c in ctl),
+                 "expert_failures": sum(c.failures for c in ctl)}
+    else:
+        f = fly(ref, policy=policy, scenario=job.scenario, seed=job.seed,
+                rig_seed=job.rig_seed, flown_by=job.controller)
+    rig = f.result.plant.scenario.rig
+    return {"job": asdict(job), "metrics": _jsonable(f.metrics), **extra,
+            "rig": None if rig is None else rig.as_dict()}
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def run_heldout(jobs: Sequence[HeldoutJob], out: Path, executor: Executor,
+                progress: Callable[[int, int, str], None] | None = None) -> list[dict[str, Any]]:
+    """Fly every job not yet recorded in `out/flights/` and return every record."""
+    flights = out / "flights"
+    flights.mkdir(parents=True, exist_ok=True)
+    todo = [j for j in jobs if not (flights / f"{j.key}.json").exists()]
+    futures: dict[Future[dict[str, Any]], HeldoutJob] = {
+        executor.submit(fly_job, j): j for j in todo}
+    done = len(jobs) - len(todo)
+    for fut in as_completed(futures):
+        j = futures[fut]
+        rec = fut.result()
+        tmp = flights / f"{j.key}.json.tmp"
+        tmp.write_text(json.dumps(rec, indent=1))
+        tmp.replace(flights / f"{j.key}.json")
+        done += 1
+        if progress is not None:
+            progress(done, len(jobs), j.key)
+    return [json.loads((flights / f"{j.key}.json").read_text()) for j in jobs]
+
+
+def _percentile(v: list[float], q: float) -> float:
+    return float(np.percentile(v, q)) if v else math.nan
+
+
+def summarise(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per experiment and controller: flights, successes (`_clean`), RMS position mean and
+    p90 over the successful flights, and the ratios NN/expert and NN/baseline of the mean RMS
+    over the rigs both flew successfully."""
+    by: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    for r in records:
+        j = r["job"]
+        by.setdefault((j["experiment"], j["controller"]), {})[int(j["rig_seed"])] = r["metrics"]
+    out: dict[str, dict[str, Any]] = {}
+    for exp in sorted({e for e, _ in by}):
+        row: dict[str, Any] = {}
+        for c in CONTROLLERS:
+            ms = by.get((exp, c), {})
+            ok = {k: m for k, m in ms.items() if _clean(m)}
+            rms = [float(m["rms_position_cm"]) for m in ok.values()]
+            row[c] = {"flights": len(ms), "successes": len(ok),
+                      "success_rate": len(ok) / len(ms) if ms else math.nan,
+                      "rms_mean_cm": float(np.mean(rms)) if rms else math.nan,
+                      "rms_p90_cm": _percentile(rms, 90.0),
+                      "means": {k: float(np.mean([float(m[k]) for m in ok.values()]))
+                                for k in MEAN_KEYS if ok},
+                      "failed_rigs": sorted(k for k in ms if k not in ok),
+                      "failures": {str(k): _failure(m) for k, m in ms.items() if k not in ok}}
+        nn = {k: m for k, m in by.get((exp, "nn"), {}).items() if _clean(m)}
+        for other in ("expert", "baseline"):
+            om = {k: m for k, m in by.get((exp, other), {}).items() if _clean(m)}
+            common = sorted(set(nn) & set(om))
+            if common:
+                a = float(np.mean([nn[k]["rms_position_cm"] for k in common]))
+                b = float(np.mean([om[k]["rms_position_cm"] for k in common]))
+                row[f"nn_over_{other}"] = a / b
+                row[f"nn_over_{other}_rigs"] = len(common)
+            else:
+                row[f"nn_over_{other}"] = math.nan
+                row[f"nn_over_{other}_rigs"] = 0
+        out[exp] = row
+    return out
+
+
+def _clean(m: dict[str, Any]) -> bool:
+    """A success the controller flew itself: completed, landed upright, no fallback.
+
+    hil.metrics counts a flight whose monitor handed over to the fallback after the
+    maneuver as a success. Here it is a failure, as an operator would count it.
+    """
+    return bool(m.get("success")) and not m.get("fallback_engaged")
+
+
+def _failure(m: dict[str, Any]) -> str:
+    if m.get("crash"):
+        return str(m["crash"])
+    if m.get("fallback_engaged"):
+        return f"tube exit ({m.get('tube_exits', 0)}), the fallback landed"
+    return "did not complete"
+
+
+def check_records(records: Sequence[dict[str, Any]]) -> None:
+    """Raise hil.seeds.SeedLeak if any record was flown on a training rig or seed."""
+    for r in records:
+        check_heldout(r["job"]["rig_seed"], r["job"]["seed"])
+
+
+def paper_checks(summary: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The paper's hardware figures (hil.results.PAPER_TARGETS) against the NN's held-out
+    means: one row per target whose experiment was flown."""
+    rows = []
+    for t in PAPER_TARGETS:
+        exp = (t.exp_id.removeprefix("lib_").removesuffix("_nn") if t.exp_id.startswith("lib_")
+               else "repeated_saccade_" + t.exp_id.removeprefix("robust_").removesuffix("_nn"))
+        nn = summary.get(exp, {}).get("nn")
+        if nn is None:
+            continue
+        v = nn.get("means", {}).get(t.metric, math.nan)
+        met = bool(v <= t.paper) if t.op == "<=" else bool(v >= t.paper)
+        rows.append({"experiment": exp, "label": t.label, "metric": t.metric, "op": t.op,
+                     "paper": t.paper, "unit": t.unit, "ours": v,
+                     "met": met and math.isfinite(v)})
+    return rows
