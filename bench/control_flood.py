@@ -3,7 +3,7 @@
     .venv/bin/python bench/control_flood.py [--pairs 3] [--rate 10000] [--sources 4] [--json]
 
 One flight server (SCHED_FIFO on CPU 1 where permitted) and `plant-emulator` (nominal) on
-loopback, as in tests/test_faults_realtime.py. Saccades with the geometric controller are
+loopback, as in tests/system/test_faults_realtime.py. Saccades with the geometric controller are
 flown in pairs, clean then flooded (`--sources` processes sending signed `status` requests
 at `--rate` datagrams/s in all for the whole flight), alternating so that both see the same
 host. Per flight, from the flight log over the flight: tick lateness p50 / p99 / p99.9 (us),

@@ -1,8 +1,8 @@
 """Figures from a flight's logs: the ticks' continuity and the hover's accuracy and timing.
 
 `tick_continuity` is used by bench/soak.py, bench/control_flood.py and
-tests/test_faults_realtime.py. `analyse` gives the figures of bench/realtime_hover.py.
-`hover_point` is also used by tests/test_service_integration.py.
+tests/system/test_faults_realtime.py. `analyse` gives the figures of bench/realtime_hover.py.
+`hover_point` is also used by tests/system/test_flight_server.py.
 """
 
 from __future__ import annotations

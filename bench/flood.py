@@ -7,7 +7,7 @@
 
 with the control secret in the environment variable SOAK_FLOOD_SECRET (hexadecimal), never
 on the command line. The worker prints one JSON object with what it sent. It sends to
-127.0.0.1 only. Used by bench/control_flood.py and tests/test_faults_realtime.py.
+127.0.0.1 only. Used by bench/control_flood.py and tests/system/test_faults_realtime.py.
 """
 
 from __future__ import annotations

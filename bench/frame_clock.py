@@ -3,7 +3,7 @@ server's frame clock (`[mocap] frame_clock`).
 
     .venv/bin/python bench/frame_clock.py [--repeats 3] [--json]
 
-As tests/test_faults_realtime.py: one flight server (SCHED_FIFO on CPU 1 where permitted)
+As tests/system/test_faults_realtime.py: one flight server (SCHED_FIFO on CPU 1 where permitted)
 and `plant-emulator` (nominal) on loopback; the saccade with the geometric controller, clean
 and with the frames of 2.10-2.12 s after `fly` (the fastest part) held back 20 ms, each
 `--repeats` times, alternating; then the same with the frame clock off (frames stamped on

@@ -11,7 +11,7 @@ on. The figures (executions, rate, failures) are written to docs/fuzz.md with th
 The targets import the project's modules inside their functions: the fuzzing child must
 import them first, under atheris' instrumentation.
 
-The same targets and seeds drive the bounded hypothesis pass in tests/test_fuzz_decoders.py.
+The same targets and seeds drive the bounded hypothesis pass in tests/bench/test_fuzz_decoders.py.
 """
 
 from __future__ import annotations
@@ -364,7 +364,7 @@ def _write_markdown(path: Path, command: str, rows: list[dict[str, object]]) -> 
         "encodings; protocol/ and robot_model/ are instrumented. A failure is any exception",
         "other than `protocol.errors.DecodeError` (decoders) or `protocol.config.ConfigError`",
         "(config loaders). The bounded hypothesis pass over the same targets runs in the test",
-        "suite (`tests/test_fuzz_decoders.py`).",
+        "suite (`tests/bench/test_fuzz_decoders.py`).",
         "",
         f"Command: `{command}`",
         "",

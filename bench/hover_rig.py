@@ -3,7 +3,7 @@
 `Rig` writes two copies of configs/emulator.toml with free loopback ports, starts both
 programs, speaks to the server's control port and stops them. UDP relays can sit between
 the two for fault injection. Used by bench/realtime_hover.py, bench/tick_gaps.py and
-tests/test_service_integration.py.
+tests/system/test_flight_server.py.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 `Session` holds one server on 127.0.0.1 across emulator runs, starts and stops emulators per
 case, and speaks to both control sockets. It is the harness of bench/soak.py,
-bench/control_flood.py, bench/frame_clock.py, tests/test_faults_realtime.py and
-tests/test_security.py.
+bench/control_flood.py, bench/frame_clock.py, tests/system/test_faults_realtime.py and
+tests/system/test_security.py.
 """
 
 from __future__ import annotations

@@ -397,6 +397,7 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
     L += _table(["experiment", "flown at", "commit"], rows)
     L += ["", "Flights from before the sweep recorded both are dated by their metrics file "
           "(commit \"-\").", ""]
+    L += heldout_section(entries, plots_dir)
     # ---- plots
     if plots_dir is not None:
         L += ["## Plots", "",
@@ -414,6 +415,70 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
                 L += [f"![{eid} {n}]({plots_dir.name}/{n})" for n in names]
                 L += [""]
     return "\n".join(L).rstrip() + "\n"
+
+
+HELDOUT_LOCKSTEP = "heldout.md"
+"""`rtmpc heldout --docs` writes it into docs/results/: the lockstep breadth of the held-out
+evaluation, embedded in RESULTS.md's section "Rigs it was not tuned on"."""
+
+
+def _refused(r: dict[str, Any]) -> bool:
+    """A run the server never flew: it refused `fly` (the robot not at the start)."""
+    return str(r.get("error") or "").startswith("fly refused")
+
+
+def _clean_runs(m: dict[str, Any]) -> tuple[int, int]:
+    """Runs completed by the controller itself (no handover to the fallback), of the runs
+    the server flew (a refused `fly` is no flight of the controller)."""
+    runs = [r for r in m.get("runs", []) if not _refused(r)]
+    return (sum(1 for r in runs if r.get("success") and not r.get("fallback_engaged")),
+            len(runs))
+
+
+def heldout_section(entries: dict[str, dict[str, Any]], plots_dir: Path | None) -> list[str]:
+    """RESULTS.md's "Rigs it was not tuned on": the sweep's held-out group through the real
+    processes, then the lockstep breadth from docs/results/heldout.md when it exists."""
+    held = sorted(k for k in entries if k.startswith("heldout_"))
+    lock = None if plots_dir is None else plots_dir / HELDOUT_LOCKSTEP
+    if not held and (lock is None or not lock.exists()):
+        return []
+    L = ["## Rigs it was not tuned on", "",
+         "Every flight below flies a rig no training step saw: one draw per flight of the "
+         "scenario's rig family (`[rig]` in configs/scenarios/nominal.toml), with rig seeds and "
+         "emulator seeds held out from training, DAgger, selection and monitor calibration "
+         "(hil/seeds.py). A success is a flight the controller completed and landed upright "
+         "itself: a handover to the fallback counts as a failure.", ""]
+    if held:
+        rows = []
+        for eid in held:
+            m = entries[eid]["metrics"]
+            if m is None:
+                rows.append([eid, "not flown", "–", "–", "–"])
+                continue
+            ok, n = _clean_runs(m)
+            refused = sum(1 for r in m.get("runs", []) if _refused(r))
+            rms = [r["rms_position_cm"] for r in m.get("runs", [])
+                   if r.get("success") and not r.get("fallback_engaged")
+                   and r.get("rms_position_cm") is not None]
+            rows.append([eid, f"{ok}/{n}", _f(sum(rms) / len(rms) if rms else None),
+                         _f(max(rms) if rms else None), str(refused)])
+        L += ["Through the real processes (`hil sweep --only heldout`), one held-out rig per "
+              "repeat:", ""]
+        L += _table(["experiment", "success", "RMS position mean (cm)", "worst (cm)",
+                     "not flown"], rows)
+        L += ["", "Not flown: the server refused `fly` because the wind had pushed the robot more "
+              "than 3 cm across the floor before take-off. No controller flies those rigs.", ""]
+    if lock is not None and lock.exists():
+        body = lock.read_text().splitlines()
+        body = [ln for ln in body if not ln.startswith("# ")]
+        while body and not body[0].strip():
+            body.pop(0)
+        L += ["In lockstep, every experiment, the expert beside "
+              f"([results/{HELDOUT_LOCKSTEP}](results/{HELDOUT_LOCKSTEP})):", ""]
+        L += [("#" + ln) if ln.startswith("## ") else ln.replace("](heldout_", "](results/heldout_")
+              for ln in body]
+        L += [""]
+    return L
 
 
 def load_archive(archive: Path) -> dict[str, dict[str, Any]]:

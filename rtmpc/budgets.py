@@ -33,7 +33,10 @@ class Budget:
     the tube (their solves count as spent); dagger_align: 1 relabels the DAgger states with
     the yaw the network sees (rtmpc.dagger.DaggerConfig.align); body_inputs: 1 trains a network
     without the frame alignment, seeing the body's attitude and yaw as the NMPC does
-    (protocol.artifacts meta.aligned false; not with dagger_align or exact_samples)."""
+    (protocol.artifacts meta.aligned false; not with dagger_align or exact_samples);
+    rigs: with > 0, the DAgger rollouts, the selection flights and the expert-envelope flights
+    fly that many training rigs of the scenario's family in turn (hil.seeds.TRAINING_RIGS)
+    instead of the rig as written."""
 
     name: str
     tube_rollouts: int
@@ -61,6 +64,7 @@ class Budget:
     exact_scale: float = 1.0
     dagger_align: int = 0
     body_inputs: int = 0
+    rigs: int = 0
 
 
 BUDGETS = {
@@ -128,7 +132,7 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10),
              ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
              ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
-             ("tube_wraps", "o", 0.0, 100))
+             ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of

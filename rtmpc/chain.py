@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hil import evaluate_policy
-from hil.seeds import check_training
+from hil.seeds import TRAINING_RIGS, check_training
 from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy
 from robot_model import load_robot_params
 from rtmpc.artifact import build_artifact, export_policy
@@ -92,6 +92,25 @@ class TrainReport:
         d["policy_path"] = str(self.policy_path)
         d["run_dir"] = str(self.run_dir)
         return d
+
+
+def budget_key(b: Budget) -> dict[str, Any]:
+    """The budget's fields for the configuration hash. `rigs` enters only when set, so the
+    runs cached before it existed keep their hash."""
+    d = asdict(b)
+    if not d.get("rigs"):
+        d.pop("rigs", None)
+    return d
+
+
+def training_rigs(b: Budget) -> list[int | None]:
+    """The rigs the training flights fly in turn: b.rigs training rigs, else the rig as
+    written."""
+    return list(TRAINING_RIGS[:b.rigs]) if b.rigs else [None]
+
+
+def _cycle(rigs: list[int | None], n: int) -> list[int | None]:
+    return [rigs[k % len(rigs)] for k in range(n)]
 
 
 def dagger_base_seed(seed: int) -> int:
@@ -276,7 +295,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     u_set = (sets.u_mpc.G, sets.u_mpc.h)
     u_scale = input_scale(params)
     nmpc = Nmpc(cfg, params, u_set)
-    opts = {"hidden": hidden, "budget": asdict(b), "activation": activation, "seed": seed,
+    opts = {"hidden": hidden, "budget": budget_key(b), "activation": activation, "seed": seed,
             "duration": duration, "attitude_draws": ATTITUDE_DRAWS}
     digest = config_hash(ref, opts)
     rd = run_dir(runs, "train", f"{ref.name}-h{hidden}", digest, seed)
@@ -360,7 +379,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     solves = [int(demo.t.size) + exact_solves]  # expert solves spent up to each candidate
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
-        env = expert_envelope(ref, artifact(res.weights), env_seeds)
+        env = expert_envelope(ref, artifact(res.weights), env_seeds,
+                              rig_seeds=_cycle(training_rigs(b), len(env_seeds)))
         log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
             f"{np.array2string(env, precision=3)}")
 
@@ -371,7 +391,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
                         rollouts=b.dagger_rollouts, gate=b.dagger_gate,
                         keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align),
-                        body_inputs=bool(b.body_inputs))
+                        body_inputs=bool(b.body_inputs),
+                        rigs=tuple(r for r in training_rigs(b) if r is not None))
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)
@@ -390,7 +411,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     seeds = selection_seeds(b.select_seeds, seed)
     for i, w in enumerate(tqdm(candidates, desc="selection", unit="policy", leave=False,
                                disable=not progress)):
-        m = evaluate_policy(ref, artifact(w), seeds=seeds)
+        m = evaluate_policy(ref, artifact(w), seeds=seeds,
+                            rig_seeds=_cycle(training_rigs(b), len(seeds)))
         roll = dres.steps[i].rollout_metrics if i < len(dres.steps) else {}
         rows.append({"index": i, "stage": "bc" if i == 0 else f"dagger {i}",
                      "expert_solves": solves[i], "success": m["success"],

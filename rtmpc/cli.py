@@ -9,12 +9,11 @@ command is adding a module; this file does not change.
 from __future__ import annotations
 
 import argparse
-import importlib
-import pkgutil
 import sys
 from collections.abc import Sequence
 
 import rtmpc.commands as commands_pkg
+from hil.cli import add_commands
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,13 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "imitation learning, evaluation.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(commands_pkg.__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"{commands_pkg.__name__}.{info.name}")
-        register = getattr(module, "register", None)
-        if callable(register):
-            register(sub)
+    add_commands(sub, commands_pkg)
     return parser
 
 

@@ -28,7 +28,7 @@ from rtmpc.evaluation.heldout import (
     run_heldout,
     summarise,
 )
-from rtmpc.evaluation.heldout_report import plot_heldout, render_heldout
+from rtmpc.evaluation.heldout_report import PLOT, plot_heldout, render_heldout
 from rtmpc.workspace import get_executor
 
 DOCS = REPO / "docs" / "results"
@@ -49,6 +49,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="experiments: " + ", ".join(e for e, _, _ in LIBRARY_EXPERIMENTS))
     p.add_argument("--executor", default=None,
                    help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
+    p.add_argument("--policies", type=Path, default=REPO / "policies",
+                   help="folder of the policy artifacts NAME.npz (default: the shipped ones)")
     p.add_argument("--out", type=Path, default=REPO / "runs" / "heldout",
                    help="folder of the flight records")
     p.add_argument("--docs", action="store_true",
@@ -68,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         exps = tuple(e for e in LIBRARY_EXPERIMENTS if e[0] in args.only)
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     jobs = plan_jobs(exps, rigs=args.rigs, first_rig=args.first_rig,
-                     expert_rigs=args.expert_rigs, controllers=controllers)
+                     expert_rigs=args.expert_rigs, controllers=controllers,
+                     policies=args.policies)
     executor = get_executor(args.executor)
     bar = tqdm(total=len(jobs), desc="heldout", unit="flight")
     last = [0]
@@ -96,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         DOCS.mkdir(parents=True, exist_ok=True)
         (DOCS / "heldout.json").write_text(json.dumps(doc, indent=1))
         (DOCS / "heldout.md").write_text(text)
-        plot_heldout(records, DOCS / "heldout_rms.png")
+        plot_heldout(records, DOCS / PLOT)
         print(f"wrote {DOCS / 'heldout.md'}, heldout.json, heldout_rms.png")
     return 0
 
@@ -111,6 +114,8 @@ def _argv(args: argparse.Namespace) -> list[str]:
         out.append(f"--controllers {args.controllers}")
     if args.only:
         out.append("--only " + " ".join(args.only))
+    if args.policies != REPO / "policies":
+        out.append(f"--policies {args.policies}")
     if args.docs:
         out.append("--docs")
     return out

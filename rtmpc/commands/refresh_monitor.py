@@ -1,4 +1,5 @@
-"""`rtmpc refresh-monitor POLICY.npz... [--expert-seeds N] [--expert-first-seed S] [--add]`.
+"""`rtmpc refresh-monitor NPZ... [--expert-seeds N] [--expert-first-seed S] [--expert-rigs]
+[--add]`.
 
 Re-derives each policy artifact's tube-monitor half-widths dx' from its provenance
 (rtmpc.evaluation.refresh_monitor) and rewrites the file. With --expert-seeds the expert's
@@ -14,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.seeds import TRAINING_RIGS
 from rtmpc.evaluation import refresh_monitor
 
 
@@ -28,6 +30,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--expert-first-seed", type=int, default=0, metavar="S",
                    help="first seed of those flights (default 0; seeds apart from the "
                         "evaluation's keep the monitor's calibration out of its test)")
+    p.add_argument("--expert-rigs", action="store_true",
+                   help="fly flight k on training rig k of the scenario's rig family "
+                        "(hil.seeds.TRAINING_RIGS), so the envelope covers the family; "
+                        "default: the rig as written")
     p.add_argument("--add", action="store_true",
                    help="the new flights widen the stored envelope (both sets of flights) "
                         "instead of replacing it")
@@ -40,6 +46,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error("--expert-seeds and --expert-first-seed must be >= 0")
     seeds = list(range(args.expert_first_seed, args.expert_first_seed + args.expert_seeds))
     for p in args.policies:
-        dxp = refresh_monitor(p, seeds or None, add=args.add)
+        rigs: list[int | None] | None = (
+            [TRAINING_RIGS[k] for k in range(len(seeds))] if args.expert_rigs else None)
+        dxp = refresh_monitor(p, seeds or None, add=args.add, expert_rigs=rigs)
         print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
     return 0

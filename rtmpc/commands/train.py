@@ -90,6 +90,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--ft-keep-initial", action="store_const", const=1, default=None,
                    help="fine-tune each DAgger iteration on the initial augmented set beside "
                         "the DAgger demonstrations (the paper discards it)")
+    p.add_argument("--rigs", type=int, default=None, metavar="N",
+                   help="DAgger rollouts, selection and expert-envelope flights fly N training "
+                        "rigs of the scenario's rig family in turn (hil.seeds; default: the "
+                        "budget's, 0: the rig as written)")
     p.add_argument("--select-seeds", type=int, default=None, metavar="N",
                    help="lockstep flights per candidate policy in the selection (default: the "
                         "budget's, 2)")

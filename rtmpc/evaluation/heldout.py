@@ -130,7 +130,11 @@ def fly_job(job: HeldoutJob) -> dict[str, Any]:
         f = fly(ref, policy=policy, scenario=job.scenario, seed=job.seed,
                 rig_seed=job.rig_seed, flown_by=job.controller)
     rig = f.result.plant.scenario.rig
+    fly_reply = [(ok, res) for _, cmd, ok, res in f.result.replies if cmd == "fly"]
+    accepted = bool(fly_reply) and bool(fly_reply[0][0])
     return {"job": asdict(job), "metrics": _jsonable(f.metrics), **extra,
+            "fly_accepted": accepted,
+            "fly_refused": None if accepted or not fly_reply else str(fly_reply[0][1]),
             "rig": None if rig is None else rig.as_dict()}
 
 
@@ -174,13 +178,20 @@ def _percentile(v: list[float], q: float) -> float:
 def summarise(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per experiment and controller: flights, successes (`_clean`), RMS position mean and
     p90 over the successful flights, and the ratios NN/expert and NN/baseline of the mean RMS
-    over the rigs both flew successfully."""
+    over the rigs both flew successfully. A flight whose `fly` request the server refused
+    (the robot not at the start: wind pushed it across the floor before take-off) is no
+    flight of the controller: it is listed under not_flown with the server's reason."""
     by: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    refused: dict[tuple[str, str], dict[str, str]] = {}
     for r in records:
         j = r["job"]
-        by.setdefault((j["experiment"], j["controller"]), {})[int(j["rig_seed"])] = r["metrics"]
+        key = (j["experiment"], j["controller"])
+        if r.get("fly_accepted") is False:  # never flown: the rig, not the controller
+            refused.setdefault(key, {})[str(j["rig_seed"])] = str(r.get("fly_refused"))
+            continue
+        by.setdefault(key, {})[int(j["rig_seed"])] = r["metrics"]
     out: dict[str, dict[str, Any]] = {}
-    for exp in sorted({e for e, _ in by}):
+    for exp in sorted({e for e, _ in by} | {e for e, _ in refused}):
         row: dict[str, Any] = {}
         for c in CONTROLLERS:
             ms = by.get((exp, c), {})
@@ -193,6 +204,7 @@ def summarise(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
                       "means": {k: float(np.mean([float(m[k]) for m in ok.values()]))
                                 for k in MEAN_KEYS if ok},
                       "failed_rigs": sorted(k for k in ms if k not in ok),
+                      "not_flown": refused.get((exp, c), {}),
                       "failures": {str(k): _failure(m) for k, m in ms.items() if k not in ok}}
         nn = {k: m for k, m in by.get((exp, "nn"), {}).items() if _clean(m)}
         for other in ("expert", "baseline"):

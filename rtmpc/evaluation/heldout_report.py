@@ -9,6 +9,8 @@ from typing import Any
 
 from rtmpc.evaluation.heldout import CONTROLLERS
 
+PLOT = "heldout_rms.png"
+"""The plot's file name beside heldout.md."""
 SUCCESS_TARGET = 0.98
 """NN success rate the held-out rigs must reach on every experiment."""
 EXPERT_RATIO_TARGET = 1.10
@@ -53,17 +55,21 @@ def render_heldout(doc: dict[str, Any]) -> str:
     ]
     misses: list[str] = []
     for exp, row in summary.items():
-        nn, ex, bl = (row.get(c, {"flights": 0}) for c in CONTROLLERS)
+        empty = {"flights": 0}
+        nn, ex, bl = (row.get(c, empty) for c in ("nn", "expert", "baseline"))
         why = []
         if nn["flights"] and nn["success_rate"] < SUCCESS_TARGET:
             why.append(f"success {nn['success_rate']:.0%} < {SUCCESS_TARGET:.0%}")
         r_ex = row.get("nn_over_expert", math.nan)
         if math.isfinite(r_ex) and r_ex > EXPERT_RATIO_TARGET:
-            why.append(f"NN/expert {r_ex:.2f} > {EXPERT_RATIO_TARGET:.2f}")
+            why.append(f"NN/expert {r_ex:.3f} > {EXPERT_RATIO_TARGET:.2f}")
         r_bl = row.get("nn_over_baseline", math.nan)
         if exp in BASELINE_EXPERIMENTS and math.isfinite(r_bl) and r_bl > 1.0:
-            why.append(f"NN/baseline {r_bl:.2f} > 1")
+            why.append(f"NN/baseline {r_bl:.3f} > 1")
         verdict = "met" if not why else "missed: " + ", ".join(why)
+        skipped = len(nn.get("not_flown", {}))
+        if skipped:
+            verdict += f" ({skipped} rigs not flown: the server refused `fly`)"
         if why:
             misses.append(exp)
         lines.append(
@@ -71,7 +77,8 @@ def render_heldout(doc: dict[str, Any]) -> str:
             f"| {_succ(ex) if ex['flights'] else '-'} | {_f(ex.get('rms_mean_cm'))} "
             f"| {_succ(bl) if bl['flights'] else '-'} | {_f(bl.get('rms_mean_cm'))} "
             f"| {_f(r_ex)} | {_f(r_bl)} | {verdict} |")
-    lines += ["", "## The paper's hardware figures, NN mean over the held-out rigs", "",
+    lines += ["", f"![RMS per held-out flight]({PLOT})", ""]
+    lines += ["## The paper's hardware figures, NN mean over the held-out rigs", "",
               "| experiment | metric | paper | ours (NN, held-out) | verdict |",
               "|---|---|---|---|---|"]
     for c in doc.get("paper", []):
@@ -79,6 +86,8 @@ def render_heldout(doc: dict[str, Any]) -> str:
                      f"| {_f(c['ours'])} | {'met' if c['met'] else 'missed'} |")
     fails = [(exp, c, rig, why) for exp, row in summary.items() for c in CONTROLLERS
              for rig, why in row.get(c, {}).get("failures", {}).items()]
+    fails += [(exp, c, rig, f"not flown: {why}") for exp, row in summary.items()
+              for c in CONTROLLERS for rig, why in row.get(c, {}).get("not_flown", {}).items()]
     if fails:
         lines += ["", "## Failed flights", "", "| experiment | controller | rig seed | what |",
                   "|---|---|---|---|"]

@@ -23,19 +23,26 @@ AIRBORNE_M = 0.01
 
 
 def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
-                    scenario: str = "nominal") -> np.ndarray:
+                    scenario: str = "nominal",
+                    rig_seeds: list[int | None] | None = None) -> np.ndarray:
     """max |x'_est - x'_mpc(t)| (12,) over lockstep flights of the NMPC expert in the policy's
     slot (rtmpc.evaluate, tube monitor off, one flight per seed), while the tube centre of
     `art` is airborne: what the monitor would see of the expert itself on the emulator, where
-    the Monte-Carlo tube's model plant has no sensing, delay or actuator lag."""
+    the Monte-Carlo tube's model plant has no sensing, delay or actuator lag.
 
-    check_training([None], seeds)
+    rig_seeds: the rig of each flight (training rigs of the scenario's family, hil.seeds),
+    None or absent for the rig as written.
+    """
+    rigs: list[int | None] = [None] * len(seeds) if rig_seeds is None else list(rig_seeds)
+    if len(rigs) != len(seeds):
+        raise ValueError(f"{len(rigs)} rig seeds for {len(seeds)} flights")
+    check_training(rigs, seeds)
     nmpc = Nmpc(load_nmpc_config(), load_robot_params())
     env = np.zeros(12)
-    for s in seeds:
+    for s, rig in zip(seeds, rigs, strict=True):
         f = fly(ref, policy=placeholder_policy(ref),
                 controller=lambda _c: NmpcController(nmpc, ref), scenario=scenario, seed=s,
-                tube=False)
+                tube=False, rig_seed=rig)
         rows = [r for r in f.result.rows if str(r["mode"]).startswith("TRACKING")]
         if not rows:
             continue
@@ -53,15 +60,15 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
 
 
 def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
-                    add: bool = False) -> np.ndarray:
+                    add: bool = False,
+                    expert_rigs: list[int | None] | None = None) -> np.ndarray:
     """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
     (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); with `expert_seeds`, the expert's
     envelope on the emulator (expert_envelope) is measured anew over those flights, else the
     stored one is kept; with `add`, the new flights widen the stored envelope instead of
-    replacing it (the envelope of both sets of flights). The file is rewritten. Returns the new
-    dx' (12,)."""
-
-
+    replacing it (the envelope of both sets of flights). expert_rigs: the rig of each of
+    those flights (training rigs of the family, None: the rig as written). The file is
+    rewritten. Returns the new dx' (12,)."""
     art = load_policy(path)
     mm = art.provenance.get("monitor_margins")
     if not isinstance(mm, dict) or "monte_carlo" not in mm:
@@ -69,17 +76,27 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
     mc = np.asarray(mm["monte_carlo"], dtype=float)
     env = mm.get("expert_emulator")
     seeds = mm.get("expert_seeds")
+    rigs = mm.get("expert_rigs")
     if expert_seeds:
-        new = expert_envelope(resolve_reference(art.name), art, expert_seeds)
+        new_rigs: list[int | None] = (list(expert_rigs) if expert_rigs is not None
+                                      else [None] * len(expert_seeds))
+        new = expert_envelope(resolve_reference(art.name), art, expert_seeds,
+                              rig_seeds=new_rigs)
         if add and env is not None:
             env = np.maximum(np.asarray(env, dtype=float), new).tolist()
+            old_rigs = rigs if rigs is not None else [None] * len(seeds or [])
             seeds = [*(seeds or []), *expert_seeds]
+            rigs = [*old_rigs, *new_rigs]
         else:
             env = new.tolist()
             seeds = list(expert_seeds)
+            rigs = new_rigs
     dxp = monitor_half_widths(mc, art.xp_mpc, art.dt,
                               None if env is None else np.asarray(env, dtype=float))
-    prov = {**art.provenance, "monitor_margins": monitor_margins(
-        mc, art.xp_mpc, art.dt, None if env is None else np.asarray(env, dtype=float), seeds)}
+    margins = monitor_margins(mc, art.xp_mpc, art.dt,
+                              None if env is None else np.asarray(env, dtype=float), seeds)
+    if rigs is not None and any(r is not None for r in rigs):
+        margins["expert_rigs"] = rigs
+    prov = {**art.provenance, "monitor_margins": margins}
     save_policy(Path(path), replace(art, dxp=dxp, provenance=prov))
     return dxp

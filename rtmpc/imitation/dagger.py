@@ -58,7 +58,9 @@ class DaggerConfig:
     (rtmpc.augment.yaw_free), the state the network sees, instead of the state itself: the
     NMPC regulates yaw (its reference has one), the network cannot see yaw (the frame
     alignment removes it), so a label taken at a yawed state holds a yaw correction that no
-    network input explains."""
+    network input explains.
+    rigs: training rigs of the scenario's family (hil.seeds) the rollouts fly in turn, rollout
+    r of iteration i on rigs[((i - 1) * rollouts + r) % len(rigs)]. Empty: the rig as written."""
 
     iterations: int = 6
     epochs: int = 100
@@ -74,6 +76,7 @@ class DaggerConfig:
     gate: float = 0.0
     gate_release: float = 0.5
     keep_initial: bool = False
+    rigs: tuple[int, ...] = ()
     align: bool = False
     body_inputs: bool = False
 
@@ -150,6 +153,13 @@ def rollout_seed(cfg: DaggerConfig, i: int, r: int) -> int:
     return cfg.seed + i + 1000 * r
 
 
+def rollout_rig(cfg: DaggerConfig, i: int, r: int) -> int | None:
+    """Rig seed of rollout r of DAgger iteration i (None: the rig as written)."""
+    if not cfg.rigs:
+        return None
+    return cfg.rigs[((i - 1) * max(1, cfg.rollouts) + r) % len(cfg.rigs)]
+
+
 def rollout_seeds(cfg: DaggerConfig) -> list[int]:
     """Every emulator seed the rollouts of `cfg` fly (training seeds, hil.seeds)."""
     return [rollout_seed(cfg, i, r) for i in range(1, cfg.iterations + 1)
@@ -174,7 +184,7 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
     if cfg.keep_initial and initial is None:
         raise ValueError("DAgger with keep_initial needs the initial set")
 
-    check_training([None], rollout_seeds(cfg))
+    check_training([None, *cfg.rigs], rollout_seeds(cfg))
     out = DaggerResult()
     cur = init
     parts: list[Dataset] = []
@@ -185,11 +195,12 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
         solves = rows = added = 0
         for r in range(max(1, cfg.rollouts)):
             seed = rollout_seed(cfg, i, r)
+            rig = rollout_rig(cfg, i, r)
             art = artifact(cur)
             make = (Gate(nmpc, ref, art, cfg.gate, release=cfg.gate_release)
                     if cfg.gate > 0 else None)
             f = fly(ref, policy=art, controller=make, scenario=cfg.scenario, seed=seed,
-                    tube=cfg.tube_in_rollouts)
+                    tube=cfg.tube_in_rollouts, rig_seed=rig)
             gate_note = ""
             if make is not None and make.made:
                 g = make.made[-1]
@@ -210,7 +221,8 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
                 lab = relabel(nmpc, ref, t, x, progress=lambda _k: bar.update(1),
                               sensitivity=sensitivity if cfg.samples_per_step > 0 else None)
             d = _demonstration(lab, cfg, x_nominal, u_set, u_scale, tube_dx,
-                               {"dagger_iteration": i, "rollout_seed": seed}, seed)
+                               {"dagger_iteration": i, "rollout_seed": seed,
+                                "rollout_rig": rig}, seed)
             # rows of different demonstrations are distinct validation groups
             parts.append(Dataset(d.X, d.Y, d.step + 100_000 * (i + 1000 * r), d.meta))
             solves += lab.solves

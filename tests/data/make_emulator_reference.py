@@ -1,8 +1,8 @@
-"""Record the reference digest of tests/test_emulator_fastpath.py.
+"""Record the reference digest of tests/plant_emulator/test_core.py.
 
     .venv/bin/python tests/data/make_emulator_reference.py [--package NAME] [--path DIR]
 
-Runs every case of `tests.test_emulator_fastpath.fly` with the plant emulator package NAME
+Runs every case of `tests.plant_emulator.test_core.fly` with the plant emulator package NAME
 (default plant_emulator; a copy of another version importable from DIR under its own name
 serves to record that version) and writes tests/data/emulator_fastpath_reference.npz.
 """
@@ -18,7 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.test_emulator_fastpath import CASES, REFERENCE, fly  # noqa: E402
+from tests.plant_emulator.test_core import CASES, REFERENCE, fly  # noqa: E402
 
 
 def main() -> None:

@@ -1,0 +1,1 @@
+"""Tests of hil: lockstep flights of both cores, results, held-out seeds."""

@@ -1,0 +1,1 @@
+"""Tests of protocol: codecs, artifacts, the flight log."""

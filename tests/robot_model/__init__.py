@@ -1,0 +1,1 @@
+"""Tests of robot_model: parameters, attitude math, dynamics, allocation, actuator maps."""

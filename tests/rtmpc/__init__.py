@@ -1,0 +1,1 @@
+"""Tests of rtmpc: references, the expert NMPC, the tube, imitation, evaluation."""

@@ -1,0 +1,390 @@
+"""The whole imitation chain at a reduced budget, on the first 1.2 s of the saccade (liftoff):
+expert demonstration, tube, augmentation, BC, one DAgger iteration, selection, export."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flight_server.control import PolicyRuntime
+from protocol import REPO, ReferenceArtifact, load_policy, load_reference
+from rtmpc.artifact import DXP_FLOOR, monitor_half_widths
+from rtmpc.chain import BUDGETS, bc_schedule, expert_demo, get_tube, policy_file, score, train
+from rtmpc.imitation import Dataset
+from rtmpc.workspace import SerialExecutor
+
+
+def head_reference(n: int = 241) -> ReferenceArtifact:
+    ref = load_reference(REPO / "references" / "saccade.npz")
+    return ReferenceArtifact(name="saccade_head", dt=ref.dt, t=ref.t[:n], x=ref.x[:n],
+                             u=ref.u[:n], segments=((0.6, 0.2 * (n - 1) / 40),), plane="xz")
+
+
+def test_score_orders_success_then_error() -> None:
+    rows = [{"success": False, "rms_position_cm": 0.1},
+            {"success": True, "rms_position_cm": 0.5},
+            {"success": True, "rms_position_cm": 0.4},
+            {"success": True, "rms_position_cm": float("nan")}]
+    assert min(range(4), key=lambda i: score(rows[i])) == 2
+
+
+def test_policy_file_names() -> None:
+    assert policy_file(Path("p"), "saccade", 128) == Path("p/saccade.npz")
+    assert policy_file(Path("p"), "saccade", 8) == Path("p/saccade_h8.npz")
+
+
+@pytest.mark.timeout(400)
+def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
+    ref = head_reference()
+    logs: list[str] = []
+    rep = train(ref, hidden=16, budget="quick", executor=SerialExecutor(),
+                out=tmp_path / "policies", runs=tmp_path / "runs", threads=1, progress=False,
+                log=logs.append)
+    b = BUDGETS["quick"]
+    # artifacts: the exported policy and every intermediate one, all loadable by the server
+    assert rep.policy_path == tmp_path / "policies" / "saccade_head_h16.npz"
+    art = load_policy(rep.policy_path)
+    assert art.name == "saccade_head" and art.hidden == 16
+    assert art.t.size == ref.t.size - 1 and art.dt == pytest.approx(0.005)
+    prov = art.provenance
+    assert prov["config_hash"] and prov["seed"] == 0 and "torch" in prov["versions"]
+    assert prov["expert_solves_total"] == rep.expert_solves
+    for i in range(b.dagger_iterations + 1):
+        assert load_policy(rep.run_dir / f"policy_{i}.npz").hidden == 16
+    # the selected one is the best candidate by the selection's own figures
+    assert rep.selected == min(range(len(rep.candidates)),
+                               key=lambda i: score(rep.candidates[i]))
+    # solves: one demonstration, then one relabelled rollout per DAgger iteration
+    solves = [c["expert_solves"] for c in rep.candidates]
+    assert solves[0] == ref.t.size - 1
+    assert len(solves) == b.dagger_iterations + 1 and all(np.diff(solves) > 0)
+    data = Dataset.load(rep.run_dir / "dataset.npz")
+    assert data.meta["seed"] == 0 and data.meta["config_hash"] == prov["config_hash"]
+    assert data.size == (ref.t.size - 1) * (1 + b.samples_per_step)
+    report = json.loads((rep.run_dir / "report.json").read_text())
+    assert report["selected"] == rep.selected
+    # the server's runtime flies it: finite output at the start state
+    rt = PolicyRuntime(art)
+    u = rt(ref.x[0, 0:3], ref.x[0, 3:6], ref.x[0, 6:10], ref.x[0, 10:13], 0.0)
+    assert np.all(np.isfinite(u))
+    # caches: a second run reuses the demonstration and the tube
+    from robot_model import load_robot_params
+
+    logs.clear()
+    demo, _ = expert_demo(ref, load_robot_params(), None, tmp_path / "runs", 0, logs.append)
+    tube = get_tube(ref, None, demo, b.tube_rollouts, None, tmp_path / "runs", 0, logs.append)
+    assert logs[0].startswith("expert demonstration: cached") and logs[1].startswith("tube: cached")
+    np.testing.assert_allclose(monitor_half_widths(tube["dxp"], art.xp_mpc, 0.005), art.dxp)
+    assert np.all(art.dxp >= DXP_FLOOR) and np.all(art.dxp > tube["dxp"])
+    np.testing.assert_allclose(demo.x_mpc[:, 0:6], art.x_mpc[:, 0:6])
+    # two expert-gated DAgger demonstrations per iteration: both rollouts relabelled, their
+    # solves and the gate's own (the NMPC flying where the policy left its tube) summed
+    logs.clear()
+    b2 = replace(b, dagger_rollouts=2, dagger_gate=1.0, name="quick+r2+g100")
+    rep2 = train(ref, hidden=16, budget=b2, executor=SerialExecutor(),
+                 out=tmp_path / "policies2", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    pat = r"dagger 1\.[01]: .*; (\d+) solves .*take-overs \((\d+) solves\)"
+    per_rollout = [(int(m.group(1)), int(m.group(2))) for line in logs
+                   if (m := re.match(pat, line))]
+    assert len(per_rollout) == 2 and all(n > 0 for n, _ in per_rollout)
+    s2 = [c["expert_solves"] for c in rep2.candidates]
+    assert s2[1] - s2[0] == sum(n + g for n, g in per_rollout)
+    assert load_policy(rep2.policy_path).provenance["budget"] == "quick+r2+g100"
+    # NMPC-labelled draws instead of the augmentation: one solve per draw plus one per step
+    # (the nominal warm start), all counted before the first candidate; cached for a rerun
+    b3 = replace(b, exact_samples=2, exact_scale=2.0, dagger_iterations=0,
+                 name="quick+i0+x2+z20")
+    rep3 = train(ref, hidden=16, budget=b3, executor=SerialExecutor(),
+                 out=tmp_path / "policies3", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    steps = ref.t.size - 1
+    d3 = Dataset.load(rep3.run_dir / "dataset.npz")
+    assert d3.meta["kind"] == "nmpc-labelled" and d3.meta["solves"] == steps * 3
+    assert d3.size == steps + steps * 2 - d3.meta["failed"]
+    assert d3.meta["failed"] < steps // 10
+    assert [c["expert_solves"] for c in rep3.candidates] == [steps + steps * 3]
+    logs.clear()
+    train(ref, hidden=16, budget=b3, executor=SerialExecutor(), out=tmp_path / "policies3",
+          runs=tmp_path / "runs", threads=1, progress=False, log=logs.append)
+    assert any(line.startswith("nmpc-labelled draws: cached") for line in logs)
+    # a network that sees the yaw: the same draws (same seed) in body conventions, exported
+    # as a version 3 artifact the server's runtime feeds body inputs
+    b4 = replace(b, body_inputs=1, name="quick+b1")
+    rep4 = train(ref, hidden=16, budget=b4, executor=SerialExecutor(),
+                 out=tmp_path / "policies4", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    art4 = load_policy(rep4.policy_path)
+    assert art4.aligned is False and art.aligned is True
+    assert PolicyRuntime(art4).body_inputs and not PolicyRuntime(art).body_inputs
+    d_al, d_body = data, Dataset.load(rep4.run_dir / "dataset.npz")
+    assert d_body.size == d_al.size
+    np.testing.assert_allclose(d_body.X[:, 0:6], d_al.X[:, 0:6])
+    np.testing.assert_allclose(d_body.X[:, 13], d_al.X[:, 13])
+    # the draws' yaw is in the body inputs: aligning them onto the nominal's heading gives the
+    # aligned dataset's inputs exactly, and it does change them
+    from flight_server.control import align, same_hemisphere
+    from rtmpc.imitation import body_x_axes
+
+    xn = demo.x_mpc[d_body.step]
+    q_nn, w_nn, _ = align(d_body.X[:, 6:10], d_body.X[:, 10:13], body_x_axes(xn[:, 6:10]))
+    np.testing.assert_allclose(same_hemisphere(q_nn, xn[:, 6:10]), d_al.X[:, 6:10],
+                               atol=1e-9)
+    np.testing.assert_allclose(w_nn, d_al.X[:, 10:13], atol=1e-9)
+    assert np.abs(d_body.X[:, 6:13] - d_al.X[:, 6:13]).max() > 1e-3
+
+
+def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
+    b = BUDGETS["full"]
+    assert bc_schedule(b, 98_980) == (b.bc_epochs, b.bc_patience)
+    e, p = bc_schedule(b, 672_000)  # the 34 s hover at 100 samples per step
+    assert e * 672_000 == pytest.approx(b.bc_epochs * 100_000, rel=0.02)
+    assert 10 <= p < b.bc_patience
+
+
+def test_refresh_monitor_rederives_the_half_widths(tmp_path: Path) -> None:
+    import dataclasses
+
+    from protocol import save_policy
+    from rtmpc.artifact import LAG
+    from rtmpc.evaluation import refresh_monitor
+
+    art = load_policy(REPO / "policies" / "saccade.npz")
+    mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
+    mm = {k: v for k, v in art.provenance["monitor_margins"].items()
+          if k not in ("expert_emulator", "expert_seeds")}  # the derivation alone
+    stale = dataclasses.replace(art, dxp=np.full(12, 7.0),
+                                provenance={**art.provenance, "monitor_margins": mm})
+    save_policy(tmp_path / "p.npz", stale)
+    dxp = refresh_monitor(tmp_path / "p.npz")
+    back = load_policy(tmp_path / "p.npz")
+    np.testing.assert_allclose(back.dxp, monitor_half_widths(mc, art.xp_mpc, art.dt))
+    np.testing.assert_allclose(back.dxp, dxp)
+    assert back.provenance["monitor_margins"]["lag_s"] == LAG
+    np.testing.assert_allclose(back.weights[0], art.weights[0])  # nothing else changed
+    bare = dataclasses.replace(art, provenance={})
+    save_policy(tmp_path / "q.npz", bare)
+    with pytest.raises(ValueError, match="monte_carlo"):
+        refresh_monitor(tmp_path / "q.npz")
+
+
+def test_relabel_records_sensitivities_where_asked() -> None:
+    from types import SimpleNamespace
+
+    from rtmpc.expert import SensitivityError
+    from rtmpc.imitation import relabel
+
+    ref = head_reference()
+
+    class FakeNmpc:
+        def reset(self) -> None:
+            self.calls = 0
+
+        def solve(self, x: np.ndarray, t: float, _ref: object) -> SimpleNamespace:
+            self.calls += 1
+            ok = self.calls != 2  # the second solve fails
+            return SimpleNamespace(stats=SimpleNamespace(success=ok), u0=np.full(3, t))
+
+    def sens(sol: SimpleNamespace) -> SimpleNamespace:
+        if sol.u0[0] == 0.02:
+            raise SensitivityError("degenerate")
+        return SimpleNamespace(K=np.full((3, 13), sol.u0[0]))
+
+    t = np.array([0.0, 0.01, 0.02, 0.03])
+    x = np.tile(ref.x[0], (4, 1))
+    lab = relabel(FakeNmpc(), ref, t, x, sensitivity=sens)
+    assert lab.K is not None and lab.K.shape == (4, 3, 13)
+    assert list(lab.ok) == [True, False, True, True]
+    assert np.all(lab.K[0] == 0.0) and np.all(np.isnan(lab.K[1])) and np.all(np.isnan(lab.K[2]))
+    assert np.all(lab.K[3] == 0.03)
+    assert relabel(FakeNmpc(), ref, t, x).K is None
+
+
+def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
+    import dataclasses
+
+    from protocol import save_policy
+    from rtmpc.evaluation import refresh_monitor
+
+    art = load_policy(REPO / "policies" / "saccade.npz")
+    mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
+    base = monitor_half_widths(mc, art.xp_mpc, art.dt)
+    env = np.zeros(12)
+    env[0] = 2.0 * base[0]  # the expert strayed twice the band in x, nowhere else
+    np.testing.assert_allclose(monitor_half_widths(mc, art.xp_mpc, art.dt, env)[1:], base[1:])
+    assert monitor_half_widths(mc, art.xp_mpc, art.dt, env)[0] == pytest.approx(env[0])
+    # a stored envelope survives a refresh that does not measure it anew
+    mm = {**art.provenance["monitor_margins"], "expert_emulator": env.tolist(),
+          "expert_seeds": [0]}
+    save_policy(tmp_path / "p.npz",
+                dataclasses.replace(art, provenance={**art.provenance, "monitor_margins": mm}))
+    dxp = refresh_monitor(tmp_path / "p.npz")
+    assert dxp[0] == pytest.approx(env[0])
+    back = load_policy(tmp_path / "p.npz")
+    assert back.provenance["monitor_margins"]["expert_seeds"] == [0]
+
+
+def test_command_line_overrides_name_the_budget() -> None:
+    import argparse
+
+    from rtmpc.budgets import budget_of
+    from rtmpc.commands.train import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    a = parser.parse_args(["train", "saccade", "--hidden", "8", "--bc-epochs", "2000"])
+    b = budget_of(a)
+    assert b.name == "full+e2000" and b.bc_epochs == 2000
+    assert b.dagger_rollouts == BUDGETS["full"].dagger_rollouts
+    a = parser.parse_args(["train", "x_shape", "--budget", "library", "--dagger-rollouts", "3",
+                           "--dagger-iterations", "3"])
+    b = budget_of(a)
+    assert (b.name, b.dagger_rollouts, b.dagger_iterations) == ("library+r3+i3", 3, 3)
+    assert budget_of(parser.parse_args(["train", "flip"])) is BUDGETS["full"]
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "flip", "--dagger-rollouts", "0"]))
+    b = budget_of(parser.parse_args(["train", "repeated_saccade", "--budget", "library",
+                                     "--tube-mapping-error", "0.33"]))
+    assert (b.name, b.tube_mapping_error) == ("library+m33", 0.33)
+    for bad in ("-0.1", "1.0"):
+        with pytest.raises(SystemExit):
+            budget_of(parser.parse_args(["train", "flip", "--tube-mapping-error", bad]))
+    b = budget_of(parser.parse_args(["train", "figure8", "--budget", "library",
+                                     "--dagger-gate", "1", "--ft-epochs", "200"]))
+    assert (b.name, b.dagger_gate, b.ft_epochs) == ("library+g100+f200", 1.0, 200)
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "flip", "--dagger-gate", "-1"]))
+    b = budget_of(parser.parse_args(["train", "saccade", "--hidden", "16", "--ft-lr", "2e-4"]))
+    assert (b.name, b.ft_lr) == ("full+l20", 2e-4)
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "saccade", "--ft-lr", "0"]))
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--bc-epochs", "6000", "--bc-minutes", "45"]))
+    assert (b.name, b.bc_epochs, b.bc_max_seconds) == ("library+e6000+t45", 6000, 2700.0)
+    b = budget_of(parser.parse_args(["train", "saccade", "--select-seeds", "5",
+                                     "--dagger-samples", "20"]))
+    assert (b.name, b.select_seeds, b.dagger_samples) == ("full+s5+d20", 5, 20)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--canonical-q"]))
+    assert (b.name, b.canonical_q) == ("library+c1", 1)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--canonical-q", "--phase-time"]))
+    assert (b.name, b.canonical_q, b.phase_time) == ("library+c1+p1", 1, 1)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--ft-keep-initial"]))
+    assert (b.name, b.ft_keep_initial) == ("full+k1", 1)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--wide-scale", "2"]))
+    assert (b.name, b.wide_scale) == ("full+w20", 2.0)
+    b = budget_of(parser.parse_args(["train", "flips_10", "--exact-samples", "40",
+                                     "--exact-scale", "2"]))
+    assert (b.name, b.exact_samples, b.exact_scale) == ("full+x40+z20", 40, 2.0)
+    with pytest.raises(SystemExit):
+        budget_of(parser.parse_args(["train", "flips_10", "--exact-scale", "0.5"]))
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--body-inputs"]))
+    assert (b.name, b.body_inputs) == ("library+b1", 1)
+    with pytest.raises(SystemExit, match="wide-scale"):
+        budget_of(parser.parse_args(["train", "flip", "--wide-scale", "0.5"]))
+    b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
+                                     "--tube-wraps", "0.4"]))
+    assert (b.name, b.tube_wraps) == ("library+o40", 0.4)
+    for bad in ("-0.1", "1.5"):
+        with pytest.raises(SystemExit, match="tube-wraps"):
+            budget_of(parser.parse_args(["train", "flips_10", "--tube-wraps", bad]))
+
+
+def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:
+    """Before any expert solve: no repeats (the saccade), or flips without the canonical
+    quaternion sign (each full turn would negate the network's q between repeats)."""
+    with pytest.raises(ValueError, match="repeated blocks"):
+        train("saccade", budget=replace(BUDGETS["quick"], phase_time=1), runs=tmp_path,
+              out=tmp_path, progress=False, log=lambda _s: None)
+    with pytest.raises(ValueError, match="--canonical-q"):
+        train("flips_10", budget=replace(BUDGETS["quick"], phase_time=1), runs=tmp_path,
+              out=tmp_path, progress=False, log=lambda _s: None)
+    # a network that sees the yaw cannot take labels made at the aligned states
+    with pytest.raises(ValueError, match="--body-inputs"):
+        train("flips_10", budget=replace(BUDGETS["quick"], body_inputs=1, dagger_align=1),
+              runs=tmp_path, out=tmp_path, progress=False, log=lambda _s: None)
+    assert not any(tmp_path.iterdir())
+
+
+def test_train_all_is_what_make_policies_ships() -> None:
+    import argparse
+
+    from rtmpc.budgets import SHIPPED_OVERRIDES, SHIPPED_SEEDS, SWEEP_BC_EPOCHS, jobs
+    from rtmpc.commands.train import register
+    from rtmpc.reference import library_names
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    todo = jobs(parser.parse_args(["train", "--all"]))
+    by = {(n, h): b for n, h, b, _ in todo}
+    seeds = {(n, h): s for n, h, _, s in todo}
+    assert seeds[("saccade", 16)] == SHIPPED_SEEDS[("saccade", 16)] == 1
+    assert all(s == 0 for k, s in seeds.items() if k not in SHIPPED_SEEDS)
+    assert len(by) == len(todo) == len(library_names()) + 4
+    assert by[("saccade", 128)] is BUDGETS["full"]
+    assert all(by[(t, 128)] is BUDGETS["library"] for t in library_names()
+               if t not in ("saccade", *SHIPPED_OVERRIDES))
+    for name in ("plus_shape", "x_shape"):
+        b = by[(name, 128)]
+        assert b.name == "library+i4" and b.dagger_iterations == 4
+        assert b.bc_epochs == BUDGETS["library"].bc_epochs
+    rs = by[("repeated_saccade", 128)]
+    assert rs.name == "library+m15" and rs.tube_mapping_error == 0.15
+    for name in ("figure8", "hover"):
+        b = by[(name, 128)]
+        assert b.name == "library+i4+g100+f200"
+        assert (b.dagger_iterations, b.dagger_gate, b.ft_epochs) == (4, 1.0, 200)
+    assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
+               if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
+    f10 = by[("flips_10", 128)]
+    assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1+b1"
+    assert (f10.canonical_q, f10.phase_time, f10.bc_max_seconds) == (1, 1, 1500.0)
+    assert f10.body_inputs == 1 and f10.dagger_align == 0 and f10.exact_samples == 0
+    assert all(by[(t, 128)].exact_samples == 0 and by[(t, 128)].dagger_align == 0
+               and by[(t, 128)].body_inputs == 0
+               for t in library_names() if t != "flips_10")
+    assert all(by[(t, 128)].phase_time == 0 for t in library_names() if t != "flips_10")
+    assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
+               if t != "repeated_saccade")
+    for h in (8, 16, 32, 64):
+        assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS
+        assert by[("saccade", h)].name == f"full+e{SWEEP_BC_EPOCHS}"
+    # named trajectories come first, with the command line's budget; no job twice
+    todo = jobs(parser.parse_args(["train", "flip", "--all", "--budget", "quick",
+                                   "--seed", "3"]))
+    assert todo[0][:2] == ("flip", 128) and todo[0][2] is BUDGETS["quick"]
+    assert todo[0][3] == 3
+    assert sum(1 for n, h, _, _ in todo if (n, h) == ("flip", 128)) == 1
+
+
+def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    import rtmpc.evaluation.monitor as monitor
+    from rtmpc.cli import main
+
+    flown: list[list[int]] = []
+
+    def fake_envelope(ref: object, art: object, seeds: list[int],
+                      scenario: str = "nominal",
+                      rig_seeds: list[int | None] | None = None) -> np.ndarray:
+        flown.append(list(seeds))
+        return np.zeros(12)
+
+    monkeypatch.setattr(monitor, "expert_envelope", fake_envelope)
+    shutil.copy(REPO / "policies" / "saccade.npz", tmp_path / "p.npz")
+    assert main(["refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "3",
+                 "--expert-first-seed", "100"]) == 0
+    assert flown == [[100, 101, 102]]
+    assert load_policy(tmp_path / "p.npz").provenance["monitor_margins"]["expert_seeds"] == [
+        100, 101, 102]
+    with pytest.raises(SystemExit):
+        main(["refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "-1"])

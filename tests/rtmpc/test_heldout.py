@@ -1,0 +1,110 @@
+"""Held-out figures (rtmpc.evaluation.heldout, heldout_report) and training on drawn rigs."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hil.results import heldout_section
+from hil.seeds import HELDOUT_RIGS, TRAINING_RIGS, SeedLeak
+from rtmpc.budgets import BUDGETS
+from rtmpc.chain import budget_key, training_rigs
+from rtmpc.evaluation.heldout import paper_checks, summarise
+from rtmpc.evaluation.heldout_report import render_heldout
+from rtmpc.imitation import DaggerConfig
+from rtmpc.imitation.dagger import dagger, rollout_rig
+
+
+def _rec(exp: str, ctl: str, rig: int, rms: float, success: bool = True,
+         fallback: bool = False) -> dict[str, Any]:
+    m = {"success": success, "fallback_engaged": fallback, "rms_position_cm": rms,
+         "rms_lateral_cm": rms, "rms_altitude_cm": rms / 2, "max_speed_cms": 200.0,
+         "mean_speed_cms": 150.0, "tube_exits": int(fallback), "crash": None}
+    return {"job": {"experiment": exp, "controller": ctl, "rig_seed": rig,
+                    "seed": 100_000 + rig - 1000}, "metrics": m}
+
+
+def test_a_handover_to_the_fallback_is_a_failure_and_ratios_use_common_rigs() -> None:
+    recs = [_rec("saccade", "nn", 1000, 1.0), _rec("saccade", "nn", 1001, 2.0),
+            _rec("saccade", "nn", 1002, 0.5, fallback=True),
+            _rec("saccade", "expert", 1000, 1.0), _rec("saccade", "baseline", 1000, 0.5),
+            _rec("saccade", "baseline", 1001, 1.5), _rec("saccade", "baseline", 1002, 9.0,
+                                                         success=False)]
+    s = summarise(recs)["saccade"]
+    assert s["nn"]["successes"] == 2 and s["nn"]["flights"] == 3
+    assert s["nn"]["failed_rigs"] == [1002]
+    assert "fallback" in s["nn"]["failures"]["1002"]
+    assert s["nn"]["rms_mean_cm"] == pytest.approx(1.5)
+    assert s["nn_over_expert"] == pytest.approx(1.0) and s["nn_over_expert_rigs"] == 1
+    assert s["nn_over_baseline"] == pytest.approx(1.5 / 1.0)  # rigs 1000 and 1001
+    assert s["baseline"]["successes"] == 2
+
+
+def test_the_report_names_every_miss_and_the_paper_rows() -> None:
+    recs = [_rec("figure8", "nn", 1000 + k, 1.2) for k in range(19)]
+    recs += [_rec("figure8", "nn", 1019, 1.0, fallback=True)]
+    recs += [_rec("figure8", "baseline", 1000 + k, 1.0) for k in range(20)]
+    recs += [_rec("figure8", "expert", 1000 + k, 1.0) for k in range(5)]
+    summary = summarise(recs)
+    doc = {"command": "rtmpc heldout --rigs 20", "summary": summary,
+           "paper": paper_checks(summary)}
+    text = render_heldout(doc)
+    assert "19/20" in text and "success 95% < 98%" in text
+    assert "NN/expert 1.200 > 1.10" in text and "NN/baseline 1.200 > 1" in text
+    # columns: NN success, mean, p90, then the expert's, then the baseline's
+    assert "| figure8 | 19/20 | 1.20 | 1.20 | 5/5 | 1.00 | 20/20 | 1.00 |" in text
+    assert "| figure8 | rms_lateral_cm | <= 2.6 cm | 1.20 | met |" in text
+    assert "| figure8 | nn | 1019 |" in text
+    assert "Missed on 1 of 1 experiments: figure8." in text
+
+
+def test_results_md_embeds_the_lockstep_breadth_and_the_real_process_group(
+        tmp_path: Path) -> None:
+    (tmp_path / "heldout.md").write_text("# Rigs it was not tuned on\n\nbody\n\n"
+                                         "![p](heldout_rms.png)\n\n## sub\n")
+    runs = [{"success": True, "fallback_engaged": False, "rms_position_cm": 1.0},
+            {"success": True, "fallback_engaged": True, "rms_position_cm": 3.0},
+            {"success": False, "error": "fly refused: robot is 7 cm from the start"}]
+    entries = {"heldout_figure8_nn": {"metrics": {"runs": runs}}}
+    text = "\n".join(heldout_section(entries, tmp_path))
+    assert "## Rigs it was not tuned on" in text
+    assert "| heldout_figure8_nn | 1/2 | 1.00 | 1.00 | 1 |" in text
+    assert "![p](results/heldout_rms.png)" in text and "### sub" in text
+    assert heldout_section({}, None) == []
+
+
+def test_dagger_rollouts_fly_the_training_rigs_in_turn() -> None:
+    cfg = DaggerConfig(iterations=3, rollouts=2, rigs=(4, 5, 6))
+    got = [rollout_rig(cfg, i, r) for i in range(1, 4) for r in range(2)]
+    assert got == [4, 5, 6, 4, 5, 6]
+    assert rollout_rig(DaggerConfig(), 1, 0) is None
+
+
+def test_a_budget_with_rigs_trains_on_training_rigs_and_keeps_old_hashes() -> None:
+    full = BUDGETS["full"]
+    assert "rigs" not in budget_key(full)  # the configuration hash of earlier runs holds
+    assert budget_key(full) == {k: v for k, v in asdict(full).items() if k != "rigs"}
+    b = replace(full, rigs=4)
+    assert budget_key(b)["rigs"] == 4
+    assert training_rigs(b) == list(TRAINING_RIGS[:4]) and training_rigs(full) == [None]
+
+
+def test_dagger_on_a_heldout_rig_is_refused() -> None:
+    cfg = DaggerConfig(iterations=1, rigs=(HELDOUT_RIGS[0],))
+    with pytest.raises(SeedLeak):
+        dagger(None, None, None, lambda _w: None, None, (None, None), None,  # type: ignore[arg-type]
+               cfg, None)  # type: ignore[arg-type]
+
+
+def test_a_refused_fly_is_listed_apart_and_not_counted_against_the_controller() -> None:
+    recs = [_rec("wind", "nn", 1000, 1.0), _rec("wind", "nn", 1001, 20.0, success=False)]
+    recs[1]["fly_accepted"] = False
+    recs[1]["fly_refused"] = "robot is 5.8 cm from the start"
+    s = summarise(recs)["wind"]["nn"]
+    assert s["flights"] == 1 and s["successes"] == 1
+    assert s["not_flown"] == {"1001": "robot is 5.8 cm from the start"}
+    text = render_heldout({"command": "x", "summary": summarise(recs), "paper": []})
+    assert "1 rigs not flown" in text and "not flown: robot is 5.8 cm" in text

@@ -1,0 +1,1 @@
+"""Tests that start the real processes (flight-server, plant-emulator) on loopback."""
