@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hil.run import Experiment, run_experiment
-from hil.seeds import check_heldout, heldout_flights
+from hil.seeds import heldout_flights
 from protocol import REPO
 
 Progress = Callable[[str], None]
@@ -90,9 +90,7 @@ HELDOUT_REPEATS = 20
 def heldout_items(controllers: Sequence[str] = ("nn",),
                   repeats: int = HELDOUT_REPEATS) -> list[SweepItem]:
     """The held-out group: repeat k flies held-out rig k with held-out emulator seed k."""
-    first = heldout_flights(1)[0]
-    for f in heldout_flights(repeats):  # every repeat's rig and seed is held out
-        check_heldout(f.rig_seed, f.seed)
+    first = heldout_flights(repeats)[0]  # checks every repeat's rig and seed is held out
     return [SweepItem(f"heldout_{eid}_{c}", "heldout",
                       Experiment(traj, sc, c, repeats=repeats, seed=first.seed,
                                  rig_seed=first.rig_seed))
