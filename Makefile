@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.install-stamp
 
-.PHONY: install demo test test-fast test-realtime lint policies references bench clean
+.PHONY: install demo test test-fast test-realtime lint policies references bench clean firmware-tools
 
 install: $(STAMP)
 
@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml constraints.txt
 demo: install
 	$(VENV)/bin/hil demo
 
-test: install
+test: install firmware-tools
 	$(PY) -m pytest -q
 
 test-fast: install
@@ -51,3 +51,11 @@ policies: install
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+
+# Cross tools for firmware/ and `rtmpc export-c` (docs/embedded.md): Debian's packages,
+# installed only when missing (as root).
+firmware-tools:
+	@command -v arm-none-eabi-gcc >/dev/null && command -v qemu-system-arm >/dev/null \
+		&& test -f /usr/lib/arm-none-eabi/newlib/libc.a || { \
+		apt-get update && apt-get install -y gcc-arm-none-eabi libnewlib-arm-none-eabi \
+			qemu-system-arm; }

@@ -1,0 +1,111 @@
+/* DAC target core: the protocol of docs/protocol.md with no OS dependency.
+ *
+ * Commands (msgpack ["C", 1, seq, cycle, [V1..V4], flags, sent_at]) are decoded and
+ * validated as protocol.decode_dac_command validates them; a rejected datagram is counted
+ * under its reason. Cycle k starts at DAC time k * period, at the start of the rising phase
+ * of the drive waveform; the newest command for cycle k that arrived no later than that
+ * start is latched then (applied), a command for a cycle already started is late, a cycle
+ * that starts with no new command while active is missed (the last amplitudes are held).
+ * States as plant_emulator.actuation.dac.DacModel: idle, active, tripped (no valid command
+ * for watchdog_timeout: the amplitudes fall linearly to zero over watchdog_ramp, one step per
+ * cycle start; the next command recovers) and killed (FLAG_KILL zeroes the amplitudes at
+ * once; commands are ignored until one comes with neither FLAG_ENABLE nor FLAG_KILL).
+ * Every cycle start yields a sync message ["S", 1, cycle, dac_time, applied, late, missed,
+ * watchdog, seq]. Times are DAC times (s) from the port's clock.
+ */
+#ifndef DAC_CORE_H
+#define DAC_CORE_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define DAC_CHANNELS 4
+#define DAC_MAX_MESSAGE 256
+#define DAC_MAX_LEAD 1024 /* largest max_lead_cycles (the pending ring's size) */
+#define DAC_FLAG_ENABLE 1u
+#define DAC_FLAG_KILL 2u
+#define DAC_FLAG_LAND 4u
+#define DAC_MAX_AMPLITUDE 2500.0
+
+typedef enum { DAC_IDLE, DAC_ACTIVE, DAC_TRIPPED, DAC_KILLED } dac_state;
+
+typedef enum {
+    DAC_OK = 0,
+    DAC_ERR_OVERSIZED,
+    DAC_ERR_SHORT,
+    DAC_ERR_MALFORMED,
+    DAC_ERR_WRONG_TYPE,
+    DAC_ERR_WRONG_VERSION,
+    DAC_ERR_BAD_FIELD,
+    DAC_ERR_OUT_OF_RANGE,
+    DAC_ERR_NON_FINITE,
+    DAC_ERR_COUNT
+} dac_error;
+
+extern const char *const dac_error_names[DAC_ERR_COUNT]; /* protocol.DecodeError reasons */
+
+typedef struct {
+    uint32_t seq;
+    int64_t cycle;
+    double amplitudes[DAC_CHANNELS];
+    uint32_t flags;
+    double sent_at;
+} dac_command;
+
+typedef struct {
+    double period;           /* s, 1 / flap frequency */
+    double v_limit;          /* V, amplitudes are clamped to [0, v_limit] */
+    double watchdog_timeout; /* s */
+    double watchdog_ramp;    /* s */
+    int32_t max_lead_cycles; /* commands further ahead than this are refused (too early) */
+} dac_config;
+
+typedef struct {
+    uint64_t commands, applied, late, missed, too_early, superseded, ignored_killed, kills;
+    uint64_t cycles, watchdog;
+    uint64_t bad[DAC_ERR_COUNT];
+} dac_counters;
+
+typedef struct {
+    int used;
+    dac_command cmd;
+} dac_slot;
+
+typedef struct {
+    dac_config cfg;
+    dac_state state;
+    int64_t k_next;
+    double amplitudes[DAC_CHANNELS];
+    double last_arrival;
+    int64_t last_seq;
+    double trip_t;                       /* DAC time of the last trip */
+    double trip_amplitudes[DAC_CHANNELS]; /* held at that trip */
+    dac_counters counters;
+    dac_slot pending[DAC_MAX_LEAD + 1];
+} dac_core;
+
+/* 0, or -1 if the configuration is out of range */
+int dac_init(dac_core *d, const dac_config *cfg, double t0);
+
+dac_error dac_decode_command(const uint8_t *buf, size_t len, dac_command *out);
+
+/* a datagram that arrived at DAC time t; returns its decode result (counted when bad) and
+ * sets *changed when the amplitudes changed at once (a kill) */
+dac_error dac_on_datagram(dac_core *d, const uint8_t *buf, size_t len, double t, int *changed);
+
+void dac_on_command(dac_core *d, const dac_command *cmd, double t, int *changed);
+
+/* DAC time (s) at which the next cycle starts */
+double dac_next_cycle_time(const dac_core *d);
+
+/* start the next cycle: latch, watchdog; returns its index, sets *changed */
+int64_t dac_start_cycle(dac_core *d, int *changed);
+
+/* the sync message of cycle k (just started) into buf; returns its length */
+size_t dac_encode_sync(const dac_core *d, int64_t k, uint8_t *buf, size_t cap);
+
+/* ["A", 1, cycle, dac_time, [V1..V4]]: the amplitudes latched at cycle k, for a port that
+ * forwards them to an actuator model (the POSIX port's --amplitudes) */
+size_t dac_encode_amplitudes(const dac_core *d, int64_t k, uint8_t *buf, size_t cap);
+
+#endif

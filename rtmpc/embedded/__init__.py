@@ -1,0 +1,22 @@
+"""A policy on a microcontroller: C99 export (float32 and q15), its check harness, ctypes."""
+
+from rtmpc.embedded.export import FIRMWARE, Exported, export_c
+from rtmpc.embedded.quantize import FixedPolicy, quantize
+from rtmpc.embedded.recording import (
+    RecordingPolicy,
+    read_flight_bin,
+    record_flight,
+    write_flight_bin,
+)
+
+__all__ = [
+    "FIRMWARE",
+    "Exported",
+    "FixedPolicy",
+    "RecordingPolicy",
+    "export_c",
+    "quantize",
+    "read_flight_bin",
+    "record_flight",
+    "write_flight_bin",
+]
