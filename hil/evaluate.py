@@ -103,9 +103,10 @@ def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
     core.references[ref.name] = ref
     if policy is not None:
         core.policies[ref.name] = policy
-    elif ref.name not in core.policies:
+    elif ref.name not in core.policies and flown_by == "nn":
         raise ValueError(f"no policy for {ref.name!r}: give policy= (controller= replaces it "
-                         "after takeoff, but `fly` needs one to accept)")
+                         "after takeoff, but `fly` needs one to accept), or fly it with "
+                         "flown_by='baseline'")
     _install(core, controller, tube)
     core, plant = make_pair(scenario, seed, core=core, rig_seed=rig_seed)
     if flown_by not in ("nn", "baseline"):

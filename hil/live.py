@@ -54,7 +54,9 @@ class FlightSpec:
     rig_seed: member of the scenario's rig family (None: the rig as written).
     settle_s: time allowed after the trajectory's end for the touchdown (s). rt_priority:
     SCHED_FIFO priority of both processes, each pinned to its own core when there are two
-    (as on a lab PC; 0: ordinary scheduling; refused quietly without the permission)."""
+    (as on a lab PC; 0: ordinary scheduling; refused quietly without the permission).
+    dac_target: the emulator's --dac-target ("auto" or HOST:PORT, docs/embedded.md; None:
+    its own DAC model)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -65,6 +67,7 @@ class FlightSpec:
     rig_seed: int | None = None
     settle_s: float = 8.0
     startup_timeout_s: float = 20.0
+    dac_target: str | None = None
     rt_priority: int = DEFAULT_RT_PRIORITY
 
 
@@ -189,7 +192,8 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
                                              str(files.config), "--scenario", spec.scenario,
                                              "--summary", str(files.summary), "--truth",
                                              str(files.truth), "--seed", str(spec.seed),
-                                             *_rig_args(spec.rig_seed)],
+                                             *_rig_args(spec.rig_seed),
+                                             "--dac-target", spec.dac_target or "none"],
                           files.emulator_out)
         if spec.rt_priority > 0:
             _realtime(emu.pid, spec.rt_priority - 1 if spec.rt_priority > 1 else 1,

@@ -6,6 +6,8 @@ over the repeats (`success` only if every repeat succeeded), `runs` the same key
 DIR/experiment.json records what was flown (policy file, hidden size, seeds, command);
 DIR/runK/ holds each repeat's config, logs, truth, emulator summary and diagnostics.json
 (clock check, estimate error, real-time health of both processes).
+With a DAC target (`Experiment.dac_target`, docs/embedded.md) the emulator of every repeat is
+started with `--dac-target` (through the environment variable plant_emulator.cli reads).
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ class Experiment:
     (Hz, None: the controller config's), policy file or hidden size (nn only), repeats and
     the first emulator seed (repeat k flies seed + k); rig_seed: the first member of the
     scenario's rig family (repeat k flies rig rig_seed + k, None: the rig as written);
-    rt_priority: SCHED_FIFO priority of the two processes (0: ordinary scheduling)."""
+    rt_priority: SCHED_FIFO priority of the two processes (0: ordinary scheduling);
+    dac_target: the emulator's --dac-target ("auto" or HOST:PORT; None: its own DAC)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -54,6 +57,7 @@ class Experiment:
     seed: int = 1
     rt_priority: int = DEFAULT_RT_PRIORITY
     rig_seed: int | None = None
+    dac_target: str | None = None
 
 
 def default_rate_hz() -> int:
@@ -96,6 +100,8 @@ def evaluate(outcome: FlightOutcome, ref: ReferenceArtifact
         diag["emulator"] = {k: summary.get(k) for k in ("real_time_factor", "cpu_fraction",
                                                         "send_lateness_us", "dac", "packets",
                                                         "watchdog", "crash")}
+        if "dac_target" in summary:
+            diag["dac_target"] = summary["dac_target"]
     if not files.flight_log.exists() or not files.truth.exists():
         return failed_run(outcome.error or "no flight log or truth log"), None, diag
     try:
@@ -198,7 +204,8 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
 
         rig_seed = None if exp.rig_seed is None else exp.rig_seed + k
         spec = FlightSpec(exp.trajectory, exp.scenario, exp.controller, exp.rate_hz, policy,
-                          seed, rig_seed=rig_seed, rt_priority=exp.rt_priority)
+                          seed, rig_seed=rig_seed, rt_priority=exp.rt_priority,
+                          dac_target=exp.dac_target)
         outcome = fly(spec, out_dir / f"run{k + 1}", ref.duration, tell)
         m, fr, diag = evaluate(outcome, ref)
         diag["seed"] = seed
@@ -215,6 +222,8 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
     metrics = aggregate(runs, trajectory=exp.trajectory, scenario=exp.scenario,
                         controller=exp.controller, rate_hz=float(rate))
     metrics.update(flown_at=flown_at, commit=source_version())
+    if exp.dac_target is not None:
+        metrics["dac_target"] = exp.dac_target
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json) + "\n")
     title = (f"{exp.trajectory}, {exp.scenario}, {exp.controller} @ {rate} Hz"
              + (f", {exp.hidden} neurons" if exp.hidden else "")
@@ -238,4 +247,5 @@ def stderr_progress(s: str) -> None:
     print(s, file=sys.stderr, flush=True)
 
 
-__all__ = ["REPO", "Experiment", "evaluate", "format_table", "run_experiment"]
+__all__ = ["REPO", "Experiment", "evaluate", "format_table",
+           "run_experiment"]

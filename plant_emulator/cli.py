@@ -1,25 +1,32 @@
 """`plant-emulator --config configs/emulator.toml --scenario NAME [--summary PATH]
 [--truth PATH] [--seed N] [--rig-seed N] [--duration S] [--start-position X Y Z]
-[--start-state TRUTH.mcap] [--control HOST:PORT]`: the simulated rig in real time on UDP."""
+[--start-state TRUTH.mcap] [--control HOST:PORT] [--dac-target auto|HOST:PORT]`: the
+simulated rig in real time on UDP."""
 
 from __future__ import annotations
 
 import argparse
 import asyncio
 import json
+import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from plant_emulator.actuation.target import TargetClock, TargetDac
 from plant_emulator.config import load_emulator_config, parse_endpoint
 from plant_emulator.core import PlantCore
-from plant_emulator.scenario import load_scenario
-from plant_emulator.shell import EmulatorShell
+from plant_emulator.scenario import Scenario, load_scenario
+from plant_emulator.shell import DacTargetProcess, EmulatorShell, build_dac_target
 from plant_emulator.truth import TruthWriter, read_truth
-from protocol import ConfigError
-from robot_model import load_actuators, load_robot_params, make_state
+from protocol import REPO, ConfigError
+from robot_model import DacParams, load_actuators, load_robot_params, make_state
+
+"""Environment variable giving --dac-target's default (`hil run --dac-target` sets it)."""
+DAC_TARGET_SRC = REPO / "firmware" / "dac_target"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,7 +48,34 @@ def build_parser() -> argparse.ArgumentParser:
                     "restarted emulator); the DAC cycle counter starts again from its epoch")
     ap.add_argument("--control", metavar="HOST:PORT",
                     help="UDP fault-control socket (JSON: fire / inject / restart)")
+    ap.add_argument("--dac-target", metavar="auto|HOST:PORT",
+                    default=None,
+                    help="drive the actuators from a DAC target firmware instead of the "
+                         "emulator's own DAC model: 'auto' builds firmware/dac_target and "
+                         "starts it on the config's dac_command and dac_sync addresses; "
+                         "HOST:PORT receives the amplitude reports of a target started "
+                         "elsewhere; 'none' the emulator's own DAC (default)")
     return ap
+
+
+def _ipv4(addr: tuple[str, int]) -> str:
+    """HOST:PORT with the host as an IPv4 address (the target's parser takes no names)."""
+    return f"{socket.gethostbyname(addr[0])}:{addr[1]}"
+
+
+def start_dac_target(exe: Path, command: tuple[str, int], sync: tuple[str, int],
+                     reports: tuple[str, int], epoch: float, dac: DacParams,
+                     scenario: Scenario) -> DacTargetProcess:
+    """Start the POSIX DAC target: commands on `command`, syncs to `sync`, amplitude reports
+    to `reports`, DAC time = CLOCK_MONOTONIC - epoch (s); the period and voltage limit of the
+    actuator config, the watchdog and the lead of the scenario's [dac]."""
+    sc = scenario.dac
+    return DacTargetProcess([
+        str(exe), "--listen", _ipv4(command), "--sync", _ipv4(sync), "--amplitudes",
+        _ipv4(reports), "--epoch", repr(epoch), "--period", repr(dac.period), "--v-limit",
+        repr(dac.v_limit), "--watchdog-timeout", repr(sc.watchdog_timeout),
+        "--watchdog-ramp", repr(sc.watchdog_ramp), "--max-lead", str(sc.max_lead_cycles),
+        "--exit-with-parent"])
 
 
 def start_state(args: argparse.Namespace) -> np.ndarray | None:
@@ -68,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         bank, dac = load_actuators(cfg.actuators)
         x0 = start_state(args)
         control = None if args.control is None else parse_endpoint(args.control, "--control")
-    except (ConfigError, OSError) as exc:
+        target = (None if args.dac_target in (None, "", "none") else args.dac_target)
+        reports = (None if target is None else ("127.0.0.1", 0) if target == "auto"
+                   else parse_endpoint(target, "--dac-target"))
+        exe = build_dac_target(DAC_TARGET_SRC) if target == "auto" else None
+    except (ConfigError, OSError, subprocess.SubprocessError) as exc:
         print(f"plant-emulator: {exc}", file=sys.stderr)
         return 2
     seed = cfg.shell.seed if args.seed is None else args.seed
@@ -79,7 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:  # pragma: no cover - non-Linux fallback
         pass
     t0 = time.monotonic()
-    core = PlantCore(robot, bank, dac, scenario, np.random.default_rng(seed), x0=x0, t0=t0)
+    tdac = None if reports is None else TargetDac(
+        dac.period, dac.v_limit, TargetClock(t0 if target == "auto" else None),
+        scenario.dac.watchdog_timeout, scenario.dac.watchdog_ramp, scenario.dac.max_lead_cycles)
+    core = PlantCore(robot, bank, dac, scenario, np.random.default_rng(seed), x0=x0, t0=t0,
+                     dac_target=tdac)
     truth = None
     if args.truth is not None:
         truth = TruthWriter(args.truth, cfg.shell.truth_chunk_bytes,
@@ -92,17 +134,33 @@ def main(argv: list[str] | None = None) -> int:
                               {"seed": seed, "truth": None if args.truth is None
                                else str(args.truth),
                                "rig": None if scenario.rig is None else scenario.rig.as_dict()},
-                              control)
+                              control, reports)
     except OSError as exc:
-        print(f"plant-emulator: cannot bind {cfg.dac_command}: {exc}", file=sys.stderr)
+        print(f"plant-emulator: cannot bind {reports or cfg.dac_command}: {exc}",
+              file=sys.stderr)
         return 1
     rig = "" if args.rig_seed is None else f", rig seed {args.rig_seed}"
+    where = (f"commands on {cfg.dac_command[0]}:{cfg.dac_command[1]}" if reports is None else
+             f"DAC target {target}: reports on {':'.join(map(str, shell.reports_address))}")
+    if exe is not None:
+        try:
+            shell.target = start_dac_target(exe, cfg.dac_command, cfg.dac_sync,
+                                            shell.reports_address, t0, dac, scenario)
+        except OSError as exc:
+            print(f"plant-emulator: cannot start the DAC target {exe}: {exc}", file=sys.stderr)
+            shell.close()
+            return 1
+        where += (f", pid {shell.target.pid}, commands on {cfg.dac_command[0]}:"
+                  f"{cfg.dac_command[1]}")
     print(f"plant-emulator: scenario {scenario.name}{rig}, seed {seed}; mocap -> "
           f"{cfg.mocap[0]}:{cfg.mocap[1]}, sync -> {cfg.dac_sync[0]}:{cfg.dac_sync[1]}, "
-          f"commands on {cfg.dac_command[0]}:{cfg.dac_command[1]}", file=sys.stderr, flush=True)
+          f"{where}", file=sys.stderr, flush=True)
     summary = asyncio.run(shell.run(args.duration))
     brief = {k: summary[k] for k in ("sim_time", "real_time_factor", "cpu_fraction", "crash")}
     print(f"plant-emulator: done {json.dumps(brief)}", file=sys.stderr)
+    if shell.error is not None:
+        print(f"plant-emulator: {shell.error}", file=sys.stderr)
+        return 1
     return 0
 
 

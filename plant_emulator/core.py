@@ -14,6 +14,11 @@ Actuator chain per module (Supplement, Simulation): the DAC latches V_amp at a c
 V_sat = min(V_amp, V_max,i); f_sat = f2v_true,i^-1(V_sat) with f2v_true,i the server's
 calibration scaled by (1 + err_i); f_sat enters the Butterworth filter t_d later; the filtered
 forces give [F, tau_x, tau_y] through the standard allocation with the true arms.
+
+With a DAC target (`dac_target`: plant_emulator.actuation.target.TargetDac) the latch is the
+target's: its amplitude reports (`receive_amplitudes`) are the cycle starts, at their host
+times, and the chain above starts from their amplitudes; the core then neither decodes
+commands nor sends syncs, and the DAC's clock is the target's.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from plant_emulator.actuation import (
     LiftMaps,
     RippleModel,
 )
+from plant_emulator.actuation.target import TargetDac
 from plant_emulator.body import BodyIntegrator, CrashInfo, GroundContact, SubstepInputs
 from plant_emulator.environment import AeroModel, DisturbanceProcess, TetherModel
 from plant_emulator.faults import MOCAP_KINDS, Fault, FaultFirer
@@ -77,11 +83,12 @@ class PlantCore:
 
     bank: the server's calibration; the true maps are bank.scaled(1 + err_i) from the scenario.
     x0: initial state (13,), default resting on the floor at the origin. t0: host time (s).
+    dac_target: an external DAC target's stand-in (None: the scenario's DacModel).
     """
 
     def __init__(self, robot: RobotParams, bank: ActuatorBank, dac: DacParams,
                  scenario: Scenario, rng: np.random.Generator, x0: np.ndarray | None = None,
-                 t0: float = 0.0) -> None:
+                 t0: float = 0.0, dac_target: TargetDac | None = None) -> None:
         self.scenario = scenario
         pl = scenario.plant
         self.params = robot.perturbed(pl.mass_scale, pl.inertia_scale, pl.arm_scale)
@@ -116,7 +123,9 @@ class PlantCore:
         self.thrust_factor = 1.0
         self.t0 = float(t0)
         self.t = float(t0)
-        self.dac = DacModel(scenario.dac, dac.period, dac.v_limit, t0)
+        self.dac = (DacModel(scenario.dac, dac.period, dac.v_limit, t0) if dac_target is None
+                    else dac_target)
+        self._target = dac_target
         self.vicon = ViconModel(scenario.vicon, t0, r_vicon)
         self.disturbance = DisturbanceProcess(scenario.disturbance, scenario.wind, r_dist)
         self.filters = ActuatorFilterBank(scenario.actuator.omega_c, t0)
@@ -232,6 +241,13 @@ class PlantCore:
         """A DAC command datagram arrives at host time now (s). Bad ones are counted."""
         self._inbox.append((max(float(now), self.t), data))
 
+    def receive_amplitudes(self, data: bytes, now: float) -> None:
+        """An amplitude report of the DAC target arrives at host time now (s); it starts its
+        cycle at the cycle's host start (or the core time, if later). Bad ones are counted."""
+        if self._target is None:
+            raise RuntimeError("receive_amplitudes needs a core built with a dac_target")
+        self._target.receive(data, float(now), self.t)
+
     def _process_command(self, t: float, data: bytes) -> None:
         if t < self.firer.down_until:
             self._count("commands_lost_down")
@@ -333,8 +349,9 @@ class PlantCore:
         self.restarts.append({"t": t, "dac_cycles": d.cycles, "dac_applied": d.applied,
                               "dac_late": d.late, "dac_missed": d.missed,
                               "watchdog_trips": len(old.trips)})
-        sc = dataclasses.replace(self.scenario.dac, clock_offset=-old.rate * t)
-        self.dac = DacModel(sc, old.period, old.v_limit, t)
+        if self._target is None:  # a DAC target is not the emulator's: it runs on
+            sc = dataclasses.replace(self.scenario.dac, clock_offset=-old.rate * t)
+            self.dac = DacModel(sc, old.period, old.v_limit, t)
         self._latch(t)
         self.vicon.frame = self._vicon_frame_start
         self._n_trips = 0
@@ -413,6 +430,9 @@ class PlantCore:
             self.events.append({"t": t_k, "kind": "watchdog_trip", "cycle": k})
         if down:
             return
+        if self._target is not None:
+            self._target_cycle(k, t_k, changed)
+            return
         if self.faults.windows and self.faults.active("dac_sync_lost", t_k):
             self._count("syncs_suppressed")
             return
@@ -421,6 +441,22 @@ class PlantCore:
         if sc.sync_jitter > 0.0:
             lat = max(0.0, lat + sc.sync_jitter * float(self._rng_dac.standard_normal()))
         self._push(SyncDelivery(t_k + lat, encode_dac_sync(dac.sync_message(k))))
+
+    def _target_cycle(self, k: int, t_k: float, changed: bool) -> None:
+        """What a DAC target's cycle k (started at host time t_k, s) brings besides the latch:
+        the "enable" faults, the kill event, and whether the physics had already passed the
+        moment its changed amplitudes act (they then act from the filter's present time)."""
+        tg = self._target
+        assert tg is not None
+        if tg.enabled_at is not None:
+            self.firer.on_enable(tg.enabled_at)
+        if tg.killed_at is not None:
+            self.events.append({"t": tg.killed_at, "kind": "kill", "cycle": k})
+            tg.killed_at = None
+        behind = self.filters.t - (t_k + self.delay)
+        if changed and behind > 1e-12:
+            tg.link.late_for_physics += 1
+            tg.link.max_late_for_physics = max(tg.link.max_late_for_physics, behind)
 
     def state_at(self, t: float) -> np.ndarray:
         """True state (13,) at host time t within the last substep: the interpolated mean
@@ -521,4 +557,4 @@ class PlantCore:
             "faults": {"started": list(self.faults.log), "counters": dict(self.fault_counters),
                        "waiting": [f.name for f in self.faults.waiting]},
             "restarts": list(self.restarts),
-        }
+        } | ({} if self._target is None else {"dac_target": self._target.link_summary()})

@@ -11,6 +11,11 @@ clock; the time of the read where the kernel cannot) and all queued ones are han
 core before every advance: a real DAC latches a command when it arrives, so the emulator's own
 delays in reading (a busy step, a stall of this process) must not make a command late for
 its cycle.
+
+With a DAC target (plant_emulator.actuation.target) the socket that would take the commands
+takes the target's amplitude reports instead (the target has the command port and sends the
+syncs itself), and `DacTargetProcess` runs the firmware's POSIX build when the emulator starts
+it (`--dac-target auto`): stopped with the emulator, its counters land in the summary.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ import json
 import math
 import signal
 import socket
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +49,59 @@ class ShellStats:
     sync_sent: int = 0
     send_errors: int = 0
     commands_received: int = 0
+    reports_received: int = 0
     wakeups: int = 0
+
+
+TARGET_CHECK_S = 0.1
+"""s between checks that a started DAC target process still runs."""
+TARGET_DAC_KEYS = ("cycles", "commands", "applied", "late", "missed", "too_early", "superseded",
+                   "ignored_killed", "kills", "bad", "state")
+"""The summary's "dac" keys, taken from a DAC target's own counters when it reports them."""
+
+
+class DacTargetProcess:
+    """A DAC target firmware process (firmware/dac_target, POSIX build) started by the
+    emulator. argv: its command line; it prints its counters as one JSON line at exit."""
+
+    def __init__(self, argv: list[str]) -> None:
+        self.argv = list(argv)
+        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=None, text=True)
+        self.counters: dict[str, Any] | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def poll(self) -> int | None:
+        """Its exit code, None while it runs."""
+        return self.proc.poll()
+
+    def stop(self, timeout: float = 5.0) -> dict[str, Any] | None:
+        """SIGINT, wait (then kill); the counters it printed, None without them."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate(timeout=timeout)
+        for line in reversed((out or "").splitlines()):
+            try:
+                got = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(got, dict):
+                self.counters = got
+                break
+        return self.counters
+
+
+def build_dac_target(src: Path) -> Path:
+    """`make -C src` (its output to stderr); the POSIX target's executable. Raises
+    OSError / subprocess.CalledProcessError when it cannot be built."""
+    subprocess.run(["make", "-s", "-C", str(src)], check=True, stdout=sys.stderr, timeout=120)
+    return src / "build" / "dac_target"
 
 
 STALL_S = 1e-3
@@ -57,7 +116,11 @@ class EmulatorShell:
                  dac_command: tuple[str, int], dac_sync: tuple[str, int],
                  truth: TruthWriter | None = None, summary_path: Path | None = None,
                  extra_summary: dict[str, Any] | None = None,
-                 control: tuple[str, int] | None = None) -> None:
+                 control: tuple[str, int] | None = None,
+                 dac_reports: tuple[str, int] | None = None) -> None:
+        """dac_reports: where the DAC target's amplitude reports arrive (port 0: any free
+        one, see `reports_address`); None: the emulator's own DAC takes the commands on
+        dac_command. A started target process is set as `target` before `run`."""
         self.core = core
         self.cfg = cfg
         self.mocap_addr = mocap
@@ -75,8 +138,12 @@ class EmulatorShell:
         self.out_sock.setblocking(False)
         self.in_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.in_sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.in_sock.bind(dac_command)
+        self.in_sock.bind(dac_command if dac_reports is None else dac_reports)
         self.in_sock.setblocking(False)
+        self.external = dac_reports is not None
+        self.target: DacTargetProcess | None = None
+        self.error: str | None = None
+        self._target_rc: int | None = None
         self.rx = rxstamp.RxStamper()
         self._kernel_stamps = rxstamp.enable(self.in_sock)
         try:
@@ -143,8 +210,33 @@ class EmulatorShell:
         if self._wake is not None and not self._wake.done():
             self._wake.set_result(None)
 
+    @property
+    def reports_address(self) -> tuple[str, int]:
+        """The bound address of the socket that takes the DAC target's reports."""
+        host, port = self.in_sock.getsockname()[:2]
+        return str(host), int(port)
+
+    def _check_target(self, now: float) -> None:
+        """A started target that has exited: before its first report the emulator stops with
+        an error; later the amplitudes it reported last are held (the physical DAC is gone)."""
+        tgt = self.target
+        if tgt is None or self._target_rc is not None:
+            return
+        rc = tgt.poll()
+        if rc is None:
+            return
+        self._target_rc = rc
+        if self.stats.reports_received == 0:
+            self.error = f"the DAC target exited with code {rc} before its first report"
+            self.stop()
+        else:
+            print(f"plant-emulator: the DAC target exited with code {rc}; holding its last "
+                  "amplitudes", file=sys.stderr, flush=True)
+        self.core.events.append({"t": now, "kind": "dac_target_exited", "code": rc})
+
     def _on_command(self) -> None:
-        """Hand every queued DAC command to the core with its arrival time."""
+        """Hand every queued DAC command (with a DAC target: amplitude report) to the core
+        with its arrival time."""
         sock = self.in_sock
         rx = self.rx
         kernel = self._kernel_stamps
@@ -159,8 +251,12 @@ class EmulatorShell:
                 return
             except OSError:
                 return
-            self.stats.commands_received += 1
-            self.core.receive_command(data, t)
+            if self.external:
+                self.stats.reports_received += 1
+                self.core.receive_amplitudes(data, t)
+            else:
+                self.stats.commands_received += 1
+                self.core.receive_command(data, t)
 
     def _on_timer(self) -> None:
         assert self.timer is not None
@@ -234,6 +330,7 @@ class EmulatorShell:
         next_truth = core.t
         next_flush = wall0 + self.cfg.truth_flush_interval
         end = None if duration is None else wall0 + duration
+        next_check = wall0
         try:
             while not self._stop:
                 now = time.monotonic()
@@ -256,6 +353,9 @@ class EmulatorShell:
                 now = time.monotonic()
                 self.rx.refresh(now)
                 self.stats.wakeups += 1
+                if self.target is not None and now >= next_check:
+                    next_check = now + TARGET_CHECK_S
+                    self._check_target(now)
                 truth = self.truth
                 while truth is not None and next_truth <= now:
                     if next_truth > core.t:
@@ -282,6 +382,9 @@ class EmulatorShell:
                 loop.remove_reader(self.timer.fd)
         wall = time.monotonic() - wall0
         cpu = time.process_time() - cpu0
+        if self.target is not None:
+            self.target.stop()
+            self._on_command()  # the reports it sent since the last read: counted, not flown
         summary = self.summary(wall, cpu, core.t - sim0)
         self.close()
         if self.summary_path is not None:
@@ -308,7 +411,25 @@ class EmulatorShell:
         s["wakeups"] = self.stats.wakeups
         s["truth_samples"] = 0 if self.truth is None else self.truth.samples
         s["control_requests"] = self.control_requests
+        if self.external:
+            self._target_summary(s)
         return s
+
+    def _target_summary(self, s: dict[str, Any]) -> None:
+        """The DAC target's part of the summary: "dac_target" (the reports' reception, the
+        process and its exit counters); "dac" and the watchdog trips from those counters."""
+        tgt = self.target
+        got = None if tgt is None else tgt.counters
+        info: dict[str, Any] = dict(s.get("dac_target") or {})
+        info.update(reports_received=self.stats.reports_received,
+                    reports_on=list(self.reports_address),
+                    process=None if tgt is None else {"argv": tgt.argv, "pid": tgt.pid,
+                                                       "returncode": tgt.poll()},
+                    counters=got, error=self.error)
+        s["dac_target"] = info
+        if got is not None:
+            s["dac"] = {k: got.get(k) for k in TARGET_DAC_KEYS} | {"source": "dac_target"}
+            s["watchdog"]["trips"] = int(got.get("watchdog", 0))
 
     def close(self) -> None:
         if self.truth is not None:

@@ -73,6 +73,12 @@ from protocol.flightlog import (
     json_schema_of,
     read_flight_log,
 )
+from protocol.flightlog_channels import (
+    DAC_SCHEMA,
+    DAC_TOPIC,
+    MOCAP_SCHEMA,
+    MOCAP_TOPIC,
+)
 from protocol.vicon import (
     DEFAULT_BLOCK,
     HEADER,
@@ -94,6 +100,8 @@ __all__ = [
     "COMMANDS",
     "COMPRESSIONS",
     "CONFIG_DIR",
+    "DAC_SCHEMA",
+    "DAC_TOPIC",
     "DEFAULT_BLOCK",
     "EVENTS_TOPIC",
     "EVENT_SCHEMA",
@@ -114,6 +122,8 @@ __all__ = [
     "MAX_ROTATION_RAD",
     "MAX_SAMPLES",
     "MAX_TRANSLATION_MM",
+    "MOCAP_SCHEMA",
+    "MOCAP_TOPIC",
     "OBJECT",
     "OBJECT_ITEM_ID",
     "OBJECT_SIZE",

@@ -4,7 +4,8 @@ Channels (message encoding "json", schema encoding "jsonschema"):
   /tick    one message per server tick: the core's record (estimate, command, amplitudes,
            mode, tube status, timing fields), plus "t" (server monotonic clock, s);
   /events  {"t": s, "kind": str, "detail": {...}}: mode changes, refusals, watchdogs, signals;
-  /status  the status snapshot (the same object `flightctl status --json` prints), ~1 Hz.
+  /status  the status snapshot (the same object `flightctl status --json` prints), ~1 Hz;
+  /mocap, /dac  every accepted pose and every DAC command sent (protocol.flightlog_channels).
 Log times are nanoseconds on the wall clock (monotonic + the offset captured at open), so
 Foxglove shows real dates; the monotonic time stays in each message's "t". The /tick
 and /status schemas are inferred from the first message. NaN and infinities are written as
@@ -38,6 +39,7 @@ import numpy as np
 import orjson
 
 from protocol.errors import DecodeError
+from protocol.flightlog_channels import CHANNEL_SCHEMAS, DAC_TOPIC, MOCAP_TOPIC
 
 TICK_TOPIC = "/tick"
 EVENTS_TOPIC = "/events"
@@ -243,6 +245,10 @@ class FlightLogWriter:
     def log_status(self, t: float, status: dict[str, Any]) -> None:
         self._push(STATUS_TOPIC, t, status)
 
+    def log_message(self, topic: str, t: float, obj: dict[str, Any]) -> None:
+        """Queue one message of another channel (/mocap, /dac: a core's TickOutput.logs)."""
+        self._push(topic, t, obj)
+
     def _push(self, topic: str, t: float, obj: Any) -> None:
         if len(self._pending) >= self.cfg.max_backlog:
             self.dropped += 1
@@ -300,7 +306,7 @@ class FlightLogWriter:
             obj = {"t": t, **obj}
         cid = self._channels.get(topic)
         if cid is None:
-            cid = self._channel(topic, json_schema_of(obj))
+            cid = self._channel(topic, CHANNEL_SCHEMAS.get(topic) or json_schema_of(obj))
         ns = int((t + self.epoch_offset) * 1e9)
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
@@ -335,11 +341,15 @@ class FlightLog:
     ticks: flattened /tick fields, dotted names ("estimate.p") -> arrays with one row per
     tick: numbers -> float (null -> NaN), fixed-length number lists -> (N, m) float,
     booleans -> bool, strings -> str; "t" is the server monotonic time (s).
-    events / status: the /events and /status messages in order. complete: the file has
-    its footer (False: recovered from an unfinished file). metadata: name -> key/values.
+    events / status: the /events and /status messages in order. mocap / dac: the /mocap and
+    /dac messages as columns like `ticks` (empty for a log written without them). complete:
+    the file has its footer (False: recovered from an unfinished file). metadata: name ->
+    key/values. other: the messages of any other topic, in order.
     """
 
     ticks: dict[str, np.ndarray] = field(default_factory=dict)
+    mocap: dict[str, np.ndarray] = field(default_factory=dict)
+    dac: dict[str, np.ndarray] = field(default_factory=dict)
     events: list[dict[str, Any]] = field(default_factory=list)
     status: list[dict[str, Any]] = field(default_factory=list)
     complete: bool = False
@@ -542,10 +552,19 @@ def _column(values: list[Any]) -> np.ndarray:
     return col
 
 
+def _columns(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    keys: dict[str, None] = {}
+    for r in rows:
+        for k in r:
+            keys.setdefault(k, None)
+    return {k: _column([r.get(k) for r in rows]) for k in keys}
+
+
 def read_flight_log(path: str | Path) -> FlightLog:
     """Read a flight log, finished or not (see module docstring)."""
     rec = _read_records(Path(path).read_bytes())
     rows: list[dict[str, Any]] = []
+    channels: dict[str, list[dict[str, Any]]] = {MOCAP_TOPIC: [], DAC_TOPIC: []}
     log = FlightLog(complete=rec.complete, metadata=rec.metadata)
     for cid, _, data in rec.messages:
         topic = rec.channels.get(cid)
@@ -563,12 +582,11 @@ def read_flight_log(path: str | Path) -> FlightLog:
             log.events.append(obj)
         elif topic == STATUS_TOPIC:
             log.status.append(obj)
+        elif topic in channels and isinstance(obj, dict):
+            channels[topic].append(obj)
         else:
             log.other.setdefault(topic, []).append(obj)
-    keys: dict[str, None] = {}
-    for r in rows:
-        for k in r:
-            keys.setdefault(k, None)
-    for k in keys:
-        log.ticks[k] = _column([r.get(k) for r in rows])
+    log.ticks = _columns(rows)
+    log.mocap = _columns(channels[MOCAP_TOPIC])
+    log.dac = _columns(channels[DAC_TOPIC])
     return log

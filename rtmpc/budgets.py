@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from rtmpc.expert import DisturbanceSet
-from rtmpc.reference import library_names
+from rtmpc.reference import policy_names
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,10 @@ class Budget:
     (protocol.artifacts meta.aligned false; not with dagger_align or exact_samples);
     rigs: with > 0, the DAgger rollouts, the selection flights and the expert-envelope flights
     fly that many training rigs of the scenario's family in turn (hil.seeds.TRAINING_RIGS)
-    instead of the rig as written."""
+    instead of the rig as written; tube_family: with > 0, the Monte-Carlo tube's rollouts fly
+    that many training rigs of the rig family (rtmpc.expert.family; two rollouts per rig at
+    least), so the tube, the sampling box and the monitor hold the family's robots.
+    """
 
     name: str
     tube_rollouts: int
@@ -65,6 +68,7 @@ class Budget:
     dagger_align: int = 0
     body_inputs: int = 0
     rigs: int = 0
+    tube_family: int = 0
 
 
 BUDGETS = {
@@ -114,7 +118,7 @@ def jobs(args: argparse.Namespace) -> list[tuple[str, int, Budget, int]]:
     if args.all:
         sweep = overridden(BUDGETS["full"], {"bc_epochs": SWEEP_BC_EPOCHS})
         out += [(t, 128, library_budget(t), SHIPPED_SEEDS.get((t, 128), 0))
-                for t in library_names()]
+                for t in policy_names()]
         out += [("saccade", h, sweep, SHIPPED_SEEDS.get(("saccade", h), 0))
                 for h in (8, 16, 32, 64)]
     first: dict[tuple[str, int], tuple[Budget, int]] = {}
@@ -132,11 +136,13 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("ft_keep_initial", "k", 0, 1), ("wide_scale", "w", 1.0, 10),
              ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
              ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
-             ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1))
+             ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1),
+             ("tube_family", "q", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of
-the flips, `z20` NMPC-labelled draws in one; `bc_minutes`
+the flips, `z20` NMPC-labelled draws in one, `q8` a tube over eight training rigs;
+`bc_minutes`
 sets the budget's bc_max_seconds)."""
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
@@ -229,4 +235,9 @@ def budget_of(args: argparse.Namespace) -> Budget:
             DisturbanceSet(wrap_probability=over["tube_wraps"])
         except ValueError as e:
             raise SystemExit(f"rtmpc train: --tube-wraps: {e}") from None
-    return overridden(BUDGETS[args.budget], over)
+    b = BUDGETS[args.budget]
+    if over.get("tube_family", b.tube_family) and over.get("tube_mapping_error",
+                                                            b.tube_mapping_error):
+        raise SystemExit("rtmpc train: --tube-family draws each rig's own calibration errors: "
+                         "give it or --tube-mapping-error, not both")
+    return overridden(b, over)

@@ -95,11 +95,12 @@ class TrainReport:
 
 
 def budget_key(b: Budget) -> dict[str, Any]:
-    """The budget's fields for the configuration hash. `rigs` enters only when set, so the
-    runs cached before it existed keep their hash."""
+    """The budget's fields for the configuration hash. `rigs` and `tube_family` enter only
+    when set, so the runs cached before they existed keep their hash."""
     d = asdict(b)
-    if not d.get("rigs"):
-        d.pop("rigs", None)
+    for key in ("rigs", "tube_family"):
+        if not d.get(key):
+            d.pop(key, None)
     return d
 
 
@@ -181,24 +182,28 @@ def _executor(executor: Executor | None) -> Iterator[Executor]:
 def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollouts: int,
              executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
              progress: bool = True, duration: float | None = None,
-             mapping_error: float = 0.0, wraps: float = 0.0) -> dict[str, np.ndarray]:
+             mapping_error: float = 0.0, wraps: float = 0.0,
+             family: int = 0) -> dict[str, np.ndarray]:
     """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
     first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
     W also holds per-module calibration errors up to it and at least
     rtmpc.expert.MAPPING_ROLLOUTS rollouts fly the corners of that box; with wraps
-    (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet)."""
-    _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps)
-    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps)
+    (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet); with a
+    family (count) the rollouts fly that many training rigs of the rig family
+    (rtmpc.expert.family)."""
+    _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps,
+                               family=family)
+    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps, family)
     for n in dict.fromkeys((default.rollouts, tcfg.rollouts)):
         digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error,
-                             wraps=wraps)
+                             wraps=wraps, family=family)
         f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
         if f.exists():
             with np.load(f) as z:
                 log(f"tube: cached {f.parent} ({n} rollouts)")
                 return {k: z[k] for k in ("dx", "dxp", "du")}
     digest = tube_digest(ref, tcfg.rollouts, seed, duration, mapping_error=mapping_error,
-                         wraps=wraps)
+                         wraps=wraps, family=family)
     sets = default_sets(params)
 
     def bar(it: Any, total: int) -> Any:
@@ -210,7 +215,8 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
                          nominal=nominal, duration=duration, progress=bar)
     d = run_dir(runs, "tube", ref.name, digest, seed)
     save_tube_run(d, res, ref, seed=seed, config_hash=digest,
-                  extra={"duration": duration, "mapping_error": mapping_error, "wraps": wraps})
+                  extra={"duration": duration, "mapping_error": mapping_error, "wraps": wraps,
+                         "rig_family": family})
     log(f"tube: {tcfg.rollouts} rollouts, {len(res.violations)} violations -> {d}")
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
 
@@ -310,7 +316,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration)
     t1 = lap("demonstration", t0)
     tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
-                    duration, b.tube_mapping_error, b.tube_wraps)
+                    duration, b.tube_mapping_error, b.tube_wraps, b.tube_family)
     t1 = lap("tube", t1)
     aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed,
                             wide_scale=b.wide_scale)
@@ -343,6 +349,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["tube_mapping_error"] = b.tube_mapping_error
     if b.tube_wraps > 0:
         bc_opts["tube_wraps"] = b.tube_wraps
+    if b.tube_family > 0:
+        bc_opts["tube_family"] = b.tube_family
     if b.canonical_q:
         bc_opts["canonical_q"] = b.canonical_q
     if b.phase_time:

@@ -9,6 +9,8 @@ const char *const dac_error_names[DAC_ERR_COUNT] = {
     "ok",       "oversized", "short",        "malformed", "wrong_type",
     "wrong_version", "bad_field", "out_of_range", "non_finite"};
 
+const char *const dac_state_names[4] = {"idle", "active", "tripped", "killed"};
+
 /* ------------------------------------------------------------------ msgpack, reading */
 
 #define MP_MAX_ARRAY 16 /* protocol.dac: max_array_len */
@@ -345,9 +347,12 @@ size_t dac_encode_sync(const dac_core *d, int64_t k, uint8_t *buf, size_t cap) {
 }
 
 size_t dac_encode_amplitudes(const dac_core *d, int64_t k, uint8_t *buf, size_t cap) {
-    uint8_t tmp[96];
+    uint8_t tmp[128];
     size_t n = 0;
-    tmp[n++] = 0x95; /* array of 5 */
+    const dac_counters *c = &d->counters;
+    const char *state = dac_state_names[d->state];
+    size_t len = strlen(state);
+    tmp[n++] = 0x9B; /* array of 11 */
     tmp[n++] = 0xA1;
     tmp[n++] = 'A';
     n += put_int(tmp + n, 1);
@@ -356,6 +361,14 @@ size_t dac_encode_amplitudes(const dac_core *d, int64_t k, uint8_t *buf, size_t 
     tmp[n++] = 0x94;
     for (int i = 0; i < DAC_CHANNELS; i++)
         n += put_double(tmp + n, d->amplitudes[i]);
+    tmp[n++] = (uint8_t)(0xA0 | len); /* fixstr */
+    memcpy(tmp + n, state, len);
+    n += len;
+    n += put_int(tmp + n, (int64_t)d->latched_flags);
+    n += put_int(tmp + n, (int64_t)c->applied);
+    n += put_int(tmp + n, (int64_t)c->late);
+    n += put_int(tmp + n, (int64_t)c->missed);
+    n += put_int(tmp + n, (int64_t)c->watchdog);
     if (n > cap)
         return 0;
     memcpy(buf, tmp, n);
@@ -459,6 +472,7 @@ int64_t dac_start_cycle(dac_core *d, int *changed) {
         } else {
             d->counters.applied++;
             d->last_seq = s->cmd.seq;
+            d->latched_flags = s->cmd.flags;
             for (int i = 0; i < DAC_CHANNELS; i++) {
                 double a = s->cmd.amplitudes[i]; /* min(max(0, a), v_limit) */
                 a = a > 0.0 ? a : 0.0;

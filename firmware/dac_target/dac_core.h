@@ -43,6 +43,7 @@ typedef enum {
 } dac_error;
 
 extern const char *const dac_error_names[DAC_ERR_COUNT]; /* protocol.DecodeError reasons */
+extern const char *const dac_state_names[4];              /* DacModel.state: idle, active, ... */
 
 typedef struct {
     uint32_t seq;
@@ -80,6 +81,7 @@ typedef struct {
     int64_t last_seq;
     double trip_t;                       /* DAC time of the last trip */
     double trip_amplitudes[DAC_CHANNELS]; /* held at that trip */
+    uint32_t latched_flags;              /* flags of the command applied last (0 before one) */
     dac_counters counters;
     dac_slot pending[DAC_MAX_LEAD + 1];
 } dac_core;
@@ -104,8 +106,10 @@ int64_t dac_start_cycle(dac_core *d, int *changed);
 /* the sync message of cycle k (just started) into buf; returns its length */
 size_t dac_encode_sync(const dac_core *d, int64_t k, uint8_t *buf, size_t cap);
 
-/* ["A", 1, cycle, dac_time, [V1..V4]]: the amplitudes latched at cycle k, for a port that
- * forwards them to an actuator model (the POSIX port's --amplitudes) */
+/* ["A", 1, cycle, dac_time, [V1..V4], state, flags, applied, late, missed, watchdog]: what
+ * cycle k (just started) drives, for a port that forwards it to an actuator model (the POSIX
+ * port's --amplitudes): the amplitudes (V) latched or ramped at its start, the state's name,
+ * the flags of the command applied last and the counters of the sync message */
 size_t dac_encode_amplitudes(const dac_core *d, int64_t k, uint8_t *buf, size_t cap);
 
 #endif

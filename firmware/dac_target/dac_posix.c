@@ -3,18 +3,25 @@
  *   dac_target [options] --listen HOST:PORT --sync HOST:PORT [--amplitudes HOST:PORT]
  *   dac_target [options] --replay < script
  *
- * UDP: commands are received on --listen and stamped on arrival with the DAC clock (the
- * monotonic clock from start-up); every cycle start sends the sync message to --sync and,
- * with --amplitudes, ["A", 1, cycle, dac_time, [V1..V4]] (the latched amplitudes, for an
- * actuator model such as the plant emulator's). Cycles that fall due before a datagram's
- * arrival are started first, so a command is on time exactly when it arrived by its cycle's
- * start. --cycles N stops after N cycles; SIGINT / SIGTERM stop; the counters are printed as
- * one JSON line at exit.
+ * UDP: commands are received on --listen and stamped on arrival with the DAC clock
+ * (CLOCK_MONOTONIC less the epoch: the start-up time, or --epoch S, a CLOCK_MONOTONIC time in
+ * s, so that a process on the same host knows the DAC clock exactly); every cycle start sends
+ * the sync message to --sync and, with --amplitudes, dac_encode_amplitudes' message (what the
+ * cycle drives, for an actuator model such as the plant emulator's). Cycles that fall due
+ * before a datagram's arrival are started first, so a command is on time exactly when it
+ * arrived by its cycle's start; datagrams carry the kernel's receive time (SO_TIMESTAMPNS,
+ * where the OS has it), so a port kept off the CPU still judges them by their arrival. Between
+ * cycles the port sleeps in pselect (woken by a datagram) to --spin-us before the cycle start,
+ * then polls the socket to it. --cycles N
+ * stops after N cycles; --exit-with-parent stops when the process that started it is gone;
+ * SIGINT / SIGTERM stop. At exit the counters, the state and the port's send counts are
+ * printed as one JSON line.
  * Replay: a virtual clock driven by stdin lines "C T HEX" (datagram HEX arrives at DAC time
- * T s) and "T T" (time advances to T); each cycle start prints "S HEX A1 A2 A3 A4 CHANGED"
- * (the sync message, the amplitudes), each datagram "R REASON" (ok or the decode error).
+ * T s) and "T T" (time advances to T); each cycle start prints "S HEX A1 A2 A3 A4 CHANGED AHEX"
+ * (the sync message, the amplitudes, the amplitude message), each datagram "R REASON" (ok or
+ * the decode error).
  * Options: --period S (1/330), --v-limit V (2500), --watchdog-timeout S (0.05),
- * --watchdog-ramp S (0.02), --max-lead N (330).
+ * --watchdog-ramp S (0.02), --max-lead N (330), --spin-us US (50).
  */
 #define _POSIX_C_SOURCE 200809L
 #include <arpa/inet.h>
@@ -25,11 +32,16 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/select.h>
 #include <sys/socket.h>
 #include <time.h>
 #include <unistd.h>
 
 #include "dac_core.h"
+
+#if defined(SO_TIMESTAMPNS) && !defined(SCM_TIMESTAMPNS)
+#define SCM_TIMESTAMPNS SO_TIMESTAMPNS /* Linux: the control message has the option's number */
+#endif
 
 static dac_core dac;
 static volatile sig_atomic_t stop;
@@ -58,7 +70,7 @@ static int parse_addr(const char *s, struct sockaddr_in *a) {
     return inet_pton(AF_INET, host, &a->sin_addr) == 1 ? 0 : -1;
 }
 
-static void print_counters(FILE *f) {
+static void print_counters(FILE *f, const char *extra) {
     const dac_counters *c = &dac.counters;
     fprintf(f, "{\"commands\": %llu, \"applied\": %llu, \"late\": %llu, \"missed\": %llu, "
                "\"too_early\": %llu, \"superseded\": %llu, \"ignored_killed\": %llu, "
@@ -76,7 +88,7 @@ static void print_counters(FILE *f) {
             first = 0;
         }
     }
-    fprintf(f, "}}\n");
+    fprintf(f, "}%s}\n", extra ? extra : "");
     fflush(f);
 }
 
@@ -94,7 +106,10 @@ static void replay_cycle(void) {
     print_hex(msg, n);
     for (int i = 0; i < DAC_CHANNELS; i++)
         printf(" %.17g", dac.amplitudes[i]);
-    printf(" %d\n", changed);
+    printf(" %d ", changed);
+    n = dac_encode_amplitudes(&dac, k, msg, sizeof msg);
+    print_hex(msg, n);
+    printf("\n");
 }
 
 static int replay(void) {
@@ -121,27 +136,113 @@ static int replay(void) {
             printf("R %s %d\n", dac_error_names[e], changed);
         }
     }
-    print_counters(stdout);
+    print_counters(stdout, NULL);
     return 0;
 }
+
+typedef struct {
+    unsigned long long syncs, amplitudes, send_errors;
+} port_counts;
+
+static port_counts sent;
 
 static void send_cycle(int fd, const struct sockaddr_in *sync, const struct sockaddr_in *amps) {
     int changed;
     uint8_t msg[DAC_MAX_MESSAGE];
     int64_t k = dac_start_cycle(&dac, &changed);
     size_t n = dac_encode_sync(&dac, k, msg, sizeof msg);
-    sendto(fd, msg, n, 0, (const struct sockaddr *)sync, sizeof *sync);
+    if (sendto(fd, msg, n, 0, (const struct sockaddr *)sync, sizeof *sync) < 0)
+        sent.send_errors++;
+    else
+        sent.syncs++;
     if (amps) {
         n = dac_encode_amplitudes(&dac, k, msg, sizeof msg);
-        sendto(fd, msg, n, 0, (const struct sockaddr *)amps, sizeof *amps);
+        if (sendto(fd, msg, n, 0, (const struct sockaddr *)amps, sizeof *amps) < 0)
+            sent.send_errors++;
+        else
+            sent.amplitudes++;
     }
 }
 
-static int run_udp(const char *listen_at, const char *sync_to, const char *amps_to,
-                   long max_cycles) {
+typedef struct {
+    const char *listen_at, *sync_to, *amps_to;
+    long max_cycles;
+    double epoch; /* CLOCK_MONOTONIC (s) of DAC time 0; < 0: the start-up time */
+    double spin;  /* s before a cycle start spent polling instead of sleeping */
+    int exit_with_parent;
+} udp_options;
+
+typedef struct {
+    int fd;
+    const struct sockaddr_in *sync, *amps;
+    long max_cycles, done;
+    double t0;                 /* CLOCK_MONOTONIC (s) of DAC time 0 */
+    unsigned long long stamped; /* datagrams with a kernel receive time */
+} udp_port;
+
+static double realtime_less_mono(void) {
+    struct timespec r;
+    double m0 = mono();
+    clock_gettime(CLOCK_REALTIME, &r);
+    double m1 = mono();
+    return (double)r.tv_sec + 1e-9 * (double)r.tv_nsec - 0.5 * (m0 + m1);
+}
+
+/* start every cycle due at DAC time t (s) */
+static void start_due(udp_port *u, double t) {
+    while (dac_next_cycle_time(&dac) <= t && (u->max_cycles < 0 || u->done < u->max_cycles)) {
+        send_cycle(u->fd, u->sync, u->amps);
+        u->done++;
+    }
+}
+
+/* Hand every queued datagram to the core at its arrival time, after the cycles that started
+ * before it: the kernel's receive time (SO_TIMESTAMPNS, CLOCK_REALTIME mapped to the DAC
+ * clock) where there is one, else the time of the read. A port that was kept off the CPU
+ * then judges each command as a DAC reading it on arrival would. */
+static void drain(udp_port *u) {
+    double off = realtime_less_mono();
+    for (;;) {
+        uint8_t buf[DAC_MAX_MESSAGE + 1];
+        union {
+            char b[CMSG_SPACE(sizeof(struct timespec))];
+            struct cmsghdr align;
+        } ctl;
+        struct iovec iov = {buf, sizeof buf};
+        struct msghdr mh;
+        memset(&mh, 0, sizeof mh);
+        mh.msg_iov = &iov;
+        mh.msg_iovlen = 1;
+        mh.msg_control = ctl.b;
+        mh.msg_controllen = sizeof ctl.b;
+        ssize_t n = recvmsg(u->fd, &mh, MSG_DONTWAIT);
+        if (n < 0)
+            return;
+        double t = mono() - u->t0;
+#ifdef SCM_TIMESTAMPNS
+        for (struct cmsghdr *c = CMSG_FIRSTHDR(&mh); c; c = CMSG_NXTHDR(&mh, c)) {
+            if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SCM_TIMESTAMPNS) {
+                struct timespec ts;
+                memcpy(&ts, CMSG_DATA(c), sizeof ts);
+                double tk = (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec - off - u->t0;
+                if (tk < t) /* never later than the read */
+                    t = tk;
+                u->stamped++;
+            }
+        }
+#else
+        (void)off;
+#endif
+        start_due(u, t);
+        int changed;
+        dac_on_datagram(&dac, buf, (size_t)n, t, &changed);
+    }
+}
+
+static int run_udp(const udp_options *o) {
     struct sockaddr_in la, sa, aa;
-    if (parse_addr(listen_at, &la) || parse_addr(sync_to, &sa) ||
-        (amps_to && parse_addr(amps_to, &aa))) {
+    if (parse_addr(o->listen_at, &la) || parse_addr(o->sync_to, &sa) ||
+        (o->amps_to && parse_addr(o->amps_to, &aa))) {
         fprintf(stderr, "dac_target: addresses are HOST:PORT (IPv4)\n");
         return 2;
     }
@@ -150,46 +251,61 @@ static int run_udp(const char *listen_at, const char *sync_to, const char *amps_
         perror("dac_target: bind");
         return 1;
     }
-    double t0 = mono();
-    long done = 0;
-    while (!stop && (max_cycles < 0 || done < max_cycles)) {
-        double now = mono() - t0;
-        double due = dac_next_cycle_time(&dac);
-        if (now >= due) {
-            send_cycle(fd, &sa, amps_to ? &aa : NULL);
-            done++;
+#ifdef SO_TIMESTAMPNS
+    int on = 1;
+    setsockopt(fd, SOL_SOCKET, SO_TIMESTAMPNS, &on, sizeof on); /* else: stamped on reading */
+#endif
+    udp_port u = {fd, &sa, o->amps_to ? &aa : NULL, o->max_cycles, 0,
+                  o->epoch >= 0.0 ? o->epoch : mono(), 0};
+    dac_config cfg = dac.cfg;
+    if (dac_init(&dac, &cfg, mono() - u.t0)) { /* the first cycle: the next one due */
+        fprintf(stderr, "dac_target: configuration out of range\n");
+        return 2;
+    }
+    pid_t parent = getppid();
+    while (!stop && (u.max_cycles < 0 || u.done < u.max_cycles)) {
+        double now = mono() - u.t0;
+        drain(&u);
+        if (now >= dac_next_cycle_time(&dac)) {
+            if (o->exit_with_parent && getppid() != parent)
+                break;
+            start_due(&u, now);
             continue;
         }
-        struct pollfd p = {fd, POLLIN, 0};
-        int wait_ms = (int)((due - now) * 1000.0); /* then spin the last millisecond */
-        if (poll(&p, 1, wait_ms) > 0 && (p.revents & POLLIN)) {
-            uint8_t buf[DAC_MAX_MESSAGE + 1];
-            ssize_t n;
-            while ((n = recv(fd, buf, sizeof buf, MSG_DONTWAIT)) >= 0) {
-                double t = mono() - t0;
-                while (dac_next_cycle_time(&dac) <= t && (max_cycles < 0 || done < max_cycles)) {
-                    send_cycle(fd, &sa, amps_to ? &aa : NULL);
-                    done++;
-                }
-                int changed;
-                dac_on_datagram(&dac, buf, (size_t)n, t, &changed);
-            }
+        fd_set rd;
+        FD_ZERO(&rd);
+        FD_SET(fd, &rd);
+        double wait = dac_next_cycle_time(&dac) - (mono() - u.t0) - o->spin;
+        struct timespec ts = {0, 0};
+        if (wait > 0.0) {
+            ts.tv_sec = (time_t)wait;
+            ts.tv_nsec = (long)((wait - (double)ts.tv_sec) * 1e9);
         }
+        pselect(fd + 1, &rd, NULL, NULL, &ts, NULL); /* a datagram, the time, or a signal */
     }
     close(fd);
-    print_counters(stdout);
+    char extra[320];
+    snprintf(extra, sizeof extra,
+             ", \"state\": \"%s\", \"port\": {\"syncs_sent\": %llu, \"amplitudes_sent\": %llu, "
+             "\"send_errors\": %llu, \"kernel_stamped\": %llu, \"epoch\": %.9f}",
+             dac_state_names[dac.state], sent.syncs, sent.amplitudes, sent.send_errors,
+             u.stamped, u.t0);
+    print_counters(stdout, extra);
     return 0;
 }
 
 int main(int argc, char **argv) {
     dac_config cfg = {1.0 / 330.0, 2500.0, 0.05, 0.02, 330};
-    const char *listen_at = NULL, *sync_to = NULL, *amps_to = NULL;
+    udp_options o = {NULL, NULL, NULL, -1, -1.0, 50e-6, 0};
     int replay_mode = 0;
-    long max_cycles = -1;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
         if (!strcmp(a, "--replay")) {
             replay_mode = 1;
+            continue;
+        }
+        if (!strcmp(a, "--exit-with-parent")) {
+            o.exit_with_parent = 1;
             continue;
         }
         if (!v) {
@@ -198,13 +314,17 @@ int main(int argc, char **argv) {
         }
         i++;
         if (!strcmp(a, "--listen"))
-            listen_at = v;
+            o.listen_at = v;
         else if (!strcmp(a, "--sync"))
-            sync_to = v;
+            o.sync_to = v;
         else if (!strcmp(a, "--amplitudes"))
-            amps_to = v;
+            o.amps_to = v;
         else if (!strcmp(a, "--cycles"))
-            max_cycles = atol(v);
+            o.max_cycles = atol(v);
+        else if (!strcmp(a, "--epoch"))
+            o.epoch = atof(v);
+        else if (!strcmp(a, "--spin-us"))
+            o.spin = 1e-6 * atof(v);
         else if (!strcmp(a, "--period"))
             cfg.period = atof(v);
         else if (!strcmp(a, "--v-limit"))
@@ -220,13 +340,13 @@ int main(int argc, char **argv) {
             return 2;
         }
     }
-    if (dac_init(&dac, &cfg, 0.0)) {
+    if (dac_init(&dac, &cfg, 0.0) || !(o.spin >= 0.0 && o.spin < 0.1)) {
         fprintf(stderr, "dac_target: configuration out of range\n");
         return 2;
     }
     if (replay_mode)
         return replay();
-    if (!listen_at || !sync_to) {
+    if (!o.listen_at || !o.sync_to) {
         fprintf(stderr, "dac_target: give --listen HOST:PORT --sync HOST:PORT (or --replay)\n");
         return 2;
     }
@@ -235,5 +355,5 @@ int main(int argc, char **argv) {
     sa.sa_handler = on_signal;
     sigaction(SIGINT, &sa, NULL);
     sigaction(SIGTERM, &sa, NULL);
-    return run_udp(listen_at, sync_to, amps_to, max_cycles);
+    return run_udp(&o);
 }

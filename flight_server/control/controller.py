@@ -117,7 +117,8 @@ class ControllerFileConfig:
     """Everything in configs/controller.toml. feedback_rate_hz: policy/controller update
     rate inside the 1 kHz tick. torque_priority: see flight_server.amplitudes.
     force_compensation: show the policy the UKF's external-force estimate as a tilted gravity
-    (flight_server.compensation), tilted at most compensation_max_tilt_deg (deg).
+    (flight_server.compensation), tilted at most compensation_max_tilt_deg (deg); with
+    vertical_compensation also its vertical part as a thrust offset.
     anchor: the takeoff anchoring of the policy's horizontal state (flight_server.anchor),
     None when off."""
 
@@ -128,6 +129,7 @@ class ControllerFileConfig:
     torque_priority: bool = True
     force_compensation: bool = False
     compensation_max_tilt_deg: float = 35.0
+    vertical_compensation: bool = False
     anchor: AnchorConfig | None = None
 
 
@@ -136,7 +138,8 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
     root = Section(load_toml(path), str(path))
     root.unknown_keys(["geometric", "reference", "tube", "feedback", "allocation", "anchor"])
     fb = root.sub("feedback")
-    fb.unknown_keys(["rate_hz", "force_compensation", "compensation_max_tilt_deg"])
+    fb.unknown_keys(["rate_hz", "force_compensation", "compensation_max_tilt_deg",
+                     "vertical_compensation"])
     al = root.sub("allocation")
     al.unknown_keys(["torque_priority"])
     tube = TubeConfig.from_section(root.sub("tube"))
@@ -148,6 +151,7 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
         torque_priority=al.bool("torque_priority"),
         force_compensation=fb.bool("force_compensation", False),
         compensation_max_tilt_deg=fb.float("compensation_max_tilt_deg", 35.0, lo=1.0, hi=60.0),
+        vertical_compensation=fb.bool("vertical_compensation", False),
         anchor=_anchor(root, tube.min_height),
     )
 

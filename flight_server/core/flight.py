@@ -17,7 +17,9 @@ as (cmd, args) (`request`), and `tick(now)` advances the whole pipeline by one t
 4. the wrench is allocated to four amplitudes (non-negative unit forces, tau_ext
    compensation, f2v, V_max clamp);
 5. a DAC command for the next cycle whose send moment is still ahead (phase lock) is encoded;
-6. a flight-log record of the tick is built (flight_server.core.report).
+6. a flight-log record of the tick is built (flight_server.core.report), and the /mocap and
+   /dac messages of the poses accepted and the command sent since the last tick are handed
+   over with it (`TickOutput.logs`).
 
 The core never reads a clock or a file and never touches a socket: the same object runs in
 the real-time service, in lockstep tests and in offline evaluation. Building it from config
@@ -52,19 +54,23 @@ from flight_server.core.config import CONTROLLERS, CoreConfig
 from flight_server.core.modes import FLYING, Conditions, Event, Mode, ModeMachine, Transition
 from flight_server.core.report import (
     anchor_status,
+    command_record,
     dac_status,
     estimate_status,
     latency_status,
     mocap_status,
+    pose_record,
     tick_record,
 )
 from flight_server.core.watchdogs import Watchdogs
 from flight_server.estimator import Estimate, Ukf, UkfConfig
 from flight_server.sync import MocapIngest, PhaseLock, PhaseLockConfig
 from protocol import (
+    DAC_TOPIC,
     FLAG_ENABLE,
     FLAG_KILL,
     FLAG_LAND,
+    MOCAP_TOPIC,
     DacCommand,
     DecodeError,
     PolicyArtifact,
@@ -81,11 +87,14 @@ READ_HORIZON_MAX_S = 0.005
 
 @dataclass(frozen=True)
 class TickOutput:
-    """What one tick produced: `dac` the encoded DAC command to send now (or None), and
-    `record` one flight-log row (flat dict of numbers, short strings and lists)."""
+    """What one tick produced: `dac` the encoded DAC command to send now (or None),
+    `record` one flight-log row (flat dict of numbers, short strings and lists), and `logs`
+    the (topic, message) pairs of the other flight-log channels since the last tick: the
+    poses accepted (/mocap) and the command sent (/dac)."""
 
     dac: bytes | None
     record: dict[str, Any]
+    logs: tuple[tuple[str, dict[str, Any]], ...] = ()
 
 
 @dataclass
@@ -131,7 +140,8 @@ class FlightCore:
         self.alloc = AmplitudeAllocator(bank, robot, torque_priority=ctrl_cfg.torque_priority)
         self.rate = RateDivider(cfg.feedback_rate_hz, round(cfg.tick_hz))
         self.comp = (ForceCompensation(robot.mass, robot.gravity,
-                                       math.radians(ctrl_cfg.compensation_max_tilt_deg))
+                                       math.radians(ctrl_cfg.compensation_max_tilt_deg),
+                                       ctrl_cfg.vertical_compensation)
                      if ctrl_cfg.force_compensation else None)
         self.anchor = (TakeoffAnchor(ctrl_cfg.anchor) if ctrl_cfg.anchor is not None
                        else None)
@@ -145,6 +155,7 @@ class FlightCore:
         self._sample_pending_send = False
         self.latency = RingStats(4096)
         self.events: list[dict[str, Any]] = []
+        self._logs: list[tuple[str, dict[str, Any]]] = []
         self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
                          "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
                          "refused": 0, "ticks": 0, "dac_restarts": 0}
@@ -179,6 +190,7 @@ class FlightCore:
         s = self.mocap.ingest(data, t_arrival)
         if s is None:
             return
+        self._logs.append((MOCAP_TOPIC, pose_record(s, self.cfg.body)))
         reason = self.ukf.add_measurement(s.p, s.q, s.t)
         if reason is None:
             self._last_sample_arrival = s.t_arrival
@@ -372,7 +384,11 @@ class FlightCore:
         else:
             self.alloc.zero(out=self.amps)
         dac = self._dac_command(now, mode)
-        return TickOutput(dac, self._record(now, est, tube))
+        logs = self._logs
+        if not logs:
+            return TickOutput(dac, self._record(now, est, tube))
+        self._logs = []
+        return TickOutput(dac, self._record(now, est, tube), tuple(logs))
 
     def _control(self, est: Estimate, now: float, dt: float) -> TubeStatus | None:
         """Compute self.u for the current flying mode; may raise mode events."""
@@ -412,7 +428,7 @@ class FlightCore:
                 q_in = comp.perceive(est.q)
             fl.policy(p_in, v_in, q_in, est.omega, t_traj, out=self.u)
             if comp is not None:
-                self.u[0] *= comp.scale
+                self.u[0] = comp.thrust(float(self.u[0]), est.q)
             if fl.tube is not None:
                 tube = fl.tube.update(t_traj, p_in, v_in, q_in, fl.policy.omega_nn, now)
                 self._tube_status = tube
@@ -505,6 +521,8 @@ class FlightCore:
         while applied and applied[-1][0] >= t_act:
             applied.pop()  # a newer command for the same (or an earlier) cycle replaces it
         applied.append((t_act, wrench))
+        self._logs.append((DAC_TOPIC, command_record(cmd, t_act - self.cfg.actuation_delay,
+                                                     self.u, wrench)))
         if self._sample_pending_send and self._last_sample_arrival is not None:
             self.latency.add(now - self._last_sample_arrival)
             self._sample_pending_send = False

@@ -13,7 +13,8 @@ import numpy as np
 from flight_server.control import TakeoffAnchor, TubeStatus
 from flight_server.core.modes import Mode, ModeState
 from flight_server.estimator import Estimate
-from flight_server.sync import MocapIngest, PhaseLock
+from flight_server.sync import MocapIngest, MocapSample, PhaseLock
+from protocol import DacCommand
 from realtime import RingStats, to_ms, to_us
 
 _NOT_REJECTED = ("accepted", "datagrams", "gap", "frames_missed", "resync", "relock",
@@ -44,6 +45,27 @@ def tick_record(now: float, state: ModeState, t0: float, est: Estimate, u: np.nd
         "tube_margin": None if tube is None else tube.margin,
         "mocap_age": min(mocap_age_s, 1e3),
     }
+
+
+def pose_record(s: MocapSample, body: str) -> dict[str, Any]:
+    """The /mocap message of one accepted pose (protocol.flightlog_channels)."""
+    t_stamp = s.t_stamp
+    return {"t": s.t_arrival, "t_stamp": None if t_stamp != t_stamp else t_stamp,
+            "frame": s.frame, "gap": s.gap, "p": s.p.tolist(), "q": s.q.tolist(),
+            "body": body}
+
+
+def command_record(cmd: DacCommand, t_cycle: float, wrench: np.ndarray,
+                   wrench_cal: np.ndarray) -> dict[str, Any]:
+    """The /dac message of one DAC command sent at cmd.sent_at (s).
+
+    t_cycle: the phase lock's host time of the cycle's start (s). wrench: the commanded
+    [F, tau_x, tau_y] (3,) the amplitudes were allocated from. wrench_cal: the wrench the
+    calibration says they produce (3,).
+    """
+    return {"t": cmd.sent_at, "seq": cmd.seq, "cycle": cmd.cycle, "t_cycle": t_cycle,
+            "amps": list(cmd.amplitudes), "flags": cmd.flags, "wrench": wrench.tolist(),
+            "wrench_cal": wrench_cal.tolist()}
 
 
 def mocap_status(mocap: MocapIngest, now: float) -> dict[str, Any]:

@@ -6,7 +6,8 @@ shell only moves bytes and time:
   (time that is otherwise burnt), stamped with their kernel receive time (SO_TIMESTAMPNS,
   mapped to the monotonic clock) and handed to `core.on_mocap` / `core.on_dac_sync`;
 - every tick calls `core.tick(now)`, sends the DAC command it returns, and queues the
-  flight-log row (with the tick's lateness and compute time added);
+  flight-log row (with the tick's lateness and compute time added) and the tick's /mocap and
+  /dac messages;
 - in the slack after the tick: control datagrams and a bounded number of requests (only
   there: a flood costs slack, never the schedule), log encoding within
   a time budget, the live view, the shutdown sequence;
@@ -315,6 +316,9 @@ class FlightService:
             row["slack_prev_us"] = self._slack_time * 1e6
             if fl is not None:
                 fl.log_tick(now, row)
+                # the poses accepted and the command sent (a core without them has none)
+                for topic, msg in getattr(out, "logs", ()):
+                    fl.log_message(topic, msg["t"], msg)
             if self.live is not None:
                 self.live.publish(now, row)
         evs = self._core_events

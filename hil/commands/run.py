@@ -2,6 +2,7 @@
 
     hil run --trajectory NAME --scenario NAME --controller nn|baseline [--rate HZ]
             [--policy PATH] [--hidden N] [--repeat N] [--out DIR] [--seed N] [--rig-seed N]
+            [--dac-target auto|HOST:PORT]
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     r.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY,
                    help="SCHED_FIFO priority of server and emulator, each on its own core "
                         "(0: ordinary scheduling)")
+    r.add_argument("--dac-target", metavar="auto|HOST:PORT",
+                   help="fly through a DAC target firmware: the emulator's --dac-target "
+                        "('auto': build firmware/dac_target and start it for each flight; "
+                        "default: the emulator's own DAC)")
     r.set_defaults(func=run)
     return r
 
@@ -48,7 +53,7 @@ def run(ns: argparse.Namespace) -> int:
         print("hil run: --policy / --hidden need --controller nn", file=sys.stderr)
         return 2
     exp = Experiment(ns.trajectory, ns.scenario, ns.controller, ns.rate, ns.policy, ns.hidden,
-                     ns.repeat, ns.seed, ns.rt_priority, ns.rig_seed)
+                     ns.repeat, ns.seed, ns.rt_priority, ns.rig_seed, ns.dac_target)
     out = ns.out
     if out is None:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -59,7 +64,8 @@ def run(ns: argparse.Namespace) -> int:
                          + (["--rig-seed", str(ns.rig_seed)] if ns.rig_seed is not None else [])
                          + (["--rate", str(ns.rate)] if ns.rate else [])
                          + (["--policy", str(ns.policy)] if ns.policy else [])
-                         + (["--hidden", str(ns.hidden)] if ns.hidden else []))
+                         + (["--hidden", str(ns.hidden)] if ns.hidden else [])
+                         + (["--dac-target", ns.dac_target] if ns.dac_target else []))
     try:
         metrics = run_experiment(exp, out, stderr_progress, command)
     except (FileNotFoundError, FlightError) as exc:

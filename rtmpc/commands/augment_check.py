@@ -13,7 +13,7 @@ from typing import Any
 
 import rtmpc.evaluation.augment_check as augment_check
 from rtmpc.evaluation import check
-from rtmpc.reference import library_names
+from rtmpc.reference import policy_names
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     print("| trajectory | tube | within-step label variance | unexplained, yaw drawn | "
           "unexplained, tilt only |")
     print("|---|---|---|---|---|")
-    for traj in args.traj or library_names():
+    for traj in args.traj or policy_names():
         r = check(traj, args.runs, args.every, args.samples)
         if r is None:
             print(f"| {traj} | (no cached demonstration and tube) | | | |")

@@ -47,6 +47,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="comma-separated subset of nn,baseline,expert")
     p.add_argument("--only", nargs="+", metavar="EXP",
                    help="experiments: " + ", ".join(e for e, _, _ in LIBRARY_EXPERIMENTS))
+    p.add_argument("--trajectory", nargs="+", default=None, metavar="NAME",
+                   help="fly these trajectories (under nominal) instead of the library's "
+                        "experiments: NAME.npz in --references and in --policies")
+    p.add_argument("--references", type=Path, default=REPO / "references",
+                   help="folder of the reference artifacts NAME.npz (default: the library's)")
     p.add_argument("--executor", default=None,
                    help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
     p.add_argument("--policies", type=Path, default=REPO / "policies",
@@ -61,6 +66,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     exps = LIBRARY_EXPERIMENTS
+    if args.trajectory and args.only:
+        raise SystemExit("rtmpc heldout: give --only (library experiments) or --trajectory, "
+                         "not both")
+    if args.trajectory:
+        exps = tuple((t, t, "nominal") for t in args.trajectory)
     if args.only:
         known = {e for e, _, _ in LIBRARY_EXPERIMENTS}
         bad = sorted(set(args.only) - known)
@@ -71,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     jobs = plan_jobs(exps, rigs=args.rigs, first_rig=args.first_rig,
                      expert_rigs=args.expert_rigs, controllers=controllers,
-                     policies=args.policies)
+                     references=args.references, policies=args.policies)
     executor = get_executor(args.executor)
     bar = tqdm(total=len(jobs), desc="heldout", unit="flight")
     last = [0]
@@ -114,6 +124,10 @@ def _argv(args: argparse.Namespace) -> list[str]:
         out.append(f"--controllers {args.controllers}")
     if args.only:
         out.append("--only " + " ".join(args.only))
+    if args.trajectory:
+        out.append("--trajectory " + " ".join(args.trajectory))
+    if args.references != REPO / "references":
+        out.append(f"--references {args.references}")
     if args.policies != REPO / "policies":
         out.append(f"--policies {args.policies}")
     if args.docs:

@@ -94,6 +94,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="DAgger rollouts, selection and expert-envelope flights fly N training "
                         "rigs of the scenario's rig family in turn (hil.seeds; default: the "
                         "budget's, 0: the rig as written)")
+    p.add_argument("--tube-family", type=int, default=None, metavar="N",
+                   help="the Monte-Carlo tube's rollouts fly N training rigs of the nominal "
+                        "rig family (mass, inertia, arms, calibration; two rollouts per rig "
+                        "at least; default: the budget's, 0: the rig as written)")
     p.add_argument("--select-seeds", type=int, default=None, metavar="N",
                    help="lockstep flights per candidate policy in the selection (default: the "
                         "budget's, 2)")

@@ -37,6 +37,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="W also holds tether wraps: each completed body flip wraps the tether "
                         "with probability P (rtmpc.demos.DisturbanceSet), at least 16 rollouts "
                         "(default: 0)")
+    p.add_argument("--family", type=int, default=0, metavar="N",
+                   help="rollouts fly N training rigs of the nominal rig family in turn (their "
+                        "mass, inertia, arms and calibration errors: rtmpc.expert.family), two "
+                        "rollouts per rig at least (default: 0, the rig as written)")
     p.add_argument("--no-sensitivity", action="store_true",
                    help="skip K along the nominal closed loop")
     p.add_argument("--out", type=Path, default=REPO / "runs", help="parent of the run folder")
@@ -48,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     d, summary = run_tube(args.traj, rollouts=args.rollouts, seed=args.seed,
                           duration=args.duration, executor=args.executor,
                           sensitivity=not args.no_sensitivity, out=args.out, force=True,
-                          mapping_error=args.mapping_error, wraps=args.wraps)
+                          mapping_error=args.mapping_error, wraps=args.wraps,
+                          family=args.family)
     disp = summary["dxp_display"]
     assert isinstance(disp, dict)
     print("tube half-widths dx' (cm, cm/s, deg, deg/s): "

@@ -73,6 +73,10 @@ class DisturbanceSet:
     exponential time of mean wrap_duration (s) a random module loses wrap_lift_loss of its
     lift and the wire, pulling at the airframe's edge, adds a body torque of wrap_torque (N m)
     about a random horizontal body axis.
+
+    rig_family (count, 0: none): the tube's rollout i flies training rig i mod rig_family of
+    the nominal scenario's rig family (rtmpc.expert.family): its mass, inertia, arms and
+    per-module calibration errors, in place of the mapping_error corners.
     """
 
     force_max: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -84,8 +88,14 @@ class DisturbanceSet:
     wrap_duration: float = WRAP_DURATION
     wrap_lift_loss: float = WRAP_LIFT_LOSS
     wrap_torque: float = WRAP_TORQUE
+    rig_family: int = 0
 
     def __post_init__(self) -> None:
+        if self.rig_family < 0:
+            raise ValueError(f"rig_family must be >= 0 rigs, got {self.rig_family}")
+        if self.rig_family and self.mapping_error > 0:
+            raise ValueError("rig_family draws each rig's own calibration errors: give it or "
+                             "mapping_error, not both")
         if not 0.0 <= self.mapping_error < 1.0:
             raise ValueError(f"mapping_error must be in [0, 1), got {self.mapping_error}")
         if not 0.0 <= self.wrap_probability <= 1.0:

@@ -10,7 +10,9 @@ the axis-aligned, time-invariant tube half-widths
              flight_server.tube.tube_coordinates; omega_nn aligned to the nominal body x-axis),
     du (3)   in u  = [F, tau_x, tau_y],
 
-the maximum over rollouts. Every rollout is checked against the constraint sets X_mpc, U_mpc
+the maximum over rollouts. With W's rig_family the rollouts fly training rigs of the rig
+family (rtmpc.expert.family): the tube then contains the robots, not only the disturbances.
+Every rollout is checked against the constraint sets X_mpc, U_mpc
 (rtmpc.sets) and its violations are reported. Rollouts run through an Executor; rollout i draws
 its randomness from SeedSequence(seed).spawn(rollouts)[i], so results do not depend on where
 it ran.
@@ -36,6 +38,7 @@ from rtmpc.expert.demonstrations import (
     ModelPlant,
     run_demonstration,
 )
+from rtmpc.expert.family import rig_model
 from rtmpc.expert.nmpc import DEFAULT_CONFIG, Nmpc, NmpcConfig
 from rtmpc.problem import ConstraintSets
 
@@ -172,8 +175,12 @@ def run_rollout(task: RolloutTask) -> RolloutResult:
     rng = np.random.default_rng(task.seed)
     nmpc = _nmpc_for(task.nmpc_cfg, task.params, task.u_set)
     w = task.tube_cfg.disturbance
-    plant = ModelPlant(task.params, w, lift_error=(w.mapping_vertex(task.index)
-                                                   if w.mapping_error > 0 else None))
+    if w.rig_family > 0:  # a training rig of the family: its body and its calibration
+        rig = rig_model(task.index % w.rig_family)
+        plant = ModelPlant(rig.params(task.params), w, lift_error=np.array(rig.lift_error))
+    else:
+        plant = ModelPlant(task.params, w, lift_error=(w.mapping_vertex(task.index)
+                                                       if w.mapping_error > 0 else None))
     x0 = perturbed_start(task.ref.x[0], task.tube_cfg, rng)
     steps = task.x_nominal.shape[0]
     demo = run_demonstration(nmpc, task.ref, plant, rng, x0=x0, dt=task.tube_cfg.control_dt,

@@ -32,13 +32,17 @@ MAPPING_ROLLOUTS = 16
 """Fewest tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
 WRAP_ROLLOUTS = 16
 """Fewest tube rollouts when W holds tether wraps (random events: a few per rollout)."""
+FAMILY_ROLLOUTS = 2
+"""Rollouts per rig when the tube flies the rig family: each rig under two realisations of
+the random-walk disturbances."""
 
 
 def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
                 sensitivity: bool = True, mapping_error: float = 0.0,
-                wraps: float = 0.0) -> str:
-    """The config hash of a tube run folder (configs, reference, options; the mapping error
-    and the wraps only when there are any, so tubes without them keep their hashes)."""
+                wraps: float = 0.0, family: int = 0) -> str:
+    """The config hash of a tube run folder (configs, reference, options; the mapping error,
+    the wraps and the rig family only when there are any, so tubes without them keep their
+    hashes)."""
     extra: dict[str, Any] = {"rollouts": rollouts, "duration": duration, "seed": seed}
     if not sensitivity:
         extra["sensitivity"] = False
@@ -46,18 +50,23 @@ def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
         extra["mapping_error"] = mapping_error
     if wraps > 0:
         extra["wraps"] = wraps
+    if family > 0:
+        extra["rig_family"] = family
     return config_hash(ref, extra)
 
 
 def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None = None,
-                  mapping_error: float = 0.0, wraps: float = 0.0) -> tuple[Any, Any]:
+                  mapping_error: float = 0.0, wraps: float = 0.0,
+                  family: int = 0) -> tuple[Any, Any]:
     """(reference, TubeConfig) for a tube of `traj` (a name, path or ReferenceArtifact) with
-    [tube] overridden by the arguments."""
+    [tube] overridden by the arguments. family: training rigs of the rig family the rollouts
+    fly (FAMILY_ROLLOUTS each at least)."""
     tcfg = load_tube_config()
     if seed is not None:
         tcfg = replace(tcfg, seed=seed)
     for option, field, value in (("--mapping-error", "mapping_error", mapping_error),
-                                 ("--wraps", "wrap_probability", wraps)):
+                                 ("--wraps", "wrap_probability", wraps),
+                                 ("--family", "rig_family", family)):
         if value:
             change: dict[str, Any] = {field: value}
             try:
@@ -73,17 +82,19 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
         tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, MAPPING_ROLLOUTS))
     if wraps > 0:
         tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, WRAP_ROLLOUTS))
+    if family > 0:
+        tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, FAMILY_ROLLOUTS * family))
     return (traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)), tcfg
 
 
 def tube_folder(traj: str, *, rollouts: int | None = None, seed: int | None = None,
                 duration: float | None = None, sensitivity: bool = True,
                 out: Path = REPO / "runs", mapping_error: float = 0.0,
-                wraps: float = 0.0) -> Path:
+                wraps: float = 0.0, family: int = 0) -> Path:
     """Where the tube run of these settings lives (it may not exist yet)."""
-    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps, family)
     digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error,
-                         wraps)
+                         wraps, family)
     return out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
 
 
@@ -104,11 +115,11 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
                 seed: int | None = None, duration: float | None = None,
                 sensitivity: bool = True, out: Path = REPO / "runs",
                 progress: bool = True, mapping_error: float = 0.0,
-                wraps: float = 0.0) -> tuple[Path, dict[str, Any]]:
+                wraps: float = 0.0, family: int = 0) -> tuple[Path, dict[str, Any]]:
     """Rollouts around a computed nominal through `executor`; writes the run folder."""
-    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps, family)
     digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error,
-                         wraps)
+                         wraps, family)
     params = load_robot_params()
     sets = default_sets(params)
 
@@ -122,7 +133,7 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
     d = out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
     summary = save_tube_run(d, res, ref, seed=tcfg.seed, config_hash=digest,
                             extra={"duration": duration, "mapping_error": mapping_error,
-                                   "wraps": wraps})
+                                   "wraps": wraps, "rig_family": family})
     return d, summary
 
 
@@ -130,18 +141,18 @@ def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
              duration: float | None = None, executor: str | None = None,
              sensitivity: bool = True, out: Path = REPO / "runs", force: bool = False,
              progress: bool = True, mapping_error: float = 0.0,
-             wraps: float = 0.0) -> tuple[Path, dict[str, Any]]:
+             wraps: float = 0.0, family: int = 0) -> tuple[Path, dict[str, Any]]:
     """Build (or reuse, unless `force`) runs/tube-NAME-<hash>-s<seed>/.
 
     Returns (folder, summary of tube.json).
     """
     d = tube_folder(traj, rollouts=rollouts, seed=seed, duration=duration,
                     sensitivity=sensitivity, out=out, mapping_error=mapping_error,
-                    wraps=wraps)
+                    wraps=wraps, family=family)
     if not force and (d / TUBE_JSON).exists() and (d / TUBE_NPZ).exists():
         return d, json.loads((d / TUBE_JSON).read_text())
     nominal = nominal_job(traj, load_tube_config().control_dt, duration, sensitivity)
     with get_executor(executor) as ex:
         return finish_tube(traj, nominal, ex, rollouts=rollouts, seed=seed, duration=duration,
                            sensitivity=sensitivity, out=out, progress=progress,
-                           mapping_error=mapping_error, wraps=wraps)
+                           mapping_error=mapping_error, wraps=wraps, family=family)

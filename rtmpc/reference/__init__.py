@@ -48,6 +48,7 @@ from rtmpc.reference.trajectories import (
     load_library_trajectory,
     load_trajectory,
     parse_trajectory,
+    policy_names,
 )
 
 __all__ = [
@@ -82,6 +83,7 @@ __all__ = [
     "plan_file",
     "plan_named",
     "plot_reference",
+    "policy_names",
     "reference_stats",
     "resolve_reference",
     "write_reference",

@@ -132,7 +132,8 @@ def parse_trajectory(data: dict, where: str, stem: str | None = None) -> Traject
     """Validate a parsed TOML table into a TrajectorySpec; errors name `where` and the key."""
     root = Section(data, where)
     root.unknown_keys(["name", "description", "kind", "plane", "ground_dwell", "limits",
-                       "waypoints", "segments", "flip"])
+                       "policy", "waypoints", "segments", "flip"])
+    root.bool("policy", True)
     name = root.str("name", stem if stem is not None else None)
     if stem is not None and name != stem:
         raise ConfigError(f"{where}.name: must equal the file name {stem!r}, got {name!r}")
@@ -261,6 +262,13 @@ def load_trajectory(path: str | Path) -> TrajectorySpec:
 def library_names(directory: str | Path = LIBRARY_DIR) -> list[str]:
     """Names of the trajectories in the library directory, sorted."""
     return sorted(p.stem for p in Path(directory).glob("*.toml"))
+
+
+def policy_names(directory: str | Path = LIBRARY_DIR) -> list[str]:
+    """The library trajectories a policy is trained for, sorted: all but those whose TOML
+    says `policy = false` (flown by the baseline alone, as the identification flight)."""
+    return [n for n in library_names(directory)
+            if load_toml(Path(directory) / f"{n}.toml").get("policy", True) is not False]
 
 
 def library_path(name: str, directory: str | Path = LIBRARY_DIR) -> Path:

@@ -3,9 +3,11 @@
 Each case is a script of datagrams arriving at DAC times and of time advancing. It is run
 through plant_emulator.actuation.DacModel (decoded by protocol.decode_dac_command, rejects
 counted by reason) and through the C target's POSIX build in replay mode (its core on a
-virtual clock); the two must agree on every datagram's fate, every cycle's sync message and
-amplitudes (to the bit), and the counters at the end. One more test flies the C target over
-real UDP on loopback (functional assertions only).
+virtual clock); the two must agree on every datagram's fate, every cycle's sync message,
+amplitudes (to the bit) and state, and the counters at the end. The C target's amplitude
+message of every cycle is read by the emulator's decoder (plant_emulator.actuation.target) and
+must say what its sync and amplitudes say. One more test drives the C target over real UDP
+on loopback (functional assertions only).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import shutil
 import socket
 import struct
 import subprocess
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +27,7 @@ import numpy as np
 import pytest
 
 from plant_emulator.actuation.dac import DacModel, DacScenario
+from plant_emulator.actuation.target import decode_amplitude_report
 from protocol import (
     FLAG_ENABLE,
     FLAG_KILL,
@@ -52,10 +57,12 @@ def target(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @dataclass
 class Outcome:
-    """What a DAC did with a script: per datagram its reason, per cycle (sync, amplitudes)."""
+    """What a DAC did with a script: per datagram its reason, per cycle (sync, amplitudes,
+    state); flags: per cycle those of the command applied last (the C target's only)."""
 
     reasons: list[str] = field(default_factory=list)
-    cycles: list[tuple[tuple, tuple[float, ...]]] = field(default_factory=list)
+    cycles: list[tuple[tuple, tuple[float, ...], str]] = field(default_factory=list)
+    flags: list[int] = field(default_factory=list)
     counters: dict[str, object] = field(default_factory=dict)
 
 
@@ -74,7 +81,7 @@ def run_python(script: Script) -> Outcome:
             k, _, _ = dac.start_cycle()
             s = dac.sync_message(k)
             out.cycles.append(((s.cycle, s.dac_time, s.applied, s.late, s.missed, s.watchdog,
-                                s.seq), tuple(float(a) for a in dac.amplitudes)))
+                                s.seq), tuple(float(a) for a in dac.amplitudes), dac.state))
 
     for kind, t, data in script:
         advance(t)
@@ -109,8 +116,14 @@ def run_c(exe: Path, script: Script) -> Outcome:
         elif line.startswith("S "):
             f = line.split()
             s = decode_dac_sync(bytes.fromhex(f[1]))  # the Python decoder reads the C's sync
+            amps = tuple(float(a) for a in f[2:6])
+            a = decode_amplitude_report(bytes.fromhex(f[7]))  # and the emulator its report
+            assert (a.cycle, a.dac_time, a.amplitudes) == (s.cycle, s.dac_time, amps)
+            assert (a.applied, a.late, a.missed, a.watchdog) == (s.applied, s.late, s.missed,
+                                                                 s.watchdog)
             out.cycles.append(((s.cycle, s.dac_time, s.applied, s.late, s.missed, s.watchdog,
-                                s.seq), tuple(float(a) for a in f[2:6])))
+                                s.seq), amps, a.state))
+            out.flags.append(a.flags)
         elif line.startswith("{"):
             out.counters = json.loads(line)
     return out
@@ -233,6 +246,7 @@ def _agree(exe: Path, script: Script) -> Outcome:
     for i, (a, b) in enumerate(zip(c.cycles, py.cycles, strict=True)):
         assert a == b, f"cycle {i}: C {a} != Python {b}"
     assert c.counters == py.counters
+    py.flags = c.flags
     return py
 
 
@@ -241,16 +255,21 @@ def test_latching(target: Path) -> None:
     c = py.counters
     assert c["late"] == 1 and c["too_early"] == 1 and c["superseded"] == 1
     assert c["missed"] >= 1 and c["applied"] >= 14
-    by_cycle = {sync[0]: amps for sync, amps in py.cycles}
+    by_cycle = {sync[0]: amps for sync, amps, _ in py.cycles}
     assert by_cycle[2] == (0.0, 1.0, 2.0, V_LIMIT)  # clamped
     assert by_cycle[3] == (5.0,) * 4                # the newest command for the cycle
     assert by_cycle[8] == (0.0,) * 4                # not enabled
+    flags = {sync[0]: f for (sync, _, _), f in zip(py.cycles, py.flags, strict=True)}
+    assert flags[0] == 0 and flags[1] == FLAG_ENABLE     # none applied yet, then enabled
+    assert flags[5] == FLAG_ENABLE                       # missed: the last applied one's
+    assert flags[6] == FLAG_ENABLE | FLAG_LAND and flags[8] == 0
 
 
 def test_watchdog_trip_ramp_and_recovery(target: Path) -> None:
     py = _agree(target, watchdog_script())
     assert py.counters["watchdog"] == 2
-    amps = [a[0] for _, a in py.cycles]
+    assert [st for _, _, st in py.cycles].count("tripped") > 50
+    amps = [a[0] for _, a, _ in py.cycles]
     assert max(amps) == 1000.0 and amps[-1] == 0.0
     assert any(0.0 < a < 1000.0 for a in amps)  # the ramp passes in between
 
@@ -259,6 +278,7 @@ def test_kill_latch(target: Path) -> None:
     py = _agree(target, kill_script())
     assert py.counters["kills"] == 1 and py.counters["ignored_killed"] == 2
     assert py.cycles[-1][1] == (100.0, 200.0, 300.0, 400.0)  # driving again after the disarm
+    assert "killed" in {st for _, _, st in py.cycles} and py.cycles[-1][2] == "active"
 
 
 def test_rejected_datagrams(target: Path) -> None:
@@ -279,8 +299,9 @@ def test_random_traffic(target: Path, rng: np.random.Generator) -> None:
 
 
 def test_udp_on_loopback(target: Path) -> None:
-    """Over real sockets: commands sent ahead are applied, syncs carry them, and when the
-    commands stop the watchdog trips."""
+    """Over real sockets: commands sent ahead are applied, syncs and amplitude reports carry
+    them, the DAC clock is CLOCK_MONOTONIC less --epoch, and when the commands stop the
+    watchdog trips."""
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(2.0)
@@ -291,26 +312,42 @@ def test_udp_on_loopback(target: Path) -> None:
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
+    epoch = time.monotonic() - 100.0
     proc = subprocess.Popen([str(target), "--listen", f"127.0.0.1:{port}",
                              "--sync", f"127.0.0.1:{rx.getsockname()[1]}",
                              "--amplitudes", f"127.0.0.1:{amp.getsockname()[1]}",
-                             "--cycles", "200"], stdout=subprocess.PIPE, text=True)
+                             "--cycles", "200", "--epoch", repr(epoch)],
+                            stdout=subprocess.PIPE, text=True)
     try:
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         first = decode_dac_sync(rx.recv(256))
+        arrived = time.monotonic()
         for i in range(10):  # cycles 5 to 14 after the first sync seen, sent at once (the
             k = first.cycle + 5 + i  # watchdog trips 50 ms after their arrival)
             tx.sendto(cmd(i, k, (100.0 + i, 0.0, 0.0, 0.0)), ("127.0.0.1", port))
         syncs = [decode_dac_sync(rx.recv(256)) for _ in range(150)]
-        amps = [msgpack.unpackb(amp.recv(256)) for _ in range(100)]
+        reports = [decode_amplitude_report(amp.recv(256)) for _ in range(200)]
         out, _ = proc.communicate(timeout=10)
     finally:
         proc.kill()
     counters = json.loads(out.strip().splitlines()[-1])
     assert counters["applied"] == 10 and counters["bad"] == {}
     assert counters["watchdog"] == 1  # the commands stopped
+    assert counters["state"] == "tripped" and counters["port"]["send_errors"] == 0
+    assert counters["port"]["syncs_sent"] == counters["port"]["amplitudes_sent"] == 200
+    if sys.platform.startswith("linux"):  # kernel receive times (SO_TIMESTAMPNS)
+        assert counters["port"]["kernel_stamped"] == 10
+    assert 0.0 <= arrived - (epoch + first.dac_time) < 0.5  # sent at its cycle's start
+    assert first.dac_time > 100.0 and first.cycle == round(first.dac_time / PERIOD)
     applied = [s for s in syncs if s.seq >= 0]
     assert [s.seq for s in applied][:10] == list(range(10))
     assert applied[0].cycle == first.cycle + 5
     assert [s.cycle for s in syncs] == list(range(syncs[0].cycle, syncs[0].cycle + 150))
-    assert any(a[0] == "A" and a[4][0] == 100.0 for a in amps)
+    assert [r.cycle for r in reports] == list(range(first.cycle, first.cycle + 200))
+    by_cycle = {r.cycle: r for r in reports}
+    for i in range(10):
+        r = by_cycle[first.cycle + 5 + i]
+        assert r.amplitudes == (100.0 + i, 0.0, 0.0, 0.0) and r.state == "active"
+        assert r.flags == FLAG_ENABLE and r.applied == i + 1
+    assert reports[-1].state == "tripped" and reports[-1].watchdog == 1
+    assert reports[-1].amplitudes == (0.0,) * 4  # ramped to zero (0.02 s by default)

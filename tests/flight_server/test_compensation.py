@@ -87,6 +87,23 @@ def test_the_vertical_part_is_ignored() -> None:
         assert c.scale == s0
 
 
+def test_the_thrust_is_scaled_and_offset_by_the_vertical_force_only_when_asked() -> None:
+    up = np.array([1.0, 0.0, 0.0, 0.0])
+    flipped = np.array([0.0, 1.0, 0.0, 0.0])          # upside down about body x
+    tilted = quat_exp(np.array([0.0, math.radians(60.0), 0.0]))
+    f = np.array([0.8e-3, 0.0, 0.4e-3])               # a push up: a rig lighter than the model
+    plain = _comp()
+    plain.update(f)
+    assert plain.thrust(MG, up) == plain.scale * MG == plain.thrust(MG, flipped)
+    v = ForceCompensation(M, G, math.radians(35.0), vertical=True)
+    v.update(f)
+    assert v.scale == plain.scale
+    assert v.thrust(MG, up) == pytest.approx(v.scale * MG - 0.4e-3, rel=1e-12)
+    # upside down the offset turns with the thrust; at 60 deg of tilt half of it acts
+    assert v.thrust(MG, flipped) == pytest.approx(v.scale * MG + 0.4e-3, rel=1e-12)
+    assert v.thrust(MG, tilted) == pytest.approx(v.scale * MG - 0.2e-3, rel=1e-9)
+
+
 def test_bad_tilt_bound() -> None:
     with pytest.raises(ValueError, match="max_tilt"):
         ForceCompensation(M, G, math.radians(95.0))

@@ -22,9 +22,11 @@ from flight_server.core import FlightCore, Mode, build_core
 from hil import DEFAULT_CONFIG, LockstepResult, Step, make_pair, run_lockstep, synthetic_policy
 from plant_emulator import MocapDelivery, SyncDelivery
 from protocol import (
+    DAC_TOPIC,
     FLAG_ENABLE,
     FLAG_KILL,
     FLAG_LAND,
+    MOCAP_TOPIC,
     DacSync,
     ViconObject,
     ViconPacket,
@@ -577,3 +579,32 @@ def test_the_policy_is_shown_its_reference_horizontally_until_liftoff() -> None:
     plain.anchor = None
     _, rec2, _ = _fly_recorder(plain, plain.robot.weight, 0.5, p0=(0.02, 0.0, 0.0))
     assert abs(rec2.pv_seen[-1][0] - 0.02) < 1e-3
+
+
+def test_every_accepted_pose_and_every_command_sent_is_handed_to_the_log(high_rig: Rig) -> None:
+    """TickOutput.logs: one /mocap message per accepted pose (frame, arrival, pose, body) and
+    one /dac message per command sent (cycle, amplitudes, the wrench they came from)."""
+    r = high_rig
+    r.req("arm")
+    r.req("takeoff")
+    r.outputs.clear()
+    accepted0 = r.core.mocap.counters["accepted"]
+    r.run(0.2)
+    logs = [m for o in r.outputs for m in o.logs]
+    poses = [m for topic, m in logs if topic == MOCAP_TOPIC]
+    cmds = [m for topic, m in logs if topic == DAC_TOPIC]
+    assert len(poses) == r.core.mocap.counters["accepted"] - accepted0 > 70
+    assert [p["frame"] for p in poses] == list(range(poses[0]["frame"],
+                                                    poses[0]["frame"] + len(poses)))
+    assert all(p["body"] == "robot" and len(p["q"]) == 4 for p in poses)
+    np.testing.assert_allclose([p["p"] for p in poses], [[0.0, 0.0, 0.1]] * len(poses),
+                               atol=2e-3)
+    np.testing.assert_allclose(np.diff([p["t"] for p in poses]), 0.0025, atol=1.1e-3)
+    sent = [decode_dac_command(o.dac) for o in r.outputs if o.dac is not None]
+    assert [c["seq"] for c in cmds] == [c.seq for c in sent] and len(sent) > 60
+    assert [c["cycle"] for c in cmds] == [c.cycle for c in sent]
+    assert [tuple(c["amps"]) for c in cmds] == [c.amplitudes for c in sent]
+    assert all(c["t_cycle"] > c["t"] for c in cmds)  # a command leaves before its cycle
+    # the wrench it came from: the controller's command, thrust near the weight
+    f = np.array([c["wrench"][0] for c in cmds])
+    assert np.all(f > 0.5 * r.core.robot.weight) and np.all(f < 2.0 * r.core.robot.weight)

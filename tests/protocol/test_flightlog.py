@@ -191,3 +191,43 @@ def test_pump_respects_deadline(tmp_path: Path) -> None:
     assert done == 4 and w.backlog == 46
     w.close()
     assert len(read_flight_log(tmp_path / "d.mcap")) == 50
+
+
+def test_mocap_and_dac_channels_round_trip(tmp_path: Path) -> None:
+    """/mocap and /dac come back as columns beside the ticks, with their declared schemas."""
+    from mcap.reader import make_reader
+
+    from protocol import DAC_SCHEMA, DAC_TOPIC, MOCAP_SCHEMA, MOCAP_TOPIC
+
+    p = tmp_path / "f.mcap"
+    w = FlightLogWriter(p, FlightLogConfig(chunk_bytes=8 * 1024), threaded=False)
+    for i in range(500):
+        t = 10.0 + i * 1e-3
+        w.log_tick(t, {"mode": "HOVER", "u": [7.8e-3, 0.0, 0.0]})
+        if i % 5 < 2:  # 400 Hz
+            w.log_message(MOCAP_TOPIC, t - 1e-4, {
+                "t": t - 1e-4, "t_stamp": None if i == 0 else t - 2e-4, "frame": 120000 + i,
+                "gap": 0, "p": [0.01 * i, 0.0, 0.1], "q": [1.0, 0.0, 0.0, 0.0],
+                "body": "robot"})
+        if i % 3 == 0:
+            w.log_message(DAC_TOPIC, t, {
+                "t": t, "seq": i // 3, "cycle": 7 + i // 3, "t_cycle": t + 2e-3,
+                "amps": [1400.0 + i, 1401.0, 1402.0, 1403.0], "flags": 1,
+                "wrench": [7.8e-3, 1e-7, -1e-7], "wrench_cal": [7.7e-3, 1e-7, -1e-7]})
+        w.pump()
+    w.close()
+    log = read_flight_log(p)
+    assert len(log) == 500 and not log.other
+    m, d = log.mocap, log.dac
+    assert m["p"].shape == (200, 3) and m["q"].shape == (200, 4)
+    np.testing.assert_array_equal(m["frame"][:3], [120000, 120001, 120005])
+    assert np.isnan(m["t_stamp"][0]) and list(m["body"][:2]) == ["robot", "robot"]
+    assert d["amps"].shape == (167, 4) and d["wrench"].shape == (167, 3)
+    np.testing.assert_array_equal(d["cycle"], 7 + np.arange(167))
+    np.testing.assert_allclose(d["t_cycle"] - d["t"], 2e-3)
+    with p.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    schemas = {c.topic: json.loads(summary.schemas[c.schema_id].data)
+               for c in summary.channels.values()}
+    assert schemas[MOCAP_TOPIC] == MOCAP_SCHEMA and schemas[DAC_TOPIC] == DAC_SCHEMA

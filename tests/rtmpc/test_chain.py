@@ -318,7 +318,7 @@ def test_train_all_is_what_make_policies_ships() -> None:
 
     from rtmpc.budgets import SHIPPED_OVERRIDES, SHIPPED_SEEDS, SWEEP_BC_EPOCHS, jobs
     from rtmpc.commands.train import register
-    from rtmpc.reference import library_names
+    from rtmpc.reference import policy_names
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
@@ -327,9 +327,9 @@ def test_train_all_is_what_make_policies_ships() -> None:
     seeds = {(n, h): s for n, h, _, s in todo}
     assert seeds[("saccade", 16)] == SHIPPED_SEEDS[("saccade", 16)] == 1
     assert all(s == 0 for k, s in seeds.items() if k not in SHIPPED_SEEDS)
-    assert len(by) == len(todo) == len(library_names()) + 4
+    assert len(by) == len(todo) == len(policy_names()) + 4
     assert by[("saccade", 128)] is BUDGETS["full"]
-    assert all(by[(t, 128)] is BUDGETS["library"] for t in library_names()
+    assert all(by[(t, 128)] is BUDGETS["library"] for t in policy_names()
                if t not in ("saccade", *SHIPPED_OVERRIDES))
     for name in ("plus_shape", "x_shape"):
         b = by[(name, 128)]
@@ -341,7 +341,7 @@ def test_train_all_is_what_make_policies_ships() -> None:
         b = by[(name, 128)]
         assert b.name == "library+i4+g100+f200"
         assert (b.dagger_iterations, b.dagger_gate, b.ft_epochs) == (4, 1.0, 200)
-    assert all(by[(t, 128)].dagger_gate == 0.0 for t in library_names()
+    assert all(by[(t, 128)].dagger_gate == 0.0 for t in policy_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     f10 = by[("flips_10", 128)]
     assert f10.name == "library+e6000+i4+g100+f200+t25+c1+p1+b1"
@@ -349,9 +349,9 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert f10.body_inputs == 1 and f10.dagger_align == 0 and f10.exact_samples == 0
     assert all(by[(t, 128)].exact_samples == 0 and by[(t, 128)].dagger_align == 0
                and by[(t, 128)].body_inputs == 0
-               for t in library_names() if t != "flips_10")
-    assert all(by[(t, 128)].phase_time == 0 for t in library_names() if t != "flips_10")
-    assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in library_names()
+               for t in policy_names() if t != "flips_10")
+    assert all(by[(t, 128)].phase_time == 0 for t in policy_names() if t != "flips_10")
+    assert all(by[(t, 128)].tube_mapping_error == 0.0 for t in policy_names()
                if t != "repeated_saccade")
     for h in (8, 16, 32, 64):
         assert by[("saccade", h)].bc_epochs == SWEEP_BC_EPOCHS

@@ -313,3 +313,52 @@ def test_tube_settings_carry_the_mapping_error_into_w_and_the_hash() -> None:
     assert tube_digest(ref, 16, 0, None, mapping_error=0.15) != tube_digest(ref, 16, 0, None)
     with pytest.raises(SystemExit):
         tube_settings(ref, mapping_error=1.0)
+
+
+def test_a_rig_model_is_the_training_rig_the_emulator_draws() -> None:
+    from hil.seeds import TRAINING_RIGS
+    from plant_emulator import load_scenario
+    from rtmpc.expert.family import rig_model
+
+    s = load_scenario("nominal", rig_seed=TRAINING_RIGS[3])
+    r = rig_model(3)
+    assert r.rig_seed == TRAINING_RIGS[3]
+    assert (r.mass_scale, r.inertia_scale, r.arm_scale) == (
+        s.plant.mass_scale, s.plant.inertia_scale, s.plant.arm_scale)
+    assert r.lift_error == tuple(s.actuator.mapping_error)
+    p = r.params(PARAMS)
+    assert p.mass == pytest.approx(PARAMS.mass * s.plant.mass_scale)
+    assert p.inertia[0] == pytest.approx(PARAMS.inertia[0] * s.plant.inertia_scale)
+    assert len({rig_model(k).mass_scale for k in range(4)}) == 4  # the rigs differ
+    with pytest.raises(ValueError, match="training rigs"):
+        rig_model(len(TRAINING_RIGS))
+
+
+def test_a_family_tube_flies_each_rig_and_holds_its_offsets() -> None:
+    from rtmpc.expert import tube_digest, tube_settings
+    from rtmpc.expert.family import rig_model
+
+    ref = hover_point_reference(PARAMS, 0.3)
+    still = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
+                    x0_tilt=0.0)
+    nmpc_cfg = load_nmpc_config()
+    plain = build_tube(nmpc_cfg, still, PARAMS, ref, SerialExecutor(), duration=0.1,
+                       rollouts=2)
+    fam = replace(still, disturbance=DisturbanceSet(rig_family=2))
+    r = build_tube(nmpc_cfg, fam, PARAMS, ref, SerialExecutor(), duration=0.1, rollouts=2,
+                   nominal=plain.nominal)
+    np.testing.assert_allclose(plain.dxp, 0.0, atol=1e-12)
+    # rollout i flies rig i: a heavier or lighter body with its own calibration moves off
+    # the hover point, each rig its own way
+    for i in range(2):
+        rig = rig_model(i)
+        assert rig.mass_scale != 1.0 and any(e != 0.0 for e in rig.lift_error)
+        assert np.max(r.per_rollout_dxp[i, 0:6]) > 1e-4
+    assert not np.allclose(r.per_rollout_dxp[0], r.per_rollout_dxp[1])
+    # two rollouts per rig at least, and the family in the run folder's hash
+    assert tube_settings(ref, rollouts=3, family=8)[1].rollouts == 16
+    assert tube_settings(ref, rollouts=3, family=8)[1].disturbance.rig_family == 8
+    assert tube_digest(ref, 16, 0, None, family=8) != tube_digest(ref, 16, 0, None)
+    assert tube_digest(ref, 16, 0, None, family=0) == tube_digest(ref, 16, 0, None)
+    with pytest.raises(ValueError, match="not both"):
+        DisturbanceSet(rig_family=2, mapping_error=0.1)
