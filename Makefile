@@ -41,13 +41,26 @@ references: install
 
 # `rtmpc train --all`: the saccade with the full budget, its size sweep (8-64 neurons) with BC
 # for up to 2000 epochs, the rest of the library with the library budget (docs/imitation.md):
-# about 2 hours on 2 cores
+# about 2 hours on 2 cores.
+# `make policies RIG=path/RIG.toml` (a scenario from `rtmpc identify`): the same library
+# trained for that rig (`rtmpc train --all --rig`, docs/bringup.md) into RIG_POLICIES
+# (default policies/RIGNAME/; point configs/lab.toml's [paths] policies at it).
+RIG ?=
+RIG_POLICIES ?= policies/$(basename $(notdir $(RIG)))
 policies: install
+ifeq ($(strip $(RIG)),)
 	$(VENV)/bin/rtmpc train --all --out policies
 	# the ten flips' monitor holds the expert's envelope over 16 more emulator flights
 	# (docs/results/findings.md, "Ten flips")
 	$(VENV)/bin/rtmpc refresh-monitor policies/flips_10.npz --expert-seeds 16 \
 		--expert-first-seed 100 --add
+else
+	$(VENV)/bin/rtmpc train --all --rig $(RIG) --out $(RIG_POLICIES)
+	# as above; these expert flights fly the rig as written in configs/ (refresh-monitor
+	# takes no scenario)
+	$(VENV)/bin/rtmpc refresh-monitor $(RIG_POLICIES)/flips_10.npz --expert-seeds 16 \
+		--expert-first-seed 100 --add
+endif
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -81,10 +81,16 @@ def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = (
 
 
 def _resolve(name_or_path: str, base_dir: Path) -> Path:
+    """The file of a scenario name or path: a path (a `.toml` suffix or a `/`) relative to
+    `base_dir`; a bare name as `base_dir/NAME.toml`, or as the shipped
+    configs/scenarios/NAME.toml when no file of that name is in `base_dir` (so a scenario
+    written anywhere can say `extends = "nominal"`)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or "/" in name_or_path:
         return p if p.is_absolute() else (base_dir / p)
-    return base_dir / f"{name_or_path}.toml"
+    beside = base_dir / f"{name_or_path}.toml"
+    shipped = DEFAULT_SCENARIOS_DIR / f"{name_or_path}.toml"
+    return shipped if not beside.exists() and shipped.exists() else beside
 
 
 def _load_merged(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:

@@ -38,7 +38,9 @@ class Budget:
     fly that many training rigs of the scenario's family in turn (hil.seeds.TRAINING_RIGS)
     instead of the rig as written; tube_family: with > 0, the Monte-Carlo tube's rollouts fly
     that many training rigs of the rig family (rtmpc.expert.family; two rollouts per rig at
-    least), so the tube, the sampling box and the monitor hold the family's robots.
+    least), so the tube, the sampling box and the monitor hold the family's robots. Both
+    draw from the family of the scenario trained for: nominal's, or an identified rig's own
+    (`rtmpc train --rig`, its fitted uncertainty).
     """
 
     name: str

@@ -8,6 +8,12 @@ policy to deploy by lockstep evaluation under the nominal scenario's disturbance
 from the rollouts' and from `rtmpc eval`'s 0..N-1) -> export to OUT/NAME.npz (or
 OUT/NAME_hN.npz for a hidden size other than 128). Everything intermediate goes to
 runs/train-NAME-h<N>-<hash>-s<seed>/ (dataset, every intermediate policy, report.json).
+
+For an identified rig (`rig`, an `rtmpc identify` scenario file): the expert's model has the
+rig's mass, inertia and arms (NMPC, demonstration, tube centre, sensitivities, labels), the
+tube's model plant also its lift errors (and with tube_family members of the file's own rig
+family), and every training flight (DAgger rollouts, selection, expert envelope) flies that
+scenario; the file's digest enters every run hash and the policy's provenance.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from rtmpc.expert import (
     tube_digest,
     tube_settings,
 )
+from rtmpc.expert.family import RigFile, load_rig_file
 from rtmpc.imitation import (
     AugmentConfig,
     BcConfig,
@@ -86,6 +93,7 @@ class TrainReport:
     expert_solves: int
     seconds: dict[str, float]
     candidates: list[dict[str, Any]]
+    scenario: str = "nominal"
 
     def as_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -131,10 +139,14 @@ def selection_seeds(n: int, seed: int) -> list[int]:
 
 def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed: int,
                 log: Callable[[str], None], progress: bool = True,
-                duration: float | None = None) -> tuple[Demonstration, Path]:
-    """The nominal expert demonstration with K, cached as `rtmpc expert` writes it."""
-    opts = {"plant": "model", "scenario": None, "disturbed": False, "duration": duration,
-            "sensitivity": True}
+                duration: float | None = None, rig: str = "") -> tuple[Demonstration, Path]:
+    """The nominal expert demonstration with K, cached as `rtmpc expert` writes it.
+
+    rig: the digest of the identified rig whose `params` these are (RigFile), "" for none."""
+    opts: dict[str, Any] = {"plant": "model", "scenario": None, "disturbed": False,
+                            "duration": duration, "sensitivity": True}
+    if rig:
+        opts["rig"] = rig
     digest = config_hash(ref, opts)
     d = runs / f"expert-{ref.name}-{digest}-s{seed}"
     f = d / "demo.npz"
@@ -183,27 +195,29 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
              executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
              progress: bool = True, duration: float | None = None,
              mapping_error: float = 0.0, wraps: float = 0.0,
-             family: int = 0) -> dict[str, np.ndarray]:
+             family: int = 0, rig: RigFile | None = None) -> dict[str, np.ndarray]:
     """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
     first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
     W also holds per-module calibration errors up to it and at least
     rtmpc.expert.MAPPING_ROLLOUTS rollouts fly the corners of that box; with wraps
     (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet); with a
     family (count) the rollouts fly that many training rigs of the rig family
-    (rtmpc.expert.family)."""
+    (rtmpc.expert.family); with an identified `rig` (params its body) the plant has its lift
+    errors and the family is the rig file's."""
+    path, digest_of_rig = ("", "") if rig is None else (rig.path, rig.digest)
     _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps,
-                               family=family)
-    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps, family)
+                               family=family, rig=path)
+    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps, family, path)
     for n in dict.fromkeys((default.rollouts, tcfg.rollouts)):
         digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error,
-                             wraps=wraps, family=family)
+                             wraps=wraps, family=family, rig_digest=digest_of_rig)
         f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
         if f.exists():
             with np.load(f) as z:
                 log(f"tube: cached {f.parent} ({n} rollouts)")
                 return {k: z[k] for k in ("dx", "dxp", "du")}
     digest = tube_digest(ref, tcfg.rollouts, seed, duration, mapping_error=mapping_error,
-                         wraps=wraps, family=family)
+                         wraps=wraps, family=family, rig_digest=digest_of_rig)
     sets = default_sets(params)
 
     def bar(it: Any, total: int) -> Any:
@@ -214,9 +228,11 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
         res = build_tube(load_nmpc_config(), tcfg, params, ref, ex, sets=sets,
                          nominal=nominal, duration=duration, progress=bar)
     d = run_dir(runs, "tube", ref.name, digest, seed)
-    save_tube_run(d, res, ref, seed=seed, config_hash=digest,
-                  extra={"duration": duration, "mapping_error": mapping_error, "wraps": wraps,
-                         "rig_family": family})
+    extra: dict[str, object] = {"duration": duration, "mapping_error": mapping_error,
+                                "wraps": wraps, "rig_family": family}
+    if rig is not None:
+        extra["rig"] = {"file": rig.path, "sha256": rig.digest}
+    save_tube_run(d, res, ref, seed=seed, config_hash=digest, extra=extra)
     log(f"tube: {tcfg.rollouts} rollouts, {len(res.violations)} violations -> {d}")
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
 
@@ -225,13 +241,16 @@ def exact_data(ref: ReferenceArtifact, nmpc_cfg: Any, params: Any, demo: Demonst
                dx: np.ndarray, u_set: tuple[np.ndarray, np.ndarray], u_scale: np.ndarray,
                cfg: ExactConfig, x_nom: np.ndarray, phase: Any, executor: Executor | None,
                runs: Path, seed: int, meta: dict[str, Any], log: Callable[[str], None],
-               progress: bool = True) -> tuple[Dataset, int]:
+               progress: bool = True, rig: str = "") -> tuple[Dataset, int]:
     """The NMPC-labelled dataset (rtmpc.exact_labels) and its expert solves: a cached run
-    folder of the same demonstration, tube, draws and network conventions, or a new one."""
+    folder of the same demonstration, tube, draws and network conventions (and identified
+    rig's digest `rig`), or a new one."""
     key = {"exact": asdict(cfg), "dx": np.asarray(dx).tolist(), "demo_steps": int(demo.t.size),
            "x_nominal": hashlib.sha256(np.ascontiguousarray(x_nom).tobytes()).hexdigest(),
            "phase": None if phase is None else
            [phase.start, phase.period, phase.repeats], "attitude_draws": ATTITUDE_DRAWS}
+    if rig:
+        key["rig"] = rig
     d = run_dir(runs, "exact", ref.name, config_hash(ref, key), seed)
     f = d / "dataset.npz"
     if f.exists():
@@ -273,12 +292,27 @@ def score(metrics: dict[str, Any]) -> tuple[int, float]:
     return (0 if metrics.get("success") else 1, rms)
 
 
+def train_options(hidden: int, b: Budget, activation: str, seed: int,
+                  duration: float | None, rig: RigFile | None = None) -> dict[str, Any]:
+    """The options of the train run folder's configuration hash; the identified rig's
+    digest only when there is one, so the runs without it keep their hash."""
+    opts = {"hidden": hidden, "budget": budget_key(b), "activation": activation, "seed": seed,
+            "duration": duration, "attitude_draws": ATTITUDE_DRAWS}
+    if rig is not None:
+        opts["rig"] = rig.digest
+    return opts
+
+
 def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
           budget: str | Budget = "full", executor: Executor | None = None,
           out: Path = REPO / "policies", runs: Path = REPO / "runs", seed: int = 0,
           activation: str = "tanh", duration: float | None = None, threads: int = 2,
-          progress: bool = True, log: Callable[[str], None] = print) -> TrainReport:
-    """Run the whole chain for one trajectory and export the selected policy."""
+          progress: bool = True, log: Callable[[str], None] = print,
+          rig: str | Path | None = None) -> TrainReport:
+    """Run the whole chain for one trajectory and export the selected policy.
+
+    rig: an identified rig's scenario file (`rtmpc identify`) to train for, None for the
+    rig as written in configs/ (module docstring)."""
     b = BUDGETS[budget] if isinstance(budget, str) else budget
     if b.body_inputs and (b.dagger_align or b.exact_samples):
         raise ValueError("--body-inputs (a network that sees the yaw) goes with neither "
@@ -295,15 +329,21 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                              "it has none")
         log(f"phase time: {phase.repeats} repeats of {phase.period:.3f} s from "
             f"{phase.start:.3f} s share the first one's time input")
-    params = load_robot_params()
+    robot = load_robot_params()
+    rf = None if rig is None else load_rig_file(rig)
+    params = robot if rf is None else rf.model.params(robot)  # the expert's model
+    scenario = "nominal" if rf is None else rf.path  # what every training flight flies
+    rig_digest = "" if rf is None else rf.digest
+    if rf is not None:
+        log(f"rig {rf.path} ({rf.digest}): mass {params.mass:.4g} kg, inertia "
+            f"{', '.join(f'{i:.4g}' for i in params.inertia)} kg m^2, lift errors "
+            f"{', '.join(f'{e:+.3f}' for e in rf.model.lift_error)}")
     cfg = load_nmpc_config()
     sets = default_sets(params)
     u_set = (sets.u_mpc.G, sets.u_mpc.h)
     u_scale = input_scale(params)
     nmpc = Nmpc(cfg, params, u_set)
-    opts = {"hidden": hidden, "budget": budget_key(b), "activation": activation, "seed": seed,
-            "duration": duration, "attitude_draws": ATTITUDE_DRAWS}
-    digest = config_hash(ref, opts)
+    digest = config_hash(ref, train_options(hidden, b, activation, seed, duration, rf))
     rd = run_dir(runs, "train", f"{ref.name}-h{hidden}", digest, seed)
     secs: dict[str, float] = {}
     t0 = time.monotonic()
@@ -313,10 +353,10 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         secs[key] = round(now - start, 1)
         return now
 
-    demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration)
+    demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration, rig_digest)
     t1 = lap("demonstration", t0)
     tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
-                    duration, b.tube_mapping_error, b.tube_wraps, b.tube_family)
+                    duration, b.tube_mapping_error, b.tube_wraps, b.tube_family, rf)
     t1 = lap("tube", t1)
     aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed,
                             wide_scale=b.wide_scale)
@@ -328,7 +368,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         data, exact_solves = exact_data(ref, cfg, params, demo, tube["dx"], u_set, u_scale,
                                         ExactConfig(b.exact_samples, b.exact_scale, seed),
                                         x_nom, phase, executor, runs, seed, data_meta, log,
-                                        progress)
+                                        progress, rig_digest)
     else:
         data = augment(demo.t, demo.x_mpc, demo.u_mpc, demo.K, tube["dx"], u_set, u_scale,
                        aug_cfg, x_nominal=x_nom, meta=data_meta, aligned=not b.body_inputs)
@@ -361,12 +401,16 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["body_inputs"] = b.body_inputs
     if b.exact_samples > 0:
         bc_opts["exact"] = [b.exact_samples, b.exact_scale]
+    if rf is not None:
+        bc_opts["rig"] = rf.digest
     env: np.ndarray | None = None
     env_seeds = list(range(b.envelope_seeds))
 
     def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
         prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
                 "budget": b.name, **(extra or {})}
+        if rf is not None:
+            prov["rig"] = rf.provenance(robot)
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
                               env, env_seeds, phase, aligned=not b.body_inputs)
 
@@ -387,8 +431,9 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     solves = [int(demo.t.size) + exact_solves]  # expert solves spent up to each candidate
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
-        env = expert_envelope(ref, artifact(res.weights), env_seeds,
-                              rig_seeds=_cycle(training_rigs(b), len(env_seeds)))
+        env = expert_envelope(ref, artifact(res.weights), env_seeds, scenario=scenario,
+                              rig_seeds=_cycle(training_rigs(b), len(env_seeds)),
+                              params=params)
         log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
             f"{np.array2string(env, precision=3)}")
 
@@ -399,7 +444,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
                         rollouts=b.dagger_rollouts, gate=b.dagger_gate,
                         keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align),
-                        body_inputs=bool(b.body_inputs),
+                        body_inputs=bool(b.body_inputs), scenario=scenario,
                         rigs=tuple(r for r in training_rigs(b) if r is not None))
 
     def keep(step: Any) -> None:
@@ -419,7 +464,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     seeds = selection_seeds(b.select_seeds, seed)
     for i, w in enumerate(tqdm(candidates, desc="selection", unit="policy", leave=False,
                                disable=not progress)):
-        m = evaluate_policy(ref, artifact(w), seeds=seeds,
+        m = evaluate_policy(ref, artifact(w), scenario=scenario, seeds=seeds,
                             rig_seeds=_cycle(training_rigs(b), len(seeds)))
         roll = dres.steps[i].rollout_metrics if i < len(dres.steps) else {}
         rows.append({"index": i, "stage": "bc" if i == 0 else f"dagger {i}",
@@ -438,7 +483,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         "expert_solves_selected": solves[best], "selection_seeds": seeds,
         "selection_rms_position_cm": rows[best]["rms_position_cm"]}))
     lap("total", t0)
-    rep = TrainReport(ref.name, hidden, b.name, path, rd, best, total_solves, secs, rows)
+    rep = TrainReport(ref.name, hidden, b.name, path, rd, best, total_solves, secs, rows,
+                      scenario)
     (rd / "report.json").write_text(json.dumps(rep.as_json(), indent=2, default=float))
     log(f"selected candidate {best} ({rows[best]['stage']}) -> {path} "
         f"[{secs['total']:.0f} s, {total_solves} expert solves]")

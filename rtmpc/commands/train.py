@@ -3,7 +3,8 @@
 Reference, expert demonstration with sensitivities, tube (cached `rtmpc tube` runs reused),
 sampling augmentation, behaviour cloning, DAgger, selection by lockstep evaluation under
 disturbances, export to OUT/NAME.npz (OUT/NAME_hN.npz for --hidden N other than 128).
-Intermediate files go to runs/train-NAME-hN-<hash>-s<seed>/.
+Intermediate files go to runs/train-NAME-hN-<hash>-s<seed>/. With --rig RIG.toml (a scenario
+written by `rtmpc identify`) the chain trains for that rig (rtmpc.chain; docs/bringup.md).
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from protocol import REPO
+from protocol import REPO, ConfigError
 from rtmpc.budgets import jobs
 from rtmpc.chain import train
+from rtmpc.expert.family import load_rig_file
 from rtmpc.workspace import get_executor
 
 
@@ -96,11 +98,18 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "budget's, 0: the rig as written)")
     p.add_argument("--tube-family", type=int, default=None, metavar="N",
                    help="the Monte-Carlo tube's rollouts fly N training rigs of the nominal "
-                        "rig family (mass, inertia, arms, calibration; two rollouts per rig "
-                        "at least; default: the budget's, 0: the rig as written)")
+                        "rig family, or of --rig's own (mass, inertia, arms, calibration; two "
+                        "rollouts per rig at least; default: the budget's, 0: the rig as "
+                        "written)")
     p.add_argument("--select-seeds", type=int, default=None, metavar="N",
                    help="lockstep flights per candidate policy in the selection (default: the "
                         "budget's, 2)")
+    p.add_argument("--rig", type=Path, default=None, metavar="RIG.toml",
+                   help="train for an identified rig (`rtmpc identify`'s scenario): the "
+                        "expert's model has its mass, inertia and arms, the tube's plant its "
+                        "lift errors (--tube-family: members of its own [rig] family, the "
+                        "fit's uncertainty), every training flight flies it; default: the "
+                        "rig as written in configs/")
     p.add_argument("--executor", default=None,
                    help="for the tube when none is cached: serial, process, process:N or "
                         "tcp://HOST:PORT (default: process pool)")
@@ -121,6 +130,13 @@ def run(args: argparse.Namespace) -> int:
     if any(not 1 <= h <= 4096 for _, h, _, _ in todo):
         print("rtmpc train: --hidden must be in 1..4096")
         return 2
+    if args.rig is not None:
+        try:
+            rig = load_rig_file(args.rig)
+        except (ConfigError, OSError) as exc:
+            print(f"rtmpc train: --rig: {exc}")
+            return 2
+        print(f"rig {rig.path} ({rig.digest})", flush=True)
     ex = get_executor(args.executor) if args.executor else None
     done = []
     try:
@@ -130,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
                   flush=True)
             rep = train(name, hidden=hidden, budget=budget, executor=ex, out=args.out,
                         runs=args.runs, seed=seed, activation=args.activation,
-                        threads=args.threads)
+                        threads=args.threads, rig=args.rig)
             done.append({"trajectory": name, "hidden": hidden, "policy": str(rep.policy_path),
                          "selected": rep.candidates[rep.selected]["stage"],
                          "rms_position_cm": rep.candidates[rep.selected]["rms_position_cm"],

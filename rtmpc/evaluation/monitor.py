@@ -12,7 +12,7 @@ from flight_server.control import align, tube_coordinates
 from hil.evaluate import fly
 from hil.seeds import check_training
 from protocol import PolicyArtifact, load_policy, save_policy
-from robot_model import load_robot_params
+from robot_model import RobotParams, load_robot_params
 from rtmpc.artifact import monitor_half_widths, monitor_margins
 from rtmpc.evaluation.expert_flights import placeholder_policy
 from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
@@ -24,20 +24,22 @@ AIRBORNE_M = 0.01
 
 def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
                     scenario: str = "nominal",
-                    rig_seeds: list[int | None] | None = None) -> np.ndarray:
+                    rig_seeds: list[int | None] | None = None,
+                    params: RobotParams | None = None) -> np.ndarray:
     """max |x'_est - x'_mpc(t)| (12,) over lockstep flights of the NMPC expert in the policy's
     slot (rtmpc.evaluate, tube monitor off, one flight per seed), while the tube centre of
     `art` is airborne: what the monitor would see of the expert itself on the emulator, where
     the Monte-Carlo tube's model plant has no sensing, delay or actuator lag.
 
     rig_seeds: the rig of each flight (training rigs of the scenario's family, hil.seeds),
-    None or absent for the rig as written.
+    None or absent for the rig as written. params: the expert's model (default:
+    configs/robot.toml; an identified rig's, rtmpc train --rig).
     """
     rigs: list[int | None] = [None] * len(seeds) if rig_seeds is None else list(rig_seeds)
     if len(rigs) != len(seeds):
         raise ValueError(f"{len(rigs)} rig seeds for {len(seeds)} flights")
     check_training(rigs, seeds)
-    nmpc = Nmpc(load_nmpc_config(), load_robot_params())
+    nmpc = Nmpc(load_nmpc_config(), load_robot_params() if params is None else params)
     env = np.zeros(12)
     for s, rig in zip(seeds, rigs, strict=True):
         f = fly(ref, policy=placeholder_policy(ref),

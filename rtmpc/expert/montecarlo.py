@@ -12,6 +12,8 @@ the axis-aligned, time-invariant tube half-widths
 
 the maximum over rollouts. With W's rig_family the rollouts fly training rigs of the rig
 family (rtmpc.expert.family): the tube then contains the robots, not only the disturbances.
+With an identified rig's file (TubeConfig.rig, `rtmpc train --rig`) the model plant carries
+that rig's lift errors, and the family drawn is the file's own (its fitted uncertainty).
 Every rollout is checked against the constraint sets X_mpc, U_mpc
 (rtmpc.sets) and its violations are reported. Rollouts run through an Executor; rollout i draws
 its randomness from SeedSequence(seed).spawn(rollouts)[i], so results do not depend on where
@@ -30,7 +32,7 @@ import numpy as np
 
 from flight_server.control import align, tube_coordinates
 from protocol import ReferenceArtifact, Section, load_toml
-from robot_model import RobotParams, quat_exp, quat_mul, quat_to_rotmat
+from robot_model import RobotParams, load_robot_params, quat_exp, quat_mul, quat_to_rotmat
 from rtmpc.expert.demonstrations import (
     CONTROL_DT,
     Demonstration,
@@ -38,7 +40,7 @@ from rtmpc.expert.demonstrations import (
     ModelPlant,
     run_demonstration,
 )
-from rtmpc.expert.family import rig_model
+from rtmpc.expert.family import rig_model, scenario_rig
 from rtmpc.expert.nmpc import DEFAULT_CONFIG, Nmpc, NmpcConfig
 from rtmpc.problem import ConstraintSets
 
@@ -51,7 +53,11 @@ class TubeConfig:
     """Monte-Carlo settings: rollouts, control step (s), seed, W, initial-state spread.
 
     x0_position (m), x0_velocity (m/s), x0_tilt (rad, about body x and y), x0_rate (rad/s):
-    half-widths of uniform perturbations of x_ref(0).
+    half-widths of uniform perturbations of x_ref(0). rig: absolute path of an identified
+    rig's scenario file (rtmpc.expert.family.RigFile), "" for none: the rollouts' plant
+    delivers its per-module lift errors (W's calibration corners added to them), and W's
+    rig_family draws members of its `[rig]` family, their bodies from configs/robot.toml
+    (the params given are then the rig's own).
     """
 
     rollouts: int = 64
@@ -62,6 +68,7 @@ class TubeConfig:
     x0_velocity: float = 0.0
     x0_tilt: float = 0.03
     x0_rate: float = 0.0
+    rig: str = ""
 
 
 def tube_config_from_table(sec: Section) -> TubeConfig:
@@ -175,12 +182,16 @@ def run_rollout(task: RolloutTask) -> RolloutResult:
     rng = np.random.default_rng(task.seed)
     nmpc = _nmpc_for(task.nmpc_cfg, task.params, task.u_set)
     w = task.tube_cfg.disturbance
+    rig_file = task.tube_cfg.rig
     if w.rig_family > 0:  # a training rig of the family: its body and its calibration
-        rig = rig_model(task.index % w.rig_family)
-        plant = ModelPlant(rig.params(task.params), w, lift_error=np.array(rig.lift_error))
+        rig = rig_model(task.index % w.rig_family, rig_file or "nominal")
+        body = load_robot_params() if rig_file else task.params  # the file's scales: absolute
+        plant = ModelPlant(rig.params(body), w, lift_error=np.array(rig.lift_error))
     else:
-        plant = ModelPlant(task.params, w, lift_error=(w.mapping_vertex(task.index)
-                                                       if w.mapping_error > 0 else None))
+        lift = None if not rig_file else np.array(scenario_rig(rig_file).lift_error)
+        if w.mapping_error > 0:  # a corner of the calibration box, around the rig's own
+            lift = w.mapping_vertex(task.index) + (0.0 if lift is None else lift)
+        plant = ModelPlant(task.params, w, lift_error=lift)
     x0 = perturbed_start(task.ref.x[0], task.tube_cfg, rng)
     steps = task.x_nominal.shape[0]
     demo = run_demonstration(nmpc, task.ref, plant, rng, x0=x0, dt=task.tube_cfg.control_dt,

@@ -39,10 +39,10 @@ the random-walk disturbances."""
 
 def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
                 sensitivity: bool = True, mapping_error: float = 0.0,
-                wraps: float = 0.0, family: int = 0) -> str:
+                wraps: float = 0.0, family: int = 0, rig_digest: str = "") -> str:
     """The config hash of a tube run folder (configs, reference, options; the mapping error,
-    the wraps and the rig family only when there are any, so tubes without them keep their
-    hashes)."""
+    the wraps, the rig family and an identified rig's file digest (rtmpc.expert.family.
+    RigFile) only when there are any, so tubes without them keep their hashes)."""
     extra: dict[str, Any] = {"rollouts": rollouts, "duration": duration, "seed": seed}
     if not sensitivity:
         extra["sensitivity"] = False
@@ -52,16 +52,21 @@ def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
         extra["wraps"] = wraps
     if family > 0:
         extra["rig_family"] = family
+    if rig_digest:
+        extra["rig"] = rig_digest
     return config_hash(ref, extra)
 
 
 def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None = None,
                   mapping_error: float = 0.0, wraps: float = 0.0,
-                  family: int = 0) -> tuple[Any, Any]:
+                  family: int = 0, rig: str = "") -> tuple[Any, Any]:
     """(reference, TubeConfig) for a tube of `traj` (a name, path or ReferenceArtifact) with
     [tube] overridden by the arguments. family: training rigs of the rig family the rollouts
-    fly (FAMILY_ROLLOUTS each at least)."""
+    fly (FAMILY_ROLLOUTS each at least); rig: an identified rig's scenario file (absolute
+    path, TubeConfig.rig), "" for none."""
     tcfg = load_tube_config()
+    if rig:
+        tcfg = replace(tcfg, rig=rig)
     if seed is not None:
         tcfg = replace(tcfg, seed=seed)
     for option, field, value in (("--mapping-error", "mapping_error", mapping_error),

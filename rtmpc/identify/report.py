@@ -17,15 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from protocol import CONFIG_DIR
 from robot_model import RobotParams
 from rtmpc.identify.fit import NAMES, Fit
 
 WEIGHING = 0.002
 """Spread of mass_scale in the identified rig's family: a lab balance's ~1.5 mg (assumed)."""
 WHY = "95 % interval of rtmpc identify"
-SCENARIOS = CONFIG_DIR / "scenarios"
-"""Where nominal.toml lives: named by the scenario written, never read here."""
 UNITS = {"mass_scale": "", "inertia_scale": "", "cutoff_hz": "Hz", "total_delay_ms": "ms",
          **{f"mapping_error_{i}": "" for i in range(1, 5)}}
 
@@ -70,11 +67,11 @@ def _fmt(x: float) -> str:
 
 
 def scenario_toml(fit: Fit, robot: RobotParams, vicon_latency: float, name: str,
-                  logs: list[str], extends: str = "nominal") -> str:
+                  logs: list[str]) -> str:
     """The scenario file's text (extends nominal; the intervals in the companion JSON).
 
-    extends: how the file names nominal: "nominal" beside configs/scenarios/nominal.toml,
-    its path elsewhere (a bare name is looked up next to the file)."""
+    `extends = "nominal"` finds nominal.toml beside the file, else the shipped
+    configs/scenarios/nominal.toml (plant_emulator.scenario), wherever the file is written."""
     r = rig_values(fit, robot, vicon_latency)
     ci = fit.ci95
     me = ", ".join(_fmt(x) for x in r["actuator"]["mapping_error"])
@@ -86,7 +83,7 @@ def scenario_toml(fit: Fit, robot: RobotParams, vicon_latency: float, name: str,
         *[f"#   {p}" for p in logs],
         "# 95 % intervals in the companion .json; what a flight cannot identify is held at",
         "# nominal's values (docs/bringup.md, \"What the fit cannot tell apart\").",
-        f'extends = "{extends}"',
+        'extends = "nominal"',
         f'name = "{name}"',
         'description = "identified from sysid flights (rtmpc identify)"',
         "",
@@ -161,9 +158,7 @@ def write(fit: Fit, robot: RobotParams, vicon_latency: float, out: Path, logs: l
     """Write OUT (scenario TOML) and OUT with .json (intervals). Returns both paths."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    beside = (out.parent / "nominal.toml").exists()
-    extends = "nominal" if beside else str(SCENARIOS / "nominal.toml")
-    out.write_text(scenario_toml(fit, robot, vicon_latency, out.stem, logs, extends))
+    out.write_text(scenario_toml(fit, robot, vicon_latency, out.stem, logs))
     js = out.with_suffix(".json")
     js.write_text(json.dumps(companion(fit, robot, vicon_latency, logs), indent=2) + "\n")
     return out, js

@@ -69,6 +69,23 @@ def test_extends_by_path_and_override(tmp_path: Path) -> None:
     assert sc.vicon.duplicate == load_scenario("nominal").vicon.duplicate
 
 
+def test_a_bare_extends_outside_the_scenarios_folder_finds_the_shipped_parent(
+        tmp_path: Path) -> None:
+    """`extends = "nominal"` in a file written anywhere (an identified rig): nominal.toml
+    beside it wins, else the shipped configs/scenarios/nominal.toml."""
+    p = _write(tmp_path, "myrig", 'extends = "nominal"\nname = "myrig"\n[vicon]\ndrop = 0.1\n')
+    sc = load_scenario(str(p))
+    assert sc.name == "myrig" and sc.vicon.drop == pytest.approx(0.1)
+    assert sc.vicon.duplicate == load_scenario("nominal").vicon.duplicate
+    nominal = (DEFAULT_SCENARIOS_DIR / "nominal.toml").read_text()
+    _write(tmp_path, "nominal", nominal.replace('name = "nominal"', 'name = "local"')
+           .replace("duplicate = ", "duplicate = 0.25 # ", 1))
+    assert load_scenario(str(p)).vicon.duplicate == pytest.approx(0.25)
+    with pytest.raises(ConfigError, match="no_such_parent"):
+        load_scenario(str(_write(tmp_path, "orphan", 'extends = "no_such_parent"\n'
+                                 'name = "orphan"\n')))
+
+
 def test_unknown_key_is_refused(tmp_path: Path) -> None:
     nominal = DEFAULT_SCENARIOS_DIR / "nominal.toml"
     p = _write(tmp_path, "typo", f'extends = "{nominal}"\nname = "typo"\n[vicon]\ndorp = 0.1\n')

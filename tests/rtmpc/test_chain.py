@@ -139,6 +139,174 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
     assert np.abs(d_body.X[:, 6:13] - d_al.X[:, 6:13]).max() > 1e-3
 
 
+RIG_TOML = """extends = "nominal"
+name = "synthetic_rig"
+description = "an identified rig of known parameters (rtmpc train --rig)"
+
+[plant]
+mass_scale = 1.03
+inertia_scale = 1.05
+
+[actuator]
+mapping_error = [0.04, -0.03, 0.02, -0.01]
+"""
+
+
+def write_rig(tmp_path: Path) -> Path:
+    """A small identified rig, outside configs/scenarios/ as `rtmpc identify` writes it."""
+    p = tmp_path / "rig" / "synthetic_rig.toml"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(RIG_TOML)
+    return p
+
+
+def test_without_a_rig_the_run_hashes_are_unchanged(tmp_path: Path) -> None:
+    from rtmpc.chain import ATTITUDE_DRAWS, budget_key, train_options
+    from rtmpc.expert import tube_digest
+    from rtmpc.expert.family import load_rig_file
+
+    b = BUDGETS["full"]
+    old = {"hidden": 128, "budget": budget_key(b), "activation": "tanh", "seed": 0,
+           "duration": None, "attitude_draws": ATTITUDE_DRAWS}
+    assert train_options(128, b, "tanh", 0, None) == old
+    rig = load_rig_file(write_rig(tmp_path))
+    assert train_options(128, b, "tanh", 0, None, rig) == {**old, "rig": rig.digest}
+    ref = head_reference()
+    assert tube_digest(ref, 2, 0, None, rig_digest="") == tube_digest(ref, 2, 0, None)
+    assert tube_digest(ref, 2, 0, None, rig_digest=rig.digest) != tube_digest(ref, 2, 0, None)
+    # the digest is the file's content: another mass is another rig
+    other = tmp_path / "other.toml"
+    other.write_text(RIG_TOML.replace("1.03", "1.02"))
+    assert load_rig_file(other).digest != rig.digest
+
+
+def test_the_tube_plant_of_an_identified_rig(tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """The rollouts' model plant: the rig's lift errors (a calibration corner added to them),
+    or with a family a member of the rig file's own family, its body from robot.toml."""
+    import rtmpc.expert.montecarlo as mc
+    from robot_model import load_robot_params
+    from rtmpc.expert import DisturbanceSet, load_nmpc_config, load_tube_config
+    from rtmpc.expert.family import load_rig_file, rig_model
+
+    rig = load_rig_file(write_rig(tmp_path))
+    robot = load_robot_params()
+    params = rig.model.params(robot)
+    assert params.mass == pytest.approx(1.03 * robot.mass)
+    assert params.inertia[0] == pytest.approx(1.05 * robot.inertia[0])
+    assert rig.model.lift_error == (0.04, -0.03, 0.02, -0.01) and rig.model.rig_seed is None
+    seen: list[tuple[float, np.ndarray]] = []
+
+    class Made(Exception):
+        pass
+
+    def plant(p: object, w: object, lift_error: np.ndarray | None = None) -> None:
+        seen.append((p.mass, np.asarray(lift_error)))  # type: ignore[attr-defined]
+        raise Made
+
+    monkeypatch.setattr(mc, "ModelPlant", plant)
+    monkeypatch.setattr(mc, "_nmpc_for", lambda *_a: None)
+    ref = head_reference()
+    base = replace(load_tube_config(), rig=rig.path)
+    for w in (DisturbanceSet(), DisturbanceSet(mapping_error=0.1),
+              DisturbanceSet(rig_family=2)):
+        task = mc.RolloutTask(index=1, seed=np.random.SeedSequence(0),
+                              nmpc_cfg=load_nmpc_config(), params=params, ref=ref,
+                              tube_cfg=replace(base, disturbance=w), u_set=None,
+                              x_nominal=ref.x, u_nominal=ref.u, sets=None)
+        with pytest.raises(Made):
+            mc.run_rollout(task)
+    (m0, e0), (m1, e1), (m2, e2) = seen
+    assert m0 == m1 == params.mass
+    np.testing.assert_allclose(e0, rig.model.lift_error)
+    corner = DisturbanceSet(mapping_error=0.1).mapping_vertex(1)  # [-0.1, 0.1, 0.1, 0.1]
+    np.testing.assert_allclose(e1, np.add(rig.model.lift_error, corner))
+    member = rig_model(1, rig.path)  # rollout 1 of a 2-rig family: training rig 1
+    assert m2 == pytest.approx(robot.mass * member.mass_scale) and m2 != params.mass
+    np.testing.assert_allclose(e2, member.lift_error)
+    assert abs(member.mass_scale - 1.03) <= 0.05  # drawn around the rig, not nominal
+
+
+@pytest.mark.timeout(400)
+def test_the_quick_chain_trains_for_an_identified_rig(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """`rtmpc train --rig`: the expert's model is the rig's, the tube's plant flies its
+    family, every training flight flies its scenario, its digest is in the provenance."""
+    import rtmpc.chain as chain
+    import rtmpc.expert.montecarlo as mc
+    import rtmpc.imitation.dagger as dagger_mod
+    from robot_model import load_robot_params
+    from rtmpc.expert.family import load_rig_file, rig_model
+
+    path = write_rig(tmp_path)
+    rig = load_rig_file(path)
+    robot = load_robot_params()
+    experts: list[object] = []
+    rollouts: list[object] = []
+    flown: list[tuple[str, str]] = []
+    real_nmpc, real_for, real_fly, real_eval = (chain.Nmpc, mc._nmpc_for, dagger_mod.fly,
+                                                chain.evaluate_policy)
+
+    def nmpc(cfg: object, params: object, u_set: object = None) -> object:
+        experts.append(params)
+        return real_nmpc(cfg, params, u_set)
+
+    def nmpc_for(cfg: object, params: object, u_set: object) -> object:
+        rollouts.append(params)
+        return real_for(cfg, params, u_set)
+
+    def fly(*a: object, **k: object) -> object:
+        flown.append(("dagger", str(k["scenario"])))
+        return real_fly(*a, **k)
+
+    def evaluate(*a: object, **k: object) -> object:
+        flown.append(("selection", str(k["scenario"])))
+        return real_eval(*a, **k)
+
+    def envelope(ref: object, art: object, seeds: list[int], scenario: str = "nominal",
+                 rig_seeds: object = None, params: object = None) -> np.ndarray:
+        flown.append(("envelope", scenario))
+        assert getattr(params, "mass", None) == pytest.approx(1.03 * load_robot_params().mass)
+        return np.zeros(12)
+
+    monkeypatch.setattr(chain, "Nmpc", nmpc)
+    monkeypatch.setattr(mc, "_nmpc_for", nmpc_for)
+    monkeypatch.setattr(dagger_mod, "fly", fly)
+    monkeypatch.setattr(chain, "evaluate_policy", evaluate)
+    monkeypatch.setattr(chain, "expert_envelope", envelope)
+    b = replace(BUDGETS["quick"], tube_family=1, envelope_seeds=1, name="quick+q1")
+    rep = train(head_reference(), hidden=16, budget=b, executor=SerialExecutor(),
+                out=tmp_path / "policies", runs=tmp_path / "runs", threads=1, progress=False,
+                log=lambda _s: None, rig=path)
+    # the expert's model (NMPC, demonstration, tube centre, labels): the rig's body
+    want = rig.model.params(robot)
+    assert experts and all(p == want for p in experts)
+    assert want.mass == pytest.approx(1.03 * robot.mass)
+    assert want.inertia == pytest.approx(tuple(1.05 * i for i in robot.inertia))
+    # the tube's rollouts: the expert's NMPC, flying training rig 0 of the rig file's family
+    assert len(rollouts) == 2 and all(p == want for p in rollouts)
+    tube = json.loads(next((tmp_path / "runs").glob("tube-*/tube.json")).read_text())
+    assert tube["rig"] == {"file": rig.path, "sha256": rig.digest} and tube["rig_family"] == 1
+    assert rig_model(0, rig.path).mass_scale != 1.03
+    # every training flight flew the rig's scenario
+    kinds = {k for k, _ in flown}
+    assert kinds == {"dagger", "selection", "envelope"}
+    assert all(sc == rig.path for _, sc in flown) and Path(rig.path) == path.resolve()
+    assert rep.scenario == rig.path
+    # the provenance: the rig file's digest and the expert model it gave
+    prov = load_policy(rep.policy_path).provenance
+    assert prov["rig"]["sha256"] == rig.digest and prov["rig"]["file"] == rig.path
+    assert prov["rig"]["mass_kg"] == pytest.approx(want.mass)
+    assert prov["rig"]["inertia_kg_m2"] == pytest.approx(list(want.inertia))
+    assert prov["rig"]["lift_error"] == [0.04, -0.03, 0.02, -0.01]
+    # and in the run folder's hash: not the rig as written's folder
+    ref = head_reference()
+    assert chain.config_hash(ref, chain.train_options(16, b, "tanh", 0, None, rig)) in str(
+        rep.run_dir)
+    assert chain.config_hash(ref, chain.train_options(16, b, "tanh", 0, None)) not in str(
+        rep.run_dir)
+
+
 def test_bc_schedule_keeps_gradient_steps_on_long_trajectories() -> None:
     b = BUDGETS["full"]
     assert bc_schedule(b, 98_980) == (b.bc_epochs, b.bc_patience)
@@ -375,7 +543,8 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
 
     def fake_envelope(ref: object, art: object, seeds: list[int],
                       scenario: str = "nominal",
-                      rig_seeds: list[int | None] | None = None) -> np.ndarray:
+                      rig_seeds: list[int | None] | None = None,
+                      params: object = None) -> np.ndarray:
         flown.append(list(seeds))
         return np.zeros(12)
 

@@ -149,6 +149,7 @@ def test_identify_writes_a_scenario_and_reads_no_truth(log: Path, tmp_path: Path
     from plant_emulator import load_scenario
 
     sc = load_scenario(out)  # extends nominal: a scenario the emulator flies
+    assert 'extends = "nominal"' in out.read_text().splitlines()  # by name, wherever written
     got = json.loads(out.with_suffix(".json").read_text())
     assert sc.plant.inertia_scale == pytest.approx(got["values"]["inertia_scale"], rel=1e-5)
     np.testing.assert_allclose(sc.actuator.mapping_error, TRUE["mapping_error"], atol=0.01)
