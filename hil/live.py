@@ -56,7 +56,9 @@ class FlightSpec:
     SCHED_FIFO priority of both processes, each pinned to its own core when there are two
     (as on a lab PC; 0: ordinary scheduling; refused quietly without the permission).
     dac_target: the emulator's --dac-target ("auto" or HOST:PORT, docs/embedded.md; None:
-    its own DAC model)."""
+    its own DAC model). c_policy, c_policy_variant: the server's --c-policy and
+    --c-policy-variant (the exported C policy in place of the NumPy runtime; None: the
+    config's)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -69,10 +71,20 @@ class FlightSpec:
     startup_timeout_s: float = 20.0
     dac_target: str | None = None
     rt_priority: int = DEFAULT_RT_PRIORITY
+    c_policy: Path | None = None
+    c_policy_variant: str | None = None
 
 
 def _rig_args(rig_seed: int | None) -> list[str]:
     return [] if rig_seed is None else ["--rig-seed", str(rig_seed)]
+
+
+def _c_policy_args(spec: FlightSpec) -> list[str]:
+    """The server's --c-policy / --c-policy-variant of spec (an absolute path)."""
+    args = [] if spec.c_policy is None else ["--c-policy", str(Path(spec.c_policy).resolve())]
+    if spec.c_policy_variant is not None:
+        args += ["--c-policy-variant", spec.c_policy_variant]
+    return args
 
 
 @dataclass(frozen=True)
@@ -199,7 +211,8 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
             _realtime(emu.pid, spec.rt_priority - 1 if spec.rt_priority > 1 else 1,
                       {0} if two else None)
         procs.start("flight-server", [py, "-m", "flight_server.shell.cli", "--config",
-                                      str(files.config), "--log", str(files.flight_log)],
+                                      str(files.config), "--log", str(files.flight_log),
+                                      *_c_policy_args(spec)],
                     files.server_out)
         started: list[float] = []
         try:

@@ -45,7 +45,9 @@ class Experiment:
     the first emulator seed (repeat k flies seed + k); rig_seed: the first member of the
     scenario's rig family (repeat k flies rig rig_seed + k, None: the rig as written);
     rt_priority: SCHED_FIFO priority of the two processes (0: ordinary scheduling);
-    dac_target: the emulator's --dac-target ("auto" or HOST:PORT; None: its own DAC)."""
+    dac_target: the emulator's --dac-target ("auto" or HOST:PORT; None: its own DAC).
+    c_policy, c_policy_variant: the server flies the exported C policy (the server's
+    --c-policy, --c-policy-variant; None: the config's)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -58,6 +60,8 @@ class Experiment:
     rt_priority: int = DEFAULT_RT_PRIORITY
     rig_seed: int | None = None
     dac_target: str | None = None
+    c_policy: Path | None = None
+    c_policy_variant: str | None = None
 
 
 def default_rate_hz() -> int:
@@ -205,7 +209,8 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
         rig_seed = None if exp.rig_seed is None else exp.rig_seed + k
         spec = FlightSpec(exp.trajectory, exp.scenario, exp.controller, exp.rate_hz, policy,
                           seed, rig_seed=rig_seed, rt_priority=exp.rt_priority,
-                          dac_target=exp.dac_target)
+                          dac_target=exp.dac_target, c_policy=exp.c_policy,
+                          c_policy_variant=exp.c_policy_variant)
         outcome = fly(spec, out_dir / f"run{k + 1}", ref.duration, tell)
         m, fr, diag = evaluate(outcome, ref)
         diag["seed"] = seed
@@ -224,6 +229,9 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
     metrics.update(flown_at=flown_at, commit=source_version())
     if exp.dac_target is not None:
         metrics["dac_target"] = exp.dac_target
+    if exp.c_policy is not None:
+        metrics["c_policy"] = str(exp.c_policy)
+        metrics["c_policy_variant"] = exp.c_policy_variant or "f32"
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json) + "\n")
     title = (f"{exp.trajectory}, {exp.scenario}, {exp.controller} @ {rate} Hz"
              + (f", {exp.hidden} neurons" if exp.hidden else "")

@@ -181,6 +181,10 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
     for key, port in zip(NETWORK_KEYS, ports, strict=True):
         net[key] = f"127.0.0.1:{port}"
     doc["network"] = net
+    core = dict(doc.get("core", {}))   # the run's config lives elsewhere: keep paths absolute
+    if core.get("c_policy") and not Path(core["c_policy"]).is_absolute():
+        core["c_policy"] = str((base.parent / core["c_policy"]).resolve())
+        doc["core"] = core
     srv = dict(doc.get("server", {}))
     srv["log_dir"] = str(run_dir)
     if rt_priority > 0:

@@ -1,6 +1,7 @@
 """Who commands the wrench and how it reaches the DAC: the policy runtime
-with frame alignment, the tube monitor, the geometric fallback, the
-reference tracks, and the allocation to four amplitudes."""
+with frame alignment (NumPy, or the exported C through ctypes), the tube
+monitor, the geometric fallback, the reference tracks, and the allocation to
+four amplitudes."""
 
 from flight_server.control.alignment import (
     DEGENERATE_SIN,
@@ -32,6 +33,14 @@ from flight_server.control.controller import (
     load_controller_config,
     project_to_polytope,
 )
+from flight_server.control.cpolicy import (
+    C_POLICY_VARIANTS,
+    CPolicy,
+    CPolicyConfig,
+    PolicySlot,
+    artifact_digest,
+    library_identity,
+)
 from flight_server.control.monitor import (
     COMPONENTS,
     TubeConfig,
@@ -52,17 +61,21 @@ from flight_server.control.reference import (
 
 __all__ = [
     "COMPONENTS",
+    "C_POLICY_VARIANTS",
     "DEFAULT_CONTROLLER_TOML",
     "DEGENERATE_SIN",
     "END_MARGIN_S",
     "Aligner",
     "AmplitudeAllocator",
     "AnchorConfig",
+    "CPolicy",
+    "CPolicyConfig",
     "ControllerFileConfig",
     "ForceCompensation",
     "GeometricConfig",
     "GeometricController",
     "PolicyRuntime",
+    "PolicySlot",
     "RateDivider",
     "ReferenceConfig",
     "ReferenceTrack",
@@ -72,8 +85,10 @@ __all__ = [
     "TubeMonitor",
     "TubeStatus",
     "align",
+    "artifact_digest",
     "hover_reference",
     "landing_reference",
+    "library_identity",
     "load_controller_config",
     "project_to_polytope",
     "same_hemisphere",

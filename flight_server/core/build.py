@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from flight_server.control import (
+    CPolicyConfig,
     load_controller_config,
 )
 from flight_server.core.config import core_config_from
@@ -51,11 +53,15 @@ def load_artifacts(ref_dir: Path, pol_dir: Path) -> tuple[dict[str, ReferenceArt
 
 
 def build_core(config_path: str | Path, *, policy_override: str | Path | None = None,
-               feedback_rate_hz: int | None = None) -> FlightCore:
+               feedback_rate_hz: int | None = None, c_policy: str | Path | None = None,
+               c_policy_variant: str | None = None) -> FlightCore:
     """Load every file a server config names and build the core.
 
     policy_override: a policy artifact to fly for its trajectory instead of the shipped one.
     feedback_rate_hz: overrides configs/controller.toml's [feedback].rate_hz.
+    c_policy, c_policy_variant: override [core] c_policy and c_policy_variant (a path
+    relative to the working directory; CPolicyConfig). A C library that is missing or was
+    exported from another artifact than the one loaded is a ConfigError.
     """
     path = Path(config_path)
     root = Section(load_toml(path), str(path))
@@ -70,7 +76,11 @@ def build_core(config_path: str | Path, *, policy_override: str | Path | None = 
     ukf_cfg = load_ukf_config(rel("estimator", "estimator.toml"))
     ctrl = load_controller_config(rel("controller", "controller.toml"))
     rate = feedback_rate_hz if feedback_rate_hz is not None else ctrl.feedback_rate_hz
-    cfg = core_config_from(root, rate)
+    cfg = core_config_from(root, rate, base)
+    if c_policy is not None or c_policy_variant is not None:
+        cfg = dataclasses.replace(cfg, c_policy=CPolicyConfig(
+            Path(c_policy) if c_policy is not None else cfg.c_policy.path,
+            c_policy_variant if c_policy_variant is not None else cfg.c_policy.variant))
     srv = root.sub("server", default_empty=True)
     phase = PhaseLockConfig.from_section(srv.sub("phaselock", default_empty=True),
                                          dac.flap_frequency)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
+from flight_server.control import C_POLICY_VARIANTS, CPolicyConfig
 from flight_server.sync import FrameClockConfig
 from protocol import (
     ConfigError,
@@ -32,7 +34,9 @@ class CoreConfig:
     crash_height (m), crash_tilt_deg, crash_hold (s): a flying robot below crash_height and
     tilted beyond crash_tilt_deg for crash_hold lies tipped over: the drive is killed.
     hover_hold: s of hover reference generated at a time (renewed). frame_clock: the mocap
-    stream's frame clock ([mocap], `flight_server.frameclock`).
+    stream's frame clock ([mocap], `flight_server.frameclock`). c_policy: the exported C
+    policy flown instead of the NumPy runtime ([core] c_policy, c_policy_variant; off by
+    default; flight_server.control.CPolicyConfig).
     """
 
     tick_hz: float = 1000.0
@@ -56,6 +60,7 @@ class CoreConfig:
     crash_tilt_deg: float = 60.0
     crash_hold: float = 0.05
     frame_clock: FrameClockConfig = field(default_factory=FrameClockConfig)
+    c_policy: CPolicyConfig = field(default_factory=CPolicyConfig)
 
     @property
     def tick_period(self) -> float:
@@ -75,12 +80,28 @@ def _frame_clock_config(root: Section) -> FrameClockConfig:
         raise ConfigError(f"{sec.where}: {exc}") from exc
 
 
-def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
-    """[core] and [watchdogs] of a server config file."""
+def _c_policy_config(core: Section, base: Path | None) -> CPolicyConfig:
+    """[core] c_policy (a path, relative to the config file's folder `base`; "" or absent:
+    off) and c_policy_variant ("f32" or "q15")."""
+    raw = core.str("c_policy", "")
+    variant = core.str("c_policy_variant", "f32", choices=C_POLICY_VARIANTS)
+    if not raw:
+        return CPolicyConfig(None, variant)
+    path = Path(raw)
+    if not path.is_absolute() and base is not None:
+        path = base / path
+    return CPolicyConfig(path, variant)
+
+
+def core_config_from(root: Section, feedback_rate_hz: int,
+                     base: Path | None = None) -> CoreConfig:
+    """[core] and [watchdogs] of a server config file (base: its folder, for relative
+    paths; None: the working directory)."""
     core = root.sub("core", default_empty=True)
     core.unknown_keys(["body", "actuation_delay_ms", "send_every_tick", "start_tolerance_m",
                        "landed_height_m", "landed_speed_ms", "landed_hold_s",
-                       "default_controller", "mocap_kill_after_ms", "recovery_timeout_s"])
+                       "default_controller", "mocap_kill_after_ms", "recovery_timeout_s",
+                       "c_policy", "c_policy_variant"])
     wd = root.sub("watchdogs", default_empty=True)
     wd.unknown_keys(["mocap_timeout_ms", "mocap_land_after_ms", "geofence_min",
                      "geofence_max"])
@@ -110,6 +131,7 @@ def core_config_from(root: Section, feedback_rate_hz: int) -> CoreConfig:
         # lockstep tests; 3 s also covers a 2 s blind descent entered 0.1 s into an outage
         recovery_timeout=core.float("recovery_timeout_s", 3.0, lo=0.1, hi=60.0),
         frame_clock=_frame_clock_config(root),
+        c_policy=_c_policy_config(core, base),
     )
     if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
         raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "

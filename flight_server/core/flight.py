@@ -38,9 +38,11 @@ import numpy as np
 from flight_server.control import (
     AmplitudeAllocator,
     ControllerFileConfig,
+    CPolicy,
     ForceCompensation,
     GeometricController,
     PolicyRuntime,
+    PolicySlot,
     RateDivider,
     ReferenceTrack,
     TakeoffAnchor,
@@ -104,7 +106,7 @@ class _Flight:
 
     track: ReferenceTrack | None = None
     t0: float = 0.0
-    policy: PolicyRuntime | None = None
+    policy: PolicySlot | None = None
     tube: TubeMonitor | None = None
     controller: str = "baseline"
     hold: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -169,8 +171,13 @@ class FlightCore:
                                    self._event)
         # built once: a library reference's track and its policy runtime and tube monitor
         self._tracks = {n: ReferenceTrack(r, robot) for n, r in self.references.items()}
-        self._runtimes: dict[str, tuple[PolicyRuntime, TubeMonitor, PolicyArtifact]] = {
-            n: (PolicyRuntime(a), TubeMonitor.from_artifact(ctrl_cfg.tube, a), a)
+        # (the exported C policy where cfg.c_policy names one: each checked against its
+        # artifact here, a ConfigError at start-up)
+        self._c_libraries = cfg.c_policy.libraries()
+        c_runtimes = cfg.c_policy.runtimes(self.policies, self._c_libraries)
+        self._runtimes: dict[str, tuple[PolicySlot, TubeMonitor, PolicyArtifact]] = {
+            n: (c_runtimes[n] if n in c_runtimes else PolicyRuntime(a),
+                TubeMonitor.from_artifact(ctrl_cfg.tube, a), a)
             for n, a in self.policies.items()}
         self._f_max = [float(m.f_max) for m in bank.maps]
         self._lx, self._ly = float(robot.arm_x), float(robot.arm_y)
@@ -280,12 +287,16 @@ class FlightCore:
             tr = self._tracks[name] = ReferenceTrack(art, self.robot)
         return tr
 
-    def _runtime(self, name: str) -> tuple[PolicyRuntime, TubeMonitor]:
-        """The policy runtime and tube monitor of a trajectory (cached like `_track`)."""
+    def _runtime(self, name: str) -> tuple[PolicySlot, TubeMonitor]:
+        """The policy runtime and tube monitor of a trajectory (cached like `_track`): the
+        exported C policy when the config names a library for it, else PolicyRuntime."""
         art = self.policies[name]
         rt = self._runtimes.get(name)
         if rt is None or rt[2] is not art:
-            rt = self._runtimes[name] = (PolicyRuntime(art),
+            lib = self._c_libraries.get(name)
+            policy: PolicySlot = (PolicyRuntime(art) if lib is None
+                                  else CPolicy(lib, art, self.cfg.c_policy.variant))
+            rt = self._runtimes[name] = (policy,
                                          TubeMonitor.from_artifact(self.ctrl_cfg.tube, art), art)
         return rt[0], rt[1]
 

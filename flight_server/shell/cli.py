@@ -3,6 +3,7 @@
     flight-server --config configs/emulator.toml [--log FILE | --no-log] [--log-level INFO]
     flight-server --config configs/lab.toml --check     # validate the config and exit
     flight-server --config ... [--policy FILE.npz] [--feedback-rate HZ]
+    flight-server --config ... --c-policy DIR [--c-policy-variant f32|q15]
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from flight_server.control import C_POLICY_VARIANTS
 from flight_server.core import build_core
 from flight_server.shell.service import FlightService, ServiceConfig
 from protocol import ConfigError
@@ -33,6 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fly this policy artifact for its trajectory instead of the shipped one")
     p.add_argument("--feedback-rate", type=int, metavar="HZ",
                    help="controller/policy update rate (the estimator stays at the tick rate)")
+    p.add_argument("--c-policy", type=Path, metavar="PATH",
+                   help="fly the exported C policy (rtmpc export-c) instead of the NumPy "
+                        "runtime: a libpolicy.so, an export folder or a folder of NAME/ "
+                        "export folders (overrides [core] c_policy)")
+    p.add_argument("--c-policy-variant", choices=C_POLICY_VARIANTS,
+                   help="the C policy's variant (overrides [core] c_policy_variant; "
+                        "default f32)")
     return p
 
 
@@ -45,10 +54,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = ServiceConfig.load(ns.config)
 
         core = build_core(ns.config, policy_override=ns.policy,
-                          feedback_rate_hz=ns.feedback_rate)
+                          feedback_rate_hz=ns.feedback_rate, c_policy=ns.c_policy,
+                          c_policy_variant=ns.c_policy_variant)
     except ConfigError as exc:
         print(f"flight-server: {exc}", file=sys.stderr)
         return 2
+    c_pol = core.cfg.c_policy
+    if c_pol.enabled:
+        for name, lib in sorted(c_pol.libraries().items()):
+            logging.getLogger("flight_server").info(
+                "policy %s: exported C (%s) %s", name, c_pol.variant, lib)
     if ns.check:
         print(f"flight-server: {ns.config} OK")
         return 0

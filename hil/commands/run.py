@@ -2,7 +2,7 @@
 
     hil run --trajectory NAME --scenario NAME --controller nn|baseline [--rate HZ]
             [--policy PATH] [--hidden N] [--repeat N] [--out DIR] [--seed N] [--rig-seed N]
-            [--dac-target auto|HOST:PORT]
+            [--dac-target auto|HOST:PORT] [--c-policy PATH [--c-policy-variant f32|q15]]
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from flight_server.control import C_POLICY_VARIANTS
 from hil.live import DEFAULT_RT_PRIORITY, FlightError
 from hil.run import Experiment, format_table, run_experiment, stderr_progress
 from protocol import REPO
@@ -41,6 +42,12 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="fly through a DAC target firmware: the emulator's --dac-target "
                         "('auto': build firmware/dac_target and start it for each flight; "
                         "default: the emulator's own DAC)")
+    r.add_argument("--c-policy", type=Path, metavar="PATH",
+                   help="the server flies the exported C policy (rtmpc export-c; a "
+                        "libpolicy.so, an export folder or a folder of NAME/ exports) "
+                        "instead of the NumPy runtime")
+    r.add_argument("--c-policy-variant", choices=C_POLICY_VARIANTS,
+                   help="the C policy's variant (default f32)")
     r.set_defaults(func=run)
     return r
 
@@ -52,8 +59,13 @@ def run(ns: argparse.Namespace) -> int:
     if ns.controller == "baseline" and (ns.policy or ns.hidden):
         print("hil run: --policy / --hidden need --controller nn", file=sys.stderr)
         return 2
+    if ns.c_policy_variant and not ns.c_policy:
+        print("hil run: --c-policy-variant needs --c-policy", file=sys.stderr)
+        return 2
+    c_policy = ns.c_policy.resolve() if ns.c_policy else None
     exp = Experiment(ns.trajectory, ns.scenario, ns.controller, ns.rate, ns.policy, ns.hidden,
-                     ns.repeat, ns.seed, ns.rt_priority, ns.rig_seed, ns.dac_target)
+                     ns.repeat, ns.seed, ns.rt_priority, ns.rig_seed, ns.dac_target,
+                     c_policy, ns.c_policy_variant)
     out = ns.out
     if out is None:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -65,7 +77,10 @@ def run(ns: argparse.Namespace) -> int:
                          + (["--rate", str(ns.rate)] if ns.rate else [])
                          + (["--policy", str(ns.policy)] if ns.policy else [])
                          + (["--hidden", str(ns.hidden)] if ns.hidden else [])
-                         + (["--dac-target", ns.dac_target] if ns.dac_target else []))
+                         + (["--dac-target", ns.dac_target] if ns.dac_target else [])
+                         + (["--c-policy", str(ns.c_policy)] if ns.c_policy else [])
+                         + (["--c-policy-variant", ns.c_policy_variant]
+                            if ns.c_policy_variant else []))
     try:
         metrics = run_experiment(exp, out, stderr_progress, command)
     except (FileNotFoundError, FlightError) as exc:

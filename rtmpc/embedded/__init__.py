@@ -1,6 +1,7 @@
-"""A policy on a microcontroller: C99 export (float32 and q15), its check harness, ctypes."""
+"""A policy on a microcontroller: C99 export (float32 and q15) and its check harness (the
+ctypes runtime that flies it is flight_server.control.CPolicy)."""
 
-from rtmpc.embedded.export import FIRMWARE, Exported, export_c
+from rtmpc.embedded.export import FIRMWARE, Exported, export_c, write_sources
 from rtmpc.embedded.quantize import FixedPolicy, quantize
 from rtmpc.embedded.recording import (
     RecordingPolicy,
@@ -19,4 +20,5 @@ __all__ = [
     "read_flight_bin",
     "record_flight",
     "write_flight_bin",
+    "write_sources",
 ]

@@ -2,7 +2,9 @@
 
 The float32 tables are the artifact's weights, normalisation and reference tables rounded to
 float32 (written as the shortest decimal that reads back to the same float32); the q15 tables
-come from rtmpc.embedded.quantize. policy.json says what was exported.
+come from rtmpc.embedded.quantize. policy.json says what was exported; the library
+carries the artifact's name and digest (policy_name, policy_digest) for the ctypes runtime
+to check.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flight_server.control.cpolicy import artifact_digest
 from protocol import PolicyArtifact
 from rtmpc.embedded.quantize import DEGENERATE_N2, FixedPolicy
 
@@ -77,7 +80,9 @@ def _header(art: PolicyArtifact, fx: FixedPolicy) -> str:
         "extern const int32_t pq_in_mean[14], pq_in_mul[14];",
         "extern const uint8_t pq_in_shift[14];",
         "extern const int32_t pq_r1[PD_T][3];",
-        "extern const int16_t pq_qref[PD_T][4], pq_tanh[513];", "", "#endif", ""]
+        "extern const int16_t pq_qref[PD_T][4], pq_tanh[513];", "",
+        "/* what was exported: the artifact's name and flight_server.control.artifact_digest */",
+        "extern const char policy_name[], policy_digest[65];", "", "#endif", ""]
     return "\n".join(lines)
 
 
@@ -108,7 +113,10 @@ def _source(art: PolicyArtifact, fx: FixedPolicy) -> str:
              _array("int32_t", "pq_in_mul", fx.in_mul),
              _array("uint8_t", "pq_in_shift", fx.in_shift),
              _array("int32_t", "pq_r1", fx.r1), _array("int16_t", "pq_qref", fx.qref),
-             _array("int16_t", "pq_tanh", fx.tanh)]
+             _array("int16_t", "pq_tanh", fx.tanh),
+             "/* identity (flight_server.control.CPolicy checks it against the artifact) */",
+             f"const char policy_name[] = {json.dumps(art.name)};",
+             f'const char policy_digest[65] = "{artifact_digest(art)}";\n']
     return "\n".join(parts)
 
 
@@ -120,7 +128,7 @@ def write_policy_data(art: PolicyArtifact, fx: FixedPolicy, out: Path) -> list[P
                  "name": art.name, "hidden": art.hidden, "activation": art.activation,
                  "aligned": art.aligned, "phase": None if art.phase is None
                  else art.phase.as_json(), "dt": art.dt, "duration": art.duration,
-                 "q_u": list(fx.q_u)}) + "\n"}
+                 "q_u": list(fx.q_u), "digest": artifact_digest(art)}) + "\n"}
     paths = []
     for name, text in files.items():
         (out / name).write_text(text)

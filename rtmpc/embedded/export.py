@@ -31,15 +31,21 @@ class Exported:
     metrics: dict[str, Any]
 
 
-def export_c(art: PolicyArtifact, ref: ReferenceArtifact, out: Path, *, seed: int = 0,
-             scenario: str = "nominal") -> Exported:
-    """Write the C export of `art` into `out`, with a flight of `ref` recorded for its check."""
+def write_sources(art: PolicyArtifact, out: Path) -> None:
+    """The C of `art` into `out` (firmware/policy/ and policy_data.{h,c}, policy.json)
+    without a recorded flight: enough for `make -C out lib`, not for its check."""
     fixed = quantize(art)
     out.mkdir(parents=True, exist_ok=True)
     for src in sorted(FIRMWARE.iterdir()):
         if src.is_file():
             shutil.copy2(src, out / src.name)
     write_policy_data(art, fixed, out)
+
+
+def export_c(art: PolicyArtifact, ref: ReferenceArtifact, out: Path, *, seed: int = 0,
+             scenario: str = "nominal") -> Exported:
+    """Write the C export of `art` into `out`, with a flight of `ref` recorded for its check."""
+    write_sources(art, out)
     rows, flight = record_flight(ref, art, seed=seed, scenario=scenario)
     write_flight_bin(out / "flight.bin", rows)
     return Exported(out, int(rows.shape[0]), flight.metrics)

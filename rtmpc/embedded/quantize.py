@@ -26,17 +26,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flight_server.control.cpolicy import Q_OMEGA, Q_P, Q_QUAT, T_SCALE
 from protocol import PolicyArtifact
 
-Q_P = 24
-Q_QUAT = 30
-Q_OMEGA = 20
 Q_XN = 20
 Q_H = 15
 Q_W1 = 24  # significand bits of the first layer's weights (int32)
 TANH_STEPS = 512  # table entries past 0; step 1/64 (Q16 >> 10), so |z| <= 8
 DEGENERATE_N2 = math.floor((1e-6 * 2.0**30) ** 2)  # DEGENERATE_SIN in Q30, squared
-INPUT_SCALES = (2.0**Q_P,) * 6 + (2.0**Q_QUAT,) * 4 + (2.0**Q_OMEGA,) * 3 + (1e6,)
+INPUT_SCALES = (2.0**Q_P,) * 6 + (2.0**Q_QUAT,) * 4 + (2.0**Q_OMEGA,) * 3 + (T_SCALE,)
 """Integer per unit of each network input (14): p, v, q_nn, omega_nn, t (microseconds)."""
 
 

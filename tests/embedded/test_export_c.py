@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flight_server.control import CPolicy
 from hil.evaluate import fly
 from protocol import load_policy, load_reference
 from rtmpc.cli import main as rtmpc_main
 from rtmpc.embedded import Exported, export_c, quantize, read_flight_bin
-from rtmpc.embedded.cpolicy import CPolicy
 
 REPO = Path(__file__).resolve().parents[2]
 POLICY = REPO / "policies" / "saccade_h8.npz"
