@@ -15,9 +15,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from protocol import REPO, ConfigError
+from protocol import REPO, ConfigError, load_reference
 from rtmpc.budgets import jobs
-from rtmpc.chain import train
+from rtmpc.chain import policy_file, train
 from rtmpc.expert.family import load_rig_file
 from rtmpc.workspace import get_executor
 
@@ -137,6 +137,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"rtmpc train: --rig: {exc}")
             return 2
         print(f"rig {rig.path} ({rig.digest})", flush=True)
+    for name, hidden, _, _ in todo:
+        src = Path(name)
+        if src.suffix == ".npz" and src.is_file() and policy_file(
+                args.out, load_reference(src).name, hidden).resolve() == src.resolve():
+            print(f"rtmpc train: the policy would overwrite its reference {src}: give "
+                  "--out another folder")
+            return 2
     ex = get_executor(args.executor) if args.executor else None
     done = []
     try:

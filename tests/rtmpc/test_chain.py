@@ -557,3 +557,18 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
         100, 101, 102]
     with pytest.raises(SystemExit):
         main(["refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "-1"])
+
+
+def test_train_refuses_to_overwrite_its_reference(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    from protocol import REPO
+    from rtmpc.cli import main
+
+    ref = tmp_path / "saccade.npz"
+    shutil.copy(REPO / "references" / "saccade.npz", ref)
+    before = ref.read_bytes()
+    assert main(["train", str(ref), "--out", str(tmp_path), "--budget", "quick"]) == 2
+    assert "overwrite its reference" in capsys.readouterr().out
+    assert ref.read_bytes() == before
