@@ -56,8 +56,8 @@ ifeq ($(strip $(RIG)),)
 		--expert-first-seed 100 --add
 else
 	$(VENV)/bin/rtmpc train --all --rig $(RIG) --out $(RIG_POLICIES)
-	# as above; these expert flights fly the rig as written in configs/ (refresh-monitor
-	# takes no scenario)
+	# as above, the expert flights on the identified rig with its body as the expert's model
+	# (refresh-monitor reads both from the artifact's provenance)
 	$(VENV)/bin/rtmpc refresh-monitor $(RIG_POLICIES)/flips_10.npz --expert-seeds 16 \
 		--expert-first-seed 100 --add
 endif

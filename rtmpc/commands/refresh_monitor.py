@@ -1,5 +1,5 @@
 """`rtmpc refresh-monitor NPZ... [--expert-seeds N] [--expert-first-seed S] [--expert-rigs]
-[--add]`.
+[--scenario NAME|TOML] [--add]`.
 
 Re-derives each policy artifact's tube-monitor half-widths dx' from its provenance
 (rtmpc.evaluation.refresh_monitor) and rewrites the file. With --expert-seeds the expert's
@@ -34,6 +34,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="fly flight k on training rig k of the scenario's rig family "
                         "(hil.seeds.TRAINING_RIGS), so the envelope covers the family; "
                         "default: the rig as written")
+    p.add_argument("--scenario", default=None, metavar="NAME|TOML",
+                   help="the scenario those flights fly (default: the rig file the artifact was "
+                        "trained for, rtmpc train --rig, else nominal)")
     p.add_argument("--add", action="store_true",
                    help="the new flights widen the stored envelope (both sets of flights) "
                         "instead of replacing it")
@@ -48,6 +51,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     for p in args.policies:
         rigs: list[int | None] | None = (
             [TRAINING_RIGS[k] for k in range(len(seeds))] if args.expert_rigs else None)
-        dxp = refresh_monitor(p, seeds or None, add=args.add, expert_rigs=rigs)
+        dxp = refresh_monitor(p, seeds or None, add=args.add, expert_rigs=rigs,
+                              scenario=args.scenario)
         print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
     return 0

@@ -63,14 +63,17 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
 
 def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
                     add: bool = False,
-                    expert_rigs: list[int | None] | None = None) -> np.ndarray:
+                    expert_rigs: list[int | None] | None = None,
+                    scenario: str | None = None) -> np.ndarray:
     """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
     (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); with `expert_seeds`, the expert's
     envelope on the emulator (expert_envelope) is measured anew over those flights, else the
     stored one is kept; with `add`, the new flights widen the stored envelope instead of
     replacing it (the envelope of both sets of flights). expert_rigs: the rig of each of
-    those flights (training rigs of the family, None: the rig as written). The file is
-    rewritten. Returns the new dx' (12,)."""
+    those flights (training rigs of the family, None: the rig as written). scenario: what
+    those flights fly (a name or a file; default: the rig file the artifact was trained for,
+    provenance.rig, else nominal); the expert's model is the artifact's recorded rig body
+    when it has one. The file is rewritten. Returns the new dx' (12,)."""
     art = load_policy(path)
     mm = art.provenance.get("monitor_margins")
     if not isinstance(mm, dict) or "monte_carlo" not in mm:
@@ -82,8 +85,17 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
     if expert_seeds:
         new_rigs: list[int | None] = (list(expert_rigs) if expert_rigs is not None
                                       else [None] * len(expert_seeds))
+        rig = art.provenance.get("rig")
+        params = None
+        if isinstance(rig, dict) and "mass_kg" in rig:
+            nominal = load_robot_params()
+            ixx, iyy, izz = (float(v) for v in rig["inertia_kg_m2"])
+            params = replace(nominal, mass=float(rig["mass_kg"]), inertia=(ixx, iyy, izz),
+                             arm_x=float(rig["arm_m"][0]), arm_y=float(rig["arm_m"][1]))
+        where = scenario or (str(rig["file"]) if isinstance(rig, dict) and "file" in rig
+                             else "nominal")
         new = expert_envelope(resolve_reference(art.name), art, expert_seeds,
-                              rig_seeds=new_rigs)
+                              scenario=where, rig_seeds=new_rigs, params=params)
         if add and env is not None:
             env = np.maximum(np.asarray(env, dtype=float), new).tolist()
             old_rigs = rigs if rigs is not None else [None] * len(seeds or [])

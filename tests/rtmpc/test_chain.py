@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from flight_server.control import PolicyRuntime
-from protocol import REPO, ReferenceArtifact, load_policy, load_reference
+from protocol import REPO, ReferenceArtifact, load_policy, load_reference, save_policy
 from rtmpc.artifact import DXP_FLOOR, monitor_half_widths
 from rtmpc.chain import BUDGETS, bc_schedule, expert_demo, get_tube, policy_file, score, train
 from rtmpc.imitation import Dataset
@@ -540,12 +540,14 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
     from rtmpc.cli import main
 
     flown: list[list[int]] = []
+    where: list[tuple[str, object]] = []
 
     def fake_envelope(ref: object, art: object, seeds: list[int],
                       scenario: str = "nominal",
                       rig_seeds: list[int | None] | None = None,
                       params: object = None) -> np.ndarray:
         flown.append(list(seeds))
+        where.append((scenario, getattr(params, "mass", None)))
         return np.zeros(12)
 
     monkeypatch.setattr(monitor, "expert_envelope", fake_envelope)
@@ -557,6 +559,18 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
         100, 101, 102]
     with pytest.raises(SystemExit):
         main(["refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "-1"])
+    # an artifact trained for an identified rig: its flights fly that rig, with its body as
+    # the expert's model, unless --scenario names another
+    assert where == [("nominal", None)]
+    art = load_policy(tmp_path / "p.npz")
+    rig = {"file": "/labs/rig.toml", "sha256": "0" * 12, "mass_kg": 8.3e-4,
+           "inertia_kg_m2": [4.5e-8, 4.5e-8, 9.0e-8], "arm_m": [0.015, 0.015],
+           "lift_error": [0.0] * 4}
+    save_policy(tmp_path / "r.npz", replace(art, provenance={**art.provenance, "rig": rig}))
+    assert main(["refresh-monitor", str(tmp_path / "r.npz"), "--expert-seeds", "1"]) == 0
+    assert main(["refresh-monitor", str(tmp_path / "r.npz"), "--expert-seeds", "1",
+                 "--scenario", "wind_160"]) == 0
+    assert where[1:] == [("/labs/rig.toml", 8.3e-4), ("wind_160", 8.3e-4)]
 
 
 def test_train_refuses_to_overwrite_its_reference(tmp_path: Path,
