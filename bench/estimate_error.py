@@ -15,8 +15,8 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+from tube_budget import tracking_xprime
 
-from flight_server.control import align, tube_coordinates
 from hil.evaluate import fly
 from hil.seeds import TRAINING_RIGS, check_training
 from protocol import REPO, load_policy, load_reference
@@ -32,21 +32,7 @@ def errors(traj: str, rig: int | None, seed: int) -> np.ndarray:
     ref = load_reference(REPO / "references" / f"{traj}.npz")
     pol = load_policy(REPO / "policies" / f"{traj}.npz")
     f = fly(ref, policy=pol, seed=seed, rig_seed=rig, tube=False)
-    rows, x = f.result.rows, f.result.x
-    idx = [k for k, r in enumerate(rows) if str(r["mode"]).startswith("TRACKING")]
-    if not idx:
-        return np.zeros((0, 12))
-    tr = [rows[k] for k in idx]
-    t = np.array([r["t_traj"] for r in tr], dtype=float)
-    i = np.clip(np.round(t / pol.dt).astype(int), 0, pol.t.size - 1)
-    r1 = pol.r1_mpc[i]
-    p, v, q, w = (np.array([r[k] for r in tr], dtype=float)
-                  for k in ("est_p", "est_v", "est_q", "est_omega"))
-    _, w_est, _ = align(q, w, r1)
-    xt = x[idx]
-    _, w_true, _ = align(xt[:, 6:10], xt[:, 10:13], r1)
-    est = tube_coordinates(p, v, q, w_est)
-    true = tube_coordinates(xt[:, 0:3], xt[:, 3:6], xt[:, 6:10], w_true)
+    _, est, true = tracking_xprime(f, pol)
     return np.abs(est - true)
 
 

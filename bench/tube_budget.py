@@ -41,6 +41,27 @@ def held_level(a: np.ndarray, n: int) -> np.ndarray:
     return np.max(np.min(w, axis=-1), axis=0)
 
 
+def tracking_xprime(f: Any, pol: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trajectory time t (M,) and x' (M, 12) of the estimate and of the true state over the
+    TRACKING ticks of lockstep flight `f` (hil.evaluate.Flight), rates aligned to the
+    policy artifact's r1_mpc."""
+    rows, x = f.result.rows, f.result.x
+    idx = [k for k, r in enumerate(rows) if str(r["mode"]).startswith("TRACKING")]
+    if not idx:
+        return np.zeros(0), np.zeros((0, 12)), np.zeros((0, 12))
+    tr = [rows[k] for k in idx]
+    t = np.array([r["t_traj"] for r in tr], dtype=float)
+    i = np.clip(np.round(t / pol.dt).astype(int), 0, pol.t.size - 1)
+    r1 = pol.r1_mpc[i]
+    p, v, q, w = (np.array([r[k] for r in tr], dtype=float)
+                  for k in ("est_p", "est_v", "est_q", "est_omega"))
+    _, w_est, _ = align(q, w, r1)
+    xt = x[idx]
+    _, w_true, _ = align(xt[:, 6:10], xt[:, 10:13], r1)
+    return (t, tube_coordinates(p, v, q, w_est),
+            tube_coordinates(xt[:, 0:3], xt[:, 3:6], xt[:, 6:10], w_true))
+
+
 def flight(traj: str, rig: int, seed: int, expert: bool = False,
            config: str | None = None, ancillary: str | None = None) -> dict[str, Any]:
     """Levels (12,) of one tube-off flight, in half-widths and SI, and its RMS and success.
@@ -62,19 +83,7 @@ def flight(traj: str, rig: int, seed: int, expert: bool = False,
     extra: dict[str, Any] = {} if config is None else {"config": Path(config)}
     f = fly(ref, policy=pol, seed=seed, rig_seed=rig, tube=False, controller=controller,
             **extra)
-    rows, x = f.result.rows, f.result.x
-    idx = [k for k, r in enumerate(rows) if str(r["mode"]).startswith("TRACKING")]
-    tr = [rows[k] for k in idx]
-    t = np.array([r["t_traj"] for r in tr], dtype=float)
-    i = np.clip(np.round(t / pol.dt).astype(int), 0, pol.t.size - 1)
-    r1 = pol.r1_mpc[i]
-    p, v, q, w = (np.array([r[k] for r in tr], dtype=float)
-                  for k in ("est_p", "est_v", "est_q", "est_omega"))
-    _, w_est, _ = align(q, w, r1)
-    xt = x[idx]
-    _, w_true, _ = align(xt[:, 6:10], xt[:, 10:13], r1)
-    est = tube_coordinates(p, v, q, w_est)
-    true = tube_coordinates(xt[:, 0:3], xt[:, 3:6], xt[:, 6:10], w_true)
+    t, est, true = tracking_xprime(f, pol)
     xc = np.stack([np.interp(t, pol.t, pol.xp_mpc[:, k]) for k in range(12)], axis=1)
     air = xc[:, 2] >= AIRBORNE_M
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1e-3

@@ -4,11 +4,8 @@ the truth-based metrics, writes metrics.json and the plots, and reads no truth."
 from __future__ import annotations
 
 import argparse
-import builtins
-import io
 import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -20,6 +17,7 @@ from hil.recorded import fly_recorded
 from hil.run import load_library_reference
 from hil.score import frame_line, score_log
 from protocol import REPO, read_flight_log
+from tests.support.opens import record_opens
 
 LATENCY = 0.003  # configs/estimator.toml latency_s
 
@@ -70,15 +68,7 @@ def test_hil_score_writes_metrics_and_plots_and_reads_no_truth(
         flown: tuple[Path, Flight], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path, _ = flown
     (path.parent / "truth.mcap").write_bytes(b"not to be read")
-    opened: list[str] = []
-    real_open = io.open
-
-    def spy(file: Any, *a: Any, **k: Any) -> Any:
-        opened.append(str(file))
-        return real_open(file, *a, **k)
-
-    monkeypatch.setattr(io, "open", spy)
-    monkeypatch.setattr(builtins, "open", spy)
+    opened = record_opens(monkeypatch)
     out = tmp_path / "scored"
     ns = argparse.Namespace(log=path, trajectory="saccade", out=out, scenario="lab",
                             estimator_config=REPO / "configs" / "estimator.toml")

@@ -12,12 +12,9 @@ arrive a known latency after capture.
 from __future__ import annotations
 
 import argparse
-import builtins
-import io
 import json
 import math
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -26,6 +23,7 @@ from protocol import DAC_TOPIC, FLAG_ENABLE, MOCAP_TOPIC, REPO, FlightLogWriter
 from robot_model import load_actuators, load_robot_params, quat_to_rotmat, unit_force_matrix
 from rtmpc.commands import identify as identify_cmd
 from rtmpc.identify import NAMES, fit, load_flight
+from tests.support.opens import record_opens
 
 ROBOT = load_robot_params(REPO / "configs" / "robot.toml")
 BANK, _ = load_actuators(REPO / "configs" / "actuators.toml")
@@ -127,15 +125,7 @@ def test_identify_writes_a_scenario_and_reads_no_truth(log: Path, tmp_path: Path
     """Every file identify opens is a log or the lab's configuration: no emulator scenario,
     no truth log (a truth file planted next to the log is never opened)."""
     (log.parent / "truth.mcap").write_bytes(b"not to be read")
-    opened: list[str] = []
-    real_open = io.open
-
-    def spy(file: Any, *a: Any, **k: Any) -> Any:
-        opened.append(str(file))
-        return real_open(file, *a, **k)
-
-    monkeypatch.setattr(io, "open", spy)
-    monkeypatch.setattr(builtins, "open", spy)
+    opened = record_opens(monkeypatch)
     out = tmp_path / "rig.toml"
     ns = argparse.Namespace(
         logs=[log], out=out, mass=None, robot_config=REPO / "configs" / "robot.toml",

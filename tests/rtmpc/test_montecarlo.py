@@ -13,6 +13,7 @@ from rtmpc.expert import (
     KktSensitivity,
     ModelPlant,
     Nmpc,
+    TubeResult,
     build_tube,
     deviations,
     hover_point_reference,
@@ -177,16 +178,22 @@ def test_wraps_in_w_name_their_own_tube_with_at_least_16_rollouts() -> None:
         tube_settings("flip", wraps=2.0)
 
 
-def test_a_calibration_error_in_w_widens_the_tube() -> None:
+def _still_and(w: DisturbanceSet) -> tuple[TubeResult, TubeResult]:
+    """Two-rollout 0.1 s tubes about a 30 cm hover, no disturbance and no start spread: the
+    plain one (all zero) and the one with W = w about the same nominal."""
     ref = hover_point_reference(PARAMS, 0.3)
     still = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
                     x0_tilt=0.0)
     nmpc_cfg = load_nmpc_config()
     plain = build_tube(nmpc_cfg, still, PARAMS, ref, SerialExecutor(), duration=0.1,
                        rollouts=2)
-    mis = replace(still, disturbance=DisturbanceSet(mapping_error=0.2))
-    r = build_tube(nmpc_cfg, mis, PARAMS, ref, SerialExecutor(), duration=0.1, rollouts=2,
-                   nominal=plain.nominal)
+    other = build_tube(nmpc_cfg, replace(still, disturbance=w), PARAMS, ref, SerialExecutor(),
+                       duration=0.1, rollouts=2, nominal=plain.nominal)
+    return plain, other
+
+
+def test_a_calibration_error_in_w_widens_the_tube() -> None:
+    plain, r = _still_and(DisturbanceSet(mapping_error=0.2))
     np.testing.assert_allclose(plain.dxp, 0.0, atol=1e-12)
     # corner 0 (+20 % on every module) climbs, corner 1 (module 1 at -20 %) also rolls
     assert r.per_rollout_dxp[0, 2] > 1e-4 and r.per_rollout_dxp[0, 5] > 1e-3
@@ -339,14 +346,7 @@ def test_a_family_tube_flies_each_rig_and_holds_its_offsets() -> None:
     from rtmpc.expert.family import rig_model
 
     ref = hover_point_reference(PARAMS, 0.3)
-    still = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
-                    x0_tilt=0.0)
-    nmpc_cfg = load_nmpc_config()
-    plain = build_tube(nmpc_cfg, still, PARAMS, ref, SerialExecutor(), duration=0.1,
-                       rollouts=2)
-    fam = replace(still, disturbance=DisturbanceSet(rig_family=2))
-    r = build_tube(nmpc_cfg, fam, PARAMS, ref, SerialExecutor(), duration=0.1, rollouts=2,
-                   nominal=plain.nominal)
+    plain, r = _still_and(DisturbanceSet(rig_family=2))
     np.testing.assert_allclose(plain.dxp, 0.0, atol=1e-12)
     # rollout i flies rig i: a heavier or lighter body with its own calibration moves off
     # the hover point, each rig its own way
