@@ -24,6 +24,12 @@ Policy artifact (written by `rtmpc train`, in policies/):
   without the frame alignment onto r1_mpc (flight_server.alignment) every other policy gets.
   Such a policy is written as version 3 (with or without a phase map), so an older reader
   refuses it instead of aligning its inputs.
+  meta.residual (version 4 only, always true): the network is residual to the expert's
+  nominal, `nominal_rows`: its position and velocity inputs are p - p_mpc(s), v - v_mpc(s)
+  and its output is added to u_mpc(s), s the network's time input (t or its phase image),
+  x_mpc and u_mpc interpolated linearly on t and held at the ends. With or without a phase
+  map and frame alignment (meta.aligned false may come with it); version 4, so an older
+  reader refuses it instead of flying the residual as the whole command.
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ import numpy as np
 from protocol.errors import DecodeError
 
 VERSION = 1
-POLICY_VERSIONS = (1, 2, 3)  # 2: with meta.phase; 3: not aligned (meta.aligned false)
+POLICY_VERSIONS = (1, 2, 3, 4)  # 2: with meta.phase; 3: not aligned; 4: residual
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_SAMPLES = 2_000_000
 ACTIVATIONS = ("tanh", "relu")
@@ -121,10 +127,33 @@ class PolicyArtifact:
     provenance: dict[str, Any] = field(default_factory=dict)
     phase: PhaseMap | None = None
     aligned: bool = True
+    residual: bool = False
 
     @property
     def duration(self) -> float:
         return float(self.t[-1])
+
+    @property
+    def nominal_table(self) -> np.ndarray:
+        """(T, 9) rows [p_mpc, v_mpc, u_mpc] a residual network is taken about."""
+        return residual_table(self.x_mpc, self.u_mpc)
+
+
+def residual_table(x_mpc: np.ndarray, u_mpc: np.ndarray) -> np.ndarray:
+    """(T, 9) rows [p, v (m, m/s), u = F, tau_x, tau_y] of x_mpc (T, 13), u_mpc (T, 3)."""
+    return np.ascontiguousarray(np.concatenate(
+        (np.asarray(x_mpc, dtype=float)[:, 0:6], np.asarray(u_mpc, dtype=float)), axis=1))
+
+
+def nominal_rows(table: np.ndarray, dt: float, s: np.ndarray) -> np.ndarray:
+    """Rows of `table` (T, k) on the grid dt * arange(T) at times s (N,) s, linear between
+    grid points and held beyond the ends: (N, k). The runtime evaluates the same formula."""
+    last = table.shape[0] - 1
+    sc = np.maximum(np.asarray(s, dtype=float), 0.0) / dt
+    i = np.minimum(sc.astype(np.int64), last)
+    a = np.where(i >= last, 0.0, sc - i)[:, None]
+    j = np.minimum(i + 1, last)
+    return table[i] + a * (table[j] - table[i])
 
 
 def _save(path: str | Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
@@ -257,7 +286,8 @@ def load_reference(path: str | Path) -> ReferenceArtifact:
 
 
 def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
-    version = 3 if not pol.aligned else VERSION if pol.phase is None else 2
+    version = (4 if pol.residual else 3 if not pol.aligned
+               else VERSION if pol.phase is None else 2)
     meta = {"kind": "policy", "version": version,
             "name": pol.name, "hidden": pol.hidden,
             "activation": pol.activation, "dt": pol.dt, "duration": pol.duration,
@@ -266,6 +296,8 @@ def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
         meta["phase"] = pol.phase.as_json()
     if not pol.aligned:
         meta["aligned"] = False
+    if pol.residual:
+        meta["residual"] = True
     w1, b1, w2, b2, w3, b3 = pol.weights
     _save(path, meta, {"w1": w1, "b1": b1, "w2": w2, "b2": b2, "w3": w3, "b3": b3,
                        "in_mean": pol.in_mean, "in_std": pol.in_std,
@@ -307,9 +339,14 @@ def decode_policy(data: bytes) -> PolicyArtifact:
     prov = meta.get("provenance", {})
     phase = _phase(meta, float(t[-1]))
     aligned = meta.get("aligned", True)
-    if (meta["version"] == 3) != (aligned is False):
-        raise DecodeError("bad_field", "meta.aligned (false) comes with version 3 and only "
-                          f"with it, got {aligned!r} in version {meta['version']}")
+    residual = meta.get("residual", False)
+    if (meta["version"] == 4) != (residual is True):
+        raise DecodeError("bad_field", "meta.residual (true) comes with version 4 and only "
+                          f"with it, got {residual!r} in version {meta['version']}")
+    if aligned not in (True, False) or ((meta["version"] == 3) != (aligned is False) \
+            and meta["version"] != 4):
+        raise DecodeError("bad_field", "meta.aligned (false) comes with version 3 or 4 and "
+                          f"only with them, got {aligned!r} in version {meta['version']}")
     return PolicyArtifact(
         name=name, hidden=n, activation=act, weights=weights,
         in_mean=_arr(arrays, "in_mean", (14,)), in_std=in_std,
@@ -317,15 +354,17 @@ def decode_policy(data: bytes) -> PolicyArtifact:
         x_mpc=x_mpc, u_mpc=_arr(arrays, "u_mpc", (t.size, 3)),
         xp_mpc=_arr(arrays, "xp_mpc", (t.size, 12)), dxp=dxp, r1_mpc=r1,
         provenance=prov if isinstance(prov, dict) else {}, phase=phase, aligned=aligned,
+        residual=residual,
     )
 
 
 def _phase(meta: dict[str, Any], duration: float) -> PhaseMap | None:
     """meta.phase as a PhaseMap (None when absent), starting within the duration (s); a
-    version 2 policy has one, a version 1 policy none, a version 3 policy either."""
+    version 2 policy has one, a version 1 policy none, a version 3 or 4 policy either."""
     ph = meta.get("phase")
-    if meta["version"] != 3 and (ph is not None) != (meta["version"] == 2):
-        raise DecodeError("bad_field", "meta.phase comes with version 2 (or 3) and only with it")
+    if meta["version"] not in (3, 4) and (ph is not None) != (meta["version"] == 2):
+        raise DecodeError("bad_field",
+                          "meta.phase comes with version 2 (or 3, 4) and only with it")
     if ph is None:
         return None
     if not isinstance(ph, dict) or set(ph) != {"start", "period", "repeats"}:

@@ -32,7 +32,7 @@ VERSION = 1
 MAX_REQUEST = 4096
 MAX_REPLY = 65000
 COMMANDS = ("status", "list", "arm", "disarm", "takeoff", "hover", "fly", "queue", "land",
-            "abort", "kill", "reset")
+            "abort", "kill", "reset", "reload")
 SAFETY_COMMANDS = frozenset({"kill", "land", "abort"})
 """Commands a server serves ahead of every other (they make the robot safe)."""
 REPLY_DOMAIN = b"flight-control-reply\x00"

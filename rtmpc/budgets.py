@@ -41,7 +41,10 @@ class Budget:
     that many training rigs of the rig family (rtmpc.expert.family; two rollouts per rig at
     least), so the tube, the sampling box and the monitor hold the family's robots. Both
     draw from the family of the scenario trained for: nominal's, or an identified rig's own
-    (`rtmpc train --rig`, its fitted uncertainty).
+    (`rtmpc train --rig`, its fitted uncertainty); residual: 1 trains a network residual to
+    the expert's nominal (p - p_mpc, v - v_mpc in, u_mpc + output out: rtmpc.bc,
+    protocol.artifacts meta.residual), so it learns the feedback about the nominal rather
+    than the nominal command as a function of time.
     """
 
     name: str
@@ -72,6 +75,7 @@ class Budget:
     body_inputs: int = 0
     rigs: int = 0
     tube_family: int = 0
+    residual: int = 0
 
 
 BUDGETS = {
@@ -139,13 +143,12 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
              ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
              ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1),
-             ("tube_family", "q", 0, 1))
+             ("tube_family", "q", 0, 1), ("residual", "u", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of
-the flips, `z20` NMPC-labelled draws in one, `q8` a tube over eight training rigs;
-`bc_minutes`
-sets the budget's bc_max_seconds)."""
+the flips, `z20` NMPC-labelled draws in one, `q8` a tube over eight training rigs, `u1` a
+residual network; `bc_minutes` sets the budget's bc_max_seconds)."""
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
     # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md)

@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from hil import evaluate_policy
 from hil.seeds import TRAINING_RIGS, check_training
-from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy
+from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy, residual_table
 from robot_model import load_robot_params
 from rtmpc.artifact import build_artifact, export_policy
 from rtmpc.budgets import BUDGETS, Budget
@@ -399,6 +399,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["wide_scale"] = b.wide_scale
     if b.body_inputs:
         bc_opts["body_inputs"] = b.body_inputs
+    if b.residual:
+        bc_opts["residual"] = b.residual
     if b.exact_samples > 0:
         bc_opts["exact"] = [b.exact_samples, b.exact_scale]
     if rf is not None:
@@ -421,7 +423,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         0.0)
         log(f"bc: cached {cached_bc}")
     else:
-        res = fit(phased(data.X, phase), data.Y, data.step, bc_cfg,
+        nominal = (demo.dt, residual_table(x_nom, demo.u_mpc)) if b.residual else None
+        res = fit(phased(data.X, phase), data.Y, data.step, bc_cfg, nominal=nominal,
                   progress="bc" if progress else False)
         log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "
             f"{res.seconds:.0f} s")

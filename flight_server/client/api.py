@@ -246,6 +246,12 @@ class FlightClient:
         """The primitive flying now ("current", None) and the names queued after it."""
         return self.request("queue")
 
+    def reload(self) -> dict[str, Any]:
+        """Read the server's references and policies folders again (refused unless the robot
+        is on the ground and disarmed): {"added", "removed", "changed", "references",
+        "policies"}, trajectory names."""
+        return self.request("reload")
+
     def land(self) -> dict[str, Any]:
         return self.request("land")
 

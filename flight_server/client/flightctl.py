@@ -157,7 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
                        ("land", "land and stop"),
                        ("abort", "fall back: recover upright, then land (disarm on the ground)"),
                        ("kill", "zero the actuators now"),
-                       ("reset", "leave KILLED (back to IDLE)")]:
+                       ("reset", "leave KILLED (back to IDLE)"),
+                       ("reload", "read the references and policies again (on the ground, "
+                                  "disarmed)")]:
         sub.add_parser(name, help=text, parents=[common])
     fly = sub.add_parser("fly", help="fly a trajectory (from HOVER: its airborne part; "
                          "several names: one after the other)", parents=[common])

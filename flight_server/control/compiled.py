@@ -74,6 +74,8 @@ class CompiledPolicyRuntime(PolicyRuntime):
                       else k.MODE_ALIGN if self.align else k.MODE_NONE)
         self._policy = k.policy
         self._out3 = np.zeros(3)
+        self._nom = (np.ascontiguousarray(artifact.nominal_table) if self.residual
+                     else np.zeros((2, 9)))
 
     @property
     def q_nn(self) -> np.ndarray:
@@ -92,7 +94,8 @@ class CompiledPolicyRuntime(PolicyRuntime):
         t_net = t if self.phase is None else float(self.phase(t))
         dst = self._out3 if out is None else out
         self._policy(self._weights, self._buf, self._table, self._nn, p, v, q, omega, t,
-                     t_net, self._dt, self.hidden, self._npad, self._relu, self._mode, dst)
+                     t_net, self._dt, self.hidden, self._npad, self._relu, self._mode,
+                     self._nom, self.residual, dst)
         return dst.copy() if out is None else out
 
 

@@ -91,6 +91,9 @@ class CPolicy:
         if variant not in C_POLICY_VARIANTS:
             raise ConfigError(f"C policy variant must be one of {', '.join(C_POLICY_VARIANTS)}, "
                               f"got {variant!r}")
+        if artifact.residual:
+            raise ConfigError(f"policy {artifact.name!r} is residual (meta.residual): the C "
+                              "policy supports networks that output the whole command only")
         lib = Path(lib)
         if not lib.is_file():
             raise ConfigError(f"C policy library {lib} does not exist")

@@ -119,10 +119,11 @@ def mlp(weights: np.ndarray, buf: np.ndarray, n: int, npad: int, relu: bool,
 def policy(weights: np.ndarray, buf: np.ndarray, table: np.ndarray, nn: np.ndarray,
            p: np.ndarray, v: np.ndarray, q: np.ndarray, omega: np.ndarray, t: float,
            t_net: float, dt: float, n: int, npad: int, relu: bool, mode: int,
-           out: np.ndarray) -> None:
+           nom: np.ndarray, residual: bool, out: np.ndarray) -> None:
     """`PolicyRuntime.__call__`: u = [F, tau_x, tau_y] into out (3,) for p, v (m, m/s,
     world), q (4,), omega (3,) rad/s body at the clamped trajectory time t (s); t_net is
-    the network's time input (t, or its PhaseMap image)."""
+    the network's time input (t, or its PhaseMap image); with `residual` the network is
+    taken about nom (T, 9) = [p_mpc, v_mpc, u_mpc] at t_net (protocol.nominal_rows)."""
     for k in range(3):
         buf[k] = p[k]
         buf[3 + k] = v[k]
@@ -184,7 +185,19 @@ def policy(weights: np.ndarray, buf: np.ndarray, table: np.ndarray, nn: np.ndarr
         for k in range(7):
             buf[6 + k] = nn[k]
     buf[13] = t_net
-    mlp(weights, buf, n, npad, relu, out)
+    if residual:
+        lastn = nom.shape[0] - 1
+        sn = max(t_net, 0.0) / dt
+        i = min(int(sn), lastn)
+        a = 0.0 if i >= lastn else sn - i
+        i2 = i if i >= lastn else i + 1
+        for k in range(6):
+            buf[k] -= nom[i, k] + a * (nom[i2, k] - nom[i, k])
+        mlp(weights, buf, n, npad, relu, out)
+        for k in range(3):
+            out[k] += nom[i, 6 + k] + a * (nom[i2, 6 + k] - nom[i, 6 + k])
+    else:
+        mlp(weights, buf, n, npad, relu, out)
     if mode == MODE_ALIGN:
         tx, ty = out[1], out[2]
         out[1] = c * tx - s * ty
@@ -203,6 +216,8 @@ def warm() -> None:
     table = np.zeros((2, 7))
     table[:, 3] = 1.0
     q = np.array([1.0, 0.0, 0.0, 0.0])
+    nom = np.zeros((2, 9))
     for relu in (False, True):
-        policy(weights, buf, table, np.zeros(9), np.zeros(3), np.zeros(3), q, np.zeros(3),
-               0.0, 0.0, 0.01, n, npad, relu, MODE_ALIGN, np.zeros(3))
+        for residual in (False, True):
+            policy(weights, buf, table, np.zeros(9), np.zeros(3), np.zeros(3), q, np.zeros(3),
+                   0.0, 0.0, 0.01, n, npad, relu, MODE_ALIGN, nom, residual, np.zeros(3))

@@ -10,7 +10,10 @@ put in the hemisphere of the expert's quaternion x_mpc(t); the torques come back
 frame with R_match^T. p and v enter unchanged, t clamped to [0, duration] (the range the
 policy was trained on) and, when the artifact carries a PhaseMap (a trajectory of identical
 repeated blocks), mapped onto the first block for the network's time input only (alignment,
-hemisphere and tube keep t). The normalisations are folded into W1, b1, W3, b3 at load time, and
+hemisphere and tube keep t). A residual artifact (meta.residual) takes p - p_mpc(s),
+v - v_mpc(s) as inputs and returns u_mpc(s) + the network's output (before the torques go
+back to the body frame), s the network's time input, x_mpc and u_mpc interpolated linearly
+(protocol.nominal_rows). The normalisations are folded into W1, b1, W3, b3 at load time, and
 every intermediate lives in a preallocated buffer, so one call allocates nothing but its
 (optional) result.
 """
@@ -84,6 +87,20 @@ class PolicyRuntime:
         self.body_inputs = not artifact.aligned
         self.aligner = (Aligner(np.zeros(4), np.zeros(3)) if self.body_inputs
                         else Aligner(self._x[6:10], self._x[10:13]))
+        self.residual = bool(artifact.residual)
+        self._nominal = artifact.nominal_table.tolist() if self.residual else []
+
+    def _nominal_at(self, s: float) -> list[float]:
+        """[p_mpc, v_mpc, u_mpc] (9,) at time input s (protocol.nominal_rows, one row)."""
+        tab = self._nominal
+        last = len(tab) - 1
+        sc = max(s, 0.0) / self._dt
+        i = min(int(sc), last)
+        if i >= last:
+            return tab[last]
+        a = sc - i
+        r0, r1 = tab[i], tab[i + 1]
+        return [r0[k] + a * (r1[k] - r0[k]) for k in range(9)]
 
     @property
     def q_nn(self) -> np.ndarray:
@@ -135,6 +152,15 @@ class PolicyRuntime:
             x[6:10] = q
             x[10:13] = omega
         x[13] = t if self.phase is None else self.phase(t)
+        nom = None
+        if self.residual:
+            nom = self._nominal_at(float(x[13]))
+            x[0] -= nom[0]
+            x[1] -= nom[1]
+            x[2] -= nom[2]
+            x[3] -= nom[3]
+            x[4] -= nom[4]
+            x[5] -= nom[5]
         h1, h2, y = self._h1, self._h2, self._y
         dot = np.dot
         dot(self._w1, x, h1)
@@ -149,6 +175,10 @@ class PolicyRuntime:
             np.tanh(h2, h2)
         dot(self._w3, self._h2a, y)
         f, tx, ty = y.tolist()
+        if nom is not None:
+            f += nom[6]
+            tx += nom[7]
+            ty += nom[8]
         if self.align and not self.body_inputs:
             tx, ty = al.torque_to_body(tx, ty)
         if out is None:

@@ -52,6 +52,30 @@ def load_artifacts(ref_dir: Path, pol_dir: Path) -> tuple[dict[str, ReferenceArt
     return refs, pols
 
 
+@dataclasses.dataclass(frozen=True)
+class ArtifactSources:
+    """Where a core's library comes from: the references and policies folders, and the
+    policy artifact flown instead of the shipped one for its trajectory (or None)."""
+
+    references: Path
+    policies: Path
+    policy_override: Path | None = None
+
+    def load(self) -> tuple[dict[str, ReferenceArtifact], dict[str, PolicyArtifact]]:
+        """Every artifact, read now (ConfigError naming the file that cannot be read)."""
+        refs, pols = load_artifacts(self.references, self.policies)
+        if self.policy_override is not None:
+            try:
+                pol = load_policy(self.policy_override)
+            except DecodeError as exc:
+                raise ConfigError(f"{self.policy_override}: not a valid policy artifact: "
+                                  f"{exc}") from exc
+            except OSError as exc:
+                raise ConfigError(f"{self.policy_override}: {exc.strerror or exc}") from exc
+            pols[pol.name] = pol
+        return refs, pols
+
+
 def build_core(config_path: str | Path, *, policy_override: str | Path | None = None,
                feedback_rate_hz: int | None = None, c_policy: str | Path | None = None,
                c_policy_variant: str | None = None,
@@ -89,15 +113,14 @@ def build_core(config_path: str | Path, *, policy_override: str | Path | None = 
     srv = root.sub("server", default_empty=True)
     phase = PhaseLockConfig.from_section(srv.sub("phaselock", default_empty=True),
                                          dac.flap_frequency)
-    refs, pols = load_artifacts(rel("references", "../references"),
-                                rel("policies", "../policies"))
-    if policy_override is not None:
-        try:
-            pol = load_policy(policy_override)
-        except DecodeError as exc:
-            raise ConfigError(f"{policy_override}: not a valid policy artifact: {exc}") from exc
-        pols[pol.name] = pol
-    return FlightCore(cfg, robot, bank, dac, ukf_cfg, ctrl, phase, refs, pols)
+    sources = ArtifactSources(rel("references", "../references"), rel("policies", "../policies"),
+                              None if policy_override is None else Path(policy_override))
+    if sources.policy_override is not None and not sources.policy_override.exists():
+        raise FileNotFoundError(2, "No such file or directory", str(policy_override))
+    refs, pols = sources.load()
+    core = FlightCore(cfg, robot, bank, dac, ukf_cfg, ctrl, phase, refs, pols)
+    core.sources = sources
+    return core
 
 
 def warm_kernels() -> None:

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -74,6 +74,7 @@ from flight_server.core.report import (
     dac_status,
     estimate_status,
     latency_status,
+    library_changes,
     library_list,
     mocap_status,
     pose_record,
@@ -87,6 +88,7 @@ from flight_server.sync import MocapIngest, PhaseLock, PhaseLockConfig
 from protocol import (
     DAC_TOPIC,
     MOCAP_TOPIC,
+    ConfigError,
     DecodeError,
     PolicyArtifact,
     ReferenceArtifact,
@@ -94,6 +96,9 @@ from protocol import (
 )
 from realtime import RingStats
 from robot_model import ActuatorBank, DacParams, RobotParams
+
+if TYPE_CHECKING:
+    from flight_server.core.build import ArtifactSources
 
 READ_HORIZON_MAX_S = 0.005
 """s: a mocap read horizon older than this is ignored (the filter runs to the tick time)."""
@@ -199,19 +204,59 @@ class FlightCore:
         self.watchdogs = Watchdogs(cfg, self.mocap, self.phase, self.modes, self.counters,
                                    self._event)
         # built once: a library reference's track and its policy runtime and tube monitor
-        self._tracks = {n: self._track_cls(r, robot) for n, r in self.references.items()}
         # (the exported C policy where cfg.c_policy names one: each checked against its
         # artifact here, a ConfigError at start-up)
         self._c_libraries = cfg.c_policy.libraries()
-        c_runtimes = cfg.c_policy.runtimes(self.policies, self._c_libraries)
-        self._runtimes: dict[str, tuple[PolicySlot, TubeMonitor, PolicyArtifact]] = {
-            n: (c_runtimes[n] if n in c_runtimes else self._policy_cls(a),
-                self._tube_cls.from_artifact(ctrl_cfg.tube, a), a)
-            for n, a in self.policies.items()}
-        self.library = PrimitiveLibrary(self.references)
+        self._tracks, self._runtimes, self.library = self._built(self.references,
+                                                                 self.policies)
+        self.sources: ArtifactSources | None = None
+        """Where `reload` reads the library from (set by build_core; None: no files)."""
         self._plan: Plan | None = None
         self.queue: deque[tuple[str, str, int]] = deque()
         """Primitives still to fly after the current one: (name, controller, rate Hz)."""
+
+    def _built(self, refs: dict[str, ReferenceArtifact], pols: dict[str, PolicyArtifact]
+               ) -> tuple[dict[str, Any], dict[str, tuple[PolicySlot, TubeMonitor,
+                                                         PolicyArtifact]], PrimitiveLibrary]:
+        """(tracks, policy runtimes with their monitors, primitive library) of a library."""
+        tracks: dict[str, Any] = {n: self._track_cls(r, self.robot) for n, r in refs.items()}
+        c_runtimes = self.cfg.c_policy.runtimes(pols, self._c_libraries)
+        runtimes: dict[str, tuple[PolicySlot, TubeMonitor, PolicyArtifact]] = {
+            n: (c_runtimes[n] if n in c_runtimes else self._policy_cls(a),
+                self._tube_cls.from_artifact(self.ctrl_cfg.tube, a), a)
+            for n, a in pols.items()}
+        return tracks, runtimes, PrimitiveLibrary(refs)
+
+    def reload_refusal(self) -> str | None:
+        """Why the library cannot be replaced now (None: it can): not while the actuators
+        are or may soon be driven, nor with a primitive planned or queued."""
+        mode = self.modes.mode
+        if mode in FLYING or mode is Mode.ARMED:
+            return f"reload refused in mode {self.modes.state}: land and disarm first"
+        if self._plan is not None or self.queue:
+            return "reload refused: primitives are still planned or queued"
+        return None
+
+    def reload(self, refs: dict[str, ReferenceArtifact], pols: dict[str, PolicyArtifact],
+               now: float) -> tuple[bool, dict[str, Any] | str]:
+        """Replace the library with `refs`, `pols` (read by the caller: the core does no
+        I/O). Refused as `reload_refusal` says, or when a policy cannot be built (e.g. an
+        exported C library that no longer matches its artifact): the old library stays."""
+        why = self.reload_refusal()
+        if why is not None:
+            self.counters["refused"] += 1
+            return False, why
+        try:
+            built = self._built(refs, pols)
+        except (ConfigError, ValueError) as exc:
+            self.counters["refused"] += 1
+            return False, f"reload refused: {exc}"
+        changes = library_changes(self.references, self.policies, refs, pols)
+        self.references, self.policies = dict(refs), dict(pols)
+        self._tracks, self._runtimes, self.library = built
+        self.events.append({"t": now, "event": "reload", "from": str(self.modes.state),
+                            "to": str(self.modes.state), **changes})
+        return True, {**changes, "references": sorted(refs), "policies": sorted(pols)}
 
     @property
     def u_applied(self) -> np.ndarray:

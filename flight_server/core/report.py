@@ -130,6 +130,36 @@ def library_list(references: Mapping[str, ReferenceArtifact],
         for n, r in sorted(references.items())]}
 
 
+def _same_reference(a: ReferenceArtifact, b: ReferenceArtifact) -> bool:
+    return a.dt == b.dt and all(np.array_equal(x, y) for x, y in
+                                ((a.t, b.t), (a.x, b.x), (a.u, b.u)))
+
+
+def _same_policy(a: PolicyArtifact, b: PolicyArtifact) -> bool:
+    arrays = ("in_mean", "in_std", "out_mean", "out_std", "t", "x_mpc", "u_mpc", "dxp")
+    return (a.hidden == b.hidden and a.activation == b.activation and a.aligned == b.aligned
+            and a.residual == b.residual and a.phase == b.phase
+            and all(np.array_equal(x, y) for x, y in zip(a.weights, b.weights, strict=True))
+            and all(np.array_equal(getattr(a, k), getattr(b, k)) for k in arrays))
+
+
+def library_changes(old_refs: Mapping[str, ReferenceArtifact],
+                    old_pols: Mapping[str, PolicyArtifact],
+                    refs: Mapping[str, ReferenceArtifact],
+                    pols: Mapping[str, PolicyArtifact]) -> dict[str, list[str]]:
+    """What a `reload` changes: trajectory names added, removed and changed (its reference
+    or its policy differs, or a policy was added or removed for it), each sorted."""
+    added = sorted(set(refs) - set(old_refs))
+    removed = sorted(set(old_refs) - set(refs))
+    changed = []
+    for n in sorted(set(refs) & set(old_refs)):
+        pa, pb = old_pols.get(n), pols.get(n)
+        if not _same_reference(old_refs[n], refs[n]) or (pa is None) != (pb is None) \
+                or (pa is not None and pb is not None and not _same_policy(pa, pb)):
+            changed.append(n)
+    return {"added": added, "removed": removed, "changed": changed}
+
+
 def queue_status(current: Primitive | None,
                  queue: Iterable[tuple[str, str, int]]) -> dict[str, Any]:
     """The `queue` reply: the primitive flying now (None) and the names queued after it

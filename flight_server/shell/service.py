@@ -260,12 +260,36 @@ class FlightService:
                        now: float) -> tuple[bool, dict[str, Any] | str]:
         if cmd == "status":
             return True, self.status(now)
-        ok, result = self.core.request(cmd, args, now)
+        if cmd == "reload":
+            ok, result = self._reload(now)
+        else:
+            ok, result = self.core.request(cmd, args, now)
         if self.flightlog is not None:
             self.flightlog.log_event(now, "request", cmd=cmd, args=args, ok=ok,
                                      error=None if ok else str(result))
         if ok and cmd == "fly":
             self._log_path_of(str(args.get("name", "")), now)
+        return ok, result
+
+    def _reload(self, now: float) -> tuple[bool, dict[str, Any] | str]:
+        """`reload`: read the references and policies folders again and hand the library to
+        the core (refused while the robot may fly, before any file is read; a file that
+        cannot be read refuses it and keeps the library flown so far)."""
+        core: Any = self.core  # a FlightCore (CoreLike has no library to reload)
+        if not hasattr(core, "reload") or getattr(core, "sources", None) is None:
+            return False, "reload refused: this server was not built from library folders"
+        why = core.reload_refusal()
+        if why is not None:
+            return False, why
+        try:
+            refs, pols = core.sources.load()
+        except ConfigError as exc:
+            return False, f"reload refused: {exc}"
+        except OSError as exc:
+            return False, f"reload refused: {exc.filename or ''}: {exc.strerror or exc}"
+        ok, result = core.reload(refs, pols, now)
+        if ok:
+            log.info("library reloaded: %s", result)
         return ok, result
 
     def _log_path_of(self, name: str, now: float) -> None:

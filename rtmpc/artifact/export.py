@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol import PhaseMap, PolicyArtifact, save_policy
+from protocol import PhaseMap, PolicyArtifact, residual_table, save_policy
 from rtmpc.expert import to_tube_coordinates
 from rtmpc.imitation import Weights, body_x_axes
 
@@ -104,6 +104,11 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
     r1 = body_x_axes(x[:, 6:10])
     r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
     n = weights.norm
+    residual = n.nominal is not None
+    if n.nominal is not None and (n.dt != dt or not np.array_equal(
+            n.nominal, residual_table(x, u_mpc))):
+        raise ValueError(f"{name}: the residual network was trained about another nominal "
+                         "than the artifact's x_mpc, u_mpc")
     xp = to_tube_coordinates(x, x)
     prov = {"versions": package_versions(),
             "monitor_margins": monitor_margins(dxp, xp, dt, envelope, envelope_seeds),
@@ -115,7 +120,7 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
         out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
         t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
         xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope),
-        r1_mpc=r1, provenance=prov, phase=phase, aligned=aligned)
+        r1_mpc=r1, provenance=prov, phase=phase, aligned=aligned, residual=residual)
 
 
 def export_policy(path: str | Path, art: PolicyArtifact) -> Path:

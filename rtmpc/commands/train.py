@@ -92,6 +92,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="train the network without the frame alignment: it sees the body's "
                         "attitude, yaw included, as the NMPC does, and can learn the NMPC's "
                         "yaw regulation (policy artifact version 3)")
+    p.add_argument("--residual", action="store_const", const=1, default=None,
+                   help="a network residual to the expert's nominal: p - p_mpc, v - v_mpc in, "
+                        "added to u_mpc out (budget tag u1)")
     p.add_argument("--ft-keep-initial", action="store_const", const=1, default=None,
                    help="fine-tune each DAgger iteration on the initial augmented set beside "
                         "the DAgger demonstrations (the paper discards it)")

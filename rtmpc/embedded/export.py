@@ -34,6 +34,9 @@ class Exported:
 def write_sources(art: PolicyArtifact, out: Path) -> None:
     """The C of `art` into `out` (firmware/policy/ and policy_data.{h,c}, policy.json)
     without a recorded flight: enough for `make -C out lib`, not for its check."""
+    if art.residual:  # the C runtime has no nominal table to take the network about
+        raise ValueError(f"policy {art.name!r} is residual (meta.residual); the C export "
+                         "supports networks that output the whole command only")
     fixed = quantize(art)
     out.mkdir(parents=True, exist_ok=True)
     for src in sorted(FIRMWARE.iterdir()):

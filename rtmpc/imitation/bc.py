@@ -7,6 +7,11 @@ constant in the data, e.g. y on an xz-plane trajectory, is not blown up by a tin
 loss is the MSE in normalised outputs, the optimiser Adam, and training stops early when the
 validation loss has not improved for `patience` epochs (the best weights are kept). Torch runs
 on the CPU, seeded, with few threads.
+
+A residual network (Normalization.nominal, protocol.artifacts meta.residual) sees p and v as
+their differences from the expert's nominal p_mpc(s), v_mpc(s) and adds its output to
+u_mpc(s), s its time input: it learns the ancillary feedback about the nominal instead of the
+nominal command itself.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from protocol import nominal_rows, residual_table
+
 # smallest std per input, in the input's units: 1 cm, 5 cm/s, 0.02 (quaternion), 0.2 rad/s,
 # 0.1 s; and per output: 1 % of the weight-scale force, ~1e-7 N m (assumed: well below what
 # the data spread is on any library trajectory, well above round-off)
@@ -28,17 +35,51 @@ OUT_STD_FLOOR = np.array([1e-4, 1e-7, 1e-7])
 
 @dataclass(frozen=True)
 class Normalization:
-    """in_mean, in_std (14,); out_mean, out_std (3,): x_n = (x - m) / s, u = m + s y."""
+    """in_mean, in_std (14,); out_mean, out_std (3,): x_n = (x - m) / s, u = m + s y.
+
+    nominal (T, 9) [p_mpc, v_mpc, u_mpc] on the grid dt * arange(T) (s), or None: with it the
+    network is residual (module docstring); the means and spreads are those of the residual
+    inputs and outputs."""
 
     in_mean: np.ndarray
     in_std: np.ndarray
     out_mean: np.ndarray
     out_std: np.ndarray
+    nominal: np.ndarray | None = None
+    dt: float = 0.0
 
     @staticmethod
-    def fit(X: np.ndarray, Y: np.ndarray) -> Normalization:
-        return Normalization(X.mean(axis=0), np.maximum(X.std(axis=0), IN_STD_FLOOR),
-                             Y.mean(axis=0), np.maximum(Y.std(axis=0), OUT_STD_FLOOR))
+    def fit(X: np.ndarray, Y: np.ndarray, nominal: np.ndarray | None = None,
+            dt: float = 0.0) -> Normalization:
+        """Fitted on raw X (N, 14), Y (N, 3); residual about `nominal` when given."""
+        if nominal is not None and dt <= 0:
+            raise ValueError("a residual normalisation needs the nominal's grid step dt > 0")
+        Xr, Yr = _residual(X, Y, nominal, dt)
+        return Normalization(Xr.mean(axis=0), np.maximum(Xr.std(axis=0), IN_STD_FLOOR),
+                             Yr.mean(axis=0), np.maximum(Yr.std(axis=0), OUT_STD_FLOOR),
+                             nominal, dt)
+
+    def residual(self, X: np.ndarray, Y: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The network's raw inputs and targets: X (N, 14), Y (N, 3) as they are, or about
+        the nominal at each row's time input X[:, 13] (copies)."""
+        return _residual(X, Y, self.nominal, self.dt)
+
+    def nominal_u(self, X: np.ndarray) -> np.ndarray:
+        """u_mpc at each row's time input (N, 3), zeros when not residual."""
+        if self.nominal is None:
+            return np.zeros((X.shape[0], 3))
+        return nominal_rows(self.nominal, self.dt, X[:, 13])[:, 6:9]
+
+
+def _residual(X: np.ndarray, Y: np.ndarray | None, nominal: np.ndarray | None,
+              dt: float) -> tuple[np.ndarray, Any]:
+    if nominal is None:
+        return X, Y
+    rows = nominal_rows(nominal, dt, X[:, 13])
+    Xr = np.array(X, dtype=float)
+    Xr[:, 0:6] -= rows[:, 0:6]
+    return Xr, None if Y is None else np.asarray(Y, dtype=float) - rows[:, 6:9]
 
 
 @dataclass(frozen=True)
@@ -72,8 +113,10 @@ class Weights:
     @classmethod
     def from_artifact(cls, a: Any) -> Weights:
         """The weights and normalisation of a protocol PolicyArtifact."""
-        return cls(tuple(a.weights), Normalization(a.in_mean, a.in_std, a.out_mean, a.out_std),
-                   a.activation)
+        nominal = residual_table(a.x_mpc, a.u_mpc) if getattr(a, "residual", False) else None
+        return cls(tuple(a.weights), Normalization(a.in_mean, a.in_std, a.out_mean, a.out_std,
+                                                   nominal, a.dt if nominal is not None
+                                                   else 0.0), a.activation)
 
     @property
     def hidden(self) -> int:
@@ -83,9 +126,10 @@ class Weights:
         """Batched forward pass: X (N, 14) raw inputs -> (N, 3) raw outputs."""
         w1, b1, w2, b2, w3, b3 = self.layers
         act = np.tanh if self.activation == "tanh" else (lambda a: np.maximum(a, 0.0))
-        z = (X - self.norm.in_mean) / self.norm.in_std
+        Xr, _ = self.norm.residual(X)
+        z = (Xr - self.norm.in_mean) / self.norm.in_std
         y = act(act(z @ w1.T + b1) @ w2.T + b2) @ w3.T + b3
-        return self.norm.out_mean + self.norm.out_std * y
+        return self.norm.out_mean + self.norm.out_std * y + self.norm.nominal_u(X)
 
 
 @dataclass(frozen=True)
@@ -144,10 +188,13 @@ def split_steps(step: np.ndarray, frac: float, rng: np.random.Generator) -> np.n
 
 def fit(X: np.ndarray, Y: np.ndarray, step: np.ndarray, cfg: BcConfig, *,
         init: Weights | None = None, norm: Normalization | None = None,
+        nominal: tuple[float, np.ndarray] | None = None,
         progress: bool | str = True) -> FitResult:
     """Train (or fine-tune from `init`, keeping its normalisation) on X (N, 14) -> Y (N, 3).
 
-    progress: False, True or a tqdm description.
+    nominal: (dt, table (T, 9)) to fit a residual network about (Normalization), used when
+    neither `init` nor `norm` gives the normalisation. progress: False, True or a tqdm
+    description.
     """
     torch = _torch(cfg.threads)
 
@@ -156,10 +203,12 @@ def fit(X: np.ndarray, Y: np.ndarray, step: np.ndarray, cfg: BcConfig, *,
     if init is not None:
         norm = init.norm
     elif norm is None:
-        norm = Normalization.fit(X, Y)
+        norm = (Normalization.fit(X, Y) if nominal is None
+                else Normalization.fit(X, Y, nominal[1], nominal[0]))
     val = split_steps(step, cfg.val_fraction, rng)
-    Xn = (X - norm.in_mean) / norm.in_std
-    Yn = (Y - norm.out_mean) / norm.out_std
+    Xr, Yr = norm.residual(X, Y)
+    Xn = (Xr - norm.in_mean) / norm.in_std
+    Yn = (Yr - norm.out_mean) / norm.out_std
     Xn, Yn = Xn.astype(np.float32), Yn.astype(np.float32)
     xt, yt = torch.from_numpy(Xn[~val]), torch.from_numpy(Yn[~val])
     xv, yv = torch.from_numpy(Xn[val]), torch.from_numpy(Yn[val])

@@ -36,7 +36,7 @@ from flight_server.estimator import kernels as estimator_kernels
 from hil import LockstepResult, Step, make_pair, run_lockstep, synthetic_policy
 from hil.lockstep import DEFAULT_CONFIG
 from plant_emulator import MocapDelivery, SyncDelivery
-from protocol import REPO, ConfigError, Section, load_policy, load_reference
+from protocol import REPO, ConfigError, Section, load_policy, load_reference, nominal_rows
 from robot_model import ActuatorBank, ForceVoltageMap, load_actuators, load_robot_params
 
 RTOL = 1e-10
@@ -283,6 +283,27 @@ def test_policy_kernel_matches_the_reference_on_body_inputs() -> None:
         t = float(rng.uniform(0.0, ref.duration))
         _close(b(p, v, q, w, t), a(p, v, q, w, t), "u")
         _close(b.omega_nn, a.omega_nn, "omega_nn")
+
+
+@pytest.mark.parametrize("aligned", [True, False])
+def test_policy_kernel_matches_the_reference_on_a_residual_network(aligned: bool) -> None:
+    """A residual artifact: p, v about the nominal in, u_mpc added out (meta.residual)."""
+    rng = np.random.default_rng(16)
+    ref = load_reference(REPO / "references" / "saccade.npz")
+    art = dataclasses.replace(synthetic_policy(ref, rng, hidden=16), aligned=aligned,
+                              residual=True)
+    a, b = PolicyRuntime(art), CompiledPolicyRuntime(art)
+    # without alignment: the residual network is the plain one about the nominal
+    plain = PolicyRuntime(dataclasses.replace(art, residual=False, aligned=True), align=False)
+    raw = PolicyRuntime(dataclasses.replace(art, aligned=True), align=False)
+    table = art.nominal_table
+    for _ in range(200):
+        p, q, v, w, _ = _random_state(rng)
+        t = float(rng.uniform(-0.5, ref.duration + 0.5))
+        _close(b(p, v, q, w, t), a(p, v, q, w, t), "u")
+        nom = nominal_rows(table, art.dt, np.array([min(max(t, 0.0), ref.duration)]))[0]
+        _close(raw(p, v, q, w, t), plain(p - nom[0:3], v - nom[3:6], q, w, t) + nom[6:9],
+               "residual about the nominal")
 
 
 def test_tanh_kernel_matches_numpy() -> None:
