@@ -48,6 +48,9 @@ class CoreConfig:
     primitives: when a primitive may start from a hover (flight_server.core.primitives).
     queue_wait: s a queued primitive waits in the previous one's end hover for the robot to
     settle; not settled by then, the queue is cleared and the robot keeps hovering.
+    dac_link_window (s), dac_link_min_applied (fraction): the DAC's own counters over the
+    last dac_link_window saying it applied fewer than that fraction of its cycles (the rest
+    missed: no command in time) abort a flight to the fallback (flight_server.core.watchdogs).
     """
 
     tick_hz: float = 1000.0
@@ -75,6 +78,8 @@ class CoreConfig:
     compiled: bool = True
     primitives: PrimitiveLimits = field(default_factory=PrimitiveLimits)
     queue_wait: float = 2.0
+    dac_link_window: float = 0.1
+    dac_link_min_applied: float = 0.5
 
     @property
     def tick_period(self) -> float:
@@ -120,7 +125,7 @@ def core_config_from(root: Section, feedback_rate_hz: int,
                        "settle_speed_ms", "settle_rate_rads", "queue_wait_s"])
     wd = root.sub("watchdogs", default_empty=True)
     wd.unknown_keys(["mocap_timeout_ms", "mocap_land_after_ms", "geofence_min",
-                     "geofence_max"])
+                     "geofence_max", "dac_link_window_ms", "dac_link_min_applied"])
     srv = root.sub("server", default_empty=True)
     gmin = wd.floats("geofence_min", 3, [-1.0, -1.0, -0.05])
     gmax = wd.floats("geofence_max", 3, [1.0, 1.0, 1.5])
@@ -157,6 +162,11 @@ def core_config_from(root: Section, feedback_rate_hz: int,
             settle_speed=core.float("settle_speed_ms", 0.10, lo=0.0, hi=2.0),
             settle_rate=core.float("settle_rate_rads", 3.0, lo=0.0, hi=50.0)),
         queue_wait=core.float("queue_wait_s", 2.0, lo=0.0, hi=60.0),
+        # assumed: a tenth of a second is 33 cycles at 330 Hz, enough to tell a failing link
+        # from the few cycles a late tick costs (a quiet host misses ~1 in 1000); fewer than
+        # half applied is a link that no longer carries the controller
+        dac_link_window=wd.float("dac_link_window_ms", 100.0, lo=10.0, hi=5000.0) * 1e-3,
+        dac_link_min_applied=wd.float("dac_link_min_applied", 0.5, lo=0.0, hi=1.0),
     )
     if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
         raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "

@@ -192,7 +192,8 @@ class FlightCore:
         self._logs: list[tuple[str, dict[str, Any]]] = []
         self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
                          "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
-                         "refused": 0, "ticks": 0, "dac_restarts": 0}
+                         "refused": 0, "ticks": 0, "dac_restarts": 0,
+                         "dac_watchdog": 0, "dac_link": 0}
         self._landed_since: float | None = None
         self._last_tick: float | None = None
         self._mocap_read_until: float | None = None

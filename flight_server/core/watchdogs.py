@@ -1,14 +1,17 @@
-"""The flight core's watchdogs: DAC sync, DAC restart, mocap age, crash and geofence.
+"""The flight core's watchdogs: DAC sync, DAC restart, DAC link, mocap age, crash and
+geofence.
 
 They run once a tick, after the estimator and before the controller, and raise mode events
 through the core. The order of the checks is fixed: a lost DAC sync, a restarted DAC, the
-mocap age (kill, lost, blind descent), a robot tipped over on the floor, the geofence. Times
-are in s on the host's monotonic clock.
+DAC's own counters (its watchdog tripped, too few cycles applied), the mocap age (kill,
+lost, blind descent), a robot tipped over on the floor, the geofence. Times are in s on the
+host's monotonic clock.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 
 from flight_server.core.config import CoreConfig
@@ -24,8 +27,9 @@ class Watchdogs:
     """The watchdogs of one flight core and the state they keep between ticks.
 
     mocap, phase, modes and counters are the core's own objects. The counters dict gets
-    "dac_restarts", "mocap_lost" and "geofence" counted here. cfg.crash_tilt_deg is read
-    once, at construction. Every other setting is read from the `cfg` passed to each call.
+    "dac_restarts", "dac_watchdog", "dac_link", "mocap_lost" and "geofence" counted here.
+    cfg.crash_tilt_deg is read once, at construction. Every other setting is read from the
+    `cfg` passed to each call.
     """
 
     def __init__(self, cfg: CoreConfig, mocap: MocapIngest, phase: PhaseLock,
@@ -40,6 +44,45 @@ class Watchdogs:
         self._mocap_lost_at: float | None = None
         self._crash_since: float | None = None
         self._outside_fence = False
+        # the DAC's counters at each sync seen while flying: (now, applied, missed, watchdog)
+        self._dac_seen: deque[tuple[float, int, int, int]] = deque()
+        self._dac_syncs = -1
+        self._dac_link_raised = False
+
+    def _dac_link(self, cfg: CoreConfig, est: Estimate, now: float, mode: Mode) -> bool:
+        """The DAC's own counters, read at each new sync while flying: its watchdog tripped
+        (amplitudes ramped to zero: no command reached it in time), or it applied fewer than
+        cfg.dac_link_min_applied of its cycles over the last cfg.dac_link_window. Either
+        aborts to the fallback (once per flight for the link; TAKEOFF, HOVER, TRACKING).
+        True when an event was raised."""
+        ph = self.phase
+        if ph.syncs == self._dac_syncs:
+            return False
+        self._dac_syncs = ph.syncs
+        c = ph.dac_counters()
+        seen = self._dac_seen
+        snap = (now, c["applied"], c["missed"], c["watchdog"])
+        prev = seen[-1] if seen else None
+        seen.append(snap)
+        while len(seen) > 2 and seen[1][0] <= now - cfg.dac_link_window:
+            seen.popleft()
+        active = mode in (Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING)
+        if prev is not None and snap[3] > prev[3]:
+            self.counters["dac_watchdog"] += 1
+            if active:
+                return self._raise(Event.ABORT, est, now, "DAC watchdog tripped (no command "
+                                   "in time; amplitudes ramped down): fallback")
+        base = seen[0]
+        if self._dac_link_raised or not active or now - base[0] < cfg.dac_link_window:
+            return False
+        applied, missed = snap[1] - base[1], snap[2] - base[2]
+        if applied + missed > 0 and applied < cfg.dac_link_min_applied * (applied + missed):
+            self._dac_link_raised = True
+            self.counters["dac_link"] += 1
+            return self._raise(Event.ABORT, est, now, f"DAC applied {applied} of "
+                               f"{applied + missed} cycles in the last "
+                               f"{1000 * (now - base[0]):.0f} ms: fallback")
+        return False
 
     def check(self, cfg: CoreConfig, est: Estimate, now: float) -> None:
         """Run every watchdog at `now` on the tick's estimate, raising the events due."""
@@ -64,6 +107,10 @@ class Watchdogs:
         if mode not in FLYING:
             self._mocap_lost_at = None
             self._outside_fence = False
+            self._dac_seen.clear()
+            self._dac_link_raised = False
+            return
+        if self._dac_link(cfg, est, now, mode):
             return
         age = self.mocap.age_s(now)
         if age > cfg.mocap_kill_after:

@@ -1,7 +1,9 @@
 """The core's DAC-restart watchdog in lockstep: a lone DAC sync far behind (a forged or stray
 datagram from an accepted sender) does not abort a flight; only a restart the phase lock
 confirmed does (flight_server.core.watchdogs, flight_server.sync.phaselock). The confirmed
-restart's hand-over is tests/hil/test_faults_lockstep.py's emulator-restart flights."""
+restart's hand-over is tests/hil/test_faults_lockstep.py's emulator-restart flights. The
+DAC's own counters (its watchdog tripped, too few cycles applied on a lossy link) abort to the
+fallback, and a link that loses a third of the commands does not."""
 
 from __future__ import annotations
 
@@ -47,3 +49,58 @@ def test_a_lone_sync_far_behind_does_not_abort_the_flight() -> None:
     assert core.phase.restart_unconfirmed >= 1
     assert "RECOVERY" not in _modes(core), _modes(core)
     assert f.metrics["success"]
+
+
+# ------------------------------------------------------------------ the DAC's own counters
+def _hover_with_lossy_link(drop: float, t0: float, t1: float, seed: int = 0) -> Any:
+    """A baseline take-off and hover; commands from t0 to t1 (s) reach the DAC with
+    probability 1 - drop (a seeded draw per command). Returns the lockstep result."""
+    import numpy as np
+
+    from hil import Step, make_pair, run_lockstep
+
+    core, plant = make_pair(seed=seed)
+    rng = np.random.default_rng(seed)
+    accept = plant.dac.on_command
+    clock = {"now": 0.0}
+
+    def lossy(cmd: Any, t: float) -> bool:
+        if t0 <= clock["now"] < t1 and rng.random() < drop:
+            return False
+        return accept(cmd, t)
+
+    plant.dac.on_command = lossy  # type: ignore[method-assign]
+
+    def on_tick(now: float, core: Any, plant: Any) -> None:
+        clock["now"] = now
+
+    return run_lockstep(core, plant, [Step(0.3, "arm"), Step(0.6, "takeoff")], 9.0,
+                        on_tick=on_tick)
+
+
+def test_a_dac_link_that_loses_most_commands_aborts_to_the_fallback() -> None:
+    res = _hover_with_lossy_link(0.95, 4.0, 4.5)
+    core = res.core
+    assert core.counters["dac_link"] == 1
+    aborts = [e for e in core.events if e.get("to", "").startswith("RECOVERY")]
+    assert aborts and "DAC applied" in aborts[0].get("why", ""), core.events
+    assert 4.0 < aborts[0]["t"] < 4.3
+    assert res.plant.crash is None and str(core.modes.state).startswith("LANDED")
+
+
+def test_a_dac_watchdog_trip_aborts_to_the_fallback() -> None:
+    res = _hover_with_lossy_link(1.0, 4.0, 4.08)   # 80 ms without a command: > 50 ms
+    core = res.core
+    assert core.counters["dac_watchdog"] >= 1
+    aborts = [e for e in core.events if e.get("to", "").startswith("RECOVERY")]
+    assert aborts and "DAC watchdog tripped" in aborts[0]["why"], core.events
+    trip = res.plant.dac.trips[0]
+    assert 0.0 <= aborts[0]["t"] - trip.t < 0.01   # seen at the next sync, not later
+    assert res.plant.crash is None and str(core.modes.state).startswith("LANDED")
+
+
+def test_a_sound_link_raises_no_dac_event() -> None:
+    res = _hover_with_lossy_link(0.3, 4.0, 6.0)   # a third lost: each cycle gets 3 tries
+    core = res.core
+    assert core.counters["dac_link"] == 0 and core.counters["dac_watchdog"] == 0
+    assert not [e for e in core.events if e.get("to", "").startswith("RECOVERY")]
