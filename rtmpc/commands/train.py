@@ -117,8 +117,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "fit's uncertainty), every training flight flies it; default: the "
                         "rig as written in configs/")
     p.add_argument("--executor", default=None,
-                   help="for the tube when none is cached: serial, process, process:N or "
-                        "tcp://HOST:PORT (default: process pool)")
+                   help="for the tube when none is cached: serial, process, process:N, dask "
+                        "(a LocalCluster, one worker per core), dask:N or tcp://HOST:PORT "
+                        "(a dask scheduler; default: process pool)")
     p.add_argument("--seed", type=int, default=0,
                    help="training seed of TRAJ (--all trains with SHIPPED_SEEDS, else 0)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")

@@ -3,7 +3,11 @@
 `get_executor(spec)` returns a concurrent.futures.Executor:
 - None or "process": a process pool with one worker per core ("process:N" for N workers);
 - "serial": runs each task at submission in this process (tests, debugging);
-- "tcp://HOST:PORT": a dask.distributed cluster through its scheduler at that address.
+- "dask" or "dask:N": a dask.distributed LocalCluster started here (one single-threaded
+  worker process per core, or N), closed with the executor;
+- "tcp://HOST:PORT": a dask.distributed cluster through its scheduler at that address (one
+  started by `dask scheduler` / `dask worker`, or by dask-jobqueue on a SLURM cluster:
+  docs/imitation.md, "Running on a cluster").
 Tasks must be picklable top-level functions; their randomness comes from seeds derived with
 numpy.random.SeedSequence by the caller, so results do not depend on the executor.
 """
@@ -30,12 +34,20 @@ class SerialExecutor(Executor):
 
 
 class DaskExecutor(Executor):
-    """A dask.distributed Client behind the Executor interface; closes the client on shutdown."""
+    """A dask.distributed Client behind the Executor interface; closes the client (and the
+    LocalCluster it started, when `address` is None) on shutdown."""
 
-    def __init__(self, address: str) -> None:
-        from distributed import Client  # start-up: 1 s to import, only with a dask address
+    def __init__(self, address: str | None, workers: int | None = None) -> None:
+        from distributed import Client, LocalCluster  # start-up: 1 s, only with dask
 
-        self.client = Client(address)
+        self.cluster = None
+        if address is None:
+            self.cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
+                                        threads_per_worker=1, processes=True,
+                                        dashboard_address=None)
+            self.client = Client(self.cluster)
+        else:
+            self.client = Client(address)
         self._inner = self.client.get_executor(pure=False)
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
@@ -44,6 +56,8 @@ class DaskExecutor(Executor):
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         self._inner.shutdown(wait=wait)
         self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
 
 
 def get_executor(spec: str | None = None) -> Executor:
@@ -61,6 +75,17 @@ def get_executor(spec: str | None = None) -> Executor:
         if n < 1:
             raise ValueError(f"executor {spec!r}: expected process:N with N >= 1")
         return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+    if spec == "dask":
+        return DaskExecutor(None)
+    if spec.startswith("dask:"):
+        try:
+            n = int(spec.split(":", 1)[1])
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"executor {spec!r}: expected dask:N with N >= 1")
+        return DaskExecutor(None, n)
     if spec.startswith("tcp://"):
         return DaskExecutor(spec)
-    raise ValueError(f"executor {spec!r}: expected serial, process, process:N or tcp://HOST:PORT")
+    raise ValueError(f"executor {spec!r}: expected serial, process, process:N, dask, dask:N "
+                     "or tcp://HOST:PORT")

@@ -246,6 +246,23 @@ def test_tube_is_reproducible_and_executor_independent() -> None:
     assert a.dxp.shape == (12,) and a.dx.shape == (13,) and a.du.shape == (3,)
 
 
+def test_tube_on_a_local_dask_cluster_is_the_serial_one() -> None:
+    """`--executor dask:N` starts a LocalCluster of N worker processes: the same tube."""
+    ref = lateral_move_reference(PARAMS, hold=0.1, move=0.3)
+    cfg = load_nmpc_config()
+    sets = default_sets(PARAMS)
+    a = build_tube(cfg, _tube_cfg(), PARAMS, ref, SerialExecutor(), sets=sets, duration=0.2,
+                   rollouts=2)
+    with get_executor("dask:2") as ex:
+        b = build_tube(cfg, _tube_cfg(), PARAMS, ref, ex, sets=sets, duration=0.2, rollouts=2)
+        assert len(ex.client.scheduler_info()["workers"]) == 2  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(a.per_rollout_dx, b.per_rollout_dx)
+    np.testing.assert_array_equal(a.du, b.du)
+    for bad in ("dask:0", "dask:x"):
+        with pytest.raises(ValueError, match="dask:N"):
+            get_executor(bad)
+
+
 def test_no_disturbance_no_spread_gives_a_zero_tube() -> None:
     ref = hover_point_reference(PARAMS, 0.2)
     cfg = replace(load_tube_config(), disturbance=DisturbanceSet(), x0_position=0.0,
