@@ -60,6 +60,14 @@ class DaskExecutor(Executor):
             self.cluster.close()
 
 
+def _workers(spec: str) -> int:
+    """N of "KIND:N" (ValueError unless N >= 1)."""
+    kind, _, n = spec.partition(":")
+    if not n.isdigit() or int(n) < 1:
+        raise ValueError(f"executor {spec!r}: expected {kind}:N with N >= 1")
+    return int(n)
+
+
 def get_executor(spec: str | None = None) -> Executor:
     """An executor for `spec` (see the module docstring); ValueError names a bad spec."""
     if spec is None or spec == "process":
@@ -68,23 +76,12 @@ def get_executor(spec: str | None = None) -> Executor:
     if spec == "serial":
         return SerialExecutor()
     if spec.startswith("process:"):
-        try:
-            n = int(spec.split(":", 1)[1])
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise ValueError(f"executor {spec!r}: expected process:N with N >= 1")
-        return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+        return ProcessPoolExecutor(max_workers=_workers(spec),
+                                   mp_context=multiprocessing.get_context("spawn"))
     if spec == "dask":
         return DaskExecutor(None)
     if spec.startswith("dask:"):
-        try:
-            n = int(spec.split(":", 1)[1])
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise ValueError(f"executor {spec!r}: expected dask:N with N >= 1")
-        return DaskExecutor(None, n)
+        return DaskExecutor(None, _workers(spec))
     if spec.startswith("tcp://"):
         return DaskExecutor(spec)
     raise ValueError(f"executor {spec!r}: expected serial, process, process:N, dask, dask:N "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 import socket
 import threading
@@ -17,6 +16,7 @@ import pytest
 from flight_server.client import flightctl
 from flight_server.shell import ControlConfig, ControlPort
 from tests.support.netconfig import write_service_config
+from tests.support.service_run import flightctl_run, serve_while
 
 SECRET = "flightctl-test-secret-0123"
 
@@ -107,10 +107,7 @@ def server() -> Iterator[FakeServer]:
     s.close()
 
 
-def run(cfg: Path, *argv: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    code = flightctl.main(["--config", str(cfg), "--timeout", "0.3", *argv], out, err)
-    return code, out.getvalue(), err.getvalue()
+run = flightctl_run
 
 
 def test_status_table(tmp_path: Path, server: FakeServer) -> None:
@@ -259,11 +256,6 @@ class ShellCore:
 
 
 def test_service_shell_status_commands_and_sigint_landing(tmp_path: Path) -> None:
-    import os
-    import signal
-
-    import uvloop
-
     from flight_server.shell import FlightService, ServiceConfig
     from protocol import read_flight_log
 
@@ -282,12 +274,8 @@ def test_service_shell_status_commands_and_sigint_landing(tmp_path: Path) -> Non
         results["arm"] = run(cfgp, "arm")
         results["takeoff"] = run(cfgp, "takeoff")
         results["bad"] = run(cfgp, "takeoff")
-        os.kill(os.getpid(), signal.SIGINT)
 
-    t = threading.Thread(target=operator, daemon=True)
-    t.start()
-    code = uvloop.run(asyncio_wait(svc.run(), 10.0))
-    t.join(5.0)
+    code = serve_while(svc, operator, 10.0)
     assert code == 0
     c, out, _ = results["status"]
     st = json.loads(out)
@@ -307,11 +295,6 @@ def test_service_shell_status_commands_and_sigint_landing(tmp_path: Path) -> Non
     assert modes == ["IDLE", "ARMED", "HOVER", "LANDING", "LANDED"]
     assert log.status and log.status[-1]["mode"] == "LANDED"
 
-
-async def asyncio_wait(coro: Any, timeout: float) -> Any:
-    import asyncio
-
-    return await asyncio.wait_for(coro, timeout)
 
 
 def test_json_flag_is_accepted_before_and_after_the_command() -> None:

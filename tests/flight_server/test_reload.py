@@ -101,15 +101,11 @@ def test_a_file_that_cannot_be_read_refuses_the_reload_and_keeps_the_library(
 def test_flightctl_reload_through_the_control_port(tmp_path: Path) -> None:
     """The real service on loopback: `flightctl reload` makes a new trajectory listable."""
     import json
-    import os
-    import signal
-    import threading
     import time
     from typing import Any
 
-    import uvloop
-
-    from tests.flight_server.test_flightctl import asyncio_wait, run
+    from tests.support.service_run import flightctl_run as run
+    from tests.support.service_run import serve_while
 
     cfg, refs, _ = _library(tmp_path)
     svc_cfg = tmp_path / "svc.toml"
@@ -123,13 +119,8 @@ def test_flightctl_reload_through_the_control_port(tmp_path: Path) -> None:
         save_reference(refs / "circle.npz", load_reference(REPO / "references" / "circle.npz"))
         results["reload"] = run(svc_cfg, "reload")
         results["after"] = run(svc_cfg, "--json", "list")
-        os.kill(os.getpid(), signal.SIGINT)
 
-    t = threading.Thread(target=operator, daemon=True)
-    t.start()
-    code = uvloop.run(asyncio_wait(svc.run(), 20.0))
-    t.join(5.0)
-    assert code == 0
+    assert serve_while(svc, operator, 20.0) == 0
     names = [{x["name"] for x in json.loads(results[k][1])["trajectories"]}
              for k in ("before", "after")]
     assert names == [{"saccade"}, {"saccade", "circle"}]

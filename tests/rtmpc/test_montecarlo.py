@@ -249,17 +249,17 @@ def test_tube_is_reproducible_and_executor_independent() -> None:
 def test_tube_on_a_local_dask_cluster_is_the_serial_one() -> None:
     """`--executor dask:N` starts a LocalCluster of N worker processes: the same tube."""
     ref = lateral_move_reference(PARAMS, hold=0.1, move=0.3)
-    cfg = load_nmpc_config()
-    sets = default_sets(PARAMS)
-    a = build_tube(cfg, _tube_cfg(), PARAMS, ref, SerialExecutor(), sets=sets, duration=0.2,
-                   rollouts=2)
-    with get_executor("dask:2") as ex:
-        b = build_tube(cfg, _tube_cfg(), PARAMS, ref, ex, sets=sets, duration=0.2, rollouts=2)
-        assert len(ex.client.scheduler_info()["workers"]) == 2  # type: ignore[attr-defined]
-    np.testing.assert_array_equal(a.per_rollout_dx, b.per_rollout_dx)
-    np.testing.assert_array_equal(a.du, b.du)
-    for bad in ("dask:0", "dask:x"):
-        with pytest.raises(ValueError, match="dask:N"):
+    tubes = []
+    for spec in ("serial", "dask:2"):
+        with get_executor(spec) as ex:
+            tubes.append(build_tube(load_nmpc_config(), _tube_cfg(), PARAMS, ref, ex,
+                                    sets=default_sets(PARAMS), duration=0.2, rollouts=2))
+            if spec != "serial":
+                assert len(ex.client.scheduler_info()["workers"]) == 2  # type: ignore
+    np.testing.assert_array_equal(tubes[0].per_rollout_dx, tubes[1].per_rollout_dx)
+    np.testing.assert_array_equal(tubes[0].du, tubes[1].du)
+    for bad in ("dask:0", "dask:x", "process:0"):
+        with pytest.raises(ValueError, match=":N with N >= 1"):
             get_executor(bad)
 
 
