@@ -10,6 +10,7 @@ fires where the first exceeds 1. It also prints the estimation error's level in 
 beside rtmpc.artifact.ESTIMATE_MARGIN. Units: m, m/s, rad, rad/s.
 
     .venv/bin/python bench/tube_budget.py [--trajectory saccade figure8] [--rigs 8]
+                                          [--policies DIR]
 """
 
 from __future__ import annotations
@@ -63,13 +64,15 @@ def tracking_xprime(f: Any, pol: Any) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def flight(traj: str, rig: int, seed: int, expert: bool = False,
-           config: str | None = None, ancillary: str | None = None) -> dict[str, Any]:
+           config: str | None = None, ancillary: str | None = None,
+           policies: str | None = None) -> dict[str, Any]:
     """Levels (12,) of one tube-off flight, in half-widths and SI, and its RMS and success.
     expert: the NMPC expert flies in the policy's slot instead of the policy; ancillary: the
     tangential predictor u_mpc + K dx of that expert demonstration folder does (what the
-    policy's labels are, rtmpc.evaluation.ancillary)."""
+    policy's labels are, rtmpc.evaluation.ancillary); policies: the folder of the policy
+    (default: the shipped policies/)."""
     ref = load_reference(REPO / "references" / f"{traj}.npz")
-    pol = load_policy(REPO / "policies" / f"{traj}.npz")
+    pol = load_policy(Path(policies or REPO / "policies") / f"{traj}.npz")
     controller: Any = None
     if expert:
         from robot_model import load_robot_params
@@ -108,6 +111,8 @@ def main() -> None:
                     help="the tangential predictor of this expert demonstration flies instead")
     ap.add_argument("--expert", action="store_true",
                     help="the NMPC expert in the policy's slot instead of the policy")
+    ap.add_argument("--policies", default=None, metavar="DIR",
+                    help="the policies' folder (default: policies/)")
     args = ap.parse_args()
     rigs = list(TRAINING_RIGS[:args.rigs])
     seeds = [SEED + k for k in range(args.rigs)]
@@ -116,7 +121,7 @@ def main() -> None:
     checked = [k for k, c in enumerate(COMPONENTS) if c not in ignore]
     with ProcessPoolExecutor(args.workers) as ex:
         jobs = {tr: [ex.submit(flight, tr, r, s, args.expert, args.config,
-                               args.ancillary)
+                               args.ancillary, args.policies)
                      for r, s in zip(rigs, seeds, strict=True)] for tr in args.trajectory}
         for tr, fs in jobs.items():
             res = [f.result() for f in fs]

@@ -15,7 +15,7 @@ from flight_server.control import PolicyRuntime
 from protocol import REPO, ReferenceArtifact, load_policy, load_reference, save_policy
 from rtmpc.artifact import DXP_FLOOR, monitor_half_widths
 from rtmpc.chain import BUDGETS, bc_schedule, expert_demo, get_tube, policy_file, score, train
-from rtmpc.imitation import Dataset
+from rtmpc.imitation import Dataset, Weights
 from rtmpc.workspace import SerialExecutor
 
 
@@ -137,6 +137,21 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
                                atol=1e-9)
     np.testing.assert_allclose(w_nn, d_al.X[:, 10:13], atol=1e-9)
     assert np.abs(d_body.X[:, 6:13] - d_al.X[:, 6:13]).max() > 1e-3
+    # a residual network: every candidate (BC and the DAgger fine-tunings) is taken about the
+    # artifact's own nominal, and the runtime flies it as such
+    b5 = replace(b, residual=1, name="quick+u1")
+    rep5 = train(ref, hidden=16, budget=b5, executor=SerialExecutor(),
+                 out=tmp_path / "policies5", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    cands = sorted(rep5.run_dir.glob("policy_*.npz"))
+    assert len(cands) == 1 + b.dagger_iterations
+    for c in [*cands, rep5.policy_path]:
+        a5 = load_policy(c)
+        assert a5.residual and a5.provenance["budget"] == "quick+u1"
+        w5 = Weights.from_artifact(a5)
+        assert w5.norm.nominal is not None
+        np.testing.assert_array_equal(w5.norm.nominal, a5.nominal_table)
+    assert not art.residual
 
 
 RIG_TOML = """extends = "nominal"
@@ -455,6 +470,8 @@ def test_command_line_overrides_name_the_budget() -> None:
     b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
                                      "--body-inputs"]))
     assert (b.name, b.body_inputs) == ("library+b1", 1)
+    b = budget_of(parser.parse_args(["train", "figure8", "--residual"]))
+    assert (b.name, b.residual) == ("full+u1", 1)
     with pytest.raises(SystemExit, match="wide-scale"):
         budget_of(parser.parse_args(["train", "flip", "--wide-scale", "0.5"]))
     b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",
