@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from robot_model import RobotParams
-from rtmpc.identify.fit import NAMES, Fit
+from rtmpc.identify.fit import NAMES, START, Fit
 
 WEIGHING = 0.002
 """Spread of mass_scale in the identified rig's family: a lab balance's ~1.5 mg (assumed)."""
@@ -43,17 +43,42 @@ NOT_IDENTIFIABLE = {
 }
 
 
+CUTOFF_CI_MAX = 0.5
+"""A fitted cutoff whose 95 % interval is wider than this fraction of its value is not
+identified: the rig is written with the assumed cutoff (the fit's prior, ASSUMED_CUTOFF_HZ)
+and its delay takes the fitted filter's lag beyond it."""
+ASSUMED_CUTOFF_HZ = float(START[1])
+"""Hz: the actuator cutoff assumed before any fit (rtmpc.identify.fit.START)."""
+
+
+def butterworth_lag(cutoff_hz: float) -> float:
+    """s: the low-frequency group delay sqrt(2) / (2 pi fc) of a 2nd-order Butterworth."""
+    return math.sqrt(2.0) / (2.0 * math.pi * cutoff_hz)
+
+
+def cutoff_identified(fit: Fit) -> bool:
+    """Whether the fit's cutoff interval is tight enough to write (CUTOFF_CI_MAX)."""
+    return bool(fit.ci95["cutoff_hz"] <= CUTOFF_CI_MAX * fit.values["cutoff_hz"])
+
+
 def rig_values(fit: Fit, robot: RobotParams, vicon_latency: float) -> dict[str, Any]:
-    """The scenario keys of the identified rig, SI (delay and latency in s)."""
+    """The scenario keys of the identified rig, SI (delay and latency in s). A cutoff that is
+    not identified (cutoff_identified) is written as ASSUMED_CUTOFF_HZ, and the fitted
+    filter's lag beyond that one's goes into the delay, so the rig keeps the fitted total
+    lag."""
     v = fit.values
     total = v["total_delay_ms"] * 1e-3
+    cutoff = v["cutoff_hz"]
+    if not cutoff_identified(fit):
+        cutoff = ASSUMED_CUTOFF_HZ
+        total += butterworth_lag(v["cutoff_hz"]) - butterworth_lag(ASSUMED_CUTOFF_HZ)
     f = np.asarray(fit.f_ext, dtype=float)
     wind = f / robot.drag_translational
     speed = float(np.linalg.norm(wind))
     horiz = float(math.hypot(wind[0], wind[1]))
     return {
         "plant": {"mass_scale": v["mass_scale"], "inertia_scale": v["inertia_scale"]},
-        "actuator": {"cutoff_hz": v["cutoff_hz"], "delay": max(total - vicon_latency, 0.0),
+        "actuator": {"cutoff_hz": cutoff, "delay": max(total - vicon_latency, 0.0),
                      "mapping_error": [v[f"mapping_error_{i}"] for i in range(1, 5)]},
         "vicon": {"latency": vicon_latency},
         "wind": {"speed": speed,
@@ -78,6 +103,18 @@ def scenario_toml(fit: Fit, robot: RobotParams, vicon_latency: float, name: str,
     me_ci = ", ".join(f"{ci[f'mapping_error_{i}']:.3g}" for i in range(1, 5))
     f = fit.f_ext
     cut_spread = min(ci["cutoff_hz"] / max(fit.values["cutoff_hz"], 1.0), 0.5)
+    cut = r["actuator"]["cutoff_hz"]
+    if cutoff_identified(fit):
+        cut_line = f"cutoff_hz = {_fmt(cut)}   # +-{ci['cutoff_hz']:.3g} Hz"
+        delay_note = "Vicon latency below"
+        cut_family = f"cutoff_hz = {{ scale = {cut_spread:.4g}, why = \"{WHY}, at most 50 %\" }}"
+    else:
+        cut_line = (f"cutoff_hz = {_fmt(cut)}   # assumed: not identified "
+                    f"({_fmt(fit.values['cutoff_hz'])} +-{ci['cutoff_hz']:.3g} Hz)")
+        delay_note = ("Vicon latency below, plus the fitted filter's lag beyond the "
+                      "assumed cutoff's")
+        cut_family = ('cutoff_hz = { scale = 0.5, why = "not identified: the assumed '
+                      'cutoff, +-50 %" }')
     return "\n".join([
         f"# {name}: a rig identified by `rtmpc identify` from its own flight logs:",
         *[f"#   {p}" for p in logs],
@@ -93,10 +130,10 @@ def scenario_toml(fit: Fit, robot: RobotParams, vicon_latency: float, name: str,
         f"# +-{ci['inertia_scale']:.3g} (95 %); arms as configured",
         "",
         "[actuator]",
-        f"cutoff_hz = {_fmt(r['actuator']['cutoff_hz'])}   # +-{ci['cutoff_hz']:.3g} Hz",
+        cut_line,
         f"delay = {_fmt(r['actuator']['delay'])}   # s: total loop delay "
         f"{fit.values['total_delay_ms']:.3f} +-{ci['total_delay_ms']:.3g} ms less the "
-        "Vicon latency below",
+        + delay_note,
         f"mapping_error = [{me}]   # +-[{me_ci}]",
         "",
         "[vicon]",
@@ -117,7 +154,7 @@ def scenario_toml(fit: Fit, robot: RobotParams, vicon_latency: float, name: str,
         f"inertia_scale = {{ add = {ci['inertia_scale']:.4g}, why = \"{WHY}\" }}",
         "",
         "[rig.actuator]",
-        f"cutoff_hz = {{ scale = {cut_spread:.4g}, why = \"{WHY}, at most 50 %\" }}",
+        cut_family,
         f"delay = {{ add = {min(ci['total_delay_ms'] * 1e-3, 0.5 * r['actuator']['delay']):.4g}"
         f', why = "{WHY} of the total delay, at most half the delay" }}',
         f"mapping_error = {{ add = {max(ci[f'mapping_error_{i}'] for i in range(1, 5)):.4g}, "

@@ -144,6 +144,37 @@ def test_identify_writes_a_scenario_and_reads_no_truth(log: Path, tmp_path: Path
     assert sc.plant.inertia_scale == pytest.approx(got["values"]["inertia_scale"], rel=1e-5)
     np.testing.assert_allclose(sc.actuator.mapping_error, TRUE["mapping_error"], atol=0.01)
     assert sc.vicon.latency == 0.003  # the lab's measured latency takes its share
-    assert sc.actuator.delay == pytest.approx(
-        got["values"]["total_delay_ms"] * 1e-3 - 0.003, abs=1e-8)
+    # the rig's lag (delay, latency, the filter's low-frequency lag) is the fitted one
+    from rtmpc.identify.report import butterworth_lag as lag
+    assert sc.actuator.delay + 0.003 + lag(sc.actuator.cutoff_hz) == pytest.approx(
+        got["values"]["total_delay_ms"] * 1e-3 + lag(got["values"]["cutoff_hz"]), abs=1e-8)
     assert set(got["ci95"]) == set(NAMES) and "mass_scale" in got["not_identifiable"]
+
+
+def test_a_cutoff_the_flight_cannot_pin_is_written_as_assumed_with_its_lag_in_the_delay(
+        log: Path) -> None:
+    """A cutoff interval wider than half its value: the rig keeps the assumed cutoff, and the
+    fitted filter's low-frequency lag beyond it moves into the delay (the total lag stays)."""
+    import dataclasses
+
+    from rtmpc.identify import report
+
+    r = fit([load_flight(log)], ROBOT, BANK)
+    # the synthetic flight pins the total lag, not how it splits into filter and delay
+    assert r.ci95["cutoff_hz"] > r.values["cutoff_hz"] and not report.cutoff_identified(r)
+    tight = dataclasses.replace(r, values={**r.values, "cutoff_hz": 80.0},
+                                ci95={**r.ci95, "cutoff_hz": 10.0})
+    assert report.cutoff_identified(tight)
+    v = report.rig_values(tight, ROBOT, 0.003)
+    assert v["actuator"]["cutoff_hz"] == 80.0
+    assert v["actuator"]["delay"] == pytest.approx(r.values["total_delay_ms"] * 1e-3 - 0.003)
+    loose = dataclasses.replace(r, values={**r.values, "cutoff_hz": 55.0},
+                                ci95={**r.ci95, "cutoff_hz": 162.0})
+    assert not report.cutoff_identified(loose)
+    w = report.rig_values(loose, ROBOT, 0.003)
+    assert w["actuator"]["cutoff_hz"] == report.ASSUMED_CUTOFF_HZ == 100.0
+    lag = report.butterworth_lag
+    total = loose.values["total_delay_ms"] * 1e-3
+    assert w["actuator"]["delay"] + 0.003 + lag(100.0) == pytest.approx(total + lag(55.0))
+    text = report.scenario_toml(loose, ROBOT, 0.003, "loose", ["x.mcap"])
+    assert "cutoff_hz = 100   # assumed: not identified (55 +-162 Hz)" in text
