@@ -91,9 +91,6 @@ class CPolicy:
         if variant not in C_POLICY_VARIANTS:
             raise ConfigError(f"C policy variant must be one of {', '.join(C_POLICY_VARIANTS)}, "
                               f"got {variant!r}")
-        if artifact.residual:
-            raise ConfigError(f"policy {artifact.name!r} is residual (meta.residual): the C "
-                              "policy supports networks that output the whole command only")
         lib = Path(lib)
         if not lib.is_file():
             raise ConfigError(f"C policy library {lib} does not exist")
@@ -103,6 +100,10 @@ class CPolicy:
                               f"{name!r}, digest {digest[:12]}) than the one loaded for "
                               f"{artifact.name!r} (digest {artifact_digest(artifact)[:12]}, "
                               f"{artifact.hidden} neurons): export it again")
+        if artifact.residual:  # (a library exported from its arrays, not from it: the
+            # export refuses a residual artifact, and the digest does not see the flag)
+            raise ConfigError(f"policy {artifact.name!r} is residual (meta.residual): the C "
+                              "policy supports networks that output the whole command only")
         self.name = artifact.name
         self.variant = variant
         self.library = lib

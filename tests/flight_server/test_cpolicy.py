@@ -113,6 +113,9 @@ def test_a_library_of_another_artifact_is_refused(exports: Path, art: PolicyArti
         CPolicy(exports / "none.so", art, "f32")
     with pytest.raises(ConfigError, match="variant"):
         CPolicy(exports / "saccade" / "build" / "host" / "libpolicy.so", art, "q31")
+    with pytest.raises(ConfigError, match="residual"):  # same arrays, taken about a nominal
+        CPolicy(exports / "saccade" / "build" / "host" / "libpolicy.so",
+                dataclasses.replace(art, residual=True), "f32")
     # the shipped 128-neuron policy is another artifact of the same trajectory
     with pytest.raises(ConfigError, match="another artifact"):
         build_core(DEFAULT_CONFIG, c_policy=exports / "saccade")
