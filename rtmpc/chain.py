@@ -73,7 +73,7 @@ from rtmpc.imitation.augment import augment
 from rtmpc.imitation.dagger import dagger
 from rtmpc.problem import default_sets
 from rtmpc.reference import resolve_reference
-from rtmpc.workspace import config_hash, get_executor, run_dir
+from rtmpc.workspace import BC_CODE, EXPERT_CODE, config_hash, get_executor, run_dir
 
 SHIPPED_HIDDEN = 128
 ATTITUDE_DRAWS = "tilt"
@@ -147,7 +147,7 @@ def expert_demo(ref: ReferenceArtifact, params: Any, nmpc: Any, runs: Path, seed
                             "duration": duration, "sensitivity": True}
     if rig:
         opts["rig"] = rig
-    digest = config_hash(ref, opts)
+    digest = config_hash(ref, opts, EXPERT_CODE)
     d = runs / f"expert-{ref.name}-{digest}-s{seed}"
     f = d / "demo.npz"
     if f.exists():
@@ -251,7 +251,7 @@ def exact_data(ref: ReferenceArtifact, nmpc_cfg: Any, params: Any, demo: Demonst
            [phase.start, phase.period, phase.repeats], "attitude_draws": ATTITUDE_DRAWS}
     if rig:
         key["rig"] = rig
-    d = run_dir(runs, "exact", ref.name, config_hash(ref, key), seed)
+    d = run_dir(runs, "exact", ref.name, config_hash(ref, key, BC_CODE), seed)
     f = d / "dataset.npz"
     if f.exists():
         data = Dataset.load(f)
@@ -416,7 +416,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
                               env, env_seeds, phase, aligned=not b.body_inputs)
 
-    bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts), seed)
+    bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts, BC_CODE),
+                     seed)
     cached_bc = bc_dir / "policy_0.npz"
     if cached_bc.exists():  # same configuration hash: the same BC result (seeded)
         res = FitResult(Weights.from_artifact(load_policy(cached_bc)), 0, 0, math.nan, math.nan,

@@ -19,7 +19,7 @@ from rtmpc.expert.montecarlo import load_tube_config
 from rtmpc.expert.nmpc import Nmpc, load_nmpc_config
 from rtmpc.expert.sensitivity import KktSensitivity
 from rtmpc.reference import resolve_reference
-from rtmpc.workspace import config_hash, run_dir
+from rtmpc.workspace import EXPERT_CODE, config_hash, run_dir
 
 
 def demo_summary(demo: Any, ref: ReferenceArtifact, crashed: str | None = None) -> dict[str, Any]:
@@ -84,7 +84,8 @@ def expert_folder(traj: str, *, seed: int = 0, out: Path = REPO / "runs",
                   **options: Any) -> Path:
     """Where run_expert(traj, seed=seed, **options) writes (it may not exist yet)."""
     ref = resolve_reference(traj)
-    return out / f"expert-{ref.name}-{config_hash(ref, expert_options(**options))}-s{seed}"
+    digest = config_hash(ref, expert_options(**options), EXPERT_CODE)
+    return out / f"expert-{ref.name}-{digest}-s{seed}"
 
 
 def run_expert(traj: str, *, seed: int = 0, plant: str = "model", scenario: str = "nominal",
@@ -100,7 +101,7 @@ def run_expert(traj: str, *, seed: int = 0, plant: str = "model", scenario: str 
     """
     ref = resolve_reference(traj)
     opts = expert_options(plant, scenario, disturbed, duration, sensitivity, nmpc_overrides)
-    digest = config_hash(ref, opts)
+    digest = config_hash(ref, opts, EXPERT_CODE)
     d = out / f"expert-{ref.name}-{digest}-s{seed}"
     if not force and (d / "summary.json").exists() and (d / "demo.npz").exists():
         return d, json.loads((d / "summary.json").read_text())

@@ -26,7 +26,7 @@ from rtmpc.expert.nmpc import load_nmpc_config
 from rtmpc.expert.sensitivity import KktSensitivity
 from rtmpc.problem import default_sets
 from rtmpc.reference import resolve_reference
-from rtmpc.workspace import config_hash, get_executor
+from rtmpc.workspace import EXPERT_CODE, config_hash, get_executor
 
 MAPPING_ROLLOUTS = 16
 """Fewest tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
@@ -54,7 +54,7 @@ def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
         extra["rig_family"] = family
     if rig_digest:
         extra["rig"] = rig_digest
-    return config_hash(ref, extra)
+    return config_hash(ref, extra, EXPERT_CODE)
 
 
 def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None = None,

@@ -1,5 +1,11 @@
 """Where offline work runs and what it writes: executors, run folders, hashes."""
 
+from rtmpc.workspace.codehash import (
+    BC_CODE,
+    EXPERT_CODE,
+    TRAIN_CODE,
+    code_digest,
+)
 from rtmpc.workspace.executor import (
     DaskExecutor,
     SerialExecutor,
@@ -12,9 +18,13 @@ from rtmpc.workspace.runs import (
 )
 
 __all__ = [
+    "BC_CODE",
     "CONFIG_FILES",
+    "EXPERT_CODE",
+    "TRAIN_CODE",
     "DaskExecutor",
     "SerialExecutor",
+    "code_digest",
     "config_hash",
     "get_executor",
     "run_dir",

@@ -1,4 +1,5 @@
-"""Run folders of the offline pipeline and the hash of the configuration they ran with."""
+"""Run folders of the offline pipeline and the hash of the configuration and code they ran
+with (rtmpc.workspace.codehash)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,17 @@ from typing import Any
 import numpy as np
 
 from protocol import REPO, ReferenceArtifact
+from rtmpc.workspace.codehash import TRAIN_CODE, code_digest
 
 CONFIG_FILES = ("configs/rtmpc.toml", "configs/robot.toml", "configs/actuators.toml")
 
 
-def config_hash(ref: ReferenceArtifact, extra: dict[str, Any]) -> str:
-    """sha256 (12 hex digits) over the config files, the reference arrays and the options."""
+def config_hash(ref: ReferenceArtifact, extra: dict[str, Any],
+                code: tuple[str, ...] = TRAIN_CODE) -> str:
+    """sha256 (12 hex digits) over the config files, the reference arrays, the options and
+    the source of the packages `code` (the stage's own: rtmpc.workspace.codehash)."""
     h = hashlib.sha256()
+    h.update(code_digest(code).encode())
     for f in CONFIG_FILES:
         h.update((REPO / f).read_bytes())
     for a in (ref.t, ref.x, ref.u):
