@@ -45,7 +45,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", action="store_true", help="build the missing run folders first")
     p.add_argument("--executor", default=None,
-                   help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
+                   help="serial, process, process:N, dask, dask:N (a LocalCluster) or "
+                        "tcp://HOST:PORT (default: process pool)")
     p.add_argument("--rollouts", nargs="*", default=[], metavar="NAME=N",
                    help="override tube rollouts per trajectory")
     p.add_argument("--only", nargs="*", default=None, metavar="NAME", help="a subset")

@@ -53,7 +53,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--references", type=Path, default=REPO / "references",
                    help="folder of the reference artifacts NAME.npz (default: the library's)")
     p.add_argument("--executor", default=None,
-                   help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
+                   help="serial, process, process:N, dask, dask:N (a LocalCluster) or "
+                        "tcp://HOST:PORT (default: process pool)")
     p.add_argument("--policies", type=Path, default=REPO / "policies",
                    help="folder of the policy artifacts NAME.npz (default: the shipped ones)")
     p.add_argument("--out", type=Path, default=REPO / "runs" / "heldout",

@@ -26,7 +26,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("traj", metavar="TRAJ", help="library name or reference .npz")
     p.add_argument("--rollouts", type=int, default=None, help="default: [tube] rollouts")
     p.add_argument("--executor", default=None,
-                   help="serial, process, process:N or tcp://HOST:PORT (default: process pool)")
+                   help="serial, process, process:N, dask, dask:N (a LocalCluster) or "
+                        "tcp://HOST:PORT (default: process pool)")
     p.add_argument("--seed", type=int, default=None, help="default: [tube] seed")
     p.add_argument("--duration", type=float, default=None, help="s (default: whole reference)")
     p.add_argument("--mapping-error", type=float, default=0.0, metavar="E",
