@@ -151,12 +151,18 @@ the flips, `z20` NMPC-labelled draws in one, `q8` a tube over eight training rig
 residual network; `bc_minutes` sets the budget's bc_max_seconds)."""
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
-    # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md)
-    "plus_shape": {"dagger_iterations": 4},
+    # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md); a residual
+    # network (rtmpc.bc) with expert-gated rollouts and fine-tuning up to 200 epochs: on
+    # training rigs 0-7 with the monitor off none would leave its tube (the whole-command
+    # network: 2 of 8; bench/tube_budget.py), where the residual one with the paper's
+    # ungated DAgger crashed its first rollouts and failed selection (findings.md)
+    "plus_shape": {"dagger_iterations": 4, "residual": 1, "dagger_gate": 1.0,
+                   "ft_epochs": 200},
     # the x-shape likewise: DAgger 1 of two left its tube in 3 of 5 lockstep flights (12.8x);
     # with the tilt-only sampling DAgger 3 of four flies 5 of 5 inside it, 1.03x the expert,
-    # where DAgger 2 and 4 leave it (docs/imitation.md)
-    "x_shape": {"dagger_iterations": 4},
+    # where DAgger 2 and 4 leave it (docs/imitation.md); residual: on training rigs 0-7 none
+    # would leave its tube (the whole-command network: 1 of 8; gated: 1 of 8)
+    "x_shape": {"dagger_iterations": 4, "residual": 1},
     # the repeated saccade is the policy the robustness experiments fly: its tube's W also
     # holds per-module calibration errors up to +-15 % (three times the nominal rig's), whose
     # wrench biases contain the mapping_error_33 scenario's (+33/-33/+20/-10 % gives the thrust
@@ -166,8 +172,11 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # the figure 8: with the policy flying every DAgger rollout alone they strayed 8-36 cm
     # and no candidate stayed in its tube (20.7x the expert); expert-gated rollouts
     # (rtmpc.gated) and fine-tuning up to 200 epochs per iteration (the 60 of the budget ended
-    # every iteration still improving) give DAgger 4 at 1.02x, 5/5 (docs/imitation.md)
-    "figure8": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200},
+    # every iteration still improving) give DAgger 4 at 1.02x, 5/5 (docs/imitation.md);
+    # residual (rtmpc.bc): its BC fits the labels 5-10x closer, and on training rigs 0-7 with
+    # the monitor off none of its flights would leave the tube (the whole-command network: 5
+    # of 8) at 0.66-1.92 cm, the expert's 0.66-1.96 (docs/results/findings.md)
+    "figure8": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200, "residual": 1},
     # the hover likewise (its 34 s BC is time-capped: 245 epochs in 15 min): DAgger 1-2 left
     # the tube in selection (9.7-10 cm), DAgger 3-4 fly 5/5 at 1.00x; the gate fired on 1-2 %
     # of the rollouts' ticks only (docs/imitation.md)
