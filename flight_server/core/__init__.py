@@ -3,7 +3,6 @@ and reports, and its construction from config files."""
 
 from flight_server.core.build import (
     build_core,
-    load_artifacts,
     warm_kernels,
 )
 from flight_server.core.commands import DacSender
@@ -16,6 +15,10 @@ from flight_server.core.flight import (
     READ_HORIZON_MAX_S,
     FlightCore,
     TickOutput,
+)
+from flight_server.core.library import (
+    ArtifactSources,
+    load_artifacts,
 )
 from flight_server.core.modes import (
     FLYING,
@@ -65,6 +68,7 @@ __all__ = [
     "OPERATOR_EVENTS",
     "READ_HORIZON_MAX_S",
     "TABLE",
+    "ArtifactSources",
     "Conditions",
     "CoreConfig",
     "DacSender",

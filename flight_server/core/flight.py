@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -61,6 +61,7 @@ from flight_server.control import (
 )
 from flight_server.core.commands import DacSender
 from flight_server.core.config import CoreConfig
+from flight_server.core.library import ArtifactSources
 from flight_server.core.modes import FLYING, Conditions, Event, Mode, ModeMachine, Transition
 from flight_server.core.primitives import (
     Plan,
@@ -96,9 +97,6 @@ from protocol import (
 )
 from realtime import RingStats
 from robot_model import ActuatorBank, DacParams, RobotParams
-
-if TYPE_CHECKING:
-    from flight_server.core.build import ArtifactSources
 
 READ_HORIZON_MAX_S = 0.005
 """s: a mocap read horizon older than this is ignored (the filter runs to the tick time)."""

@@ -76,10 +76,10 @@ def test_version_3_round_trip_and_consistency(tmp_path: Path) -> None:
                 z.writestr(n, b)
 
     rewrite(tmp_path / "b.npz", tmp_path / "c.npz", aligned=True)
-    with pytest.raises(DecodeError, match="version 3 and only"):
+    with pytest.raises(DecodeError, match="version 3 or 4 and only"):
         load_policy(tmp_path / "c.npz")
     rewrite(tmp_path / "a.npz", tmp_path / "d.npz", aligned=False)
-    with pytest.raises(DecodeError, match="version 3 and only"):
+    with pytest.raises(DecodeError, match="version 3 or 4 and only"):
         load_policy(tmp_path / "d.npz")
 
 
