@@ -14,6 +14,7 @@ success rate, RMS position mean and 90th percentile, NN/expert and NN/baseline.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -70,6 +71,16 @@ class HeldoutJob:
     @property
     def key(self) -> str:
         return f"{self.experiment}-{self.controller}-r{self.rig_seed}"
+
+    def artifacts(self) -> dict[str, str | None]:
+        """sha256 (16 hex digits) of the files this flight depends on: the reference, and the
+        policy for the NN (the baseline and the expert do not fly it)."""
+        return {"reference": _file_digest(self.reference),
+                "policy": _file_digest(self.policy) if self.controller == "nn" else None}
+
+
+def _file_digest(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def plan_jobs(experiments: Sequence[tuple[str, str, str]] = LIBRARY_EXPERIMENTS, *,
@@ -132,7 +143,8 @@ def fly_job(job: HeldoutJob) -> dict[str, Any]:
     rig = f.result.plant.scenario.rig
     fly_reply = [(ok, res) for _, cmd, ok, res in f.result.replies if cmd == "fly"]
     accepted = bool(fly_reply) and bool(fly_reply[0][0])
-    return {"job": asdict(job), "metrics": _jsonable(f.metrics), **extra,
+    return {"job": asdict(job), "artifacts": job.artifacts(),
+            "metrics": _jsonable(f.metrics), **extra,
             "fly_accepted": accepted,
             "fly_refused": None if accepted or not fly_reply else str(fly_reply[0][1]),
             "rig": None if rig is None else rig.as_dict()}
@@ -152,10 +164,19 @@ def _jsonable(v: Any) -> Any:
 
 def run_heldout(jobs: Sequence[HeldoutJob], out: Path, executor: Executor,
                 progress: Callable[[int, int, str], None] | None = None) -> list[dict[str, Any]]:
-    """Fly every job not yet recorded in `out/flights/` and return every record."""
+    """Fly every job not yet recorded in `out/flights/`, or recorded with other artifacts
+    (another reference or policy file content, or a record from before artifacts were
+    recorded), and return every record."""
     flights = out / "flights"
     flights.mkdir(parents=True, exist_ok=True)
-    todo = [j for j in jobs if not (flights / f"{j.key}.json").exists()]
+
+    def current(j: HeldoutJob) -> bool:
+        f = flights / f"{j.key}.json"
+        if not f.exists():
+            return False
+        return bool(json.loads(f.read_text()).get("artifacts") == j.artifacts())
+
+    todo = [j for j in jobs if not current(j)]
     futures: dict[Future[dict[str, Any]], HeldoutJob] = {
         executor.submit(fly_job, j): j for j in todo}
     done = len(jobs) - len(todo)

@@ -111,3 +111,38 @@ def test_a_refused_fly_is_listed_apart_and_not_counted_against_the_controller() 
     assert s["not_flown"] == {"1001": "robot is 5.8 cm from the start"}
     text = render_heldout({"command": "x", "summary": summarise(recs), "paper": []})
     assert "1 rigs not flown" in text and "not flown: robot is 5.8 cm" in text
+
+
+def test_a_recorded_flight_is_flown_again_when_its_policy_changes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """run_heldout keys its records on the artifacts' content, not on the names alone."""
+    from rtmpc.evaluation import heldout
+    from rtmpc.workspace import SerialExecutor
+
+    (tmp_path / "refs").mkdir()
+    (tmp_path / "pols").mkdir()
+    (tmp_path / "refs" / "saccade.npz").write_bytes(b"reference")
+    (tmp_path / "pols" / "saccade.npz").write_bytes(b"policy 1")
+    flown: list[str] = []
+
+    def fake(job: Any) -> dict[str, Any]:
+        flown.append(job.key)
+        return {"job": asdict(job), "artifacts": job.artifacts(), "metrics": {}}
+
+    monkeypatch.setattr(heldout, "fly_job", fake)
+    jobs = heldout.plan_jobs([("saccade", "saccade", "nominal")], rigs=2,
+                             controllers=("nn", "baseline"), references=tmp_path / "refs",
+                             policies=tmp_path / "pols")
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert len(flown) == 4
+    flown.clear()
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert flown == []                                   # the same files: nothing again
+    (tmp_path / "pols" / "saccade.npz").write_bytes(b"policy 2")
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert sorted(flown) == ["saccade-nn-r1000", "saccade-nn-r1001"]   # the NN's only
+    flown.clear()
+    rec = tmp_path / "out" / "flights" / "saccade-baseline-r1000.json"
+    rec.write_text('{"job": {}, "metrics": {}}')          # a record without its artifacts
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert flown == ["saccade-baseline-r1000"]
