@@ -43,11 +43,12 @@ def wait_tracking_done(sess: Session, name: str, timeout: float) -> list[str]:
         m = str(sess.status().get("mode", "?"))
         if not seen or seen[-1] != m:
             seen.append(m)
+        base = m.split("(")[0]
         if m.startswith(f"TRACKING({name}"):
             entered = True
-        elif entered or m.split("(")[0] in ("RECOVERY", "LANDING", "LANDED", "KILLED"):
-            if m.split("(")[0] != "TRACKING":
-                return seen
+        elif (entered and base != "TRACKING") or base in ("RECOVERY", "LANDING", "LANDED",
+                                                          "KILLED"):
+            return seen
         time.sleep(0.05)
     raise TimeoutError(f"{name}: still {seen[-1] if seen else '?'} after {timeout:.0f} s")
 

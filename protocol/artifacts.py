@@ -343,8 +343,9 @@ def decode_policy(data: bytes) -> PolicyArtifact:
     if (meta["version"] == 4) != (residual is True):
         raise DecodeError("bad_field", "meta.residual (true) comes with version 4 and only "
                           f"with it, got {residual!r} in version {meta['version']}")
-    if aligned not in (True, False) or ((meta["version"] == 3) != (aligned is False) \
-            and meta["version"] != 4):
+    # version 3: body inputs only; version 4: either; versions 1 and 2: aligned only
+    allowed = {3: (False,), 4: (True, False)}.get(meta["version"], (True,))
+    if not isinstance(aligned, bool) or aligned not in allowed:
         raise DecodeError("bad_field", "meta.aligned (false) comes with version 3 or 4 and "
                           f"only with them, got {aligned!r} in version {meta['version']}")
     return PolicyArtifact(

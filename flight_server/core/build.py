@@ -60,8 +60,6 @@ def build_core(config_path: str | Path, *, policy_override: str | Path | None = 
                                          dac.flap_frequency)
     sources = ArtifactSources(rel("references", "../references"), rel("policies", "../policies"),
                               None if policy_override is None else Path(policy_override))
-    if sources.policy_override is not None and not sources.policy_override.exists():
-        raise FileNotFoundError(2, "No such file or directory", str(policy_override))
     refs, pols = sources.load()
     core = FlightCore(cfg, robot, bank, dac, ukf_cfg, ctrl, phase, refs, pols)
     core.sources = sources

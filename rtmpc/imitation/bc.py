@@ -65,12 +65,6 @@ class Normalization:
         the nominal at each row's time input X[:, 13] (copies)."""
         return _residual(X, Y, self.nominal, self.dt)
 
-    def nominal_u(self, X: np.ndarray) -> np.ndarray:
-        """u_mpc at each row's time input (N, 3), zeros when not residual."""
-        if self.nominal is None:
-            return np.zeros((X.shape[0], 3))
-        return nominal_rows(self.nominal, self.dt, X[:, 13])[:, 6:9]
-
 
 def _residual(X: np.ndarray, Y: np.ndarray | None, nominal: np.ndarray | None,
               dt: float) -> tuple[np.ndarray, Any]:
@@ -126,10 +120,13 @@ class Weights:
         """Batched forward pass: X (N, 14) raw inputs -> (N, 3) raw outputs."""
         w1, b1, w2, b2, w3, b3 = self.layers
         act = np.tanh if self.activation == "tanh" else (lambda a: np.maximum(a, 0.0))
-        Xr, _ = self.norm.residual(X)
-        z = (Xr - self.norm.in_mean) / self.norm.in_std
-        y = act(act(z @ w1.T + b1) @ w2.T + b2) @ w3.T + b3
-        return self.norm.out_mean + self.norm.out_std * y + self.norm.nominal_u(X)
+        n = self.norm
+        rows = None if n.nominal is None else nominal_rows(n.nominal, n.dt, X[:, 13])
+        Xr = X if rows is None else np.concatenate((X[:, 0:6] - rows[:, 0:6], X[:, 6:]),
+                                                    axis=1)
+        z = (Xr - n.in_mean) / n.in_std
+        y = n.out_mean + n.out_std * (act(act(z @ w1.T + b1) @ w2.T + b2) @ w3.T + b3)
+        return y if rows is None else y + rows[:, 6:9]
 
 
 @dataclass(frozen=True)
