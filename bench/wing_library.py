@@ -32,6 +32,7 @@ Prints each row and replaces the section "Library flights with the shipped polic
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -142,10 +143,20 @@ TERMS = {
 """The single-term ablations and the physical term each removes."""
 
 
+def artifacts_digest(traj: str, flown_by: str) -> str:
+    """sha256 (12 hex digits) of the files a flight depends on: the reference, and the
+    shipped policy when the policy flies (a changed artifact is flown again)."""
+    h = hashlib.sha256((ROOT / "references" / f"{traj}.npz").read_bytes())
+    if flown_by == "nn":
+        h.update((ROOT / "policies" / f"{traj}.npz").read_bytes())
+    return h.hexdigest()[:12]
+
+
 def one(traj: str, scenario: str, seed: int, flown_by: str = "nn") -> dict[str, Any]:
-    """One lockstep flight (cached; see `fly_one`)."""
+    """One lockstep flight (cached by trajectory, plant, seed, controller and the artifacts'
+    content; see `fly_one`)."""
     label = ABLATION_BODY.get(scenario, scenario)
-    return CACHE.get(f"{traj}|{label}|{seed}|{flown_by}",
+    return CACHE.get(f"{traj}|{label}|{seed}|{flown_by}|{artifacts_digest(traj, flown_by)}",
                      lambda: fly_one(traj, scenario, seed, flown_by))
 
 

@@ -22,9 +22,11 @@ from protocol.artifacts import (
 )
 from protocol.config import (
     CONFIG_DIR,
+    MIN_SECRET,
     REPO,
     ConfigError,
     Section,
+    load_secret,
     load_toml,
 )
 from protocol.control import (
@@ -129,6 +131,7 @@ __all__ = [
     "MAX_ROTATION_RAD",
     "MAX_SAMPLES",
     "MAX_TRANSLATION_MM",
+    "MIN_SECRET",
     "MOCAP_SCHEMA",
     "MOCAP_TOPIC",
     "OBJECT",
@@ -175,6 +178,7 @@ __all__ = [
     "json_schema_of",
     "load_policy",
     "load_reference",
+    "load_secret",
     "load_toml",
     "make_request",
     "nominal_rows",

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import builtins
 import math
+import os
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -160,3 +161,39 @@ class _Required:
 
 
 _REQUIRED: Any = _Required()
+
+
+MIN_SECRET = 16
+"""Bytes a shared secret (the control port's, the DAC link's) needs at least."""
+
+
+def load_secret(s: Section, base_dir: Path) -> bytes:
+    """The shared secret of section `s` from exactly one of `secret` (inline), `secret_file`
+    (relative to base_dir) or `secret_env` (an environment variable), MIN_SECRET bytes or
+    more."""
+    given = [k for k in ("secret", "secret_file", "secret_env") if s.has(k)]
+    if len(given) != 1:
+        raise ConfigError(f"{s.where}: set exactly one of secret, secret_file, secret_env "
+                          f"(found {', '.join(given) or 'none'})")
+    key = given[0]
+    raw = s.table[key]
+    if not isinstance(raw, str) or not raw:
+        raise ConfigError(f"{s.where}.{key}: expected a non-empty string")
+    if key == "secret":
+        secret = raw.encode()
+    elif key == "secret_file":
+        p = Path(raw) if Path(raw).is_absolute() else base_dir / raw
+        try:
+            secret = p.read_bytes().strip()
+        except OSError as exc:
+            raise ConfigError(f"{s.where}.secret_file: cannot read {p}: "
+                              f"{exc.strerror}") from exc
+    else:
+        env = os.environ.get(raw)
+        if env is None:
+            raise ConfigError(f"{s.where}.secret_env: environment variable {raw} is not set")
+        secret = env.encode()
+    if len(secret) < MIN_SECRET:
+        raise ConfigError(f"{s.where}.{key}: secret too short ({len(secret)} bytes, "
+                          f"need at least {MIN_SECRET})")
+    return secret

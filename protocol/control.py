@@ -32,7 +32,7 @@ VERSION = 1
 MAX_REQUEST = 4096
 MAX_REPLY = 65000
 COMMANDS = ("status", "list", "arm", "disarm", "takeoff", "hover", "fly", "queue", "land",
-            "abort", "kill", "reset", "reload")
+            "abort", "kill", "reset", "reload", "heartbeat")
 SAFETY_COMMANDS = frozenset({"kill", "land", "abort"})
 """Commands a server serves ahead of every other (they make the robot safe)."""
 REPLY_DOMAIN = b"flight-control-reply\x00"
@@ -190,6 +190,10 @@ class ReplayGuard:
         self.restore(req.nonce, t_keep, kill)
         self.accepted = (req.nonce, t_keep, kill)
         return None
+
+    def used(self, nonce: str) -> bool:
+        """Whether `nonce` was accepted before (and is still remembered)."""
+        return nonce in self._seen or nonce in self._kills
 
     def restore(self, nonce: str, t: float, kill: bool) -> None:
         """Remember `nonce` as accepted at `t` (s; a kill's for good)."""

@@ -255,6 +255,12 @@ class FlightClient:
     def land(self) -> dict[str, Any]:
         return self.request("land")
 
+    def heartbeat(self) -> dict[str, Any]:
+        """Tell the server's operator watchdog the operator is there ({"mode",
+        "operator_timeout_s"}; with `[watchdogs] operator_timeout_ms` set, a flight lands
+        when no request but status, list or queue came for that long)."""
+        return self.request("heartbeat")
+
     def abort(self) -> dict[str, Any]:
         return self.request("abort")
 

@@ -161,6 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
                        ("reload", "read the references and policies again (on the ground, "
                                   "disarmed)")]:
         sub.add_parser(name, help=text, parents=[common])
+    hb = sub.add_parser("heartbeat", help="tell the operator watchdog you are there (once, "
+                        "or every --every s until interrupted)", parents=[common])
+    hb.add_argument("--every", type=float, default=0.0,
+                    help="s between heartbeats (0: send one and exit)")
+    hb.add_argument("--count", type=int, default=0, help="stop after N (0: never)")
     fly = sub.add_parser("fly", help="fly a trajectory (from HOVER: its airborne part; "
                          "several names: one after the other)", parents=[common])
     fly.add_argument("name")
@@ -170,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("watch", help="status, refreshed", parents=[common])
     w.add_argument("--interval", type=float, default=0.5, help="s between updates")
     w.add_argument("--count", type=int, default=0, help="stop after N updates (0: never)")
+    w.add_argument("--heartbeat", action="store_true",
+                   help="also send a heartbeat each update (this terminal keeps the operator "
+                        "watchdog fed)")
     return p
 
 
@@ -211,6 +219,8 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None,
     try:
         if ns.cmd == "watch":
             return _watch(ns, address, cfg.secret, out)
+        if ns.cmd == "heartbeat" and ns.every > 0:
+            return _heartbeats(ns, address, cfg.secret, out)
         rep = call(address, cfg.secret, ns.cmd, _args_for(ns), timeout=ns.timeout,
                    retries=ns.retries, busy_for=ns.busy_for)
     except NoReply as exc:
@@ -220,12 +230,42 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None,
     return EXIT_OK if rep.ok else EXIT_ERROR_REPLY
 
 
+def _heartbeats(ns: argparse.Namespace, address: Address, secret: bytes,
+                out: TextIO) -> int:
+    """`heartbeat --every S`: one every S s until interrupted (or --count); a heartbeat
+    that gets no reply is reported and the next one sent (the server's watchdog, not this
+    loop, decides when the robot lands)."""
+    n, code = 0, EXIT_OK
+    try:
+        while True:
+            t0 = time.monotonic()
+            try:
+                rep = call(address, secret, "heartbeat", timeout=ns.timeout,
+                           retries=ns.retries, busy_for=0.0)
+                code = EXIT_OK if rep.ok else EXIT_ERROR_REPLY
+                if not rep.ok:
+                    _emit(ns, "heartbeat", rep, out)
+            except NoReply as exc:
+                out.write(f"flightctl: {exc}\n")
+                out.flush()
+                code = EXIT_NO_REPLY
+            n += 1
+            if ns.count and n >= ns.count:
+                return code
+            time.sleep(max(0.0, ns.every - (time.monotonic() - t0)))
+    except KeyboardInterrupt:
+        return code
+
+
 def _watch(ns: argparse.Namespace, address: Address, secret: bytes, out: TextIO) -> int:
     clear = not ns.json and out.isatty()
     n = 0
     code = EXIT_OK
     try:
         while True:
+            if ns.heartbeat:
+                call(address, secret, "heartbeat", timeout=ns.timeout, retries=ns.retries,
+                     busy_for=ns.busy_for)
             rep = call(address, secret, "status", timeout=ns.timeout, retries=ns.retries,
                        busy_for=ns.busy_for)
             if clear:

@@ -217,6 +217,7 @@ def create_app(client: FlightClient, telemetry: Telemetry, references: Reference
             return
         await ws.accept()
         flight, sent = -1, 0
+        telemetry.viewer(+1)
         try:
             while True:
                 snap = telemetry.snapshot()
@@ -227,6 +228,8 @@ def create_app(client: FlightClient, telemetry: Telemetry, references: Reference
                 await asyncio.sleep(cfg.push)
         except (WebSocketDisconnect, RuntimeError, OSError):  # the page went away
             return
+        finally:
+            telemetry.viewer(-1)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: Starlette) -> AsyncIterator[None]:

@@ -3,7 +3,10 @@
 `Telemetry` polls the server's `status` through a `FlightClient` from a thread of its own
 (`poll` s apart) and keeps the estimate positions of the current flight: a flight starts
 when the mode leaves the ground (IDLE, ARMED, LANDED, KILLED) and its path is kept until the
-next one starts. `ReferenceLibrary` reads the desired path of a trajectory from the
+next one starts. While a page is open (`viewer`) and the server runs an operator watchdog
+(`status` -> operator.timeout_s > 0), the poll also sends a `heartbeat` every quarter of
+its timeout: an open console is an operator present, a closed tab or a lost network lands
+the robot. `ReferenceLibrary` reads the desired path of a trajectory from the
 config's [paths].references folder (protocol.load_reference), downsampled for the page.
 """
 
@@ -61,6 +64,9 @@ class Telemetry:
         self._path: list[list[float]] = []
         self._path_base = 0  # index of _path[0] in the flight's numbering
         self._last_mode = ""
+        self._viewers = 0
+        self._beat_at = -1e9
+        self.heartbeats = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -88,8 +94,24 @@ class Telemetry:
                     del self._path[:drop]
                     self._path_base += drop
 
+    def viewer(self, delta: int) -> None:
+        """A page opened (+1) or went away (-1)."""
+        with self._lock:
+            self._viewers = max(0, self._viewers + delta)
+
+    def _heartbeat_due(self, now: float) -> bool:
+        with self._lock:
+            op = (self._status or {}).get("operator") or {}
+            timeout = float(op.get("timeout_s") or 0.0)
+            return self._viewers > 0 and timeout > 0.0 and now - self._beat_at >= timeout / 4
+
     def poll_once(self) -> None:
         try:
+            now = time.monotonic()
+            if self._heartbeat_due(now):
+                self._beat_at = now
+                self.client.heartbeat()
+                self.heartbeats += 1
             self.update(self.client.status())
         except NoReply as exc:
             self.update(None, str(exc))

@@ -51,6 +51,9 @@ class CoreConfig:
     dac_link_window (s), dac_link_min_applied (fraction): the DAC's own counters over the
     last dac_link_window saying it applied fewer than that fraction of its cycles (the rest
     missed: no command in time) abort a flight to the fallback (flight_server.core.watchdogs).
+    operator_timeout: s without an operator request (a `heartbeat`, or any request but
+    status, list and queue) after which a robot in TAKEOFF, HOVER or TRACKING lands (0: no
+    operator watchdog).
     """
 
     tick_hz: float = 1000.0
@@ -80,10 +83,20 @@ class CoreConfig:
     queue_wait: float = 2.0
     dac_link_window: float = 0.1
     dac_link_min_applied: float = 0.5
+    operator_timeout: float = 0.0
 
     @property
     def tick_period(self) -> float:
         return 1.0 / self.tick_hz
+
+
+def _operator_timeout(wd: Section) -> float:
+    """[watchdogs] operator_timeout_ms: 0 (off, the default) or 100 ms to 60 s, in s."""
+    ms = wd.float("operator_timeout_ms", 0.0, lo=0.0, hi=60_000.0)
+    if 0.0 < ms < 100.0:
+        raise ConfigError(f"{wd.where}.operator_timeout_ms: 0 (off) or at least 100 ms, got "
+                          f"{ms:g} (a heartbeat every few ms is no safer than a UDP loss)")
+    return ms * 1e-3
 
 
 def _frame_clock_config(root: Section) -> FrameClockConfig:
@@ -125,7 +138,8 @@ def core_config_from(root: Section, feedback_rate_hz: int,
                        "settle_speed_ms", "settle_rate_rads", "queue_wait_s"])
     wd = root.sub("watchdogs", default_empty=True)
     wd.unknown_keys(["mocap_timeout_ms", "mocap_land_after_ms", "geofence_min",
-                     "geofence_max", "dac_link_window_ms", "dac_link_min_applied"])
+                     "geofence_max", "dac_link_window_ms", "dac_link_min_applied",
+                     "operator_timeout_ms"])
     srv = root.sub("server", default_empty=True)
     gmin = wd.floats("geofence_min", 3, [-1.0, -1.0, -0.05])
     gmax = wd.floats("geofence_max", 3, [1.0, 1.0, 1.5])
@@ -167,6 +181,7 @@ def core_config_from(root: Section, feedback_rate_hz: int,
         # half applied is a link that no longer carries the controller
         dac_link_window=wd.float("dac_link_window_ms", 100.0, lo=10.0, hi=5000.0) * 1e-3,
         dac_link_min_applied=wd.float("dac_link_min_applied", 0.5, lo=0.0, hi=1.0),
+        operator_timeout=_operator_timeout(wd),
     )
     if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
         raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "

@@ -191,7 +191,7 @@ class FlightCore:
         self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
                          "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
                          "refused": 0, "ticks": 0, "dac_restarts": 0,
-                         "dac_watchdog": 0, "dac_link": 0}
+                         "dac_watchdog": 0, "dac_link": 0, "operator_lost": 0}
         self._landed_since: float | None = None
         self._last_tick: float | None = None
         self._mocap_read_until: float | None = None
@@ -305,7 +305,13 @@ class FlightCore:
         return Conditions(estimate_healthy=est.healthy, flyable=self.flyable(controller))
 
     def request(self, cmd: str, args: dict[str, Any], now: float) -> tuple[bool, dict | str]:
-        """An operator request. Returns (True, result) or (False, reason)."""
+        """An operator request. Returns (True, result) or (False, reason). Every request
+        but status, list and queue is the operator watchdog's heartbeat."""
+        if cmd not in ("status", "list", "queue"):
+            self.watchdogs.operator(now)
+        if cmd == "heartbeat":
+            return True, {"mode": str(self.modes.state),
+                          "operator_timeout_s": self.cfg.operator_timeout}
         if cmd == "status":
             return True, self.status(now)
         if cmd == "queue":
@@ -693,6 +699,8 @@ class FlightCore:
             "ukf": dict(self.ukf.counters),
             "anchor": anchor_status(self.anchor),
             "counters": dict(self.counters),
+            "operator": {"timeout_s": self.cfg.operator_timeout,
+                         "age_s": self.watchdogs.operator_age(now)},
             "queue": [n for n, _, _ in self.queue],
             "events": self.events[-5:],
         }

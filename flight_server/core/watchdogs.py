@@ -1,11 +1,12 @@
-"""The flight core's watchdogs: DAC sync, DAC restart, DAC link, mocap age, crash and
-geofence.
+"""The flight core's watchdogs: DAC sync, DAC restart, DAC link, mocap age, crash,
+geofence and operator.
 
 They run once a tick, after the estimator and before the controller, and raise mode events
 through the core. The order of the checks is fixed: a lost DAC sync, a restarted DAC, the
 DAC's own counters (its watchdog tripped, too few cycles applied), the mocap age (kill,
-lost, blind descent), a robot tipped over on the floor, the geofence. Times are in s on the
-host's monotonic clock.
+lost, blind descent), a robot tipped over on the floor, the geofence, the operator's
+heartbeat (no request for cfg.operator_timeout: land). Times are in s on the host's
+monotonic clock.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ class Watchdogs:
     """The watchdogs of one flight core and the state they keep between ticks.
 
     mocap, phase, modes and counters are the core's own objects. The counters dict gets
-    "dac_restarts", "dac_watchdog", "dac_link", "mocap_lost" and "geofence" counted here.
+    "dac_restarts", "dac_watchdog", "dac_link", "mocap_lost", "geofence" and "operator_lost"
+    counted here. `operator(now)` is told of every operator request that counts as a
+    heartbeat.
     cfg.crash_tilt_deg is read once, at construction. Every other setting is read from the
     `cfg` passed to each call.
     """
@@ -48,6 +51,30 @@ class Watchdogs:
         self._dac_seen: deque[tuple[float, int, int, int]] = deque()
         self._dac_syncs = -1
         self._dac_link_raised = False
+        self._operator_at: float | None = None  # the last operator request (s)
+        self._operator_raised = False
+
+    def operator(self, now: float) -> None:
+        """An operator request at `now` (s): the operator watchdog's heartbeat."""
+        self._operator_at = now
+
+    def operator_age(self, now: float) -> float | None:
+        """s since the last operator request (None: none yet)."""
+        return None if self._operator_at is None else now - self._operator_at
+
+    def _operator(self, cfg: CoreConfig, est: Estimate, now: float) -> None:
+        """No operator request for cfg.operator_timeout in TAKEOFF, HOVER or TRACKING:
+        land (once per flight; Crazyflie's commander watchdog is the model). A flight is
+        started by a request, so the clock runs from it."""
+        if cfg.operator_timeout <= 0.0 or self._operator_raised or \
+                self.modes.mode not in (Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING):
+            return
+        age = self.operator_age(now)
+        if age is not None and age > cfg.operator_timeout:
+            self._operator_raised = True
+            self.counters["operator_lost"] += 1
+            self._raise(Event.LAND, est, now, f"no operator heartbeat for {age:.2f} s "
+                        f"(timeout {cfg.operator_timeout:g} s): landing")
 
     def _dac_link(self, cfg: CoreConfig, est: Estimate, now: float, mode: Mode) -> bool:
         """The DAC's own counters, read at each new sync while flying: its watchdog tripped
@@ -109,6 +136,7 @@ class Watchdogs:
             self._outside_fence = False
             self._dac_seen.clear()
             self._dac_link_raised = False
+            self._operator_raised = False
             return
         if self._dac_link(cfg, est, now, mode):
             return
@@ -131,6 +159,7 @@ class Watchdogs:
             return
         if est.healthy:
             self._geofence(cfg, est, now, mode)
+        self._operator(cfg, est, now)
 
     def blind(self, cfg: CoreConfig, now: float) -> bool:
         """Mocap has been silent past mocap_land_after at `now`: fly without an estimate."""

@@ -2,7 +2,9 @@
 
 Every datagram is answered unless its source floods: each source has a token bucket for
 requests (`rate_per_s`, `burst`); a request over it is answered "rate limited" while a
-second, slower bucket for error replies lasts, then dropped and counted. Accepted datagrams
+second, slower bucket for error replies lasts, then dropped and counted. A source is a host
+(`limit_by = "ip"`, the default: a flood from many ports of one host shares one budget) or
+a host and port (`limit_by = "port"`). Accepted datagrams
 wait in a bounded queue and `process` handles at most `max_per_tick` of them per tick, so
 a flood costs the loop a few microseconds per datagram and never a tick. The order of checks
 is decode -> MAC (constant time, `verify_request`) -> freshness and replay (`ReplayGuard`,
@@ -10,11 +12,13 @@ wall clock) -> the handler, whose refusal message (e.g. naming the current mode)
 back as the error. The secret is never logged or put in a repr.
 
 `kill`, `land` and `abort` (protocol.control.SAFETY_COMMANDS) take a lane of their own:
-decoded and MAC-checked as they are read, so only signed ones enter it, they wait in a
-small queue of their own (`priority_queue`) that no other request shares, and `process`
+decoded and MAC-checked as they are read, ahead of the source's request bucket, so only
+signed ones enter it (a nonce already used or already waiting is refused there), they wait
+in a small queue of their own (`priority_queue`) that no other request shares, and `process`
 serves all of them first, every tick, outside `max_per_tick` and the time budget. Junk, a
 flood of other signed requests, or bursts from many source ports fill the general queue
-only. Every reply is signed with the secret and carries the request's nonce.
+only, and a flood from the operator's own host does not rate-limit its `land`. Every
+reply is signed with the secret and carries the request's nonce.
 
 The nonces accepted are journalled (`replay_state`, one line each, compacted at start): a
 server restarted within the replay window still refuses a request it served before, and
@@ -50,6 +54,7 @@ from protocol import (
     decode_request,
     encode_json,
     encode_reply,
+    load_secret,
     load_toml,
     verify_request,
 )
@@ -58,11 +63,12 @@ log = logging.getLogger(__name__)
 
 Address = tuple[str, int]
 Handler = Callable[[str, dict[str, Any], float], tuple[bool, "dict[str, Any] | str"]]
-MIN_SECRET = 16
 _NONCE_RE = re.compile(rb'"nonce"\s*:\s*"([0-9a-f]{16,64})"')
 _CMD_RE = re.compile(rb'"cmd"\s*:\s*"([a-z_]{1,16})"')
 LOOPBACK = ("127.", "::1", "localhost")
 _SAFETY = frozenset(c.encode() for c in SAFETY_COMMANDS)
+LIMIT_BY = ("ip", "port")
+"""What a control-port source is: a host, or a host and port."""
 JOURNAL_COMPACT_LINES = 10_000  # appended lines after which the replay journal is rewritten
 
 
@@ -78,36 +84,6 @@ def is_loopback(host: str) -> bool:
     return host.startswith(LOOPBACK)
 
 
-def load_secret(s: Section, base_dir: Path) -> bytes:
-    """The shared secret from exactly one of `secret`, `secret_file`, `secret_env`."""
-    given = [k for k in ("secret", "secret_file", "secret_env") if s.has(k)]
-    if len(given) != 1:
-        raise ConfigError(f"{s.where}: set exactly one of secret, secret_file, secret_env "
-                          f"(found {', '.join(given) or 'none'})")
-    key = given[0]
-    raw = s.table[key]
-    if not isinstance(raw, str) or not raw:
-        raise ConfigError(f"{s.where}.{key}: expected a non-empty string")
-    if key == "secret":
-        secret = raw.encode()
-    elif key == "secret_file":
-        p = Path(raw) if Path(raw).is_absolute() else base_dir / raw
-        try:
-            secret = p.read_bytes().strip()
-        except OSError as exc:
-            raise ConfigError(f"{s.where}.secret_file: cannot read {p}: "
-                              f"{exc.strerror}") from exc
-    else:
-        env = os.environ.get(raw)
-        if env is None:
-            raise ConfigError(f"{s.where}.secret_env: environment variable {raw} is not set")
-        secret = env.encode()
-    if len(secret) < MIN_SECRET:
-        raise ConfigError(f"{s.where}.{key}: secret too short ({len(secret)} bytes, "
-                          f"need at least {MIN_SECRET})")
-    return secret
-
-
 @dataclass(frozen=True)
 class ControlConfig:
     """Control port settings ([network].control and [control]).
@@ -120,6 +96,8 @@ class ControlConfig:
     requests handled per tick. max_sources: sources tracked (oldest forgotten).
     priority_queue: signed kill / land / abort requests waiting (their own lane).
     replay_state: the journal of accepted nonces (None: in memory only).
+    limit_by: what a source is for the buckets and the queue share, "ip" (a host) or
+    "port" (a host and port).
     """
 
     address: Address
@@ -134,6 +112,7 @@ class ControlConfig:
     max_sources: int = 1024
     priority_queue: int = 16
     replay_state: Path | None = None
+    limit_by: str = "ip"
 
     @classmethod
     def load(cls, config_path: str | Path) -> ControlConfig:
@@ -145,7 +124,7 @@ class ControlConfig:
         s = root.sub("control")
         s.unknown_keys(["bind", "secret", "secret_file", "secret_env", "replay_window_s",
                         "rate_per_s", "burst", "error_replies_per_s", "queue", "max_per_tick",
-                        "max_sources", "priority_queue", "replay_state"])
+                        "max_sources", "priority_queue", "replay_state", "limit_by"])
         bind = parse_address(s.str("bind"), f"{s.where}.bind") if s.has("bind") else address
         if not s.has("bind") and not is_loopback(address[0]):
             raise ConfigError(f"{net.where}.control: {address[0]} is not loopback; set "
@@ -163,6 +142,7 @@ class ControlConfig:
             max_sources=s.int("max_sources", 1024, lo=1),
             priority_queue=s.int("priority_queue", 16, lo=1, hi=1024),
             replay_state=_replay_state(root, s, path.parent),
+            limit_by=s.str("limit_by", "ip", choices=LIMIT_BY),
         )
 
 
@@ -321,7 +301,9 @@ class ControlPort:
             log.info("control: %d nonce(s) restored from %s", n, cfg.replay_state)
         self._queue: collections.deque[tuple[bytes, Any]] = collections.deque()
         self._lane: collections.deque[tuple[ControlRequest, Any]] = collections.deque()
+        self._lane_nonces: set[str] = set()
         self._queued: dict[Any, int] = {}  # queued requests per source
+        self._by_ip = cfg.limit_by == "ip"
         self._rate_limited = (f"rate limited: more than {cfg.rate_per_s:g} requests/s from "
                               "this source")  # formatted once: a flood must cost little
         self._buckets: collections.OrderedDict[Any, tuple[TokenBucket, TokenBucket]] = \
@@ -331,15 +313,17 @@ class ControlPort:
     # -- ingress (cheap, from the socket reader) -------------------------------------------
     def on_datagram(self, data: bytes, addr: Any, now: float) -> None:
         self.stats.received += 1
-        req_bucket, err_bucket = self._bucket(addr, now)
+        src = addr[0] if self._by_ip else addr
+        req_bucket, err_bucket = self._bucket(src, now)
+        c = _CMD_RE.search(data)
+        if c is not None and c.group(1) in _SAFETY and \
+                self._to_lane(data, addr, now, err_bucket):
+            return
         if not req_bucket.take(now):
             self.stats.rate_limited += 1
             self._quick_error(data, addr, now, err_bucket, self._rate_limited)
             return
-        c = _CMD_RE.search(data)
-        if c is not None and c.group(1) in _SAFETY and self._to_lane(data, addr, now):
-            return
-        mine = self._queued.get(addr, 0)
+        mine = self._queued.get(src, 0)
         # one source may hold at most an eighth of the queue: a flood of (even valid)
         # requests from a few sources leaves room for the operator's
         if len(self._queue) >= self.cfg.queue or mine >= max(1, self.cfg.queue // 8):
@@ -347,11 +331,13 @@ class ControlPort:
             self._quick_error(data, addr, now, err_bucket, "busy: request queue full, retry")
             return
         self._queue.append((data, addr))
-        self._queued[addr] = mine + 1
+        self._queued[src] = mine + 1
 
-    def _to_lane(self, data: bytes, addr: Any, now: float) -> bool:
-        """A datagram naming a safety command: into the lane if it is one and signed
-        (True), refused if its MAC is bad (True), else left to the general queue (False)."""
+    def _to_lane(self, data: bytes, addr: Any, now: float, err_bucket: TokenBucket) -> bool:
+        """A datagram naming a safety command: into the lane if it is one, signed and its
+        nonce new (True); refused if its MAC is bad, its nonce used or waiting, or the lane
+        full (True; the replies within the source's error-reply bucket); else left to the
+        general queue (False)."""
         try:
             req = decode_request(data)
         except DecodeError:
@@ -359,24 +345,38 @@ class ControlPort:
         if req.cmd not in SAFETY_COMMANDS:
             return False
         if not verify_request(self.cfg.secret, req):
-            self._refuse(addr, req.cmd, req.nonce, "unauthenticated",
-                         "unauthenticated: bad MAC (wrong secret?)", now)
+            self._refuse_quick(req, addr, now, err_bucket, "unauthenticated",
+                               "unauthenticated: bad MAC (wrong secret?)")
+            return True
+        if req.nonce in self._lane_nonces or self.guard.used(req.nonce):
+            self._refuse_quick(req, addr, now, err_bucket, "replayed",
+                               "replayed request: nonce already used")
             return True
         if len(self._lane) >= self.cfg.priority_queue:
             self.stats.priority_full += 1
-            self._reply(ControlReply(False, req.cmd, req.nonce,
-                                     error="busy: safety lane full, retry"), addr)
+            self._refuse_quick(req, addr, now, err_bucket, "priority_full",
+                               "busy: safety lane full, retry")
             return True
         self._lane.append((req, addr))
+        self._lane_nonces.add(req.nonce)
         return True
 
-    def _bucket(self, addr: Any, now: float) -> tuple[TokenBucket, TokenBucket]:
-        b = self._buckets.get(addr)
+    def _refuse_quick(self, req: ControlRequest, addr: Any, now: float,
+                      bucket: TokenBucket, tag: str, reason: str) -> None:
+        """Refuse a request read in the socket reader, the reply within `bucket`."""
+        if bucket.take(now):
+            self._refuse(addr, req.cmd, req.nonce, tag, reason, now)
+        else:
+            self.stats.refused[tag] = self.stats.refused.get(tag, 0) + 1
+            self.stats.dropped += 1
+
+    def _bucket(self, src: Any, now: float) -> tuple[TokenBucket, TokenBucket]:
+        b = self._buckets.get(src)
         if b is None:
             b = (TokenBucket(self.cfg.rate_per_s, self.cfg.burst, now),
                  TokenBucket(self.cfg.error_replies_per_s,
                              max(1.0, self.cfg.error_replies_per_s), now))
-            self._buckets[addr] = b
+            self._buckets[src] = b
             if len(self._buckets) > self.cfg.max_sources:
                 self._buckets.popitem(last=False)
         return b
@@ -412,6 +412,7 @@ class ControlPort:
         next tick late)."""
         while self._lane:
             req, addr = self._lane.popleft()
+            self._lane_nonces.discard(req.nonce)
             self.stats.priority += 1
             self._fresh_then_serve(req, addr, now, wall)
         if self.journal is not None:
@@ -422,11 +423,12 @@ class ControlPort:
             if n and until is not None and clock is not None and clock() >= until:
                 break
             data, addr = self._queue.popleft()
-            left = self._queued.get(addr, 1) - 1
+            src = addr[0] if self._by_ip else addr
+            left = self._queued.get(src, 1) - 1
             if left > 0:
-                self._queued[addr] = left
+                self._queued[src] = left
             else:
-                self._queued.pop(addr, None)
+                self._queued.pop(src, None)
             self._handle(data, addr, now, wall)
             n += 1
         return n

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -213,6 +214,29 @@ def test_a_websocket_from_another_origin_is_refused(browser: tuple[TestClient, s
             c.websocket_connect(WS, headers={"origin": "http://evil.example"}) as ws:
         ws.receive_json()
     assert closed.value.code == 1008
+
+
+def test_an_open_page_sends_heartbeats_when_the_server_asks_for_them(
+        config: Path, fake: FakeControlServer) -> None:
+    """No page, or no operator watchdog on the server: no heartbeat. A page open on a server
+    with a 0.2 s timeout: a heartbeat every 50 ms or so; closed: they stop."""
+    app = make_app(config)
+    with TestClient(app, base_url=BASE) as c:
+        c.get("/")
+        time.sleep(0.3)
+        with c.websocket_connect(WS, headers={"origin": BASE}) as ws:
+            for _ in range(10):
+                ws.receive_json()
+            assert "heartbeat" not in fake.commands()      # the watchdog is off
+            fake.operator_timeout = 0.2
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.6:
+                ws.receive_json()
+        n_open = fake.commands().count("heartbeat")
+        time.sleep(0.4)
+        n_closed = fake.commands().count("heartbeat")
+    assert 4 <= n_open <= 14, n_open             # ~0.55 s / 0.05 s, on a loaded host fewer
+    assert n_closed <= n_open + 1                # at most one in flight when the page closed
 
 
 def test_telemetry_starts_a_path_per_flight() -> None:

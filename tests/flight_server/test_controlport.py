@@ -171,16 +171,28 @@ def test_rate_limit_per_source() -> None:
     assert len(limited) == 2 and all("rate limited" in (r.error or "") for r in limited)
     assert all(r.nonce for r in limited)  # the client can match them
     assert port.stats.rate_limited == 15 and port.stats.dropped == 13
-    # another source is not affected
-    assert roundtrip(port, sent, req("status"), src=("127.0.0.1", 40001)).ok
+    # another host is not affected; another port of the same host shares its budget
+    assert roundtrip(port, sent, req("status"), src=("127.0.0.2", 40001)).ok
+    limited = port.stats.rate_limited
+    port.on_datagram(req("status"), (SRC[0], SRC[1] + 1), 1.0)
+    assert port.stats.rate_limited == limited + 1
     # tokens come back with time
     assert roundtrip(port, sent, req("status"), now=1.2).ok
+
+
+def test_rate_limit_per_port_when_configured() -> None:
+    port, _core, sent = make_port(rate_per_s=10.0, burst=5, queue=100, limit_by="port")
+    for _ in range(20):
+        port.on_datagram(req("status"), SRC, 1.0)
+    port.process(1.0, WALL, max_n=100)
+    assert port.stats.rate_limited == 15
+    assert roundtrip(port, sent, req("status"), src=(SRC[0], SRC[1] + 1)).ok
 
 
 def test_flood_bounded_work_and_legit_request_served() -> None:
     port, _core, sent = make_port(max_per_tick=4, queue=64)
     junk = req("status")
-    flood_src = ("127.0.0.1", 50000)
+    flood_src = ("127.0.0.9", 50000)
     handled = 0
     legit_reply = None
     # 10,000 datagrams/s for 1 s of virtual time, 10 per 1 ms tick, plus one operator
@@ -324,21 +336,23 @@ class Recorder(FakeCore):
 
 
 def _flood(port: ControlPort, now: float, *, signed: bool, ports: int = 64,
-           per_port: int = 40) -> None:
+           per_port: int = 40, hosts: bool = True) -> None:
+    """Junk (or signed status requests) from `ports` sources: one host each (hosts) or
+    ports of the operator's host 127.0.0.1."""
     junk = [b"garbage", req("status", secret=b"wrong-secret-0123456789"),
             req("kill", secret=b"wrong-secret-0123456789"), b'{"cmd":"land"}']
     for i in range(per_port):
         for p in range(ports):
-            src = ("127.0.0.1", 50000 + p)
+            src = (f"127.0.1.{p}", 50000) if hosts else ("127.0.0.1", 50000 + p)
             port.on_datagram(req("status") if signed else junk[(i + p) % len(junk)], src,
                              now)
 
 
 @pytest.mark.parametrize("signed", [False, True])
-def test_land_and_kill_are_served_first_under_a_flood_from_64_ports(signed: bool) -> None:
-    """Junk, or signed requests, from 64 source ports at their full burst fill the general
-    queue; the operator's land and kill (same host, another port) are still served in the
-    very next process call, ahead of everything, while its status gets "busy"."""
+def test_land_and_kill_are_served_first_under_a_flood_from_64_hosts(signed: bool) -> None:
+    """Junk, or signed requests, from 64 hosts at their full burst fill the general queue;
+    the operator's land and kill are still served in the very next process call, ahead of
+    everything, while its status gets "busy"."""
     sent: list[tuple[bytes, Any]] = []
     core = Recorder()
     port = ControlPort(cfg(), core, lambda d, a: sent.append((d, a)))
@@ -355,6 +369,49 @@ def test_land_and_kill_are_served_first_under_a_flood_from_64_ports(signed: bool
     assert (mine[0].error or "").startswith("busy")
     assert [c for c, _ in core.calls[:2]] == ["land", "kill"]
     assert port.stats.priority == 2
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_a_flood_from_the_operators_own_host_holds_one_share(signed: bool) -> None:
+    """64 ports of the operator's host flooding at full rate hold one host's budget and an
+    eighth of the queue: the host's land and kill still go first, though its bucket is
+    empty, and another host's status is served."""
+    sent: list[tuple[bytes, Any]] = []
+    core = Recorder()
+    port = ControlPort(cfg(), core, lambda d, a: sent.append((d, a)))
+    _flood(port, 1.0, signed=signed, hosts=False)
+    assert port.pending == 8 and port.pending_safety == 0
+    # one bucket (burst 40) for all 2,560: the rest rate limited, or (bad-MAC kills) refused
+    # at the lane's door
+    st = port.stats
+    assert st.rate_limited + st.refused.get("unauthenticated", 0) == 64 * 40 - 40
+    operator, other = ("127.0.0.1", 40000), ("127.0.0.2", 40000)
+    for cmd in ("status", "land", "kill"):
+        port.on_datagram(req(cmd, ts=WALL + 0.1), operator, 1.001)
+    port.on_datagram(req("status", ts=WALL + 0.1), other, 1.001)
+    port.process(1.001, WALL + 0.1, max_n=64)
+    mine = [decode_reply(d) for d, a in sent if a == operator]
+    # its status was over the host's buckets (dropped, unanswered); land and kill served
+    assert [(r.cmd, r.ok) for r in mine] == [("land", True), ("kill", True)]
+    assert [c for c, _ in core.calls[:2]] == ["land", "kill"]
+    assert [decode_reply(d).ok for d, a in sent if a == other] == [True]
+
+
+def test_a_replayed_safety_request_never_enters_the_lane() -> None:
+    """A captured land sent again, while waiting or after it was served, is refused as it
+    is read (the lane holds each nonce once), the replies within the error budget."""
+    port, core, sent = make_port(error_replies_per_s=2.0)
+    land = req("land")
+    for _ in range(100):
+        port.on_datagram(land, SRC, 1.0)
+    assert port.pending_safety == 1
+    port.process(1.0, WALL)
+    for _ in range(100):
+        port.on_datagram(land, SRC, 1.01)
+    assert port.pending_safety == 0
+    assert [c for c, _ in core.calls] == ["land"]
+    assert port.stats.refused["replayed"] == 199
+    assert len(sent) <= 1 + 3      # the served one, then the error budget (burst 2, +1)
 
 
 def test_the_safety_lane_takes_only_signed_safety_requests() -> None:

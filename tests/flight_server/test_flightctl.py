@@ -71,6 +71,8 @@ class FakeServer:
             return True, {"mode": "ARMED"}
         if cmd == "fly":
             return True, {"mode": "TRACKING", "trajectory": args["name"]}
+        if cmd == "heartbeat":
+            return True, {"mode": self.mode, "operator_timeout_s": 0.5}
         return False, f"cannot {cmd} in mode {self.mode}"
 
     def _run(self) -> None:
@@ -200,6 +202,18 @@ def test_watch_json_lines(tmp_path: Path, server: FakeServer) -> None:
                        "--count", "3", "--interval", "0.01")
     assert code == 0
     assert [json.loads(x)["mode"] for x in out.splitlines()] == ["IDLE"] * 3
+
+
+def test_heartbeats_once_and_every_interval(tmp_path: Path, server: FakeServer) -> None:
+    cfg = config_for(tmp_path, server.address)
+    code, out, _ = run(cfg, "heartbeat")
+    assert code == 0 and out.startswith("ok: heartbeat") and "operator_timeout_s" in out
+    code, out, _ = run(cfg, "heartbeat", "--every", "0.02", "--count", "4")
+    assert code == 0 and out == ""          # quiet while the server answers ok
+    code, _, _ = run(cfg, "--json", "watch", "--heartbeat", "--count", "2",
+                     "--interval", "0.01")
+    assert code == 0
+    assert [c for c, _ in server.requests] == ["heartbeat"] * 5 + ["heartbeat", "status"] * 2
 
 
 def test_fmt_value() -> None:

@@ -104,3 +104,69 @@ def test_a_sound_link_raises_no_dac_event() -> None:
     core = res.core
     assert core.counters["dac_link"] == 0 and core.counters["dac_watchdog"] == 0
     assert not [e for e in core.events if e.get("to", "").startswith("RECOVERY")]
+
+
+# ------------------------------------------------------------------ the operator's heartbeat
+def _hover_with_heartbeats(timeout: float | None, beats: list[float], polls: list[float],
+                           duration: float = 8.0) -> Any:
+    """A baseline take-off at 0.6 s and hover with [watchdogs] operator_timeout_ms =
+    1000 x timeout (None: the shipped config, off); `heartbeat` requests at `beats` (s) and
+    `status` requests at `polls`. Returns the lockstep result."""
+    import dataclasses
+
+    from hil import Step, make_pair, run_lockstep
+
+    core, plant = make_pair(seed=2)
+    if timeout is not None:
+        core.cfg = dataclasses.replace(core.cfg, operator_timeout=timeout)
+    steps = [Step(0.3, "arm"), Step(0.6, "takeoff")]
+    steps += [Step(t, "heartbeat") for t in beats] + [Step(t, "status") for t in polls]
+    return run_lockstep(core, plant, steps, duration)
+
+
+def _lands(core: Any) -> list[dict[str, Any]]:
+    return [e for e in core.events if e.get("to", "").startswith("LANDING")]
+
+
+def test_no_heartbeat_for_the_timeout_lands_the_robot() -> None:
+    beats = [0.6 + 0.2 * i for i in range(1, 13)]             # the last at 3.0 s
+    res = _hover_with_heartbeats(0.5, beats, [])
+    core = res.core
+    lands = _lands(core)
+    assert len(lands) == 1 and "no operator heartbeat" in lands[0]["why"], core.events
+    last = max(t for t, cmd, _ok, _r in res.replies if cmd == "heartbeat")
+    assert abs(last - 3.0) < 1.5e-3
+    assert last + 0.5 - 1e-9 <= lands[0]["t"] <= last + 0.5 + 1.5e-3   # the next tick
+    assert core.counters["operator_lost"] == 1
+    assert str(core.modes.state).startswith("LANDED") and res.plant.crash is None
+    assert all(ok for _t, cmd, ok, _r in res.replies if cmd == "heartbeat")
+
+
+def test_status_polls_are_not_a_heartbeat() -> None:
+    res = _hover_with_heartbeats(0.5, [], [0.65 + 0.1 * i for i in range(40)])
+    lands = _lands(res.core)
+    assert len(lands) == 1 and 1.1 - 1e-9 <= lands[0]["t"] <= 1.1 + 1.5e-3  # takeoff + 0.5
+
+
+def test_steady_heartbeats_keep_it_flying_and_the_watchdog_is_off_by_default() -> None:
+    fed = _hover_with_heartbeats(0.5, [0.6 + 0.2 * i for i in range(1, 40)], [])
+    off = _hover_with_heartbeats(None, [], [])
+    for res in (fed, off):
+        assert not _lands(res.core) and res.core.counters["operator_lost"] == 0
+        assert str(res.core.modes.state).startswith("HOVER")
+    assert off.core.cfg.operator_timeout == 0.0
+    assert off.core.status(8.0)["operator"] == {"timeout_s": 0.0, "age_s": 8.0 - 0.6}
+
+
+def test_operator_timeout_config() -> None:
+    import pytest
+
+    from flight_server.core.config import core_config_from
+    from protocol import ConfigError, Section
+
+    def wd(ms: float) -> float:
+        return core_config_from(Section({"watchdogs": {"operator_timeout_ms": ms}},
+                                        "server.toml"), 1000).operator_timeout
+    assert wd(0.0) == 0.0 and wd(750.0) == 0.75
+    with pytest.raises(ConfigError, match=r"operator_timeout_ms: 0 \(off\) or at least 100 ms"):
+        wd(50.0)

@@ -38,6 +38,7 @@ class FakeControlServer:
         self.requests: list[tuple[str, dict[str, Any]]] = []
         self.unsigned = 0
         self.position = [0.0, 0.0, 0.0]
+        self.operator_timeout = 0.0   # s, as [watchdogs] operator_timeout_ms (0: off)
         self.lock = threading.Lock()
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -55,7 +56,10 @@ class FakeControlServer:
                           "estimate": {"p": list(self.position), "v": [0.0, 0.0, 0.0],
                                        "q": [1.0, 0.0, 0.0, 0.0], "healthy": True},
                           "mocap": {"rate_hz": 400.0, "age_ms": 1.2, "gaps": 0},
-                          "dac": {"locked": True, "lost": False, "missed": 0}}
+                          "dac": {"locked": True, "lost": False, "missed": 0},
+                          "operator": {"timeout_s": self.operator_timeout, "age_s": None}}
+        if cmd == "heartbeat":
+            return True, {"mode": self.mode, "operator_timeout_s": self.operator_timeout}
         if cmd == "list":
             return True, {"trajectories": TRAJECTORIES}
         moves = {"arm": ({"IDLE"}, "ARMED"), "disarm": ({"ARMED", "LANDED"}, "IDLE"),

@@ -46,12 +46,12 @@ def bound_udp(port: int) -> list[str]:
 
 
 class Client:
-    """One UDP source (its own port: its own rate-limit bucket)."""
+    """One UDP source from `host` (a loopback address: each its own rate-limit bucket)."""
 
-    def __init__(self, address: tuple[str, int]) -> None:
+    def __init__(self, address: tuple[str, int], host: str = "127.0.0.1") -> None:
         self.address = address
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind((host, 0))
         self.sock.settimeout(1.0)
 
     def ask(self, data: bytes, retries: int = 3) -> Any:
@@ -99,9 +99,9 @@ def test_server_refuses_bad_requests_and_never_logs_the_secret(tmp_path: Path) -
         assert not r.ok and "replayed" in r.error
         assert sess.mode() == "ARMED"
         assert c.ask(encode_request(make_request(secret, "disarm"))).ok
-        # rate limit per source: a burst of 200 from one source is cut at the bucket,
-        # another source is served meanwhile
-        flooder = Client(sess.address)
+        # rate limit per source host: a burst of 200 from one host is cut at the bucket,
+        # another host is served meanwhile
+        flooder = Client(sess.address, host="127.0.0.2")
         try:
             for _ in range(200):
                 flooder.sock.sendto(encode_request(make_request(secret, "status")),
@@ -154,8 +154,9 @@ def test_shipped_configs_keep_the_port_on_loopback_and_the_secret_out_of_line() 
 
 
 def test_valid_flood_from_a_few_sources_leaves_room_for_the_operator() -> None:
-    """Signed, fresh requests (an insider's flood) from 4 sources cannot fill the request
-    queue: each source holds at most an eighth of it, so the operator is still served."""
+    """Signed, fresh requests (an insider's flood) from 4 hosts cannot fill the request
+    queue: each host holds at most an eighth of it, so the operator's status is still
+    served."""
     from flight_server.shell import ControlPort
 
     cfg = ControlConfig(address=("127.0.0.1", 0), bind=("127.0.0.1", 0),
@@ -167,11 +168,12 @@ def test_valid_flood_from_a_few_sources_leaves_room_for_the_operator() -> None:
     for _ in range(40):
         for src in range(4):
             port.on_datagram(encode_request(make_request(cfg.secret, "status", ts=wall)),
-                             ("127.0.0.1", 50000 + src), 1.0)
+                             (f"127.0.2.{src}", 50000), 1.0)
     assert port.pending == 4 * 64 // 8
     operator = ("127.0.0.1", 40000)
-    port.on_datagram(encode_request(make_request(cfg.secret, "land", ts=wall)), operator, 1.0)
+    port.on_datagram(encode_request(make_request(cfg.secret, "status", ts=wall)), operator,
+                     1.0)
     port.process(1.0, wall, max_n=1000)
     mine = [decode_reply(d) for d, a in sent if a == operator]
-    assert len(mine) == 1 and mine[0].ok and mine[0].cmd == "land"
+    assert len(mine) == 1 and mine[0].ok and mine[0].cmd == "status"
     assert port.stats.queue_full > 0

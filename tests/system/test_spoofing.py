@@ -3,7 +3,7 @@
 The server's sensor sockets accept only the configured senders (here 127.0.0.1, the
 emulator); a forger on 127.0.0.2 sends DAC syncs (cycle counts far back, a restart's
 signature) and poses 10 cm off while the robot hovers, and nothing changes. The operator's
-`land` is served while 64 source ports flood the control port. A request captured before a
+`land` is served while 64 source hosts flood the control port. A request captured before a
 server restart is refused after it, and a kill from a PC an hour off is obeyed once.
 Functional checks: each asserts the one outcome documented in docs/operations.md.
 """
@@ -128,8 +128,9 @@ def test_forged_syncs_and_poses_change_nothing_while_hovering(tmp_path: Path) ->
     assert after["dac"]["restarts"] == before["dac"]["restarts"]
 
 
-def test_land_is_served_under_junk_from_64_ports(tmp_path: Path) -> None:
-    """64 source ports send bad-MAC and garbage datagrams as fast as one thread can (about
+def test_land_is_served_under_junk_from_64_hosts(tmp_path: Path) -> None:
+    """64 sources, each its own loopback host (127.0.1.x: 64 rate-limit buckets, the general
+    queue full), send bad-MAC and garbage datagrams as fast as one thread can (about
     25,000/s) while the robot hovers; `land` (flightctl's call, its usual retries) is
     answered ok and the robot lands in its usual time."""
     sess = Session(tmp_path, overrides=HOST_STALLS)  # the rig's SCHED_FIFO, the flood's target
@@ -138,6 +139,8 @@ def test_land_is_served_under_junk_from_64_ports(tmp_path: Path) -> None:
 
     def junk() -> None:
         socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(64)]
+        for i, s in enumerate(socks):
+            s.bind((f"127.0.1.{i}", 0))
         bad = [encode_request(make_request(b"not-the-secret-0123456789", c))
                for c in ("status", "land", "kill", "arm")] + [b"garbage", b"{" * 100]
         try:
