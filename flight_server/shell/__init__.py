@@ -3,7 +3,6 @@ port, flight log and live view."""
 
 from flight_server.shell.controlport import (
     LOOPBACK,
-    MIN_SECRET,
     Address,
     ControlConfig,
     ControlPort,
@@ -14,7 +13,6 @@ from flight_server.shell.controlport import (
     TokenBucket,
     is_loopback,
     jsonable,
-    load_secret,
     parse_address,
 )
 from flight_server.shell.scheduler import (
@@ -58,7 +56,6 @@ __all__ = [
     "INPUT_GUARD",
     "LATE_TICK_READS",
     "LOOPBACK",
-    "MIN_SECRET",
     "READS_PER_CALL",
     "SERVER_KEYS",
     "Address",
@@ -84,7 +81,6 @@ __all__ = [
     "is_loopback",
     "jsonable",
     "link_filter",
-    "load_secret",
     "mode_name",
     "next_deadline",
     "parse_address",
