@@ -78,7 +78,8 @@ def make_pair(scenario: str = "nominal", seed: int = 0, *,
     robot = load_robot_params(REPO / "configs" / "robot.toml")
     bank, dac = load_actuators(REPO / "configs" / "actuators.toml")
     sc = load_scenario(scenario, rig_seed=rig_seed)
-    plant = PlantCore(robot, bank, dac, sc, np.random.default_rng(seed), x0=x0)
+    plant = PlantCore(robot, bank, dac, sc, np.random.default_rng(seed), x0=x0,
+                      dac_key=core.cfg.dac_key)
     return core, plant
 
 

@@ -106,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         reports = (None if target is None else ("127.0.0.1", 0) if target == "auto"
                    else parse_endpoint(target, "--dac-target"))
         exe = build_dac_target(DAC_TARGET_SRC) if target == "auto" else None
+        if cfg.dac_key is not None and target is not None:
+            raise ConfigError(f"{args.config}: [dac_link] (an authenticated DAC link) and "
+                              "--dac-target: the DAC target firmware has no authenticated "
+                              "link yet; run one without the other")
     except (ConfigError, OSError, subprocess.SubprocessError) as exc:
         print(f"plant-emulator: {exc}", file=sys.stderr)
         return 2
@@ -121,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         dac.period, dac.v_limit, TargetClock(t0 if target == "auto" else None),
         scenario.dac.watchdog_timeout, scenario.dac.watchdog_ramp, scenario.dac.max_lead_cycles)
     core = PlantCore(robot, bank, dac, scenario, np.random.default_rng(seed), x0=x0, t0=t0,
-                     dac_target=tdac)
+                     dac_target=tdac, dac_key=cfg.dac_key)
     truth = None
     if args.truth is not None:
         truth = TruthWriter(args.truth, cfg.shell.truth_chunk_bytes,

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
+import secrets
 from collections import deque
 from dataclasses import dataclass
 
@@ -59,10 +60,13 @@ from plant_emulator.sensors import ViconModel
 from protocol import (
     FLAG_ENABLE,
     FLAG_KILL,
+    CommandGuard,
     DecodeError,
     ViconObject,
     decode_dac_command,
     encode_dac_sync,
+    seal,
+    unseal,
 )
 from robot_model import (
     ActuatorBank,
@@ -96,11 +100,21 @@ class PlantCore:
     bank: the server's calibration; the true maps are bank.scaled(1 + err_i) from the scenario.
     x0: initial state (13,), default resting on the floor at the origin. t0: host time (s).
     dac_target: an external DAC target's stand-in (None: the scenario's DacModel).
+    dac_key: the DAC link's key (protocol.dac_auth; None: a plain link). With it, commands
+    must be sealed for the DAC's session (`dac_session`, drawn anew at each restart) and
+    later than the last accepted; syncs go out sealed.
     """
 
     def __init__(self, robot: RobotParams, bank: ActuatorBank, dac: DacParams,
                  scenario: Scenario, rng: np.random.Generator, x0: np.ndarray | None = None,
-                 t0: float = 0.0, dac_target: TargetDac | None = None) -> None:
+                 t0: float = 0.0, dac_target: TargetDac | None = None,
+                 dac_key: bytes | None = None) -> None:
+        if dac_key is not None and dac_target is not None:
+            raise ValueError("the DAC target (firmware/dac_target) has no authenticated "
+                             "link: run it without [dac_link]")
+        self._dac_key = dac_key
+        self.dac_session = secrets.randbits(64)
+        self._cmd_guard = CommandGuard(self.dac_session)
         self.scenario = scenario
         pl = scenario.plant
         self.params = robot.perturbed(pl.mass_scale, pl.inertia_scale, pl.arm_scale)
@@ -281,10 +295,17 @@ class PlantCore:
         if t < self.firer.down_until:
             self._count("commands_lost_down")
             return
+        key = self._dac_key
         try:
+            if key is not None:
+                data, session = unseal(key, data)
             cmd = decode_dac_command(data)
         except DecodeError as exc:
             self.bad_commands[exc.reason] = self.bad_commands.get(exc.reason, 0) + 1
+            return
+        if key is not None and self._cmd_guard.check(session, cmd.sent_at) is not None:
+            why = "other_session" if session != self.dac_session else "replayed"
+            self.bad_commands[why] = self.bad_commands.get(why, 0) + 1
             return
         if cmd.flags & FLAG_ENABLE:
             self.firer.on_enable(t)
@@ -384,6 +405,8 @@ class PlantCore:
         if self._target is None:  # a DAC target is not the emulator's: it runs on
             sc = dataclasses.replace(self.scenario.dac, clock_offset=-old.rate * t)
             self.dac = DacModel(sc, old.period, old.v_limit, t)
+            self.dac_session = secrets.randbits(64)   # a new DAC session
+            self._cmd_guard = CommandGuard(self.dac_session)
         self._latch(t)
         self.vicon.frame = self._vicon_frame_start
         self._n_trips = 0
@@ -472,7 +495,10 @@ class PlantCore:
         lat = sc.sync_latency
         if sc.sync_jitter > 0.0:
             lat = max(0.0, lat + sc.sync_jitter * float(self._rng_dac.standard_normal()))
-        self._push(SyncDelivery(t_k + lat, encode_dac_sync(dac.sync_message(k))))
+        data = encode_dac_sync(dac.sync_message(k))
+        if self._dac_key is not None:
+            data = seal(self._dac_key, data, self.dac_session)
+        self._push(SyncDelivery(t_k + lat, data))
 
     def _target_cycle(self, k: int, t_k: float, changed: bool) -> None:
         """What a DAC target's cycle k (started at host time t_k, s) brings besides the latch:

@@ -63,6 +63,7 @@ from protocol.dac import (
     encode_dac_command,
     encode_dac_sync,
 )
+from protocol.dac_auth import CommandGuard, SyncGuard, seal, unseal
 from protocol.errors import (
     DecodeError,
 )
@@ -144,6 +145,7 @@ __all__ = [
     "STATUS_TOPIC",
     "TICK_TOPIC",
     "U32",
+    "CommandGuard",
     "ConfigError",
     "ControlReply",
     "ControlRequest",
@@ -159,6 +161,7 @@ __all__ = [
     "ReferenceArtifact",
     "ReplayGuard",
     "Section",
+    "SyncGuard",
     "ViconObject",
     "ViconPacket",
     "compute_mac",
@@ -187,6 +190,8 @@ __all__ = [
     "residual_table",
     "save_policy",
     "save_reference",
+    "seal",
+    "unseal",
     "verify_reply",
     "verify_request",
 ]

@@ -11,6 +11,7 @@ from flight_server.sync import FrameClockConfig
 from protocol import (
     ConfigError,
     Section,
+    load_secret,
 )
 
 CONTROLLERS = ("nn", "baseline")
@@ -54,6 +55,8 @@ class CoreConfig:
     operator_timeout: s without an operator request (a `heartbeat`, or any request but
     status, list and queue) after which a robot in TAKEOFF, HOVER or TRACKING lands (0: no
     operator watchdog).
+    dac_key: the DAC link's key ([dac_link] secret, secret_file or secret_env;
+    protocol.dac_auth), None for a plain link. Never shown.
     """
 
     tick_hz: float = 1000.0
@@ -84,10 +87,21 @@ class CoreConfig:
     dac_link_window: float = 0.1
     dac_link_min_applied: float = 0.5
     operator_timeout: float = 0.0
+    dac_key: bytes | None = field(default=None, repr=False)
 
     @property
     def tick_period(self) -> float:
         return 1.0 / self.tick_hz
+
+
+def dac_link_key(root: Section, base: Path) -> bytes | None:
+    """[dac_link] of a config file: its key (protocol.load_secret), None without the
+    section (a plain DAC link)."""
+    if not root.has("dac_link"):
+        return None
+    s = root.sub("dac_link")
+    s.unknown_keys(["secret", "secret_file", "secret_env"])
+    return load_secret(s, base)
 
 
 def _operator_timeout(wd: Section) -> float:
@@ -182,6 +196,7 @@ def core_config_from(root: Section, feedback_rate_hz: int,
         dac_link_window=wd.float("dac_link_window_ms", 100.0, lo=10.0, hi=5000.0) * 1e-3,
         dac_link_min_applied=wd.float("dac_link_min_applied", 0.5, lo=0.0, hi=1.0),
         operator_timeout=_operator_timeout(wd),
+        dac_key=dac_link_key(root, Path.cwd() if base is None else base),
     )
     if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
         raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "

@@ -93,7 +93,10 @@ from protocol import (
     DecodeError,
     PolicyArtifact,
     ReferenceArtifact,
+    SyncGuard,
     decode_dac_sync,
+    seal,
+    unseal,
 )
 from realtime import RingStats
 from robot_model import ActuatorBank, DacParams, RobotParams
@@ -165,6 +168,7 @@ class FlightCore:
         self._policy_cls = CompiledPolicyRuntime if cfg.compiled else PolicyRuntime
         self.mocap = MocapIngest(cfg.body, frame_clock=cfg.frame_clock)
         self.phase = PhaseLock(phase_cfg)
+        self.sync_guard = SyncGuard()
         self.modes = ModeMachine(0.0)
         self._tube_cls = CompiledTubeMonitor if cfg.compiled else TubeMonitor
         self._track_cls = CompiledReferenceTrack if cfg.compiled else ReferenceTrack
@@ -191,7 +195,8 @@ class FlightCore:
         self.counters = {"dac_sent": 0, "dac_decode_errors": 0, "tube_exits": 0,
                          "fallback_engaged": 0, "geofence": 0, "mocap_lost": 0,
                          "refused": 0, "ticks": 0, "dac_restarts": 0,
-                         "dac_watchdog": 0, "dac_link": 0, "operator_lost": 0}
+                         "dac_watchdog": 0, "dac_link": 0, "operator_lost": 0,
+                         "dac_auth_rejected": 0, "dac_replayed": 0}
         self._landed_since: float | None = None
         self._last_tick: float | None = None
         self._mocap_read_until: float | None = None
@@ -286,11 +291,21 @@ class FlightCore:
         self._mocap_read_until = float(t)
 
     def on_dac_sync(self, data: bytes, t_arrival: float) -> None:
-        """A DacSync datagram received at t_arrival (s, host monotonic)."""
+        """A DacSync datagram received at t_arrival (s, host monotonic). With a DAC link key
+        (cfg.dac_key) it must be sealed (protocol.dac_auth) and new: a bad tag is counted in
+        dac_auth_rejected, a replay in dac_replayed, and neither reaches the phase lock."""
+        key = self.cfg.dac_key
+        session = 0
         try:
+            if key is not None:
+                data, session = unseal(key, data)
             sync = decode_dac_sync(data)
-        except DecodeError:
-            self.counters["dac_decode_errors"] += 1
+        except DecodeError as exc:
+            self.counters["dac_auth_rejected" if exc.reason == "unauthenticated"
+                          else "dac_decode_errors"] += 1
+            return
+        if key is not None and self.sync_guard.check(session, sync.cycle) is not None:
+            self.counters["dac_replayed"] += 1
             return
         self.phase.on_sync(sync, t_arrival)
 
@@ -662,6 +677,11 @@ class FlightCore:
         if sent is None:
             return None
         cmd, data, t_cycle, wrench = sent
+        key, session = self.cfg.dac_key, self.sync_guard.session
+        if key is not None:
+            if session is None:   # no authenticated sync yet: no session to address
+                return None
+            data = seal(key, data, session)
         self.counters["dac_sent"] += 1
         self._logs.append((DAC_TOPIC, command_record(cmd, t_cycle, self.u, wrench)))
         if self._sample_pending_send and self._last_sample_arrival is not None:

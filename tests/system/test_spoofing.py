@@ -31,6 +31,7 @@ from protocol import (
     encode_request,
     encode_vicon,
     make_request,
+    seal,
 )
 
 sys.path.insert(0, str(REPO / "bench"))
@@ -126,6 +127,51 @@ def test_forged_syncs_and_poses_change_nothing_while_hovering(tmp_path: Path) ->
     assert srv["sources"]["mocap"]["last_rejected"].startswith(FORGER + ":")
     assert after["counters"]["dac_restarts"] == before["counters"]["dac_restarts"]
     assert after["dac"]["restarts"] == before["dac"]["restarts"]
+
+
+def test_on_an_authenticated_dac_link_syncs_forged_from_the_dacs_own_host_are_dropped(
+        tmp_path: Path) -> None:
+    """[dac_link] set for both processes: the emulator's DAC seals its syncs, the server its
+    commands. Syncs forged from 127.0.0.1 itself (the DAC's host: the source check lets them
+    through), unsigned and signed with another key, 5 s of them while hovering: the robot
+    keeps hovering and every one is counted in dac_auth_rejected."""
+    sess = Session(tmp_path, overrides={("dac_link", "secret"): "dac-link-loopback-0123456789",
+                                        **HOST_STALLS})
+    try:
+        doc = tomllib.loads(sess.files.config.read_text())
+        before = _hover(sess)
+        sync = _addr(doc["network"]["dac_sync"])
+        sent = 0
+        modes = [sess.mode()]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            end = time.monotonic() + 5.0
+            t_mode = 0.0
+            while time.monotonic() < end:
+                msg = encode_dac_sync(DacSync(cycle=5 + sent, dac_time=sent / 330.0))
+                s.sendto(msg if sent % 2 else seal(b"not-the-rig-key-0123456789", msg, 1),
+                         sync)
+                sent += 1
+                if time.monotonic() - t_mode > 0.2:
+                    t_mode = time.monotonic()
+                    modes.append(sess.mode())
+                time.sleep(1.0 / 330.0)
+        time.sleep(0.2)
+        after = sess.status()
+        sess.ctl("land")
+        sess.wait_mode({"LANDED"}, timeout=15.0)
+        sess.ctl("disarm")
+        assert sess.stop_server() == 0
+        sess.stop_emulator()
+    finally:
+        sess.close()
+    assert set(modes) == {"HOVER"}, modes
+    assert after["mode"] == "HOVER"
+    c0, c1 = before["counters"], after["counters"]
+    assert c0["dac_auth_rejected"] == 0
+    assert c1["dac_auth_rejected"] == sent, (c1["dac_auth_rejected"], sent)
+    assert c1["dac_restarts"] == c0["dac_restarts"] and c1["dac_replayed"] == 0
+    assert after["dac"]["locked"]
 
 
 def test_land_is_served_under_junk_from_64_hosts(tmp_path: Path) -> None:
