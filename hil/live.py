@@ -24,7 +24,7 @@ from typing import IO, Any
 from flight_server.client import NoReply, call
 from flight_server.shell import ControlConfig
 from hil.collect import base_mode
-from hil.runconfig import RunFiles, write_run_config
+from hil.runconfig import BASE_CONFIG, RunFiles, write_run_config
 from protocol import REPO
 
 Progress = Callable[[str], None]
@@ -58,7 +58,8 @@ class FlightSpec:
     dac_target: the emulator's --dac-target ("auto" or HOST:PORT, docs/embedded.md; None:
     its own DAC model). c_policy, c_policy_variant: the server's --c-policy and
     --c-policy-variant (the exported C policy in place of the NumPy runtime; None: the
-    config's)."""
+    config's). base_config: the config the run's is written from (None: configs/
+    emulator.toml; e.g. one with a [dac_link] key)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -73,6 +74,7 @@ class FlightSpec:
     rt_priority: int = DEFAULT_RT_PRIORITY
     c_policy: Path | None = None
     c_policy_variant: str | None = None
+    base_config: Path | None = None
 
 
 def _rig_args(rig_seed: int | None) -> list[str]:
@@ -188,7 +190,8 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
     say = progress or (lambda s: None)
     t_wall0 = time.monotonic()
     two = (os.cpu_count() or 1) >= 2 and spec.rt_priority > 0
-    files = write_run_config(run_dir, rate_hz=spec.rate_hz, policy=spec.policy,
+    files = write_run_config(run_dir, base=spec.base_config or BASE_CONFIG,
+                             rate_hz=spec.rate_hz, policy=spec.policy,
                              trajectory=spec.trajectory if spec.policy else None,
                              seed=spec.seed, rt_priority=spec.rt_priority,
                              server_cpus=[1] if two else None)

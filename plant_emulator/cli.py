@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -27,6 +28,8 @@ from robot_model import DacParams, load_actuators, load_robot_params, make_state
 
 """Environment variable giving --dac-target's default (`hil run --dac-target` sets it)."""
 DAC_TARGET_SRC = REPO / "firmware" / "dac_target"
+KEY_ENV = "DAC_LINK_KEY_HEX"
+"""The environment variable that hands a started DAC target its link key (hex)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,17 +68,23 @@ def _ipv4(addr: tuple[str, int]) -> str:
 
 def start_dac_target(exe: Path, command: tuple[str, int], sync: tuple[str, int],
                      reports: tuple[str, int], epoch: float, dac: DacParams,
-                     scenario: Scenario) -> DacTargetProcess:
+                     scenario: Scenario, key: bytes | None = None) -> DacTargetProcess:
     """Start the POSIX DAC target: commands on `command`, syncs to `sync`, amplitude reports
     to `reports`, DAC time = CLOCK_MONOTONIC - epoch (s); the period and voltage limit of the
-    actuator config, the watchdog and the lead of the scenario's [dac]."""
+    actuator config, the watchdog and the lead of the scenario's [dac]; `key`: the DAC link's
+    key (an authenticated link; handed over in the child's environment, not its argv)."""
     sc = scenario.dac
+    auth: list[str] = []
+    env = None
+    if key is not None:
+        auth = ["--key-env", KEY_ENV]
+        env = {**os.environ, KEY_ENV: key.hex()}
     return DacTargetProcess([
         str(exe), "--listen", _ipv4(command), "--sync", _ipv4(sync), "--amplitudes",
         _ipv4(reports), "--epoch", repr(epoch), "--period", repr(dac.period), "--v-limit",
         repr(dac.v_limit), "--watchdog-timeout", repr(sc.watchdog_timeout),
         "--watchdog-ramp", repr(sc.watchdog_ramp), "--max-lead", str(sc.max_lead_cycles),
-        "--exit-with-parent"])
+        "--exit-with-parent", *auth], env=env)
 
 
 def start_state(args: argparse.Namespace) -> np.ndarray | None:
@@ -106,10 +115,6 @@ def main(argv: list[str] | None = None) -> int:
         reports = (None if target is None else ("127.0.0.1", 0) if target == "auto"
                    else parse_endpoint(target, "--dac-target"))
         exe = build_dac_target(DAC_TARGET_SRC) if target == "auto" else None
-        if cfg.dac_key is not None and target is not None:
-            raise ConfigError(f"{args.config}: [dac_link] (an authenticated DAC link) and "
-                              "--dac-target: the DAC target firmware has no authenticated "
-                              "link yet; run one without the other")
     except (ConfigError, OSError, subprocess.SubprocessError) as exc:
         print(f"plant-emulator: {exc}", file=sys.stderr)
         return 2
@@ -125,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         dac.period, dac.v_limit, TargetClock(t0 if target == "auto" else None),
         scenario.dac.watchdog_timeout, scenario.dac.watchdog_ramp, scenario.dac.max_lead_cycles)
     core = PlantCore(robot, bank, dac, scenario, np.random.default_rng(seed), x0=x0, t0=t0,
-                     dac_target=tdac, dac_key=cfg.dac_key)
+                     dac_target=tdac, dac_key=None if tdac is not None else cfg.dac_key)
     truth = None
     if args.truth is not None:
         truth = TruthWriter(args.truth, cfg.shell.truth_chunk_bytes,
@@ -149,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     if exe is not None:
         try:
             shell.target = start_dac_target(exe, cfg.dac_command, cfg.dac_sync,
-                                            shell.reports_address, t0, dac, scenario)
+                                            shell.reports_address, t0, dac, scenario,
+                                            cfg.dac_key)
         except OSError as exc:
             print(f"plant-emulator: cannot start the DAC target {exe}: {exc}", file=sys.stderr)
             shell.close()

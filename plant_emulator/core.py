@@ -110,8 +110,8 @@ class PlantCore:
                  t0: float = 0.0, dac_target: TargetDac | None = None,
                  dac_key: bytes | None = None) -> None:
         if dac_key is not None and dac_target is not None:
-            raise ValueError("the DAC target (firmware/dac_target) has no authenticated "
-                             "link: run it without [dac_link]")
+            raise ValueError("dac_key is the emulator's own DAC's: a DAC target checks its "
+                             "commands itself (dac_target --key-file / --key-env)")
         self._dac_key = dac_key
         self.dac_session = secrets.randbits(64)
         self._cmd_guard = CommandGuard(self.dac_session)

@@ -64,9 +64,10 @@ class DacTargetProcess:
     """A DAC target firmware process (firmware/dac_target, POSIX build) started by the
     emulator. argv: its command line; it prints its counters as one JSON line at exit."""
 
-    def __init__(self, argv: list[str]) -> None:
+    def __init__(self, argv: list[str], env: dict[str, str] | None = None) -> None:
         self.argv = list(argv)
-        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=None, text=True)
+        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=None, text=True,
+                                     env=env)
         self.counters: dict[str, Any] | None = None
 
     @property

@@ -2,12 +2,15 @@
  * latching, watchdog, kill latch, counters, the sync message. C99, no OS, no allocation. */
 #include "dac_core.h"
 
+#include "dac_auth.h"
+
 #include <float.h>
 #include <string.h>
 
 const char *const dac_error_names[DAC_ERR_COUNT] = {
     "ok",       "oversized", "short",        "malformed", "wrong_type",
-    "wrong_version", "bad_field", "out_of_range", "non_finite"};
+    "wrong_version", "bad_field", "out_of_range", "non_finite", "unauthenticated",
+    "other_session", "replayed"};
 
 const char *const dac_state_names[4] = {"idle", "active", "tripped", "killed"};
 
@@ -326,7 +329,7 @@ static size_t put_double(uint8_t *b, double x) {
 }
 
 size_t dac_encode_sync(const dac_core *d, int64_t k, uint8_t *buf, size_t cap) {
-    uint8_t tmp[96];
+    uint8_t tmp[96 + DAC_AUTH_OVERHEAD];
     size_t n = 0;
     const dac_counters *c = &d->counters;
     tmp[n++] = 0x99; /* array of 9 */
@@ -340,6 +343,13 @@ size_t dac_encode_sync(const dac_core *d, int64_t k, uint8_t *buf, size_t cap) {
     n += put_int(tmp + n, (int64_t)c->missed);
     n += put_int(tmp + n, (int64_t)c->watchdog);
     n += put_int(tmp + n, d->last_seq);
+    if (d->key_len) {
+        size_t m = n;
+        for (int i = 0; i < DAC_AUTH_SESSION; i++)
+            tmp[n++] = (uint8_t)(d->session >> (56 - 8 * i));
+        dac_auth_tag(d->key, d->key_len, tmp, m, d->session, tmp + n);
+        n += DAC_AUTH_TAG;
+    }
     if (n > cap)
         return 0;
     memcpy(buf, tmp, n);
@@ -440,10 +450,45 @@ void dac_on_command(dac_core *d, const dac_command *cmd, double t, int *changed)
     s->cmd = *cmd; /* the newest arrival for a cycle wins */
 }
 
+int dac_set_key(dac_core *d, const uint8_t *key, size_t len, uint64_t session) {
+    if (len < 16 || len > sizeof d->key)
+        return -1;
+    memcpy(d->key, key, len);
+    d->key_len = len;
+    d->session = session;
+    d->last_sent_at = -DBL_MAX;
+    return 0;
+}
+
+/* an authenticated datagram's check: its tag; the message's length in *len, its session */
+static dac_error unseal(const dac_core *d, const uint8_t *buf, size_t *len, uint64_t *session) {
+    if (*len <= DAC_AUTH_OVERHEAD)
+        return DAC_ERR_UNAUTHENTICATED;
+    size_t m = *len - DAC_AUTH_OVERHEAD;
+    uint8_t tag[DAC_AUTH_TAG];
+    *session = be(buf + m, DAC_AUTH_SESSION);
+    dac_auth_tag(d->key, d->key_len, buf, m, *session, tag);
+    if (!dac_auth_equal(tag, buf + m + DAC_AUTH_SESSION))
+        return DAC_ERR_UNAUTHENTICATED;
+    *len = m;
+    return DAC_OK;
+}
+
 dac_error dac_on_datagram(dac_core *d, const uint8_t *buf, size_t len, double t, int *changed) {
     dac_command cmd;
-    dac_error e = dac_decode_command(buf, len, &cmd);
+    uint64_t session = 0;
+    dac_error e = d->key_len ? unseal(d, buf, &len, &session) : DAC_OK;
     *changed = 0;
+    if (!e)
+        e = dac_decode_command(buf, len, &cmd);
+    if (!e && d->key_len) {
+        if (session != d->session)
+            e = DAC_ERR_OTHER_SESSION;
+        else if (!(cmd.sent_at > d->last_sent_at))
+            e = DAC_ERR_REPLAYED;
+        else
+            d->last_sent_at = cmd.sent_at;
+    }
     if (e) {
         d->counters.bad[e]++;
         return e;

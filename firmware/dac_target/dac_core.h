@@ -40,6 +40,9 @@ typedef enum {
     DAC_ERR_BAD_FIELD,
     DAC_ERR_OUT_OF_RANGE,
     DAC_ERR_NON_FINITE,
+    DAC_ERR_UNAUTHENTICATED, /* an authenticated link: no valid tag */
+    DAC_ERR_OTHER_SESSION,   /* a command sealed for another DAC session */
+    DAC_ERR_REPLAYED,        /* a command whose sent_at is not after the last accepted */
     DAC_ERR_COUNT
 } dac_error;
 
@@ -85,10 +88,19 @@ typedef struct {
     uint32_t latched_flags;              /* flags of the command applied last (0 before one) */
     dac_counters counters;
     dac_slot pending[DAC_MAX_LEAD + 1];
+    uint8_t key[64];      /* the DAC link's key (dac_set_key); key_len 0: a plain link */
+    size_t key_len;
+    uint64_t session;     /* this DAC session (drawn by the port at start) */
+    double last_sent_at;  /* sent_at of the last authenticated command accepted */
 } dac_core;
 
 /* 0, or -1 if the configuration is out of range */
 int dac_init(dac_core *d, const dac_config *cfg, double t0);
+
+/* an authenticated link (docs/protocol.md, "Authenticated DAC link"): every command must be
+ * sealed for `session` with `key` (16 to 64 bytes) and later than the last accepted, every
+ * sync goes out sealed. Call after dac_init; 0, or -1 for a key length out of range */
+int dac_set_key(dac_core *d, const uint8_t *key, size_t len, uint64_t session);
 
 dac_error dac_decode_command(const uint8_t *buf, size_t len, dac_command *out);
 
@@ -104,7 +116,8 @@ double dac_next_cycle_time(const dac_core *d);
 /* start the next cycle: latch, watchdog; returns its index, sets *changed */
 int64_t dac_start_cycle(dac_core *d, int *changed);
 
-/* the sync message of cycle k (just started) into buf; returns its length */
+/* the sync message of cycle k (just started) into buf, sealed on an authenticated link;
+ * returns its length (0: cap too small) */
 size_t dac_encode_sync(const dac_core *d, int64_t k, uint8_t *buf, size_t cap);
 
 /* ["A", 1, cycle, dac_time, [V1..V4], state, flags, applied, late, missed, watchdog]: what

@@ -22,6 +22,10 @@
  * the decode error).
  * Options: --period S (1/330), --v-limit V (2500), --watchdog-timeout S (0.05),
  * --watchdog-ramp S (0.02), --max-lead N (330), --spin-us US (50).
+ * Authenticated link (docs/protocol.md): --key-file PATH (the key's bytes, surrounding
+ * whitespace stripped as the Python side strips it) or --key-env NAME (an environment
+ * variable holding the key in hex); the session is drawn from /dev/urandom at start, or
+ * given as --session HEX (replay, tests).
  */
 #define _POSIX_C_SOURCE 200809L
 #include <arpa/inet.h>
@@ -37,6 +41,7 @@
 #include <time.h>
 #include <unistd.h>
 
+#include "dac_auth.h"
 #include "dac_core.h"
 
 #if defined(SO_TIMESTAMPNS) && !defined(SCM_TIMESTAMPNS)
@@ -99,7 +104,7 @@ static void print_hex(const uint8_t *b, size_t n) {
 
 static void replay_cycle(void) {
     int changed;
-    uint8_t msg[DAC_MAX_MESSAGE];
+    uint8_t msg[DAC_MAX_MESSAGE + DAC_AUTH_OVERHEAD];
     int64_t k = dac_start_cycle(&dac, &changed);
     size_t n = dac_encode_sync(&dac, k, msg, sizeof msg);
     printf("S ");
@@ -123,7 +128,7 @@ static int replay(void) {
         while (dac_next_cycle_time(&dac) <= t)
             replay_cycle();
         if (kind == 'C') {
-            uint8_t buf[DAC_MAX_MESSAGE + 64];
+            uint8_t buf[DAC_MAX_MESSAGE + DAC_AUTH_OVERHEAD + 64];
             size_t n = 0;
             const char *h = line + used;
             unsigned v;
@@ -148,7 +153,7 @@ static port_counts sent;
 
 static void send_cycle(int fd, const struct sockaddr_in *sync, const struct sockaddr_in *amps) {
     int changed;
-    uint8_t msg[DAC_MAX_MESSAGE];
+    uint8_t msg[DAC_MAX_MESSAGE + DAC_AUTH_OVERHEAD];
     int64_t k = dac_start_cycle(&dac, &changed);
     size_t n = dac_encode_sync(&dac, k, msg, sizeof msg);
     if (sendto(fd, msg, n, 0, (const struct sockaddr *)sync, sizeof *sync) < 0)
@@ -203,7 +208,7 @@ static void start_due(udp_port *u, double t) {
 static void drain(udp_port *u) {
     double off = realtime_less_mono();
     for (;;) {
-        uint8_t buf[DAC_MAX_MESSAGE + 1];
+        uint8_t buf[DAC_MAX_MESSAGE + DAC_AUTH_OVERHEAD + 1];
         union {
             char b[CMSG_SPACE(sizeof(struct timespec))];
             struct cmsghdr align;
@@ -258,10 +263,16 @@ static int run_udp(const udp_options *o) {
     udp_port u = {fd, &sa, o->amps_to ? &aa : NULL, o->max_cycles, 0,
                   o->epoch >= 0.0 ? o->epoch : mono(), 0};
     dac_config cfg = dac.cfg;
-    if (dac_init(&dac, &cfg, mono() - u.t0)) { /* the first cycle: the next one due */
+    uint8_t key[DAC_AUTH_MAX_KEY];
+    size_t key_len = dac.key_len;
+    uint64_t session = dac.session;
+    memcpy(key, dac.key, key_len);
+    if (dac_init(&dac, &cfg, mono() - u.t0) || /* the first cycle: the next one due */
+        (key_len && dac_set_key(&dac, key, key_len, session))) {
         fprintf(stderr, "dac_target: configuration out of range\n");
         return 2;
     }
+    memset(key, 0, sizeof key);
     pid_t parent = getppid();
     while (!stop && (u.max_cycles < 0 || u.done < u.max_cycles)) {
         double now = mono() - u.t0;
@@ -294,8 +305,57 @@ static int run_udp(const udp_options *o) {
     return 0;
 }
 
+static int is_space(uint8_t c) { return c == ' ' || (c >= '\t' && c <= '\r'); }
+
+/* the key from --key-file (raw, whitespace stripped) or --key-env (hex); its length, or -1 */
+static long load_key(const char *file, const char *env, uint8_t *key, size_t cap) {
+    uint8_t raw[256];
+    size_t n = 0;
+    if (file) {
+        FILE *f = fopen(file, "rb");
+        if (!f)
+            return -1;
+        n = fread(raw, 1, sizeof raw, f);
+        fclose(f);
+    } else {
+        const char *h = getenv(env);
+        unsigned v;
+        if (!h)
+            return -1;
+        while (n < sizeof raw && h[0] && h[1] && sscanf(h, "%2x", &v) == 1) {
+            raw[n++] = (uint8_t)v;
+            h += 2;
+        }
+        if (*h)
+            return -1; /* not all hex */
+    }
+    size_t a = 0, b = n;
+    while (a < b && is_space(raw[a]))
+        a++;
+    while (b > a && is_space(raw[b - 1]))
+        b--;
+    if (b - a > cap)
+        return -1;
+    memcpy(key, raw + a, b - a);
+    return (long)(b - a);
+}
+
+static uint64_t random_session(void) {
+    uint64_t s = 0;
+    FILE *f = fopen("/dev/urandom", "rb");
+    if (f) {
+        if (fread(&s, sizeof s, 1, f) != 1)
+            s = 0;
+        fclose(f);
+    }
+    if (!s) /* no /dev/urandom: the clock, still distinct per start */
+        s = (uint64_t)(mono() * 1e9) ^ ((uint64_t)getpid() << 32);
+    return s;
+}
+
 int main(int argc, char **argv) {
     dac_config cfg = {1.0 / 330.0, 2500.0, 0.05, 0.02, 330};
+    const char *key_file = NULL, *key_env = NULL, *session_hex = NULL;
     udp_options o = {NULL, NULL, NULL, -1, -1.0, 50e-6, 0};
     int replay_mode = 0;
     for (int i = 1; i < argc; i++) {
@@ -335,6 +395,12 @@ int main(int argc, char **argv) {
             cfg.watchdog_ramp = atof(v);
         else if (!strcmp(a, "--max-lead"))
             cfg.max_lead_cycles = atoi(v);
+        else if (!strcmp(a, "--key-file"))
+            key_file = v;
+        else if (!strcmp(a, "--key-env"))
+            key_env = v;
+        else if (!strcmp(a, "--session"))
+            session_hex = v;
         else {
             fprintf(stderr, "dac_target: unknown option %s\n", a);
             return 2;
@@ -343,6 +409,17 @@ int main(int argc, char **argv) {
     if (dac_init(&dac, &cfg, 0.0) || !(o.spin >= 0.0 && o.spin < 0.1)) {
         fprintf(stderr, "dac_target: configuration out of range\n");
         return 2;
+    }
+    if (key_file || key_env) {
+        uint8_t key[DAC_AUTH_MAX_KEY];
+        long n = load_key(key_file, key_env, key, sizeof key);
+        uint64_t session = session_hex ? strtoull(session_hex, NULL, 16) : random_session();
+        if (n < 0 || dac_set_key(&dac, key, (size_t)n, session)) {
+            fprintf(stderr, "dac_target: the link key (--key-file / --key-env) cannot be read "
+                            "or is not 16 to 64 bytes\n");
+            return 2;
+        }
+        memset(key, 0, sizeof key);
     }
     if (replay_mode)
         return replay();

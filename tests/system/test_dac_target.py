@@ -13,6 +13,7 @@ the watchdog doing its job, and the flight log shows the gap).
 from __future__ import annotations
 
 import itertools
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +22,9 @@ import pytest
 
 from hil.live import FlightSpec, fly, read_summary
 from hil.run import evaluate, load_library_reference
+from hil.runconfig import dumps_toml
 from plant_emulator import load_scenario
-from protocol import read_flight_log
+from protocol import REPO, read_flight_log
 
 pytestmark = pytest.mark.integration
 TIMEOUT = load_scenario("nominal").dac.watchdog_timeout  # s, the target's (the scenario's)
@@ -67,3 +69,28 @@ def test_saccade_through_the_dac_target(tmp_path: Path) -> None:
     # latched: a command for every cycle of the trajectory at least, bar a few missed
     assert c["applied"] > ref.duration / PERIOD and c["missed"] < 0.05 * c["applied"]
     assert s["dac"]["source"] == "dac_target" and s["dac"]["applied"] == c["applied"]
+
+
+@pytest.mark.timeout(90)
+def test_saccade_through_the_dac_target_on_an_authenticated_link(tmp_path: Path) -> None:
+    """The same flight with [dac_link] set: the emulator hands the target the key, the target
+    checks every command's tag, session and order and seals its syncs, the server checks
+    those. Nothing is rejected on either side and the flight succeeds."""
+    base = tmp_path / "base.toml"
+    doc = tomllib.loads((REPO / "configs" / "emulator.toml").read_text())
+    doc["paths"] = {k: str((REPO / "configs" / v).resolve()) for k, v in doc["paths"].items()}
+    doc["dac_link"] = {"secret": "dac-link-loopback-0123456789"}
+    base.write_text(dumps_toml(doc, "emulator.toml with a [dac_link] key"))
+    ref = load_library_reference("saccade")
+    outcome = fly(FlightSpec("saccade", controller="nn", seed=1, dac_target="auto",
+                             base_config=base), tmp_path / "run", ref.duration)
+    m, _, _ = evaluate(outcome, ref)
+    assert outcome.error is None and outcome.final_mode.startswith("LANDED")
+    assert m["success"] and m["tube_exits"] == 0
+    s = read_summary(outcome.files.summary)
+    assert s is not None and s["crash"] is None
+    c = s["dac_target"]["counters"]
+    assert c["bad"] == {} and c["applied"] > ref.duration / PERIOD
+    counters = read_flight_log(outcome.files.flight_log).status[-1]["counters"]
+    assert counters["dac_auth_rejected"] == 0 and counters["dac_replayed"] == 0
+
