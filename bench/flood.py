@@ -31,17 +31,18 @@ from protocol import REPO, encode_request, make_request
 
 def flood_worker(address: tuple[str, int], secret: bytes, rate: float, seconds: float,
                  sources: int, seed: int) -> dict[str, Any]:
-    """Send `rate` datagrams/s for `seconds` from `sources` sockets: a third valid signed
+    """Send `rate` datagrams/s for `seconds` from `sources` sockets, each bound to its own
+    loopback host (127.0.4.1, ...; the control port limits per host): a third valid signed
     requests (fresh nonces), a third invalid (bad MAC, stale, replayed), a third garbage
     bytes. Paced on the monotonic clock in 1 ms batches; bounded by rate x seconds."""
     if not address[0].startswith("127."):
         raise ValueError("the load generator sends to loopback only")
     rng = np.random.default_rng(seed)
     socks = []
-    for _ in range(sources):
+    for k in range(sources):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setblocking(False)
-        s.bind(("127.0.0.1", 0))
+        s.bind((f"127.0.4.{k + 1}", 0))   # a loopback host each: a rate-limit bucket each
         socks.append(s)
     replay = encode_request(make_request(secret, "status"))
     counts = {"valid": 0, "invalid": 0, "garbage": 0}

@@ -176,24 +176,18 @@ def test_mocap_fault_is_coasted(clean: Flown, case: str) -> None:
 # --------------------------------------------------------------------------- mocap: watchdogs
 
 
-def test_mocap_outage_500ms_recovery_blind_descent_then_lands_or_is_killed() -> None:
+def test_mocap_outage_500ms_in_the_fastest_part_recovers_then_lands() -> None:
     """500 ms without poses in the fastest part of the saccade: RECOVERY at 100 ms on the
-    coasting estimate; the poses come back and the fallback lands, or the coasting estimate
-    has let the robot drift off and the geofence or the recovery timeout kills it. Either way
-    it ends on the ground, landed or undriven."""
+    coasting estimate, upright and damped (LANDING), the poses come back and it lands. On
+    this seed and rig; docs/operations.md: at 1 m/s the robot may also leave the geofence
+    blind and be killed (seen through the real processes)."""
     f = Flown([{"kind": "mocap_outage", "at": T_FAULT, "duration": 0.5}])
     print(f"outage 500 ms: modes {f.modes}, events "
           f"{[(e['event'], e['to']) for e in f.res.core.events]}")
-    assert f.modes[:2] == ["TRACKING", "RECOVERY"], f.modes
+    assert f.modes == ["TRACKING", "RECOVERY", "LANDING", "LANDED"], f.modes
     t_rec = f.t_mode("RECOVERY") - (T_FLY + T_FAULT)
     assert 0.099 < t_rec < 0.11, t_rec  # mocap_timeout 100 ms
-    assert f.modes[-1] in ("LANDED", "KILLED"), f.modes
-    if f.modes[-1] == "LANDED":
-        f.landed_upright()
-    else:
-        t_kill = f.t_mode("KILLED")
-        assert t_kill - f.t_mode("RECOVERY") < 3.0 + 0.01  # recovery_timeout
-        f.undriven_after(t_kill)
+    f.landed_upright()
 
 
 def test_mocap_lost_for_good_ends_killed_and_undriven() -> None:

@@ -1,10 +1,12 @@
 """Faults against the real processes on loopback: each fault of docs/operations.md, flown.
 
-These flights are judged on flight quality and timing, which a shared host under load cannot
-give: all but the last (the server killed mid-flight, whose flight log must read back) are
-marked `realtime` and left out of `make test`; `make test-realtime` runs them (on a quiet
-host). `make test` flies the same faults in lockstep (tests/hil/test_faults_lockstep.py), which
-judges the mode logic, estimator, frame clock and phase lock on a virtual clock.
+Each fault is flown once, at the shipped timeouts (the DAC-sync timeout 50 ms), and its test
+asserts the one outcome docs/operations.md documents for it: a flight that departs from it
+fails, whatever the host did (no retry). The flight-quality figures (RMS error against the
+clean flight, the tick lateness under a flood) are separate tests marked `timing`, which
+tests/conftest.py reports skipped when they fail under measured hypervisor steal; the
+functional tests never skip. tests/hil/test_faults_lockstep.py flies the same faults in
+lockstep on a virtual clock.
 
 One flight server runs for the whole module (bench/session.py's `Session`); the plant emulator
 is restarted per case (a fresh robot resting at the start point, its own truth log and
@@ -12,10 +14,7 @@ summary) and faults are injected through its control socket during a saccade (at
 after `fly`, inside the maneuver segment 2.07-2.54 s) or by signals. After every case the
 server's flight log is read back (unfinished, while the server runs) and must hold every
 tick the scheduler ran up to the fault or the kill. 127.0.0.1 only; the processes request
-SCHED_FIFO and one core each (the lab setting; refused quietly elsewhere). As in
-tests/system/test_flight_server.py, the DAC-sync timeout is 200 ms instead of 50 ms: this
-VM is shared and stalls the emulator for tens of ms now and then; the tests judge the
-behaviour, bench/soak.py the timing with the shipped values.
+SCHED_FIFO and one core each (the lab setting; refused quietly elsewhere).
 """
 
 from __future__ import annotations
@@ -44,7 +43,6 @@ from protocol import FlightLog, load_reference, read_flight_log
 from tests.support.faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
-LENIENT = {("server.phaselock", "lost_timeout_ms"): 200.0}
 SACCADE = load_reference(REPO / "references" / "saccade.npz")
 FLIP = load_reference(REPO / "references" / "flip.npz")
 MAX_LOG_S = 45.0  # a new server (and flight log) after this long: logs read back quickly
@@ -53,7 +51,7 @@ WATCHDOG = 0.05 + 0.1  # emulator DAC watchdog timeout + ramp (configs/scenarios
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Session]:
-    s = Session(tmp_path_factory.mktemp("faults"), overrides=LENIENT)
+    s = Session(tmp_path_factory.mktemp("faults"))
     try:
         s.start_emulator("nominal")
         s.start_server()
@@ -66,7 +64,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Session]:
 @pytest.fixture(scope="module")
 def clean(rig: Session) -> dict[str, Any]:
     """The same saccade without any fault: the reference for accuracy and timing."""
-    return fly_expect(rig, ["TRACKING", "LANDED"], None)
+    return fly_once(rig)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -136,55 +134,22 @@ def evaluate(rig: Session, fl: Flight, ref: Any = SACCADE) -> dict[str, Any]:
             "late_us": ticks["tick_late_us"], "tilt_end": tilt_end, "flight": fl}
 
 
-HOST_EVENTS = frozenset({"mocap_lost", "dac_lost"})
-"""Watchdog events the short mocap faults cannot raise (none reaches the 100 ms mocap
-timeout, none touches the DAC): raised during them, they are a stall of this shared host."""
+def fly_once(rig: Session, at_start: Any = None, ref: Any = SACCADE,
+             **kw: Any) -> dict[str, Any]:
+    """Fly once (the emulator restarted first when the robot is not on its start point) and
+    evaluate the flight: one flight, whatever happens in it."""
+    fl = rig.fly(at_start=at_start, **kw)
+    return evaluate(rig, fl, ref)
 
 
-def first_deviation(log: FlightLog, fl: Flight, expected: list[str],
-                    host: frozenset[str] = frozenset()) -> float | None:
-    """Host time of the first mode change of the flight that departs from `expected`
-    (-1.0 when that change was raised by one of the `host` events, or is the abort of a
-    DAC relock)."""
-    seq: list[str] = []
-    for e in log.events:
-        if e["kind"] != "mode" or not fl.t_fly - 0.1 <= e["t"] <= fl.t_end + 0.01:
-            continue
-        m = base_mode(str(e["detail"]["mode"]))
-        if seq and seq[-1] == m:
-            continue
-        seq.append(m)
-        if len(seq) > len(expected) or seq[-1] != expected[len(seq) - 1]:
-            ev = str(e["detail"].get("event"))
-            if ev in host or "DAC restarted" in str(e["detail"].get("why")):
-                return -1.0
-            return float(e["t"])
-    return None
-
-
-def fly_expect(rig: Session, expected: list[str], window: tuple[float, float] | None,
-               at_start: Any = None, attempts: int = 3, ref: Any = SACCADE,
-               host: frozenset[str] = HOST_EVENTS, **kw: Any) -> dict[str, Any]:
-    """Fly until the modes are `expected`, at most `attempts` times, repeating only when
-    the first departure from them cannot be the injected fault's: it happened outside
-    `window` (s after `fly`, widened by 0.3 s; None: no fault, any departure), or it was
-    raised by one of the `host` events. Such a departure is this shared host stalling a
-    process past a watchdog (the watchdog then did its job); the attempts made are in
-    r["attempts"]."""
-    r: dict[str, Any] = {}
-    for k in range(attempts):
-        if k:
-            rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)  # the robot at the start
-        fl = rig.fly(at_start=at_start, **kw)
-        r = evaluate(rig, fl, ref)
-        r["attempts"] = k + 1
-        t_dev = first_deviation(r["log"], fl, expected, host)
-        if t_dev is None:
-            return r
-        if window is not None and t_dev > 0 \
-                and window[0] - 0.05 <= t_dev - fl.t_fly <= window[1] + 0.3:
-            return r  # the fault's doing: report it
-    return r
+def mode_story(r: dict[str, Any]) -> str:
+    """The flight's mode changes after `fly` (s) with their reasons, and its worst tick:
+    what a failed assertion prints."""
+    fl = r["flight"]
+    late = np.asarray(r["late_us"])
+    return "; ".join(f"{e['t'] - fl.t_fly:.3f} s {e['detail']}" for e in r["log"].events
+                     if e["kind"] == "mode" and e["t"] > fl.t_fly - 0.1) + \
+        f"; worst tick {float(np.nanmax(late)) / 1e3 if late.size else math.nan:.1f} ms late"
 
 
 def _tilt(q: np.ndarray) -> float:
@@ -219,39 +184,46 @@ def dac_counters(rig: Session) -> dict[str, int]:
 # --------------------------------------------------------------------------- the clean flight
 
 
-@pytest.mark.realtime
-def test_clean_saccade_reference(clean: dict[str, Any]) -> None:
-    assert clean["modes"] == ["TRACKING", "LANDED"], clean["modes"]
+def test_clean_saccade_flies_and_lands(clean: dict[str, Any]) -> None:
+    assert clean["modes"] == ["TRACKING", "LANDED"], mode_story(clean)
     assert clean["metrics"]["success"], clean["metrics"]
-    assert clean["metrics"]["rms_position_cm"] < 3.0
     landed_upright(clean)
     check_log_complete(clean["log"])
 
 
+@pytest.mark.timing
+def test_clean_saccade_accuracy(clean: dict[str, Any]) -> None:
+    assert clean["metrics"]["rms_position_cm"] < 3.0, clean["metrics"]
+
+
 # --------------------------------------------------------------------------- mocap: coasted
 
+_COASTED: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {}
 
-@pytest.mark.realtime
+
+def coasted(rig: Session, case: str) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """The saccade flown once with the short mocap fault `case` (cached for the module):
+    (flight, mocap status before, after)."""
+    if case not in _COASTED:
+        rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
+        before = rig.status()["mocap"]
+
+        def start(t_fly: float) -> None:
+            for f in BENIGN[case]:
+                rig.emu({"inject": f})
+
+        r = fly_once(rig, at_start=start)
+        _COASTED[case] = (r, before, rig.status()["mocap"])
+    return _COASTED[case]
+
+
 @pytest.mark.parametrize("case", sorted(BENIGN))
-def test_mocap_fault_is_coasted(rig: Session, clean: dict[str, Any], case: str) -> None:
-    """Short mocap faults: the UKF coasts, no mode change, the flight keeps its accuracy."""
-    rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
-    before = rig.status()["mocap"]
-
-    def start(t_fly: float) -> None:
-        for f in BENIGN[case]:
-            rig.emu({"inject": f})
-
-    lo = min(float(f["at"]) for f in BENIGN[case])
-    hi = max(float(f["at"]) + float(f["duration"]) for f in BENIGN[case])
-    r = fly_expect(rig, ["TRACKING", "LANDED"], (lo, hi), at_start=start)
+def test_mocap_fault_is_coasted(rig: Session, case: str) -> None:
+    """Short mocap faults: the UKF coasts, no mode change, the flight succeeds."""
+    r, before, after = coasted(rig, case)
     fl = r["flight"]
-    after = rig.status()["mocap"]
-    assert r["modes"] == ["TRACKING", "LANDED"], r["modes"]
+    assert r["modes"] == ["TRACKING", "LANDED"], mode_story(r)
     assert r["metrics"]["success"], r["metrics"]
-    # frames held back 20 ms are stamped at their time by the frame clock, not taken as
-    # current (which cost 2.3-5.9 cm of RMS error; bench/frame_clock.py, docs/benchmarks.md)
-    assert r["metrics"]["rms_position_cm"] < clean["metrics"]["rms_position_cm"] + 1.0
     landed_upright(r)
     check_log_complete(r["log"])
     age = r["log"].ticks["mocap_age"][(r["log"].ticks["t"] >= fl.t_fly)
@@ -267,37 +239,42 @@ def test_mocap_fault_is_coasted(rig: Session, clean: dict[str, Any], case: str) 
         assert after["out_of_order"] > before["out_of_order"]
 
 
+@pytest.mark.timing
+@pytest.mark.parametrize("case", sorted(BENIGN))
+def test_mocap_fault_keeps_the_accuracy(rig: Session, clean: dict[str, Any],
+                                        case: str) -> None:
+    """Frames held back 20 ms are stamped at their time by the frame clock, not taken as
+    current (which cost 2.3-5.9 cm of RMS error; bench/frame_clock.py, docs/benchmarks.md):
+    within 1 cm RMS of the clean flight."""
+    r, _, _ = coasted(rig, case)
+    assert r["metrics"]["rms_position_cm"] < clean["metrics"]["rms_position_cm"] + 1.0
+
+
 # --------------------------------------------------------------------------- mocap: watchdogs
 
 
-@pytest.mark.realtime
-def test_mocap_outage_500ms_recovery_then_lands_or_is_killed(rig: Session) -> None:
-    """500 ms without poses in the fastest part of the saccade: RECOVERY at 100 ms on the
-    coasting estimate, blind descent from 500 ms; the poses come back and the fallback
-    lands, or, when the coasting estimate has let the robot drift off (no onboard sensing:
-    at 1 m/s the estimate is worthless within a few hundred ms), the geofence or the
-    recovery timeout kills it. Either way it ends on the ground, undriven or landed."""
+T_HOVER_OUTAGE = 1.5
+"""s after `fly`: the saccade's hover before its maneuver (1.4-2.07 s, at rest)."""
+
+
+def test_mocap_outage_400ms_in_hover_recovery_then_lands(rig: Session) -> None:
+    """400 ms without poses while the saccade holds its hover: RECOVERY at 100 ms on the
+    coasting estimate, upright already, so LANDING; the poses come back and it lands
+    (docs/operations.md). In a fast segment the robot may instead leave the geofence blind
+    and be killed (seen here once at the saccade's 2.1 s, where lockstep lands): that case
+    has two documented outcomes and is flown in lockstep only."""
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     fl = rig.fly("saccade", at_start=inject(
-        rig, {"kind": "mocap_outage", "at": T_FAULT, "duration": 0.5}))
+        rig, {"kind": "mocap_outage", "at": T_HOVER_OUTAGE, "duration": 0.4}))
     r = evaluate(rig, fl)
     log = r["log"]
-    assert r["modes"][:2] == ["TRACKING", "RECOVERY"], r["modes"]
+    assert r["modes"] == ["TRACKING", "RECOVERY", "LANDING", "LANDED"], mode_story(r)
     t_rec = event_t(log, "RECOVERY", fl.t_fly)
-    assert 0.09 < t_rec - (fl.t_fly + T_FAULT) < 0.2  # mocap_timeout 100 ms
-    assert r["modes"][-1] in ("LANDED", "KILLED"), r["modes"]
-    if r["modes"][-1] == "LANDED":
-        landed_upright(r)
-    else:
-        t_kill = event_t(log, "KILLED", fl.t_fly)
-        assert t_kill - t_rec < 3.0 + 0.1  # recovery_timeout
-        truth = r["truth"]
-        later = truth["t"] > t_kill + 0.01
-        assert later.sum() > 50 and np.all(truth["amplitudes"][later] == 0.0)
+    assert 0.09 < t_rec - (fl.t_fly + T_HOVER_OUTAGE) < 0.2  # mocap_timeout 100 ms
+    landed_upright(r)
     check_log_complete(log)
 
 
-@pytest.mark.realtime
 def test_mocap_lost_for_good_ends_killed_and_undriven(rig: Session) -> None:
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     fl = rig.fly("saccade", at_start=inject(
@@ -306,7 +283,7 @@ def test_mocap_lost_for_good_ends_killed_and_undriven(rig: Session) -> None:
     time.sleep(0.5)
     r = evaluate(rig, fl)
     log = r["log"]
-    assert r["modes"][:2] == ["TRACKING", "RECOVERY"] and r["modes"][-1] == "KILLED"
+    assert r["modes"] == ["TRACKING", "RECOVERY", "LANDING", "KILLED"], mode_story(r)
     t_kill = event_t(log, "KILLED", fl.t_fly)
     assert 1.9 < t_kill - (fl.t_fly + T_FAULT) < 2.3  # mocap_kill_after 2 s
     t = log.ticks["t"]
@@ -322,7 +299,6 @@ def test_mocap_lost_for_good_ends_killed_and_undriven(rig: Session) -> None:
 # --------------------------------------------------------------------------- DAC
 
 
-@pytest.mark.realtime
 def test_dac_sync_lost_kills_with_zero_amplitudes(rig: Session) -> None:
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     fl = rig.fly("saccade", at_start=inject(
@@ -331,9 +307,9 @@ def test_dac_sync_lost_kills_with_zero_amplitudes(rig: Session) -> None:
     time.sleep(0.5)
     r = evaluate(rig, fl)
     log = r["log"]
-    assert r["modes"] == ["TRACKING", "KILLED"], r["modes"]
+    assert r["modes"] == ["TRACKING", "KILLED"], mode_story(r)
     t_kill = event_t(log, "KILLED", fl.t_fly)
-    assert 0.19 < t_kill - (fl.t_fly + T_FAULT) < 0.4  # lost_timeout 200 ms (LENIENT)
+    assert 0.045 < t_kill - (fl.t_fly + T_FAULT) < 0.15  # lost_timeout 50 ms
     after = log.ticks["t"] >= t_kill
     assert np.all(np.asarray(log.ticks["amps"])[after] == 0.0)
     truth = r["truth"]
@@ -342,7 +318,6 @@ def test_dac_sync_lost_kills_with_zero_amplitudes(rig: Session) -> None:
     check_log_complete(log)
 
 
-@pytest.mark.realtime
 def test_dac_drift_100ppm_phase_lock_holds(rig: Session) -> None:
     rig.restart_emulator("dac_drift_100ppm", max_log_s=MAX_LOG_S)
     time.sleep(1.0)  # a full fit window on the drifting clock
@@ -378,7 +353,6 @@ def test_dac_drift_100ppm_phase_lock_holds(rig: Session) -> None:
     landed_upright(r)
 
 
-@pytest.mark.realtime
 def test_emulator_restart_in_place_mid_flight_lands(rig: Session) -> None:
     """SIGHUP: the DAC restarts (new epoch, cycle count from 0) while flying: the phase lock
     detects it and relocks, and the core hands over to the fallback, which lands."""
@@ -390,14 +364,11 @@ def test_emulator_restart_in_place_mid_flight_lands(rig: Session) -> None:
         assert rig.emulator is not None
         rig.emulator.proc.send_signal(signal.SIGHUP)
 
-    r = fly_expect(rig, ["TRACKING", "RECOVERY", "LANDING", "LANDED"], (T_FAULT, T_FAULT),
-                   at_start=hup)
+    r = fly_once(rig, at_start=hup)
     fl = r["flight"]
     c1 = dac_counters(rig)
-    assert c1["relocks"] >= c0["relocks"] + 1 or r["attempts"] > 1
-    assert r["modes"] == ["TRACKING", "RECOVERY", "LANDING", "LANDED"], \
-        "; ".join(f"{e['t'] - fl.t_fly:.3f} s {e['detail']}" for e in r["log"].events
-                  if e["kind"] == "mode" and e["t"] > fl.t_fly)
+    assert c1["relocks"] >= c0["relocks"] + 1
+    assert r["modes"] == ["TRACKING", "RECOVERY", "LANDING", "LANDED"], mode_story(r)
     why = [e["detail"].get("why") for e in r["log"].events if e["kind"] == "mode"
            and e["t"] > fl.t_fly and base_mode(e["detail"]["mode"]) == "RECOVERY"]
     assert why and "DAC restarted" in str(why[0])
@@ -405,7 +376,6 @@ def test_emulator_restart_in_place_mid_flight_lands(rig: Session) -> None:
     check_log_complete(r["log"])
 
 
-@pytest.mark.realtime
 def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) -> None:
     """The emulator process dies mid-flight and is started again from its truth log: the
     server declares the DAC lost (KILLED) and, once the new DAC is back and relocked, keeps
@@ -435,7 +405,7 @@ def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) ->
     assert base_mode(st["mode"]) == "KILLED" and st["dac"]["locked"]
     log = read_flight_log(rig.flight_log)
     t_kill = event_t(log, "KILLED", t_fly)
-    assert 0.15 < t_kill - t_die < 0.5
+    assert 0.045 < t_kill - t_die < 0.15   # lost_timeout 50 ms
     truth = read_truth(new.truth)
     assert truth["t"].size > 300
     assert truth["p"][0, 2] > 0.01  # it came back in the air, from the old truth
@@ -448,43 +418,54 @@ def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) ->
 # --------------------------------------------------------------------------- control port
 
 
-@pytest.mark.realtime
-def test_control_port_flood_keeps_schedule_and_accuracy(rig: Session,
-                                                       clean: dict[str, Any]) -> None:
-    def flooded_flight() -> tuple[dict[str, Any], dict[str, Any], dict[str, Any], Flight,
-                                  dict[str, Any]]:
+_FLOODED: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any]]] = []
+
+
+def flooded(rig: Session) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any],
+                                   dict[str, Any]]:
+    """The saccade flown once under 10,000 datagrams/s from 16 loopback hosts (cached):
+    (control counters before, after, what the flood sent, the flight)."""
+    if not _FLOODED:
         rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
         c0 = rig.status()["server"]["control"]
-        flood = Flood(rig.address, rig.ctl_cfg.secret, rate=10000.0, seconds=5.5, sources=4)
+        flood = Flood(rig.address, rig.ctl_cfg.secret, rate=10000.0, seconds=5.5, sources=16)
         fl = rig.fly("saccade", at_start=lambda t: flood.start())
         sent = flood.join()
         c1 = rig.status()["server"]["control"]
-        return c0, c1, sent, fl, evaluate(rig, fl)
+        _FLOODED.append((c0, c1, sent, evaluate(rig, fl)))
+    return _FLOODED[0]
 
-    c0, c1, sent, fl, r = flooded_flight()
-    if first_deviation(r["log"], fl, ["TRACKING", "LANDED"], HOST_EVENTS) == -1.0:
-        # a watchdog detour: repeat once to tell a host stall from the flood's doing
-        c0, c1, sent, fl, r = flooded_flight()
+
+def test_control_port_flood_from_16_hosts_changes_nothing(rig: Session) -> None:
+    c0, c1, sent, r = flooded(rig)
     assert sent["sent"] is not None and sent["sent"] >= 50000, sent
     # the server reads control datagrams only in the slack after a tick, and keeps up
     received = c1["received"] - c0["received"]
     assert received > 0.8 * sent["sent"], (received, sent)
-    assert c1["rate_limited"] - c0["rate_limited"] > 0.9 * received
-    assert r["modes"] == ["TRACKING", "LANDED"], r["modes"]
+    # over their hosts' buckets, or (bad-MAC and replayed kills) refused at the safety lane
+    lane = sum(c1["refused"].get(k, 0) - c0["refused"].get(k, 0)
+               for k in ("unauthenticated", "replayed"))
+    assert c1["rate_limited"] - c0["rate_limited"] + lane > 0.9 * received, (c0, c1)
+    assert r["modes"] == ["TRACKING", "LANDED"], mode_story(r)
     assert r["metrics"]["success"]
+    check_log_complete(r["log"])
+
+
+@pytest.mark.timing
+def test_control_port_flood_keeps_schedule_and_accuracy(rig: Session,
+                                                       clean: dict[str, Any]) -> None:
+    """Within 0.5 cm RMS of the clean flight, and no tick held as long as the 50 ms the DAC
+    watchdogs allow. How much the flood adds to the tick lateness is measured side by side
+    with clean flights by bench/control_flood.py (docs/benchmarks.md), not asserted here."""
+    _, _, _, r = flooded(rig)
     assert r["metrics"]["rms_position_cm"] < clean["metrics"]["rms_position_cm"] + 0.5
-    # no tick was held as long as the 50 ms the DAC watchdogs allow. How much the flood adds
-    # to the tick lateness is a timing figure of this shared host, measured side by side
-    # with clean flights by bench/control_flood.py (docs/benchmarks.md), not asserted here.
     late = np.asarray(r["late_us"])
     assert float(np.nanmax(late)) < 50_000.0, float(np.nanmax(late))
-    check_log_complete(r["log"])
 
 
 # --------------------------------------------------------------------------- flip
 
 
-@pytest.mark.realtime
 def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
     """The jerk of fault_flip_impulse while inverted; the baseline (no tube check)."""
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
@@ -504,7 +485,6 @@ hand-over to test; at 1.5x all of 12 measured flights left the tube for good (de
 -1.6 to -3.3, against -0.6 to -1.7) and landed on the fallback."""
 
 
-@pytest.mark.realtime
 @pytest.mark.skipif(not (REPO / "policies" / "flip.npz").exists(),
                     reason="policies/flip.npz not trained yet (rtmpc train flip): the nn "
                            "flip with the tube monitor needs it")

@@ -64,10 +64,6 @@ def kept_off(summary: dict[str, Any], witness: HostWitness, t0: float, t1: float
 
 pytestmark = pytest.mark.integration
 FIFO = 20  # requested SCHED_FIFO priority (server; the emulator gets one less)
-# This VM is shared: a stall of the emulator of some tens of ms happens now and then, and
-# the default 50 ms DAC-sync timeout would kill the flight. The tests judge function, not
-# timing (bench/realtime_hover.py measures that), so they allow 200 ms.
-LENIENT = {("server.phaselock", "lost_timeout_ms"): "200.0"}
 
 STATUS_FIELDS: dict[str, tuple[str, ...]] = {
     "tick": ("count", "late_p50_us", "late_p99_us", "late_p999_us", "late_max_us", "overruns"),
@@ -143,7 +139,7 @@ def test_hover_tick_gaps_are_the_hosts(tmp_path: Path) -> None:
 
 
 def _hover(tmp_path: Path, judge_gaps: bool) -> None:
-    rig = Rig(tmp_path, sched_fifo=FIFO, extra_config=LENIENT)
+    rig = Rig(tmp_path, sched_fifo=FIFO)
     try:
         st0 = rig.start()
         assert rig.server is not None
@@ -286,12 +282,11 @@ def _hover(tmp_path: Path, judge_gaps: bool) -> None:
     assert t_stop > t_land
 
 
-@pytest.mark.realtime
 @pytest.mark.timeout(120)
 def test_mocap_outage_then_dac_sync_lost(tmp_path: Path) -> None:
     """Mocap silent 300 ms while hovering -> RECOVERY, then (pose back, upright) LANDING and
     LANDED. Then a second takeoff and the DAC sync cut -> KILLED, amplitudes zero."""
-    rig = Rig(tmp_path, sched_fifo=FIFO, relay=("mocap", "dac_sync"), extra_config=LENIENT)
+    rig = Rig(tmp_path, sched_fifo=FIFO, relay=("mocap", "dac_sync"))
     try:
         rig.start()
         takeoff_to_hover(rig)
@@ -322,7 +317,7 @@ def test_mocap_outage_then_dac_sync_lost(tmp_path: Path) -> None:
     # mocap_timeout is 100 ms; the relay drops frames already on their way
     assert 0.08 < t_rec - t_cut < 0.25
     t_kill = event_time(log, "KILLED")
-    assert 0.19 < t_kill - t_sync_cut < 0.4  # lost_timeout 200 ms (LENIENT)
+    assert 0.045 < t_kill - t_sync_cut < 0.15  # lost_timeout 50 ms
     st = log.status[-1]
     assert st["dac"]["lost"] and any(e["why"] == "DAC sync lost" for e in st["events"])
     ticks = log.ticks
@@ -342,7 +337,7 @@ def test_mocap_outage_then_dac_sync_lost(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(90)
 def test_sigint_while_flying_lands_and_exits_0(tmp_path: Path) -> None:
-    rig = Rig(tmp_path, sched_fifo=FIFO, extra_config=LENIENT)
+    rig = Rig(tmp_path, sched_fifo=FIFO)
     try:
         rig.start()
         takeoff_to_hover(rig)
@@ -372,7 +367,7 @@ def test_sigint_while_flying_lands_and_exits_0(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(90)
 def test_second_sigint_kills(tmp_path: Path) -> None:
-    rig = Rig(tmp_path, sched_fifo=FIFO, extra_config=LENIENT)
+    rig = Rig(tmp_path, sched_fifo=FIFO)
     try:
         rig.start()
         takeoff_to_hover(rig)
