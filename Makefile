@@ -26,11 +26,9 @@ test: install firmware-tools browser
 test-fast: install
 	$(PY) -m pytest -q -m "not integration and not slow"
 
-# The fault flights of the real processes on loopback (tests/system/test_faults_realtime.py)
-# and the hover's tick gaps (tests/system/test_flight_server.py): judged on flight quality and
-# timing, so run them on a quiet host (no other load, no hypervisor steal); `make test` flies
-# the same faults in lockstep (tests/hil/test_faults_lockstep.py) and the hover judged on
-# function.
+# The hover's tick gaps (tests/system/test_flight_server.py), judged on timing alone: run on a
+# quiet host (no other load, no hypervisor steal). The fault flights of the real processes
+# are in `make test`.
 test-realtime: install
 	$(PY) -m pytest -q -m realtime
 
