@@ -384,16 +384,19 @@ def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) ->
     old = rig.emulator
     assert old is not None
 
-    def die(t_fly: float) -> None:
+    def die(t_fly: float) -> float:
+        """Kill the emulator at T_FAULT; the time read just before the signal (a read after
+        it can come late: this process may lose the CPU on the way)."""
         time.sleep(max(0.0, t_fly + T_FAULT - time.monotonic()))
+        t = time.monotonic()
         old.proc.kill()
+        return t
 
     rig.to_armed()
     time.sleep(0.2)
     rig.ctl("fly", {"name": "saccade", "controller": "baseline"})
     t_fly = time.monotonic()
-    die(t_fly)
-    t_die = time.monotonic()
+    t_die = die(t_fly)
     old.proc.wait(5.0)
     rig.emulator = None
     rig.wait_mode({"KILLED"}, timeout=2.0, poll=0.02)
@@ -405,7 +408,8 @@ def test_emulator_process_restarted_mid_flight_is_killed_safely(rig: Session) ->
     assert base_mode(st["mode"]) == "KILLED" and st["dac"]["locked"]
     log = read_flight_log(rig.flight_log)
     t_kill = event_t(log, "KILLED", t_fly)
-    assert 0.045 < t_kill - t_die < 0.15   # lost_timeout 50 ms
+    # lost_timeout 50 ms after the last sync, which left at most a DAC period before death
+    assert 0.05 - 1 / 330 - 0.001 < t_kill - t_die < 0.15, t_kill - t_die
     truth = read_truth(new.truth)
     assert truth["t"].size > 300
     assert truth["p"][0, 2] > 0.01  # it came back in the air, from the old truth
