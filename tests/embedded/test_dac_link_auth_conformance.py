@@ -12,11 +12,8 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 from pathlib import Path
-
-import pytest
 
 from plant_emulator.actuation.dac import DacModel, DacScenario
 from protocol import (
@@ -30,24 +27,14 @@ from protocol import (
     seal,
     unseal,
 )
+from tests.embedded.test_dac_conformance import PERIOD, target
 
-REPO = Path(__file__).resolve().parents[2]
-SRC = REPO / "firmware" / "dac_target"
-PERIOD = 1.0 / 330.0
+__all__ = ["target"]  # the module-scoped fixture that builds the POSIX target
 KEY = b"dac-link-conformance-key-0123456789"
 SESSION = 0x0123456789ABCDEF
 OTHER_KEY = b"not-the-rig-key-0123456789abcdef"
 
 Script = list[tuple[str, float, bytes]]
-
-
-@pytest.fixture(scope="module")
-def target(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    if shutil.which("cc") is None:
-        pytest.fail("no host C compiler (cc): the POSIX target is built with it")
-    out = tmp_path_factory.mktemp("dac_target")
-    subprocess.run(["make", "-s", "-C", str(SRC), f"B={out}"], check=True, timeout=60)
-    return out / "dac_target"
 
 
 def t_of(k: int, frac: float = -0.3) -> float:

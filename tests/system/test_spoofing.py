@@ -95,6 +95,17 @@ def _hover(sess: Session) -> dict[str, Any]:
     return sess.status()
 
 
+def _land_and_stop(sess: Session) -> dict[str, Any]:
+    """The status while still hovering; then land, disarm and stop both processes."""
+    after = sess.status()
+    sess.ctl("land")
+    sess.wait_mode({"LANDED"}, timeout=15.0)
+    sess.ctl("disarm")
+    assert sess.stop_server() == 0
+    sess.stop_emulator()
+    return after
+
+
 def test_forged_syncs_and_poses_change_nothing_while_hovering(tmp_path: Path) -> None:
     sess = Session(tmp_path, overrides=ONLY_LOCAL)
     try:
@@ -109,12 +120,7 @@ def test_forged_syncs_and_poses_change_nothing_while_hovering(tmp_path: Path) ->
             modes.append(sess.mode())
             time.sleep(0.2)
         forger.join()
-        after = sess.status()
-        sess.ctl("land")
-        sess.wait_mode({"LANDED"}, timeout=15.0)
-        sess.ctl("disarm")
-        assert sess.stop_server() == 0
-        sess.stop_emulator()
+        after = _land_and_stop(sess)
     finally:
         sess.close()
     assert set(modes) == {"HOVER"}, modes
@@ -157,12 +163,7 @@ def test_on_an_authenticated_dac_link_syncs_forged_from_the_dacs_own_host_are_dr
                     modes.append(sess.mode())
                 time.sleep(1.0 / 330.0)
         time.sleep(0.2)
-        after = sess.status()
-        sess.ctl("land")
-        sess.wait_mode({"LANDED"}, timeout=15.0)
-        sess.ctl("disarm")
-        assert sess.stop_server() == 0
-        sess.stop_emulator()
+        after = _land_and_stop(sess)
     finally:
         sess.close()
     assert set(modes) == {"HOVER"}, modes
