@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from protocol import ConfigError, Section, load_secret, load_toml
+from protocol import ConfigError, Section, load_optional_secret, load_toml
 
 
 def parse_endpoint(text: str, where: str) -> tuple[str, int]:
@@ -79,14 +79,5 @@ def load_emulator_config(path: str | Path) -> EmulatorConfig:
         dac_command=parse_endpoint(net.str("dac_command"), f"{path}:network.dac_command"),
         dac_sync=parse_endpoint(net.str("dac_sync"), f"{path}:network.dac_sync"),
         shell=shell,
-        dac_key=_dac_key(root, base),
+        dac_key=load_optional_secret(root, "dac_link", base),
     )
-
-
-def _dac_key(root: Section, base: Path) -> bytes | None:
-    """[dac_link] secret, secret_file or secret_env (protocol.load_secret); None without."""
-    if not root.has("dac_link"):
-        return None
-    s = root.sub("dac_link")
-    s.unknown_keys(["secret", "secret_file", "secret_env"])
-    return load_secret(s, base)

@@ -113,8 +113,7 @@ class PlantCore:
             raise ValueError("dac_key is the emulator's own DAC's: a DAC target checks its "
                              "commands itself (dac_target --key-file / --key-env)")
         self._dac_key = dac_key
-        self.dac_session = secrets.randbits(64)
-        self._cmd_guard = CommandGuard(self.dac_session)
+        self._cmd_guard = CommandGuard(secrets.randbits(64))
         self.scenario = scenario
         pl = scenario.plant
         self.params = robot.perturbed(pl.mass_scale, pl.inertia_scale, pl.arm_scale)
@@ -189,6 +188,11 @@ class PlantCore:
         self.bad_commands: dict[str, int] = {}
         self._n_trips = 0
         self._vicon_frame_start = scenario.vicon.frame_start
+
+    @property
+    def dac_session(self) -> int:
+        """The DAC's session (u64, protocol.dac_auth): drawn at start and at each restart."""
+        return self._cmd_guard.session
 
     def _emit(self, event: dict[str, object]) -> None:
         self.events.append(event)
@@ -405,8 +409,7 @@ class PlantCore:
         if self._target is None:  # a DAC target is not the emulator's: it runs on
             sc = dataclasses.replace(self.scenario.dac, clock_offset=-old.rate * t)
             self.dac = DacModel(sc, old.period, old.v_limit, t)
-            self.dac_session = secrets.randbits(64)   # a new DAC session
-            self._cmd_guard = CommandGuard(self.dac_session)
+            self._cmd_guard = CommandGuard(secrets.randbits(64))   # a new DAC session
         self._latch(t)
         self.vicon.frame = self._vicon_frame_start
         self._n_trips = 0

@@ -26,6 +26,7 @@ from protocol.config import (
     REPO,
     ConfigError,
     Section,
+    load_optional_secret,
     load_secret,
     load_toml,
 )
@@ -179,6 +180,7 @@ __all__ = [
     "encode_request",
     "encode_vicon",
     "json_schema_of",
+    "load_optional_secret",
     "load_policy",
     "load_reference",
     "load_secret",

@@ -197,3 +197,14 @@ def load_secret(s: Section, base_dir: Path) -> bytes:
         raise ConfigError(f"{s.where}.{key}: secret too short ({len(secret)} bytes, "
                           f"need at least {MIN_SECRET})")
     return secret
+
+
+def load_optional_secret(root: Section, name: str, base_dir: Path) -> bytes | None:
+    """The secret of the optional section `name` of a config file (`load_secret`; it may
+    hold only secret, secret_file or secret_env), None without the section (e.g.
+    [dac_link]: a plain DAC link)."""
+    if not root.has(name):
+        return None
+    s = root.sub(name)
+    s.unknown_keys(["secret", "secret_file", "secret_env"])
+    return load_secret(s, base_dir)

@@ -11,7 +11,7 @@ from flight_server.sync import FrameClockConfig
 from protocol import (
     ConfigError,
     Section,
-    load_secret,
+    load_optional_secret,
 )
 
 CONTROLLERS = ("nn", "baseline")
@@ -92,16 +92,6 @@ class CoreConfig:
     @property
     def tick_period(self) -> float:
         return 1.0 / self.tick_hz
-
-
-def dac_link_key(root: Section, base: Path) -> bytes | None:
-    """[dac_link] of a config file: its key (protocol.load_secret), None without the
-    section (a plain DAC link)."""
-    if not root.has("dac_link"):
-        return None
-    s = root.sub("dac_link")
-    s.unknown_keys(["secret", "secret_file", "secret_env"])
-    return load_secret(s, base)
 
 
 def _operator_timeout(wd: Section) -> float:
@@ -196,7 +186,7 @@ def core_config_from(root: Section, feedback_rate_hz: int,
         dac_link_window=wd.float("dac_link_window_ms", 100.0, lo=10.0, hi=5000.0) * 1e-3,
         dac_link_min_applied=wd.float("dac_link_min_applied", 0.5, lo=0.0, hi=1.0),
         operator_timeout=_operator_timeout(wd),
-        dac_key=dac_link_key(root, Path.cwd() if base is None else base),
+        dac_key=load_optional_secret(root, "dac_link", Path.cwd() if base is None else base),
     )
     if not cfg.mocap_timeout < cfg.mocap_land_after < cfg.mocap_kill_after:
         raise ConfigError(f"{wd.where}: need mocap_timeout < mocap_land_after < "
