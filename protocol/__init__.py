@@ -32,6 +32,7 @@ from protocol.config import (
 )
 from protocol.control import (
     COMMANDS,
+    COUNTER_REPLAY,
     MAX_REPLY,
     MAX_REQUEST,
     REPLY_DOMAIN,
@@ -39,6 +40,7 @@ from protocol.control import (
     ControlReply,
     ControlRequest,
     ReplayGuard,
+    RequestStream,
     compute_mac,
     decode_reply,
     decode_request,
@@ -111,6 +113,7 @@ __all__ = [
     "COMMANDS",
     "COMPRESSIONS",
     "CONFIG_DIR",
+    "COUNTER_REPLAY",
     "DAC_SCHEMA",
     "DAC_TOPIC",
     "DEFAULT_BLOCK",
@@ -161,6 +164,7 @@ __all__ = [
     "PolicyArtifact",
     "ReferenceArtifact",
     "ReplayGuard",
+    "RequestStream",
     "Section",
     "SyncGuard",
     "ViconObject",

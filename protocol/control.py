@@ -1,12 +1,16 @@
 """Control requests and replies (JSON over UDP or TCP), authenticated with HMAC-SHA256.
 
 Request: {"v": 1, "cmd": str, "args": {...}, "ts": unix time (s), "nonce": 32 hex chars,
-          "mac": hex HMAC-SHA256(secret, canonical(v, cmd, args, ts, nonce))}
-Reply:   {"v": 1, "ok": true, "cmd": str, "nonce": str, "result": {...}, "mac": hex}
-      or {"v": 1, "ok": false, "cmd": str, "nonce": str, "error": str, "mac": hex}
+          ["stream": 16 hex chars, "ctr": int,]
+          "mac": hex HMAC-SHA256(secret, canonical(v, cmd, args, ts, nonce[, stream, ctr]))}
+Reply:   {"v": 1, "ok": true, "cmd": str, "nonce": str, "result": {...}, "ts": s, "mac": hex}
+      or {"v": 1, "ok": false, "cmd": str, "nonce": str, "error": str, "ts": s, "mac": hex}
 
-`canonical` is JSON with sorted keys and no spaces. Freshness (ts window) and replay
-(nonce memory) are checked by `ReplayGuard`; the MAC by `verify_request` in constant time.
+`canonical` is JSON with sorted keys and no spaces. Freshness (ts window), replay (nonce
+memory) and order (each sender's stream counter, MAVLink 2 signing's model: a request not
+above its stream's last counter is refused) are checked by `ReplayGuard`; the MAC by
+`verify_request` in constant time. A reply's `ts` is the server's clock (Unix s) when it
+answered: a client whose clock is off learns the offset from it (`ClockOffset`).
 A reply's MAC (`encode_reply` with the secret, `verify_reply`) is HMAC-SHA256(secret,
 REPLY_DOMAIN + the reply's bytes without its "mac" field): it carries the request's nonce,
 so a client that matches the nonce and checks the MAC knows the server answered that
@@ -21,6 +25,7 @@ import json
 import math
 import os
 import re
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -39,6 +44,8 @@ REPLY_DOMAIN = b"flight-control-reply\x00"
 _REPLY_MAC_SUFFIX = len(',"mac":""}') + 64
 _NONCE = re.compile(r"^[0-9a-f]{16,64}$")
 _MAC = re.compile(r"^[0-9a-f]{64}$")
+_STREAM = re.compile(r"^[0-9a-f]{16}$")
+MAX_COUNTER = 2**53  # exact in a double, so any JSON reader keeps it
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,10 @@ class ControlRequest:
     ts: float = 0.0
     nonce: str = ""
     mac: str = ""
+    stream: str = ""
+    """The sender's stream (16 hex chars; "" : none): one per client process."""
+    ctr: int = 0
+    """The stream's counter, increasing with every request of the stream (1..2**53)."""
 
 
 @dataclass(frozen=True)
@@ -57,29 +68,48 @@ class ControlReply:
     nonce: str = ""
     result: dict[str, Any] | None = None
     error: str | None = None
+    ts: float | None = None
+    """The server's Unix clock when it answered (s; None: not given)."""
 
 
-def _canonical(cmd: str, args: dict[str, Any], ts: float, nonce: str) -> bytes:
-    return json.dumps({"v": VERSION, "cmd": cmd, "args": args, "ts": ts, "nonce": nonce},
-                      sort_keys=True, separators=(",", ":")).encode()
+def _canonical(cmd: str, args: dict[str, Any], ts: float, nonce: str, stream: str = "",
+               ctr: int = 0) -> bytes:
+    obj: dict[str, Any] = {"v": VERSION, "cmd": cmd, "args": args, "ts": ts, "nonce": nonce}
+    if stream:
+        obj["stream"] = stream
+        obj["ctr"] = ctr
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
-def compute_mac(secret: bytes, cmd: str, args: dict[str, Any], ts: float, nonce: str) -> str:
-    return hmac.new(secret, _canonical(cmd, args, ts, nonce), hashlib.sha256).hexdigest()
+def compute_mac(secret: bytes, cmd: str, args: dict[str, Any], ts: float, nonce: str,
+                stream: str = "", ctr: int = 0) -> str:
+    return hmac.new(secret, _canonical(cmd, args, ts, nonce, stream, ctr),
+                    hashlib.sha256).hexdigest()
 
 
 def make_request(secret: bytes, cmd: str, args: dict[str, Any] | None = None,
-                 ts: float | None = None, nonce: str | None = None) -> ControlRequest:
-    """A signed request (ts defaults to the caller's wall clock, nonce to 16 random bytes)."""
+                 ts: float | None = None, nonce: str | None = None, stream: str = "",
+                 ctr: int = 0) -> ControlRequest:
+    """A signed request (ts defaults to the caller's wall clock, nonce to 16 random bytes;
+    `stream` and `ctr` from a `RequestStream`, or none)."""
     a = dict(args or {})
     t = time.time() if ts is None else ts
     n = os.urandom(16).hex() if nonce is None else nonce
-    return ControlRequest(cmd, a, t, n, compute_mac(secret, cmd, a, t, n))
+    if stream and (not _STREAM.fullmatch(stream) or not 0 < ctr <= MAX_COUNTER):
+        raise ValueError(f"stream must be 16 hex characters and ctr in 1..2**53, "
+                         f"got {stream!r}, {ctr}")
+    return ControlRequest(cmd, a, t, n, compute_mac(secret, cmd, a, t, n, stream, ctr),
+                          stream, ctr if stream else 0)
 
 
 def encode_request(req: ControlRequest) -> bytes:
-    return json.dumps({"v": VERSION, "cmd": req.cmd, "args": req.args, "ts": req.ts,
-                       "nonce": req.nonce, "mac": req.mac}, separators=(",", ":")).encode()
+    obj: dict[str, Any] = {"v": VERSION, "cmd": req.cmd, "args": req.args, "ts": req.ts,
+                           "nonce": req.nonce}
+    if req.stream:
+        obj["stream"] = req.stream
+        obj["ctr"] = req.ctr
+    obj["mac"] = req.mac
+    return json.dumps(obj, separators=(",", ":")).encode()
 
 
 def decode_request(data: bytes) -> ControlRequest:
@@ -96,7 +126,7 @@ def decode_request(data: bytes) -> ControlRequest:
         raise DecodeError("malformed", f"not JSON: {type(exc).__name__}") from exc
     if not isinstance(obj, dict):
         raise DecodeError("malformed", "request must be a JSON object")
-    extra = set(obj) - {"v", "cmd", "args", "ts", "nonce", "mac"}
+    extra = set(obj) - {"v", "cmd", "args", "ts", "nonce", "mac", "stream", "ctr"}
     if extra:
         raise DecodeError("malformed", f"unknown field(s) {sorted(extra)}")
     if not _is_version(obj.get("v")):
@@ -118,10 +148,18 @@ def decode_request(data: bytes) -> ControlRequest:
     nonce = obj.get("nonce")
     if not isinstance(nonce, str) or not _NONCE.fullmatch(nonce):
         raise DecodeError("bad_field", "nonce must be 16-64 lowercase hex characters")
+    stream = obj.get("stream", "")
+    ctr = obj.get("ctr", 0)
+    if ("stream" in obj) != ("ctr" in obj):
+        raise DecodeError("bad_field", "stream and ctr go together")
+    if "stream" in obj and (not isinstance(stream, str) or not _STREAM.fullmatch(stream)
+                            or type(ctr) is not int or not 0 < ctr <= MAX_COUNTER):
+        raise DecodeError("bad_field", "stream must be 16 lowercase hex characters and ctr "
+                          "an integer in 1..2**53")
     mac = obj.get("mac")
     if not isinstance(mac, str) or not _MAC.fullmatch(mac):
         raise DecodeError("unauthenticated", "mac missing or not 64 lowercase hex characters")
-    return ControlRequest(cmd, args, ts, nonce, mac)
+    return ControlRequest(cmd, args, ts, nonce, mac, stream, ctr)
 
 
 def _is_version(v: object) -> bool:
@@ -142,12 +180,38 @@ def _reject_constant(name: str) -> None:
 
 def verify_request(secret: bytes, req: ControlRequest) -> bool:
     """Constant-time MAC check."""
-    expected = compute_mac(secret, req.cmd, req.args, req.ts, req.nonce)
+    expected = compute_mac(secret, req.cmd, req.args, req.ts, req.nonce, req.stream, req.ctr)
     return hmac.compare_digest(expected, req.mac)
 
 
+class RequestStream:
+    """One sender's stream: a random id and a counter that rises with every request.
+
+    A client process draws one (`FlightClient`, `flightctl`); `next()` is thread-safe, and
+    a caller that sends while holding `lock` sends in counter order.
+    """
+
+    def __init__(self, stream: str | None = None, start: int = 0) -> None:
+        self.id = os.urandom(8).hex() if stream is None else stream
+        if not _STREAM.fullmatch(self.id):
+            raise ValueError(f"stream id must be 16 lowercase hex characters, got {self.id!r}")
+        self._ctr = start
+        self.lock = threading.Lock()
+
+    def next(self) -> int:
+        """The next counter (1, 2, ...)."""
+        self._ctr += 1
+        return self._ctr
+
+
+COUNTER_REPLAY = "replayed request: counter"
+"""How a request not above its stream's last counter is refused (a client of the stream
+retries it with a new counter: on its own requests this is only reordering)."""
+
+
 class ReplayGuard:
-    """Refuses stale and replayed requests: |ts - now| <= window, each nonce once.
+    """Refuses stale and replayed requests: |ts - now| <= window, each nonce once, and per
+    sender stream a counter above the last it accepted (MAVLink 2 signing's model).
 
     A nonce is remembered until its request's timestamp leaves the window (max(now, ts) +
     `window`; bounded by `capacity`), so a replay is caught by the nonce while the timestamp
@@ -158,21 +222,33 @@ class ReplayGuard:
     without expiry (up to `capacity`), so a kill replays never. `restore` feeds back what
     `check` accepted before (a journal kept across restarts), with `accepted` telling a
     caller what to journal.
+
+    Streams: a request carrying (stream, ctr) is refused when ctr is not above the last
+    counter accepted from its stream, for good (the counters are journalled too, up to
+    `streams` streams, least recently used dropped first), so a captured request cannot be
+    replayed at any age, nor delivered after a later one of its sender. `kill`, `land`
+    and `abort` are exempt from the order (their nonce still allows them once): a safety
+    request that lost a race on the wire to its own sender's `status` poll is obeyed.
     """
 
     def __init__(self, window: float = 5.0, capacity: int = 100_000,
-                 kill_any_age: bool = True) -> None:
+                 kill_any_age: bool = True, streams: int = 4096) -> None:
         self.window = window
         self.capacity = capacity
         self.kill_any_age = kill_any_age
+        self.max_streams = streams
         self._seen: OrderedDict[str, float] = OrderedDict()
         self._kills: OrderedDict[str, float] = OrderedDict()
+        self._streams: OrderedDict[str, int] = OrderedDict()
         self.accepted: tuple[str, float, bool] | None = None
         """(nonce, time it is remembered from (s), kill) of the last request accepted."""
+        self.accepted_stream: tuple[str, int] | None = None
+        """(stream, its counter now) when the last request accepted advanced a stream."""
 
     def check(self, req: ControlRequest, now: float) -> str | None:
         """None if fresh, else the reason it is refused. Records the nonce when fresh."""
         self.accepted = None
+        self.accepted_stream = None
         while self._seen:
             _nonce, t = next(iter(self._seen.items()))
             if t < now - self.window or len(self._seen) > self.capacity:
@@ -185,11 +261,28 @@ class ReplayGuard:
                    f"(window {self.window:.0f} s)"
         if req.nonce in self._seen or req.nonce in self._kills:
             return "replayed request: nonce already used"
+        last = self._streams.get(req.stream, 0) if req.stream else 0
+        if req.stream and req.ctr <= last and req.cmd not in SAFETY_COMMANDS:
+            return f"{COUNTER_REPLAY} {req.ctr} not above its stream's last {last}"
         # a request stamped ahead of the server clock stays acceptable until ts + window
         t_keep = max(now, float(req.ts))
         self.restore(req.nonce, t_keep, kill)
         self.accepted = (req.nonce, t_keep, kill)
+        if req.stream and req.ctr > last:
+            self.restore_stream(req.stream, req.ctr)
+            self.accepted_stream = (req.stream, req.ctr)
         return None
+
+    def restore_stream(self, stream: str, ctr: int) -> None:
+        """Remember `ctr` as the last counter accepted from `stream`."""
+        self._streams[stream] = max(ctr, self._streams.get(stream, 0))
+        self._streams.move_to_end(stream)
+        while len(self._streams) > self.max_streams:
+            self._streams.popitem(last=False)
+
+    def streams(self) -> list[tuple[str, int]]:
+        """(stream, last counter) of every stream remembered, oldest use first."""
+        return list(self._streams.items())
 
     def used(self, nonce: str) -> bool:
         """Whether `nonce` was accepted before (and is still remembered)."""
@@ -218,6 +311,8 @@ def encode_reply(rep: ControlReply, secret: bytes | None = None) -> bytes:
         obj["result"] = rep.result or {}
     else:
         obj["error"] = rep.error or "error"
+    if rep.ts is not None:
+        obj["ts"] = rep.ts
     body = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
     if secret is None:
         return body
@@ -252,12 +347,17 @@ def decode_reply(data: bytes) -> ControlReply:
     nonce = obj.get("nonce", "")
     if not isinstance(ok, bool) or not isinstance(cmd, str) or not isinstance(nonce, str):
         raise DecodeError("bad_field", "reply needs ok (bool), cmd and nonce (strings)")
+    ts = obj.get("ts")
+    if ts is not None and (isinstance(ts, bool) or not isinstance(ts, int | float)
+                           or not _finite(ts)):
+        raise DecodeError("bad_field", "ts must be a finite number (unix time, s)")
+    t = None if ts is None else float(ts)
     if ok:
         result = obj.get("result", {})
         if not isinstance(result, dict):
             raise DecodeError("bad_field", "result must be an object")
-        return ControlReply(True, cmd, nonce, result=result)
+        return ControlReply(True, cmd, nonce, result=result, ts=t)
     err = obj.get("error")
     if not isinstance(err, str):
         raise DecodeError("bad_field", "error must be a string")
-    return ControlReply(False, cmd, nonce, error=err)
+    return ControlReply(False, cmd, nonce, error=err, ts=t)

@@ -11,12 +11,22 @@ signed with it for one of the request's nonces is believed. `call` is the one re
 (`retries` times, a late reply to an earlier attempt counts), a "busy" or "rate limited"
 reply is retried after a back-off for up to `busy_for` s. A refusal raises `ControlError`
 with the server's reason; no verified reply raises `NoReply`.
+
+Every request of a process belongs to one stream (`protocol.RequestStream`: a random id and
+a counter the server holds it to, so a captured request never replays) and is stamped with
+the server's clock as this process knows it: each verified reply carries the server's time,
+and `ClockOffset` keeps the difference, so an operator PC whose clock is off by minutes
+still passes the server's 5 s freshness window. A "stale" refusal (the offset not yet
+known, or the clock stepped) and a counter refusal (two requests of the stream reordered
+on the wire) are re-sent once at once, with the corrected stamp and a new counter.
 """
 
 from __future__ import annotations
 
 import hmac
+import os
 import socket
+import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -24,8 +34,10 @@ from typing import Any
 
 from flight_server.shell import Address, ControlConfig
 from protocol import (
+    COUNTER_REPLAY,
     ControlReply,
     DecodeError,
+    RequestStream,
     decode_reply,
     encode_request,
     make_request,
@@ -35,6 +47,50 @@ from protocol import (
 BUSY_FOR = 5.0  # s; how long "busy" / "rate limited" replies are retried
 BUSY_BACKOFF = (0.02, 0.25)  # s; first and largest wait before a retry on "busy"
 RETRY_ON = ("busy", "rate limited")
+RESEND_ONCE = ("stale request", COUNTER_REPLAY)
+"""Refusals a new attempt answers (the stamp and the counter are new), re-sent once."""
+
+
+class ClockOffset:
+    """The server's Unix clock minus this host's (s), from verified replies: the reply's
+    `ts` against the midpoint of the request's send and the reply's arrival (good to half
+    the round trip, ~ms, against a 5 s window)."""
+
+    def __init__(self) -> None:
+        self.offset = 0.0
+        self.samples = 0
+
+    def now(self) -> float:
+        """This host's clock, corrected to the server's (Unix s)."""
+        return time.time() + self.offset
+
+    def learn(self, server_ts: float, sent: float, received: float) -> None:
+        """One reply: `server_ts` its stamp, `sent`/`received` this host's clock (s)."""
+        self.offset = server_ts - 0.5 * (sent + received)
+        self.samples += 1
+
+
+_lock = threading.Lock()
+_stream: tuple[int, RequestStream] | None = None
+_clocks: dict[Address, ClockOffset] = {}
+
+
+def process_stream() -> RequestStream:
+    """This process's request stream (a new one after a fork)."""
+    global _stream
+    with _lock:
+        if _stream is None or _stream[0] != os.getpid():
+            _stream = (os.getpid(), RequestStream())
+        return _stream[1]
+
+
+def server_clock(address: Address) -> ClockOffset:
+    """What this process knows of the clock of the server at `address`."""
+    with _lock:
+        c = _clocks.get(address)
+        if c is None:
+            c = _clocks[address] = ClockOffset()
+        return c
 
 
 class NoReply(Exception):
@@ -76,14 +132,20 @@ def call(address: Address, secret: bytes, cmd: str, args: dict[str, Any] | None 
     backoff = BUSY_BACKOFF[0]
     last_busy: ControlReply | None = None
     bad = 0
+    resent = False
+    stream = process_stream()
+    clock = server_clock(address)
     with socket.socket(fam, socket.SOCK_DGRAM) as sock:
         sock.connect((host, port))
         attempt = 0
         while attempt <= retries:
-            rep = _attempt(sock, secret, cmd, args, timeout, nonces)
+            rep = _attempt(sock, secret, cmd, args, timeout, nonces, stream, clock)
             if isinstance(rep, int):
                 bad += rep
                 attempt += 1
+                continue
+            if not resent and not rep.ok and (rep.error or "").startswith(RESEND_ONCE):
+                resent = True
                 continue
             if not _is_busy(rep):
                 if forged is not None:
@@ -105,15 +167,23 @@ def call(address: Address, secret: bytes, cmd: str, args: dict[str, Any] | None 
 
 
 def _attempt(sock: socket.socket, secret: bytes, cmd: str, args: dict[str, Any] | None,
-             timeout: float, nonces: set[str]) -> ControlReply | int:
-    """One request and its wait: the first authentic reply to any of `nonces`, else the
-    number of unauthenticated replies seen before the timeout."""
+             timeout: float, nonces: set[str], stream: RequestStream,
+             clock: ClockOffset) -> ControlReply | int:
+    """One request and its wait: the first authentic reply to any of `nonces` (its `ts`
+    teaches `clock`), else the number of unauthenticated replies seen before the timeout."""
     bad = 0
-    req = make_request(secret, cmd, args or {})
-    nonces.add(req.nonce)
-    try:
-        sock.send(encode_request(req))
-    except OSError:
+    with stream.lock:  # sent in counter order, whichever thread asks
+        req = make_request(secret, cmd, args or {}, ts=clock.now(), stream=stream.id,
+                           ctr=stream.next())
+        nonces.add(req.nonce)
+        sent = time.time()
+        try:
+            sock.send(encode_request(req))
+        except OSError:
+            failed = True
+        else:
+            failed = False
+    if failed:
         time.sleep(timeout)
         return bad
     end = time.monotonic() + timeout
@@ -135,6 +205,8 @@ def _attempt(sock: socket.socket, secret: bytes, cmd: str, args: dict[str, Any] 
             bad += 1
             continue
         if rep.nonce in nonces:
+            if rep.ts is not None and rep.nonce == req.nonce:  # this attempt's round trip
+                clock.learn(rep.ts, sent, time.time())
             return rep
     return bad
 

@@ -18,11 +18,12 @@ in a small queue of their own (`priority_queue`) that no other request shares, a
 serves all of them first, every tick, outside `max_per_tick` and the time budget. Junk, a
 flood of other signed requests, or bursts from many source ports fill the general queue
 only, and a flood from the operator's own host does not rate-limit its `land`. Every
-reply is signed with the secret and carries the request's nonce.
+reply is signed with the secret, carries the request's nonce and the server's clock (`ts`).
 
-The nonces accepted are journalled (`replay_state`, one line each, compacted at start): a
-server restarted within the replay window still refuses a request it served before, and
-a kill (accepted at any timestamp, see ReplayGuard) is refused again for good.
+The nonces accepted and each sender stream's last counter are journalled (`replay_state`,
+one line each, compacted at start): a server restarted within the replay window still
+refuses a request it served before, a kill (accepted at any timestamp, see ReplayGuard) is
+refused again for good, and so is any request not above its stream's last counter.
 
 The port binds to loopback unless `[control].bind` names another address explicitly.
 """
@@ -30,6 +31,7 @@ The port binds to loopback unless `[control].bind` names another address explici
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
 import math
@@ -162,9 +164,10 @@ def _replay_state(root: Section, s: Section, base: Path) -> Path | None:
 
 
 class ReplayJournal:
-    """The accepted nonces on disk: `load` restores them into a guard and rewrites the file
-    with those still remembered; `add` appends one line ("nonce t kill"), flushed (a killed
-    process loses none; a power loss may lose the last ones, which a reboot outlasts)."""
+    """The accepted nonces and stream counters on disk: `load` restores them into a guard
+    and rewrites the file with those still remembered; `add` appends one line ("nonce t
+    kill"), `add_stream` one ("s stream ctr"), flushed (a killed process loses none; a power
+    loss may lose the last ones, which a reboot outlasts)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -181,6 +184,10 @@ class ReplayJournal:
                               f"{exc.strerror}") from exc
         for line in text.splitlines():
             parts = line.split()
+            if len(parts) == 3 and parts[0] == "s" and re.fullmatch(r"[0-9a-f]{16}", parts[1]) \
+                    and parts[2].isdigit():
+                guard.restore_stream(parts[1], int(parts[2]))
+                continue
             if len(parts) != 3 or not re.fullmatch(r"[0-9a-f]{16,64}", parts[0]):
                 continue
             try:
@@ -189,15 +196,18 @@ class ReplayJournal:
                 continue
             guard.restore(parts[0], t, parts[2] == "1")
         kept = guard.remembered(wall)
-        self._rewrite(kept)
-        return len(kept)
+        streams = guard.streams()
+        self._rewrite(kept, streams)
+        return len(kept) + len(streams)
 
-    def _rewrite(self, entries: list[tuple[str, float, bool]]) -> None:
+    def _rewrite(self, entries: list[tuple[str, float, bool]],
+                 streams: list[tuple[str, int]]) -> None:
         tmp = self.path.with_name(self.path.name + ".tmp")
         try:
             if self._fh is not None:
                 self._fh.close()
-            tmp.write_text("".join(f"{n} {t:.3f} {int(k)}\n" for n, t, k in entries))
+            tmp.write_text("".join(f"s {sid} {c}\n" for sid, c in streams)
+                           + "".join(f"{n} {t:.3f} {int(k)}\n" for n, t, k in entries))
             os.replace(tmp, self.path)
             self._fh = open(self.path, "a")
         except OSError as exc:
@@ -205,12 +215,17 @@ class ReplayJournal:
                               f"{exc.strerror}") from exc
         self._lines = 0
 
-    def add(self, nonce: str, t: float, kill: bool) -> bool:
-        """Append one accepted nonce; False when the write failed."""
+    def add(self, nonce: str, t: float, kill: bool,
+            stream: tuple[str, int] | None = None) -> bool:
+        """Append one accepted nonce (and the counter its stream reached); False when the
+        write failed."""
         if self._fh is None:
             return False
+        line = f"{nonce} {t:.3f} {int(kill)}\n"
+        if stream is not None:
+            line += f"s {stream[0]} {stream[1]}\n"
         try:
-            self._fh.write(f"{nonce} {t:.3f} {int(kill)}\n")
+            self._fh.write(line)
             self._fh.flush()
         except OSError:
             return False
@@ -220,7 +235,7 @@ class ReplayJournal:
     def compact(self, guard: ReplayGuard, wall: float) -> None:
         if self._lines >= JOURNAL_COMPACT_LINES:
             try:
-                self._rewrite(guard.remembered(wall))
+                self._rewrite(guard.remembered(wall), guard.streams())
             except ConfigError:
                 self._lines = 0
 
@@ -285,11 +300,14 @@ class ControlPort:
 
     handler(cmd, args, now) -> (True, result dict) | (False, reason). send(data, addr).
     `now` is the monotonic clock (buckets), `wall` the Unix clock (request timestamps).
+    `wall_clock` stamps every reply (`ts`), from which a client learns its clock's offset.
     """
 
     def __init__(self, cfg: ControlConfig, handler: Handler,
-                 send: Callable[[bytes, Any], None], wall: float | None = None) -> None:
+                 send: Callable[[bytes, Any], None], wall: float | None = None,
+                 wall_clock: Callable[[], float] = time.time) -> None:
         self.cfg = cfg
+        self.wall_clock = wall_clock
         self.handler = handler
         self.send = send
         self.guard = ReplayGuard(window=cfg.replay_window)
@@ -465,7 +483,8 @@ class ControlPort:
                          "replayed" if stale.startswith("replayed") else "stale", stale, now)
             return
         if self.journal is not None and self.guard.accepted is not None \
-                and not self.journal.add(*self.guard.accepted):
+                and not self.journal.add(*self.guard.accepted,
+                                         stream=self.guard.accepted_stream):
             self.stats.journal_errors += 1
         if abs(req.ts - wall) > self.guard.window:
             log.warning("control kill from %s accepted with a timestamp %+.1f s off the "
@@ -488,9 +507,10 @@ class ControlPort:
         self._reply(rep, addr)
 
     def _reply(self, rep: ControlReply, addr: Any) -> None:
+        rep = dataclasses.replace(rep, ts=round(self.wall_clock(), 6))
         data = encode_reply(rep, self.cfg.secret)
         if len(data) > MAX_REPLY:
-            data = encode_reply(ControlReply(False, rep.cmd, rep.nonce,
+            data = encode_reply(ControlReply(False, rep.cmd, rep.nonce, ts=rep.ts,
                                              error=f"reply too large ({len(data)} bytes)"),
                                 self.cfg.secret)
         self.stats.answered += 1

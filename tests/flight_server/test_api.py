@@ -113,3 +113,82 @@ def test_flightctl_shares_the_request_path() -> None:
     from flight_server.client import api
 
     assert flightctl.call is api.call and flightctl.NoReply is api.NoReply
+
+
+class _SkewedServer:
+    """The real control port (ControlPort + ControlServer) on loopback, served from a
+    thread, its clock `skew` s ahead of this host's."""
+
+    def __init__(self, skew: float) -> None:
+        import threading
+        import time
+
+        from flight_server.shell import ControlConfig, ControlPort, ControlServer
+
+        self.calls: list[str] = []
+        self.skew = skew
+        cfg = ControlConfig(address=("127.0.0.1", 0), bind=("127.0.0.1", 0),
+                            secret=SECRET.encode())
+        self.port = ControlPort(cfg, self._handle, lambda d, a: None,
+                                wall_clock=lambda: time.time() + skew)
+        self.server = ControlServer(self.port)
+        self.address = self.server.sock.getsockname()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _handle(self, cmd: str, args: dict, now: float) -> tuple[bool, dict]:
+        self.calls.append(cmd)
+        return True, {"mode": "HOVER"}
+
+    def _serve(self) -> None:
+        import time
+
+        while not self._stop.is_set():
+            self.server.read()
+            self.port.process(time.monotonic(), time.time() + self.skew)
+            time.sleep(0.001)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.server.close()
+
+
+@pytest.mark.parametrize("skew", [600.0, -3600.0])
+def test_an_operator_clock_far_off_is_corrected_from_the_signed_replies(skew: float) -> None:
+    """The first request, stamped with this host's clock, is refused as stale; its signed
+    reply carries the server's clock, the request is re-sent at once with the corrected
+    stamp and served; every later one is stamped right from the start."""
+    from flight_server.client.api import server_clock
+
+    srv = _SkewedServer(skew)
+    try:
+        c = FlightClient.connect(srv.address, SECRET.encode(), timeout=0.5, retries=1)
+        assert c.status()["mode"] == "HOVER"
+        assert srv.port.stats.refused.get("stale") == 1
+        assert abs(server_clock(c.address).offset - skew) < 0.1
+        c.arm()
+        c.land()
+        assert srv.calls == ["status", "arm", "land"]
+        assert srv.port.stats.refused.get("stale") == 1
+    finally:
+        srv.close()
+
+
+def test_a_request_overtaken_by_its_own_stream_is_resent_with_a_new_counter() -> None:
+    """Two requests of this process's stream reordered on the wire: the server refuses the
+    one not above the last counter it accepted, the client re-sends it once, and it is
+    served."""
+    from flight_server.client.api import process_stream
+
+    srv = _SkewedServer(0.0)
+    try:
+        stream = process_stream()
+        srv.port.guard.restore_stream(stream.id, stream._ctr + 1)  # a later one got there
+        c = FlightClient.connect(srv.address, SECRET.encode(), timeout=0.5, retries=0)
+        assert c.arm()["mode"] == "HOVER"
+        assert srv.port.stats.refused.get("replayed") == 1
+        assert srv.calls == ["arm"]
+    finally:
+        srv.close()

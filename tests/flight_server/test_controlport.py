@@ -477,3 +477,85 @@ def test_replay_state_defaults_to_the_log_dir(tmp_path: Path) -> None:
     p.write_text('[network]\ncontrol = "127.0.0.1:53999"\n[server]\nlog_dir = "logs"\n'
                  '[control]\nsecret = "0123456789abcdef0123"\nreplay_state = ""\n')
     assert ControlConfig.load(p).replay_state is None
+
+
+STREAM = "0123456789abcdef"
+
+
+def sreq(cmd: str, ctr: int, *, ts: float = WALL, stream: str = STREAM) -> bytes:
+    """A request of sender stream `stream` with counter `ctr` (a new nonce each call)."""
+    return encode_request(make_request(SECRET, cmd, ts=ts, stream=stream, ctr=ctr))
+
+
+def test_a_stream_counter_refuses_old_requests_for_good(tmp_path: Path) -> None:
+    """A request not above its stream's last counter is refused, whatever its nonce and
+    timestamp, also by a server restarted an hour later on the same journal; other streams
+    and requests without a stream are unaffected."""
+    state = tmp_path / "control-replay.txt"
+    sent: list[tuple[bytes, Any]] = []
+    core = Recorder()
+    port = ControlPort(cfg(replay_state=state), core, lambda d, a: sent.append((d, a)),
+                       wall=WALL)
+    assert roundtrip(port, sent, sreq("arm", 5)).ok
+    for ctr in (5, 4):
+        r = roundtrip(port, sent, sreq("status", ctr))
+        assert not r.ok and (r.error or "").startswith(
+            "replayed request: counter"), r.error
+    assert roundtrip(port, sent, sreq("status", 6)).ok
+    assert roundtrip(port, sent, sreq("status", 1, stream="f" * 16)).ok
+    assert roundtrip(port, sent, req("status")).ok
+    later = WALL + 3600.0
+    again = ControlPort(cfg(replay_state=state), core, lambda d, a: sent.append((d, a)),
+                        wall=later)
+    r = roundtrip(again, sent, sreq("arm", 6, ts=later), wall=later)
+    assert not r.ok and "counter 6 not above its stream's last 6" in (r.error or "")
+    assert roundtrip(again, sent, sreq("status", 7, ts=later), wall=later).ok
+    assert [c for c, _ in core.calls] == ["arm", "status", "status", "status", "status"]
+    assert again.stats.refused["replayed"] == 1
+
+
+def test_safety_requests_are_exempt_from_the_stream_order() -> None:
+    """A land or kill that lost a race on the wire to a later request of its own stream is
+    still obeyed (once: its nonce)."""
+    sent: list[tuple[bytes, Any]] = []
+    core = Recorder()
+    port = ControlPort(cfg(), core, lambda d, a: sent.append((d, a)))
+    assert roundtrip(port, sent, sreq("status", 10)).ok
+    land = sreq("land", 9)
+    assert roundtrip(port, sent, land).ok
+    assert roundtrip(port, sent, sreq("kill", 8)).ok
+    assert [c for c, _ in core.calls] == ["status", "land", "kill"]
+    r = roundtrip(port, sent, land)
+    assert not r.ok and "nonce already used" in (r.error or "")
+    assert roundtrip(port, sent, sreq("status", 11)).ok
+
+
+def test_stream_fields_are_signed_and_checked() -> None:
+    """The stream and counter are under the MAC; a bad stream id or counter is malformed."""
+    good = json.loads(sreq("status", 3))
+    port, _core, sent = make_port()
+    tampered = dict(good, ctr=4)
+    r = roundtrip(port, sent, json.dumps(tampered).encode())
+    assert not r.ok and "bad MAC" in (r.error or "")
+    for bad in ({"ctr": 0}, {"ctr": True}, {"ctr": 2**53 + 1}, {"stream": "ABCDEF0123456789"},
+                {"stream": "abc"}):
+        r = roundtrip(port, sent, json.dumps(dict(good, **bad)).encode())
+        assert not r.ok and "stream must be" in (r.error or ""), (bad, r.error)
+    lone = {k: v for k, v in good.items() if k != "ctr"}
+    r = roundtrip(port, sent, json.dumps(lone).encode())
+    assert not r.ok and "go together" in (r.error or "")
+    with pytest.raises(ValueError):
+        make_request(SECRET, "status", stream="xyz", ctr=1)
+
+
+def test_replies_carry_the_server_clock_under_the_mac() -> None:
+    sent: list[tuple[bytes, Any]] = []
+    port = ControlPort(cfg(), FakeCore(), lambda d, a: sent.append((d, a)),
+                       wall_clock=lambda: WALL + 0.25)
+    data = req("status")
+    port.on_datagram(data, SRC, 1.0)
+    port.process(1.0, WALL)
+    raw = sent[-1][0]
+    assert verify_reply(SECRET, raw) and decode_reply(raw).ts == WALL + 0.25
+    forged = raw.replace(b'"ts":1700000000.25', b'"ts":1700000099.25')
+    assert forged != raw and not verify_reply(SECRET, forged)

@@ -96,7 +96,7 @@ def check_log_complete(log: FlightLog, t_until: float | None = None) -> dict[str
     """Nothing lost: every tick the scheduler ran up to each /status snapshot (up to
     t_until) is a row of the log (rows with t <= snapshot time == its tick count), the rows
     are in order, and the grid ticks absent between them are exactly the ticks the
-    scheduler skipped (overruns), up to the last snapshot."""
+    scheduler skipped (overruns), up to the last snapshot (and the row after it)."""
     t = log.ticks["t"]
     assert t.size > 0
     start = next(e["t"] for e in log.events if e["kind"] == "start")
@@ -109,8 +109,11 @@ def check_log_complete(log: FlightLog, t_until: float | None = None) -> dict[str
         rows = int(np.searchsorted(t, ts + 0.0005, side="right"))
         assert abs(rows - s["tick"]["count"]) <= 2, (rows, s["tick"]["count"])
     t_last = start + snaps[-1]["server"]["uptime_s"]
-    upto = t <= t_last + 0.0005
-    cont = tick_continuity(t[upto], log.ticks["tick_late_us"][upto])
+    # A snapshot counts the ticks skipped after the last tick before it (the scheduler
+    # counts a skip when that tick ends); those grid ticks show as absent only against the
+    # next row, so the row after the snapshot closes the comparison.
+    upto = min(int(np.searchsorted(t, t_last + 0.0005, side="right")) + 1, t.size)
+    cont = tick_continuity(t[:upto], log.ticks["tick_late_us"][:upto])
     assert cont["backwards"] == 0
     skipped = snaps[-1]["tick"]["skipped"]
     assert abs(cont["missing"] - skipped) <= 2, (cont, skipped)
