@@ -5,12 +5,14 @@ that says what was wrong."""
 
 from protocol.artifacts import (
     ACTIVATIONS,
+    ANCHOR_COLUMNS,
     MAX_FILE_BYTES,
     MAX_SAMPLES,
     POLICY_VERSIONS,
     PhaseMap,
     PolicyArtifact,
     ReferenceArtifact,
+    anchor_command,
     decode_policy,
     decode_reference,
     load_policy,
@@ -110,6 +112,7 @@ from protocol.vicon import (
 
 __all__ = [
     "ACTIVATIONS",
+    "ANCHOR_COLUMNS",
     "COMMANDS",
     "COMPRESSIONS",
     "CONFIG_DIR",
@@ -169,6 +172,7 @@ __all__ = [
     "SyncGuard",
     "ViconObject",
     "ViconPacket",
+    "anchor_command",
     "compute_mac",
     "decode_dac_command",
     "decode_dac_sync",

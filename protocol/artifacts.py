@@ -30,6 +30,12 @@ Policy artifact (written by `rtmpc train`, in policies/):
   x_mpc and u_mpc interpolated linearly on t and held at the ends. With or without a phase
   map and frame alignment (meta.aligned false may come with it); version 4, so an older
   reader refuses it instead of flying the residual as the whole command.
+  meta.anchored (version 5 only, always true; meta.residual true with it): the network is
+  residual to the expert's tangential predictor, the law its augmented labels come from: its
+  output is added to u_mpc(s) + K(s) (z - x_mpc(s)), z = [p, v, q, omega] its (aligned)
+  state input (13), K (T, 3, 13) the expert's sensitivity on the grid t (array k_mpc; 0
+  where the expert has none), interpolated like x_mpc (`nominal_rows` of `residual_table`
+  with K). Version 5, so an older reader refuses it instead of leaving the law out.
 """
 
 from __future__ import annotations
@@ -47,7 +53,9 @@ import numpy as np
 from protocol.errors import DecodeError
 
 VERSION = 1
-POLICY_VERSIONS = (1, 2, 3, 4)  # 2: with meta.phase; 3: not aligned; 4: residual
+POLICY_VERSIONS = (1, 2, 3, 4, 5)  # 2: meta.phase; 3: not aligned; 4: residual; 5: anchored
+ANCHOR_COLUMNS = 9 + 13 + 39
+"""Width of an anchored network's nominal table: [p, v, u | x_mpc (13) | K (3 x 13)]."""
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_SAMPLES = 2_000_000
 ACTIVATIONS = ("tanh", "relu")
@@ -128,21 +136,44 @@ class PolicyArtifact:
     phase: PhaseMap | None = None
     aligned: bool = True
     residual: bool = False
+    k_mpc: np.ndarray | None = None
+    """(T, 3, 13) the expert's sensitivity of an anchored network (meta.anchored), else None."""
 
     @property
     def duration(self) -> float:
         return float(self.t[-1])
 
     @property
+    def anchored(self) -> bool:
+        return self.k_mpc is not None
+
+    @property
     def nominal_table(self) -> np.ndarray:
-        """(T, 9) rows [p_mpc, v_mpc, u_mpc] a residual network is taken about."""
-        return residual_table(self.x_mpc, self.u_mpc)
+        """(T, 9) rows [p_mpc, v_mpc, u_mpc] a residual network is taken about; (T, 61)
+        with [x_mpc, K] after them for an anchored one (`residual_table`)."""
+        return residual_table(self.x_mpc, self.u_mpc, self.k_mpc)
 
 
-def residual_table(x_mpc: np.ndarray, u_mpc: np.ndarray) -> np.ndarray:
-    """(T, 9) rows [p, v (m, m/s), u = F, tau_x, tau_y] of x_mpc (T, 13), u_mpc (T, 3)."""
-    return np.ascontiguousarray(np.concatenate(
-        (np.asarray(x_mpc, dtype=float)[:, 0:6], np.asarray(u_mpc, dtype=float)), axis=1))
+def residual_table(x_mpc: np.ndarray, u_mpc: np.ndarray,
+                   k_mpc: np.ndarray | None = None) -> np.ndarray:
+    """(T, 9) rows [p, v (m, m/s), u = F, tau_x, tau_y] of x_mpc (T, 13), u_mpc (T, 3);
+    with k_mpc (T, 3, 13) (T, 61): [p, v, u, x_mpc (13), K row-major (39)], NaN in K as 0."""
+    x = np.asarray(x_mpc, dtype=float)
+    cols = [x[:, 0:6], np.asarray(u_mpc, dtype=float)]
+    if k_mpc is not None:
+        k = np.nan_to_num(np.asarray(k_mpc, dtype=float), nan=0.0)
+        cols += [x, k.reshape(x.shape[0], 39)]
+    return np.ascontiguousarray(np.concatenate(cols, axis=1))
+
+
+def anchor_command(rows: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The anchor u_mpc + K (z - x_mpc) (N, 3) of nominal rows (N, 9 or 61) at states z
+    (N, 13); u_mpc alone for a 9-column (plain residual) table."""
+    u = np.array(rows[:, 6:9], dtype=float)
+    if rows.shape[1] >= ANCHOR_COLUMNS:
+        k = rows[:, 22:61].reshape(-1, 3, 13)
+        u += np.einsum("nij,nj->ni", k, z[:, 0:13] - rows[:, 9:22])
+    return u
 
 
 def nominal_rows(table: np.ndarray, dt: float, s: np.ndarray) -> np.ndarray:
@@ -286,7 +317,7 @@ def load_reference(path: str | Path) -> ReferenceArtifact:
 
 
 def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
-    version = (4 if pol.residual else 3 if not pol.aligned
+    version = (5 if pol.anchored else 4 if pol.residual else 3 if not pol.aligned
                else VERSION if pol.phase is None else 2)
     meta = {"kind": "policy", "version": version,
             "name": pol.name, "hidden": pol.hidden,
@@ -298,12 +329,18 @@ def save_policy(path: str | Path, pol: PolicyArtifact) -> None:
         meta["aligned"] = False
     if pol.residual:
         meta["residual"] = True
+    arrays: dict[str, Any] = {}
+    if pol.k_mpc is not None:
+        if not pol.residual:
+            raise ValueError(f"policy {pol.name!r}: an anchored network is residual")
+        meta["anchored"] = True
+        arrays["k_mpc"] = np.nan_to_num(np.asarray(pol.k_mpc, dtype=float), nan=0.0)
     w1, b1, w2, b2, w3, b3 = pol.weights
     _save(path, meta, {"w1": w1, "b1": b1, "w2": w2, "b2": b2, "w3": w3, "b3": b3,
                        "in_mean": pol.in_mean, "in_std": pol.in_std,
                        "out_mean": pol.out_mean, "out_std": pol.out_std, "t": pol.t,
                        "x_mpc": pol.x_mpc, "u_mpc": pol.u_mpc, "xp_mpc": pol.xp_mpc,
-                       "dxp": pol.dxp, "r1_mpc": pol.r1_mpc})
+                       "dxp": pol.dxp, "r1_mpc": pol.r1_mpc, **arrays})
 
 
 def decode_policy(data: bytes) -> PolicyArtifact:
@@ -340,11 +377,16 @@ def decode_policy(data: bytes) -> PolicyArtifact:
     phase = _phase(meta, float(t[-1]))
     aligned = meta.get("aligned", True)
     residual = meta.get("residual", False)
-    if (meta["version"] == 4) != (residual is True):
-        raise DecodeError("bad_field", "meta.residual (true) comes with version 4 and only "
-                          f"with it, got {residual!r} in version {meta['version']}")
-    # version 3: body inputs only; version 4: either; versions 1 and 2: aligned only
-    allowed = {3: (False,), 4: (True, False)}.get(meta["version"], (True,))
+    if (meta["version"] in (4, 5)) != (residual is True):
+        raise DecodeError("bad_field", "meta.residual (true) comes with version 4 or 5 and "
+                          f"only with them, got {residual!r} in version {meta['version']}")
+    anchored = meta.get("anchored", False)
+    if (meta["version"] == 5) != (anchored is True):
+        raise DecodeError("bad_field", "meta.anchored (true) comes with version 5 and only "
+                          f"with it, got {anchored!r} in version {meta['version']}")
+    k_mpc = _arr(arrays, "k_mpc", (t.size, 3, 13)) if anchored else None
+    # version 3: body inputs only; versions 4, 5: either; versions 1 and 2: aligned only
+    allowed = {3: (False,), 4: (True, False), 5: (True, False)}.get(meta["version"], (True,))
     if not isinstance(aligned, bool) or aligned not in allowed:
         raise DecodeError("bad_field", "meta.aligned (false) comes with version 3 or 4 and "
                           f"only with them, got {aligned!r} in version {meta['version']}")
@@ -355,7 +397,7 @@ def decode_policy(data: bytes) -> PolicyArtifact:
         x_mpc=x_mpc, u_mpc=_arr(arrays, "u_mpc", (t.size, 3)),
         xp_mpc=_arr(arrays, "xp_mpc", (t.size, 12)), dxp=dxp, r1_mpc=r1,
         provenance=prov if isinstance(prov, dict) else {}, phase=phase, aligned=aligned,
-        residual=residual,
+        residual=residual, k_mpc=k_mpc,
     )
 
 
@@ -363,7 +405,7 @@ def _phase(meta: dict[str, Any], duration: float) -> PhaseMap | None:
     """meta.phase as a PhaseMap (None when absent), starting within the duration (s); a
     version 2 policy has one, a version 1 policy none, a version 3 or 4 policy either."""
     ph = meta.get("phase")
-    if meta["version"] not in (3, 4) and (ph is not None) != (meta["version"] == 2):
+    if meta["version"] not in (3, 4, 5) and (ph is not None) != (meta["version"] == 2):
         raise DecodeError("bad_field",
                           "meta.phase comes with version 2 (or 3, 4) and only with it")
     if ph is None:

@@ -44,7 +44,10 @@ class Budget:
     (`rtmpc train --rig`, its fitted uncertainty); residual: 1 trains a network residual to
     the expert's nominal (p - p_mpc, v - v_mpc in, u_mpc + output out: rtmpc.bc,
     protocol.artifacts meta.residual), so it learns the feedback about the nominal rather
-    than the nominal command as a function of time.
+    than the nominal command as a function of time; anchored: 1 trains it residual to the
+    expert's tangential predictor u_mpc + K (z - x_mpc) instead (meta.anchored; implies
+    residual; not with canonical_q or body_inputs, whose state inputs K does not take), so it
+    learns only what the expert does beyond the law its augmented labels follow.
     """
 
     name: str
@@ -76,6 +79,7 @@ class Budget:
     rigs: int = 0
     tube_family: int = 0
     residual: int = 0
+    anchored: int = 0
 
 
 BUDGETS = {
@@ -143,7 +147,7 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
              ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
              ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1),
-             ("tube_family", "q", 0, 1), ("residual", "u", 0, 1))
+             ("tube_family", "q", 0, 1), ("residual", "u", 0, 1), ("anchored", "n", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of

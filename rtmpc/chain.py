@@ -36,7 +36,7 @@ from hil import evaluate_policy
 from hil.seeds import TRAINING_RIGS, check_training
 from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy, residual_table
 from robot_model import load_robot_params
-from rtmpc.artifact import build_artifact, export_policy
+from rtmpc.artifact import build_artifact, export_policy, unit_quaternions
 from rtmpc.budgets import BUDGETS, Budget
 from rtmpc.evaluation import expert_envelope
 from rtmpc.expert import (
@@ -103,10 +103,10 @@ class TrainReport:
 
 
 def budget_key(b: Budget) -> dict[str, Any]:
-    """The budget's fields for the configuration hash. `rigs` and `tube_family` enter only
-    when set, so the runs cached before they existed keep their hash."""
+    """The budget's fields for the configuration hash. `rigs`, `tube_family` and `anchored`
+    enter only when set, so the runs cached before they existed keep their hash."""
     d = asdict(b)
-    for key in ("rigs", "tube_family"):
+    for key in ("rigs", "tube_family", "anchored"):
         if not d.get(key):
             d.pop(key, None)
     return d
@@ -314,6 +314,10 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     rig: an identified rig's scenario file (`rtmpc identify`) to train for, None for the
     rig as written in configs/ (module docstring)."""
     b = BUDGETS[budget] if isinstance(budget, str) else budget
+    if b.anchored and (b.canonical_q or b.body_inputs):
+        raise ValueError("--anchored takes the expert's sensitivity on the aligned state "
+                         "with the expert's quaternion sign: not with --canonical-q or "
+                         "--body-inputs")
     if b.body_inputs and (b.dagger_align or b.exact_samples):
         raise ValueError("--body-inputs (a network that sees the yaw) goes with neither "
                          "--dagger-align nor --exact-samples (both label at aligned states)")
@@ -362,6 +366,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                             wide_scale=b.wide_scale)
     # the trajectory the artifact carries for the network's alignment and quaternion sign
     x_nom = canonical_nominal(demo.x_mpc) if b.canonical_q else demo.x_mpc
+    x_art = unit_quaternions(x_nom)  # as the artifact carries it
+    k_anchor = demo.K if b.anchored else None
     data_meta = {"config_hash": digest, "seed": seed, "trajectory": ref.name}
     exact_solves = 0
     if b.exact_samples > 0:
@@ -401,6 +407,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["body_inputs"] = b.body_inputs
     if b.residual:
         bc_opts["residual"] = b.residual
+    if b.anchored:
+        bc_opts["anchored"] = b.anchored
     if b.exact_samples > 0:
         bc_opts["exact"] = [b.exact_samples, b.exact_scale]
     if rf is not None:
@@ -414,7 +422,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         if rf is not None:
             prov["rig"] = rf.provenance(robot)
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
-                              env, env_seeds, phase, aligned=not b.body_inputs)
+                              env, env_seeds, phase, aligned=not b.body_inputs,
+                              k_mpc=k_anchor)
 
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts, BC_CODE),
                      seed)
@@ -424,7 +433,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         0.0)
         log(f"bc: cached {cached_bc}")
     else:
-        nominal = (demo.dt, residual_table(x_nom, demo.u_mpc)) if b.residual else None
+        nominal = (demo.dt, residual_table(x_art, demo.u_mpc, k_anchor)) \
+            if b.residual or b.anchored else None
         res = fit(phased(data.X, phase), data.Y, data.step, bc_cfg, nominal=nominal,
                   progress="bc" if progress else False)
         log(f"bc: {res.epochs} epochs ({res.best_epoch} best), val {res.val_loss:.2e}, "

@@ -123,7 +123,9 @@ def policy(weights: np.ndarray, buf: np.ndarray, table: np.ndarray, nn: np.ndarr
     """`PolicyRuntime.__call__`: u = [F, tau_x, tau_y] into out (3,) for p, v (m, m/s,
     world), q (4,), omega (3,) rad/s body at the clamped trajectory time t (s); t_net is
     the network's time input (t, or its PhaseMap image); with `residual` the network is
-    taken about nom (T, 9) = [p_mpc, v_mpc, u_mpc] at t_net (protocol.nominal_rows)."""
+    taken about nom (T, 9) = [p_mpc, v_mpc, u_mpc] at t_net (protocol.nominal_rows), and
+    about the tangential predictor u_mpc + K (z - x_mpc) when nom has the anchored table's
+    61 columns [p, v, u, x_mpc, K] (protocol.anchor_command)."""
     for k in range(3):
         buf[k] = p[k]
         buf[3 + k] = v[k]
@@ -191,11 +193,22 @@ def policy(weights: np.ndarray, buf: np.ndarray, table: np.ndarray, nn: np.ndarr
         i = min(int(sn), lastn)
         a = 0.0 if i >= lastn else sn - i
         i2 = i if i >= lastn else i + 1
+        a0, a1, a2 = 0.0, 0.0, 0.0
+        if nom.shape[1] >= 61:
+            for j in range(13):
+                d = buf[j] - (nom[i, 9 + j] + a * (nom[i2, 9 + j] - nom[i, 9 + j]))
+                c0 = 22 + j
+                a0 += (nom[i, c0] + a * (nom[i2, c0] - nom[i, c0])) * d
+                a1 += (nom[i, c0 + 13] + a * (nom[i2, c0 + 13] - nom[i, c0 + 13])) * d
+                a2 += (nom[i, c0 + 26] + a * (nom[i2, c0 + 26] - nom[i, c0 + 26])) * d
         for k in range(6):
             buf[k] -= nom[i, k] + a * (nom[i2, k] - nom[i, k])
         mlp(weights, buf, n, npad, relu, out)
         for k in range(3):
             out[k] += nom[i, 6 + k] + a * (nom[i2, 6 + k] - nom[i, 6 + k])
+        out[0] += a0
+        out[1] += a1
+        out[2] += a2
     else:
         mlp(weights, buf, n, npad, relu, out)
     if mode == MODE_ALIGN:

@@ -13,9 +13,11 @@ repeated blocks), mapped onto the first block for the network's time input only 
 hemisphere and tube keep t). A residual artifact (meta.residual) takes p - p_mpc(s),
 v - v_mpc(s) as inputs and returns u_mpc(s) + the network's output (before the torques go
 back to the body frame), s the network's time input, x_mpc and u_mpc interpolated linearly
-(protocol.nominal_rows). The normalisations are folded into W1, b1, W3, b3 at load time, and
-every intermediate lives in a preallocated buffer, so one call allocates nothing but its
-(optional) result.
+(protocol.nominal_rows). An anchored artifact (meta.anchored) adds K(s) (z - x_mpc(s)) to
+that, z = [p, v, q, omega] the network's state input before the subtraction (13) and K the
+expert's sensitivity (protocol.anchor_command). The normalisations are folded into W1, b1,
+W3, b3 at load time, and every intermediate lives in a preallocated buffer, so one call
+allocates nothing but its (optional) result.
 """
 
 from __future__ import annotations
@@ -88,10 +90,13 @@ class PolicyRuntime:
         self.aligner = (Aligner(np.zeros(4), np.zeros(3)) if self.body_inputs
                         else Aligner(self._x[6:10], self._x[10:13]))
         self.residual = bool(artifact.residual)
+        self.anchored = artifact.anchored
         self._nominal = artifact.nominal_table.tolist() if self.residual else []
+        self._cols = len(self._nominal[0]) if self._nominal else 0
 
     def _nominal_at(self, s: float) -> list[float]:
-        """[p_mpc, v_mpc, u_mpc] (9,) at time input s (protocol.nominal_rows, one row)."""
+        """[p_mpc, v_mpc, u_mpc] (9,), with [x_mpc, K] (61,) when anchored, at time input s
+        (protocol.nominal_rows, one row)."""
         tab = self._nominal
         last = len(tab) - 1
         sc = max(s, 0.0) / self._dt
@@ -100,7 +105,7 @@ class PolicyRuntime:
             return tab[last]
         a = sc - i
         r0, r1 = tab[i], tab[i + 1]
-        return [r0[k] + a * (r1[k] - r0[k]) for k in range(9)]
+        return [r0[k] + a * (r1[k] - r0[k]) for k in range(self._cols)]
 
     @property
     def q_nn(self) -> np.ndarray:
@@ -153,8 +158,13 @@ class PolicyRuntime:
             x[10:13] = omega
         x[13] = t if self.phase is None else self.phase(t)
         nom = None
+        anchor = [0.0, 0.0, 0.0]
         if self.residual:
             nom = self._nominal_at(float(x[13]))
+            if self.anchored:
+                d = [float(x[j]) - nom[9 + j] for j in range(13)]
+                anchor = [sum(nom[22 + 13 * i + j] * d[j] for j in range(13))
+                          for i in range(3)]
             x[0] -= nom[0]
             x[1] -= nom[1]
             x[2] -= nom[2]
@@ -176,9 +186,9 @@ class PolicyRuntime:
         dot(self._w3, self._h2a, y)
         f, tx, ty = y.tolist()
         if nom is not None:
-            f += nom[6]
-            tx += nom[7]
-            ty += nom[8]
+            f += nom[6] + anchor[0]
+            tx += nom[7] + anchor[1]
+            ty += nom[8] + anchor[2]
         if self.align and not self.body_inputs:
             tx, ty = al.torque_to_body(tx, ty)
         if out is None:

@@ -10,6 +10,7 @@ from rtmpc.artifact.export import (
     monitor_half_widths,
     monitor_margins,
     package_versions,
+    unit_quaternions,
 )
 
 __all__ = [
@@ -22,4 +23,5 @@ __all__ = [
     "monitor_half_widths",
     "monitor_margins",
     "package_versions",
+    "unit_quaternions",
 ]

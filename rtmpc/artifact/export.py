@@ -93,22 +93,27 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
                    u_mpc: np.ndarray, dxp: np.ndarray, provenance: dict[str, Any],
                    envelope: np.ndarray | None = None,
                    envelope_seeds: list[int] | None = None,
-                   phase: PhaseMap | None = None, aligned: bool = True) -> PolicyArtifact:
+                   phase: PhaseMap | None = None, aligned: bool = True,
+                   k_mpc: np.ndarray | None = None) -> PolicyArtifact:
     """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3);
     envelope (12,): the expert's excursions on the emulator over `envelope_seeds`; phase:
     the time map of the network's input (None: trajectory time); aligned: the network's
-    inputs are frame-aligned (False: body attitude and rates, protocol.artifacts)."""
+    inputs are frame-aligned (False: body attitude and rates, protocol.artifacts); k_mpc
+    (T, 3, 13): the expert's sensitivity an anchored network is taken about (meta.anchored;
+    NaN stored as 0)."""
     T = x_mpc.shape[0]
-    x = x_mpc.copy()
-    x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
+    x = unit_quaternions(x_mpc)
     r1 = body_x_axes(x[:, 6:10])
     r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
     n = weights.norm
     residual = n.nominal is not None
+    k = None if k_mpc is None else np.nan_to_num(np.asarray(k_mpc, dtype=float), nan=0.0)
     if n.nominal is not None and (n.dt != dt or not np.array_equal(
-            n.nominal, residual_table(x, u_mpc))):
+            n.nominal, residual_table(x, u_mpc, k))):
         raise ValueError(f"{name}: the residual network was trained about another nominal "
-                         "than the artifact's x_mpc, u_mpc")
+                         "than the artifact's x_mpc, u_mpc (and K)")
+    if k is not None and not residual:
+        raise ValueError(f"{name}: K given for a network that is not anchored")
     xp = to_tube_coordinates(x, x)
     prov = {"versions": package_versions(),
             "monitor_margins": monitor_margins(dxp, xp, dt, envelope, envelope_seeds),
@@ -120,7 +125,15 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
         out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
         t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
         xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope),
-        r1_mpc=r1, provenance=prov, phase=phase, aligned=aligned, residual=residual)
+        r1_mpc=r1, provenance=prov, phase=phase, aligned=aligned, residual=residual,
+        k_mpc=k)
+
+
+def unit_quaternions(x_mpc: np.ndarray) -> np.ndarray:
+    """States (T, 13) with unit quaternions (a copy): the nominal an artifact carries."""
+    x = np.array(x_mpc, dtype=float, copy=True)
+    x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
+    return x
 
 
 def export_policy(path: str | Path, art: PolicyArtifact) -> Path:

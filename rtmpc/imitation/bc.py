@@ -11,7 +11,9 @@ on the CPU, seeded, with few threads.
 A residual network (Normalization.nominal, protocol.artifacts meta.residual) sees p and v as
 their differences from the expert's nominal p_mpc(s), v_mpc(s) and adds its output to
 u_mpc(s), s its time input: it learns the ancillary feedback about the nominal instead of the
-nominal command itself.
+nominal command itself. An anchored one (a nominal table with [x_mpc, K] after [p, v, u],
+protocol.anchor_command) adds K(s) (z - x_mpc(s)) as well, z the state input: it learns only
+what the expert does beyond its tangential predictor, the law its augmented labels follow.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from protocol import nominal_rows, residual_table
+from protocol import anchor_command, nominal_rows, residual_table
 
 # smallest std per input, in the input's units: 1 cm, 5 cm/s, 0.02 (quaternion), 0.2 rad/s,
 # 0.1 s; and per output: 1 % of the weight-scale force, ~1e-7 N m (assumed: well below what
@@ -73,7 +75,7 @@ def _residual(X: np.ndarray, Y: np.ndarray | None, nominal: np.ndarray | None,
     rows = nominal_rows(nominal, dt, X[:, 13])
     Xr = np.array(X, dtype=float)
     Xr[:, 0:6] -= rows[:, 0:6]
-    return Xr, None if Y is None else np.asarray(Y, dtype=float) - rows[:, 6:9]
+    return Xr, None if Y is None else np.asarray(Y, dtype=float) - anchor_command(rows, X)
 
 
 @dataclass(frozen=True)
@@ -107,7 +109,8 @@ class Weights:
     @classmethod
     def from_artifact(cls, a: Any) -> Weights:
         """The weights and normalisation of a protocol PolicyArtifact."""
-        nominal = residual_table(a.x_mpc, a.u_mpc) if getattr(a, "residual", False) else None
+        nominal = residual_table(a.x_mpc, a.u_mpc, getattr(a, "k_mpc", None)) \
+            if getattr(a, "residual", False) else None
         return cls(tuple(a.weights), Normalization(a.in_mean, a.in_std, a.out_mean, a.out_std,
                                                    nominal, a.dt if nominal is not None
                                                    else 0.0), a.activation)
@@ -126,7 +129,7 @@ class Weights:
                                                     axis=1)
         z = (Xr - n.in_mean) / n.in_std
         y = n.out_mean + n.out_std * (act(act(z @ w1.T + b1) @ w2.T + b2) @ w3.T + b3)
-        return y if rows is None else y + rows[:, 6:9]
+        return y if rows is None else y + anchor_command(rows, X)
 
 
 @dataclass(frozen=True)

@@ -430,3 +430,18 @@ def test_reference_sample_kernel_matches_the_reference(name: str) -> None:
     a, b = ReferenceTrack(flipped, ROBOT), CompiledReferenceTrack(flipped, ROBOT)
     for t in ts[:200]:
         _close(b.sample(float(t))[0], a.sample(float(t))[0], "shortest arc")
+
+
+@pytest.mark.parametrize("aligned", [True, False])
+def test_policy_kernel_matches_the_reference_on_an_anchored_network(aligned: bool) -> None:
+    """An anchored artifact: u_mpc + K (z - x_mpc) added out as well (meta.anchored)."""
+    rng = np.random.default_rng(17)
+    ref = load_reference(REPO / "references" / "saccade.npz")
+    art = synthetic_policy(ref, rng, hidden=16)
+    k = rng.normal(size=(art.t.size, 3, 13)) * np.array([1e-2, 1e-5, 1e-5])[None, :, None]
+    art = dataclasses.replace(art, aligned=aligned, residual=True, k_mpc=k)
+    a, b = PolicyRuntime(art), CompiledPolicyRuntime(art)
+    for _ in range(200):
+        p, q, v, w, _ = _random_state(rng)
+        t = float(rng.uniform(-0.5, ref.duration + 0.5))
+        _close(b(p, v, q, w, t), a(p, v, q, w, t), "u")

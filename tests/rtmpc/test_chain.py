@@ -152,6 +152,23 @@ def test_reduced_chain_end_to_end(tmp_path: Path) -> None:
         assert w5.norm.nominal is not None
         np.testing.assert_array_equal(w5.norm.nominal, a5.nominal_table)
     assert not art.residual
+    # an anchored network: the candidates carry the expert's K, their nominal is the
+    # tangential predictor's table, and the anchor is refused where K does not apply
+    b6 = replace(b, anchored=1, name="quick+n1")
+    rep6 = train(ref, hidden=16, budget=b6, executor=SerialExecutor(),
+                 out=tmp_path / "policies6", runs=tmp_path / "runs", threads=1,
+                 progress=False, log=logs.append)
+    for c in [*sorted(rep6.run_dir.glob("policy_*.npz")), rep6.policy_path]:
+        a6 = load_policy(c)
+        assert a6.residual and a6.anchored and a6.k_mpc is not None
+        assert np.abs(a6.k_mpc).max() > 0.0
+        w6 = Weights.from_artifact(a6)
+        assert w6.norm.nominal is not None and w6.norm.nominal.shape[1] == 61
+        np.testing.assert_array_equal(w6.norm.nominal, a6.nominal_table)
+    with pytest.raises(ValueError, match="anchored"):
+        train(ref, hidden=16, budget=replace(b6, canonical_q=1), executor=SerialExecutor(),
+              out=tmp_path / "policies7", runs=tmp_path / "runs", threads=1,
+              progress=False, log=logs.append)
 
 
 RIG_TOML = """extends = "nominal"
@@ -472,6 +489,8 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.body_inputs) == ("library+b1", 1)
     b = budget_of(parser.parse_args(["train", "figure8", "--residual"]))
     assert (b.name, b.residual) == ("full+u1", 1)
+    b = budget_of(parser.parse_args(["train", "figure8", "--anchored"]))
+    assert (b.name, b.anchored) == ("full+n1", 1)
     with pytest.raises(SystemExit, match="wide-scale"):
         budget_of(parser.parse_args(["train", "flip", "--wide-scale", "0.5"]))
     b = budget_of(parser.parse_args(["train", "flips_10", "--budget", "library",

@@ -21,7 +21,7 @@ from protocol import (
     residual_table,
     save_policy,
 )
-from rtmpc.artifact import build_artifact
+from rtmpc.artifact import build_artifact, unit_quaternions
 from rtmpc.imitation import BcConfig, Normalization, Weights, fit
 
 
@@ -154,3 +154,109 @@ def test_the_c_export_refuses_a_residual_network(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="residual"):
         write_sources(art, tmp_path / "c")
     assert not (tmp_path / "c").exists()
+
+
+def _anchored_artifact(rng: np.random.Generator, aligned: bool = True):  # type: ignore[no-untyped-def]
+    ref, art = _residual_artifact(rng, aligned)
+    k = rng.normal(size=(art.t.size, 3, 13)) * np.array([1e-2, 1e-5, 1e-5])[None, :, None]
+    return ref, dataclasses.replace(art, k_mpc=k)
+
+
+def test_an_anchored_artifact_round_trips_as_version_5_and_only_so(tmp_path: Path) -> None:
+    import io
+    import json
+
+    _, art = _anchored_artifact(np.random.default_rng(7))
+    save_policy(tmp_path / "a.npz", art)
+    back = load_policy(tmp_path / "a.npz")
+    assert back.residual and back.anchored and back.k_mpc is not None
+    np.testing.assert_array_equal(back.k_mpc, art.k_mpc)
+    assert back.nominal_table.shape == (art.t.size, 61)
+    with np.load(io.BytesIO((tmp_path / "a.npz").read_bytes())) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    for version, anchored in ((4, True), (5, False)):
+        meta = json.loads(arrays["__meta__"].astype(np.uint8).tobytes())
+        meta["version"] = version
+        meta["anchored"] = anchored
+        buf = io.BytesIO()
+        np.savez(buf, **{**arrays, "__meta__": np.frombuffer(json.dumps(meta).encode(),
+                                                             dtype=np.uint8)})
+        with pytest.raises(DecodeError):
+            decode_policy(buf.getvalue())
+    with pytest.raises(ValueError, match="residual"):
+        save_policy(tmp_path / "x.npz", dataclasses.replace(art, residual=False))
+
+
+@pytest.mark.parametrize("aligned", [True, False])
+def test_the_anchored_batched_forward_pass_is_the_runtime_one(aligned: bool) -> None:
+    rng = np.random.default_rng(8)
+    ref, art = _anchored_artifact(rng, aligned)
+    w = Weights.from_artifact(art)
+    assert w.norm.nominal is not None and w.norm.nominal.shape[1] == 61
+    rt = PolicyRuntime(art, align=False) if aligned else PolicyRuntime(art)
+    X = np.zeros((60, 14))
+    X[:, 13] = rng.uniform(0.0, ref.duration, 60)
+    rows = np.rint(X[:, 13] / art.dt).astype(int)
+    X[:, 0:6] = art.x_mpc[rows, 0:6] + rng.normal(scale=0.05, size=(60, 6))
+    q = art.x_mpc[rows, 6:10] + rng.normal(scale=0.05, size=(60, 4))
+    X[:, 6:10] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    X[:, 10:13] = rng.normal(size=(60, 3))
+    batched = w(X)
+    for k in range(60):
+        x = X[k]
+        u = rt(x[0:3], x[3:6], x[6:10], x[10:13], float(x[13]))
+        np.testing.assert_allclose(u, batched[k], rtol=1e-10, atol=1e-12)
+
+
+def test_an_anchored_network_with_a_zero_output_flies_the_tangential_predictor() -> None:
+    """Output layer zero: the policy is u_mpc(t) + K(t) (z - x_mpc(t)), the law the
+    augmented labels follow, at any state."""
+    rng = np.random.default_rng(9)
+    ref, art = _anchored_artifact(rng)
+    w1, b1, w2, b2, w3, b3 = art.weights
+    zero = dataclasses.replace(art, weights=(w1, b1, w2, b2, np.zeros_like(w3),
+                                             np.zeros_like(b3)),
+                               out_mean=np.zeros(3))
+    rt = PolicyRuntime(zero, align=False)
+    for _ in range(50):
+        t = float(rng.uniform(0.0, ref.duration))
+        i = int(rng.integers(0, art.t.size))
+        t = float(art.t[i])  # a grid point: no interpolation in the check
+        z = art.x_mpc[i] + rng.normal(scale=0.02, size=13)
+        u = rt(z[0:3], z[3:6], z[6:10], z[10:13], t)
+        expect = art.u_mpc[i] + art.k_mpc[i] @ (z - art.x_mpc[i])
+        np.testing.assert_allclose(u, expect, rtol=1e-10, atol=1e-14)
+
+
+def test_anchored_targets_are_what_the_expert_does_beyond_its_tangential_predictor() -> None:
+    """Labels u_mpc + K dz + r: the anchored targets are r; with r = 0 (the augmented
+    labels' own law), nothing is left to learn."""
+    rng = np.random.default_rng(10)
+    ref, art = _anchored_artifact(rng)
+    table = art.nominal_table
+    idx = rng.integers(0, art.t.size, 2000)
+    X = np.zeros((2000, 14))
+    X[:, 0:13] = art.x_mpc[idx] + rng.normal(scale=0.01, size=(2000, 13))
+    X[:, 13] = art.t[idx]
+    law = art.u_mpc[idx] + np.einsum("nij,nj->ni", art.k_mpc[idx], X[:, 0:13] - art.x_mpc[idx])
+    r = rng.normal(scale=1e-4, size=(2000, 3))
+    norm = Normalization.fit(X, law + r, table, art.dt)
+    _, Yr = norm.residual(X, law + r)
+    np.testing.assert_allclose(Yr, r, atol=1e-12)
+    _, Y0 = norm.residual(X, law)
+    np.testing.assert_allclose(Y0, 0.0, atol=1e-12)
+
+
+def test_build_artifact_carries_k_and_checks_it() -> None:
+    rng = np.random.default_rng(11)
+    _, art = _anchored_artifact(rng)
+    k = np.array(art.k_mpc)
+    k[3] = np.nan  # a step without a sensitivity: stored as 0
+    table = residual_table(unit_quaternions(art.x_mpc), art.u_mpc, k)  # as rtmpc.chain
+    w = Weights.from_artifact(art)
+    good = dataclasses.replace(w, norm=dataclasses.replace(w.norm, nominal=table, dt=art.dt))
+    dxp = np.full(12, 0.1)
+    built = build_artifact(art.name, good, art.dt, art.x_mpc, art.u_mpc, dxp, {}, k_mpc=k)
+    assert built.anchored and built.k_mpc is not None and np.all(built.k_mpc[3] == 0.0)
+    with pytest.raises(ValueError, match="another nominal"):
+        build_artifact(art.name, good, art.dt, art.x_mpc, art.u_mpc, dxp, {})
