@@ -212,14 +212,13 @@ def test_an_anchored_network_with_a_zero_output_flies_the_tangential_predictor()
     """Output layer zero: the policy is u_mpc(t) + K(t) (z - x_mpc(t)), the law the
     augmented labels follow, at any state."""
     rng = np.random.default_rng(9)
-    ref, art = _anchored_artifact(rng)
+    _, art = _anchored_artifact(rng)
     w1, b1, w2, b2, w3, b3 = art.weights
     zero = dataclasses.replace(art, weights=(w1, b1, w2, b2, np.zeros_like(w3),
                                              np.zeros_like(b3)),
                                out_mean=np.zeros(3))
     rt = PolicyRuntime(zero, align=False)
     for _ in range(50):
-        t = float(rng.uniform(0.0, ref.duration))
         i = int(rng.integers(0, art.t.size))
         t = float(art.t[i])  # a grid point: no interpolation in the check
         z = art.x_mpc[i] + rng.normal(scale=0.02, size=13)
@@ -232,7 +231,7 @@ def test_anchored_targets_are_what_the_expert_does_beyond_its_tangential_predict
     """Labels u_mpc + K dz + r: the anchored targets are r; with r = 0 (the augmented
     labels' own law), nothing is left to learn."""
     rng = np.random.default_rng(10)
-    ref, art = _anchored_artifact(rng)
+    _, art = _anchored_artifact(rng)
     table = art.nominal_table
     idx = rng.integers(0, art.t.size, 2000)
     X = np.zeros((2000, 14))
