@@ -31,6 +31,12 @@ def _residual_artifact(rng: np.random.Generator, aligned: bool = True):  # type:
                                     residual=True)
 
 
+def _anchored_artifact(rng: np.random.Generator, aligned: bool = True):  # type: ignore[no-untyped-def]
+    ref, art = _residual_artifact(rng, aligned)
+    k = rng.normal(size=(art.t.size, 3, 13)) * np.array([1e-2, 1e-5, 1e-5])[None, :, None]
+    return ref, dataclasses.replace(art, k_mpc=k)
+
+
 def test_nominal_rows_interpolate_linearly_and_hold_the_ends() -> None:
     table = np.array([[0.0, 10.0], [1.0, 20.0], [3.0, 40.0]])
     rows = nominal_rows(table, 0.5, np.array([-1.0, 0.0, 0.25, 0.5, 0.75, 1.0, 7.0]))
@@ -75,15 +81,18 @@ def test_a_residual_flag_outside_version_4_is_refused(tmp_path: Path) -> None:
             decode_policy(buf.getvalue())
 
 
+@pytest.mark.parametrize("anchored", [False, True])
 @pytest.mark.parametrize("aligned", [True, False])
-def test_the_batched_forward_pass_is_the_runtime_one(aligned: bool) -> None:
-    """Weights.__call__ (training, reports) and PolicyRuntime (flight) take the same nominal.
-    The runtime sees raw inputs: without alignment (aligned artifact), or with the body's own
-    q drawn in x_mpc's hemisphere (a body-input artifact keeps it as it is)."""
+def test_the_batched_forward_pass_is_the_runtime_one(aligned: bool, anchored: bool) -> None:
+    """Weights.__call__ (training, reports) and PolicyRuntime (flight) take the same nominal
+    (and the same tangential predictor, anchored). The runtime sees raw inputs: without
+    alignment (aligned artifact), or with the body's own q drawn in x_mpc's hemisphere (a
+    body-input artifact keeps it as it is)."""
     rng = np.random.default_rng(3)
-    ref, art = _residual_artifact(rng, aligned)
+    ref, art = (_anchored_artifact if anchored else _residual_artifact)(rng, aligned)
     w = Weights.from_artifact(art)
     assert w.norm.nominal is not None
+    assert w.norm.nominal.shape[1] == (61 if anchored else 9)
     rt = PolicyRuntime(art, align=False) if aligned else PolicyRuntime(art)
     X = np.zeros((60, 14))
     X[:, 13] = rng.uniform(0.0, ref.duration, 60)
@@ -156,12 +165,6 @@ def test_the_c_export_refuses_a_residual_network(tmp_path: Path) -> None:
     assert not (tmp_path / "c").exists()
 
 
-def _anchored_artifact(rng: np.random.Generator, aligned: bool = True):  # type: ignore[no-untyped-def]
-    ref, art = _residual_artifact(rng, aligned)
-    k = rng.normal(size=(art.t.size, 3, 13)) * np.array([1e-2, 1e-5, 1e-5])[None, :, None]
-    return ref, dataclasses.replace(art, k_mpc=k)
-
-
 def test_an_anchored_artifact_round_trips_as_version_5_and_only_so(tmp_path: Path) -> None:
     import io
     import json
@@ -185,27 +188,6 @@ def test_an_anchored_artifact_round_trips_as_version_5_and_only_so(tmp_path: Pat
             decode_policy(buf.getvalue())
     with pytest.raises(ValueError, match="residual"):
         save_policy(tmp_path / "x.npz", dataclasses.replace(art, residual=False))
-
-
-@pytest.mark.parametrize("aligned", [True, False])
-def test_the_anchored_batched_forward_pass_is_the_runtime_one(aligned: bool) -> None:
-    rng = np.random.default_rng(8)
-    ref, art = _anchored_artifact(rng, aligned)
-    w = Weights.from_artifact(art)
-    assert w.norm.nominal is not None and w.norm.nominal.shape[1] == 61
-    rt = PolicyRuntime(art, align=False) if aligned else PolicyRuntime(art)
-    X = np.zeros((60, 14))
-    X[:, 13] = rng.uniform(0.0, ref.duration, 60)
-    rows = np.rint(X[:, 13] / art.dt).astype(int)
-    X[:, 0:6] = art.x_mpc[rows, 0:6] + rng.normal(scale=0.05, size=(60, 6))
-    q = art.x_mpc[rows, 6:10] + rng.normal(scale=0.05, size=(60, 4))
-    X[:, 6:10] = q / np.linalg.norm(q, axis=1, keepdims=True)
-    X[:, 10:13] = rng.normal(size=(60, 3))
-    batched = w(X)
-    for k in range(60):
-        x = X[k]
-        u = rt(x[0:3], x[3:6], x[6:10], x[10:13], float(x[13]))
-        np.testing.assert_allclose(u, batched[k], rtol=1e-10, atol=1e-12)
 
 
 def test_an_anchored_network_with_a_zero_output_flies_the_tangential_predictor() -> None:
