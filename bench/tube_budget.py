@@ -11,6 +11,11 @@ beside rtmpc.artifact.ESTIMATE_MARGIN. Units: m, m/s, rad, rad/s.
 
     .venv/bin/python bench/tube_budget.py [--trajectory saccade figure8] [--rigs 8]
                                           [--policies DIR]
+    .venv/bin/python bench/tube_budget.py --trajectory figure8 --heldout 44 56 58 59 --expert
+
+--heldout K...: held-out rigs 1000+K with their held-out emulator seeds (hil.seeds), the
+flights `rtmpc heldout` flew: for diagnosing a failure after the evaluation, never for
+choosing what is trained or shipped.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import numpy as np
 
 from flight_server.control import COMPONENTS, align, load_controller_config, tube_coordinates
 from hil.evaluate import fly
-from hil.seeds import TRAINING_RIGS, check_training
+from hil.seeds import HELDOUT_RIGS, HELDOUT_SEEDS, TRAINING_RIGS, check_heldout, check_training
 from protocol import REPO, load_policy, load_reference
 from rtmpc.artifact import ESTIMATE_MARGIN
 
@@ -113,10 +118,20 @@ def main() -> None:
                     help="the NMPC expert in the policy's slot instead of the policy")
     ap.add_argument("--policies", default=None, metavar="DIR",
                     help="the policies' folder (default: policies/)")
+    ap.add_argument("--heldout", type=int, nargs="+", default=None, metavar="K",
+                    help="fly held-out rigs 1000+K instead (diagnosis of a held-out failure)")
     args = ap.parse_args()
-    rigs = list(TRAINING_RIGS[:args.rigs])
-    seeds = [SEED + k for k in range(args.rigs)]
-    check_training(list(rigs), seeds)
+    if args.heldout:
+        rigs = [HELDOUT_RIGS[k] for k in args.heldout]
+        seeds = [HELDOUT_SEEDS[k] for k in args.heldout]
+        for r, s in zip(rigs, seeds, strict=True):
+            check_heldout(r, s)
+        where = "held-out rigs " + " ".join(str(r) for r in rigs) + " (diagnosis only)"
+    else:
+        rigs = list(TRAINING_RIGS[:args.rigs])
+        seeds = [SEED + k for k in range(args.rigs)]
+        check_training(list(rigs), seeds)
+        where = f"training rigs 0-{args.rigs - 1}"
     ignore = set(load_controller_config().tube.ignore)
     checked = [k for k, c in enumerate(COMPONENTS) if c not in ignore]
     with ProcessPoolExecutor(args.workers) as ex:
@@ -127,7 +142,7 @@ def main() -> None:
             res = [f.result() for f in fs]
             who = ("expert" if args.expert else "tangential predictor" if args.ancillary
                    else "policy")
-            print(f"\n{tr} ({who}): training rigs 0-{args.rigs - 1}, tube off; levels held "
+            print(f"\n{tr} ({who}): {where}, tube off; levels held "
                   "for exit_after_s, in half-widths (max over rigs)")
             would = [r["rig"] for r in res if np.max(r["seen"][checked]) > 1.0]
             print(f"  monitor would fire on {len(would)}/{len(res)} rigs {would}; "
