@@ -207,6 +207,13 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
+NEW_TRAJECTORY: dict[str, float] = {"anchored": 1}
+"""What a trajectory outside the library trains with on top of the full budget, by default
+and with `--budget shipped` (`--anchored 0` leaves it out): the network anchored to the
+expert's tangential predictor. The new trajectory quick_steps (examples/trajectories/) with
+the full budget flew 5 of 20 held-out rigs 1040-1059 as a whole-command network, 18 of 20
+anchored (docs/results/findings.md, "A network anchored to the tangential predictor")."""
+
 
 def library_budget(name: str) -> Budget:
     """The budget `make policies` trains library trajectory `name` with: the full budget for
@@ -235,7 +242,8 @@ def budget_of(args: argparse.Namespace, traj: str | None = None) -> Budget:
     named e.g. `full+e2000` or `library+r3` (BC epochs, DAgger rollouts) so its
     artifacts say so. `--budget shipped`: the recipe `make policies` trains library
     trajectory `traj` with (library_budget; the full budget for a trajectory outside the
-    library), the overrides on top of it."""
+    library), the overrides on top of it. A trajectory outside the library (a reference
+    .npz not named like a library one) gets NEW_TRAJECTORY on top of the full budget."""
 
     over = {}
     for field, _, lowest, _ in OVERRIDES:
@@ -255,13 +263,18 @@ def budget_of(args: argparse.Namespace, traj: str | None = None) -> Budget:
             DisturbanceSet(wrap_probability=over["tube_wraps"])
         except ValueError as e:
             raise SystemExit(f"rtmpc train: --tube-wraps: {e}") from None
+    name = Path(traj).stem if traj is not None and traj.endswith(".npz") else traj
+    library = name is not None and name in policy_names()
     if args.budget == "shipped":
-        name = Path(traj).stem if traj is not None and traj.endswith(".npz") else traj
-        library = name is not None and name in policy_names()
         b = BUDGETS["library" if library and name != "saccade" else "full"]
-        over = {**(SHIPPED_OVERRIDES.get(str(name), {}) if library else {}), **over}
+        over = {**(SHIPPED_OVERRIDES.get(str(name), {}) if library else NEW_TRAJECTORY),
+                **over}
     else:
         b = BUDGETS[args.budget]
+        if args.budget == "full" and traj is not None and not library:
+            over = {**NEW_TRAJECTORY, **over}
+    if over.get("anchored") == 0 and not b.anchored:
+        over.pop("anchored")  # `--anchored 0` on a budget without it: the budget itself
     if over.get("tube_family", b.tube_family) and over.get("tube_mapping_error",
                                                             b.tube_mapping_error):
         raise SystemExit("rtmpc train: --tube-family draws each rig's own calibration errors: "

@@ -95,10 +95,13 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--residual", action="store_const", const=1, default=None,
                    help="a network residual to the expert's nominal: p - p_mpc, v - v_mpc in, "
                         "added to u_mpc out (budget tag u1)")
-    p.add_argument("--anchored", action="store_const", const=1, default=None,
+    p.add_argument("--anchored", nargs="?", type=int, const=1, default=None,
+                   choices=(0, 1),
                    help="a network residual to the expert's tangential predictor u_mpc + K "
                         "(z - x_mpc), the law of its augmented labels: it learns what the "
-                        "expert does beyond it (policy artifact version 5; budget tag n1)")
+                        "expert does beyond it (policy artifact version 5; budget tag n1); "
+                        "the default for a trajectory outside the library, `--anchored 0` "
+                        "trains it without")
     p.add_argument("--ft-keep-initial", action="store_const", const=1, default=None,
                    help="fine-tune each DAgger iteration on the initial augmented set beside "
                         "the DAgger demonstrations (the paper discards it)")

@@ -644,4 +644,11 @@ def test_budget_shipped_is_the_recipe_make_policies_trains_with() -> None:
     assert b.rigs == 8 and b.name.startswith("library+")
     outside = budget_of(parser.parse_args(["train", "mine.npz", "--budget", "shipped"]),
                         "runs/mine.npz")
-    assert outside == BUDGETS["full"]
+    assert outside == replace(BUDGETS["full"], anchored=1, name="full+n1")
+    # the default budget too: a trajectory outside the library trains anchored, unless told
+    default = budget_of(parser.parse_args(["train", "mine.npz"]), "runs/mine.npz")
+    assert default == outside
+    off = budget_of(parser.parse_args(["train", "mine.npz", "--anchored", "0"]),
+                    "runs/mine.npz")
+    assert off is BUDGETS["full"]
+    assert budget_of(parser.parse_args(["train", "flip"]), "flip") is BUDGETS["full"]
