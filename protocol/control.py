@@ -187,8 +187,9 @@ def verify_request(secret: bytes, req: ControlRequest) -> bool:
 class RequestStream:
     """One sender's stream: a random id and a counter that rises with every request.
 
-    A client process draws one (`FlightClient`, `flightctl`); `next()` is thread-safe, and
-    a caller that sends while holding `lock` sends in counter order.
+    A client process draws one (`FlightClient`, `flightctl`). Call `next()` holding `lock`
+    and send before releasing it: requests then leave in counter order, whichever thread
+    asks.
     """
 
     def __init__(self, stream: str | None = None, start: int = 0) -> None:

@@ -166,8 +166,9 @@ def _replay_state(root: Section, s: Section, base: Path) -> Path | None:
 class ReplayJournal:
     """The accepted nonces and stream counters on disk: `load` restores them into a guard
     and rewrites the file with those still remembered; `add` appends one line ("nonce t
-    kill"), `add_stream` one ("s stream ctr"), flushed (a killed process loses none; a power
-    loss may lose the last ones, which a reboot outlasts)."""
+    kill") and, when the request advanced its stream, one more ("s stream ctr"), flushed (a
+    killed process loses none; a power loss may lose the last ones, which a reboot
+    outlasts)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
