@@ -212,7 +212,8 @@ NEW_TRAJECTORY: dict[str, float] = {"anchored": 1}
 and with `--budget shipped` (`--anchored 0` leaves it out): the network anchored to the
 expert's tangential predictor. The new trajectory quick_steps (examples/trajectories/) with
 the full budget flew 5 of 20 held-out rigs 1040-1059 as a whole-command network, 18 of 20
-anchored (docs/results/findings.md, "A network anchored to the tangential predictor")."""
+anchored, and on rigs 1060-1079, flown after this choice, 9 and 19 of 20 (docs/results/
+findings.md, "A network anchored to the tangential predictor")."""
 
 
 def library_budget(name: str) -> Budget:
