@@ -60,25 +60,27 @@ def test_a_residual_artifact_round_trips_as_version_4(tmp_path: Path) -> None:
     assert back.residual and not back.aligned
 
 
+def _with_meta(path: Path, **changes: object) -> bytes:
+    """The artifact at `path` with its metadata record's fields set to `changes`."""
+    import io
+    import json
+    with np.load(io.BytesIO(path.read_bytes())) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    meta = {**json.loads(arrays["__meta__"].astype(np.uint8).tobytes()), **changes}
+    buf = io.BytesIO()
+    np.savez(buf, **{**arrays, "__meta__": np.frombuffer(json.dumps(meta).encode(),
+                                                         dtype=np.uint8)})
+    return buf.getvalue()
+
+
 def test_a_residual_flag_outside_version_4_is_refused(tmp_path: Path) -> None:
     _, art = _residual_artifact(np.random.default_rng(2))
     save_policy(tmp_path / "r.npz", art)
-    data = (tmp_path / "r.npz").read_bytes()
-    import io
-    import json
-    with np.load(io.BytesIO(data)) as npz:
-        arrays = {k: npz[k] for k in npz.files}
     for version, residual in ((1, True), (4, False), (3, True)):
-        meta = json.loads(arrays["__meta__"].astype(np.uint8).tobytes())
-        meta["version"] = version
-        meta["residual"] = residual
-        if version == 3:
-            meta["aligned"] = False
-        buf = io.BytesIO()
-        np.savez(buf, **{**arrays, "__meta__": np.frombuffer(json.dumps(meta).encode(),
-                                                             dtype=np.uint8)})
+        extra = {"aligned": False} if version == 3 else {}
         with pytest.raises(DecodeError):
-            decode_policy(buf.getvalue())
+            decode_policy(_with_meta(tmp_path / "r.npz", version=version, residual=residual,
+                                     **extra))
 
 
 @pytest.mark.parametrize("anchored", [False, True])
@@ -166,26 +168,15 @@ def test_the_c_export_refuses_a_residual_network(tmp_path: Path) -> None:
 
 
 def test_an_anchored_artifact_round_trips_as_version_5_and_only_so(tmp_path: Path) -> None:
-    import io
-    import json
-
     _, art = _anchored_artifact(np.random.default_rng(7))
     save_policy(tmp_path / "a.npz", art)
     back = load_policy(tmp_path / "a.npz")
     assert back.residual and back.anchored and back.k_mpc is not None
     np.testing.assert_array_equal(back.k_mpc, art.k_mpc)
     assert back.nominal_table.shape == (art.t.size, 61)
-    with np.load(io.BytesIO((tmp_path / "a.npz").read_bytes())) as npz:
-        arrays = {k: npz[k] for k in npz.files}
     for version, anchored in ((4, True), (5, False)):
-        meta = json.loads(arrays["__meta__"].astype(np.uint8).tobytes())
-        meta["version"] = version
-        meta["anchored"] = anchored
-        buf = io.BytesIO()
-        np.savez(buf, **{**arrays, "__meta__": np.frombuffer(json.dumps(meta).encode(),
-                                                             dtype=np.uint8)})
         with pytest.raises(DecodeError):
-            decode_policy(buf.getvalue())
+            decode_policy(_with_meta(tmp_path / "a.npz", version=version, anchored=anchored))
     with pytest.raises(ValueError, match="residual"):
         save_policy(tmp_path / "x.npz", dataclasses.replace(art, residual=False))
 
