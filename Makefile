@@ -45,6 +45,9 @@ references: install
 # `make policies RIG=path/RIG.toml` (a scenario from `rtmpc identify`): the same library
 # trained for that rig (`rtmpc train --all --rig`, docs/bringup.md) into RIG_POLICIES
 # (default policies/RIGNAME/; point configs/lab.toml's [paths] policies at it).
+# the library's policies whose monitor holds the expert over the family's rigs (below); not
+# the hover: 32 expert flights of its 34 s take ~2 h, and no held-out experiment flies it
+LIBRARY_POLICIES := saccade repeated_saccade x_shape plus_shape figure8 circle flip flips_10
 RIG ?=
 RIG_POLICIES ?= policies/$(basename $(notdir $(RIG)))
 policies: install
@@ -54,12 +57,19 @@ ifeq ($(strip $(RIG)),)
 	# (docs/results/findings.md, "Ten flips")
 	$(VENV)/bin/rtmpc refresh-monitor policies/flips_10.npz --expert-seeds 16 \
 		--expert-first-seed 100 --add
+	# every library monitor holds the expert's envelope over 32 training rigs of the family
+	# (the chain's envelope_rigs; docs/results/findings.md, "The monitor's tube over the
+	# family's rigs")
+	$(VENV)/bin/rtmpc refresh-monitor $(LIBRARY_POLICIES:%=policies/%.npz) \
+		--expert-seeds 32 --expert-first-seed 300 --expert-rigs --add
 else
 	$(VENV)/bin/rtmpc train --all --rig $(RIG) --out $(RIG_POLICIES)
 	# as above, the expert flights on the identified rig with its body as the expert's model
 	# (refresh-monitor reads both from the artifact's provenance)
 	$(VENV)/bin/rtmpc refresh-monitor $(RIG_POLICIES)/flips_10.npz --expert-seeds 16 \
 		--expert-first-seed 100 --add
+	$(VENV)/bin/rtmpc refresh-monitor $(LIBRARY_POLICIES:%=$(RIG_POLICIES)/%.npz) \
+		--expert-seeds 32 --expert-first-seed 300 --expert-rigs --add
 endif
 
 clean:

@@ -47,7 +47,10 @@ class Budget:
     than the nominal command as a function of time; anchored: 1 trains it residual to the
     expert's tangential predictor u_mpc + K (z - x_mpc) instead (meta.anchored; implies
     residual; not with canonical_q or body_inputs, whose state inputs K does not take), so it
-    learns only what the expert does beyond the law its augmented labels follow.
+    learns only what the expert does beyond the law its augmented labels follow;
+    envelope_rigs: with > 0, that many more expert-envelope flights, flight k on training rig
+    k of the family (emulator seeds from rtmpc.chain.ENVELOPE_RIG_SEED), so the monitor's
+    tube holds what the expert itself does on the family's robots (rtmpc.export).
     """
 
     name: str
@@ -80,6 +83,7 @@ class Budget:
     tube_family: int = 0
     residual: int = 0
     anchored: int = 0
+    envelope_rigs: int = 0
 
 
 BUDGETS = {
@@ -147,12 +151,14 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("exact_samples", "x", 0, 1), ("exact_scale", "z", 1.0, 10),
              ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
              ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1),
-             ("tube_family", "q", 0, 1), ("residual", "u", 0, 1), ("anchored", "n", 0, 1))
+             ("tube_family", "q", 0, 1), ("residual", "u", 0, 1), ("anchored", "n", 0, 1),
+             ("envelope_rigs", "v", 0, 1))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of
 the flips, `z20` NMPC-labelled draws in one, `q8` a tube over eight training rigs, `u1` a
-residual network; `bc_minutes` sets the budget's bc_max_seconds)."""
+residual network, `v32` the expert's envelope over 32 training rigs; `bc_minutes` sets the
+budget's bc_max_seconds)."""
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
     # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md); a residual
@@ -179,8 +185,12 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # every iteration still improving) give DAgger 4 at 1.02x, 5/5 (docs/imitation.md);
     # residual (rtmpc.bc): its BC fits the labels 5-10x closer, and on training rigs 0-7 with
     # the monitor off none of its flights would leave the tube (the whole-command network: 5
-    # of 8) at 0.66-1.92 cm, the expert's 0.66-1.96 (docs/results/findings.md)
-    "figure8": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200, "residual": 1},
+    # of 8) at 0.66-1.92 cm, the expert's 0.66-1.96 (docs/results/findings.md); anchored to the
+    # tangential predictor, it fails only where its expert leaves the tube, and with the
+    # monitor over the family (make policies) flew 59 of 60 held-out rigs 1080-1139 (the
+    # residual network 45 of 60; findings.md, "The monitor's tube over the family's rigs")
+    "figure8": {"dagger_iterations": 4, "dagger_gate": 1.0, "ft_epochs": 200, "residual": 1,
+                "anchored": 1},
     # the hover likewise (its 34 s BC is time-capped: 245 epochs in 15 min): DAgger 1-2 left
     # the tube in selection (9.7-10 cm), DAgger 3-4 fly 5/5 at 1.00x; the gate fired on 1-2 %
     # of the rollouts' ticks only (docs/imitation.md)
@@ -207,13 +217,17 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
 }
 """Budget overrides of `rtmpc train --all` per library trajectory (fields of OVERRIDES)."""
 
-NEW_TRAJECTORY: dict[str, float] = {"anchored": 1}
+NEW_TRAJECTORY: dict[str, float] = {"anchored": 1, "envelope_rigs": 32}
 """What a trajectory outside the library trains with on top of the full budget, by default
-and with `--budget shipped` (`--anchored 0` leaves it out): the network anchored to the
-expert's tangential predictor. The new trajectory quick_steps (examples/trajectories/) with
-the full budget flew 5 of 20 held-out rigs 1040-1059 as a whole-command network, 18 of 20
-anchored, and on rigs 1060-1079, flown after this choice, 9 and 19 of 20 (docs/results/
-findings.md, "A network anchored to the tangential predictor")."""
+and with `--budget shipped` (`--anchored 0`, `--envelope-rigs 0` leave them out): the
+network anchored to the expert's tangential predictor, and a monitor whose tube holds the
+expert's own excursions on 32 training rigs of the family. The new trajectory quick_steps
+(examples/trajectories/) with the full budget flew 5 of 20 held-out rigs 1040-1059 as a
+whole-command network, 18 of 20 anchored, and on rigs 1060-1079, flown after this choice, 9
+and 19 of 20; every failure left a tube the expert itself leaves on such rigs. With the
+envelope over 32 training rigs added (chosen before any flight of it), rigs 1080-1139 flew
+60 of 60, anchored alone 56 of 60 (docs/results/findings.md, "A network anchored to the
+tangential predictor", "The monitor's tube over the family's rigs")."""
 
 
 def library_budget(name: str) -> Budget:
@@ -274,8 +288,9 @@ def budget_of(args: argparse.Namespace, traj: str | None = None) -> Budget:
         b = BUDGETS[args.budget]
         if args.budget == "full" and traj is not None and not library:
             over = {**NEW_TRAJECTORY, **over}
-    if over.get("anchored") == 0 and not b.anchored:
-        over.pop("anchored")  # `--anchored 0` on a budget without it: the budget itself
+    for key in ("anchored", "envelope_rigs"):  # `--KEY 0` on a budget without it: the budget
+        if over.get(key) == 0 and not getattr(b, key):
+            over.pop(key)
     if over.get("tube_family", b.tube_family) and over.get("tube_mapping_error",
                                                             b.tube_mapping_error):
         raise SystemExit("rtmpc train: --tube-family draws each rig's own calibration errors: "

@@ -103,10 +103,10 @@ class TrainReport:
 
 
 def budget_key(b: Budget) -> dict[str, Any]:
-    """The budget's fields for the configuration hash. `rigs`, `tube_family` and `anchored`
-    enter only when set, so the runs cached before they existed keep their hash."""
+    """The budget's fields for the configuration hash. `rigs`, `tube_family`, `anchored` and
+    `envelope_rigs` enter only when set, so the runs cached before they existed keep their hash."""
     d = asdict(b)
-    for key in ("rigs", "tube_family", "anchored"):
+    for key in ("rigs", "tube_family", "anchored", "envelope_rigs"):
         if not d.get(key):
             d.pop(key, None)
     return d
@@ -116,6 +116,23 @@ def training_rigs(b: Budget) -> list[int | None]:
     """The rigs the training flights fly in turn: b.rigs training rigs, else the rig as
     written."""
     return list(TRAINING_RIGS[:b.rigs]) if b.rigs else [None]
+
+
+ENVELOPE_RIG_SEED = 300
+"""Emulator seed of the first expert-envelope flight on a training rig (Budget.envelope_rigs):
+flight k flies training rig k with seed ENVELOPE_RIG_SEED + k, apart from the envelope's
+flights on the rig as written (seeds 0..envelope_seeds-1), the DAgger rollouts
+(dagger_base_seed) and the selection flights."""
+
+
+def envelope_flights(b: Budget) -> tuple[list[int], list[int | None]]:
+    """(emulator seeds, rigs) of the chain's expert-envelope flights: b.envelope_seeds on the
+    training rigs (training_rigs), then b.envelope_rigs on training rigs 0, 1, ..."""
+    seeds = list(range(b.envelope_seeds))
+    rigs = _cycle(training_rigs(b), len(seeds))
+    seeds += [ENVELOPE_RIG_SEED + k for k in range(b.envelope_rigs)]
+    rigs += list(TRAINING_RIGS[:b.envelope_rigs])
+    return seeds, rigs
 
 
 def _cycle(rigs: list[int | None], n: int) -> list[int | None]:
@@ -414,7 +431,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     if rf is not None:
         bc_opts["rig"] = rf.digest
     env: np.ndarray | None = None
-    env_seeds = list(range(b.envelope_seeds))
+    env_seeds, env_rigs = envelope_flights(b)
 
     def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
         prov = {"config_hash": digest, "seed": seed, "trajectory": ref.name,
@@ -423,7 +440,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
             prov["rig"] = rf.provenance(robot)
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
                               env, env_seeds, phase, aligned=not b.body_inputs,
-                              k_mpc=k_anchor)
+                              k_mpc=k_anchor, envelope_rigs=env_rigs)
 
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts, BC_CODE),
                      seed)
@@ -446,8 +463,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
         env = expert_envelope(ref, artifact(res.weights), env_seeds, scenario=scenario,
-                              rig_seeds=_cycle(training_rigs(b), len(env_seeds)),
-                              params=params)
+                              rig_seeds=env_rigs, params=params, log=log)
         log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
             f"{np.array2string(env, precision=3)}")
 

@@ -68,14 +68,18 @@ def monitor_half_widths(dxp: np.ndarray, xp_mpc: np.ndarray | None = None,
 
 def monitor_margins(dxp: np.ndarray, xp_mpc: np.ndarray, dt: float,
                     envelope: np.ndarray | None = None,
-                    envelope_seeds: list[int] | None = None) -> dict[str, Any]:
-    """The parts of dx' for the artifact's provenance (monitor_margins)."""
+                    envelope_seeds: list[int] | None = None,
+                    envelope_rigs: list[int | None] | None = None) -> dict[str, Any]:
+    """The parts of dx' for the artifact's provenance (monitor_margins); envelope_rigs: the
+    rig of each envelope flight (None: the rig as written), kept when any is a family's."""
     out: dict[str, Any] = {
         "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
         "lag": lag_margin(xp_mpc, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()}
     if envelope is not None:
         out.update(expert_emulator=np.asarray(envelope).tolist(),
                    expert_seeds=list(envelope_seeds or []))
+        if envelope_rigs is not None and any(r is not None for r in envelope_rigs):
+            out["expert_rigs"] = list(envelope_rigs)
     return out
 
 
@@ -94,13 +98,14 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
                    envelope: np.ndarray | None = None,
                    envelope_seeds: list[int] | None = None,
                    phase: PhaseMap | None = None, aligned: bool = True,
-                   k_mpc: np.ndarray | None = None) -> PolicyArtifact:
+                   k_mpc: np.ndarray | None = None,
+                   envelope_rigs: list[int | None] | None = None) -> PolicyArtifact:
     """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3);
     envelope (12,): the expert's excursions on the emulator over `envelope_seeds`; phase:
     the time map of the network's input (None: trajectory time); aligned: the network's
     inputs are frame-aligned (False: body attitude and rates, protocol.artifacts); k_mpc
     (T, 3, 13): the expert's sensitivity an anchored network is taken about (meta.anchored;
-    NaN stored as 0)."""
+    NaN stored as 0); envelope_rigs: the rig of each envelope flight (None: as written)."""
     T = x_mpc.shape[0]
     x = unit_quaternions(x_mpc)
     r1 = body_x_axes(x[:, 6:10])
@@ -116,7 +121,8 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
         raise ValueError(f"{name}: K given for a network that is not anchored")
     xp = to_tube_coordinates(x, x)
     prov = {"versions": package_versions(),
-            "monitor_margins": monitor_margins(dxp, xp, dt, envelope, envelope_seeds),
+            "monitor_margins": monitor_margins(dxp, xp, dt, envelope, envelope_seeds,
+                                               envelope_rigs),
             **provenance}
     return PolicyArtifact(
         name=name, hidden=weights.hidden, activation=weights.activation,

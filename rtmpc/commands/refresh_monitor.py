@@ -1,5 +1,5 @@
 """`rtmpc refresh-monitor NPZ... [--expert-seeds N] [--expert-first-seed S] [--expert-rigs]
-[--scenario NAME|TOML] [--add]`.
+[--scenario NAME|TOML] [--references DIR] [--add]`.
 
 Re-derives each policy artifact's tube-monitor half-widths dx' from its provenance
 (rtmpc.evaluation.refresh_monitor) and rewrites the file. With --expert-seeds the expert's
@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from hil.seeds import TRAINING_RIGS
 from rtmpc.evaluation import refresh_monitor
@@ -37,6 +38,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None, metavar="NAME|TOML",
                    help="the scenario those flights fly (default: the rig file the artifact was "
                         "trained for, rtmpc train --rig, else nominal)")
+    p.add_argument("--references", type=Path, default=None, metavar="DIR",
+                   help="folder holding NAME.npz for a trajectory outside the library "
+                        "(default: references/, else planned from the library)")
     p.add_argument("--add", action="store_true",
                    help="the new flights widen the stored envelope (both sets of flights) "
                         "instead of replacing it")
@@ -52,6 +56,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         rigs: list[int | None] | None = (
             [TRAINING_RIGS[k] for k in range(len(seeds))] if args.expert_rigs else None)
         dxp = refresh_monitor(p, seeds or None, add=args.add, expert_rigs=rigs,
-                              scenario=args.scenario)
+                              scenario=args.scenario, references=args.references,
+                              log=tqdm.write)
         print(f"{p}: dx' = {np.array2string(dxp, precision=4)}")
     return 0

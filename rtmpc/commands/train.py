@@ -109,6 +109,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="DAgger rollouts, selection and expert-envelope flights fly N training "
                         "rigs of the scenario's rig family in turn (hil.seeds; default: the "
                         "budget's, 0: the rig as written)")
+    p.add_argument("--envelope-rigs", type=int, default=None, metavar="N",
+                   help="N more expert-envelope flights, flight k on training rig k of the "
+                        "rig family, so the monitor's tube holds the expert's own excursions "
+                        "on the family's robots (budget tag vN; default: the budget's, 32 for "
+                        "a trajectory outside the library, 0: none)")
     p.add_argument("--tube-family", type=int, default=None, metavar="N",
                    help="the Monte-Carlo tube's rollouts fly N training rigs of the nominal "
                         "rig family, or of --rig's own (mass, inertia, arms, calibration; two "

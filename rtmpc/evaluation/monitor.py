@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
-from flight_server.control import align, tube_coordinates
+from flight_server.control import COMPONENTS, align, tube_coordinates
 from hil.evaluate import fly
 from hil.seeds import check_training
 from protocol import PolicyArtifact, load_policy, save_policy
@@ -25,7 +27,8 @@ AIRBORNE_M = 0.01
 def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
                     scenario: str = "nominal",
                     rig_seeds: list[int | None] | None = None,
-                    params: RobotParams | None = None) -> np.ndarray:
+                    params: RobotParams | None = None,
+                    log: Callable[[str], None] | None = None) -> np.ndarray:
     """max |x'_est - x'_mpc(t)| (12,) over lockstep flights of the NMPC expert in the policy's
     slot (rtmpc.evaluate, tube monitor off, one flight per seed), while the tube centre of
     `art` is airborne: what the monitor would see of the expert itself on the emulator, where
@@ -34,6 +37,11 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
     rig_seeds: the rig of each flight (training rigs of the scenario's family, hil.seeds),
     None or absent for the rig as written. params: the expert's model (default:
     configs/robot.toml; an identified rig's, rtmpc train --rig).
+
+    A flight the expert itself does not complete and land upright (hil.metrics success) is
+    left out: its excursions are a failure's, not the robust behaviour the monitor holds the
+    policy to. log: told each flight's largest excursion relative to the envelope so far,
+    and each flight left out.
     """
     rigs: list[int | None] = [None] * len(seeds) if rig_seeds is None else list(rig_seeds)
     if len(rigs) != len(seeds):
@@ -41,10 +49,17 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
     check_training(rigs, seeds)
     nmpc = Nmpc(load_nmpc_config(), load_robot_params() if params is None else params)
     env = np.zeros(12)
-    for s, rig in zip(seeds, rigs, strict=True):
+    for s, rig in tqdm(list(zip(seeds, rigs, strict=True)), desc=f"expert envelope {ref.name}",
+                       unit="flight", leave=False, disable=len(seeds) < 2):
         f = fly(ref, policy=placeholder_policy(ref),
                 controller=lambda _c: NmpcController(nmpc, ref), scenario=scenario, seed=s,
                 tube=False, rig_seed=rig)
+        where = f"seed {s}" + ("" if rig is None else f", rig {rig}")
+        if not f.metrics.get("success"):
+            if log is not None:
+                log(f"expert envelope: {where} left out, the expert did not complete it "
+                    f"({f.metrics.get('crash') or 'not landed upright'})")
+            continue
         rows = [r for r in f.result.rows if str(r["mode"]).startswith("TRACKING")]
         if not rows:
             continue
@@ -57,14 +72,20 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
         xc = np.stack([np.interp(t, art.t, art.xp_mpc[:, k]) for k in range(12)], axis=1)
         air = xc[:, 2] >= AIRBORNE_M
         if air.any():
-            env = np.maximum(env, np.max(np.abs(xp - xc)[air], axis=0))
+            level = np.max(np.abs(xp - xc)[air], axis=0)
+            if log is not None:
+                grew = [COMPONENTS[k] for k in range(12) if level[k] > max(env[k], 1e-6)]
+                log(f"expert envelope: {where}, widens {', '.join(grew) or 'nothing'}")
+            env = np.maximum(env, level)
     return env
 
 
 def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
                     add: bool = False,
                     expert_rigs: list[int | None] | None = None,
-                    scenario: str | None = None) -> np.ndarray:
+                    scenario: str | None = None,
+                    references: Path | None = None,
+                    log: Callable[[str], None] | None = None) -> np.ndarray:
     """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
     (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); with `expert_seeds`, the expert's
     envelope on the emulator (expert_envelope) is measured anew over those flights, else the
@@ -73,7 +94,9 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
     those flights (training rigs of the family, None: the rig as written). scenario: what
     those flights fly (a name or a file; default: the rig file the artifact was trained for,
     provenance.rig, else nominal); the expert's model is the artifact's recorded rig body
-    when it has one. The file is rewritten. Returns the new dx' (12,)."""
+    when it has one. references: the folder holding NAME.npz of a trajectory outside the
+    library (default: references/). log: told each new flight's part (expert_envelope).
+    The file is rewritten. Returns the new dx' (12,)."""
     art = load_policy(path)
     mm = art.provenance.get("monitor_margins")
     if not isinstance(mm, dict) or "monte_carlo" not in mm:
@@ -94,8 +117,10 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
                              arm_x=float(rig["arm_m"][0]), arm_y=float(rig["arm_m"][1]))
         where = scenario or (str(rig["file"]) if isinstance(rig, dict) and "file" in rig
                              else "nominal")
-        new = expert_envelope(resolve_reference(art.name), art, expert_seeds,
-                              scenario=where, rig_seeds=new_rigs, params=params)
+        ref = (resolve_reference(art.name) if references is None
+               else resolve_reference(art.name, references))
+        new = expert_envelope(ref, art, expert_seeds,
+                              scenario=where, rig_seeds=new_rigs, params=params, log=log)
         if add and env is not None:
             env = np.maximum(np.asarray(env, dtype=float), new).tolist()
             old_rigs = rigs if rigs is not None else [None] * len(seeds or [])
@@ -108,9 +133,8 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
     dxp = monitor_half_widths(mc, art.xp_mpc, art.dt,
                               None if env is None else np.asarray(env, dtype=float))
     margins = monitor_margins(mc, art.xp_mpc, art.dt,
-                              None if env is None else np.asarray(env, dtype=float), seeds)
-    if rigs is not None and any(r is not None for r in rigs):
-        margins["expert_rigs"] = rigs
+                              None if env is None else np.asarray(env, dtype=float), seeds,
+                              rigs)
     prov = {**art.provenance, "monitor_margins": margins}
     save_policy(Path(path), replace(art, dxp=dxp, provenance=prov))
     return dxp

@@ -296,7 +296,8 @@ def test_the_quick_chain_trains_for_an_identified_rig(tmp_path: Path,
         return real_eval(*a, **k)
 
     def envelope(ref: object, art: object, seeds: list[int], scenario: str = "nominal",
-                 rig_seeds: object = None, params: object = None) -> np.ndarray:
+                 rig_seeds: object = None, params: object = None,
+                 log: object = None) -> np.ndarray:
         flown.append(("envelope", scenario))
         assert getattr(params, "mass", None) == pytest.approx(1.03 * load_robot_params().mass)
         return np.zeros(12)
@@ -427,6 +428,57 @@ def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
     assert dxp[0] == pytest.approx(env[0])
     back = load_policy(tmp_path / "p.npz")
     assert back.provenance["monitor_margins"]["expert_seeds"] == [0]
+
+
+def test_expert_envelope_leaves_out_a_flight_the_expert_fails(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A failed expert flight's excursions do not widen the monitor's tube; each flight is
+    told to the log, and the flights fly the rigs and seeds asked for."""
+    from types import SimpleNamespace
+
+    import rtmpc.evaluation.monitor as monitor
+
+    art = load_policy(REPO / "policies" / "saccade.npz")
+    x = art.x_mpc
+    asked: list[tuple[int, int | None]] = []
+
+    def fake_fly(ref: object, *, seed: int, rig_seed: int | None,
+                 **_k: object) -> SimpleNamespace:
+        asked.append((seed, rig_seed))
+        off = 0.01 if seed == 300 else 1.0  # the failed flight strays a metre
+        rows = [{"mode": "TRACKING", "t_traj": float(t), "est_p": xi[0:3] + np.array([off, 0, 0]),
+                 "est_v": xi[3:6], "est_q": xi[6:10], "est_omega": xi[10:13]}
+                for t, xi in zip(art.t, x, strict=True)]
+        ok = seed == 300
+        return SimpleNamespace(metrics={"success": ok, "crash": None if ok else "tilted"},
+                               result=SimpleNamespace(rows=rows))
+
+    monkeypatch.setattr(monitor, "fly", fake_fly)
+    monkeypatch.setattr(monitor, "Nmpc", lambda *_a: None)
+    monkeypatch.setattr(monitor, "placeholder_policy", lambda _r: None)
+    told: list[str] = []
+    env = monitor.expert_envelope(SimpleNamespace(name="saccade"), art, [300, 301],
+                                  rig_seeds=[0, 1], log=told.append)
+    assert asked == [(300, 0), (301, 1)]
+    assert env[0] == pytest.approx(0.01, abs=1e-9)
+    assert np.all(env[1:] < 1e-6), env
+    assert told == ["expert envelope: seed 300, rig 0, widens px",
+                    "expert envelope: seed 301, rig 1 left out, the expert did not complete "
+                    "it (tilted)"]
+
+
+def test_envelope_flights_add_training_rigs_apart_from_the_nominal_ones() -> None:
+    from hil.seeds import check_training
+    from rtmpc.chain import ENVELOPE_RIG_SEED, envelope_flights
+
+    b = replace(BUDGETS["full"], envelope_rigs=4)
+    seeds, rigs = envelope_flights(b)
+    assert seeds == [0, 1, 2, *range(ENVELOPE_RIG_SEED, ENVELOPE_RIG_SEED + 4)]
+    assert rigs == [None, None, None, 0, 1, 2, 3]
+    check_training(rigs, seeds)
+    assert envelope_flights(BUDGETS["full"]) == ([0, 1, 2], [None, None, None])
+    seeds, rigs = envelope_flights(replace(BUDGETS["full"], rigs=2, envelope_rigs=1))
+    assert (seeds, rigs) == ([0, 1, 2, ENVELOPE_RIG_SEED], [0, 1, 0, 0])
 
 
 def test_command_line_overrides_name_the_budget() -> None:
@@ -583,7 +635,7 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
     def fake_envelope(ref: object, art: object, seeds: list[int],
                       scenario: str = "nominal",
                       rig_seeds: list[int | None] | None = None,
-                      params: object = None) -> np.ndarray:
+                      params: object = None, log: object = None) -> np.ndarray:
         flown.append(list(seeds))
         where.append((scenario, getattr(params, "mass", None)))
         return np.zeros(12)
@@ -644,11 +696,38 @@ def test_budget_shipped_is_the_recipe_make_policies_trains_with() -> None:
     assert b.rigs == 8 and b.name.startswith("library+")
     outside = budget_of(parser.parse_args(["train", "mine.npz", "--budget", "shipped"]),
                         "runs/mine.npz")
-    assert outside == replace(BUDGETS["full"], anchored=1, name="full+n1")
-    # the default budget too: a trajectory outside the library trains anchored, unless told
+    assert outside == replace(BUDGETS["full"], anchored=1, envelope_rigs=32,
+                              name="full+n1+v32")
+    # the default budget too: a trajectory outside the library trains anchored, with the
+    # expert's envelope over 32 training rigs, unless told
     default = budget_of(parser.parse_args(["train", "mine.npz"]), "runs/mine.npz")
     assert default == outside
-    off = budget_of(parser.parse_args(["train", "mine.npz", "--anchored", "0"]),
-                    "runs/mine.npz")
+    off = budget_of(parser.parse_args(["train", "mine.npz", "--anchored", "0",
+                                       "--envelope-rigs", "0"]), "runs/mine.npz")
     assert off is BUDGETS["full"]
+    fewer = budget_of(parser.parse_args(["train", "mine.npz", "--envelope-rigs", "8"]),
+                      "runs/mine.npz")
+    assert (fewer.name, fewer.envelope_rigs) == ("full+n1+v8", 8)
     assert budget_of(parser.parse_args(["train", "flip"]), "flip") is BUDGETS["full"]
+
+
+def test_make_policies_refreshes_every_library_monitor_over_the_family() -> None:
+    """`make policies` widens each library policy's monitor with the expert's envelope over
+    the same training rigs and seeds as the chain's envelope_rigs (rtmpc.chain)."""
+    import re
+
+    from rtmpc.budgets import NEW_TRAJECTORY
+    from rtmpc.chain import ENVELOPE_RIG_SEED
+    from rtmpc.reference import policy_names
+
+    make = (REPO / "Makefile").read_text()
+    listed = re.search(r"^LIBRARY_POLICIES := (.+)$", make, re.M)
+    assert listed is not None
+    # every library policy but the hover (32 expert flights of its 34 s hover: ~2 h)
+    assert sorted(listed.group(1).split()) == sorted(set(policy_names()) - {"hover"})
+    refresh = re.findall(r"refresh-monitor \$\(LIBRARY_POLICIES:[^)]*\)[^\n]*\\\n\s*(.+)", make)
+    assert len(refresh) == 2  # the library and `make policies RIG=...`
+    for opts in refresh:
+        rigs = str(int(NEW_TRAJECTORY["envelope_rigs"]))
+        assert opts.split() == ["--expert-seeds", rigs, "--expert-first-seed",
+                                str(ENVELOPE_RIG_SEED), "--expert-rigs", "--add"]
