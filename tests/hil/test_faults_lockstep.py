@@ -23,7 +23,7 @@ import pytest
 from hil import LockstepResult, Step, make_pair, run_lockstep
 from plant_emulator import Fault, PlantCore, fault_from_dict
 from protocol import REPO, load_reference
-from tests.support.faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time
+from tests.support.faultcases import BENIGN, IMPULSE, NN_IMPULSE_GAIN, T_FAULT, inverted_time
 
 T_FLY = 1.0  # s: the fly request (armed at 0.5 s)
 SACCADE = load_reference(REPO / "references" / "saccade.npz")
@@ -275,7 +275,10 @@ def test_flip_impulse_nn_tube_exit_falls_back_and_lands() -> None:
     t_inv = inverted_time(FLIP)
     clean_nn = Flown([], name="flip", controller="nn")
     assert clean_nn.modes == ["TRACKING", "LANDED"], clean_nn.modes
-    f = Flown([{**IMPULSE, "at": t_inv - 0.02}], name="flip", controller="nn", settle=8.0)
+    jerk = {**IMPULSE, "at": t_inv - 0.02,
+            "force": [NN_IMPULSE_GAIN * f for f in IMPULSE["force"]],
+            "torque": [NN_IMPULSE_GAIN * m for m in IMPULSE["torque"]]}
+    f = Flown([jerk], name="flip", controller="nn", settle=8.0)
     print("nn flip with impulse:", [(e["t"], e["event"], e["to"]) for e in f.res.core.events])
     assert f.modes[:2] == ["TRACKING", "RECOVERY"] and f.modes[-1] == "LANDED", f.modes
     assert f.after["counters"]["fallback_engaged"] > f.before["counters"]["fallback_engaged"]

@@ -593,12 +593,15 @@ def test_train_all_is_what_make_policies_ships() -> None:
         assert b.bc_epochs == BUDGETS["library"].bc_epochs
     rs = by[("repeated_saccade", 128)]
     assert rs.name == "library+m15" and rs.tube_mapping_error == 0.15
-    for name, tag in (("figure8", "library+i4+g100+f200+u1"), ("hover", "library+i4+g100+f200")):
+    for name, tag in (("figure8", "library+i4+g100+f200+u1+n1"),
+                      ("hover", "library+i4+g100+f200")):
         b = by[(name, 128)]
         assert b.name == tag
         assert (b.dagger_iterations, b.dagger_gate, b.ft_epochs) == (4, 1.0, 200)
     assert all(by[(t, 128)].residual == 0 for t in policy_names()
                if t not in ("figure8", "plus_shape", "x_shape"))
+    assert by[("figure8", 128)].anchored == 1
+    assert all(by[(t, 128)].anchored == 0 for t in policy_names() if t != "figure8")
     assert all(by[(t, 128)].dagger_gate == 0.0 for t in policy_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     f10 = by[("flips_10", 128)]

@@ -87,9 +87,10 @@ def test_a_budget_with_rigs_trains_on_training_rigs_and_keeps_old_hashes() -> No
     full = BUDGETS["full"]
     # the configuration hash of earlier runs holds
     assert "rigs" not in budget_key(full) and "tube_family" not in budget_key(full)
-    assert "anchored" not in budget_key(full)
+    assert "anchored" not in budget_key(full) and "envelope_rigs" not in budget_key(full)
     assert budget_key(full) == {k: v for k, v in asdict(full).items()
-                                if k not in ("rigs", "tube_family", "anchored")}
+                                if k not in ("rigs", "tube_family", "anchored", "envelope_rigs")}
+    assert budget_key(replace(full, envelope_rigs=32))["envelope_rigs"] == 32
     b = replace(full, rigs=4)
     assert budget_key(b)["rigs"] == 4
     assert budget_key(replace(full, tube_family=8))["tube_family"] == 8

@@ -41,7 +41,7 @@ from session import Flight, Session
 from hil import base_mode, flight_metrics, flight_record
 from plant_emulator import read_truth
 from protocol import FlightLog, load_reference, read_flight_log
-from tests.support.faultcases import BENIGN, IMPULSE, T_FAULT, inverted_time
+from tests.support.faultcases import BENIGN, IMPULSE, NN_IMPULSE_GAIN, T_FAULT, inverted_time
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 SACCADE = load_reference(REPO / "references" / "saccade.npz")
@@ -494,11 +494,6 @@ def test_flip_impulse_baseline_lands_upright(rig: Session) -> None:
     check_log_complete(r["log"])
 
 
-NN_IMPULSE_GAIN = 1.5
-"""The nn flip's jerk is IMPULSE times this. With IMPULSE itself the policy rode the jerk
-out in 2 of ~35 real-time flights: back inside its tube before exit_after_s (50 ms), so no
-hand-over to test; at 1.5x all of 12 measured flights left the tube for good (deepest margin
--1.6 to -3.3, against -0.6 to -1.7) and landed on the fallback."""
 
 
 @pytest.mark.skipif(not (REPO / "policies" / "flip.npz").exists(),
