@@ -273,11 +273,20 @@ class Session:
                           f"{st.get('estimate')}, dac {st.get('dac')}")
 
     def wait_mode(self, modes: set[str] | frozenset[str], timeout: float,
-                  poll: float = 0.05, seen: list[str] | None = None) -> str:
+                  poll: float = 0.05, seen: list[str] | None = None,
+                  retry_lost: bool = False) -> str:
+        """Poll `status` until the mode is one of `modes` (FlightError after `timeout` s).
+        retry_lost: a `status` left unanswered through its attempts is asked again (under a
+        flood only kill, land and abort pass the full general queue, docs/protocol.md)."""
         end = time.monotonic() + timeout
         while True:
             self.check_alive()
-            m = self.mode()
+            try:
+                m = self.mode()
+            except NoReply:
+                if not retry_lost or time.monotonic() > end:
+                    raise
+                continue
             if seen is not None and (not seen or seen[-1] != m):
                 seen.append(m)
             if m in modes:

@@ -39,7 +39,6 @@ sys.path.insert(0, str(REPO / "bench"))
 from session import Session
 
 from flight_server.client import call
-from flight_server.client.api import NoReply
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -176,24 +175,6 @@ def test_on_an_authenticated_dac_link_syncs_forged_from_the_dacs_own_host_are_dr
     assert after["dac"]["locked"]
 
 
-def _mode_under_flood(sess: Session, want: str, timeout: float) -> str:
-    """The server's mode once it is `want`, polled for up to `timeout` s (else the last one
-    seen). A `status` lost to the flood is asked again: only kill, land and abort pass the
-    full general queue (docs/protocol.md), so a poll may go unanswered for its 5 attempts
-    (2.5 s) while the robot lands (seen once in a run of `make test`)."""
-    end = time.monotonic() + timeout
-    m = "no reply"
-    while time.monotonic() < end:
-        try:
-            m = sess.mode()
-        except NoReply:
-            continue
-        if m == want:
-            break
-        time.sleep(0.05)
-    return m
-
-
 def test_land_is_served_under_junk_from_64_hosts(tmp_path: Path) -> None:
     """64 sources, each its own loopback host (127.0.1.x: 64 rate-limit buckets, the general
     queue full), send bad-MAC and garbage datagrams as fast as one thread can (about
@@ -232,7 +213,7 @@ def test_land_is_served_under_junk_from_64_hosts(tmp_path: Path) -> None:
         t_land = time.monotonic()
         print(f"land answered after {1e3 * (t_land - t0):.1f} ms under {sent[0]} junk "
               "datagrams")
-        mode = _mode_under_flood(sess, "LANDED", timeout=15.0)
+        mode = sess.wait_mode({"LANDED"}, timeout=15.0, retry_lost=True)
         landed_in = time.monotonic() - t_land
         stop.set()
         flood.join()
