@@ -173,7 +173,7 @@ def scenario_from_dict(data: dict[str, Any], where: str, rig_seed: int | None = 
     pl.unknown_keys(["mass_scale", "inertia_scale", "arm_scale", "model"])
     g = root.sub("ground")
     g.unknown_keys(["friction", "foot_radius", "crash_speed", "crash_tilt_deg", "arena_min",
-                    "arena_max", "settle_time"])
+                    "arena_max", "settle_time", "rest_drag_area"])
     te = root.sub("tether")
     te.unknown_keys(["enabled", "anchor", "length", "linear_density", "attach",
                      "bend_stiffness", "taut_stiffness", "drag", "snag_rate", "snag_force",
@@ -259,6 +259,7 @@ def scenario_from_dict(data: dict[str, Any], where: str, rig_seed: int | None = 
             arena_min=_three(g, "arena_min"),
             arena_max=_three(g, "arena_max"),
             settle_time=g.float("settle_time", 0.03, lo=1e-4, hi=10.0),
+            rest_drag_area=g.float("rest_drag_area", 5.7e-4, lo=0.0, hi=1e-2),
         ),
         tether=TetherScenario(
             enabled=te.bool("enabled"),

@@ -5,6 +5,11 @@ while the free vertical acceleration is not upward. Coulomb friction holds it ho
 while the horizontal force is within mu N. The legs hold its attitude while
 |tau| <= N * foot_radius and settle it flat onto its feet (settle_time) when it rests tilted.
 Touchdown is perfectly inelastic (no bounce). A crash freezes the robot where it is.
+
+The horizontal force on a resting robot is the body's own model's (its derivative k1) plus an
+optional correction the caller passes (`rest_force`): the averaged plant's linear drag is the
+flapping wings' counter-force of a robot in flight, which a robot whose wings are stopped does
+not feel (plant_emulator.body.integrator).
 """
 
 from __future__ import annotations
@@ -14,6 +19,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+AIR_DENSITY = 1.204
+"""kg/m^3: air at 20 C and sea-level pressure."""
 
 
 @dataclass(frozen=True)
@@ -35,6 +43,9 @@ class GroundScenario:
     arena_min: tuple[float, float, float]
     arena_max: tuple[float, float, float]
     settle_time: float = 0.03
+    rest_drag_area: float = 5.7e-4
+    """C_D A (m^2) of the robot with its wings stopped: the airframe's 4 x 0.9 cm frontal
+    area at C_D ~1.1 and four stopped wings (30 mm^2 each) broadside at C_D ~1.2."""
 
 
 @dataclass(frozen=True)
@@ -99,10 +110,12 @@ class GroundContact:
         self._on_takeoff = on_takeoff
 
     def step(self, x: list[float], xn: list[float], k1: list[float], u0: list[float],
-             te: list[float], t1: float, h: float) -> list[float]:
+             te: list[float], t1: float, h: float,
+             rest_force: tuple[float, float] | None = None) -> list[float]:
         """Floor contact over the step x -> xn (13 floats each; xn is changed in place) of
         length h (s) ending at host time t1 (s). k1 is the derivative at its start, u0 the
-        [F, tau_x, tau_y] there and te tau_ext there."""
+        [F, tau_x, tau_y] there and te tau_ext there. rest_force (N, world x and y): added to
+        the horizontal force of k1 while the robot is on the floor."""
         g = self.scenario
         if self.contact:
             if k1[5] > 0.0:
@@ -119,6 +132,9 @@ class GroundContact:
             xn[5] = 0.0
             vx, vy = x[3], x[4]
             fx, fy = m * k1[3], m * k1[4]
+            if rest_force is not None:
+                fx += rest_force[0]
+                fy += rest_force[1]
             speed = math.hypot(vx, vy)
             fmag = math.hypot(fx, fy)
             fric = g.friction * normal

@@ -5,19 +5,21 @@ of `plant_emulator.body.dynamics`. The stage inputs come from the exactly propag
 filters. A step is split at an input change when the filter settles within a fraction of a
 step (omega_c h > 1). The floor and the arena judge each step. The inputs held over a substep
 (thrust factors, external force and torque, air velocity) come from the caller at its start.
+On the floor the air force follows the wings' flapping (`BodyIntegrator._rest_force`).
 A state between grid points is interpolated: cubic Hermite for position, linear for velocity
 and body rate, and the attitude integrated from the interpolated rate.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
 
 from plant_emulator.body.dynamics import ScalarDynamics
-from plant_emulator.body.ground import GroundContact
+from plant_emulator.body.ground import AIR_DENSITY, GroundContact
 from robot_model import RobotParams, quat_mul_exp1, standard_map
 
 _EPS_T = 1e-12  # s: a time within it of a grid point is that point
@@ -161,9 +163,29 @@ class BodyIntegrator:
         self.forces = f1
         self.u = u1
         ground = self.ground
-        xn = ground.step(x, xn, k1, u0, te, t1, h)
+        rest = self._rest_force(x, u0[0]) if ground.contact else None
+        xn = ground.step(x, xn, k1, u0, te, t1, h, rest)
         ground.check_arena(xn, t1)
         return xn
+
+    def _rest_force(self, x: list[float], thrust: float) -> tuple[float, float]:
+        """Horizontal air force (N, world x, y) to add to the model's on the floor.
+
+        The model's linear drag c_tra (v - v_air) is the flapping wings' counter-force: it
+        scales with the wings' speed, i.e. the stroke amplitude, ~sqrt(lift). A robot on the
+        floor flapping at a fraction phi = sqrt(F / m g) (at most 1) of its hover stroke feels
+        phi of it, and for the rest the bluff-body drag 1/2 rho C_D A |v_rel| v_rel of its
+        airframe and stopped wings. In flight the model's drag is kept as it is.
+        """
+        dyn = self.dyn
+        phi = min(1.0, math.sqrt(max(thrust, 0.0) / (dyn.m * dyn.g)))
+        if phi >= 1.0:
+            return (0.0, 0.0)
+        va = self._va
+        rx, ry = x[3] - va[0], x[4] - va[1]
+        q = 0.5 * AIR_DENSITY * self.ground.scenario.rest_drag_area * math.hypot(rx, ry)
+        c = (1.0 - phi) * (dyn.ctra_m * dyn.m - q)
+        return (c * rx, c * ry)
 
     def mean_state_at(self, t: float) -> list[float]:
         """Cycle-averaged state (13 floats, a new list) at host time t (s) within the last

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from plant_emulator.actuation import butterworth_step
+from plant_emulator.body.ground import AIR_DENSITY
 from plant_emulator.environment import DisturbanceProcess, DisturbanceScenario, WindScenario
 from tests.support.emulator import Driver, airborne, make_core, scenario, volts_for
 
@@ -208,15 +209,43 @@ def test_leaving_the_arena_is_a_crash_and_freezes() -> None:
 
 
 def test_friction_holds_and_strong_wind_slides() -> None:
-    weak = make_core(scenario("ideal", wind={"speed": 1.6}))
+    """A robot resting with its wings stopped feels the bluff-body drag of its airframe and
+    stopped wings, not the flapping wings' counter-force of the flight model."""
+    weak = make_core(scenario("ideal", wind={"speed": 2.2}))
     weak.advance(0.5)
-    assert np.all(weak.x[0:2] == 0.0)  # c 1.6 m/s = 3.2 mN < mu m g = 4.7 mN
+    mu_mg = weak.scenario.ground.friction * weak.params.mass * G
+    cda = weak.scenario.ground.rest_drag_area
+    # 1/2 rho C_D A v^2 at 2.2 m/s (the 160 cm/s wind with a 4-sigma gust) = 1.7 mN < 4.4 mN;
+    # the flight model's 0.002 N s/m would push with 4.4 mN
+    assert 0.5 * AIR_DENSITY * cda * 2.2 ** 2 < 0.5 * mu_mg
+    assert np.all(weak.x[0:2] == 0.0)
     strong = make_core(scenario("ideal", wind={"speed": 4.0}))
     strong.advance(0.5)
-    assert strong.x[0] > 0.0 and strong.x[2] == 0.0  # 8 mN > 4.7 mN: slides on the floor
+    assert strong.x[0] > 0.0 and strong.x[2] == 0.0  # 5.5 mN > 4.4 mN: slides on the floor
     m = strong.params.mass
-    acc = (0.002 * 4.0 - 0.6 * m * G) / m  # initial net acceleration
-    assert strong.x[0] < 0.5 * acc * 0.25 + 1e-9
+    acc = (0.5 * AIR_DENSITY * cda * 16.0 - mu_mg) / m  # initial net acceleration
+    assert acc > 0.0
+    assert strong.x[0] < 0.5 * acc * 0.25 + 1e-9  # the drag falls as it picks up speed
+    assert strong.x[0] > 0.5 * 0.5 * acc * 0.25
+
+
+def test_a_flapping_robot_on_the_floor_feels_the_flight_drag() -> None:
+    """On the floor the flight model's linear drag scales with the stroke, sqrt(F / m g): at
+    hover thrust it is the model's exactly, with the wings stopped it is the bluff body's."""
+    core = make_core(scenario("ideal"))
+    body = core.body
+    m, g = body.dyn.m, body.dyn.g
+    body._va = [1.0, 0.0, 0.0]
+    x = [0.0] * 13
+    x[6] = 1.0
+    assert body._rest_force(x, m * g) == (0.0, 0.0)
+    assert body._rest_force(x, 1.5 * m * g) == (0.0, 0.0)
+    fx, fy = body._rest_force(x, 0.0)
+    cda = core.scenario.ground.rest_drag_area
+    # model's -c (v - v_air) = +0.002 N removed, bluff body's +1/2 rho C_D A 1^2 added
+    assert fx == pytest.approx(-0.002 + 0.5 * AIR_DENSITY * cda, rel=1e-12) and fy == 0.0
+    fq, _ = body._rest_force(x, 0.25 * m * g)  # half the hover stroke: half of each
+    assert fq == pytest.approx(0.5 * fx, rel=1e-12)
 
 
 # ------------------------------------------------------------------ disturbances
