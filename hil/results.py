@@ -466,8 +466,12 @@ def heldout_section(entries: dict[str, dict[str, Any]], plots_dir: Path | None) 
               "repeat:", ""]
         L += _table(["experiment", "success", "RMS position mean (cm)", "worst (cm)",
                      "not flown"], rows)
-        L += ["", "Not flown: the server refused `fly` because the wind had pushed the robot more "
-              "than 3 cm across the floor before take-off. No controller flies those rigs.", ""]
+        if any(r[-1] not in ("0", "–") for r in rows):
+            L += ["", "Not flown: the server refused `fly` for a robot more than 3 cm from the "
+                  "trajectory's start (the flights' diagnostics.json give its reason). No "
+                  "controller flies those rigs.", ""]
+        else:
+            L += [""]
     if lock is not None and lock.exists():
         body = lock.read_text().splitlines()
         body = [ln for ln in body if not ln.startswith("# ")]

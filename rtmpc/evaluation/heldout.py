@@ -9,7 +9,12 @@ rigs the policy was never trained, selected or calibrated on.
 
 `run_heldout` writes one JSON record per flight into a folder (resumable: a flight already
 recorded is not flown again) and `summarise` turns the records into per-experiment figures:
-success rate, RMS position mean and 90th percentile, NN/expert and NN/baseline.
+success rate, RMS position mean and 90th percentile, NN/expert and NN/baseline. An expert
+flight's record also says how far the expert itself went in the NN's monitor, in its
+half-widths: `monitor_excursion` per component, and `monitor_held`, the level its worst
+component held for the monitor's exit_after_s (above 1 the monitor would have handed the
+expert over too), which tells a NN failure where the expert holds the rig from one where
+the rig takes the expert out of the tube as well.
 """
 
 from __future__ import annotations
@@ -25,12 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from flight_server.control import COMPONENTS, load_controller_config
 from hil import PAPER_TARGETS, ROBUST_SCENARIOS
 from hil.evaluate import fly
 from hil.seeds import check_heldout, heldout_flights
 from protocol import REPO, load_policy, load_reference
 from robot_model import load_robot_params
 from rtmpc.evaluation.expert_flights import placeholder_policy
+from rtmpc.evaluation.monitor import deviations, held_level
 from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
 
 CONTROLLERS = ("nn", "baseline", "expert")
@@ -137,6 +144,14 @@ def fly_job(job: HeldoutJob) -> dict[str, Any]:
                 seed=job.seed, rig_seed=job.rig_seed, tube=False)
         extra = {"expert_solves": sum(c.solves for c in ctl),
                  "expert_failures": sum(c.failures for c in ctl)}
+        dev = deviations(f, policy)
+        if dev is not None:   # the expert against the NN's monitor, in its half-widths
+            tube = load_controller_config().tube
+            half = policy.dxp * tube.scale
+            extra["monitor_excursion"] = dict(zip(COMPONENTS, (dev[1].max(axis=0) / half)
+                                                  .tolist(), strict=True))
+            extra["monitor_held"] = held_level(dev[0], dev[1], half, tube.exit_after_s,
+                                               tube.ignore)
     else:
         f = fly(ref, policy=policy, scenario=job.scenario, seed=job.seed,
                 rig_seed=job.rig_seed, flown_by=job.controller)
@@ -177,18 +192,26 @@ def run_heldout(jobs: Sequence[HeldoutJob], out: Path, executor: Executor,
         return bool(json.loads(f.read_text()).get("artifacts") == j.artifacts())
 
     todo = [j for j in jobs if not current(j)]
-    futures: dict[Future[dict[str, Any]], HeldoutJob] = {
-        executor.submit(fly_job, j): j for j in todo}
     done = len(jobs) - len(todo)
-    for fut in as_completed(futures):
-        j = futures[fut]
-        rec = fut.result()
+
+    def save(fut: Future[dict[str, Any]], j: HeldoutJob) -> None:
+        nonlocal done
         tmp = flights / f"{j.key}.json.tmp"
-        tmp.write_text(json.dumps(rec, indent=1))
+        tmp.write_text(json.dumps(fut.result(), indent=1))
         tmp.replace(flights / f"{j.key}.json")
         done += 1
         if progress is not None:
             progress(done, len(jobs), j.key)
+
+    futures: dict[Future[dict[str, Any]], HeldoutJob] = {}
+    for j in todo:
+        fut = executor.submit(fly_job, j)
+        if fut.done():   # run at submission (the serial executor): kept before the next one
+            save(fut, j)
+        else:
+            futures[fut] = j
+    for fut in as_completed(futures):
+        save(fut, futures[fut])
     return [json.loads((flights / f"{j.key}.json").read_text()) for j in jobs]
 
 
@@ -200,7 +223,7 @@ def summarise(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per experiment and controller: flights, successes (`_clean`), RMS position mean and
     p90 over the successful flights, and the ratios NN/expert and NN/baseline of the mean RMS
     over the rigs both flew successfully. A flight whose `fly` request the server refused
-    (the robot not at the start: wind pushed it across the floor before take-off) is no
+    (the robot more than the server's tolerance from the start before take-off) is no
     flight of the controller: it is listed under not_flown with the server's reason."""
     by: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
     refused: dict[tuple[str, str], dict[str, str]] = {}

@@ -11,7 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from flight_server.control import COMPONENTS, align, tube_coordinates
-from hil.evaluate import fly
+from hil.evaluate import Flight, fly
 from hil.seeds import check_training
 from protocol import PolicyArtifact, load_policy, save_policy
 from robot_model import RobotParams, load_robot_params
@@ -60,24 +60,54 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
                 log(f"expert envelope: {where} left out, the expert did not complete it "
                     f"({f.metrics.get('crash') or 'not landed upright'})")
             continue
-        rows = [r for r in f.result.rows if str(r["mode"]).startswith("TRACKING")]
-        if not rows:
-            continue
-        t = np.array([r["t_traj"] for r in rows], dtype=float)
-        p, v, q, w = (np.array([r[k] for r in rows], dtype=float)
-                      for k in ("est_p", "est_v", "est_q", "est_omega"))
-        i = np.clip(np.round(t / art.dt).astype(int), 0, art.t.size - 1)
-        _, w_nn, _ = align(q, w, art.r1_mpc[i])
-        xp = tube_coordinates(p, v, q, w_nn)
-        xc = np.stack([np.interp(t, art.t, art.xp_mpc[:, k]) for k in range(12)], axis=1)
-        air = xc[:, 2] >= AIRBORNE_M
-        if air.any():
-            level = np.max(np.abs(xp - xc)[air], axis=0)
+        level = excursion(f, art)
+        if level is not None:
             if log is not None:
                 grew = [COMPONENTS[k] for k in range(12) if level[k] > max(env[k], 1e-6)]
                 log(f"expert envelope: {where}, widens {', '.join(grew) or 'nothing'}")
             env = np.maximum(env, level)
     return env
+
+
+def deviations(f: Flight, art: PolicyArtifact) -> tuple[np.ndarray, np.ndarray] | None:
+    """(t_traj (N,) s, |x'_est - x'_mpc(t)| (N, 12)) of flight f on the ticks it tracked while
+    the tube centre of `art` was airborne (the monitor's coordinates: est_omega aligned onto
+    art's r1_mpc), None if there were none."""
+    rows = [r for r in f.result.rows if str(r["mode"]).startswith("TRACKING")]
+    if not rows:
+        return None
+    t = np.array([r["t_traj"] for r in rows], dtype=float)
+    p, v, q, w = (np.array([r[k] for r in rows], dtype=float)
+                  for k in ("est_p", "est_v", "est_q", "est_omega"))
+    i = np.clip(np.round(t / art.dt).astype(int), 0, art.t.size - 1)
+    _, w_nn, _ = align(q, w, art.r1_mpc[i])
+    xp = tube_coordinates(p, v, q, w_nn)
+    xc = np.stack([np.interp(t, art.t, art.xp_mpc[:, k]) for k in range(12)], axis=1)
+    air = xc[:, 2] >= AIRBORNE_M
+    if not air.any():
+        return None
+    return t[air], np.abs(xp - xc)[air]
+
+
+def excursion(f: Flight, art: PolicyArtifact) -> np.ndarray | None:
+    """max |x'_est - x'_mpc(t)| (12,) over `deviations(f, art)`, None if there were none."""
+    dev = deviations(f, art)
+    return None if dev is None else np.asarray(dev[1].max(axis=0))
+
+
+def held_level(t: np.ndarray, dev: np.ndarray, half: np.ndarray, hold: float,
+               ignore: tuple[str, ...] = ()) -> float:
+    """The largest level, in half-widths `half` (12,), that the worst component of dev
+    (N, 12) at times t (N,) s holds for `hold` s: the monitor hands over when it exceeds 1
+    (flight_server.control.monitor: outside for exit_after_s). Components in `ignore` do
+    not count. Ticks are taken as contiguous at the spacing of t."""
+    scale = np.where(np.isin(np.array(COMPONENTS), ignore), 0.0, 1.0 / half)
+    worst = (dev * scale).max(axis=1)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    n = max(1, round(hold / dt) + 1)
+    if worst.size < n:
+        return float(worst.min()) if worst.size else 0.0
+    return float(np.lib.stride_tricks.sliding_window_view(worst, n).min(axis=1).max())
 
 
 def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,

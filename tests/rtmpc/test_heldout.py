@@ -6,6 +6,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from hil.results import heldout_section
@@ -14,6 +15,7 @@ from rtmpc.budgets import BUDGETS
 from rtmpc.chain import budget_key, training_rigs
 from rtmpc.evaluation.heldout import paper_checks, summarise
 from rtmpc.evaluation.heldout_report import render_heldout
+from rtmpc.evaluation.monitor import held_level
 from rtmpc.imitation import DaggerConfig
 from rtmpc.imitation.dagger import dagger, rollout_rig
 
@@ -73,6 +75,9 @@ def test_results_md_embeds_the_lockstep_breadth_and_the_real_process_group(
     assert "## Rigs it was not tuned on" in text
     assert "| heldout_figure8_nn | 1/2 | 1.00 | 1.00 | 1 |" in text
     assert "![p](results/heldout_rms.png)" in text and "### sub" in text
+    assert "Not flown: the server refused `fly`" in text
+    flown = {"heldout_figure8_nn": {"metrics": {"runs": runs[:2]}}}
+    assert "Not flown:" not in "\n".join(heldout_section(flown, tmp_path))
     assert heldout_section({}, None) == []
 
 
@@ -149,3 +154,45 @@ def test_a_recorded_flight_is_flown_again_when_its_policy_changes(
     rec.write_text('{"job": {}, "metrics": {}}')          # a record without its artifacts
     heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
     assert flown == ["saccade-baseline-r1000"]
+
+
+def test_a_serial_run_writes_each_record_before_the_next_flight(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the serial executor each record is on disk before the next flight starts, so a
+    run stopped part-way (Ctrl-C, a crash) resumes where it stopped."""
+    from rtmpc.evaluation import heldout
+    from rtmpc.workspace import SerialExecutor
+
+    (tmp_path / "refs").mkdir()
+    (tmp_path / "pols").mkdir()
+    (tmp_path / "refs" / "saccade.npz").write_bytes(b"reference")
+    (tmp_path / "pols" / "saccade.npz").write_bytes(b"policy")
+    flights = tmp_path / "out" / "flights"
+    on_disk: list[list[str]] = []
+
+    def fake(job: Any) -> dict[str, Any]:
+        on_disk.append(sorted(f.name for f in flights.glob("*.json")))
+        return {"job": asdict(job), "artifacts": job.artifacts(), "metrics": {}}
+
+    monkeypatch.setattr(heldout, "fly_job", fake)
+    jobs = heldout.plan_jobs([("saccade", "saccade", "nominal")], rigs=3, controllers=("nn",),
+                             references=tmp_path / "refs", policies=tmp_path / "pols")
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert on_disk == [[], ["saccade-nn-r1000.json"],
+                       ["saccade-nn-r1000.json", "saccade-nn-r1001.json"]]
+
+
+def test_held_level_is_what_the_worst_component_holds_for_the_exit_time() -> None:
+    """The monitor hands over when its worst component stays outside for exit_after_s: a
+    short spike far outside counts less than a long stay just outside, whichever component
+    is the worst at each tick, and an ignored component not at all."""
+    t = np.arange(1000) * 1e-3
+    half = np.ones(12)
+    dev = np.full((1000, 12), 0.2)
+    dev[100:120, 0] = 3.0          # 20 ms at 3 half-widths in px
+    dev[500:530, 2] = 1.1          # 60 ms just outside: pz for 30 ms, then vx for 30 ms
+    dev[530:560, 3] = 1.1
+    assert held_level(t, dev, half, 0.05) == pytest.approx(1.1)
+    assert held_level(t, dev, half, 0.015) == pytest.approx(3.0)
+    assert held_level(t, dev, half, 0.05, ignore=("vx",)) == pytest.approx(0.2)
+    assert held_level(t, dev, 2.0 * half, 0.05) == pytest.approx(0.55)
