@@ -32,6 +32,9 @@ Policy decisions written down here (the paper leaves them open):
   `trajectory done` (a trajectory or primitive that ends in the air) -> HOVER at its end
   point; `landed` ends any flight (LANDED).
 - LANDED is still armed: `takeoff` flies again, `disarm` -> IDLE. `reset` leaves KILLED only.
+- `land` while LANDING is accepted and changes nothing (the landing goes on as it was): an
+  operator's client retries `land` with a fresh nonce when its reply is lost, and the
+  retry must not come back as a refusal of a landing that is under way.
 """
 
 from __future__ import annotations
@@ -173,7 +176,7 @@ _add(Mode.LANDING, Event.HOVER, Mode.HOVER, _healthy)
 _add((Mode.ARMED, Mode.LANDED, Mode.HOVER), Event.FLY, Mode.TRACKING, _fly)
 _add(Mode.TRACKING, Event.TRAJECTORY_DONE, Mode.HOVER)
 _add(Mode.TRACKING, Event.TUBE_EXIT, Mode.RECOVERY)
-_add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING), Event.LAND, Mode.LANDING)
+_add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.LANDING), Event.LAND, Mode.LANDING)
 _add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.LANDING), Event.ABORT, Mode.RECOVERY)
 _add((Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.LANDING), Event.GEOFENCE, Mode.RECOVERY)
 _add(Mode.RECOVERY, Event.RECOVERED, Mode.LANDING)

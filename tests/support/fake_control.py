@@ -64,7 +64,7 @@ class FakeControlServer:
             return True, {"trajectories": TRAJECTORIES}
         moves = {"arm": ({"IDLE"}, "ARMED"), "disarm": ({"ARMED", "LANDED"}, "IDLE"),
                  "takeoff": ({"ARMED", "LANDED"}, "TAKEOFF"),
-                 "land": ({"TAKEOFF", "HOVER", "TRACKING"}, "LANDING"),
+                 "land": ({"TAKEOFF", "HOVER", "TRACKING", "LANDING"}, "LANDING"),
                  "abort": ({"TAKEOFF", "HOVER", "TRACKING", "LANDING"}, "RECOVERY"),
                  "hover": ({"TAKEOFF", "TRACKING"}, "HOVER"), "reset": ({"KILLED"}, "IDLE")}
         base = self.mode.split("(")[0]
