@@ -28,14 +28,17 @@ IMPULSE: dict[str, Any] = {"kind": "impulse", "duration": 0.04, "force": [0.004,
                            "torque": [2.0e-5, 0.0, 0.0]}
 """The jerk of configs/scenarios/fault_flip_impulse.toml (its `at` set per flight)."""
 
-NN_IMPULSE_GAIN = 2.0
+NN_IMPULSE_GAIN = 3.0
 """The nn flip's jerk is IMPULSE times this, so that it leaves the policy's tube for good and
 the hand-over is tested. With IMPULSE itself the policy rode the jerk out in 2 of ~35
 real-time flights (back inside before exit_after_s); at 1.5x all of 12 measured flights left
 the tube. Since the flip's monitor holds the expert's excursions over 32 training rigs (its
 tilt and rate bounds wider), the policy rides IMPULSE out in lockstep and 1.5x in real time
 (one flight of `make test`); at 2x the lockstep flight leaves it at t = 2.284 s and the
-fallback lands upright (1.5x: 2.287 s, 3x: 2.231 s)."""
+fallback lands upright (1.5x: 2.287 s, 3x: 2.231 s), but in real time the policy still rode
+2x out in 1 of 20 flights beside two busy processes (the jerk lands at the wall clock's
+moment, not the lockstep's). At 3x it leaves in lockstep on emulator seeds 0-5 and the
+fallback lands every one."""
 
 
 def inverted_time(ref: Any) -> float:
