@@ -166,8 +166,12 @@ SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # training rigs 0-7 with the monitor off none would leave its tube (the whole-command
     # network: 2 of 8; bench/tube_budget.py), where the residual one with the paper's
     # ungated DAgger crashed its first rollouts and failed selection (findings.md)
+    # anchored to the tangential predictor with the family monitor (the recipe of the figure 8
+    # and of a new trajectory, chosen before it was flown): 80 of 80 held-out rigs 1000-1019,
+    # 1140-1199 at 0.66-0.71 cm mean, where the residual network flew 76 of 80 at 0.67-0.74
+    # (findings.md, "The plus-shape anchored")
     "plus_shape": {"dagger_iterations": 4, "residual": 1, "dagger_gate": 1.0,
-                   "ft_epochs": 200},
+                   "ft_epochs": 200, "anchored": 1},
     # the x-shape likewise: DAgger 1 of two left its tube in 3 of 5 lockstep flights (12.8x);
     # with the tilt-only sampling DAgger 3 of four flies 5 of 5 inside it, 1.03x the expert,
     # where DAgger 2 and 4 leave it (docs/imitation.md); residual: on training rigs 0-7 none

@@ -587,7 +587,8 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert by[("saccade", 128)] is BUDGETS["full"]
     assert all(by[(t, 128)] is BUDGETS["library"] for t in policy_names()
                if t not in ("saccade", *SHIPPED_OVERRIDES))
-    for name, tag in (("plus_shape", "library+i4+g100+f200+u1"), ("x_shape", "library+i4+u1")):
+    for name, tag in (("plus_shape", "library+i4+g100+f200+u1+n1"),
+                      ("x_shape", "library+i4+u1")):
         b = by[(name, 128)]
         assert b.name == tag and b.dagger_iterations == 4 and b.residual == 1
         assert b.bc_epochs == BUDGETS["library"].bc_epochs
@@ -600,8 +601,9 @@ def test_train_all_is_what_make_policies_ships() -> None:
         assert (b.dagger_iterations, b.dagger_gate, b.ft_epochs) == (4, 1.0, 200)
     assert all(by[(t, 128)].residual == 0 for t in policy_names()
                if t not in ("figure8", "plus_shape", "x_shape"))
-    assert by[("figure8", 128)].anchored == 1
-    assert all(by[(t, 128)].anchored == 0 for t in policy_names() if t != "figure8")
+    assert by[("figure8", 128)].anchored == by[("plus_shape", 128)].anchored == 1
+    assert all(by[(t, 128)].anchored == 0 for t in policy_names()
+               if t not in ("figure8", "plus_shape"))
     assert all(by[(t, 128)].dagger_gate == 0.0 for t in policy_names()
                if t not in SHIPPED_OVERRIDES or "dagger_gate" not in SHIPPED_OVERRIDES[t])
     f10 = by[("flips_10", 128)]
