@@ -59,7 +59,9 @@ def render_heldout(doc: dict[str, Any]) -> str:
         nn, ex, bl = (row.get(c, empty) for c in ("nn", "expert", "baseline"))
         why = []
         if nn["flights"] and nn["success_rate"] < SUCCESS_TARGET:
-            why.append(f"success {nn['success_rate']:.0%} < {SUCCESS_TARGET:.0%}")
+            rate = nn["success_rate"]   # a decimal where whole percents would read equal
+            fmt = ".0%" if f"{rate:.0%}" != f"{SUCCESS_TARGET:.0%}" else ".1%"
+            why.append(f"success {rate:{fmt}} < {SUCCESS_TARGET:{fmt}}")
         r_ex = row.get("nn_over_expert", math.nan)
         if math.isfinite(r_ex) and r_ex > EXPERT_RATIO_TARGET:
             why.append(f"NN/expert {r_ex:.3f} > {EXPERT_RATIO_TARGET:.2f}")

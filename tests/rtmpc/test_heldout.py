@@ -196,3 +196,12 @@ def test_held_level_is_what_the_worst_component_holds_for_the_exit_time() -> Non
     assert held_level(t, dev, half, 0.015) == pytest.approx(3.0)
     assert held_level(t, dev, half, 0.05, ignore=("vx",)) == pytest.approx(0.2)
     assert held_level(t, dev, 2.0 * half, 0.05) == pytest.approx(0.55)
+
+
+def test_a_miss_just_below_the_target_does_not_read_as_equal_to_it() -> None:
+    recs = [_rec("flip", "nn", 1000 + k, 1.0) for k in range(39)]
+    recs += [_rec("flip", "nn", 1039, 1.0, fallback=True)]
+    summary = summarise(recs)
+    text = render_heldout({"command": "rtmpc heldout --rigs 40", "summary": summary,
+                           "paper": paper_checks(summary)})
+    assert "| flip | 39/40 |" in text and "success 97.5% < 98.0%" in text
