@@ -19,6 +19,11 @@ serves all of them first, every tick, outside `max_per_tick` and the time budget
 flood of other signed requests, or bursts from many source ports fill the general queue
 only, and a flood from the operator's own host does not rate-limit its `land`. Every
 reply is signed with the secret, carries the request's nonce and the server's clock (`ts`).
+Decoding and the MAC cost ~15x a bucketed datagram, so a host and port whose datagrams fail
+them more than `unverified_per_s` (burst `unverified_burst`) has the rest dropped unchecked
+until its budget refills: a flood of forgeries would otherwise outrun the reads in the
+slack, fill the socket buffer, and the kernel would drop a signed `land`. A request with
+the wrong secret gets its "unauthenticated" replies up to that budget, then silence.
 
 The nonces accepted and each sender stream's last counter are journalled (`replay_state`,
 one line each, compacted at start): a server restarted within the replay window still
@@ -97,6 +102,8 @@ class ControlConfig:
     bucket per source once rate limited. queue: accepted requests waiting. max_per_tick:
     requests handled per tick. max_sources: sources tracked (oldest forgotten).
     priority_queue: signed kill / land / abort requests waiting (their own lane).
+    unverified_per_s / unverified_burst: datagrams that fail decoding or the MAC, per host
+    and port, before that address's are dropped unchecked.
     replay_state: the journal of accepted nonces (None: in memory only).
     limit_by: what a source is for the buckets and the queue share, "ip" (a host) or
     "port" (a host and port).
@@ -113,6 +120,8 @@ class ControlConfig:
     max_per_tick: int = 4
     max_sources: int = 1024
     priority_queue: int = 16
+    unverified_per_s: float = 2.0
+    unverified_burst: int = 5
     replay_state: Path | None = None
     limit_by: str = "ip"
 
@@ -126,7 +135,8 @@ class ControlConfig:
         s = root.sub("control")
         s.unknown_keys(["bind", "secret", "secret_file", "secret_env", "replay_window_s",
                         "rate_per_s", "burst", "error_replies_per_s", "queue", "max_per_tick",
-                        "max_sources", "priority_queue", "replay_state", "limit_by"])
+                        "max_sources", "priority_queue", "unverified_per_s",
+                        "unverified_burst", "replay_state", "limit_by"])
         bind = parse_address(s.str("bind"), f"{s.where}.bind") if s.has("bind") else address
         if not s.has("bind") and not is_loopback(address[0]):
             raise ConfigError(f"{net.where}.control: {address[0]} is not loopback; set "
@@ -143,6 +153,8 @@ class ControlConfig:
             max_per_tick=s.int("max_per_tick", 4, lo=1),
             max_sources=s.int("max_sources", 1024, lo=1),
             priority_queue=s.int("priority_queue", 16, lo=1, hi=1024),
+            unverified_per_s=s.float("unverified_per_s", 2.0, lo=0.01),
+            unverified_burst=s.int("unverified_burst", 5, lo=1),
             replay_state=_replay_state(root, s, path.parent),
             limit_by=s.str("limit_by", "ip", choices=LIMIT_BY),
         )
@@ -258,14 +270,19 @@ class TokenBucket:
         self.t = now
 
     def take(self, now: float) -> bool:
+        """Take a token at `now` (s) if there is one."""
+        if self.peek(now):
+            self.tokens -= 1.0
+            return True
+        return False
+
+    def peek(self, now: float) -> bool:
+        """Whether a token is there at `now` (s), without taking it."""
         dt = now - self.t
         if dt > 0:
             self.tokens = min(self.burst, self.tokens + dt * self.rate)
             self.t = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        return False
+        return self.tokens >= 1.0
 
 
 @dataclass
@@ -279,6 +296,7 @@ class ControlStats:
     send_errors: int = 0
     priority: int = 0
     priority_full: int = 0
+    unverified_shed: int = 0
     journal_errors: int = 0
     refused: dict[str, int] = field(default_factory=dict)
 
@@ -287,7 +305,8 @@ class ControlStats:
                 "answered": self.answered, "rate_limited": self.rate_limited,
                 "dropped": self.dropped, "queue_full": self.queue_full,
                 "send_errors": self.send_errors, "priority": self.priority,
-                "priority_full": self.priority_full, "journal_errors": self.journal_errors,
+                "priority_full": self.priority_full,
+                "unverified_shed": self.unverified_shed, "journal_errors": self.journal_errors,
                 "refused": dict(self.refused)}
 
 
@@ -327,16 +346,27 @@ class ControlPort:
                               "this source")  # formatted once: a flood must cost little
         self._buckets: collections.OrderedDict[Any, tuple[TokenBucket, TokenBucket]] = \
             collections.OrderedDict()
+        # per host and port, whatever limit_by: safety-named datagrams that failed their checks
+        # (a forger on the operator's host does not shed the operator's own socket)
+        self._unverified: collections.OrderedDict[Any, TokenBucket] = collections.OrderedDict()
         self._last_log: dict[str, float] = {}
 
     # -- ingress (cheap, from the socket reader) -------------------------------------------
     def on_datagram(self, data: bytes, addr: Any, now: float) -> None:
         self.stats.received += 1
+        # decoding and the MAC cost ~15x a bucketed datagram: a host and port whose datagrams
+        # keep failing them is shed unchecked until its budget refills, so a flood of forgeries
+        # cannot outrun the reads in the slack and fill the socket buffer
+        bad_bucket = self._unverified_bucket(addr, now)
+        if not bad_bucket.peek(now):
+            self.stats.unverified_shed += 1
+            self.stats.dropped += 1
+            return
         src = addr[0] if self._by_ip else addr
         req_bucket, err_bucket = self._bucket(src, now)
         c = _CMD_RE.search(data)
         if c is not None and c.group(1) in _SAFETY and \
-                self._to_lane(data, addr, now, err_bucket):
+                self._to_lane(data, addr, now, err_bucket, bad_bucket):
             return
         if not req_bucket.take(now):
             self.stats.rate_limited += 1
@@ -352,18 +382,21 @@ class ControlPort:
         self._queue.append((data, addr))
         self._queued[src] = mine + 1
 
-    def _to_lane(self, data: bytes, addr: Any, now: float, err_bucket: TokenBucket) -> bool:
+    def _to_lane(self, data: bytes, addr: Any, now: float, err_bucket: TokenBucket,
+                 bad_bucket: TokenBucket) -> bool:
         """A datagram naming a safety command: into the lane if it is one, signed and its
         nonce new (True); refused if its MAC is bad, its nonce used or waiting, or the lane
         full (True; the replies within the source's error-reply bucket); else left to the
-        general queue (False)."""
+        general queue (False). A failed decoding or MAC takes a token of `bad_bucket`."""
         try:
             req = decode_request(data)
         except DecodeError:
+            bad_bucket.take(now)
             return False
         if req.cmd not in SAFETY_COMMANDS:
             return False
         if not verify_request(self.cfg.secret, req):
+            bad_bucket.take(now)
             self._refuse_quick(req, addr, now, err_bucket, "unauthenticated",
                                "unauthenticated: bad MAC (wrong secret?)")
             return True
@@ -388,6 +421,15 @@ class ControlPort:
         else:
             self.stats.refused[tag] = self.stats.refused.get(tag, 0) + 1
             self.stats.dropped += 1
+
+    def _unverified_bucket(self, addr: Any, now: float) -> TokenBucket:
+        b = self._unverified.get(addr)
+        if b is None:
+            b = TokenBucket(self.cfg.unverified_per_s, self.cfg.unverified_burst, now)
+            self._unverified[addr] = b
+            if len(self._unverified) > self.cfg.max_sources:
+                self._unverified.popitem(last=False)
+        return b
 
     def _bucket(self, src: Any, now: float) -> tuple[TokenBucket, TokenBucket]:
         b = self._buckets.get(src)
@@ -464,12 +506,14 @@ class ControlPort:
         try:
             req = decode_request(data)
         except DecodeError as exc:
+            self._unverified_bucket(addr, now).take(now)
             c = _CMD_RE.search(data)
             m = _NONCE_RE.search(data)
             self._refuse(addr, c.group(1).decode() if c else "",
                          m.group(1).decode() if m else "", exc.reason, str(exc), now)
             return
         if not verify_request(self.cfg.secret, req):
+            self._unverified_bucket(addr, now).take(now)
             self._refuse(addr, req.cmd, req.nonce, "unauthenticated",
                          "unauthenticated: bad MAC (wrong secret?)", now)
             return

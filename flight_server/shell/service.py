@@ -71,7 +71,8 @@ and a flood, forged or not, costs the late tick at most this many reads."""
 SERVER_KEYS = ("tick_hz", "timer_arm_early_us", "cpus", "sched_fifo_priority", "lock_memory",
                "stats_window", "gc_slack_us", "gc_every_ticks", "log_dir", "log_chunk_kb",
                "log_flush_s", "log_fsync_s", "log_compression", "log_budget_us",
-               "status_log_s", "land_timeout_s", "socket_rcvbuf_kb", "phaselock")
+               "status_log_s", "land_timeout_s", "socket_rcvbuf_kb", "control_rcvbuf_kb",
+               "phaselock")
 
 
 class TickOutputLike(Protocol):
@@ -114,6 +115,7 @@ class ServiceConfig:
     status_log_interval: float = 1.0
     land_timeout: float = 15.0
     rcvbuf: int = 256 * 1024
+    control_rcvbuf: int = 4096 * 1024
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     mocap_sources: SourceFilter = field(default_factory=lambda: SourceFilter.loopback("mocap"))
     dac_sync_sources: SourceFilter = field(
@@ -158,6 +160,7 @@ class ServiceConfig:
             status_log_interval=srv.float("status_log_s", 1.0, lo=0.05),
             land_timeout=srv.float("land_timeout_s", 15.0, lo=0.0),
             rcvbuf=srv.int("socket_rcvbuf_kb", 256, lo=16) * 1024,
+            control_rcvbuf=srv.int("control_rcvbuf_kb", 4096, lo=16) * 1024,
             telemetry=TelemetryConfig.from_section(root.sub("telemetry", default_empty=True)),
         )
 
@@ -561,7 +564,8 @@ class FlightService:
         self.control_server = _or_fail(
             f"[control] {_addr(cfg.control.bind)}: cannot listen",
             lambda: ControlServer(self.control, clock=self.clock,
-                                  max_per_read=CONTROL_READS_PER_TICK))
+                                  max_per_read=CONTROL_READS_PER_TICK,
+                                  rcvbuf=cfg.control_rcvbuf))
         exists: OpenMode = "refuse"  # --log FILE never replaces a file
         if self.log_path is None and cfg.log_dir is not None:
             stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")

@@ -381,10 +381,12 @@ def test_a_flood_from_the_operators_own_host_holds_one_share(signed: bool) -> No
     port = ControlPort(cfg(), core, lambda d, a: sent.append((d, a)))
     _flood(port, 1.0, signed=signed, hosts=False)
     assert port.pending == 8 and port.pending_safety == 0
-    # one bucket (burst 40) for all 2,560: the rest rate limited, or (bad-MAC kills) refused
-    # at the lane's door
+    # one bucket (burst 40) for all 2,560: the rest rate limited, refused at the lane's door
+    # (bad-MAC kills), or, once a port has failed its checks unverified_burst times, shed
     st = port.stats
-    assert st.rate_limited + st.refused.get("unauthenticated", 0) == 64 * 40 - 40
+    assert st.rate_limited + st.refused.get("unauthenticated", 0) + st.unverified_shed == \
+        64 * 40 - 40
+    assert (st.unverified_shed > 0) == (not signed)   # signed requests are never shed
     operator, other = ("127.0.0.1", 40000), ("127.0.0.2", 40000)
     for cmd in ("status", "land", "kill"):
         port.on_datagram(req(cmd, ts=WALL + 0.1), operator, 1.001)
@@ -395,6 +397,55 @@ def test_a_flood_from_the_operators_own_host_holds_one_share(signed: bool) -> No
     assert [(r.cmd, r.ok) for r in mine] == [("land", True), ("kill", True)]
     assert [c for c, _ in core.calls[:2]] == ["land", "kill"]
     assert [decode_reply(d).ok for d, a in sent if a == other] == [True]
+
+
+def test_forged_safety_datagrams_beyond_the_budget_are_shed_unchecked(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bad-MAC kills and undecodable lands from one host and port: the first
+    unverified_burst are checked (refused unauthenticated), the rest are dropped without
+    decoding until the budget refills; the operator's own socket on the same host, whose
+    requests verify, keeps its land, and a signed one never costs a token."""
+    import flight_server.shell.controlport as cp
+
+    decoded = [0]
+    real = cp.decode_request
+
+    def counting(data: bytes) -> Any:
+        decoded[0] += 1
+        return real(data)
+
+    monkeypatch.setattr(cp, "decode_request", counting)
+    sent: list[tuple[bytes, Any]] = []
+    core = Recorder()
+    port = ControlPort(cfg(unverified_per_s=10.0, unverified_burst=5), core,
+                       lambda d, a: sent.append((d, a)))
+    forger, operator = ("127.0.0.1", 50000), ("127.0.0.1", 40000)
+    forged = [req("kill", secret=b"wrong-secret-0123456789"), b'{"cmd":"land", "x": ']
+    for i in range(200):
+        port.on_datagram(forged[i % 2], forger, 1.0)
+    st = port.stats
+    assert decoded[0] == 5 and st.unverified_shed == 195
+    assert st.refused.get("unauthenticated", 0) == 3   # the 3 bad-MAC kills checked
+    # the operator on the same host: signed, so checked and served, however often
+    for _ in range(12):
+        port.on_datagram(req("land", ts=WALL + 0.1), operator, 1.001)
+    assert port.pending_safety == 12 and st.unverified_shed == 195
+    # 0.25 s later the forger's budget holds 2.5 tokens again: 2 more are checked
+    for _ in range(10):
+        port.on_datagram(forged[0], forger, 1.25)
+    assert decoded[0] == 5 + 12 + 2 and st.unverified_shed == 195 + 8
+    port.process(1.25, WALL + 0.1, max_n=64)
+    assert [c for c, _ in core.calls] == ["land"] * 12
+
+
+def test_config_reads_the_unverified_budget(tmp_path: Path) -> None:
+    c = ControlConfig.load(write_config(
+        tmp_path, 'secret = "0123456789abcdef0123"\nunverified_per_s = 5.0\n'
+                  'unverified_burst = 3'))
+    assert (c.unverified_per_s, c.unverified_burst) == (5.0, 3)
+    with pytest.raises(ConfigError, match="unverified_burst"):
+        ControlConfig.load(write_config(
+            tmp_path, 'secret = "0123456789abcdef0123"\nunverified_burst = 0'))
 
 
 def test_a_replayed_safety_request_never_enters_the_lane() -> None:
@@ -533,7 +584,7 @@ def test_safety_requests_are_exempt_from_the_stream_order() -> None:
 def test_stream_fields_are_signed_and_checked() -> None:
     """The stream and counter are under the MAC; a bad stream id or counter is malformed."""
     good = json.loads(sreq("status", 3))
-    port, _core, sent = make_port()
+    port, _core, sent = make_port(unverified_burst=16)   # seven bad ones from one address
     tampered = dict(good, ctr=4)
     r = roundtrip(port, sent, json.dumps(tampered).encode())
     assert not r.ok and "bad MAC" in (r.error or "")

@@ -150,6 +150,29 @@ def test_a_link_open_to_a_network_must_name_its_senders(tmp_path: Path) -> None:
     assert not cfg.mocap_sources.allows(("127.0.0.1", 1))   # an explicit list is all there is
 
 
+def test_the_control_socket_gets_its_deep_buffer(tmp_path: Path) -> None:
+    """[server] control_rcvbuf_kb reaches the control socket (4 MiB by default: a flood
+    through a host stall), as far as net.core.rmem_max lets it."""
+    from flight_server.shell import ControlPort, ControlServer
+
+    cfg = ServiceConfig.load(_net_config(tmp_path / "a.toml"))
+    assert cfg.control_rcvbuf == 4096 * 1024
+    small = tmp_path / "c.toml"
+    small.write_text(_net_config(tmp_path / "d.toml").read_text()
+                     + "[server]\ncontrol_rcvbuf_kb = 64\n")
+    cfg = ServiceConfig.load(small)
+    assert cfg.control_rcvbuf == 64 * 1024
+    port = ControlPort(cfg.control, lambda c, a, n: (True, {}), lambda d, a: None)
+    rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    for want in (64 * 1024, 4096 * 1024):
+        server = ControlServer(port, rcvbuf=want)
+        try:
+            got = server.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        finally:
+            server.sock.close()
+        assert got == 2 * min(want, rmem_max)   # Linux doubles it for its bookkeeping
+
+
 def test_lab_config_names_its_senders() -> None:
     from protocol import REPO
 

@@ -38,7 +38,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from session import Session
 
-from flight_server.client import call
+from flight_server.client import NoReply, call
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -175,18 +175,17 @@ def test_on_an_authenticated_dac_link_syncs_forged_from_the_dacs_own_host_are_dr
     assert after["dac"]["locked"]
 
 
-@pytest.mark.realtime
 def test_land_is_served_under_junk_from_64_hosts(tmp_path: Path) -> None:
     """64 sources, each its own loopback host (127.0.1.x: 64 rate-limit buckets, the general
     queue full), send bad-MAC and garbage datagrams as fast as one thread can (about
     25,000/s) while the robot hovers; `land` (flightctl's call, its usual retries) is
     answered ok and the robot lands in its usual time.
 
-    In `make test-realtime`, not `make test`: it depends on how fast this host's flood
-    outruns the server's reads in the slack (16 datagrams a tick). When it does, the socket
-    buffer stays full and the kernel drops the signed `land` before the server sees it; all
-    three of flightctl's attempts were dropped so in 1 of the full suite's runs on an idle
-    machine (docs/operations.md)."""
+    A third of the junk names kill or land with a bad MAC, whose checks cost ~15x a bucketed
+    datagram: unchecked, they outran the server's reads in the slack, the socket buffer
+    stayed full and the kernel dropped the signed `land` (all three of flightctl's attempts,
+    once in a whole-suite run). Each host and port's failed ones beyond its budget are now
+    shed unchecked (`unverified_shed`)."""
     sess = Session(tmp_path, overrides=HOST_STALLS)  # the rig's SCHED_FIFO, the flood's target
     stop = threading.Event()
     sent = [0]
@@ -216,11 +215,16 @@ def test_land_is_served_under_junk_from_64_hosts(tmp_path: Path) -> None:
         flood.start()
         time.sleep(1.0)
         t0 = time.monotonic()
-        rep = call(sess.address, sess.ctl_cfg.secret, "land")   # flightctl's own retries
+        rep: Any = None
+        try:
+            rep = call(sess.address, sess.ctl_cfg.secret, "land")   # flightctl's own retries
+        except NoReply as e:
+            rep = e   # judged below, with what the server counted
         t_land = time.monotonic()
         print(f"land answered after {1e3 * (t_land - t0):.1f} ms under {sent[0]} junk "
               "datagrams")
-        mode = sess.wait_mode({"LANDED"}, timeout=15.0, retry_lost=True)
+        mode = ("(no land)" if isinstance(rep, NoReply) else
+                sess.wait_mode({"LANDED"}, timeout=15.0, retry_lost=True))
         landed_in = time.monotonic() - t_land
         stop.set()
         flood.join()
@@ -230,11 +234,14 @@ def test_land_is_served_under_junk_from_64_hosts(tmp_path: Path) -> None:
     finally:
         stop.set()
         sess.close()
+    ctl = st["server"]["control"]
+    assert not isinstance(rep, NoReply), (f"{rep}; sent {sent[0]}, control {ctl}, "
+                                          f"tick {st['tick']}")
     assert rep.ok and rep.cmd == "land", rep
     assert mode == "LANDED" and landed_in < 15.0
-    ctl = st["server"]["control"]
     assert sent[0] > 10_000 and ctl["priority"] >= 1
     assert ctl["refused"].get("unauthenticated", 0) > 0
+    assert ctl["unverified_shed"] > 0
 
 
 def test_replay_after_a_restart_is_refused_and_an_off_clock_kill_is_obeyed_once(
