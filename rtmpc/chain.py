@@ -36,9 +36,9 @@ from hil import evaluate_policy
 from hil.seeds import TRAINING_RIGS, check_training
 from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy, residual_table
 from robot_model import load_robot_params
-from rtmpc.artifact import build_artifact, export_policy, unit_quaternions
+from rtmpc.artifact import build_artifact, excursion_envelope, export_policy, unit_quaternions
 from rtmpc.budgets import BUDGETS, Budget
-from rtmpc.evaluation import expert_envelope
+from rtmpc.evaluation import expert_excursions
 from rtmpc.expert import (
     Demonstration,
     KktSensitivity,
@@ -431,6 +431,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     if rf is not None:
         bc_opts["rig"] = rf.digest
     env: np.ndarray | None = None
+    exc: np.ndarray | None = None
     env_seeds, env_rigs = envelope_flights(b)
 
     def artifact(w: Weights, extra: dict[str, Any] | None = None) -> PolicyArtifact:
@@ -440,7 +441,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
             prov["rig"] = rf.provenance(robot)
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
                               env, env_seeds, phase, aligned=not b.body_inputs,
-                              k_mpc=k_anchor, envelope_rigs=env_rigs)
+                              k_mpc=k_anchor, envelope_rigs=env_rigs, excursions=exc)
 
     bc_dir = run_dir(runs, "bc", f"{ref.name}-h{hidden}", config_hash(ref, bc_opts, BC_CODE),
                      seed)
@@ -462,10 +463,12 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     solves = [int(demo.t.size) + exact_solves]  # expert solves spent up to each candidate
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
-        env = expert_envelope(ref, artifact(res.weights), env_seeds, scenario=scenario,
-                              rig_seeds=env_rigs, params=params, log=log)
+        exc = expert_excursions(ref, artifact(res.weights), env_seeds, scenario=scenario,
+                                rig_seeds=env_rigs, params=params, log=log)
+        env = excursion_envelope(exc)
         log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
-            f"{np.array2string(env, precision=3)}")
+            f"{np.array2string(env, precision=3)}, scaled by "
+            f"{artifact(res.weights).provenance['monitor_margins']['envelope_scale']:.3f}")
 
     candidates: list[Weights] = [res.weights]
     export_policy(rd / "policy_0.npz", artifact(res.weights, {"stage": "bc"}))

@@ -55,23 +55,80 @@ def lag_margin(xp_mpc: np.ndarray, dt: float, lag: float = LAG) -> np.ndarray:
 
 
 def monitor_half_widths(dxp: np.ndarray, xp_mpc: np.ndarray | None = None,
-                        dt: float = 0.005, envelope: np.ndarray | None = None) -> np.ndarray:
+                        dt: float = 0.005, envelope: np.ndarray | None = None,
+                        excursions: np.ndarray | None = None) -> np.ndarray:
     """dx' of the artifact: Monte-Carlo dx' (12,) + ESTIMATE_MARGIN (+ the lag envelope of
     xp_mpc (T, 12) when given), at least DXP_FLOOR and at least `envelope` (12,), the
-    expert's own excursions on the emulator (expert_envelope)."""
+    expert's own excursions on the emulator (expert_envelope). With the per-flight
+    `excursions` (N, 12) behind that envelope, the whole is scaled by their
+    envelope_scale."""
+    base = base_half_widths(dxp, xp_mpc, dt)
+    out = base if envelope is None else np.maximum(base, np.asarray(envelope, dtype=float))
+    if excursions is not None:
+        out = envelope_scale(excursions, base) * out
+    return out
+
+
+def base_half_widths(dxp: np.ndarray, xp_mpc: np.ndarray | None = None,
+                     dt: float = 0.005) -> np.ndarray:
+    """Monte-Carlo dx' (12,) + ESTIMATE_MARGIN (+ lag_margin of xp_mpc (T, 12) when given), at
+    least DXP_FLOOR: the half-widths before the expert's own excursions on the emulator."""
     lagm = np.zeros(12) if xp_mpc is None else lag_margin(xp_mpc, dt)
-    out = np.maximum(np.asarray(dxp, dtype=float) + ESTIMATE_MARGIN + lagm, DXP_FLOOR)
-    if envelope is not None:
-        out = np.maximum(out, np.asarray(envelope, dtype=float))
+    return np.maximum(np.asarray(dxp, dtype=float) + ESTIMATE_MARGIN + lagm, DXP_FLOOR)
+
+
+def excursion_envelope(excursions: np.ndarray) -> np.ndarray:
+    """The envelope (12,) of per-flight excursions (N, 12): the largest per component over
+    the flights kept (rows of NaN: left out); zeros when none was kept."""
+    e = np.asarray(excursions, dtype=float)
+    kept = e[np.isfinite(e).all(axis=1)]
+    return kept.max(axis=0) if kept.size else np.zeros(e.shape[1] if e.ndim == 2 else 12)
+
+
+def envelope_scale(excursions: np.ndarray, base: np.ndarray) -> float:
+    """The factor (>= 1) on the half-widths max(base, envelope) that makes them hold a rig the
+    envelope's flights did not fly: a leave-one-flight-out (jackknife) conformal bound.
+
+    Flight r's score is its largest excursion in the half-widths built without it,
+    max_k e_rk / max(base_k, max_{r' != r} e_r'k); the factor is the largest score. If a new
+    rig's expert flight is exchangeable with the N flown (draws of the same family), its
+    score exceeds the largest of N with probability at most 1 / (N + 1), so the monitor
+    hands the expert itself over on at most that share of the family's rigs (~3 % with 35
+    flights). The envelope alone (factor 1) is exceeded in some component with probability
+    up to 12 / (N + 1): every component's maximum is set by one flight, which a new rig
+    exceeds as often as not by the spread of the top draws. excursions (N, 12), rows of NaN
+    (flights left out) ignored; base (12,): base_half_widths. Fewer than two flights: 1."""
+    scores = envelope_scores(excursions, base)
+    return max(1.0, float(np.nanmax(scores[:, 0]))) if np.isfinite(scores).any() else 1.0
+
+
+def envelope_scores(excursions: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Each flight's leave-one-out score and the component that sets it, (N, 2): score
+    max_k e_rk / max(base_k, max_{r' != r} e_r'k) and k; NaN for a flight left out (a row of
+    NaN in `excursions` (N, 12)) and for every flight when fewer than two were kept."""
+    e = np.asarray(excursions, dtype=float)
+    b = np.asarray(base, dtype=float)
+    out = np.full((e.shape[0], 2), np.nan)
+    kept = np.flatnonzero(np.isfinite(e).all(axis=1))
+    if kept.size < 2:
+        return out
+    for r in kept:
+        others = e[kept[kept != r]].max(axis=0)
+        ratio = e[r] / np.maximum(b, others)
+        k = int(np.argmax(ratio))
+        out[r] = ratio[k], k
     return out
 
 
 def monitor_margins(dxp: np.ndarray, xp_mpc: np.ndarray, dt: float,
                     envelope: np.ndarray | None = None,
                     envelope_seeds: list[int] | None = None,
-                    envelope_rigs: list[int | None] | None = None) -> dict[str, Any]:
+                    envelope_rigs: list[int | None] | None = None,
+                    excursions: np.ndarray | None = None) -> dict[str, Any]:
     """The parts of dx' for the artifact's provenance (monitor_margins); envelope_rigs: the
-    rig of each envelope flight (None: the rig as written), kept when any is a family's."""
+    rig of each envelope flight (None: the rig as written), kept when any is a family's;
+    excursions (N, 12): each envelope flight's (NaN: left out), kept with their
+    envelope_scale."""
     out: dict[str, Any] = {
         "estimate": ESTIMATE_MARGIN.tolist(), "lag_s": LAG,
         "lag": lag_margin(xp_mpc, dt).tolist(), "monte_carlo": np.asarray(dxp).tolist()}
@@ -80,7 +137,21 @@ def monitor_margins(dxp: np.ndarray, xp_mpc: np.ndarray, dt: float,
                    expert_seeds=list(envelope_seeds or []))
         if envelope_rigs is not None and any(r is not None for r in envelope_rigs):
             out["expert_rigs"] = list(envelope_rigs)
+    if excursions is not None:
+        e = np.asarray(excursions, dtype=float)
+        out["expert_excursions"] = [None if not np.isfinite(row).all() else row.tolist()
+                                    for row in e]
+        out["envelope_scale"] = envelope_scale(e, base_half_widths(dxp, xp_mpc, dt))
     return out
+
+
+def stored_excursions(margins: dict[str, Any]) -> np.ndarray | None:
+    """The per-flight excursions (N, 12) a provenance's monitor_margins holds (NaN rows: the
+    flights left out), None when it holds none (artifacts measured before they were kept)."""
+    rows = margins.get("expert_excursions")
+    if not isinstance(rows, list):
+        return None
+    return np.array([[np.nan] * 12 if r is None else r for r in rows], dtype=float)
 
 
 def package_versions() -> dict[str, str]:
@@ -99,13 +170,15 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
                    envelope_seeds: list[int] | None = None,
                    phase: PhaseMap | None = None, aligned: bool = True,
                    k_mpc: np.ndarray | None = None,
-                   envelope_rigs: list[int | None] | None = None) -> PolicyArtifact:
+                   envelope_rigs: list[int | None] | None = None,
+                   excursions: np.ndarray | None = None) -> PolicyArtifact:
     """The artifact of a policy trained along the nominal x_mpc (T, 13), u_mpc (T, 3);
     envelope (12,): the expert's excursions on the emulator over `envelope_seeds`; phase:
     the time map of the network's input (None: trajectory time); aligned: the network's
     inputs are frame-aligned (False: body attitude and rates, protocol.artifacts); k_mpc
     (T, 3, 13): the expert's sensitivity an anchored network is taken about (meta.anchored;
-    NaN stored as 0); envelope_rigs: the rig of each envelope flight (None: as written)."""
+    NaN stored as 0); envelope_rigs: the rig of each envelope flight (None: as written);
+    excursions (N, 12): each envelope flight's, whose envelope_scale widens dx'."""
     T = x_mpc.shape[0]
     x = unit_quaternions(x_mpc)
     r1 = body_x_axes(x[:, 6:10])
@@ -122,7 +195,7 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
     xp = to_tube_coordinates(x, x)
     prov = {"versions": package_versions(),
             "monitor_margins": monitor_margins(dxp, xp, dt, envelope, envelope_seeds,
-                                               envelope_rigs),
+                                               envelope_rigs, excursions),
             **provenance}
     return PolicyArtifact(
         name=name, hidden=weights.hidden, activation=weights.activation,
@@ -130,7 +203,7 @@ def build_artifact(name: str, weights: Weights, dt: float, x_mpc: np.ndarray,
         in_mean=n.in_mean.astype(float), in_std=n.in_std.astype(float),
         out_mean=n.out_mean.astype(float), out_std=n.out_std.astype(float), dt=dt,
         t=dt * np.arange(T), x_mpc=x, u_mpc=u_mpc.astype(float),
-        xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope),
+        xp_mpc=xp, dxp=monitor_half_widths(dxp, xp, dt, envelope, excursions),
         r1_mpc=r1, provenance=prov, phase=phase, aligned=aligned, residual=residual,
         k_mpc=k)
 

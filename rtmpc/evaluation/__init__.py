@@ -26,6 +26,7 @@ from rtmpc.evaluation.label_check import (
 from rtmpc.evaluation.monitor import (
     AIRBORNE_M,
     expert_envelope,
+    expert_excursions,
     refresh_monitor,
 )
 from rtmpc.evaluation.tables import (
@@ -46,6 +47,7 @@ __all__ = [
     "evaluate_expert",
     "evaluate_nmpc_in_slot",
     "expert_envelope",
+    "expert_excursions",
     "format_event",
     "format_metrics",
     "format_report",

@@ -15,7 +15,12 @@ from hil.evaluate import Flight, fly
 from hil.seeds import check_training
 from protocol import PolicyArtifact, load_policy, save_policy
 from robot_model import RobotParams, load_robot_params
-from rtmpc.artifact import monitor_half_widths, monitor_margins
+from rtmpc.artifact import (
+    excursion_envelope,
+    monitor_half_widths,
+    monitor_margins,
+    stored_excursions,
+)
 from rtmpc.evaluation.expert_flights import placeholder_policy
 from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
 from rtmpc.reference import resolve_reference
@@ -29,19 +34,30 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
                     rig_seeds: list[int | None] | None = None,
                     params: RobotParams | None = None,
                     log: Callable[[str], None] | None = None) -> np.ndarray:
-    """max |x'_est - x'_mpc(t)| (12,) over lockstep flights of the NMPC expert in the policy's
-    slot (rtmpc.evaluate, tube monitor off, one flight per seed), while the tube centre of
-    `art` is airborne: what the monitor would see of the expert itself on the emulator, where
-    the Monte-Carlo tube's model plant has no sensing, delay or actuator lag.
+    """max |x'_est - x'_mpc(t)| (12,) over the flights of expert_excursions (zeros when the
+    expert completed none of them)."""
+    return excursion_envelope(expert_excursions(ref, art, seeds, scenario, rig_seeds, params,
+                                                log))
+
+
+def expert_excursions(ref: Any, art: PolicyArtifact, seeds: list[int],
+                      scenario: str = "nominal",
+                      rig_seeds: list[int | None] | None = None,
+                      params: RobotParams | None = None,
+                      log: Callable[[str], None] | None = None) -> np.ndarray:
+    """max_t |x'_est - x'_mpc(t)| (N, 12), one row per seed, over lockstep flights of the
+    NMPC expert in the policy's slot (rtmpc.evaluate, tube monitor off), while the tube
+    centre of `art` is airborne: what the monitor would see of the expert itself on the
+    emulator, where the Monte-Carlo tube's model plant has no sensing, delay or actuator lag.
 
     rig_seeds: the rig of each flight (training rigs of the scenario's family, hil.seeds),
     None or absent for the rig as written. params: the expert's model (default:
     configs/robot.toml; an identified rig's, rtmpc train --rig).
 
-    A flight the expert itself does not complete and land upright (hil.metrics success) is
-    left out: its excursions are a failure's, not the robust behaviour the monitor holds the
-    policy to. log: told each flight's largest excursion relative to the envelope so far,
-    and each flight left out.
+    A flight the expert itself does not complete and land upright (hil.metrics success), or
+    that never tracks while airborne, has a row of NaN: its excursions are a failure's, not
+    the robust behaviour the monitor holds the policy to. log: told each flight's largest
+    excursion relative to the envelope so far, and each flight left out.
     """
     rigs: list[int | None] = [None] * len(seeds) if rig_seeds is None else list(rig_seeds)
     if len(rigs) != len(seeds):
@@ -49,8 +65,10 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
     check_training(rigs, seeds)
     nmpc = Nmpc(load_nmpc_config(), load_robot_params() if params is None else params)
     env = np.zeros(12)
-    for s, rig in tqdm(list(zip(seeds, rigs, strict=True)), desc=f"expert envelope {ref.name}",
-                       unit="flight", leave=False, disable=len(seeds) < 2):
+    out = np.full((len(seeds), 12), np.nan)
+    for n, (s, rig) in enumerate(tqdm(list(zip(seeds, rigs, strict=True)),
+                                      desc=f"expert envelope {ref.name}", unit="flight",
+                                      leave=False, disable=len(seeds) < 2)):
         f = fly(ref, policy=placeholder_policy(ref),
                 controller=lambda _c: NmpcController(nmpc, ref), scenario=scenario, seed=s,
                 tube=False, rig_seed=rig)
@@ -66,7 +84,8 @@ def expert_envelope(ref: Any, art: PolicyArtifact, seeds: list[int],
                 grew = [COMPONENTS[k] for k in range(12) if level[k] > max(env[k], 1e-6)]
                 log(f"expert envelope: {where}, widens {', '.join(grew) or 'nothing'}")
             env = np.maximum(env, level)
-    return env
+            out[n] = level
+    return out
 
 
 def deviations(f: Flight, art: PolicyArtifact) -> tuple[np.ndarray, np.ndarray] | None:
@@ -115,18 +134,21 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
                     expert_rigs: list[int | None] | None = None,
                     scenario: str | None = None,
                     references: Path | None = None,
-                    log: Callable[[str], None] | None = None) -> np.ndarray:
+                    log: Callable[[str], None] | None = None,
+                    same_flights: bool = False) -> np.ndarray:
     """Re-derive the artifact's dx' at `path` from the Monte-Carlo part its provenance holds
-    (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR); with `expert_seeds`, the expert's
-    envelope on the emulator (expert_envelope) is measured anew over those flights, else the
-    stored one is kept; with `add`, the new flights widen the stored envelope instead of
-    replacing it (the envelope of both sets of flights). expert_rigs: the rig of each of
-    those flights (training rigs of the family, None: the rig as written). scenario: what
-    those flights fly (a name or a file; default: the rig file the artifact was trained for,
-    provenance.rig, else nominal); the expert's model is the artifact's recorded rig body
-    when it has one. references: the folder holding NAME.npz of a trajectory outside the
-    library (default: references/). log: told each new flight's part (expert_envelope).
-    The file is rewritten. Returns the new dx' (12,)."""
+    (after a change of ESTIMATE_MARGIN, LAG or DXP_FLOOR, or of the envelope's scale); with
+    `expert_seeds`, the expert's envelope on the emulator (expert_excursions) is measured
+    anew over those flights, with `same_flights` over the flights the provenance records
+    (seeds and rigs), else the stored one is kept; with `add`, the new flights widen the
+    stored envelope instead of replacing it (the envelope of both sets of flights). Kept
+    per-flight excursions scale the half-widths (rtmpc.artifact.envelope_scale).
+    expert_rigs: the rig of each of those flights (training rigs of the family, None: the
+    rig as written). scenario: what those flights fly (a name or a file; default: the rig
+    file the artifact was trained for, provenance.rig, else nominal); the expert's model is
+    the artifact's recorded rig body when it has one. references: the folder holding
+    NAME.npz of a trajectory outside the library (default: references/). log: told each new
+    flight's part (expert_excursions). The file is rewritten. Returns the new dx' (12,)."""
     art = load_policy(path)
     mm = art.provenance.get("monitor_margins")
     if not isinstance(mm, dict) or "monte_carlo" not in mm:
@@ -135,6 +157,15 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
     env = mm.get("expert_emulator")
     seeds = mm.get("expert_seeds")
     rigs = mm.get("expert_rigs")
+    exc = stored_excursions(mm)
+    if same_flights:
+        if expert_seeds or expert_rigs is not None or add:
+            raise ValueError("same_flights re-flies the recorded flights: no expert_seeds, "
+                             "expert_rigs or add with it")
+        if not seeds:
+            raise ValueError(f"{path}: no expert_seeds recorded to fly again")
+        expert_seeds = list(seeds)
+        expert_rigs = list(rigs) if rigs is not None else None
     if expert_seeds:
         new_rigs: list[int | None] = (list(expert_rigs) if expert_rigs is not None
                                       else [None] * len(expert_seeds))
@@ -149,22 +180,26 @@ def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,
                              else "nominal")
         ref = (resolve_reference(art.name) if references is None
                else resolve_reference(art.name, references))
-        new = expert_envelope(ref, art, expert_seeds,
-                              scenario=where, rig_seeds=new_rigs, params=params, log=log)
+        new_exc = expert_excursions(ref, art, expert_seeds,
+                                    scenario=where, rig_seeds=new_rigs, params=params, log=log)
+        new = excursion_envelope(new_exc)
         if add and env is not None:
             env = np.maximum(np.asarray(env, dtype=float), new).tolist()
             old_rigs = rigs if rigs is not None else [None] * len(seeds or [])
             seeds = [*(seeds or []), *expert_seeds]
             rigs = [*old_rigs, *new_rigs]
+            # the stored flights' own rows, when kept; else the scale cannot be re-derived
+            exc = None if exc is None else np.concatenate([exc, new_exc])
         else:
             env = new.tolist()
             seeds = list(expert_seeds)
             rigs = new_rigs
-    dxp = monitor_half_widths(mc, art.xp_mpc, art.dt,
-                              None if env is None else np.asarray(env, dtype=float))
-    margins = monitor_margins(mc, art.xp_mpc, art.dt,
-                              None if env is None else np.asarray(env, dtype=float), seeds,
-                              rigs)
+            exc = new_exc
+    env_arr = None if env is None else np.asarray(env, dtype=float)
+    if env_arr is None:
+        exc = None  # the flights' rows belong to an envelope
+    dxp = monitor_half_widths(mc, art.xp_mpc, art.dt, env_arr, exc)
+    margins = monitor_margins(mc, art.xp_mpc, art.dt, env_arr, seeds, rigs, exc)
     prov = {**art.provenance, "monitor_margins": margins}
     save_policy(Path(path), replace(art, dxp=dxp, provenance=prov))
     return dxp

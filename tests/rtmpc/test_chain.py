@@ -13,7 +13,7 @@ import pytest
 
 from flight_server.control import PolicyRuntime
 from protocol import REPO, ReferenceArtifact, load_policy, load_reference, save_policy
-from rtmpc.artifact import DXP_FLOOR, monitor_half_widths
+from rtmpc.artifact import DXP_FLOOR, base_half_widths, monitor_half_widths, monitor_margins
 from rtmpc.chain import BUDGETS, bc_schedule, expert_demo, get_tube, policy_file, score, train
 from rtmpc.imitation import Dataset, Weights
 from rtmpc.workspace import SerialExecutor
@@ -300,13 +300,13 @@ def test_the_quick_chain_trains_for_an_identified_rig(tmp_path: Path,
                  log: object = None) -> np.ndarray:
         flown.append(("envelope", scenario))
         assert getattr(params, "mass", None) == pytest.approx(1.03 * load_robot_params().mass)
-        return np.zeros(12)
+        return np.zeros((len(seeds), 12))
 
     monkeypatch.setattr(chain, "Nmpc", nmpc)
     monkeypatch.setattr(mc, "_nmpc_for", nmpc_for)
     monkeypatch.setattr(dagger_mod, "fly", fly)
     monkeypatch.setattr(chain, "evaluate_policy", evaluate)
-    monkeypatch.setattr(chain, "expert_envelope", envelope)
+    monkeypatch.setattr(chain, "expert_excursions", envelope)
     b = replace(BUDGETS["quick"], tube_family=1, envelope_seeds=1, name="quick+q1")
     rep = train(head_reference(), hidden=16, budget=b, executor=SerialExecutor(),
                 out=tmp_path / "policies", runs=tmp_path / "runs", threads=1, progress=False,
@@ -358,7 +358,8 @@ def test_refresh_monitor_rederives_the_half_widths(tmp_path: Path) -> None:
     art = load_policy(REPO / "policies" / "saccade.npz")
     mc = np.asarray(art.provenance["monitor_margins"]["monte_carlo"])
     mm = {k: v for k, v in art.provenance["monitor_margins"].items()
-          if k not in ("expert_emulator", "expert_seeds")}  # the derivation alone
+          if k not in ("expert_emulator", "expert_seeds", "expert_excursions",
+                       "envelope_scale")}  # the derivation alone
     stale = dataclasses.replace(art, dxp=np.full(12, 7.0),
                                 provenance={**art.provenance, "monitor_margins": mm})
     save_policy(tmp_path / "p.npz", stale)
@@ -428,6 +429,78 @@ def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
     assert dxp[0] == pytest.approx(env[0])
     back = load_policy(tmp_path / "p.npz")
     assert back.provenance["monitor_margins"]["expert_seeds"] == [0]
+
+
+def test_envelope_scale_is_the_largest_leave_one_flight_out_score() -> None:
+    from rtmpc.artifact import envelope_scale
+
+    base = np.full(12, 1.0)
+    # inside the base half-widths every flight is held: no scale
+    assert envelope_scale(np.full((5, 12), 0.5), base) == 1.0
+    # px: the top two flights at 3 and 2 half-widths of the base; left out, the top one is
+    # 1.5 times the others' envelope, the second 2/3 of the top's
+    e = np.full((4, 12), 0.5)
+    e[0, 0], e[1, 0] = 3.0, 2.0
+    assert envelope_scale(e, base) == pytest.approx(1.5)
+    # a flight left out (NaN row) is no score, and does not hold the others
+    e_nan = np.vstack([e, np.full(12, np.nan)])
+    assert envelope_scale(e_nan, base) == pytest.approx(1.5)
+    # one flight is no leave-one-out: no scale
+    assert envelope_scale(e[:1], base) == 1.0
+    # the scale multiplies the whole of max(base, envelope)
+    mc = np.zeros(12)
+    half = monitor_half_widths(mc, None, 0.005, e.max(axis=0), e)
+    plain = monitor_half_widths(mc, None, 0.005, e.max(axis=0))
+    np.testing.assert_allclose(half, envelope_scale(e, base_half_widths(mc)) * plain)
+    # the provenance keeps each flight's row (None: left out) and the scale
+    mm = monitor_margins(mc, np.zeros((3, 12)), 0.005, e.max(axis=0), [0] * 5, None, e_nan)
+    assert mm["expert_excursions"][4] is None and mm["expert_excursions"][0][0] == 3.0
+    assert mm["envelope_scale"] == pytest.approx(
+        envelope_scale(e, base_half_widths(mc, np.zeros((3, 12)))))
+
+
+def test_refresh_monitor_same_flights_flies_the_recorded_ones(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    import rtmpc.evaluation.monitor as monitor
+    from rtmpc.cli import main
+
+    asked: list[tuple[list[int], list[int | None] | None]] = []
+    rows = np.full((35, 12), 1e-4)
+    rows[0, 0], rows[1, 0] = 0.2, 0.1  # px: the top flight twice the next
+
+    def fake(ref: object, art: object, seeds: list[int], scenario: str = "nominal",
+             rig_seeds: list[int | None] | None = None, params: object = None,
+             log: object = None) -> np.ndarray:
+        asked.append((list(seeds), None if rig_seeds is None else list(rig_seeds)))
+        return rows[:len(seeds)]
+
+    monkeypatch.setattr(monitor, "expert_excursions", fake)
+    shutil.copy(REPO / "policies" / "circle.npz", tmp_path / "p.npz")
+    before = load_policy(tmp_path / "p.npz").provenance["monitor_margins"]
+    assert main(["refresh-monitor", str(tmp_path / "p.npz"), "--same-flights"]) == 0
+    assert asked == [(before["expert_seeds"], before["expert_rigs"])]
+    art = load_policy(tmp_path / "p.npz")
+    mm = art.provenance["monitor_margins"]
+    assert mm["expert_seeds"] == before["expert_seeds"]
+    assert mm["expert_rigs"] == before["expert_rigs"]
+    assert len(mm["expert_excursions"]) == len(before["expert_seeds"])
+    base = base_half_widths(np.asarray(mm["monte_carlo"]), art.xp_mpc, art.dt)
+    want = max(1.0, 0.2 / max(base[0], 0.1))
+    assert mm["envelope_scale"] == pytest.approx(want)
+    np.testing.assert_allclose(art.dxp, want * np.maximum(base, rows.max(axis=0)))
+    printed = capsys.readouterr().out
+    where = f"seed {before['expert_seeds'][0]}" + (
+        "" if before["expert_rigs"][0] is None else f", rig {before['expert_rigs'][0]}")
+    assert f"envelope scale {want:.3f} over 35 flights (set by {where} in px)" in printed
+    # a re-derivation without flights keeps the stored rows and their scale
+    assert main(["refresh-monitor", str(tmp_path / "p.npz")]) == 0
+    np.testing.assert_allclose(load_policy(tmp_path / "p.npz").dxp, art.dxp)
+    assert len(asked) == 1
+    with pytest.raises(SystemExit):
+        main(["refresh-monitor", str(tmp_path / "p.npz"), "--same-flights", "--add"])
 
 
 def test_expert_envelope_leaves_out_a_flight_the_expert_fails(
@@ -643,9 +716,9 @@ def test_refresh_monitor_command_flies_the_seeds_asked(tmp_path: Path,
                       params: object = None, log: object = None) -> np.ndarray:
         flown.append(list(seeds))
         where.append((scenario, getattr(params, "mass", None)))
-        return np.zeros(12)
+        return np.zeros((len(seeds), 12))
 
-    monkeypatch.setattr(monitor, "expert_envelope", fake_envelope)
+    monkeypatch.setattr(monitor, "expert_excursions", fake_envelope)
     shutil.copy(REPO / "policies" / "saccade.npz", tmp_path / "p.npz")
     assert main(["refresh-monitor", str(tmp_path / "p.npz"), "--expert-seeds", "3",
                  "--expert-first-seed", "100"]) == 0
