@@ -421,8 +421,9 @@ def test_expert_envelope_only_widens_the_monitor_tube(tmp_path: Path) -> None:
     np.testing.assert_allclose(monitor_half_widths(mc, art.xp_mpc, art.dt, env)[1:], base[1:])
     assert monitor_half_widths(mc, art.xp_mpc, art.dt, env)[0] == pytest.approx(env[0])
     # a stored envelope survives a refresh that does not measure it anew
-    mm = {**art.provenance["monitor_margins"], "expert_emulator": env.tolist(),
-          "expert_seeds": [0]}
+    mm = {**{k: v for k, v in art.provenance["monitor_margins"].items()
+             if k not in ("expert_excursions", "envelope_scale")},  # an envelope alone
+          "expert_emulator": env.tolist(), "expert_seeds": [0]}
     save_policy(tmp_path / "p.npz",
                 dataclasses.replace(art, provenance={**art.provenance, "monitor_margins": mm}))
     dxp = refresh_monitor(tmp_path / "p.npz")
