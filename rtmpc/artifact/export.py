@@ -92,12 +92,13 @@ def envelope_scale(excursions: np.ndarray, base: np.ndarray) -> float:
     Flight r's score is its largest excursion in the half-widths built without it,
     max_k e_rk / max(base_k, max_{r' != r} e_r'k); the factor is the largest score. If a new
     rig's expert flight is exchangeable with the N flown (draws of the same family), its
-    score exceeds the largest of N with probability at most 1 / (N + 1), so the monitor
-    hands the expert itself over on at most that share of the family's rigs (~3 % with 35
-    flights). The envelope alone (factor 1) is exceeded in some component with probability
-    up to 12 / (N + 1): every component's maximum is set by one flight, which a new rig
-    exceeds as often as not by the spread of the top draws. excursions (N, 12), rows of NaN
-    (flights left out) ignored; base (12,): base_half_widths. Fewer than two flights: 1."""
+    score exceeds the largest of N with probability ~1 / (N + 1) (2 / (N + 1) at worst, the
+    jackknife+ bound), so the monitor hands the expert itself over on that share of the
+    family's rigs (~3-6 % with 35 flights). The envelope alone (factor 1) is exceeded in
+    some component with probability up to 12 / (N + 1): each component's maximum is set by
+    one flight, which a new rig exceeds by the spread of the top draws. excursions (N, 12),
+    rows of NaN (flights left out) ignored; base (12,): base_half_widths. Fewer than two
+    flights: 1."""
     scores = envelope_scores(excursions, base)
     return max(1.0, float(np.nanmax(scores[:, 0]))) if np.isfinite(scores).any() else 1.0
 
