@@ -47,7 +47,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from protocol import (
     MAX_REPLY,
@@ -70,6 +70,7 @@ log = logging.getLogger(__name__)
 
 Address = tuple[str, int]
 Handler = Callable[[str, dict[str, Any], float], tuple[bool, "dict[str, Any] | str"]]
+_T = TypeVar("_T")
 _NONCE_RE = re.compile(rb'"nonce"\s*:\s*"([0-9a-f]{16,64})"')
 _CMD_RE = re.compile(rb'"cmd"\s*:\s*"([a-z_]{1,16})"')
 LOOPBACK = ("127.", "::1", "localhost")
@@ -346,7 +347,7 @@ class ControlPort:
                               "this source")  # formatted once: a flood must cost little
         self._buckets: collections.OrderedDict[Any, tuple[TokenBucket, TokenBucket]] = \
             collections.OrderedDict()
-        # per host and port, whatever limit_by: safety-named datagrams that failed their checks
+        # per host and port, whatever limit_by: datagrams that failed decoding or the MAC
         # (a forger on the operator's host does not shed the operator's own socket)
         self._unverified: collections.OrderedDict[Any, TokenBucket] = collections.OrderedDict()
         self._last_log: dict[str, float] = {}
@@ -423,24 +424,15 @@ class ControlPort:
             self.stats.dropped += 1
 
     def _unverified_bucket(self, addr: Any, now: float) -> TokenBucket:
-        b = self._unverified.get(addr)
-        if b is None:
-            b = TokenBucket(self.cfg.unverified_per_s, self.cfg.unverified_burst, now)
-            self._unverified[addr] = b
-            if len(self._unverified) > self.cfg.max_sources:
-                self._unverified.popitem(last=False)
-        return b
+        return _tracked(self._unverified, addr, self.cfg.max_sources,
+                        lambda: TokenBucket(self.cfg.unverified_per_s,
+                                            self.cfg.unverified_burst, now))
 
     def _bucket(self, src: Any, now: float) -> tuple[TokenBucket, TokenBucket]:
-        b = self._buckets.get(src)
-        if b is None:
-            b = (TokenBucket(self.cfg.rate_per_s, self.cfg.burst, now),
-                 TokenBucket(self.cfg.error_replies_per_s,
-                             max(1.0, self.cfg.error_replies_per_s), now))
-            self._buckets[src] = b
-            if len(self._buckets) > self.cfg.max_sources:
-                self._buckets.popitem(last=False)
-        return b
+        return _tracked(self._buckets, src, self.cfg.max_sources,
+                        lambda: (TokenBucket(self.cfg.rate_per_s, self.cfg.burst, now),
+                                 TokenBucket(self.cfg.error_replies_per_s,
+                                             max(1.0, self.cfg.error_replies_per_s), now)))
 
     def _quick_error(self, data: bytes, addr: Any, now: float, bucket: TokenBucket,
                      reason: str) -> None:
@@ -563,6 +555,17 @@ class ControlPort:
             self.send(data, addr)
         except OSError:
             self.stats.send_errors += 1
+
+
+def _tracked(table: collections.OrderedDict[Any, _T], key: Any, limit: int,
+             make: Callable[[], _T]) -> _T:
+    """table[key], made by make() when absent; the oldest entry forgotten beyond `limit`."""
+    v = table.get(key)
+    if v is None:
+        v = table[key] = make()
+        if len(table) > limit:
+            table.popitem(last=False)
+    return v
 
 
 def _fmt(addr: Any) -> str:
