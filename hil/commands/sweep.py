@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.results import DOCS, generated_note, write_results
+from hil.results import DOCS, REGENERATE, generated_note, write_results
 from hil.run import stderr_progress
 from hil.sweep import DEFAULT_SWEEP, run_sweep, select, sweep_items
 
@@ -48,8 +48,12 @@ def run(ns: argparse.Namespace) -> int:
                   + (f" h{it.exp.hidden}" if it.exp.hidden else ""))
         return 0
     command = f"hil sweep --repeats {ns.repeats}" + \
-        (f" --controllers {ns.controllers}" if ctrls != ("nn",) else "")
+        (f" --controllers {ns.controllers}" if ctrls != ("nn",) else "") + \
+        (" --only " + " ".join(ns.only) if ns.only else "")
     run_sweep(ns.out, items, force=ns.force, progress=stderr_progress, command=command)
-    path = write_results(ns.out, ns.docs, command, generated_note())
+    # RESULTS.md names the command that flies all of it; a partial sweep's own command is
+    # recorded in its run folders and in the generated line
+    path = write_results(ns.out, ns.docs, REGENERATE,
+                         f"{generated_note()} Last sweep: `{command}`.")
     print(f"results: {path}")
     return 0
