@@ -18,6 +18,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from hil.lockstep import DEFAULT_CONFIG
 from protocol import REPO
 from rtmpc.evaluation.heldout import (
     CONTROLLERS,
@@ -57,6 +58,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "tcp://HOST:PORT (default: process pool)")
     p.add_argument("--policies", type=Path, default=REPO / "policies",
                    help="folder of the policy artifacts NAME.npz (default: the shipped ones)")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                   help="the server's configuration (default: configs/emulator.toml and the "
+                        "files beside it)")
     p.add_argument("--out", type=Path, default=REPO / "runs" / "heldout",
                    help="folder of the flight records")
     p.add_argument("--docs", action="store_true",
@@ -82,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     jobs = plan_jobs(exps, rigs=args.rigs, first_rig=args.first_rig,
                      expert_rigs=args.expert_rigs, controllers=controllers,
-                     references=args.references, policies=args.policies)
+                     references=args.references, policies=args.policies,
+                     config=args.config)
     executor = get_executor(args.executor)
     bar = tqdm(total=len(jobs), desc="heldout", unit="flight")
     last = [0]
@@ -131,6 +136,8 @@ def _argv(args: argparse.Namespace) -> list[str]:
         out.append(f"--references {args.references}")
     if args.policies != REPO / "policies":
         out.append(f"--policies {args.policies}")
+    if args.config != DEFAULT_CONFIG:
+        out.append(f"--config {args.config}")
     if args.docs:
         out.append("--docs")
     return out

@@ -33,6 +33,7 @@ import numpy as np
 from flight_server.control import COMPONENTS, load_controller_config
 from hil import PAPER_TARGETS, ROBUST_SCENARIOS
 from hil.evaluate import fly
+from hil.lockstep import DEFAULT_CONFIG
 from hil.seeds import check_heldout, heldout_flights
 from protocol import REPO, load_policy, load_reference
 from robot_model import load_robot_params
@@ -74,29 +75,45 @@ class HeldoutJob:
     seed: int
     reference: str
     policy: str
+    config: str = str(DEFAULT_CONFIG)
 
     @property
     def key(self) -> str:
         return f"{self.experiment}-{self.controller}-r{self.rig_seed}"
 
     def artifacts(self) -> dict[str, str | None]:
-        """sha256 (16 hex digits) of the files this flight depends on: the reference, and the
-        policy for the NN (the baseline and the expert do not fly it)."""
+        """sha256 (16 hex digits) of the files this flight depends on: the reference, the
+        policy for the NN (the baseline and the expert do not fly it), and the server's
+        configuration (the config file and the TOML files beside it, which it names)."""
         return {"reference": _file_digest(self.reference),
-                "policy": _file_digest(self.policy) if self.controller == "nn" else None}
+                "policy": _file_digest(self.policy) if self.controller == "nn" else None,
+                "config": config_digest(self.config)}
 
 
 def _file_digest(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
+def config_digest(config: str | Path) -> str:
+    """sha256 (16 hex digits) over a server config file and every TOML file in its folder
+    (robot, actuators, estimator, controller: what build_core reads), by name and content."""
+    path = Path(config)
+    h = hashlib.sha256(path.name.encode() + b"\0" + path.read_bytes())
+    for f in sorted(path.parent.glob("*.toml")):
+        if f != path:
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def plan_jobs(experiments: Sequence[tuple[str, str, str]] = LIBRARY_EXPERIMENTS, *,
               rigs: int = 20, first_rig: int = 0, expert_rigs: int | None = None,
               controllers: Sequence[str] = CONTROLLERS,
               references: Path = REPO / "references",
-              policies: Path = REPO / "policies") -> list[HeldoutJob]:
+              policies: Path = REPO / "policies",
+              config: Path = DEFAULT_CONFIG) -> list[HeldoutJob]:
     """Every flight of a held-out run. expert_rigs: the expert flies the first that many
-    rigs only (None: all). The NMPC is the slow one."""
+    rigs only (None: all). The NMPC is the slow one. config: the server's configuration
+    (configs/emulator.toml and the files it names)."""
     for c in controllers:
         if c not in CONTROLLERS:
             raise ValueError(f"unknown controller {c!r}: choose from {', '.join(CONTROLLERS)}")
@@ -112,7 +129,7 @@ def plan_jobs(experiments: Sequence[tuple[str, str, str]] = LIBRARY_EXPERIMENTS,
             n = rigs if c != "expert" or expert_rigs is None else min(rigs, expert_rigs)
             for f in flights[:n]:
                 jobs.append(HeldoutJob(exp, traj, sc, c, f.rig_seed, f.seed, str(ref),
-                                       str(pol)))
+                                       str(pol), str(config)))
     return jobs
 
 
@@ -141,7 +158,7 @@ def fly_job(job: HeldoutJob) -> dict[str, Any]:
             return ctl[-1]
 
         f = fly(ref, policy=placeholder_policy(ref), controller=make, scenario=job.scenario,
-                seed=job.seed, rig_seed=job.rig_seed, tube=False)
+                seed=job.seed, rig_seed=job.rig_seed, tube=False, config=Path(job.config))
         extra = {"expert_solves": sum(c.solves for c in ctl),
                  "expert_failures": sum(c.failures for c in ctl)}
         dev = deviations(f, policy)
@@ -154,7 +171,7 @@ def fly_job(job: HeldoutJob) -> dict[str, Any]:
                                                tube.ignore)
     else:
         f = fly(ref, policy=policy, scenario=job.scenario, seed=job.seed,
-                rig_seed=job.rig_seed, flown_by=job.controller)
+                rig_seed=job.rig_seed, flown_by=job.controller, config=Path(job.config))
     rig = f.result.plant.scenario.rig
     fly_reply = [(ok, res) for _, cmd, ok, res in f.result.replies if cmd == "fly"]
     accepted = bool(fly_reply) and bool(fly_reply[0][0])

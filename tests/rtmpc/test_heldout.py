@@ -154,6 +154,18 @@ def test_a_recorded_flight_is_flown_again_when_its_policy_changes(
     rec.write_text('{"job": {}, "metrics": {}}')          # a record without its artifacts
     heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
     assert flown == ["saccade-baseline-r1000"]
+    flown.clear()
+    cfg = tmp_path / "cfg"
+    cfg.mkdir()
+    (cfg / "emulator.toml").write_text("controller = 'controller.toml'\n")
+    (cfg / "controller.toml").write_text("[feedback]\n")
+    jobs = [replace(j, config=str(cfg / "emulator.toml")) for j in jobs]
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert len(flown) == 4                                # another server configuration
+    flown.clear()
+    (cfg / "controller.toml").write_text("[feedback]\nthrust_gain_tau_s = 1.0\n")
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert len(flown) == 4                                # a file it names has changed
 
 
 def test_a_serial_run_writes_each_record_before_the_next_flight(
