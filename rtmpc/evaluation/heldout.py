@@ -40,6 +40,7 @@ from robot_model import load_robot_params
 from rtmpc.evaluation.expert_flights import placeholder_policy
 from rtmpc.evaluation.monitor import deviations, held_level
 from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
+from rtmpc.workspace import TRAIN_CODE, code_digest
 
 CONTROLLERS = ("nn", "baseline", "expert")
 LIBRARY_EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
@@ -83,11 +84,18 @@ class HeldoutJob:
 
     def artifacts(self) -> dict[str, str | None]:
         """sha256 (16 hex digits) of the files this flight depends on: the reference, the
-        policy for the NN (the baseline and the expert do not fly it), and the server's
-        configuration (the config file and the TOML files beside it, which it names)."""
+        policy for the NN (the baseline and the expert do not fly it), the server's
+        configuration (the config file and the TOML files beside it, which it names) and
+        the source of every package a flight runs through (FLIGHT_CODE)."""
         return {"reference": _file_digest(self.reference),
                 "policy": _file_digest(self.policy) if self.controller == "nn" else None,
-                "config": config_digest(self.config)}
+                "config": config_digest(self.config),
+                "code": code_digest(FLIGHT_CODE)[:16]}
+
+
+FLIGHT_CODE = TRAIN_CODE
+"""The packages a held-out flight runs through: the server core, the emulator, the lockstep
+harness, and the expert's rtmpc (conservative: any edit to them flies the records again)."""
 
 
 def _file_digest(path: str) -> str:

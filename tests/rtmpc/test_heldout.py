@@ -166,6 +166,10 @@ def test_a_recorded_flight_is_flown_again_when_its_policy_changes(
     (cfg / "controller.toml").write_text("[feedback]\nthrust_gain_tau_s = 1.0\n")
     heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
     assert len(flown) == 4                                # a file it names has changed
+    flown.clear()
+    monkeypatch.setattr(heldout, "code_digest", lambda paths: "another source tree")
+    heldout.run_heldout(jobs, tmp_path / "out", SerialExecutor())
+    assert len(flown) == 4                                # the code it runs has changed
 
 
 def test_a_serial_run_writes_each_record_before_the_next_flight(
