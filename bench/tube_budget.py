@@ -70,12 +70,13 @@ def tracking_xprime(f: Any, pol: Any) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 def flight(traj: str, rig: int, seed: int, expert: bool = False,
            config: str | None = None, ancillary: str | None = None,
-           policies: str | None = None) -> dict[str, Any]:
+           policies: str | None = None, scenario: str = "nominal") -> dict[str, Any]:
     """Levels (12,) of one tube-off flight, in half-widths and SI, and its RMS and success.
     expert: the NMPC expert flies in the policy's slot instead of the policy; ancillary: the
     tangential predictor u_mpc + K dx of that expert demonstration folder does (what the
     policy's labels are, rtmpc.evaluation.ancillary); policies: the folder of the policy
-    (default: the shipped policies/)."""
+    (default: the shipped policies/); scenario: the emulator scenario the rig family is
+    drawn from."""
     ref = load_reference(REPO / "references" / f"{traj}.npz")
     pol = load_policy(Path(policies or REPO / "policies") / f"{traj}.npz")
     controller: Any = None
@@ -90,7 +91,7 @@ def flight(traj: str, rig: int, seed: int, expert: bool = False,
         controller = lambda _c: law  # noqa: E731
     extra: dict[str, Any] = {} if config is None else {"config": Path(config)}
     f = fly(ref, policy=pol, seed=seed, rig_seed=rig, tube=False, controller=controller,
-            **extra)
+            scenario=scenario, **extra)
     t, est, true = tracking_xprime(f, pol)
     xc = np.stack([np.interp(t, pol.t, pol.xp_mpc[:, k]) for k in range(12)], axis=1)
     air = xc[:, 2] >= AIRBORNE_M
@@ -118,6 +119,8 @@ def main() -> None:
                     help="the NMPC expert in the policy's slot instead of the policy")
     ap.add_argument("--policies", default=None, metavar="DIR",
                     help="the policies' folder (default: policies/)")
+    ap.add_argument("--scenario", default="nominal",
+                    help="the emulator scenario whose rig family is flown (default: nominal)")
     ap.add_argument("--heldout", type=int, nargs="+", default=None, metavar="K",
                     help="fly held-out rigs 1000+K instead (diagnosis of a held-out failure)")
     args = ap.parse_args()
@@ -136,13 +139,13 @@ def main() -> None:
     checked = [k for k, c in enumerate(COMPONENTS) if c not in ignore]
     with ProcessPoolExecutor(args.workers) as ex:
         jobs = {tr: [ex.submit(flight, tr, r, s, args.expert, args.config,
-                               args.ancillary, args.policies)
+                               args.ancillary, args.policies, args.scenario)
                      for r, s in zip(rigs, seeds, strict=True)] for tr in args.trajectory}
         for tr, fs in jobs.items():
             res = [f.result() for f in fs]
             who = ("expert" if args.expert else "tangential predictor" if args.ancillary
                    else "policy")
-            print(f"\n{tr} ({who}): {where}, tube off; levels held "
+            print(f"\n{tr} ({who}, {args.scenario}): {where}, tube off; levels held "
                   "for exit_after_s, in half-widths (max over rigs)")
             would = [r["rig"] for r in res if np.max(r["seen"][checked]) > 1.0]
             print(f"  monitor would fire on {len(would)}/{len(res)} rigs {would}; "

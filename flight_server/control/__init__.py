@@ -65,6 +65,9 @@ from flight_server.control.reference import (
     landing_reference,
     takeoff_reference,
 )
+from flight_server.control.thrust_gain import (
+    ThrustGain,
+)
 
 __all__ = [
     "COMPONENTS",
@@ -93,6 +96,7 @@ __all__ = [
     "ReferenceTrack",
     "StateLike",
     "TakeoffAnchor",
+    "ThrustGain",
     "TubeConfig",
     "TubeMonitor",
     "TubeStatus",

@@ -118,7 +118,9 @@ class ControllerFileConfig:
     rate inside the 1 kHz tick. torque_priority: see flight_server.amplitudes.
     force_compensation: show the policy the UKF's external-force estimate as a tilted gravity
     (flight_server.compensation), tilted at most compensation_max_tilt_deg (deg); with
-    vertical_compensation also its vertical part as a thrust offset.
+    vertical_compensation also its vertical part as a thrust offset. thrust_gain_tau_s: time
+    constant (s) of the in-flight thrust-gain estimate the policy's thrust is divided by
+    (flight_server.control.thrust_gain), 0 for off.
     anchor: the takeoff anchoring of the policy's horizontal state (flight_server.anchor),
     None when off."""
 
@@ -130,6 +132,7 @@ class ControllerFileConfig:
     force_compensation: bool = False
     compensation_max_tilt_deg: float = 35.0
     vertical_compensation: bool = False
+    thrust_gain_tau_s: float = 0.0
     anchor: AnchorConfig | None = None
 
 
@@ -139,7 +142,7 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
     root.unknown_keys(["geometric", "reference", "tube", "feedback", "allocation", "anchor"])
     fb = root.sub("feedback")
     fb.unknown_keys(["rate_hz", "force_compensation", "compensation_max_tilt_deg",
-                     "vertical_compensation"])
+                     "vertical_compensation", "thrust_gain_tau_s"])
     al = root.sub("allocation")
     al.unknown_keys(["torque_priority"])
     tube = TubeConfig.from_section(root.sub("tube"))
@@ -152,6 +155,7 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
         force_compensation=fb.bool("force_compensation", False),
         compensation_max_tilt_deg=fb.float("compensation_max_tilt_deg", 35.0, lo=1.0, hi=60.0),
         vertical_compensation=fb.bool("vertical_compensation", False),
+        thrust_gain_tau_s=fb.float("thrust_gain_tau_s", 0.0, lo=0.0, hi=60.0),
         anchor=_anchor(root, tube.min_height),
     )
 

@@ -53,6 +53,7 @@ from flight_server.control import (
     RateDivider,
     ReferenceTrack,
     TakeoffAnchor,
+    ThrustGain,
     TubeMonitor,
     TubeStatus,
     hover_reference,
@@ -80,6 +81,7 @@ from flight_server.core.report import (
     mocap_status,
     pose_record,
     queue_status,
+    thrust_gain_status,
     tick_record,
 )
 from flight_server.core.requests import parse_fly
@@ -181,6 +183,9 @@ class FlightCore:
                                        math.radians(ctrl_cfg.compensation_max_tilt_deg),
                                        ctrl_cfg.vertical_compensation)
                      if ctrl_cfg.force_compensation else None)
+        self.thrust_gain = (ThrustGain(ctrl_cfg.thrust_gain_tau_s, cfg.tick_period,
+                                       robot.weight)
+                            if ctrl_cfg.thrust_gain_tau_s > 0.0 else None)
         self.anchor = (TakeoffAnchor(ctrl_cfg.anchor) if ctrl_cfg.anchor is not None
                        else None)
         self.flight = _Flight()
@@ -199,6 +204,7 @@ class FlightCore:
                          "dac_auth_rejected": 0, "dac_replayed": 0}
         self._landed_since: float | None = None
         self._last_tick: float | None = None
+        self._acting_thrust = 0.0            # N, the thrust the UKF was told acts this tick
         self._mocap_read_until: float | None = None
         self._last_est: Estimate | None = None
         self._tube_status: TubeStatus | None = None
@@ -542,11 +548,20 @@ class FlightCore:
         dt = cfg.tick_period if self._last_tick is None else max(now - self._last_tick, 0.0)
         self._last_tick = now
         # the wrench that reaches the robot now: commanded for a cycle, acting after it starts
-        self.ukf.step(self.sender.acting(now), now, self._read_horizon(now))
+        acting = self.sender.acting(now)
+        self._acting_thrust = float(acting[0])    # N, what the UKF is told acts
+        self.ukf.step(acting, now, self._read_horizon(now))
         est = self.ukf.estimate(now)
         self._last_est = est
         self.watchdogs.check(cfg, est, now)
         mode = self.modes.mode
+        gain = self.thrust_gain
+        if gain is not None:   # learnt airborne, away from the ground; a new flight restarts
+            if mode is Mode.HOVER or mode is Mode.TRACKING:
+                if est.healthy:
+                    gain.update(est.f_ext, est.q, self._acting_thrust, float(est.p[2]))
+            elif mode not in FLYING and gain.updates:
+                gain.reset()
         tube: TubeStatus | None = None
         self._ref_p = None
         if mode in FLYING:
@@ -608,11 +623,15 @@ class FlightCore:
                 self._ref_p = x_ref[0:3].copy()  # the track may reuse its buffers
                 p_in, v_in = anchor.shift(t_traj, est.p, est.v, self._ref_p)
             if comp is not None:   # the external force as a tilted gravity
-                comp.update(est.f_ext)
+                gain = self.thrust_gain   # less what the thrust gain already corrects
+                comp.update(est.f_ext if gain is None
+                            else gain.residual(est.f_ext, est.q, self._acting_thrust))
                 q_in = comp.perceive(est.q)
             fl.policy(p_in, v_in, q_in, est.omega, t_traj, out=self.u)
             if comp is not None:
                 self.u[0] = comp.thrust(float(self.u[0]), est.q)
+            if self.thrust_gain is not None:
+                self.u[0] /= self.thrust_gain.eta
             if fl.tube is not None:
                 tube = fl.tube.update(t_traj, p_in, v_in, q_in, fl.policy.omega_nn, now)
                 self._tube_status = tube
@@ -718,6 +737,7 @@ class FlightCore:
             "estimate": estimate_status(est),
             "ukf": dict(self.ukf.counters),
             "anchor": anchor_status(self.anchor),
+            "thrust_gain": thrust_gain_status(self.thrust_gain),
             "counters": dict(self.counters),
             "operator": {"timeout_s": self.cfg.operator_timeout,
                          "age_s": self.watchdogs.operator_age(now)},

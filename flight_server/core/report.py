@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from flight_server.control import TakeoffAnchor, TubeStatus
+from flight_server.control import TakeoffAnchor, ThrustGain, TubeStatus
 from flight_server.core.modes import Mode, ModeState
 from flight_server.core.primitives import Primitive
 from flight_server.estimator import Estimate
@@ -118,6 +118,14 @@ def anchor_status(anchor: TakeoffAnchor | None) -> dict[str, Any] | None:
         return None
     return {"active": anchor.active, "lifted_at_s": anchor.lifted_at,
             "offset_at_lift_m": anchor.offset_at_lift.round(5).tolist()}
+
+
+def thrust_gain_status(gain: ThrustGain | None) -> dict[str, Any] | None:
+    """The in-flight thrust gain (None when it is off): eta and its updates in this flight
+    (1.0 and 0 on the ground)."""
+    if gain is None:
+        return None
+    return {"eta": round(gain.eta, 5), "updates": gain.updates}
 
 
 def library_list(references: Mapping[str, ReferenceArtifact],
