@@ -1,34 +1,34 @@
 """The robot's thrust gain learnt in flight: produced over commanded thrust, a slow estimate.
 
-A policy is trained on a plant whose modules make exactly the thrust it asks for. A real robot
-makes eta times it: its mass, its modules' lift per volt and its amplifiers are a few percent
-off the model, together a gain on the collective thrust (held-out rigs of the nominal family:
-eta ~0.95-1.05). The NMPC expert, and the network that imitates it, has no integral action,
-so under eta < 1 it sags below the reference, most where the thrust peaks (figure 8: 0.85 cm
-mean sag, 1.7 cm at the peaks, on a rig whose eta is ~0.96, where the baseline's integral
-holds 0.24 cm).
+A policy is trained on a plant whose modules make exactly the thrust it asks for. A real
+robot makes eta times it: its mass, its modules' lift per volt and its amplifiers are a few
+percent off the model, together a gain on the collective thrust (training rigs of the
+nominal family: eta 0.91-1.04, bench/thrust_gain_ablation.py). The NMPC expert, and the
+network that imitates it, has no integral action, so under eta < 1 it sags below the
+reference, most where the thrust peaks (figure 8: 0.85 cm mean sag, 1.7 cm at the peaks, on
+a rig whose eta is ~0.96, where the baseline's integral holds 0.24 cm).
 
-The UKF's external force (world, N) already holds the thrust it was not told of,
-(eta - 1) F b3 with F the thrust the UKF was told acts (N) and b3 the body z-axis, beside a
-wind's drag, which is horizontal. Its vertical part is the thrust's alone, f_z = (eta - 1) F
-b3_z (projected on b3 instead, a steady wind's drag on the robot tilted against it would
-read as a thrust deficit of sin^2 of the tilt). Both sides are low-passed with time constant
-tau (s), so the maneuver's transients (the force estimate's own 0.17 s lag behind a thrust
-step) average out, and
+The UKF's external force (world, N) already holds the thrust it was not told of, (eta - 1) F
+b3 with F the thrust the UKF was told acts (N) and b3 the body z-axis, beside a wind's drag,
+which is horizontal. Its vertical part is the thrust's alone, f_z = (eta - 1) F b3_z
+(projected on b3 instead, a steady wind's drag on the robot tilted against it would read as
+a thrust deficit of sin^2 of the tilt). Both sides are low-passed with time constant tau
+(s), so the maneuver's transients (the force estimate's own 0.17 s lag behind a thrust step)
+average out, and
 
     eta = 1 + lp(f_z / b3_z) / lp(F),    clipped to [1 - limit, 1 + limit].
 
-The policy's thrust command is divided by eta. The force it explains, (eta - 1) F b3, is taken
-out of the force the compensation sees (`residual`): the UKF keeps holding it (it is told the
-divided command), and its horizontal part, in a tilted robot, is no push to cancel once the
-thrust is corrected (kept in, the figure 8's lateral error grew by 0.09 cm on held-out rigs
-while its altitude error fell). The estimate is open loop (its inputs are the
-UKF's, which sees the divided command as applied), so it does not fight the policy's own
-altitude feedback. It is frozen where f_ext . b3 is not a thrust error: at a thrust below
-min_thrust of the weight (the spin-up, the inverted phase of a flip), with b3 tilted more
-than acos(min_upright) from the vertical, below min_height (m) where the floor may carry
-the robot (a library trajectory starts its tracking on the ground and spins up there), and
-with an unhealthy estimate (the caller updates it in flight only).
+The policy's thrust command is divided by eta. The force it explains, (eta - 1) F b3, is
+taken out of the force the compensation sees (`residual`): the UKF keeps holding it (it is
+told the divided command), and its horizontal part, in a tilted robot, is no push to cancel
+once the thrust is corrected (kept in, dividing alone takes the figure 8's lateral error on
+training rigs from 0.97 to 1.10 cm while its altitude error falls). The estimate is open
+loop (its inputs are the UKF's, which sees the divided command as applied), so it does not
+fight the policy's own altitude feedback. It is frozen where f_z / b3_z is not a thrust
+error: at a thrust below min_thrust of the weight (the spin-up, the inverted phase of a
+flip), with b3 tilted more than acos(min_upright) from the vertical, below min_height (m)
+where the floor may carry the robot (a library trajectory starts its tracking on the ground
+and spins up there), and with an unhealthy estimate (the caller updates it in flight only).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import numpy as np
 
 
 class ThrustGain:
-    """Slow estimate of eta (dimensionless), updated once per control step.
+    """Slow estimate of eta (dimensionless), updated once per tick (dt).
 
     tau (s, > 0): the low-pass time constant; dt (s, > 0): the update period; weight (N):
     m g of the model; min_thrust (fraction of the weight) and min_upright (b3's world z) gate
@@ -69,7 +69,7 @@ class ThrustGain:
 
     def reset(self) -> None:
         """Forget what was learnt (eta = 1)."""
-        self._num = 0.0                   # N, lp(f_ext . b3)
+        self._num = 0.0                   # N, lp(f_z / b3_z)
         self._den = self.weight           # N, lp(F)
         self.eta = 1.0
         self.updates = 0
