@@ -281,7 +281,9 @@ def quat_mul_exp1(q: Sequence[float], rx: float, ry: float, rz: float) -> Quat:
 
 def quat_to_euler_xyz1(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
     """Vicon Euler XYZ angles (a, b, c) in rad of the quaternion (w, x, y, z). The scalar form
-    of `quat_to_euler_xyz`, with the same gimbal-lock branch and libm's hypot."""
+    of `quat_to_euler_xyz`, with the same gimbal-lock branch, and NumPy's hypot and arctan2:
+    NumPy's SIMD arctan2 differs from libm's math.atan2 by an ulp on some CPUs, so the scalar
+    form calls the array form's functions to stay equal to it to the bit on every host."""
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
@@ -289,7 +291,8 @@ def quat_to_euler_xyz1(w: float, x: float, y: float, z: float) -> tuple[float, f
     r01 = 2 * (xy - wz)
     r02 = 2 * (xz + wy)
     cb = float(np.hypot(r00, r01))
-    b = math.atan2(r02, cb)
+    b = float(np.arctan2(r02, cb))
     if cb < 1e-8:
-        return math.atan2(2 * (yz + wx), 1 - 2 * (xx + zz)), b, 0.0
-    return math.atan2(-(2 * (yz - wx)), 1 - 2 * (xx + yy)), b, math.atan2(-r01, r00)
+        return float(np.arctan2(2 * (yz + wx), 1 - 2 * (xx + zz))), b, 0.0
+    return (float(np.arctan2(-(2 * (yz - wx)), 1 - 2 * (xx + yy))), b,
+            float(np.arctan2(-r01, r00)))
