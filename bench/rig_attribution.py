@@ -23,6 +23,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from rig_sensitivity import _toml as toml_value  # noqa: E402  (bench/, the TOML of a value)
+
 from hil.evaluate import fly  # noqa: E402
 from hil.seeds import HELDOUT_RIGS, HELDOUT_SEEDS, check_heldout  # noqa: E402
 from plant_emulator import load_scenario  # noqa: E402
@@ -30,9 +32,7 @@ from protocol import load_policy, load_reference  # noqa: E402
 
 
 def _toml(v: Any) -> str:
-    if isinstance(v, tuple | list):
-        return "[" + ", ".join(repr(float(x)) for x in v) + "]"
-    return repr(float(v))
+    return toml_value(tuple(v) if isinstance(v, list) else v)
 
 
 def scenario_text(base: str, values: dict[str, Any], skip: str | None) -> str:

@@ -616,22 +616,22 @@ class FlightCore:
             q_in = est.q
             p_in, v_in = est.p, est.v
             anchor = self.anchor
+            gain = self.thrust_gain
             if fl.offset is not None:   # a primitive: the policy flies its own place
                 p_in = est.p - fl.offset
             elif anchor is not None and anchor.active:   # horizontal state from the liftoff
                 x_ref = track.sample(t_traj)[0]
                 self._ref_p = x_ref[0:3].copy()  # the track may reuse its buffers
                 p_in, v_in = anchor.shift(t_traj, est.p, est.v, self._ref_p)
-            if comp is not None:   # the external force as a tilted gravity
-                gain = self.thrust_gain   # less what the thrust gain already corrects
-                comp.update(est.f_ext if gain is None
+            if comp is not None:   # the external force as a tilted gravity, less what
+                comp.update(est.f_ext if gain is None   # the thrust gain already corrects
                             else gain.residual(est.f_ext, est.q, self._acting_thrust))
                 q_in = comp.perceive(est.q)
             fl.policy(p_in, v_in, q_in, est.omega, t_traj, out=self.u)
             if comp is not None:
                 self.u[0] = comp.thrust(float(self.u[0]), est.q)
-            if self.thrust_gain is not None:
-                self.u[0] /= self.thrust_gain.eta
+            if gain is not None:
+                self.u[0] /= gain.eta
             if fl.tube is not None:
                 tube = fl.tube.update(t_traj, p_in, v_in, q_in, fl.policy.omega_nn, now)
                 self._tube_status = tube

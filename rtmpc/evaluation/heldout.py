@@ -40,6 +40,7 @@ from robot_model import load_robot_params
 from rtmpc.evaluation.expert_flights import placeholder_policy
 from rtmpc.evaluation.monitor import deviations, held_level
 from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
+from rtmpc.reference import file_hash
 from rtmpc.workspace import TRAIN_CODE, code_digest
 
 CONTROLLERS = ("nn", "baseline", "expert")
@@ -106,11 +107,7 @@ def config_digest(config: str | Path) -> str:
     """sha256 (16 hex digits) over a server config file and every TOML file in its folder
     (robot, actuators, estimator, controller: what build_core reads), by name and content."""
     path = Path(config)
-    h = hashlib.sha256(path.name.encode() + b"\0" + path.read_bytes())
-    for f in sorted(path.parent.glob("*.toml")):
-        if f != path:
-            h.update(f.name.encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()[:16]
+    return file_hash([path, *sorted(f for f in path.parent.glob("*.toml") if f != path)])
 
 
 def plan_jobs(experiments: Sequence[tuple[str, str, str]] = LIBRARY_EXPERIMENTS, *,
