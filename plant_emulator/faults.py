@@ -22,6 +22,9 @@ Kinds and their parameters (unused parameters keep their defaults):
   during the window (listed first);
 - dac_sync_lost: the DAC sends no cycle sync during the window but keeps applying commands;
 - impulse: a force `force` (N, world) and torque `torque` (N m, body) act during the window;
+- tether_snag: the tether catches during the window: an extra pull of `pull` (N) towards its
+  anchor at the attachment, as its random snags do (plant_emulator.environment.tether), at a
+  chosen time, strength and length (stress tests; no effect without a tether);
 - emulator_restart: the emulator process goes down for `duration` s (no output, commands
   lost, DAC outputs zero, the robot keeps moving under gravity) and comes back: the DAC cycle
   counter restarts at 0 (new DAC clock epoch), Vicon frame numbers restart at frame_start.
@@ -38,7 +41,7 @@ from typing import Any
 from protocol import ConfigError, Section
 
 KINDS = ("mocap_outage", "mocap_loss", "mocap_delay", "mocap_duplicate", "mocap_reorder",
-         "second_body", "dac_sync_lost", "impulse", "emulator_restart")
+         "second_body", "dac_sync_lost", "impulse", "tether_snag", "emulator_restart")
 TRIGGERS = ("time", "enable", "takeoff", "manual")
 MOCAP_KINDS = frozenset({"mocap_outage", "mocap_loss", "mocap_delay", "mocap_duplicate",
                          "mocap_reorder", "second_body"})
@@ -47,7 +50,8 @@ _EPS_T = 1e-12  # s: a restart ending within it of the downtime's end ends the d
 
 @dataclass(frozen=True)
 class Fault:
-    """One scheduled fault. Times in s, force in N (world), torque in N m (body)."""
+    """One scheduled fault. Times in s, force in N (world), torque in N m (body), pull in N
+    (a tether snag's, towards the anchor)."""
 
     kind: str
     at: float = 0.0
@@ -61,6 +65,7 @@ class Fault:
     torque: tuple[float, float, float] = (0.0, 0.0, 0.0)
     body_name: str = "robot_2"
     body_position: tuple[float, float, float] = (0.3, 0.3, 0.0)
+    pull: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -74,6 +79,8 @@ class Fault:
         if not 0.0 <= self.probability <= 1.0:
             raise ConfigError(f"fault {self.kind}: probability must be in [0, 1], got "
                               f"{self.probability}")
+        if not 0.0 <= self.pull <= 0.1:
+            raise ConfigError(f"fault {self.kind}: pull must be in [0, 0.1] N, got {self.pull}")
         if self.kind == "emulator_restart" and not math.isfinite(self.duration):
             raise ConfigError("fault emulator_restart: duration (downtime) must be finite")
         if not self.name:
@@ -85,7 +92,7 @@ class Fault:
 
 
 _FAULT_KEYS = ("kind", "at", "duration", "trigger", "name", "probability", "delay", "count",
-               "force", "torque", "body_name", "body_position")
+               "force", "torque", "body_name", "body_position", "pull")
 
 
 def fault_from_dict(d: dict[str, Any], where: str) -> Fault:
@@ -114,6 +121,7 @@ def fault_from_dict(d: dict[str, Any], where: str) -> Fault:
         torque=(t3[0], t3[1], t3[2]),
         body_name=s.str("body_name", dflt.body_name),
         body_position=(b3[0], b3[1], b3[2]),
+        pull=s.float("pull", 0.0, lo=0.0, hi=0.1),
     )
 
 

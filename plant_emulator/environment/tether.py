@@ -123,6 +123,7 @@ class TetherModel:
         self._u = 1.0
         self.snag_until = -math.inf
         self.snag_force = 0.0
+        self.fault_pull = 0.0  # N towards the anchor, set by the core from tether_snag faults
         self._next_snag = self._draw_snag(float(t0))
         self.wrapped_until = -math.inf
         self.wrap_attach = self._attach  # m, body frame, while wrapped
@@ -237,6 +238,7 @@ class TetherModel:
             extra += sc.taut_stiffness * stretch
         if t < self.snag_until:
             extra += self.snag_force
+        extra += self.fault_pull
         if extra > 0.0 and dist > 0.0:
             fx += extra * dx / dist
             fy += extra * dy / dist

@@ -219,6 +219,39 @@ def test_impulse_changes_momentum_by_force_times_duration() -> None:
     assert np.all(core.f_ext == 0.0)
 
 
+def test_tether_snag_pulls_towards_the_anchor_in_its_window() -> None:
+    """A tether_snag fault adds its pull (N) along the attachment-to-anchor direction for
+    its window only, as a random snag would; the random snags are off here."""
+    base = scenario("nominal")
+    sc = dataclasses.replace(base, tether=dataclasses.replace(base.tether, snag_rate=0.0),
+                             faults=(Fault("tether_snag", at=0.1, duration=0.05,
+                                           pull=1.2e-3),))
+    core = make_core(sc, x0=airborne(0.5))
+    tether = core.tether
+    assert tether is not None
+    core.advance(0.099)
+    assert tether.fault_pull == 0.0
+    core.advance(0.12)
+    assert tether.fault_pull == pytest.approx(1.2e-3)
+    x, t, va = list(core.x), core.t, [0.0, 0.0, 0.0]
+    with_pull, _ = tether.wrench(x, t, va)
+    tether.fault_pull = 0.0
+    without, _ = tether.wrench(x, t, va)
+    qw, qx, qy, qz = x[6:10]
+    r = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
+                  [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
+                  [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)]])
+    to_anchor = np.asarray(sc.tether.anchor) - (np.asarray(x[:3]) + r @ np.asarray(
+        sc.tether.attach))
+    expected = 1.2e-3 * to_anchor / np.linalg.norm(to_anchor)
+    assert np.asarray(with_pull) - np.asarray(without) == pytest.approx(expected, abs=1e-9)
+    core.advance(0.2)
+    assert tether.fault_pull == 0.0
+    assert core.faults.log[0]["kind"] == "tether_snag"
+    with pytest.raises(ConfigError, match="pull"):
+        Fault("tether_snag", pull=-1e-3)
+
+
 # ------------------------------------------------------------------ triggers and parsing
 
 
