@@ -50,7 +50,11 @@ class Budget:
     learns only what the expert does beyond the law its augmented labels follow;
     envelope_rigs: with > 0, that many more expert-envelope flights, flight k on training rig
     k of the family (emulator seeds from rtmpc.chain.ENVELOPE_RIG_SEED), so the monitor's
-    tube holds what the expert itself does on the family's robots (rtmpc.export).
+    tube holds what the expert itself does on the family's robots (rtmpc.export);
+    dagger_snags: with > 0, the DAgger rollouts fly the scenario with tether snags at that
+    rate (1/s, the scenario's force and duration; nominal's rate is 0.02/s), so the states
+    the network reaches after a catch of the wire are relabelled by the expert
+    (rtmpc.chain.snag_scenario).
     """
 
     name: str
@@ -84,6 +88,7 @@ class Budget:
     residual: int = 0
     anchored: int = 0
     envelope_rigs: int = 0
+    dagger_snags: float = 0.0
 
 
 BUDGETS = {
@@ -152,12 +157,13 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
              ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1),
              ("tube_family", "q", 0, 1), ("residual", "u", 0, 1), ("anchored", "n", 0, 1),
-             ("envelope_rigs", "v", 0, 1))
+             ("envelope_rigs", "v", 0, 1), ("dagger_snags", "j", 0.0, 10))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of
 the flips, `z20` NMPC-labelled draws in one, `q8` a tube over eight training rigs, `u1` a
-residual network, `v32` the expert's envelope over 32 training rigs; `bc_minutes` sets the
+residual network, `v32` the expert's envelope over 32 training rigs, `j10` DAgger rollouts
+with a tether snag per second on average; `bc_minutes` sets the
 budget's bc_max_seconds)."""
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every

@@ -103,13 +103,28 @@ class TrainReport:
 
 
 def budget_key(b: Budget) -> dict[str, Any]:
-    """The budget's fields for the configuration hash. `rigs`, `tube_family`, `anchored` and
-    `envelope_rigs` enter only when set, so the runs cached before they existed keep their hash."""
+    """The budget's fields for the configuration hash. `rigs`, `tube_family`, `anchored`,
+    `envelope_rigs` and `dagger_snags` enter only when set, so the runs cached before they
+    existed keep their hash."""
     d = asdict(b)
-    for key in ("rigs", "tube_family", "anchored", "envelope_rigs"):
+    for key in ("rigs", "tube_family", "anchored", "envelope_rigs", "dagger_snags"):
         if not d.get(key):
             d.pop(key, None)
     return d
+
+
+def snag_scenario(scenario: str, rate: float, folder: Path) -> str:
+    """A scenario file in `folder` extending `scenario` (a name or a path) with tether snags
+    at `rate` (1/s), its path as a string; `scenario` itself when rate is 0."""
+    if rate <= 0.0:
+        return scenario
+    named = not (scenario.endswith(".toml") or "/" in scenario)  # a shipped scenario's name
+    base = scenario if named else str(Path(scenario).resolve())
+    path = folder / "dagger_snags.toml"
+    path.write_text(f'extends = "{base}"\nname = "dagger_snags"\n'
+                    f'description = "the DAgger rollouts\' scenario: tether snags at '
+                    f'{rate:g}/s"\n[tether]\nsnag_rate = {rate!r}\n')
+    return str(path)
 
 
 def training_rigs(b: Budget) -> list[int | None]:
@@ -477,7 +492,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         lr_final=0.1 * b.ft_lr, samples_per_step=b.dagger_samples,
                         rollouts=b.dagger_rollouts, gate=b.dagger_gate,
                         keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align),
-                        body_inputs=bool(b.body_inputs), scenario=scenario,
+                        body_inputs=bool(b.body_inputs),
+                        scenario=snag_scenario(scenario, b.dagger_snags, rd),
                         rigs=tuple(r for r in training_rigs(b) if r is not None))
 
     def keep(step: Any) -> None:

@@ -114,6 +114,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "rig family, so the monitor's tube holds the expert's own excursions "
                         "on the family's robots (budget tag vN; default: the budget's, 32 for "
                         "a trajectory outside the library, 0: none)")
+    p.add_argument("--dagger-snags", type=float, default=None, metavar="RATE",
+                   help="the DAgger rollouts fly the scenario with tether snags at RATE per "
+                        "second (its force and duration; nominal's rate is 0.02), so the "
+                        "states after a catch of the wire are relabelled (budget tag jN, N = "
+                        "10 x RATE; default: the budget's, none)")
     p.add_argument("--tube-family", type=int, default=None, metavar="N",
                    help="the Monte-Carlo tube's rollouts fly N training rigs of the nominal "
                         "rig family, or of --rig's own (mass, inertia, arms, calibration; two "

@@ -625,6 +625,31 @@ def test_command_line_overrides_name_the_budget() -> None:
     for bad in ("-0.1", "1.5"):
         with pytest.raises(SystemExit, match="tube-wraps"):
             budget_of(parser.parse_args(["train", "flips_10", "--tube-wraps", bad]))
+    b = budget_of(parser.parse_args(["train", "repeated_saccade", "--budget", "shipped",
+                                     "--dagger-snags", "1"]), "repeated_saccade")
+    assert (b.name, b.dagger_snags) == ("library+m15+j10", 1.0)
+    with pytest.raises(SystemExit, match="dagger-snags"):
+        budget_of(parser.parse_args(["train", "flip", "--dagger-snags", "-1"]))
+
+
+def test_snag_scenario_raises_only_the_snag_rate(tmp_path: Path) -> None:
+    """The DAgger rollouts' scenario with snags is the trained-for scenario with its tether's
+    snag rate raised, everything else (the rig family too) inherited; rate 0 is the
+    scenario itself."""
+    from plant_emulator import load_scenario
+    from rtmpc.chain import budget_key, snag_scenario
+
+    assert snag_scenario("nominal", 0.0, tmp_path) == "nominal"
+    assert not list(tmp_path.iterdir())
+    base = load_scenario("nominal")
+    for given in ("nominal", str(REPO / "configs" / "scenarios" / "nominal.toml")):
+        sc = load_scenario(snag_scenario(given, 1.5, tmp_path))
+        assert sc.tether.snag_rate == 1.5 != base.tether.snag_rate
+        assert replace(sc.tether, snag_rate=base.tether.snag_rate) == base.tether
+        assert sc.rig == base.rig and sc.plant == base.plant
+    # a budget without snags keeps the hash it had before the field existed
+    assert "dagger_snags" not in budget_key(BUDGETS["library"])
+    assert budget_key(replace(BUDGETS["library"], dagger_snags=1.0))["dagger_snags"] == 1.0
 
 
 def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:
