@@ -435,6 +435,37 @@ def _clean_runs(m: dict[str, Any]) -> tuple[int, int]:
             len(runs))
 
 
+def _heldout_failures(entries: dict[str, dict[str, Any]], held: list[str]) -> list[str]:
+    """One line per held-out flight the controller did not complete itself: its rig, how
+    tracking ended and after how long (the run folder's diagnostics.json), so a missed
+    20/20 names its flights; the causes measured are in findings.md."""
+    lines: list[str] = []
+    for eid in held:
+        m = entries[eid]["metrics"]
+        folder = entries[eid].get("dir")
+        for k, r in enumerate((m or {}).get("runs", []), start=1):
+            if _refused(r) or (r.get("success") and not r.get("fallback_engaged")):
+                continue
+            what = f"{eid} run {k}"
+            diag: dict[str, Any] = {}
+            if folder is not None and (Path(folder) / f"run{k}" / "diagnostics.json").exists():
+                try:
+                    diag = json.loads((Path(folder) / f"run{k}" / "diagnostics.json").read_text())
+                except ValueError:
+                    diag = {}
+            if diag.get("rig_seed") is not None:
+                what += f" (rig {diag['rig_seed']}, emulator seed {diag.get('seed')})"
+            end = diag.get("tracking_exit")
+            how = (f"tracking ended in {end} after {diag['tracking_s']:.2f} s"
+                   if end and diag.get("tracking_s") is not None
+                   else "not completed by the controller")
+            lines.append(f"- {what}: {how}")
+    if lines:
+        lines = ["", "Flights not completed by the controller (causes: "
+                 f"[results/{FINDINGS}](results/{FINDINGS})):", "", *lines]
+    return lines
+
+
 def heldout_section(entries: dict[str, dict[str, Any]], plots_dir: Path | None) -> list[str]:
     """RESULTS.md's "Rigs it was not tuned on": the sweep's held-out group through the real
     processes, then the lockstep breadth from docs/results/heldout.md when it exists."""
@@ -466,6 +497,7 @@ def heldout_section(entries: dict[str, dict[str, Any]], plots_dir: Path | None) 
               "repeat:", ""]
         L += _table(["experiment", "success", "RMS position mean (cm)", "worst (cm)",
                      "not flown"], rows)
+        L += _heldout_failures(entries, held)
         if any(r[-1] not in ("0", "–") for r in rows):
             L += ["", "Not flown: the server refused `fly` for a robot more than 3 cm from the "
                   "trajectory's start (the flights' diagnostics.json give its reason). No "

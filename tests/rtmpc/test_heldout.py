@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -76,8 +77,17 @@ def test_results_md_embeds_the_lockstep_breadth_and_the_real_process_group(
     assert "| heldout_figure8_nn | 1/2 | 1.00 | 1.00 | 1 |" in text
     assert "![p](results/heldout_rms.png)" in text and "### sub" in text
     assert "Not flown: the server refused `fly`" in text
-    flown = {"heldout_figure8_nn": {"metrics": {"runs": runs[:2]}}}
-    assert "Not flown:" not in "\n".join(heldout_section(flown, tmp_path))
+    # the flight handed to the fallback is named, with its rig and how tracking ended
+    assert "- heldout_figure8_nn run 2: not completed by the controller" in text
+    (tmp_path / "run2").mkdir()
+    (tmp_path / "run2" / "diagnostics.json").write_text(json.dumps(
+        {"rig_seed": 1006, "seed": 100006, "tracking_exit": "RECOVERY", "tracking_s": 2.447}))
+    flown = {"heldout_figure8_nn": {"metrics": {"runs": runs[:2]}, "dir": tmp_path}}
+    text = "\n".join(heldout_section(flown, tmp_path))
+    assert "Not flown:" not in text
+    assert ("- heldout_figure8_nn run 2 (rig 1006, emulator seed 100006): tracking ended in "
+            "RECOVERY after 2.45 s") in text
+    assert "run 1" not in text
     assert heldout_section({}, None) == []
 
 
