@@ -46,6 +46,7 @@ from flight_server.core.build import build_core  # noqa: E402
 from hil.evaluate import FLY_AT, fly  # noqa: E402
 from hil.lockstep import DEFAULT_CONFIG  # noqa: E402
 from hil.seeds import check_training  # noqa: E402
+from plant_emulator import write_derived  # noqa: E402
 from protocol import PolicyArtifact, load_policy, load_reference  # noqa: E402
 
 SEED_BASE = 5000
@@ -57,16 +58,11 @@ def snag_scenario(base: str, at: float | None, pull: float, duration: float,
                   folder: Path) -> str:
     """A scenario file extending `base`: its random snags off and, unless `at` is None, one
     tether_snag fault of `pull` N for `duration` s at `at` s of lockstep time."""
-    named = not (base.endswith(".toml") or "/" in base)
-    parent = base if named else str(Path(base).resolve())
-    text = (f'extends = "{parent}"\nname = "snag_sweep"\n'
-            'description = "one scheduled tether snag"\n[tether]\nsnag_rate = 0.0\n')
-    if at is not None:
-        text += (f'[[fault]]\nkind = "tether_snag"\nat = {at!r}\nduration = {duration!r}\n'
-                 f'pull = {pull!r}\n')
+    faults = [] if at is None else [{"kind": "tether_snag", "at": at, "duration": duration,
+                                     "pull": pull}]
     path = folder / f"snag_{'none' if at is None else f'{at:.4f}'}.toml"
-    path.write_text(text)
-    return str(path)
+    return str(write_derived(path, base, "snag_sweep", "one scheduled tether snag",
+                             {"tether": {"snag_rate": 0.0}}, faults))
 
 
 def longest_outside(rows: list[dict[str, Any]], tick: float) -> tuple[float, float]:

@@ -448,9 +448,10 @@ def _heldout_failures(entries: dict[str, dict[str, Any]], held: list[str]) -> li
                 continue
             what = f"{eid} run {k}"
             diag: dict[str, Any] = {}
-            if folder is not None and (Path(folder) / f"run{k}" / "diagnostics.json").exists():
+            path = None if folder is None else Path(folder) / f"run{k}" / "diagnostics.json"
+            if path is not None and path.exists():
                 try:
-                    diag = json.loads((Path(folder) / f"run{k}" / "diagnostics.json").read_text())
+                    diag = json.loads(path.read_text())
                 except ValueError:
                     diag = {}
             if diag.get("rig_seed") is not None:

@@ -24,6 +24,7 @@ from plant_emulator.scenario import (
     Scenario,
     load_scenario,
     scenario_from_dict,
+    write_derived,
 )
 from plant_emulator.truth import (
     EVENT_SCHEMA,
@@ -58,4 +59,5 @@ __all__ = [
     "load_scenario",
     "read_truth",
     "scenario_from_dict",
+    "write_derived",
 ]

@@ -7,6 +7,8 @@ key below is required, so each value of a flown scenario stands in a file with i
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from itertools import pairwise
 from pathlib import Path
@@ -109,6 +111,35 @@ def _resolve(name_or_path: str, base_dir: Path) -> Path:
     beside = base_dir / f"{name_or_path}.toml"
     shipped = DEFAULT_SCENARIOS_DIR / f"{name_or_path}.toml"
     return shipped if not beside.exists() and shipped.exists() else beside
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, str):
+        return json.dumps(v)   # a TOML basic string is a JSON string
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML value for {v!r}")
+
+
+def write_derived(path: Path, base: str, name: str, description: str,
+                  tables: dict[str, dict[str, object]] | None = None,
+                  faults: Sequence[dict[str, object]] = ()) -> Path:
+    """Write a scenario file at `path` that extends `base` (a shipped scenario's name, or a
+    file's path, written absolute so the new file may lie anywhere) with the keys of
+    `tables` ({section: {key: value}}) and the [[fault]] tables `faults`; returns `path`."""
+    named = not (base.endswith(".toml") or "/" in base)
+    lines = [f"extends = {_toml_value(base if named else str(Path(base).resolve()))}",
+             f"name = {_toml_value(name)}", f"description = {_toml_value(description)}"]
+    for section, keys in (tables or {}).items():
+        lines += [f"[{section}]", *(f"{k} = {_toml_value(v)}" for k, v in keys.items())]
+    for fault in faults:
+        lines += ["[[fault]]", *(f"{k} = {_toml_value(v)}" for k, v in fault.items())]
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def _load_merged(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:

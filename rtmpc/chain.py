@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from hil import evaluate_policy
 from hil.seeds import TRAINING_RIGS, check_training
+from plant_emulator import write_derived
 from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy, residual_table
 from robot_model import load_robot_params
 from rtmpc.artifact import build_artifact, excursion_envelope, export_policy, unit_quaternions
@@ -118,13 +119,9 @@ def snag_scenario(scenario: str, rate: float, folder: Path) -> str:
     at `rate` (1/s), its path as a string; `scenario` itself when rate is 0."""
     if rate <= 0.0:
         return scenario
-    named = not (scenario.endswith(".toml") or "/" in scenario)  # a shipped scenario's name
-    base = scenario if named else str(Path(scenario).resolve())
-    path = folder / "dagger_snags.toml"
-    path.write_text(f'extends = "{base}"\nname = "dagger_snags"\n'
-                    f'description = "the DAgger rollouts\' scenario: tether snags at '
-                    f'{rate:g}/s"\n[tether]\nsnag_rate = {rate!r}\n')
-    return str(path)
+    return str(write_derived(folder / "dagger_snags.toml", scenario, "dagger_snags",
+                             f"the DAgger rollouts' scenario: tether snags at {rate:g}/s",
+                             {"tether": {"snag_rate": float(rate)}}))
 
 
 def training_rigs(b: Budget) -> list[int | None]:

@@ -252,6 +252,24 @@ def test_tether_snag_pulls_towards_the_anchor_in_its_window() -> None:
         Fault("tether_snag", pull=-1e-3)
 
 
+def test_a_derived_scenario_file_extends_its_base_with_tables_and_faults(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """write_derived: the base by name or by a relative path (written absolute, so the file
+    may lie anywhere), its tables' keys over the base's, and [[fault]] tables."""
+    from plant_emulator import load_scenario, write_derived
+
+    base = load_scenario("nominal")
+    monkeypatch.chdir(REPO)
+    for given in ("nominal", "configs/scenarios/nominal.toml"):
+        p = write_derived(tmp_path / "d.toml", given, "derived", "a test",
+                          {"tether": {"snag_rate": 0.5}},
+                          [{"kind": "tether_snag", "at": 1.5, "duration": 0.04, "pull": 1e-3}])
+        sc = load_scenario(str(p))
+        assert (sc.name, sc.tether.snag_rate) == ("derived", 0.5)
+        assert dataclasses.replace(sc.tether, snag_rate=base.tether.snag_rate) == base.tether
+        assert sc.faults == (Fault("tether_snag", at=1.5, duration=0.04, pull=1e-3),)
+
+
 # ------------------------------------------------------------------ triggers and parsing
 
 
