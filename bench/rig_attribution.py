@@ -27,7 +27,7 @@ from rig_sensitivity import _toml as toml_value  # noqa: E402  (bench/, the TOML
 
 from hil.evaluate import fly  # noqa: E402
 from hil.seeds import HELDOUT_RIGS, HELDOUT_SEEDS, check_heldout  # noqa: E402
-from plant_emulator import load_scenario  # noqa: E402
+from plant_emulator import load_scenario, write_derived  # noqa: E402
 from protocol import load_policy, load_reference  # noqa: E402
 
 
@@ -35,26 +35,22 @@ def _toml(v: Any) -> str:
     return toml_value(tuple(v) if isinstance(v, list) else v)
 
 
-def scenario_text(base: str, values: dict[str, Any], skip: str | None) -> str:
-    """A scenario extending `base` with every drawn value but `skip` (section.key)."""
-    sections: dict[str, list[str]] = {}
+def write_scenario(path: Path, base: str, values: dict[str, Any], skip: str | None) -> Path:
+    """A scenario file extending `base` with every drawn value but `skip` (section.key)."""
+    tables: dict[str, dict[str, object]] = {}
     for name, v in values.items():
-        if name == skip:
-            continue
-        section, key = name.split(".", 1)
-        sections.setdefault(section, []).append(f"{key} = {_toml(v)}")
-    lines = [f'extends = "{base}"', 'name = "attribution"',
-             f'description = "a drawn rig{" without " + skip if skip else ""}"']
-    for section, rows in sections.items():
-        lines += [f"[{section}]", *rows]
-    return "\n".join(lines) + "\n"
+        if name != skip:
+            section, key = name.split(".", 1)
+            tables.setdefault(section, {})[key] = v
+    return write_derived(path, base, "attribution",
+                         f"a drawn rig{' without ' + skip if skip else ''}", tables)
 
 
-def flight(traj: str, text: str, seed: int) -> tuple[float, bool]:
-    """RMS position (cm) and success of one tube-off flight of the scenario `text`."""
+def flight(traj: str, base: str, values: dict[str, Any], skip: str | None,
+           seed: int) -> tuple[float, bool]:
+    """RMS position (cm) and success of one tube-off flight of the drawn rig without `skip`."""
     with tempfile.TemporaryDirectory() as d:
-        path = Path(d) / "attribution.toml"
-        path.write_text(text)
+        path = write_scenario(Path(d) / "attribution.toml", base, values, skip)
         ref = load_reference(REPO / "references" / f"{traj}.npz")
         pol = load_policy(REPO / "policies" / f"{traj}.npz")
         m = fly(ref, policy=pol, scenario=str(path), seed=seed, tube=False).metrics
@@ -77,9 +73,8 @@ def main() -> None:
     values = sc.rig.as_dict()["values"]
     names = [None, *values]
     with ProcessPoolExecutor(a.workers) as ex:
-        res = list(ex.map(flight, [a.trajectory] * len(names),
-                          [scenario_text(a.scenario, values, n) for n in names],
-                          [seed] * len(names)))
+        res = list(ex.map(flight, [a.trajectory] * len(names), [a.scenario] * len(names),
+                          [values] * len(names), names, [seed] * len(names)))
     drawn, ok = res[0]
     print(f"{a.trajectory}, held-out rig {rig} (seed {seed}), tube off: RMS {drawn:.2f} cm "
           f"({'completed' if ok else 'failed'}) with every drawn value; with one back at "
