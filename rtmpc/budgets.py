@@ -54,7 +54,9 @@ class Budget:
     dagger_snags: with > 0, the DAgger rollouts fly the scenario with tether snags at that
     rate (1/s, the scenario's force and duration; nominal's rate is 0.02/s), so the states
     the network reaches after a catch of the wire are relabelled by the expert
-    (rtmpc.chain.snag_scenario).
+    (rtmpc.chain.snag_scenario); tube_snags: with > 0, the Monte-Carlo tube's W also holds
+    tether snags at that rate (1/s; rtmpc.demos.DisturbanceSet, at least 16 rollouts), so the
+    tube, the sampling box and the monitor hold the excursions a catch of the wire makes.
     """
 
     name: str
@@ -89,6 +91,7 @@ class Budget:
     anchored: int = 0
     envelope_rigs: int = 0
     dagger_snags: float = 0.0
+    tube_snags: float = 0.0
 
 
 BUDGETS = {
@@ -157,13 +160,15 @@ OVERRIDES = (("bc_epochs", "e", 1, 1), ("dagger_rollouts", "r", 1, 1),
              ("dagger_align", "a", 0, 1), ("body_inputs", "b", 0, 1),
              ("tube_wraps", "o", 0.0, 100), ("rigs", "y", 0, 1),
              ("tube_family", "q", 0, 1), ("residual", "u", 0, 1), ("anchored", "n", 0, 1),
-             ("envelope_rigs", "v", 0, 1), ("dagger_snags", "j", 0.0, 10))
+             ("envelope_rigs", "v", 0, 1), ("dagger_snags", "j", 0.0, 10),
+             ("tube_snags", "h", 0.0, 10))
 """(Budget field = option --FIELD, tag in the budget's name, smallest value, factor of the
 value in the tag: `m33` is a 0.33 mapping error, `l20` a fine-tuning step of 2e-4, in steps of
 1e-5, `w20` a sampling box twice the tube, `o40` a tube whose W wraps the tether after 40 % of
 the flips, `z20` NMPC-labelled draws in one, `q8` a tube over eight training rigs, `u1` a
 residual network, `v32` the expert's envelope over 32 training rigs, `j10` DAgger rollouts
-with a tether snag per second on average; `bc_minutes` sets the
+with a tether snag per second on average, `h10` a tube whose W holds a tether snag per
+second; `bc_minutes` sets the
 budget's bc_max_seconds)."""
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
@@ -288,6 +293,11 @@ def budget_of(args: argparse.Namespace, traj: str | None = None) -> Budget:
             DisturbanceSet(wrap_probability=over["tube_wraps"])
         except ValueError as e:
             raise SystemExit(f"rtmpc train: --tube-wraps: {e}") from None
+    if "tube_snags" in over:
+        try:
+            DisturbanceSet(snag_rate=over["tube_snags"])
+        except ValueError as e:
+            raise SystemExit(f"rtmpc train: --tube-snags: {e}") from None
     name = Path(traj).stem if traj is not None and traj.endswith(".npz") else traj
     library = name is not None and name in policy_names()
     if args.budget == "shipped":

@@ -105,10 +105,11 @@ class TrainReport:
 
 def budget_key(b: Budget) -> dict[str, Any]:
     """The budget's fields for the configuration hash. `rigs`, `tube_family`, `anchored`,
-    `envelope_rigs` and `dagger_snags` enter only when set, so the runs cached before they
-    existed keep their hash."""
+    `envelope_rigs`, `dagger_snags` and `tube_snags` enter only when set, so the runs cached
+    before they existed keep their hash."""
     d = asdict(b)
-    for key in ("rigs", "tube_family", "anchored", "envelope_rigs", "dagger_snags"):
+    for key in ("rigs", "tube_family", "anchored", "envelope_rigs", "dagger_snags",
+                "tube_snags"):
         if not d.get(key):
             d.pop(key, None)
     return d
@@ -224,7 +225,8 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
              executor: Executor | None, runs: Path, seed: int, log: Callable[[str], None],
              progress: bool = True, duration: float | None = None,
              mapping_error: float = 0.0, wraps: float = 0.0,
-             family: int = 0, rig: RigFile | None = None) -> dict[str, np.ndarray]:
+             family: int = 0, rig: RigFile | None = None,
+             snags: float = 0.0) -> dict[str, np.ndarray]:
     """dx (13,), dxp (12,), du (3,) of the tube: a cached `rtmpc tube` run (default rollouts
     first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
     W also holds per-module calibration errors up to it and at least
@@ -232,21 +234,23 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet); with a
     family (count) the rollouts fly that many training rigs of the rig family
     (rtmpc.expert.family); with an identified `rig` (params its body) the plant has its lift
-    errors and the family is the rig file's."""
+    errors and the family is the rig file's; with snags (1/s) W also holds tether snags at
+    that rate."""
     path, digest_of_rig = ("", "") if rig is None else (rig.path, rig.digest)
     _, default = tube_settings(ref, seed=seed, mapping_error=mapping_error, wraps=wraps,
-                               family=family, rig=path)
-    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps, family, path)
+                               family=family, rig=path, snags=snags)
+    _, tcfg = tube_settings(ref, rollouts, seed, mapping_error, wraps, family, path, snags)
     for n in dict.fromkeys((default.rollouts, tcfg.rollouts)):
         digest = tube_digest(ref, n, seed, duration, mapping_error=mapping_error,
-                             wraps=wraps, family=family, rig_digest=digest_of_rig)
+                             wraps=wraps, family=family, rig_digest=digest_of_rig,
+                             snags=snags)
         f = runs / f"tube-{ref.name}-{digest}-s{seed}" / "tube.npz"
         if f.exists():
             with np.load(f) as z:
                 log(f"tube: cached {f.parent} ({n} rollouts)")
                 return {k: z[k] for k in ("dx", "dxp", "du")}
     digest = tube_digest(ref, tcfg.rollouts, seed, duration, mapping_error=mapping_error,
-                         wraps=wraps, family=family, rig_digest=digest_of_rig)
+                         wraps=wraps, family=family, rig_digest=digest_of_rig, snags=snags)
     sets = default_sets(params)
 
     def bar(it: Any, total: int) -> Any:
@@ -261,6 +265,8 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
                                 "wraps": wraps, "rig_family": family}
     if rig is not None:
         extra["rig"] = {"file": rig.path, "sha256": rig.digest}
+    if snags > 0:
+        extra["snags"] = snags
     save_tube_run(d, res, ref, seed=seed, config_hash=digest, extra=extra)
     log(f"tube: {tcfg.rollouts} rollouts, {len(res.violations)} violations -> {d}")
     return {"dx": res.dx, "dxp": res.dxp, "du": res.du}
@@ -389,7 +395,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     demo, _ = expert_demo(ref, params, nmpc, runs, seed, log, progress, duration, rig_digest)
     t1 = lap("demonstration", t0)
     tube = get_tube(ref, params, demo, b.tube_rollouts, executor, runs, seed, log, progress,
-                    duration, b.tube_mapping_error, b.tube_wraps, b.tube_family, rf)
+                    duration, b.tube_mapping_error, b.tube_wraps, b.tube_family, rf,
+                    b.tube_snags)
     t1 = lap("tube", t1)
     aug_cfg = AugmentConfig(samples_per_step=b.samples_per_step, seed=seed,
                             wide_scale=b.wide_scale)
@@ -426,6 +433,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
         bc_opts["tube_wraps"] = b.tube_wraps
     if b.tube_family > 0:
         bc_opts["tube_family"] = b.tube_family
+    if b.tube_snags > 0:
+        bc_opts["tube_snags"] = b.tube_snags
     if b.canonical_q:
         bc_opts["canonical_q"] = b.canonical_q
     if b.phase_time:

@@ -38,6 +38,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="W also holds tether wraps: each completed body flip wraps the tether "
                         "with probability P (rtmpc.demos.DisturbanceSet), at least 16 rollouts "
                         "(default: 0)")
+    p.add_argument("--snags", type=float, default=0.0, metavar="RATE",
+                   help="W also holds tether snags at RATE per second (pulls towards the "
+                        "tether's anchor, as the emulator's; rtmpc.demos.DisturbanceSet), at "
+                        "least 16 rollouts (default: 0)")
     p.add_argument("--family", type=int, default=0, metavar="N",
                    help="rollouts fly N training rigs of the nominal rig family in turn (their "
                         "mass, inertia, arms and calibration errors: rtmpc.expert.family), two "
@@ -54,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
                           duration=args.duration, executor=args.executor,
                           sensitivity=not args.no_sensitivity, out=args.out, force=True,
                           mapping_error=args.mapping_error, wraps=args.wraps,
-                          family=args.family)
+                          family=args.family, snags=args.snags)
     disp = summary["dxp_display"]
     assert isinstance(disp, dict)
     print("tube half-widths dx' (cm, cm/s, deg, deg/s): "

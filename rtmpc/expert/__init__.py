@@ -3,6 +3,9 @@ Monte-Carlo tube, their run folders and the report over the library."""
 
 from rtmpc.expert.demonstrations import (
     CONTROL_DT,
+    SNAG_ANCHOR,
+    SNAG_DURATION,
+    SNAG_FORCE,
     WRAP_DURATION,
     WRAP_LIFT_LOSS,
     WRAP_TORQUE,
@@ -81,6 +84,7 @@ from rtmpc.expert.slot import (
 )
 from rtmpc.expert.tube_runs import (
     MAPPING_ROLLOUTS,
+    SNAG_ROLLOUTS,
     WRAP_ROLLOUTS,
     finish_tube,
     nominal_job,
@@ -100,6 +104,10 @@ __all__ = [
     "REPORT_LIBRARY",
     "REPORT_PARTS",
     "REPORT_ROLLOUTS",
+    "SNAG_ANCHOR",
+    "SNAG_DURATION",
+    "SNAG_FORCE",
+    "SNAG_ROLLOUTS",
     "SUCCESS",
     "TUBE_JSON",
     "TUBE_NPZ",

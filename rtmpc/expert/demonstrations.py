@@ -42,6 +42,12 @@ WRAP_LIFT_LOSS = 0.15
 WRAP_TORQUE = 3.0e-6
 """N m, the wrapped wire's pull at the airframe's edge: ~0.2 mN (the ~17 mg of wire the robot
 carries plus its drag) at the 1.5 cm wrap lever of nominal.toml."""
+SNAG_FORCE = 1.5e-3
+"""N, the largest pull of a tether snag towards its anchor (configs/scenarios/nominal.toml)."""
+SNAG_DURATION = 0.03
+"""s, mean time a snag holds (configs/scenarios/nominal.toml)."""
+SNAG_ANCHOR = (0.0, 0.2, 1.0)
+"""m (world), the tether's anchor, where a snag pulls towards (configs/scenarios/nominal.toml)."""
 
 
 class Plant(Protocol):
@@ -74,6 +80,11 @@ class DisturbanceSet:
     lift and the wire, pulling at the airframe's edge, adds a body torque of wrap_torque (N m)
     about a random horizontal body axis.
 
+    Tether snags (the emulator's [tether] snags): Poisson events at snag_rate (1/s); each
+    pulls towards snag_anchor (m, world) with a uniform [0.5, 1] x snag_force (N) for an
+    exponential time of mean snag_duration (s). The emulator's rate is one a minute; a tube
+    raises it so that its rollouts meet snags at every phase of the trajectory.
+
     rig_family (count, 0: none): the tube's rollout i flies training rig i mod rig_family of
     the nominal scenario's rig family (rtmpc.expert.family): its mass, inertia, arms and
     per-module calibration errors, in place of the mapping_error corners.
@@ -89,6 +100,10 @@ class DisturbanceSet:
     wrap_lift_loss: float = WRAP_LIFT_LOSS
     wrap_torque: float = WRAP_TORQUE
     rig_family: int = 0
+    snag_rate: float = 0.0
+    snag_force: float = SNAG_FORCE
+    snag_duration: float = SNAG_DURATION
+    snag_anchor: tuple[float, float, float] = SNAG_ANCHOR
 
     def __post_init__(self) -> None:
         if self.rig_family < 0:
@@ -106,6 +121,12 @@ class DisturbanceSet:
             raise ValueError(f"wrap_lift_loss must be in [0, 1), got {self.wrap_lift_loss}")
         if not self.wrap_torque >= 0.0:
             raise ValueError(f"wrap_torque must be >= 0 N m, got {self.wrap_torque}")
+        if not 0.0 <= self.snag_rate <= 100.0:
+            raise ValueError(f"snag_rate must be in [0, 100] per s, got {self.snag_rate}")
+        if not self.snag_force >= 0.0:
+            raise ValueError(f"snag_force must be >= 0 N, got {self.snag_force}")
+        if not self.snag_duration > 0.0:
+            raise ValueError(f"snag_duration must be > 0 s, got {self.snag_duration}")
 
     def mapping_vertex(self, index: int) -> np.ndarray:
         """Per-module lift errors e (4,) of corner `index` mod 16 of the box |e_i| <=
@@ -142,7 +163,8 @@ class ModelPlant:
     unit forces as the flight server's allocator does (robot_model.allocation), each module
     delivers (1 + e_i) x its force, and the plant feels the wrench of those. W's tether wraps
     (DisturbanceSet) act likewise on the wrapped module, and their edge pull as a body torque;
-    `wraps` lists them as (t, module, duration) (s, index, s).
+    `wraps` lists them as (t, module, duration) (s, index, s). W's tether snags add their pull
+    to F_ext; `snags` lists them as (t, force, duration) (s, N, s).
     """
 
     def __init__(self, params: RobotParams, disturbance: DisturbanceSet | None = None,
@@ -170,6 +192,33 @@ class ModelPlant:
         self._wrap_module = -1
         self._wrap_tau = np.zeros(3)
         self.wraps: list[tuple[float, int, float]] = []
+        self._snag_until = -np.inf
+        self._snag_force = 0.0
+        self._next_snag = self._draw_snag(0.0)
+        self.snags: list[tuple[float, float, float]] = []
+
+    def _draw_snag(self, after: float) -> float:
+        """Start time (s) of the next snag after `after`; no draw when W has none."""
+        d = self.disturbance
+        if d.snag_rate <= 0.0 or d.snag_force <= 0.0:
+            return np.inf
+        return after + float(self._rng.exponential(1.0 / d.snag_rate))
+
+    def _snag_events(self) -> None:
+        """Snags starting by now (self.t) begin: a force and a duration each."""
+        d = self.disturbance
+        while self.t >= self._next_snag:
+            start = self._next_snag
+            dur = float(self._rng.exponential(d.snag_duration))
+            self._snag_force = d.snag_force * float(self._rng.uniform(0.5, 1.0))
+            self._snag_until = start + dur
+            self.snags.append((start, self._snag_force, dur))
+            self._next_snag = self._draw_snag(start)
+
+    @property
+    def snagged(self) -> bool:
+        """Whether a tether snag pulls now."""
+        return self.t < self._snag_until
 
     def reset(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         self.x = np.asarray(x0, dtype=float).copy()
@@ -180,10 +229,16 @@ class ModelPlant:
 
     @property
     def wrench(self) -> np.ndarray:
-        """Current [F_ext (world, N), tau_ext (body, N m)] (6,), a wrap's edge pull included."""
+        """Current [F_ext (world, N), tau_ext (body, N m)] (6,), a wrap's edge pull and a
+        snag's pull towards the anchor included."""
         w = self.w.copy()
         if self.wrapped:
             w[3:] += self._wrap_tau
+        if self.snagged:
+            r = np.asarray(self.disturbance.snag_anchor) - self.x[0:3]
+            n = float(np.linalg.norm(r))
+            if n > 0.0:
+                w[:3] += self._snag_force * r / n
         return w
 
     @property
@@ -221,6 +276,7 @@ class ModelPlant:
 
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:
         h = dt / self.substeps
+        self._snag_events()
         x = self.x
         u = self.delivered(u)
         for _ in range(self.substeps):

@@ -32,6 +32,8 @@ MAPPING_ROLLOUTS = 16
 """Fewest tube rollouts when W holds a calibration error: one per corner of the 4-module box."""
 WRAP_ROLLOUTS = 16
 """Fewest tube rollouts when W holds tether wraps (random events: a few per rollout)."""
+SNAG_ROLLOUTS = 16
+"""Fewest tube rollouts when W holds tether snags (random events at random phases)."""
 FAMILY_ROLLOUTS = 2
 """Rollouts per rig when the tube flies the rig family: each rig under two realisations of
 the random-walk disturbances."""
@@ -39,10 +41,12 @@ the random-walk disturbances."""
 
 def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
                 sensitivity: bool = True, mapping_error: float = 0.0,
-                wraps: float = 0.0, family: int = 0, rig_digest: str = "") -> str:
+                wraps: float = 0.0, family: int = 0, rig_digest: str = "",
+                snags: float = 0.0) -> str:
     """The config hash of a tube run folder (configs, reference, options; the mapping error,
-    the wraps, the rig family and an identified rig's file digest (rtmpc.expert.family.
-    RigFile) only when there are any, so tubes without them keep their hashes)."""
+    the wraps, the rig family, the snag rate and an identified rig's file digest
+    (rtmpc.expert.family.RigFile) only when there are any, so tubes without them keep their
+    hashes)."""
     extra: dict[str, Any] = {"rollouts": rollouts, "duration": duration, "seed": seed}
     if not sensitivity:
         extra["sensitivity"] = False
@@ -54,16 +58,19 @@ def tube_digest(ref: Any, rollouts: int, seed: int, duration: float | None,
         extra["rig_family"] = family
     if rig_digest:
         extra["rig"] = rig_digest
+    if snags > 0:
+        extra["snags"] = snags
     return config_hash(ref, extra, EXPERT_CODE)
 
 
 def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None = None,
                   mapping_error: float = 0.0, wraps: float = 0.0,
-                  family: int = 0, rig: str = "") -> tuple[Any, Any]:
+                  family: int = 0, rig: str = "", snags: float = 0.0) -> tuple[Any, Any]:
     """(reference, TubeConfig) for a tube of `traj` (a name, path or ReferenceArtifact) with
     [tube] overridden by the arguments. family: training rigs of the rig family the rollouts
     fly (FAMILY_ROLLOUTS each at least); rig: an identified rig's scenario file (absolute
-    path, TubeConfig.rig), "" for none."""
+    path, TubeConfig.rig), "" for none; snags: tether snags per second in W (1/s,
+    DisturbanceSet.snag_rate)."""
     tcfg = load_tube_config()
     if rig:
         tcfg = replace(tcfg, rig=rig)
@@ -71,7 +78,8 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
         tcfg = replace(tcfg, seed=seed)
     for option, field, value in (("--mapping-error", "mapping_error", mapping_error),
                                  ("--wraps", "wrap_probability", wraps),
-                                 ("--family", "rig_family", family)):
+                                 ("--family", "rig_family", family),
+                                 ("--snags", "snag_rate", snags)):
         if value:
             change: dict[str, Any] = {field: value}
             try:
@@ -87,6 +95,8 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
         tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, MAPPING_ROLLOUTS))
     if wraps > 0:
         tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, WRAP_ROLLOUTS))
+    if snags > 0:
+        tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, SNAG_ROLLOUTS))
     if family > 0:
         tcfg = replace(tcfg, rollouts=max(tcfg.rollouts, FAMILY_ROLLOUTS * family))
     return (traj if isinstance(traj, ReferenceArtifact) else resolve_reference(traj)), tcfg
@@ -95,11 +105,11 @@ def tube_settings(traj: str | Any, rollouts: int | None = None, seed: int | None
 def tube_folder(traj: str, *, rollouts: int | None = None, seed: int | None = None,
                 duration: float | None = None, sensitivity: bool = True,
                 out: Path = REPO / "runs", mapping_error: float = 0.0,
-                wraps: float = 0.0, family: int = 0) -> Path:
+                wraps: float = 0.0, family: int = 0, snags: float = 0.0) -> Path:
     """Where the tube run of these settings lives (it may not exist yet)."""
-    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps, family)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps, family, snags=snags)
     digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error,
-                         wraps, family)
+                         wraps, family, snags=snags)
     return out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
 
 
@@ -120,11 +130,12 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
                 seed: int | None = None, duration: float | None = None,
                 sensitivity: bool = True, out: Path = REPO / "runs",
                 progress: bool = True, mapping_error: float = 0.0,
-                wraps: float = 0.0, family: int = 0) -> tuple[Path, dict[str, Any]]:
+                wraps: float = 0.0, family: int = 0,
+                snags: float = 0.0) -> tuple[Path, dict[str, Any]]:
     """Rollouts around a computed nominal through `executor`; writes the run folder."""
-    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps, family)
+    ref, tcfg = tube_settings(traj, rollouts, seed, mapping_error, wraps, family, snags=snags)
     digest = tube_digest(ref, tcfg.rollouts, tcfg.seed, duration, sensitivity, mapping_error,
-                         wraps, family)
+                         wraps, family, snags=snags)
     params = load_robot_params()
     sets = default_sets(params)
 
@@ -138,7 +149,7 @@ def finish_tube(traj: str, nominal: Any, executor: Executor, *, rollouts: int | 
     d = out / f"tube-{ref.name}-{digest}-s{tcfg.seed}"
     summary = save_tube_run(d, res, ref, seed=tcfg.seed, config_hash=digest,
                             extra={"duration": duration, "mapping_error": mapping_error,
-                                   "wraps": wraps, "rig_family": family})
+                                   "wraps": wraps, "rig_family": family, "snags": snags})
     return d, summary
 
 
@@ -146,18 +157,20 @@ def run_tube(traj: str, *, rollouts: int | None = None, seed: int | None = None,
              duration: float | None = None, executor: str | None = None,
              sensitivity: bool = True, out: Path = REPO / "runs", force: bool = False,
              progress: bool = True, mapping_error: float = 0.0,
-             wraps: float = 0.0, family: int = 0) -> tuple[Path, dict[str, Any]]:
+             wraps: float = 0.0, family: int = 0,
+             snags: float = 0.0) -> tuple[Path, dict[str, Any]]:
     """Build (or reuse, unless `force`) runs/tube-NAME-<hash>-s<seed>/.
 
     Returns (folder, summary of tube.json).
     """
     d = tube_folder(traj, rollouts=rollouts, seed=seed, duration=duration,
                     sensitivity=sensitivity, out=out, mapping_error=mapping_error,
-                    wraps=wraps, family=family)
+                    wraps=wraps, family=family, snags=snags)
     if not force and (d / TUBE_JSON).exists() and (d / TUBE_NPZ).exists():
         return d, json.loads((d / TUBE_JSON).read_text())
     nominal = nominal_job(traj, load_tube_config().control_dt, duration, sensitivity)
     with get_executor(executor) as ex:
         return finish_tube(traj, nominal, ex, rollouts=rollouts, seed=seed, duration=duration,
                            sensitivity=sensitivity, out=out, progress=progress,
-                           mapping_error=mapping_error, wraps=wraps, family=family)
+                           mapping_error=mapping_error, wraps=wraps, family=family,
+                           snags=snags)

@@ -630,6 +630,11 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.dagger_snags) == ("library+m15+j10", 1.0)
     with pytest.raises(SystemExit, match="dagger-snags"):
         budget_of(parser.parse_args(["train", "flip", "--dagger-snags", "-1"]))
+    b = budget_of(parser.parse_args(["train", "saccade", "--budget", "shipped",
+                                     "--tube-snags", "1"]), "saccade")
+    assert (b.name, b.tube_snags) == ("full+h10", 1.0)
+    with pytest.raises(SystemExit, match="tube-snags"):
+        budget_of(parser.parse_args(["train", "flip", "--tube-snags", "-1"]))
 
 
 def test_snag_scenario_raises_only_the_snag_rate(tmp_path: Path) -> None:
@@ -650,6 +655,8 @@ def test_snag_scenario_raises_only_the_snag_rate(tmp_path: Path) -> None:
     # a budget without snags keeps the hash it had before the field existed
     assert "dagger_snags" not in budget_key(BUDGETS["library"])
     assert budget_key(replace(BUDGETS["library"], dagger_snags=1.0))["dagger_snags"] == 1.0
+    assert "tube_snags" not in budget_key(BUDGETS["library"])
+    assert budget_key(replace(BUDGETS["library"], tube_snags=1.0))["tube_snags"] == 1.0
 
 
 def test_phase_time_refuses_a_reference_it_cannot_serve(tmp_path: Path) -> None:

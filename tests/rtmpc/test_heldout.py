@@ -103,10 +103,10 @@ def test_a_budget_with_rigs_trains_on_training_rigs_and_keeps_old_hashes() -> No
     # the configuration hash of earlier runs holds
     assert "rigs" not in budget_key(full) and "tube_family" not in budget_key(full)
     assert "anchored" not in budget_key(full) and "envelope_rigs" not in budget_key(full)
-    assert "dagger_snags" not in budget_key(full)
+    assert "dagger_snags" not in budget_key(full) and "tube_snags" not in budget_key(full)
     assert budget_key(full) == {k: v for k, v in asdict(full).items()
                                 if k not in ("rigs", "tube_family", "anchored", "envelope_rigs",
-                                             "dagger_snags")}
+                                             "dagger_snags", "tube_snags")}
     assert budget_key(replace(full, envelope_rigs=32))["envelope_rigs"] == 32
     b = replace(full, rigs=4)
     assert budget_key(b)["rigs"] == 4

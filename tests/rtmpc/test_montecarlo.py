@@ -379,3 +379,59 @@ def test_a_family_tube_flies_each_rig_and_holds_its_offsets() -> None:
     assert tube_digest(ref, 16, 0, None, family=0) == tube_digest(ref, 16, 0, None)
     with pytest.raises(ValueError, match="not both"):
         DisturbanceSet(rig_family=2, mapping_error=0.1)
+
+
+def test_snags_in_w_pull_towards_the_anchor_at_the_set_rate() -> None:
+    from plant_emulator import load_scenario
+    from rtmpc.expert import SNAG_ANCHOR, SNAG_DURATION, SNAG_FORCE
+
+    te = load_scenario("nominal").tether  # the tube's snags are the emulator's
+    assert (SNAG_FORCE, SNAG_DURATION) == (te.snag_force, te.snag_duration)
+    assert SNAG_ANCHOR == tuple(te.anchor)
+    hover = np.array([PARAMS.weight, 0.0, 0.0])
+    x0 = hover_point_reference(PARAMS, 0.1).x[0].copy()
+    x0[2] = 0.3
+    w = DisturbanceSet(snag_rate=5.0)
+    plant = ModelPlant(PARAMS, w, ground=False)
+    plant.reset(x0, np.random.default_rng(4))
+    pulls = []
+    while plant.t < 20.0:
+        plant.step(hover, 0.005)
+        if plant.snagged:
+            pulls.append((plant.wrench[:3], plant.x[0:3].copy()))
+    starts = [s[0] for s in plant.snags]
+    assert 60 < len(starts) < 140, "about 5 per second over 20 s"
+    assert np.all(np.diff(starts) > 0.0)
+    forces = np.array([s[1] for s in plant.snags])
+    assert np.all((forces >= 0.5 * SNAG_FORCE) & (forces <= SNAG_FORCE))
+    assert 0.5 * SNAG_DURATION < np.mean([s[2] for s in plant.snags]) < 2.0 * SNAG_DURATION
+    assert pulls, "some snag holds at a step's end"
+    for f, p in pulls[:20]:
+        r = np.asarray(SNAG_ANCHOR) - p
+        np.testing.assert_allclose(f / np.linalg.norm(f), r / np.linalg.norm(r), atol=1e-12)
+        assert 0.5 * SNAG_FORCE <= np.linalg.norm(f) <= SNAG_FORCE
+    # without snags in W: no event, the random stream untouched, no pull
+    plain = ModelPlant(PARAMS, DisturbanceSet(), ground=False)
+    plain.reset(x0, np.random.default_rng(4))
+    for _ in range(200):
+        plain.step(hover, 0.005)
+    fresh = np.random.default_rng(4)
+    DisturbanceSet().sample_start(fresh)
+    assert plain.snags == [] and plain._rng.random() == fresh.random()
+    np.testing.assert_array_equal(plain.wrench, np.zeros(6))
+    for bad in ({"snag_rate": -1.0}, {"snag_force": -1e-3}, {"snag_duration": 0.0}):
+        with pytest.raises(ValueError):
+            DisturbanceSet(**bad)  # type: ignore[arg-type]
+
+
+def test_snags_in_w_name_their_own_tube_with_at_least_16_rollouts() -> None:
+    from rtmpc.expert import SNAG_ROLLOUTS, tube_digest, tube_settings
+
+    ref, plain = tube_settings("saccade", rollouts=3)
+    _, snagged = tube_settings("saccade", rollouts=3, snags=1.0)
+    assert plain.rollouts == 3 and snagged.rollouts == SNAG_ROLLOUTS == 16
+    assert plain.disturbance.snag_rate == 0.0 and snagged.disturbance.snag_rate == 1.0
+    assert (tube_digest(ref, 16, 0, None, snags=1.0) != tube_digest(ref, 16, 0, None)
+            == tube_digest(ref, 16, 0, None, snags=0.0))
+    with pytest.raises(SystemExit, match="snags"):
+        tube_settings("saccade", snags=-1.0)
