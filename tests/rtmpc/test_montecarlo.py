@@ -164,18 +164,24 @@ def test_a_completed_flip_wraps_the_tether_with_the_set_probability() -> None:
             DisturbanceSet(**bad)  # type: ignore[arg-type]
 
 
-def test_wraps_in_w_name_their_own_tube_with_at_least_16_rollouts() -> None:
-    from rtmpc.expert import WRAP_ROLLOUTS, tube_digest, tube_settings
+@pytest.mark.parametrize(("traj", "option", "field", "value", "bad"),
+                         [("flip", "wraps", "wrap_probability", 0.4, 2.0),
+                          ("saccade", "snags", "snag_rate", 1.0, -1.0)])
+def test_events_in_w_name_their_own_tube_with_at_least_16_rollouts(
+        traj: str, option: str, field: str, value: float, bad: float) -> None:
+    """Tether wraps and snags in W: a tube of their own hash, at least 16 rollouts."""
+    from rtmpc.expert import SNAG_ROLLOUTS, WRAP_ROLLOUTS, tube_digest, tube_settings
 
-    ref, plain = tube_settings("flip", rollouts=3)
-    _, wrapped = tube_settings("flip", rollouts=3, wraps=0.4)
-    assert plain.rollouts == 3 and wrapped.rollouts == WRAP_ROLLOUTS == 16
-    assert plain.disturbance.wrap_probability == 0.0
-    assert wrapped.disturbance.wrap_probability == 0.4
-    assert (tube_digest(ref, 16, 0, None, wraps=0.4) != tube_digest(ref, 16, 0, None)
-            == tube_digest(ref, 16, 0, None, wraps=0.0))
-    with pytest.raises(SystemExit, match="wraps"):
-        tube_settings("flip", wraps=2.0)
+    assert WRAP_ROLLOUTS == SNAG_ROLLOUTS == 16
+    ref, plain = tube_settings(traj, rollouts=3)
+    _, with_events = tube_settings(traj, rollouts=3, **{option: value})
+    assert plain.rollouts == 3 and with_events.rollouts == 16
+    assert getattr(plain.disturbance, field) == 0.0
+    assert getattr(with_events.disturbance, field) == value
+    assert (tube_digest(ref, 16, 0, None, **{option: value}) != tube_digest(ref, 16, 0, None)
+            == tube_digest(ref, 16, 0, None, **{option: 0.0}))
+    with pytest.raises(SystemExit, match=option):
+        tube_settings(traj, **{option: bad})
 
 
 def _still_and(w: DisturbanceSet) -> tuple[TubeResult, TubeResult]:
@@ -422,16 +428,3 @@ def test_snags_in_w_pull_towards_the_anchor_at_the_set_rate() -> None:
     for bad in ({"snag_rate": -1.0}, {"snag_force": -1e-3}, {"snag_duration": 0.0}):
         with pytest.raises(ValueError):
             DisturbanceSet(**bad)  # type: ignore[arg-type]
-
-
-def test_snags_in_w_name_their_own_tube_with_at_least_16_rollouts() -> None:
-    from rtmpc.expert import SNAG_ROLLOUTS, tube_digest, tube_settings
-
-    ref, plain = tube_settings("saccade", rollouts=3)
-    _, snagged = tube_settings("saccade", rollouts=3, snags=1.0)
-    assert plain.rollouts == 3 and snagged.rollouts == SNAG_ROLLOUTS == 16
-    assert plain.disturbance.snag_rate == 0.0 and snagged.disturbance.snag_rate == 1.0
-    assert (tube_digest(ref, 16, 0, None, snags=1.0) != tube_digest(ref, 16, 0, None)
-            == tube_digest(ref, 16, 0, None, snags=0.0))
-    with pytest.raises(SystemExit, match="snags"):
-        tube_settings("saccade", snags=-1.0)
