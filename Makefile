@@ -39,9 +39,9 @@ lint: install
 references: install
 	$(VENV)/bin/rtmpc plan --all --out references
 
-# `rtmpc train --all`: the saccade with the full budget, its size sweep (8-64 neurons) with BC
-# for up to 2000 epochs, the rest of the library with the library budget (docs/imitation.md):
-# about 2 hours on 2 cores.
+# `rtmpc train --all`: the saccade with the full budget and its overrides, its size sweep
+# (8-64 neurons) with BC for up to 2000 epochs, the rest of the library with the library
+# budget (docs/imitation.md): about 2 hours on 2 cores.
 # `make policies RIG=path/RIG.toml` (a scenario from `rtmpc identify`): the same library
 # trained for that rig (`rtmpc train --all --rig`, docs/bringup.md) into RIG_POLICIES
 # (default policies/RIGNAME/; point configs/lab.toml's [paths] policies at it).

@@ -171,6 +171,14 @@ with a tether snag per second on average, `h10` a tube whose W holds a tether sn
 second; `bc_minutes` sets the
 budget's bc_max_seconds)."""
 SHIPPED_OVERRIDES: dict[str, dict[str, float]] = {
+    # the saccade: a tether snag at its reversal (2.25 s) made the full budget's network fail
+    # on 3 of 4 training rigs with the monitor off, where the expert stays inside its tube;
+    # one snag at every 0.1 s on training rigs 0-3 (bench/snag_sweep.py, 196 flights), judged
+    # by one monitor: the full budget retrained 2 not completed, 3 handovers, 578 ms longest
+    # outside; with 20 sensitivity draws around each DAgger relabel (the library budget's) 0,
+    # 1, 124 ms; with DAgger rollouts meeting two snags a second as well 0, 1, 77 ms
+    # (docs/results/findings.md, "The saccade's reversal snag")
+    "saccade": {"dagger_samples": 20, "dagger_snags": 2.0},
     # two DAgger iterations left the plus-shape leaving its tube at the 6.2 s turn in every
     # flight (1.64x the expert); four bring it to 1.03x, 5/5 (docs/imitation.md); a residual
     # network (rtmpc.bc) with expert-gated rollouts and fine-tuning up to 200 epochs: on

@@ -28,10 +28,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("traj", nargs="*", metavar="TRAJ", help="library name or reference .npz")
     p.add_argument("--all", action="store_true",
-                   help="what `make policies` ships: the saccade (full budget), the rest of "
-                        "the library (library budget) and the saccade size sweep (hidden 8, "
-                        "16, 32, 64; full budget, BC up to 2000 epochs); budget options "
-                        "apply to TRAJ only")
+                   help="what `make policies` ships: the saccade (full budget and its "
+                        "overrides), the rest of the library (library budget) and the saccade "
+                        "size sweep (hidden 8, 16, 32, 64; full budget, BC up to 2000 epochs); "
+                        "budget options apply to TRAJ only")
     p.add_argument("--hidden", type=int, default=128, help="neurons per hidden layer (8-128)")
     p.add_argument("--activation", choices=("tanh", "relu"), default="tanh")
     p.add_argument("--budget", choices=("quick", "library", "full", "shipped"), default="full",

@@ -690,7 +690,9 @@ def test_train_all_is_what_make_policies_ships() -> None:
     assert seeds[("saccade", 16)] == SHIPPED_SEEDS[("saccade", 16)] == 1
     assert all(s == 0 for k, s in seeds.items() if k not in SHIPPED_SEEDS)
     assert len(by) == len(todo) == len(policy_names()) + 4
-    assert by[("saccade", 128)] is BUDGETS["full"]
+    sac = by[("saccade", 128)]
+    assert sac == replace(BUDGETS["full"], dagger_samples=20, dagger_snags=2.0,
+                          name="full+d20+j20")
     assert all(by[(t, 128)] is BUDGETS["library"] for t in policy_names()
                if t not in ("saccade", *SHIPPED_OVERRIDES))
     for name, tag in (("plus_shape", "library+i4+g100+f200+u1+n1"),
