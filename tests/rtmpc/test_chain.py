@@ -630,9 +630,11 @@ def test_command_line_overrides_name_the_budget() -> None:
     assert (b.name, b.dagger_snags) == ("library+m15+j10", 1.0)
     with pytest.raises(SystemExit, match="dagger-snags"):
         budget_of(parser.parse_args(["train", "flip", "--dagger-snags", "-1"]))
+    b = budget_of(parser.parse_args(["train", "saccade", "--tube-snags", "1"]), "saccade")
+    assert (b.name, b.tube_snags) == ("full+h10", 1.0)
     b = budget_of(parser.parse_args(["train", "saccade", "--budget", "shipped",
                                      "--tube-snags", "1"]), "saccade")
-    assert (b.name, b.tube_snags) == ("full+h10", 1.0)
+    assert (b.name, b.tube_snags, b.dagger_snags) == ("full+d20+j20+h10", 1.0, 2.0)
     with pytest.raises(SystemExit, match="tube-snags"):
         budget_of(parser.parse_args(["train", "flip", "--tube-snags", "-1"]))
 
