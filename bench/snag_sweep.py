@@ -99,20 +99,20 @@ def one(job: dict[str, Any]) -> dict[str, Any]:
     core.ctrl_cfg = replace(core.ctrl_cfg, tube=replace(core.ctrl_cfg.tube, exit_after_s=1e3))
     with tempfile.TemporaryDirectory() as d:
         scen = snag_scenario(job["scenario"], job["at"], job["pull"], job["duration"], Path(d))
+        controller = None
         if job["policy"] == EXPERT:
             from rtmpc.evaluation.heldout import EXPERT_PERIOD, _nmpc
             from rtmpc.expert import NmpcController
             nmpc = _nmpc()
-            # the first policy's artifact is accepted by `fly` and gives the monitor; the
-            # NMPC replaces it in the slot from the first tick of tracking
-            art = monitor_of(load_policy(job["first_policy"]), mon_src)
-            f = fly(ref, policy=art, scenario=scen, seed=job["seed"], rig_seed=job["rig"],
-                    core=core,
-                    controller=lambda _c: NmpcController(nmpc, ref, EXPERT_PERIOD))
-        else:
-            art = monitor_of(load_policy(job["policy"]), mon_src)
-            f = fly(ref, policy=art, scenario=scen, seed=job["seed"], rig_seed=job["rig"],
-                    core=core)
+
+            def controller(_c: Any) -> Any:
+                return NmpcController(nmpc, ref, EXPERT_PERIOD)
+        # the expert flies with the first policy's artifact, which `fly` accepts and which
+        # gives the monitor; the NMPC replaces it in the slot from the first tick of tracking
+        src = job["first_policy"] if job["policy"] == EXPERT else job["policy"]
+        art = monitor_of(load_policy(src), mon_src)
+        f = fly(ref, policy=art, scenario=scen, seed=job["seed"], rig_seed=job["rig"],
+                core=core, controller=controller)
     out_s, worst = longest_outside(f.result.rows, 1e-3)
     m = f.metrics
     return {"policy": job["policy"], "rig": job["rig"], "at": job["at"],

@@ -564,7 +564,7 @@ class PlantCore:
         scale = [k, k, k, k]
         tether = self.tether
         if tether is not None:
-            if self.faults.windows and "tether_snag" in self.faults.windows:
+            if "tether_snag" in self.faults.windows:
                 tether.fault_pull = sum(fl.pull for fl in self.faults.active("tether_snag", t))
             tether.update(x, t)
             if tether.events:

@@ -23,7 +23,7 @@ class Budget:
     tube_mapping_error: per-module lift calibration error the tube's W covers (fraction, 0:
     none; the rollouts fly the corners of the box, at least 16 of them: rtmpc.expert.tube_settings);
     tube_wraps: probability per completed flip of a tether wrap in the tube's W (0: none;
-    rtmpc.demos.DisturbanceSet, at least 16 rollouts);
+    rtmpc.expert.DisturbanceSet, at least 16 rollouts);
     dagger_gate: expert-gated DAgger rollouts (rtmpc.gated), the NMPC taking over outside that
     scale of the policy's tube (0: the policy flies the whole rollout, the paper's DAgger);
     canonical_q: 1 gives the network's quaternion hemisphere from rtmpc.hemisphere (w >= 0 away
@@ -55,7 +55,7 @@ class Budget:
     rate (1/s, the scenario's force and duration; nominal's rate is 0.02/s), so the states
     the network reaches after a catch of the wire are relabelled by the expert
     (rtmpc.chain.snag_scenario); tube_snags: with > 0, the Monte-Carlo tube's W also holds
-    tether snags at that rate (1/s; rtmpc.demos.DisturbanceSet, at least 16 rollouts), so the
+    tether snags at that rate (1/s; rtmpc.expert.DisturbanceSet, at least 16 rollouts), so the
     tube, the sampling box and the monitor hold the excursions a catch of the wire makes.
     """
 
@@ -291,21 +291,14 @@ def budget_of(args: argparse.Namespace, traj: str | None = None) -> Budget:
         if value < lowest:
             raise SystemExit(f"rtmpc train: --{field.replace('_', '-')} must be >= {lowest}")
         over[field] = value
-    if "tube_mapping_error" in over:
-        try:
-            DisturbanceSet(mapping_error=over["tube_mapping_error"])
-        except ValueError as e:
-            raise SystemExit(f"rtmpc train: --tube-mapping-error: {e}") from None
-    if "tube_wraps" in over:
-        try:
-            DisturbanceSet(wrap_probability=over["tube_wraps"])
-        except ValueError as e:
-            raise SystemExit(f"rtmpc train: --tube-wraps: {e}") from None
-    if "tube_snags" in over:
-        try:
-            DisturbanceSet(snag_rate=over["tube_snags"])
-        except ValueError as e:
-            raise SystemExit(f"rtmpc train: --tube-snags: {e}") from None
+    for field, w_field in (("tube_mapping_error", "mapping_error"),
+                           ("tube_wraps", "wrap_probability"), ("tube_snags", "snag_rate")):
+        if field in over:  # the tube's W checks its own bounds
+            try:
+                DisturbanceSet(**{w_field: over[field]})
+            except ValueError as e:
+                option = field.replace("_", "-")
+                raise SystemExit(f"rtmpc train: --{option}: {e}") from None
     name = Path(traj).stem if traj is not None and traj.endswith(".npz") else traj
     library = name is not None and name in policy_names()
     if args.budget == "shipped":

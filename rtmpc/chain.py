@@ -231,7 +231,7 @@ def get_tube(ref: ReferenceArtifact, params: Any, nominal: Demonstration, rollou
     first, then this budget's) or a new one with `rollouts`. With a mapping error (fraction)
     W also holds per-module calibration errors up to it and at least
     rtmpc.expert.MAPPING_ROLLOUTS rollouts fly the corners of that box; with wraps
-    (probability per flip) W also holds tether wraps (rtmpc.demos.DisturbanceSet); with a
+    (probability per flip) W also holds tether wraps (rtmpc.expert.DisturbanceSet); with a
     family (count) the rollouts fly that many training rigs of the rig family
     (rtmpc.expert.family); with an identified `rig` (params its body) the plant has its lift
     errors and the family is the rig file's; with snags (1/s) W also holds tether snags at

@@ -53,12 +53,12 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "budget's, none)")
     p.add_argument("--tube-wraps", type=float, default=None, metavar="P",
                    help="the tube's W also wraps the tether after a completed body flip with "
-                        "probability P (rtmpc.demos.DisturbanceSet; default: the budget's, "
+                        "probability P (rtmpc.expert.DisturbanceSet; default: the budget's, "
                         "none)")
     p.add_argument("--tube-snags", type=float, default=None, metavar="RATE",
                    help="the tube's W also holds tether snags at RATE per second (pulls "
                         "towards the tether's anchor, the emulator's force and duration; "
-                        "rtmpc.demos.DisturbanceSet; default: the budget's, none)")
+                        "rtmpc.expert.DisturbanceSet; default: the budget's, none)")
     p.add_argument("--ft-epochs", type=int, default=None, metavar="N",
                    help="DAgger fine-tuning epochs per iteration (default: the budget's)")
     p.add_argument("--ft-lr", type=float, default=None, metavar="LR",

@@ -36,11 +36,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "rollouts (default: 0)")
     p.add_argument("--wraps", type=float, default=0.0, metavar="P",
                    help="W also holds tether wraps: each completed body flip wraps the tether "
-                        "with probability P (rtmpc.demos.DisturbanceSet), at least 16 rollouts "
+                        "with probability P (rtmpc.expert.DisturbanceSet), at least 16 rollouts "
                         "(default: 0)")
     p.add_argument("--snags", type=float, default=0.0, metavar="RATE",
                    help="W also holds tether snags at RATE per second (pulls towards the "
-                        "tether's anchor, as the emulator's; rtmpc.demos.DisturbanceSet), at "
+                        "tether's anchor, as the emulator's; rtmpc.expert.DisturbanceSet), at "
                         "least 16 rollouts (default: 0)")
     p.add_argument("--family", type=int, default=0, metavar="N",
                    help="rollouts fly N training rigs of the nominal rig family in turn (their "
