@@ -6,7 +6,9 @@ rates in the NN frame (flight_server.alignment), against the hyper-rectangle
 x'_mpc(t) +/- dx' of the policy artifact (x'_mpc interpolated linearly in trajectory time,
 clamped at the ends). When the state has stayed outside for `exit_after_s` or longer, one `exit`
 event is raised for that excursion (the fallback takes over); the monitor counts excursions
-(every departure from the tube) and exits.
+(every departure from the tube) and exits. An excursion that has stayed within
+`shallow_depth` half-widths is given `shallow_exit_after_s` instead (`TubeConfig.exit_due`):
+a shallow excursion is one the policy comes back from, a deep one is handed over as soon.
 """
 
 from __future__ import annotations
@@ -42,22 +44,39 @@ class TubeConfig:
     wait_liftoff: after that, until the robot itself first rises to min_height, only the
     height and vertical speed are checked (the floor holds a robot on its legs: it may
     slide, in a wind, or rest tilted; a robot that does not take off still leaves the tube
-    in height)."""
+    in height).
+    shallow_depth: half-widths; an excursion whose largest normalised distance has stayed
+    at or below it is shallow (1: none is).
+    shallow_exit_after_s: s a shallow excursion may last before an exit is raised (at most
+    exit_after_s: the one rule for every excursion)."""
 
     exit_after_s: float = 0.05
     scale: float = 1.0
     ignore: tuple[str, ...] = ()
     min_height: float = 0.0
     wait_liftoff: bool = False
+    shallow_depth: float = 1.0
+    shallow_exit_after_s: float = 0.0
 
     def __post_init__(self) -> None:
         bad = [n for n in self.ignore if n not in COMPONENTS]
         if bad:
             raise ValueError(f"tube ignore: unknown components {bad}; known: {COMPONENTS}")
+        if not self.shallow_depth >= 1.0:
+            raise ValueError(f"tube shallow_depth: at least 1 half-width, got "
+                             f"{self.shallow_depth}")
+
+    def exit_due(self, outside_s: float, depth: float) -> bool:
+        """Whether an excursion outside for `outside_s` s, whose largest normalised distance
+        so far is `depth` half-widths, is handed over now."""
+        if not depth <= self.shallow_depth or self.shallow_exit_after_s <= self.exit_after_s:
+            return outside_s >= self.exit_after_s
+        return outside_s >= self.shallow_exit_after_s
 
     @staticmethod
     def from_section(sec: Section) -> TubeConfig:
-        sec.unknown_keys(["exit_after_s", "scale", "ignore", "min_height_m", "wait_liftoff"])
+        sec.unknown_keys(["exit_after_s", "scale", "ignore", "min_height_m", "wait_liftoff",
+                          "shallow_depth", "shallow_exit_after_s"])
         ignore = sec.table.get("ignore", [])
         if not isinstance(ignore, list) or not all(n in COMPONENTS for n in ignore):
             raise ConfigError(f"{sec.where}.ignore: a list of names from {list(COMPONENTS)}, "
@@ -66,14 +85,17 @@ class TubeConfig:
                           scale=sec.float("scale", 1.0, lo=0.0, lo_open=True, hi=100.0),
                           ignore=tuple(ignore),
                           min_height=sec.float("min_height_m", 0.0, lo=0.0, hi=10.0),
-                          wait_liftoff=sec.bool("wait_liftoff", False))
+                          wait_liftoff=sec.bool("wait_liftoff", False),
+                          shallow_depth=sec.float("shallow_depth", 1.0, lo=1.0, hi=100.0),
+                          shallow_exit_after_s=sec.float("shallow_exit_after_s", 0.0, lo=0.0,
+                                                         hi=10.0))
 
 
 @dataclass(frozen=True)
 class TubeStatus:
     """Result of one check. inside: x' within the tube now. exit: the fallback event (true on
-    the one tick an excursion exceeds exit_after_s). outside_s: s spent outside so far in the
-    current excursion (0 inside). violated: names of the components outside now.
+    the one tick an excursion becomes due, TubeConfig.exit_due). outside_s: s spent outside
+    so far in the current excursion (0 inside). violated: names of the components outside now.
     excursions / exits: counts since reset. margin: smallest (dx' - |x' - x'_mpc|) / dx'
     over the components (negative when outside)."""
 
@@ -84,6 +106,29 @@ class TubeStatus:
     excursions: int
     exits: int
     margin: float
+
+
+def exit_ticks(worst: Sequence[float] | np.ndarray, tick: float,
+               cfg: TubeConfig) -> list[int]:
+    """Indices of the ticks at which the monitor raises an exit, replayed from the largest
+    normalised distance `worst` (N,) of consecutive checks `tick` s apart (offline studies
+    of the rule on recorded flights; the same rule as `TubeMonitor`)."""
+    out: list[int] = []
+    start: int | None = None
+    depth = 0.0
+    fired = False
+    for i, w in enumerate(np.asarray(worst, dtype=float).tolist()):
+        if w <= 1.0:
+            start, fired = None, False
+            continue
+        if start is None:
+            start, depth = i, 0.0
+        if not w <= depth:
+            depth = w
+        if not fired and cfg.exit_due((i - start) * tick, depth):
+            fired = True
+            out.append(i)
+    return out
 
 
 def _floats(a: np.ndarray | Sequence[float]) -> list[float]:
@@ -122,6 +167,7 @@ class TubeMonitor:
     def reset(self) -> None:
         """Forget the current excursion and the counters."""
         self._out_since: float | None = None
+        self._depth = 0.0
         self._exited = False
         self._lifted = False
         self.excursions = 0
@@ -191,9 +237,12 @@ class TubeMonitor:
         else:
             if self._out_since is None:
                 self._out_since = now
+                self._depth = 0.0
                 self.excursions += 1
             outside_s = now - self._out_since
-            if not self._exited and outside_s >= self.cfg.exit_after_s:
+            if not worst <= self._depth:   # a NaN state counts as deep
+                self._depth = worst
+            if not self._exited and self.cfg.exit_due(outside_s, self._depth):
                 self._exited = True
                 self.exits += 1
                 fired = True

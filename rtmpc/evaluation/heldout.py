@@ -12,9 +12,10 @@ recorded is not flown again) and `summarise` turns the records into per-experime
 success rate, RMS position mean and 90th percentile, NN/expert and NN/baseline. An expert
 flight's record also says how far the expert itself went in the NN's monitor, in its
 half-widths: `monitor_excursion` per component, and `monitor_held`, the level its worst
-component held for the monitor's exit_after_s (above 1 the monitor would have handed the
-expert over too), which tells a NN failure where the expert holds the rig from one where
-the rig takes the expert out of the tube as well.
+component held for the monitor's exit_after_s (above 1 a deep excursion would be handed
+over), and `monitor_exit`, whether the monitor's rule (shallow excursions given longer,
+TubeConfig.exit_due) would have handed the expert over too; they tell a NN failure where
+the expert holds the rig from one where the rig takes the expert out of the tube as well.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from hil.seeds import check_heldout, heldout_flights
 from protocol import REPO, load_policy, load_reference
 from robot_model import load_robot_params
 from rtmpc.evaluation.expert_flights import placeholder_policy
-from rtmpc.evaluation.monitor import deviations, held_level
+from rtmpc.evaluation.monitor import deviations, held_level, would_exit
 from rtmpc.expert import Nmpc, NmpcController, load_nmpc_config
 from rtmpc.reference import file_hash
 from rtmpc.workspace import TRAIN_CODE, code_digest
@@ -174,6 +175,7 @@ def fly_job(job: HeldoutJob) -> dict[str, Any]:
                                                   .tolist(), strict=True))
             extra["monitor_held"] = held_level(dev[0], dev[1], half, tube.exit_after_s,
                                                tube.ignore)
+            extra["monitor_exit"] = would_exit(dev[0], dev[1], half, tube)
     else:
         f = fly(ref, policy=policy, scenario=job.scenario, seed=job.seed,
                 rig_seed=job.rig_seed, flown_by=job.controller, config=Path(job.config))

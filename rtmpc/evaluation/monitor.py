@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from flight_server.control import COMPONENTS, align, tube_coordinates
+from flight_server.control import COMPONENTS, TubeConfig, align, tube_coordinates
+from flight_server.control.monitor import exit_ticks
 from hil.evaluate import Flight, fly
 from hil.seeds import check_training
 from protocol import PolicyArtifact, load_policy, save_policy
@@ -127,6 +128,16 @@ def held_level(t: np.ndarray, dev: np.ndarray, half: np.ndarray, hold: float,
     if worst.size < n:
         return float(worst.min()) if worst.size else 0.0
     return float(np.lib.stride_tricks.sliding_window_view(worst, n).min(axis=1).max())
+
+
+def would_exit(t: np.ndarray, dev: np.ndarray, half: np.ndarray, tube: TubeConfig) -> bool:
+    """Whether the monitor `tube` hands over a flight whose deviations dev (N, 12) at times
+    t (N,) s are measured in half-widths `half` (12,): its rule (TubeConfig.exit_due)
+    replayed on the worst component (flight_server.control.monitor.exit_ticks)."""
+    scale = np.where(np.isin(np.array(COMPONENTS), tube.ignore), 0.0, 1.0 / half)
+    worst = (dev * scale).max(axis=1)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    return bool(exit_ticks(worst, dt, tube))
 
 
 def refresh_monitor(path: str | Path, expert_seeds: list[int] | None = None,

@@ -362,6 +362,7 @@ def test_tube_kernel_matches_the_reference() -> None:
     ref = load_reference(REPO / "references" / "saccade.npz")
     art = synthetic_policy(ref, rng, hidden=8, half_width_m=0.02)
     for cfg in (TubeConfig(exit_after_s=0.01),
+                TubeConfig(exit_after_s=0.01, shallow_depth=1.5, shallow_exit_after_s=0.03),
                 TubeConfig(exit_after_s=0.0, scale=2.0, ignore=("theta_z", "wz_nn"),
                            min_height=0.02, wait_liftoff=True)):
         a = TubeMonitor.from_artifact(cfg, art)

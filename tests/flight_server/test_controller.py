@@ -321,6 +321,13 @@ def test_config_file_loads_and_rejects_bad_values(tmp_path: Path) -> None:
     bad.write_text(text.replace("[tube]", "[tube]\nexit_after = 1.0"))
     with pytest.raises(ConfigError, match="exit_after"):
         load_controller_config(bad)
+    tube = cfg.tube
+    assert tube.shallow_exit_after_s > tube.exit_after_s and tube.shallow_depth > 1.0
+    assert tube.exit_due(tube.exit_after_s, tube.shallow_depth + 0.1)
+    assert not tube.exit_due(tube.exit_after_s, tube.shallow_depth)
+    bad.write_text(text.replace("shallow_depth = 2.0", "shallow_depth = 0.5"))
+    with pytest.raises(ConfigError, match="shallow_depth"):
+        load_controller_config(bad)
     bad.write_text(text.replace("ki_xy = 90.0", "ki_xy = 900.0"))
     with pytest.raises(ConfigError, match="unstable"):
         load_controller_config(bad)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from flight_server.control import COMPONENTS, TubeConfig, TubeMonitor, tube_coordinates
+from flight_server.control.monitor import exit_ticks
 from robot_model import quat_exp, quat_mul, quat_normalize, tilt_angles
 
 T = 51
@@ -75,6 +76,60 @@ def test_exit_after_configured_time_once_per_excursion() -> None:
     assert mon.excursions == 2 and mon.exits == 1
     mon.reset()
     assert mon.excursions == 0 and mon.exits == 0
+
+
+def _fired_at(cfg: TubeConfig, offsets_m: list[float]) -> list[int]:
+    """Ticks (1 kHz) at which a monitor with `cfg` exits for the y offsets given per tick."""
+    t, xp, dxp = _upright_xp()
+    mon = TubeMonitor(cfg, t, xp, dxp)
+    v = np.array([0.3, 0.0, 0.0])
+    return [k for k, y in enumerate(offsets_m)
+            if mon.update(0.0, np.array([0.0, y, 0.0]), v, Q0, np.zeros(3), k * 0.001).exit]
+
+
+def test_a_shallow_excursion_is_given_the_longer_dwell_and_a_deep_one_is_not() -> None:
+    cfg = TubeConfig(exit_after_s=0.05, shallow_depth=1.5, shallow_exit_after_s=0.1)
+    # 1.4 half-widths (y half-width 1 cm) for 200 ms: handed over after 100 ms, not 50
+    assert _fired_at(cfg, [0.014] * 200) == [100]
+    # 60 ms at 1.4, back inside: no hand-over (the single 50 ms dwell would have fired)
+    shallow = [0.014] * 60 + [0.0] * 5
+    assert _fired_at(cfg, shallow) == []
+    assert _fired_at(TubeConfig(exit_after_s=0.05), shallow) == [50]
+    # 2 half-widths from the start: handed over at 50 ms as before
+    assert _fired_at(cfg, [0.02] * 200) == [50]
+    # shallow for 70 ms, then deep: handed over on the tick it passes the depth
+    assert _fired_at(cfg, [0.012] * 70 + [0.016] * 100) == [70]
+    # deep for a moment early on: the excursion counts as deep from then
+    assert _fired_at(cfg, [0.02] * 3 + [0.012] * 100) == [50]
+    # the depth is per excursion: a deep excursion before does not shorten the next one
+    assert _fired_at(cfg, [0.02] * 60 + [0.0] * 5 + [0.012] * 120) == [50, 165]
+
+
+def test_a_shorter_shallow_dwell_or_no_depth_keeps_the_single_rule() -> None:
+    for cfg in (TubeConfig(exit_after_s=0.05, shallow_depth=1.5, shallow_exit_after_s=0.02),
+                TubeConfig(exit_after_s=0.05, shallow_exit_after_s=0.1)):
+        assert _fired_at(cfg, [0.012] * 200) == [50]
+        assert cfg.exit_due(0.05, 1.2) and not cfg.exit_due(0.049, 1.2)
+
+
+def test_a_nan_state_counts_as_deep() -> None:
+    cfg = TubeConfig(exit_after_s=0.05, shallow_depth=1.5, shallow_exit_after_s=0.1)
+    assert cfg.exit_due(0.05, float("nan"))
+    assert _fired_at(cfg, [float("nan")] * 80) == [50]
+
+
+def test_shallow_depth_below_one_is_refused() -> None:
+    with pytest.raises(ValueError, match="shallow_depth"):
+        TubeConfig(shallow_depth=0.9)
+
+
+@pytest.mark.parametrize("offsets", [[0.014] * 200, [0.012] * 70 + [0.016] * 100,
+                                     [0.02] * 60 + [0.0] * 5 + [0.012] * 120,
+                                     [0.012] * 60 + [0.0] * 3 + [0.018] * 60])
+def test_the_offline_replay_fires_where_the_monitor_does(offsets: list[float]) -> None:
+    cfg = TubeConfig(exit_after_s=0.05, shallow_depth=1.5, shallow_exit_after_s=0.1)
+    worst = np.abs(np.array(offsets)) / 0.01   # the y half-width is 1 cm
+    assert exit_ticks(worst, 0.001, cfg) == _fired_at(cfg, offsets)
 
 
 def test_reports_each_violated_component() -> None:

@@ -10,13 +10,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from flight_server.control import TubeConfig
 from hil.results import heldout_section
 from hil.seeds import HELDOUT_RIGS, TRAINING_RIGS, SeedLeak
 from rtmpc.budgets import BUDGETS
 from rtmpc.chain import budget_key, training_rigs
 from rtmpc.evaluation.heldout import paper_checks, summarise
 from rtmpc.evaluation.heldout_report import render_heldout
-from rtmpc.evaluation.monitor import held_level
+from rtmpc.evaluation.monitor import held_level, would_exit
 from rtmpc.imitation import DaggerConfig
 from rtmpc.imitation.dagger import dagger, rollout_rig
 
@@ -224,6 +225,22 @@ def test_held_level_is_what_the_worst_component_holds_for_the_exit_time() -> Non
     assert held_level(t, dev, half, 0.015) == pytest.approx(3.0)
     assert held_level(t, dev, half, 0.05, ignore=("vx",)) == pytest.approx(0.2)
     assert held_level(t, dev, 2.0 * half, 0.05) == pytest.approx(0.55)
+
+
+def test_would_exit_replays_the_monitors_rule_on_the_worst_component() -> None:
+    """60 ms just outside (pz, then vx) is handed over by the single 50 ms dwell, not when
+    shallow excursions are given 100 ms; 60 ms at 3 half-widths by both."""
+    t = np.arange(1000) * 1e-3
+    half = np.ones(12)
+    dev = np.full((1000, 12), 0.2)
+    dev[500:530, 2] = 1.1
+    dev[530:560, 3] = 1.1
+    single = TubeConfig(exit_after_s=0.05)
+    graded = TubeConfig(exit_after_s=0.05, shallow_depth=1.5, shallow_exit_after_s=0.1)
+    assert would_exit(t, dev, half, single) and not would_exit(t, dev, half, graded)
+    assert not would_exit(t, dev, half, replace(single, ignore=("vx",)))
+    dev[800:860, 0] = 3.0
+    assert would_exit(t, dev, half, graded)
 
 
 def test_a_miss_just_below_the_target_does_not_read_as_equal_to_it() -> None:
