@@ -8,8 +8,8 @@ start of tracking, on training rigs of the family (hil.seeds: never held-out one
 random snags off. Each policy flies every phase in lockstep with its tube monitor watching
 but never handing over, so one flight gives both: whether the policy completes the
 maneuver by itself, and the longest time the monitor saw it outside the tube (it hands over
-at [tube] exit_after_s of configs/controller.toml). `--expert` flies the NMPC in the policy
-slot too (slow: ~40 s a flight), judged by the first policy's monitor.
+by [tube] exit_after_s and shallow_* of configs/controller.toml). `--expert` flies the NMPC
+in the policy slot too (slow: ~40 s a flight), judged by the first policy's monitor.
 
     .venv/bin/python bench/snag_sweep.py --trajectory repeated_saccade \\
         --scenario mapping_error_33 --rigs 0 1 --policies policies/repeated_saccade.npz \\
@@ -21,8 +21,8 @@ slot too (slow: ~40 s a flight), judged by the first policy's monitor.
 --summarise: the table of sweeps recorded with --out, one row per policy, without flying.
 
 Printed per policy: the phases flown, the flights it did not complete, the monitor's
-handovers (outside for exit_after_s or longer), the longest time outside and the mean RMS
-position (cm) of the completed flights; then the phases of every handover.
+handovers (its rule replayed: [tube] exit_after_s, shallow_*), the longest time outside and
+the mean RMS position (cm) of the completed flights; then the phases of every handover.
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from flight_server.control import TubeConfig  # noqa: E402
+from flight_server.control.monitor import exit_ticks  # noqa: E402
 from flight_server.core.build import build_core  # noqa: E402
 from hil.evaluate import FLY_AT, fly  # noqa: E402
 from hil.lockstep import DEFAULT_CONFIG  # noqa: E402
@@ -65,19 +67,22 @@ def snag_scenario(base: str, at: float | None, pull: float, duration: float,
                              {"tether": {"snag_rate": 0.0}}, faults))
 
 
-def longest_outside(rows: list[dict[str, Any]], tick: float) -> tuple[float, float]:
-    """(longest run outside the tube (s), largest excursion in half-widths) over the rows
-    the monitor checked (tube_margin set)."""
+def longest_outside(rows: list[dict[str, Any]], tick: float,
+                    tube: TubeConfig) -> tuple[float, float, bool]:
+    """(longest run outside the tube (s), largest excursion in half-widths, whether the
+    monitor `tube` would have handed over) over the rows the monitor checked (tube_margin
+    set)."""
     margins = np.array([r["tube_margin"] for r in rows if r.get("tube_margin") is not None],
                        dtype=float)
     if margins.size == 0:
-        return 0.0, 0.0
+        return 0.0, 0.0, False
+    handover = bool(exit_ticks(1.0 - margins, tick, tube))
     out = margins < 0.0
     longest = run = 0
     for o in out:
         run = run + 1 if o else 0
         longest = max(longest, run)
-    return longest * tick, float(1.0 - margins.min())
+    return longest * tick, float(1.0 - margins.min()), handover
 
 
 def monitor_of(policy: PolicyArtifact, source: PolicyArtifact | None) -> PolicyArtifact:
@@ -94,9 +99,11 @@ def one(job: dict[str, Any]) -> dict[str, Any]:
     ref = load_reference(job["reference"])
     mon_src = load_policy(job["monitor_from"]) if job["monitor_from"] else None
     core = build_core(DEFAULT_CONFIG)
-    hold = core.ctrl_cfg.tube.exit_after_s
+    tube = core.ctrl_cfg.tube
+    hold = tube.exit_after_s
     # the monitor watches but never hands over: the whole maneuver flies
-    core.ctrl_cfg = replace(core.ctrl_cfg, tube=replace(core.ctrl_cfg.tube, exit_after_s=1e3))
+    core.ctrl_cfg = replace(core.ctrl_cfg, tube=replace(tube, exit_after_s=1e3,
+                                                        shallow_exit_after_s=0.0))
     with tempfile.TemporaryDirectory() as d:
         scen = snag_scenario(job["scenario"], job["at"], job["pull"], job["duration"], Path(d))
         controller = None
@@ -113,18 +120,27 @@ def one(job: dict[str, Any]) -> dict[str, Any]:
         art = monitor_of(load_policy(src), mon_src)
         f = fly(ref, policy=art, scenario=scen, seed=job["seed"], rig_seed=job["rig"],
                 core=core, controller=controller)
-    out_s, worst = longest_outside(f.result.rows, 1e-3)
+    out_s, worst, handover = longest_outside(f.result.rows, 1e-3, tube)
     m = f.metrics
     return {"policy": job["policy"], "rig": job["rig"], "at": job["at"],
             "phase": None if job["at"] is None else round(job["at"] - FLY_AT, 4),
             "completed": bool(m["success"]), "rms_cm": float(m["rms_position_cm"]),
-            "outside_s": out_s, "excursion": worst, "handover": out_s >= hold, "hold": hold}
+            "outside_s": out_s, "excursion": worst, "handover": handover, "hold": hold,
+            "shallow": [tube.shallow_depth, tube.shallow_exit_after_s]}
+
+
+def rule_of(rec: dict[str, Any]) -> str:
+    """The monitor rule a record's handover was judged by: exit_after_s in ms, and the
+    shallow excursions' depth and dwell when they had one."""
+    hold = f"{1e3 * rec['hold']:.0f} ms"
+    depth, dwell = rec.get("shallow", (1.0, 0.0))
+    return hold if dwell <= rec["hold"] else f"{hold}, within {depth:g}: {1e3 * dwell:.0f} ms"
 
 
 def summarise(records: list[dict[str, Any]], policies: list[str]) -> str:
     """The markdown table of the sweep and the phases of the handovers."""
-    lines = ["| policy | phases | not completed | monitor handovers | longest outside (ms) | "
-             "RMS mean (cm) | no snag: RMS (cm), handovers |",
+    lines = ["| policy | phases | not completed | monitor handovers (rule) | longest outside (ms) "
+             "| RMS mean (cm) | no snag: RMS (cm), handovers |",
              "|---|---|---|---|---|---|---|"]
     notes = []
     for p in policies:
@@ -133,7 +149,8 @@ def summarise(records: list[dict[str, Any]], policies: list[str]) -> str:
         done = [r["rms_cm"] for r in rs if r["completed"]]
         lines.append(
             f"| {p} | {len(rs)} | "
-            f"{sum(not r['completed'] for r in rs)} | {sum(r['handover'] for r in rs)} | "
+            f"{sum(not r['completed'] for r in rs)} | {sum(r['handover'] for r in rs)} "
+            f"({rule_of(rs[0]) if rs else '-'}) | "
             f"{1e3 * max((r['outside_s'] for r in rs), default=0.0):.0f} | "
             f"{np.mean(done) if done else float('nan'):.2f} | "
             + ", ".join(f"{r['rms_cm']:.2f}, {int(r['handover'])}" for r in base) + " |")
