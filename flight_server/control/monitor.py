@@ -108,25 +108,51 @@ class TubeStatus:
     margin: float
 
 
+class Excursion:
+    """The current excursion's timing and depth, and the one exit it may raise
+    (`TubeConfig.exit_due`): the rule shared by `TubeMonitor` and `exit_ticks`."""
+
+    __slots__ = ("cfg", "depth", "exited", "since")
+
+    def __init__(self, cfg: TubeConfig) -> None:
+        self.cfg = cfg
+        self.since: float | None = None   # s (the monitor's clock) of the first tick outside
+        self.depth = 0.0                  # largest normalised distance so far
+        self.exited = False
+
+    def inside(self) -> None:
+        """The state is back inside: the excursion ends."""
+        self.since = None
+        self.exited = False
+
+    def outside(self, worst: float, now: float) -> tuple[float, bool, bool]:
+        """The state is outside at `worst` half-widths at `now` (s): (s outside so far,
+        whether this tick starts an excursion, whether it raises the exit)."""
+        since = self.since
+        new = since is None
+        if since is None:
+            since = self.since = now
+            self.depth = 0.0
+        outside_s = now - since
+        if not worst <= self.depth:    # a NaN state counts as deep
+            self.depth = worst
+        fired = not self.exited and self.cfg.exit_due(outside_s, self.depth)
+        if fired:
+            self.exited = True
+        return outside_s, new, fired
+
+
 def exit_ticks(worst: Sequence[float] | np.ndarray, tick: float,
                cfg: TubeConfig) -> list[int]:
     """Indices of the ticks at which the monitor raises an exit, replayed from the largest
     normalised distance `worst` (N,) of consecutive checks `tick` s apart (offline studies
-    of the rule on recorded flights; the same rule as `TubeMonitor`)."""
+    of the rule on recorded flights; the same `Excursion` as `TubeMonitor`)."""
+    exc = Excursion(cfg)
     out: list[int] = []
-    start: int | None = None
-    depth = 0.0
-    fired = False
     for i, w in enumerate(np.asarray(worst, dtype=float).tolist()):
         if w <= 1.0:
-            start, fired = None, False
-            continue
-        if start is None:
-            start, depth = i, 0.0
-        if not w <= depth:
-            depth = w
-        if not fired and cfg.exit_due((i - start) * tick, depth):
-            fired = True
+            exc.inside()
+        elif exc.outside(w, i * tick)[2]:
             out.append(i)
     return out
 
@@ -166,9 +192,7 @@ class TubeMonitor:
 
     def reset(self) -> None:
         """Forget the current excursion and the counters."""
-        self._out_since: float | None = None
-        self._depth = 0.0
-        self._exited = False
+        self._exc = Excursion(self.cfg)
         self._lifted = False
         self.excursions = 0
         self.exits = 0
@@ -230,22 +254,13 @@ class TubeMonitor:
         inside = worst <= 1.0
         fired = False
         if inside:
-            self._out_since = None
-            self._exited = False
+            self._exc.inside()
             violated: tuple[str, ...] = ()
             outside_s = 0.0
         else:
-            if self._out_since is None:
-                self._out_since = now
-                self._depth = 0.0
-                self.excursions += 1
-            outside_s = now - self._out_since
-            if not worst <= self._depth:   # a NaN state counts as deep
-                self._depth = worst
-            if not self._exited and self.cfg.exit_due(outside_s, self._depth):
-                self._exited = True
-                self.exits += 1
-                fired = True
+            outside_s, new, fired = self._exc.outside(worst, now)
+            self.excursions += new
+            self.exits += fired
             violated = tuple(name for name, dk in zip(COMPONENTS, d, strict=True) if dk > 1.0)
         st = object.__new__(TubeStatus)   # frozen dataclass, without per-field setattr
         st.__dict__.update(inside=inside, exit=fired, outside_s=outside_s, violated=violated,

@@ -115,15 +115,22 @@ def excursion(f: Flight, art: PolicyArtifact) -> np.ndarray | None:
     return None if dev is None else np.asarray(dev[1].max(axis=0))
 
 
+def _worst(t: np.ndarray, dev: np.ndarray, half: np.ndarray,
+           ignore: tuple[str, ...]) -> tuple[np.ndarray, float]:
+    """The worst component of dev (N, 12) in half-widths `half` (12,) at each time (N,),
+    components in `ignore` left out, and the spacing of t (s)."""
+    scale = np.where(np.isin(np.array(COMPONENTS), ignore), 0.0, 1.0 / half)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    return (dev * scale).max(axis=1), dt
+
+
 def held_level(t: np.ndarray, dev: np.ndarray, half: np.ndarray, hold: float,
                ignore: tuple[str, ...] = ()) -> float:
     """The largest level, in half-widths `half` (12,), that the worst component of dev
     (N, 12) at times t (N,) s holds for `hold` s: the monitor hands over when it exceeds 1
     (flight_server.control.monitor: outside for exit_after_s). Components in `ignore` do
     not count. Ticks are taken as contiguous at the spacing of t."""
-    scale = np.where(np.isin(np.array(COMPONENTS), ignore), 0.0, 1.0 / half)
-    worst = (dev * scale).max(axis=1)
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    worst, dt = _worst(t, dev, half, ignore)
     n = max(1, round(hold / dt) + 1)
     if worst.size < n:
         return float(worst.min()) if worst.size else 0.0
@@ -134,9 +141,7 @@ def would_exit(t: np.ndarray, dev: np.ndarray, half: np.ndarray, tube: TubeConfi
     """Whether the monitor `tube` hands over a flight whose deviations dev (N, 12) at times
     t (N,) s are measured in half-widths `half` (12,): its rule (TubeConfig.exit_due)
     replayed on the worst component (flight_server.control.monitor.exit_ticks)."""
-    scale = np.where(np.isin(np.array(COMPONENTS), tube.ignore), 0.0, 1.0 / half)
-    worst = (dev * scale).max(axis=1)
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    worst, dt = _worst(t, dev, half, tube.ignore)
     return bool(exit_ticks(worst, dt, tube))
 
 
