@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import random
 import socket
 import tomllib
 from dataclasses import dataclass
@@ -73,8 +74,49 @@ def dumps_toml(doc: dict[str, Any], header: str = "") -> str:
 # --------------------------------------------------------------------------- ports, policy
 
 
+EPHEMERAL_RANGE_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for sockets bound to port 0 (Linux default when unreadable)."""
+    try:
+        lo, hi = (int(v) for v in EPHEMERAL_RANGE_FILE.read_text().split())
+    except (OSError, ValueError):
+        return 32768, 60999
+    return lo, hi
+
+
+def _free(host: str, port: int) -> bool:
+    """Whether both a UDP and a TCP socket can bind (host, port) now."""
+    for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
+        s = socket.socket(socket.AF_INET, kind)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+        finally:
+            s.close()
+    return True
+
+
 def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
-    """n distinct UDP ports that were free a moment ago (bound to port 0 together)."""
+    """n distinct loopback ports that were free a moment ago (UDP and TCP), drawn outside
+    the kernel's ephemeral range. A port from that range can be handed to any socket bound
+    to port 0 between this call and the server's bind (the emulator's senders start first),
+    and the server then fails with "Address already in use"; outside it only an explicit
+    bind can take it. Falls back to ports bound to 0 when no such port is found."""
+    lo, hi = _ephemeral_range()
+    pool = range(10000, lo) if lo - 10000 >= 1000 else range(hi + 1, 65536)
+    rng = random.SystemRandom()
+    out: list[int] = []
+    for _ in range(50 * n):
+        if len(out) == n or len(pool) < n:
+            break
+        port = rng.choice(pool)
+        if port not in out and _free(host, port):
+            out.append(port)
+    if len(out) == n:
+        return out
     socks = []
     try:
         for _ in range(n):
