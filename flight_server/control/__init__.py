@@ -48,6 +48,10 @@ from flight_server.control.cpolicy import (
     artifact_digest,
     library_identity,
 )
+from flight_server.control.floor_tilt import (
+    FloorTiltConfig,
+    FloorTiltLimit,
+)
 from flight_server.control.monitor import (
     COMPONENTS,
     TubeConfig,
@@ -86,6 +90,8 @@ __all__ = [
     "CompiledReferenceTrack",
     "CompiledTubeMonitor",
     "ControllerFileConfig",
+    "FloorTiltConfig",
+    "FloorTiltLimit",
     "ForceCompensation",
     "GeometricConfig",
     "GeometricController",

@@ -39,6 +39,7 @@ import numpy as np
 
 from flight_server.control.alignment import yaw_cs
 from flight_server.control.anchor import AnchorConfig
+from flight_server.control.floor_tilt import FloorTiltConfig
 from flight_server.control.monitor import TubeConfig
 from flight_server.control.reference import ReferenceConfig
 from protocol import CONFIG_DIR, ConfigError, Section, load_toml
@@ -122,7 +123,8 @@ class ControllerFileConfig:
     constant (s) of the in-flight thrust-gain estimate the policy's thrust is divided by
     (flight_server.control.thrust_gain), 0 for off.
     anchor: the takeoff anchoring of the policy's horizontal state (flight_server.anchor),
-    None when off."""
+    None when off. floor_tilt: the policy's tilt limit near the floor
+    (flight_server.control.floor_tilt), None when off."""
 
     geometric: GeometricConfig
     reference: ReferenceConfig
@@ -134,12 +136,14 @@ class ControllerFileConfig:
     vertical_compensation: bool = False
     thrust_gain_tau_s: float = 0.0
     anchor: AnchorConfig | None = None
+    floor_tilt: FloorTiltConfig | None = None
 
 
 def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> ControllerFileConfig:
     """Load configs/controller.toml into frozen dataclasses (errors name key and value)."""
     root = Section(load_toml(path), str(path))
-    root.unknown_keys(["geometric", "reference", "tube", "feedback", "allocation", "anchor"])
+    root.unknown_keys(["geometric", "reference", "tube", "feedback", "allocation", "anchor",
+                      "floor_tilt"])
     fb = root.sub("feedback")
     fb.unknown_keys(["rate_hz", "force_compensation", "compensation_max_tilt_deg",
                      "vertical_compensation", "thrust_gain_tau_s"])
@@ -157,6 +161,7 @@ def load_controller_config(path: str | Path = DEFAULT_CONTROLLER_TOML) -> Contro
         vertical_compensation=fb.bool("vertical_compensation", False),
         thrust_gain_tau_s=fb.float("thrust_gain_tau_s", 0.0, lo=0.0, hi=60.0),
         anchor=_anchor(root, tube.min_height),
+        floor_tilt=_floor_tilt(root),
     )
 
 
@@ -176,6 +181,21 @@ def _anchor(root: Section, lift_height: float) -> AnchorConfig | None:
                         blend_s=sec.float("blend_s", lo=0.0, lo_open=True, hi=5.0),
                         min_blend_s=sec.float("min_blend_s", 0.2, lo=0.0, lo_open=True, hi=5.0),
                         max_wait_s=sec.float("max_wait_s", 0.3, lo=0.0, hi=5.0))
+
+
+def _floor_tilt(root: Section) -> FloorTiltConfig | None:
+    """[floor_tilt] (optional): enabled, max_tilt_deg, lookahead_s, delay_s, height_m."""
+    if not root.has("floor_tilt"):
+        return None
+    sec = root.sub("floor_tilt")
+    sec.unknown_keys(["enabled", "max_tilt_deg", "lookahead_s", "delay_s", "height_m"])
+    if not sec.bool("enabled"):
+        return None
+    return FloorTiltConfig(
+        max_tilt_deg=sec.float("max_tilt_deg", lo=0.0, lo_open=True, hi=89.0),
+        lookahead_s=sec.float("lookahead_s", 0.02, lo=0.0, lo_open=True, hi=0.5),
+        delay_s=sec.float("delay_s", 0.01, lo=0.0, hi=0.5),
+        height_m=sec.float("height_m", 0.02, lo=0.0, lo_open=True, hi=0.5))
 
 
 def _floats(a: np.ndarray | Sequence[float]) -> list[float]:

@@ -46,6 +46,7 @@ from flight_server.control import (
     CompiledTubeMonitor,
     ControllerFileConfig,
     CPolicy,
+    FloorTiltLimit,
     ForceCompensation,
     GeometricController,
     PolicyRuntime,
@@ -75,6 +76,7 @@ from flight_server.core.report import (
     command_record,
     dac_status,
     estimate_status,
+    floor_tilt_status,
     latency_status,
     library_changes,
     library_list,
@@ -188,6 +190,8 @@ class FlightCore:
                             if ctrl_cfg.thrust_gain_tau_s > 0.0 else None)
         self.anchor = (TakeoffAnchor(ctrl_cfg.anchor) if ctrl_cfg.anchor is not None
                        else None)
+        self.floor_tilt = (FloorTiltLimit(ctrl_cfg.floor_tilt, robot.inertia)
+                           if ctrl_cfg.floor_tilt is not None else None)
         self.flight = _Flight()
         self.u = np.zeros(3)  # commanded wrench (held between controller updates)
         self.amps = np.zeros(4)
@@ -286,6 +290,8 @@ class FlightCore:
         self._logs.append((MOCAP_TOPIC, pose_record(s, self.cfg.body)))
         reason = self.ukf.add_measurement(s.p, s.q, s.t)
         if reason is None:
+            if self.floor_tilt is not None:
+                self.floor_tilt.observe(s.t - self.ukf.cfg.latency_s, s.q)
             self._last_sample_arrival = s.t_arrival
             self._sample_pending_send = True
 
@@ -517,6 +523,8 @@ class FlightCore:
                 fl.tube.reset()
                 if self.anchor is not None and fl.primitive is None:
                     self.anchor.start(fl.track)
+                if self.floor_tilt is not None:
+                    self.floor_tilt.reset()
         elif mode is Mode.LANDING:
             fl.track = self._track_cls(landing_reference(p, 0.0, self.robot, rc), self.robot)
         elif mode is Mode.RECOVERY and tr.event is Event.TUBE_EXIT:
@@ -632,6 +640,8 @@ class FlightCore:
                 self.u[0] = comp.thrust(float(self.u[0]), est.q)
             if gain is not None:
                 self.u[0] /= gain.eta
+            if self.floor_tilt is not None:
+                self.floor_tilt.limit(now, float(est.p[2]), self.u)
             if fl.tube is not None:
                 tube = fl.tube.update(t_traj, p_in, v_in, q_in, fl.policy.omega_nn, now)
                 self._tube_status = tube
@@ -737,6 +747,7 @@ class FlightCore:
             "estimate": estimate_status(est),
             "ukf": dict(self.ukf.counters),
             "anchor": anchor_status(self.anchor),
+            "floor_tilt": floor_tilt_status(self.floor_tilt),
             "thrust_gain": thrust_gain_status(self.thrust_gain),
             "counters": dict(self.counters),
             "operator": {"timeout_s": self.cfg.operator_timeout,

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from flight_server.control import TakeoffAnchor, ThrustGain, TubeStatus
+from flight_server.control import FloorTiltLimit, TakeoffAnchor, ThrustGain, TubeStatus
 from flight_server.core.modes import Mode, ModeState
 from flight_server.core.primitives import Primitive
 from flight_server.estimator import Estimate
@@ -118,6 +118,14 @@ def anchor_status(anchor: TakeoffAnchor | None) -> dict[str, Any] | None:
         return None
     return {"active": anchor.active, "lifted_at_s": anchor.lifted_at,
             "offset_at_lift_m": anchor.offset_at_lift.round(5).tolist()}
+
+
+def floor_tilt_status(limit: FloorTiltLimit | None) -> dict[str, Any] | None:
+    """The floor tilt limit in this flight (None when it is off): the policy updates whose
+    torque it held back and its cap (deg)."""
+    if limit is None:
+        return None
+    return {"limited_updates": limit.engaged, "max_tilt_deg": limit.cfg.max_tilt_deg}
 
 
 def thrust_gain_status(gain: ThrustGain | None) -> dict[str, Any] | None:
