@@ -78,9 +78,7 @@ def _variant(core: FlightCore, spec: str) -> FlightCore:
         base = c.floor_tilt if c.floor_tilt is not None else FloorTiltConfig()
         ft = dataclasses.replace(base, max_tilt_deg=deg, lookahead_s=look,
                                  delay_s=delay[0] if delay else base.delay_s)
-    return FlightCore(core.cfg, core.robot, core.bank, core.dac_params, core.ukf.cfg,
-                      dataclasses.replace(c, floor_tilt=ft), core.phase.cfg,
-                      core.references, core.policies)
+    return core.rebuilt(ctrl=dataclasses.replace(c, floor_tilt=ft))
 
 
 def lockstep(trajectory: str, scenario: str, rigs: list[int],

@@ -37,40 +37,29 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from flight_server.control import ControllerFileConfig  # noqa: E402
 from flight_server.core import FlightCore, build_core  # noqa: E402
-from flight_server.estimator import UkfConfig  # noqa: E402
 from hil import DEFAULT_CONFIG  # noqa: E402
 from hil.evaluate import fly  # noqa: E402
 from protocol import load_policy, load_reference  # noqa: E402
 
 
-def _rebuilt(core: FlightCore, *, ukf: UkfConfig | None = None,
-             ctrl: ControllerFileConfig | None = None) -> FlightCore:
-    """The same core with another filter or controller configuration."""
-    return FlightCore(core.cfg, core.robot, core.bank, core.dac_params,
-                      ukf if ukf is not None else core.ukf.cfg,
-                      ctrl if ctrl is not None else core.ctrl_cfg, core.phase.cfg,
-                      core.references, core.policies)
-
-
 def _tube_at_once(core: FlightCore) -> FlightCore:
     c = core.ctrl_cfg
-    return _rebuilt(core, ctrl=dataclasses.replace(
+    return core.rebuilt(ctrl=dataclasses.replace(
         c, tube=dataclasses.replace(c.tube, wait_liftoff=False)))
 
 
 def _no_anchor(core: FlightCore) -> FlightCore:
-    return _rebuilt(core, ctrl=dataclasses.replace(core.ctrl_cfg, anchor=None))
+    return core.rebuilt(ctrl=dataclasses.replace(core.ctrl_cfg, anchor=None))
 
 
 def _no_comp(core: FlightCore) -> FlightCore:
-    return _rebuilt(core, ctrl=dataclasses.replace(core.ctrl_cfg, force_compensation=False))
+    return core.rebuilt(ctrl=dataclasses.replace(core.ctrl_cfg, force_compensation=False))
 
 
 def _none(core: FlightCore) -> FlightCore:
     c = core.ctrl_cfg
-    return _rebuilt(core, ukf=dataclasses.replace(core.ukf.cfg, force_gain=0.0),
+    return core.rebuilt(ukf=dataclasses.replace(core.ukf.cfg, force_gain=0.0),
                     ctrl=dataclasses.replace(c, force_compensation=False, anchor=None,
                                              tube=dataclasses.replace(c.tube,
                                                                       wait_liftoff=False)))

@@ -56,7 +56,7 @@ class FloorTiltConfig:
         if not (0.0 < self.max_tilt_deg < 90.0 and self.lookahead_s > 0.0
                 and self.height_m > 0.0 and self.delay_s >= 0.0):
             raise ValueError(f"floor tilt: need 0 < max_tilt_deg < 90, lookahead_s > 0, "
-                             f"height_m > 0: {self}")
+                             f"height_m > 0, delay_s >= 0: {self}")
 
 
 class FloorTiltLimit:
@@ -102,11 +102,9 @@ class FloorTiltLimit:
 
     def _predicted(self, now: float, i_a: float) -> tuple[float, float]:
         """Tilt (rad) and tilt rate (rad/s) at now + delay_s, run on from the newest pose
-        under the torques already commanded."""
+        under the torques already commanded (sent[0] acts at the pose, the rest later)."""
         d = self.cfg.delay_s
         sent = self._sent
-        while len(sent) > 1 and sent[1][0] <= self._t - d:
-            sent.popleft()                       # sent[0] acts at the pose, the rest later
         theta, rate = self._theta, self._rate
         s, end = self._t, now + d
         n = len(sent)
@@ -129,9 +127,12 @@ class FloorTiltLimit:
     def limit(self, now: float, z: float, u: np.ndarray) -> bool:
         """Bound u's torque at host time now (s) for estimated height z (m); True if u was
         changed. Every call is kept (the torques in the loop's delay)."""
+        sent = self._sent
         if not now - self._t <= MAX_POSE_GAP_S:
-            self._sent.clear()
+            sent.clear()
             return False
+        while len(sent) > 1 and sent[1][0] <= self._t - self.cfg.delay_s:
+            sent.popleft()                       # acting before the newest pose: not needed
         abx, aby = self._ab
         tx, ty = float(u[1]), float(u[2])
         along = tx * abx + ty * aby
@@ -148,8 +149,5 @@ class FloorTiltLimit:
                 along = tau_max
                 self.engaged += 1
                 changed = True
-        sent = self._sent
         sent.append((now, along))
-        while len(sent) > 2 and sent[1][0] < now - self.cfg.delay_s - MAX_POSE_GAP_S:
-            sent.popleft()
         return changed

@@ -229,6 +229,15 @@ class FlightCore:
         self.queue: deque[tuple[str, str, int]] = deque()
         """Primitives still to fly after the current one: (name, controller, rate Hz)."""
 
+    def rebuilt(self, *, ukf: UkfConfig | None = None,
+                ctrl: ControllerFileConfig | None = None) -> FlightCore:
+        """A new core of the same configuration and library with another filter or
+        controller configuration (for ablations); none of this core's state."""
+        return FlightCore(self.cfg, self.robot, self.bank, self.dac_params,
+                          ukf if ukf is not None else self.ukf.cfg,
+                          ctrl if ctrl is not None else self.ctrl_cfg, self.phase.cfg,
+                          self.references, self.policies)
+
     def _built(self, refs: dict[str, ReferenceArtifact], pols: dict[str, PolicyArtifact]
                ) -> tuple[dict[str, Any], dict[str, tuple[PolicySlot, TubeMonitor,
                                                          PolicyArtifact]], PrimitiveLibrary]:

@@ -141,7 +141,7 @@ def test_in_a_wind_takeoff_the_limit_keeps_the_lean_near_its_cap() -> None:
     the limit; the largest true tilt before the robot first rises 1 cm."""
     import dataclasses
 
-    from flight_server.core import FlightCore, build_core
+    from flight_server.core import build_core
     from hil import DEFAULT_CONFIG
     from hil.evaluate import fly
     from protocol import load_policy, load_reference
@@ -153,9 +153,7 @@ def test_in_a_wind_takeoff_the_limit_keeps_the_lean_near_its_cap() -> None:
         core = build_core(DEFAULT_CONFIG)
         assert core.ctrl_cfg.floor_tilt is not None      # shipped on
         if not on:
-            core = FlightCore(core.cfg, core.robot, core.bank, core.dac_params, core.ukf.cfg,
-                              dataclasses.replace(core.ctrl_cfg, floor_tilt=None),
-                              core.phase.cfg, core.references, core.policies)
+            core = core.rebuilt(ctrl=dataclasses.replace(core.ctrl_cfg, floor_tilt=None))
         f = fly(ref, policy=pol, scenario="wind_160", seed=5006, rig_seed=6, core=core)
         x = f.result.x
         lift = int(np.flatnonzero(x[:, 2] > 0.01)[0])
