@@ -26,7 +26,8 @@ class CoreConfig:
     is told. send_every_tick: send a command for the upcoming cycle on every tick (the DAC
     keeps the newest per cycle), else once per cycle at the last tick before its deadline.
     mocap_timeout: no accepted pose this long while flying -> RECOVERY; mocap_land_after:
-    still none -> blind descent; mocap_kill_after: still none -> KILLED.
+    still none -> blind descent (earlier if the UKF stops coasting first, past its
+    max_coast_s); mocap_kill_after: still none -> KILLED.
     geofence_min/max: m, world box. start_tolerance: m, how far from a trajectory's start
     the robot may rest for `fly` to be accepted. landed_height (m) and landed_speed (m/s,
     vertical): touchdown detection, held for landed_hold. default_controller: "nn" or "baseline".

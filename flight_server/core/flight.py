@@ -605,7 +605,7 @@ class FlightCore:
         mode = self.modes.mode
         fl = self.flight
         dt_ctrl = dt * self.rate.base_hz / self.rate.rate_hz
-        if self.watchdogs.blind(self.cfg, self._last_tick or 0.0):
+        if self.watchdogs.blind(self.cfg, self._last_tick or 0.0, est):
             # no pose for too long: the estimate cannot be trusted; sink gently upright
             self.u[:] = (0.85 * self.robot.weight, 0.0, 0.0)
             return None

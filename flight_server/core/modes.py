@@ -19,7 +19,8 @@ Policy decisions written down here (the paper leaves them open):
 - `abort` while flying -> RECOVERY (the fallback: damp rotation, restore upright, then land);
   on the ground (ARMED, LANDED) it disarms. `geofence` while flying (except RECOVERY, which is
   already the fallback) -> RECOVERY.
-- `mocap blind` (no pose past the blind-descent time) ends RECOVERY in LANDING, flown blind
+- `mocap blind` (no pose past the blind-descent time, or the filter has stopped coasting
+  first) ends RECOVERY in LANDING, flown blind
   by the core; `crash` (the robot lies tipped over on the floor) kills from any flying mode.
 - RECOVERY ends by itself (`recovered` -> LANDING); operator hover / land / fly requests are
   refused until then, since position control is not yet safe.

@@ -149,9 +149,11 @@ class Watchdogs:
                 self._mocap_lost_at = now
                 self.counters["mocap_lost"] += 1
                 self._raise(Event.MOCAP_LOST, est, now, f"no mocap for {1000 * age:.0f} ms")
-            elif age > cfg.mocap_land_after and self.modes.mode is Mode.RECOVERY:
+            elif self.modes.mode is Mode.RECOVERY and self.blind(cfg, now, est):
+                why = "blind descent" if age > cfg.mocap_land_after else \
+                    "estimate lost, blind descent"
                 self._raise(Event.MOCAP_BLIND, est, now,
-                            f"no mocap for {1000 * age:.0f} ms: blind descent")
+                            f"no mocap for {1000 * age:.0f} ms: {why}")
             return
         self._mocap_lost_at = None
         if self._crashed(cfg, now):
@@ -161,10 +163,13 @@ class Watchdogs:
             self._geofence(cfg, est, now, mode)
         self._operator(cfg, est, now)
 
-    def blind(self, cfg: CoreConfig, now: float) -> bool:
-        """Mocap has been silent past mocap_land_after at `now`: fly without an estimate."""
-        return self._mocap_lost_at is not None and \
-            self.mocap.age_s(now) > cfg.mocap_land_after
+    def blind(self, cfg: CoreConfig, now: float, est: Estimate) -> bool:
+        """Fly without an estimate at `now`: mocap lost and silent past mocap_land_after, or
+        lost and the filter has given up coasting (`est` unhealthy: past its max_coast_s,
+        shorter than mocap_land_after, its estimate is zeros, which a controller would chase
+        with nearly twice the weight and no attitude control)."""
+        return self._mocap_lost_at is not None and (
+            not est.healthy or self.mocap.age_s(now) > cfg.mocap_land_after)
 
     def _crashed(self, cfg: CoreConfig, now: float) -> bool:
         """Low and tilted beyond crash_tilt for crash_hold: lying on its side or back.

@@ -376,11 +376,16 @@ def test_mocap_timeout_recovery_blind_descent_then_kill() -> None:
     killed = next(e for e in ev if e[1] == "kill")
     assert killed[2] == "KILLED" and "no mocap for 2.00 s" in killed[3]
     assert 2.0 < killed[0] - last[-1] <= 2.002
-    # between mocap_land_after and the kill: blind descent at 85% of the weight, no torque
+    # from the filter giving up its coast (max_coast_s 0.3 s after the last pose's stamp,
+    # before mocap_land_after) to the kill: blind descent at 85% of the weight, no torque,
+    # not a controller chasing the lost filter's zero estimate
     w = res.core.robot.weight
     u = res.column("u")
-    blind = (res.t > last[-1] + 0.502) & (res.t < killed[0])
-    assert blind.sum() > 1000
+    healthy = res.column("est_healthy").astype(bool)
+    gave_up = res.t[(res.t > last[-1]) & ~healthy][0]
+    assert 0.29 < gave_up - last[-1] < 0.31
+    blind = (res.t >= gave_up) & (res.t < killed[0])
+    assert blind.sum() > 1500
     assert np.allclose(u[blind], [0.85 * w, 0.0, 0.0])
     assert res.core.counters["mocap_lost"] == 1
     assert res.modes()[-1] == "KILLED"
