@@ -190,6 +190,31 @@ def test_mocap_outage_500ms_in_the_fastest_part_recovers_then_lands() -> None:
     f.landed_upright()
 
 
+def test_mocap_outage_400ms_in_hover_lands_without_turning_over() -> None:
+    """400 ms without poses in the saccade's hover (1.5 s after `fly`): RECOVERY at 100 ms,
+    upright, so LANDING on the coasting estimate; when the filter gives up its coast (300 ms)
+    the core descends blind, and the poses come back and it lands. The robot's attitude drifts
+    unseen while coasting (to 23-59 deg over seeds 0-5); it must not be driven further. Before
+    the blind descent started at the filter's give-up, the landing controller chased the lost
+    filter's zero estimate for 200 ms and turned the robot past 100 deg on seeds 0-5 (161 deg
+    and a geofence exit on this seed)."""
+    t_out = 1.5
+    f = Flown([{"kind": "mocap_outage", "at": t_out, "duration": 0.4}])
+    ev = [(e["event"], str(e["to"])) for e in f.res.core.events]
+    print(f"outage 400 ms in hover: modes {f.modes}, events {ev}")
+    assert f.modes == ["TRACKING", "LANDING", "LANDED"], f.modes
+    assert ev == [("arm", "ARMED"), ("fly", "TRACKING(saccade)"), ("mocap_lost", "RECOVERY"),
+                  ("recovered", "LANDING"), ("landed", "LANDED")], ev  # no geofence exit
+    t = f.res.t
+    w = (t > T_FLY + t_out) & (t < T_FLY + t_out + 0.8)
+    tilt = max(_tilt_deg(x) for x in f.res.x[w])
+    assert tilt < 90.0, tilt
+    blind = (t > T_FLY + t_out + 0.31) & (t < T_FLY + t_out + 0.39)
+    w_blind = 0.85 * f.res.core.robot.weight
+    assert np.allclose(f.column("u")[blind], [w_blind, 0.0, 0.0])
+    f.landed_upright()
+
+
 def test_mocap_lost_for_good_ends_killed_and_undriven() -> None:
     f = Flown([{"kind": "mocap_outage", "at": T_FAULT, "duration": math.inf}])
     assert f.modes[:2] == ["TRACKING", "RECOVERY"] and f.modes[-1] == "KILLED", f.modes

@@ -263,10 +263,11 @@ T_HOVER_OUTAGE = 1.5
 
 def test_mocap_outage_400ms_in_hover_recovery_then_lands(rig: Session) -> None:
     """400 ms without poses while the saccade holds its hover: RECOVERY at 100 ms on the
-    coasting estimate, upright already, so LANDING; the poses come back and it lands
-    (docs/operations.md). In a fast segment the robot may instead leave the geofence blind
-    and be killed (seen here once at the saccade's 2.1 s, where lockstep lands): that case
-    has two documented outcomes and is flown in lockstep only."""
+    coasting estimate, upright already, so LANDING; blind descent once the filter gives up
+    its coast (300 ms); the poses come back and it lands (docs/operations.md). In a fast
+    segment the robot may instead leave the geofence blind and be killed (seen here once at
+    the saccade's 2.1 s, where lockstep lands): that case has two documented outcomes and is
+    flown in lockstep only."""
     rig.restart_emulator("nominal", max_log_s=MAX_LOG_S)
     fl = rig.fly("saccade", at_start=inject(
         rig, {"kind": "mocap_outage", "at": T_HOVER_OUTAGE, "duration": 0.4}))
