@@ -137,14 +137,15 @@ def fly(ref: ReferenceArtifact, *, policy: PolicyArtifact | None = None,
                        core.counters["tube_exits"], core.counters["fallback_engaged"] > 0)
     try:
         m = flight_metrics(rec, ref)
-    except ValueError:  # the flight ended before the maneuver segment (a crash)
+    except ValueError:  # the flight ended before the maneuver segment
         nan = float("nan")
         m = {"success": False, "rms_lateral_cm": nan, "rms_altitude_cm": nan,
              "rms_position_cm": nan, "max_speed_cms": nan, "mean_speed_cms": nan,
              "max_accel_ms2": nan, "max_body_angle_deg": nan, "max_angular_speed_dps": nan,
              "tube_exits": rec.tube_exits, "fallback_engaged": rec.fallback_engaged,
              "tick_late_p99_us": None, "dac_missed": None, "flips_completed": 0,
-             "crash": crash or "no maneuver flown"}
+             "crash": crash,   # None unless the plant saw one: a fallback may have landed
+             "error": "ended before the maneuver segment"}
     m["plant_events"] = plant_events(plant.drain_events(), ts)
     return Flight(ref.name, seed, scenario, m, res, ts)
 

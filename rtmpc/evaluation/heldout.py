@@ -304,6 +304,8 @@ def _failure(m: dict[str, Any]) -> str:
         return str(m["crash"])
     if m.get("fallback_engaged"):
         return f"tube exit ({m.get('tube_exits', 0)}), the fallback landed"
+    if m.get("error"):
+        return str(m["error"])
     return "did not complete"
 
 
