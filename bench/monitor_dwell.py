@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
@@ -199,8 +200,9 @@ def table(watched: list[dict[str, Any]], live: list[dict[str, Any]],
 def write_docs(path: Path, cmd: str, text: str, grid: dict[str, Any]) -> None:
     """The markdown page: how to regenerate, what was flown, the table."""
     head = "# The tube monitor's hand-over rule over the library\n\n"
-    head += (f"Regenerate: `.venv/bin/python {cmd}` (flies the live part; without "
-             "--watched-from it flies the watched part too)\n\n")
+    whole = re.sub(r" --watched-from \S+", "", cmd)
+    head += (f"Regenerate: `.venv/bin/python {whole}` (flies every flight; add "
+             "`--watched-from JSON` to reuse the watched flights of an earlier run's --out)\n\n")
     head += (f"Training rigs {', '.join(map(str, grid['rigs']))}; one perturbation per flight "
              f"every {grid['step']:g} s of the trajectory: a tether snag of "
              f"{1e3 * SNAG_PULL:.2f} mN for {1e3 * SNAG_S:.0f} ms, or an impulse of "

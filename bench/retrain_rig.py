@@ -1,7 +1,8 @@
 """Retraining for an identified rig: the shipped policy against one trained for the rig that
 `rtmpc identify` recovered from two `sysid` flights, on that rig's held-out flights.
 
-The lab's loop, on one held-out member of nominal's rig family (hil.seeds), in lockstep:
+The lab's loop, on one held-out member of a scenario's rig family (hil.seeds; `nominal`, or
+--scenario, e.g. `latency_plus_10ms`: a lab whose loop is slower), in lockstep:
 
 1. two `sysid` flights by the baseline, their server logs written as the service writes them
    (hil.recorded);
@@ -19,7 +20,8 @@ The benchmark alone reads the rig's truth, to print it beside the fit.
         [--seeds 10] [--out runs/bench_retrain] [--docs]
 
 Every step is resumable: logs, the identified rig, trained policies and flight records already
-in --out are reused. With --docs: docs/results/retrain.md.
+in --out are reused. With --docs: docs/results/retrain.md (retrain_SCENARIO.md for another
+scenario).
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def _say(msg: str) -> None:
     print(msg, flush=True)
 
 
-def sysid_logs(rig: int, out: Path) -> list[Path]:
+def sysid_logs(rig: int, out: Path, scenario: str = "nominal") -> list[Path]:
     """The rig's two sysid flight logs (flown unless already in `out`)."""
     ref = load_library_reference("sysid")
     logs = []
@@ -64,7 +66,8 @@ def sysid_logs(rig: int, out: Path) -> list[Path]:
         if not log.exists():
             _say(f"sysid flight: rig {rig}, seed {seed}")
             tmp = log.with_suffix(".part.mcap")
-            f = fly_recorded(ref, tmp, seed=seed, rig_seed=rig, controller="baseline")
+            f = fly_recorded(ref, tmp, scenario=scenario, seed=seed, rig_seed=rig,
+                             controller="baseline")
             if not f.metrics.get("success"):
                 raise SystemExit(f"the baseline did not fly sysid on rig {rig} seed {seed}")
             tmp.replace(log)
@@ -72,11 +75,11 @@ def sysid_logs(rig: int, out: Path) -> list[Path]:
     return logs
 
 
-def identify(rig: int, logs: list[Path], out: Path) -> Path:
+def identify(rig: int, logs: list[Path], out: Path, scenario: str = "nominal") -> Path:
     """`rtmpc identify` on the logs, with the weighed mass: the scenario file it writes."""
     toml = out / f"rig{rig}.toml"
     if not toml.exists():
-        mass = load_robot_params().mass * load_scenario("nominal", rig_seed=rig).plant.mass_scale
+        mass = load_robot_params().mass * load_scenario(scenario, rig_seed=rig).plant.mass_scale
         cmd = [sys.executable, "-m", "rtmpc.cli", "identify", *map(str, logs), "--out",
                str(toml), "--mass", f"{mass:.6g}"]
         _say("$ " + " ".join(cmd[2:]))
@@ -96,8 +99,8 @@ def retrain(name: str, toml: Path, out: Path) -> Path:
     return pol
 
 
-def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Path
-             ) -> dict[str, list[dict[str, Any]]]:
+def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Path,
+             scenario: str = "nominal") -> dict[str, list[dict[str, Any]]]:
     """Each labelled policy (and the baseline) on the rig's evaluation seeds: the records."""
     ref = REPO / "references" / f"{name}.npz"
     recs: dict[str, list[dict[str, Any]]] = {}
@@ -111,7 +114,7 @@ def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Pa
             if path.exists():
                 rows.append(json.loads(path.read_text()))
                 continue
-            job = HeldoutJob(name, name, "nominal", "baseline" if label == "baseline" else "nn",
+            job = HeldoutJob(name, name, scenario, "baseline" if label == "baseline" else "nn",
                              rig, seed, str(ref), str(pol))
             rec = fly_job(job)
             path.write_text(json.dumps(rec, indent=1))
@@ -138,14 +141,14 @@ def _figures(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def render(rig: int, toml: Path, results: dict[str, dict[str, dict[str, Any]]],
-           command: str) -> str:
-    sc = load_scenario("nominal", rig_seed=rig)
+           command: str, scenario: str = "nominal") -> str:
+    sc = load_scenario(scenario, rig_seed=rig)
     fit = json.loads(toml.with_suffix(".json").read_text())
     vals = fit.get("values", {})
     lines = [
         "# Retraining for an identified rig",
         "",
-        f"`{command}` (lockstep). Held-out rig {rig} of nominal's family: two `sysid` "
+        f"`{command}` (lockstep). Held-out rig {rig} of {scenario}'s family: two `sysid` "
         "flights by the baseline, `rtmpc identify` on their logs, `rtmpc train NAME --rig "
         f"{toml.name} --budget shipped` (the recipe NAME ships with), then the shipped "
         "policy, the retrained one and the baseline on the same held-out emulator seeds of "
@@ -194,6 +197,8 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rig-seed", type=int, default=1006)
     ap.add_argument("--trajectories", nargs="+", default=["saccade", "plus_shape"])
+    ap.add_argument("--scenario", default="nominal",
+                    help="the scenario whose rig family the held-out rig is drawn from")
     ap.add_argument("--seeds", type=int, default=10, help="held-out emulator seeds per flight")
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_retrain")
     ap.add_argument("--before-only", action="store_true",
@@ -203,27 +208,31 @@ def main() -> int:
     if ns.rig_seed not in HELDOUT_RIGS:
         ap.error(f"--rig-seed {ns.rig_seed} is not a held-out rig "
                  f"({HELDOUT_RIGS.start}-{HELDOUT_RIGS.stop - 1})")
-    out: Path = ns.out / f"rig{ns.rig_seed}"
+    sc_tag = "" if ns.scenario == "nominal" else f"{ns.scenario}-"
+    out: Path = ns.out / f"{sc_tag}rig{ns.rig_seed}"
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, dict[str, Any]]] = {}
     toml = None
     if not ns.before_only:
-        toml = identify(ns.rig_seed, sysid_logs(ns.rig_seed, out), out)
+        toml = identify(ns.rig_seed, sysid_logs(ns.rig_seed, out, ns.scenario), out,
+                        ns.scenario)
     for name in ns.trajectories:
         pols = {"shipped": REPO / "policies" / f"{name}.npz"}
         if toml is not None:
             pols["retrained"] = retrain(name, toml, out)
-        recs = evaluate(name, ns.rig_seed, ns.seeds, pols, out)
+        recs = evaluate(name, ns.rig_seed, ns.seeds, pols, out, ns.scenario)
         results[name] = {k: _figures(v) for k, v in recs.items()}
         for label, f in results[name].items():
             _say(f"{name} {label}: {f['success']}/{f['flights']}, rms mean "
                  f"{f['rms_mean']:.2f} p90 {f['rms_p90']:.2f}, tube exits {f['exits']}")
     (out / "summary.json").write_text(json.dumps(results, indent=1) + "\n")
     if ns.docs and toml is not None:
-        cmd = (f".venv/bin/python bench/retrain_rig.py --rig-seed {ns.rig_seed} --trajectories "
-               f"{' '.join(ns.trajectories)} --seeds {ns.seeds} --docs")
-        DOC.write_text(render(ns.rig_seed, toml, results, cmd))
-        _say(f"wrote {DOC}")
+        sc_opt = "" if ns.scenario == "nominal" else f" --scenario {ns.scenario}"
+        cmd = (f".venv/bin/python bench/retrain_rig.py --rig-seed {ns.rig_seed}{sc_opt} "
+               f"--trajectories {' '.join(ns.trajectories)} --seeds {ns.seeds} --docs")
+        doc = DOC if ns.scenario == "nominal" else DOC.with_name(f"retrain_{ns.scenario}.md")
+        doc.write_text(render(ns.rig_seed, toml, results, cmd, ns.scenario))
+        _say(f"wrote {doc}")
     return 0
 
 
