@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -36,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.lockstep import DEFAULT_CONFIG
 from hil.recorded import fly_recorded
 from hil.run import load_library_reference
 from hil.seeds import HELDOUT_RIGS, HELDOUT_SEEDS, check_heldout
@@ -55,8 +57,31 @@ def _say(msg: str) -> None:
     print(msg, flush=True)
 
 
-def sysid_logs(rig: int, out: Path, scenario: str = "nominal") -> list[Path]:
-    """The rig's two sysid flight logs (flown unless already in `out`)."""
+def bringup_config(out: Path, scale: float) -> Path:
+    """A server config (configs/emulator.toml's, its files by absolute path) whose baseline
+    has every loop's bandwidth scaled by `scale` ([geometric] bandwidth_scale)."""
+    d = out / f"bringup-{scale:g}"
+    d.mkdir(parents=True, exist_ok=True)
+    cfg = REPO / "configs"
+    head, rest = (cfg / "emulator.toml").read_text().split("\n[network]", 1)
+
+    def absolute(m: re.Match[str]) -> str:
+        target = d / "controller.toml" if m.group(1) == "controller" else cfg / m.group(2)
+        return f'{m.group(1)} = "{target.resolve()}"'
+
+    text = re.sub(r'(?m)^(\w+) = "([^"]+)"', absolute, head) + "\n[network]" + rest
+    (d / "emulator.toml").write_text(text)
+    ctrl = (cfg / "controller.toml").read_text()
+    (d / "controller.toml").write_text(
+        ctrl.replace("[geometric]\n", f"[geometric]\nbandwidth_scale = {scale!r}\n", 1))
+    return d / "emulator.toml"
+
+
+def sysid_logs(rig: int, out: Path, scenario: str = "nominal",
+               bringup: float = 1.0) -> list[Path]:
+    """The rig's two sysid flight logs (flown unless already in `out`), by the baseline with
+    its bandwidth scaled by `bringup`."""
+    config = DEFAULT_CONFIG if bringup == 1.0 else bringup_config(out, bringup)
     ref = load_library_reference("sysid")
     logs = []
     for k in SYSID_SEEDS:
@@ -67,7 +92,7 @@ def sysid_logs(rig: int, out: Path, scenario: str = "nominal") -> list[Path]:
             _say(f"sysid flight: rig {rig}, seed {seed}")
             tmp = log.with_suffix(".part.mcap")
             f = fly_recorded(ref, tmp, scenario=scenario, seed=seed, rig_seed=rig,
-                             controller="baseline")
+                             controller="baseline", config=config)
             if not f.metrics.get("success"):
                 raise SystemExit(f"the baseline did not fly sysid on rig {rig} seed {seed}")
             tmp.replace(log)
@@ -197,6 +222,9 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rig-seed", type=int, default=1006)
     ap.add_argument("--trajectories", nargs="+", default=["saccade", "plus_shape"])
+    ap.add_argument("--bringup-scale", type=float, default=1.0, metavar="S",
+                    help="fly the sysid flights with the baseline's bandwidth scaled by S "
+                         "([geometric] bandwidth_scale: bring-up gains for a slow loop)")
     ap.add_argument("--scenario", default="nominal",
                     help="the scenario whose rig family the held-out rig is drawn from")
     ap.add_argument("--seeds", type=int, default=10, help="held-out emulator seeds per flight")
@@ -214,8 +242,8 @@ def main() -> int:
     results: dict[str, dict[str, dict[str, Any]]] = {}
     toml = None
     if not ns.before_only:
-        toml = identify(ns.rig_seed, sysid_logs(ns.rig_seed, out, ns.scenario), out,
-                        ns.scenario)
+        toml = identify(ns.rig_seed, sysid_logs(ns.rig_seed, out, ns.scenario,
+                                                ns.bringup_scale), out, ns.scenario)
     for name in ns.trajectories:
         pols = {"shipped": REPO / "policies" / f"{name}.npz"}
         if toml is not None:
@@ -228,6 +256,8 @@ def main() -> int:
     (out / "summary.json").write_text(json.dumps(results, indent=1) + "\n")
     if ns.docs and toml is not None:
         sc_opt = "" if ns.scenario == "nominal" else f" --scenario {ns.scenario}"
+        if ns.bringup_scale != 1.0:
+            sc_opt += f" --bringup-scale {ns.bringup_scale:g}"
         cmd = (f".venv/bin/python bench/retrain_rig.py --rig-seed {ns.rig_seed}{sc_opt} "
                f"--trajectories {' '.join(ns.trajectories)} --seeds {ns.seeds} --docs")
         doc = DOC if ns.scenario == "nominal" else DOC.with_name(f"retrain_{ns.scenario}.md")

@@ -62,6 +62,13 @@ class StateLike(Protocol):
     def omega(self) -> np.ndarray: ...
 
 
+BANDWIDTH_SCALE_RANGE = (0.2, 2.0)
+"""Allowed [geometric] bandwidth_scale."""
+_BANDWIDTH_POWERS = {"k_att": 1, "k_rate": 1, "kv_xy": 1, "kv_z": 1, "kp_xy": 2, "kp_z": 2,
+                     "ki_xy": 3, "ki_z": 3}
+"""Gain -> the power of the bandwidth it scales with (rad/s per 1/s of the loop)."""
+
+
 @dataclass(frozen=True)
 class GeometricConfig:
     """Gains and limits (configs/controller.toml explains each value).
@@ -75,7 +82,11 @@ class GeometricConfig:
     Recovery: k_vz (1/s) vertical-speed damping; upright_cos: below this body-z
     z-component the recovery thrust fades to zero; recovered_rate (rad/s, |omega_xy|) and
     recovered_tilt_deg (deg): when recovery is done.
-    f_max_margin: fraction of each module's f_max the controller may command."""
+    f_max_margin: fraction of each module's f_max the controller may command.
+    The file's optional `bandwidth_scale` s (BANDWIDTH_SCALE_RANGE) scales every loop's
+    bandwidth at load, keeping each loop's shape (its poles times s): k_att, k_rate, kv by s,
+    kp by s^2, ki by s^3; bring-up gains for a rig whose loop is slower than nominal's
+    (docs/bringup.md)."""
 
     kp_xy: float = 63.0
     kp_z: float = 80.5
@@ -99,7 +110,7 @@ class GeometricConfig:
     @staticmethod
     def from_section(sec: Section) -> GeometricConfig:
         keys = list(GeometricConfig.__dataclass_fields__)
-        sec.unknown_keys(keys)
+        sec.unknown_keys([*keys, "bandwidth_scale"])
         vals = {}
         for k in keys:
             hi = 1.0 if k in ("upright_cos", "f_max_margin", "f_small") else 1e6
@@ -107,6 +118,10 @@ class GeometricConfig:
                 hi = 90.0
             vals[k] = sec.float(k, lo=0.0, lo_open=k in ("k_att", "k_rate", "f_max_margin",
                                                          "rate_fb_max"), hi=hi)
+        lo_s, hi_s = BANDWIDTH_SCALE_RANGE
+        bw = sec.float("bandwidth_scale", 1.0, lo=lo_s, hi=hi_s)
+        for k, power in _BANDWIDTH_POWERS.items():
+            vals[k] *= bw ** power
         cfg = GeometricConfig(**vals)
         if cfg.kv_xy * cfg.kp_xy <= cfg.ki_xy or cfg.kv_z * cfg.kp_z <= cfg.ki_z:
             raise ConfigError(f"{sec.where}: position PID unstable (need kv kp > ki per axis)")

@@ -333,6 +333,26 @@ def test_config_file_loads_and_rejects_bad_values(tmp_path: Path) -> None:
         load_controller_config(bad)
 
 
+def test_bandwidth_scale_scales_every_loop_and_keeps_its_shape(tmp_path: Path) -> None:
+    """[geometric] bandwidth_scale s: rate gains by s, kp by s^2, ki by s^3, so every loop's
+    poles move by s (a pole at -w of s^3 + kv s^2 + kp s + ki goes to -s w)."""
+    g = load_controller_config().geometric
+    text = (REPO / "configs" / "controller.toml").read_text()
+    f = tmp_path / "c.toml"
+    f.write_text(text.replace("[geometric]\n", "[geometric]\nbandwidth_scale = 0.6\n"))
+    h = load_controller_config(f).geometric
+    assert h.k_att == pytest.approx(0.6 * g.k_att) and h.k_rate == pytest.approx(0.6 * g.k_rate)
+    assert h.kv_xy == pytest.approx(0.6 * g.kv_xy) and h.kp_z == pytest.approx(0.36 * g.kp_z)
+    assert h.ki_xy == pytest.approx(0.216 * g.ki_xy)
+    assert (h.i_max, h.a_fb_max, h.rate_fb_max, h.k_vz) == (g.i_max, g.a_fb_max,
+                                                            g.rate_fb_max, g.k_vz)
+    poles = np.sort_complex(np.roots([1.0, g.kv_xy, g.kp_xy, g.ki_xy]))
+    assert np.allclose(np.sort_complex(np.roots([1.0, h.kv_xy, h.kp_xy, h.ki_xy])), 0.6 * poles)
+    f.write_text(text.replace("[geometric]\n", "[geometric]\nbandwidth_scale = 0.1\n"))
+    with pytest.raises(ConfigError, match="bandwidth_scale"):
+        load_controller_config(f)
+
+
 LIBRARY = sorted((REPO / "references").glob("*.npz"))
 
 
