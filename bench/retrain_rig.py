@@ -51,6 +51,8 @@ SYSID_SEEDS = (4000, 4500)
 EVAL_FIRST = 3000
 """Index into HELDOUT_SEEDS of the first evaluation seed."""
 DOC = REPO / "docs" / "results" / "retrain.md"
+BRINGUP = "baseline, bring-up gains"
+"""Label of the baseline flown with --bringup-scale's gains."""
 
 
 def _say(msg: str) -> None:
@@ -125,22 +127,29 @@ def retrain(name: str, toml: Path, out: Path) -> Path:
 
 
 def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Path,
-             scenario: str = "nominal") -> dict[str, list[dict[str, Any]]]:
-    """Each labelled policy (and the baseline) on the rig's evaluation seeds: the records."""
+             scenario: str = "nominal", bringup: float = 1.0
+             ) -> dict[str, list[dict[str, Any]]]:
+    """Each labelled policy and the baseline (also with its bring-up gains, when they are
+    not 1) on the rig's evaluation seeds: the records."""
     ref = REPO / "references" / f"{name}.npz"
     recs: dict[str, list[dict[str, Any]]] = {}
     flights = out / "flights"
     flights.mkdir(parents=True, exist_ok=True)
-    for label, pol in [*policies.items(), ("baseline", policies["shipped"])]:
+    configs = {"baseline": DEFAULT_CONFIG}
+    if bringup != 1.0:
+        configs[BRINGUP] = bringup_config(out, bringup)
+    for label, pol in [*policies.items(), *((b, policies["shipped"]) for b in configs)]:
         rows = []
         for i in range(seeds):
             seed = HELDOUT_SEEDS[EVAL_FIRST + i]
-            path = flights / f"{name}-{label}-r{rig}-s{seed}.json"
+            slug = re.sub(r"[^a-z0-9]+", "_", label)
+            path = flights / f"{name}-{slug}-r{rig}-s{seed}.json"
             if path.exists():
                 rows.append(json.loads(path.read_text()))
                 continue
-            job = HeldoutJob(name, name, scenario, "baseline" if label == "baseline" else "nn",
-                             rig, seed, str(ref), str(pol))
+            job = HeldoutJob(name, name, scenario, "baseline" if label in configs else "nn",
+                             rig, seed, str(ref), str(pol),
+                             str(configs.get(label, DEFAULT_CONFIG)))
             rec = fly_job(job)
             path.write_text(json.dumps(rec, indent=1))
             m = rec["metrics"]
@@ -200,7 +209,9 @@ def render(rig: int, toml: Path, results: dict[str, dict[str, dict[str, Any]]],
         "|---|---|---|---|---|---|",
     ]
     for name, by in results.items():
-        for label in ("shipped", "retrained", "baseline"):
+        for label in ("shipped", "retrained", "baseline", BRINGUP):
+            if label not in by:
+                continue
             f = by[label]
             lines.append(f"| {name} | {label} | {f['success']}/{f['flights']} | "
                          f"{f['rms_mean']:.2f} | {f['rms_p90']:.2f} | {f['exits']} |")
@@ -248,7 +259,8 @@ def main() -> int:
         pols = {"shipped": REPO / "policies" / f"{name}.npz"}
         if toml is not None:
             pols["retrained"] = retrain(name, toml, out)
-        recs = evaluate(name, ns.rig_seed, ns.seeds, pols, out, ns.scenario)
+        recs = evaluate(name, ns.rig_seed, ns.seeds, pols, out, ns.scenario,
+                        ns.bringup_scale)
         results[name] = {k: _figures(v) for k, v in recs.items()}
         for label, f in results[name].items():
             _say(f"{name} {label}: {f['success']}/{f['flights']}, rms mean "
