@@ -40,6 +40,7 @@ import numpy as np
 from hil.lockstep import DEFAULT_CONFIG
 from hil.recorded import fly_recorded
 from hil.run import load_library_reference
+from hil.runconfig import write_run_config
 from hil.seeds import HELDOUT_RIGS, HELDOUT_SEEDS, check_heldout
 from plant_emulator import load_scenario
 from protocol import REPO, load_policy
@@ -60,23 +61,11 @@ def _say(msg: str) -> None:
 
 
 def bringup_config(out: Path, scale: float) -> Path:
-    """A server config (configs/emulator.toml's, its files by absolute path) whose baseline
-    has every loop's bandwidth scaled by `scale` ([geometric] bandwidth_scale)."""
-    d = out / f"bringup-{scale:g}"
-    d.mkdir(parents=True, exist_ok=True)
-    cfg = REPO / "configs"
-    head, rest = (cfg / "emulator.toml").read_text().split("\n[network]", 1)
-
-    def absolute(m: re.Match[str]) -> str:
-        target = d / "controller.toml" if m.group(1) == "controller" else cfg / m.group(2)
-        return f'{m.group(1)} = "{target.resolve()}"'
-
-    text = re.sub(r'(?m)^(\w+) = "([^"]+)"', absolute, head) + "\n[network]" + rest
-    (d / "emulator.toml").write_text(text)
-    ctrl = (cfg / "controller.toml").read_text()
-    (d / "controller.toml").write_text(
-        ctrl.replace("[geometric]\n", f"[geometric]\nbandwidth_scale = {scale!r}\n", 1))
-    return d / "emulator.toml"
+    """A server config (configs/emulator.toml's, hil.runconfig.write_run_config) whose
+    baseline has every loop's bandwidth scaled by `scale` ([geometric] bandwidth_scale)."""
+    files = write_run_config(out / f"bringup-{scale:g}",
+                             controller={"geometric": {"bandwidth_scale": float(scale)}})
+    return files.config
 
 
 def sysid_logs(rig: int, out: Path, scenario: str = "nominal",

@@ -180,10 +180,12 @@ class RunFiles:
 def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | None = None,
                      policy: Path | None = None, trajectory: str | None = None,
                      ports: list[int] | None = None, seed: int | None = None,
-                     rt_priority: int = 0, server_cpus: list[int] | None = None) -> RunFiles:
+                     rt_priority: int = 0, server_cpus: list[int] | None = None,
+                     controller: dict[str, dict[str, Any]] | None = None) -> RunFiles:
     """Write run_dir/config.toml (and controller.toml / policies/ when needed).
 
-    rate_hz: feedback rate written into a copy of the controller config. policy: artifact
+    rate_hz: feedback rate written into a copy of the controller config. controller: more
+    keys for that copy, by section (e.g. {"geometric": {"bandwidth_scale": 0.6}}). policy: artifact
     staged as run_dir/policies/TRAJECTORY.npz (the only policy the server then loads).
     ports: four loopback ports for mocap, dac_command, dac_sync, control (default: free).
     rt_priority: SCHED_FIFO priority of the server's tick thread (0: the config's).
@@ -199,14 +201,19 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
     for k, v in paths.items():
         p = Path(v)
         paths[k] = str(p if p.is_absolute() else (base.parent / p).resolve())
+    over = {sec: dict(keys) for sec, keys in (controller or {}).items()}
     if rate_hz is not None:
+        over.setdefault("feedback", {})["rate_hz"] = int(rate_hz)
+    if over:
         ctrl_src = Path(paths.get("controller", str(base.parent / "controller.toml")))
         with ctrl_src.open("rb") as fh:
             ctrl = tomllib.load(fh)
-        ctrl.setdefault("feedback", {})["rate_hz"] = int(rate_hz)
+        for sec, keys in over.items():
+            ctrl.setdefault(sec, {}).update(keys)
+        what = ", ".join(f"[{sec}].{k} = {v}" for sec, keys in over.items()
+                         for k, v in keys.items())
         ctrl_out = run_dir / "controller.toml"
-        ctrl_out.write_text(dumps_toml(ctrl, f"copy of {ctrl_src} with [feedback].rate_hz = "
-                                             f"{int(rate_hz)} (hil run --rate)"))
+        ctrl_out.write_text(dumps_toml(ctrl, f"copy of {ctrl_src} with {what}"))
         paths["controller"] = str(ctrl_out)
     if policy is not None:
         if trajectory is None:

@@ -179,6 +179,14 @@ def test_run_config_paths_ports_rate(tmp_path: Path) -> None:
     core = build_core(files.config)
     assert core.rate.rate_hz == 200
     assert "saccade" in core.references
+    # more controller keys in the same copy: the bring-up gains
+    files = write_run_config(tmp_path / "bringup", rate_hz=200, ports=[1, 2, 3, 4],
+                             controller={"geometric": {"bandwidth_scale": 0.5}})
+    doc = tomllib.loads(files.config.read_text())
+    ctrl = tomllib.loads(Path(doc["paths"]["controller"]).read_text())
+    assert ctrl["geometric"]["bandwidth_scale"] == 0.5 and ctrl["feedback"]["rate_hz"] == 200
+    slow = build_core(files.config)
+    assert slow.geo.cfg.k_rate == pytest.approx(0.5 * core.geo.cfg.k_rate)
 
 
 def synthetic_policy(ref, name: str = "saccade", hidden: int = 8) -> PolicyArtifact:
