@@ -181,7 +181,8 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
                      policy: Path | None = None, trajectory: str | None = None,
                      ports: list[int] | None = None, seed: int | None = None,
                      rt_priority: int = 0, server_cpus: list[int] | None = None,
-                     controller: dict[str, dict[str, Any]] | None = None) -> RunFiles:
+                     controller: dict[str, dict[str, Any]] | None = None,
+                     core: dict[str, Any] | None = None) -> RunFiles:
     """Write run_dir/config.toml (and controller.toml / policies/ when needed).
 
     rate_hz: feedback rate written into a copy of the controller config. controller: more
@@ -190,6 +191,7 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
     ports: four loopback ports for mocap, dac_command, dac_sync, control (default: free).
     rt_priority: SCHED_FIFO priority of the server's tick thread (0: the config's).
     server_cpus: CPU affinity of the server (None: the config's).
+    core: keys set in the config's [core] (e.g. {"predict_ahead_ms": 11.0}).
     """
     run_dir = run_dir.resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -230,10 +232,13 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
     for key, port in zip(NETWORK_KEYS, ports, strict=True):
         net[key] = f"127.0.0.1:{port}"
     doc["network"] = net
-    core = dict(doc.get("core", {}))   # the run's config lives elsewhere: keep paths absolute
-    if core.get("c_policy") and not Path(core["c_policy"]).is_absolute():
-        core["c_policy"] = str((base.parent / core["c_policy"]).resolve())
-        doc["core"] = core
+    core_sec = dict(doc.get("core", {}))
+    core_sec.update(core or {})
+    # the run's config lives elsewhere: keep paths absolute
+    if core_sec.get("c_policy") and not Path(core_sec["c_policy"]).is_absolute():
+        core_sec["c_policy"] = str((base.parent / core_sec["c_policy"]).resolve())
+    if core_sec:
+        doc["core"] = core_sec
     srv = dict(doc.get("server", {}))
     srv["log_dir"] = str(run_dir)
     if rt_priority > 0:

@@ -23,7 +23,12 @@ class CoreConfig:
 
     tick_hz: base rate. body: Vicon object name. actuation_delay: s from a DAC cycle start
     until its amplitude acts (amplifier + actuator response), used for the wrench the UKF
-    is told. send_every_tick: send a command for the upcoming cycle on every tick (the DAC
+    is told. predict_ahead: s the controllers look ahead (a Smith predictor for a loop
+    slower than the one they were tuned and trained on): every controller, the tube monitor
+    and the reference act on the estimate carried from `now` to now + predict_ahead under the
+    wrenches already sent and not yet acting (0: off, the default); a bring-up sets it to the
+    identified actuator delay's excess over nominal's and raises actuation_delay by as much
+    (docs/bringup.md). send_every_tick: send a command for the upcoming cycle on every tick (the DAC
     keeps the newest per cycle), else once per cycle at the last tick before its deadline.
     mocap_timeout: no accepted pose this long while flying -> RECOVERY; mocap_land_after:
     still none -> blind descent (earlier if the UKF stops coasting first, past its
@@ -63,6 +68,7 @@ class CoreConfig:
     tick_hz: float = 1000.0
     body: str = "robot"
     actuation_delay: float = 0.003
+    predict_ahead: float = 0.0
     send_every_tick: bool = True
     mocap_timeout: float = 0.1
     mocap_land_after: float = 0.5
@@ -135,7 +141,8 @@ def core_config_from(root: Section, feedback_rate_hz: int,
     """[core] and [watchdogs] of a server config file (base: its folder, for relative
     paths; None: the working directory)."""
     core = root.sub("core", default_empty=True)
-    core.unknown_keys(["body", "actuation_delay_ms", "send_every_tick", "start_tolerance_m",
+    core.unknown_keys(["body", "actuation_delay_ms", "predict_ahead_ms", "send_every_tick",
+                       "start_tolerance_m",
                        "landed_height_m", "landed_speed_ms", "landed_hold_s",
                        "default_controller", "mocap_kill_after_ms", "recovery_timeout_s",
                        "c_policy", "c_policy_variant", "compiled", "primitive_clearance_m",
@@ -155,6 +162,7 @@ def core_config_from(root: Section, feedback_rate_hz: int,
         tick_hz=srv.float("tick_hz", 1000.0, lo=100.0, hi=10000.0),
         body=core.str("body", "robot"),
         actuation_delay=core.float("actuation_delay_ms", 3.0, lo=0.0, hi=100.0) * 1e-3,
+        predict_ahead=core.float("predict_ahead_ms", 0.0, lo=0.0, hi=50.0) * 1e-3,
         send_every_tick=core.bool("send_every_tick", True),
         mocap_timeout=wd.float("mocap_timeout_ms", 100.0, lo=1.0) * 1e-3,
         mocap_land_after=wd.float("mocap_land_after_ms", 500.0, lo=1.0) * 1e-3,

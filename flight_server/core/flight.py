@@ -571,6 +571,11 @@ class FlightCore:
         est = self.ukf.estimate(now)
         self._last_est = est
         self.watchdogs.check(cfg, est, now)
+        # what the controllers act on: now, or the state the command about to be sent will
+        # meet (cfg.predict_ahead, a Smith predictor for a loop slower than their own)
+        ahead = cfg.predict_ahead
+        est_c = (est if ahead <= 0.0 or not est.healthy
+                 else self.ukf.estimate_ahead(now, ahead, self.sender.applied))
         mode = self.modes.mode
         gain = self.thrust_gain
         if gain is not None:   # learnt airborne, away from the ground; a new flight restarts
@@ -583,7 +588,7 @@ class FlightCore:
         self._ref_p = None
         if mode in FLYING:
             if self.rate.tick():
-                tube = self._control(est, now, dt)
+                tube = self._control(est_c, now, dt)
             else:
                 tube = self._tube_status
         else:
@@ -626,7 +631,8 @@ class FlightCore:
         if track is None:
             self.u[:] = self.geo.recover(est, dt_ctrl)
             return None
-        t_traj = now - fl.t0
+        ahead = self.cfg.predict_ahead
+        t_traj = now + ahead - fl.t0   # the reference where the estimate is (predict_ahead)
         tube: TubeStatus | None = None
         if mode is Mode.TRACKING and fl.policy is not None:
             comp = self.comp
@@ -666,21 +672,24 @@ class FlightCore:
                 x_ref[0:3] += fl.offset
             self._ref_p = x_ref[0:3].copy()  # the track may reuse its buffers
             self.u[:] = self.geo.track(est, x_ref, u_ref, dt_ctrl)
-        if mode is Mode.TAKEOFF and t_traj >= track.duration:
+        t_now = now - fl.t0   # the flight's events keep the clock of its segments
+        if mode is Mode.TAKEOFF and t_now >= track.duration:
             self._event(Event.TAKEOFF_DONE, est, now, "takeoff reference complete")
         elif mode is Mode.TRACKING and fl.primitive is not None:
-            if t_traj >= fl.t_end:
+            if t_now >= fl.t_end:
                 self._event(Event.TRAJECTORY_DONE, est, now, "primitive complete")
-        elif mode is Mode.TRACKING and t_traj >= fl.t_end:
+        elif mode is Mode.TRACKING and t_now >= fl.t_end:
             end = track.x_end
-            if t_traj >= track.duration + self.cfg.settle_timeout:
+            if t_now >= track.duration + self.cfg.settle_timeout:
                 self._event(Event.LAND, est, now, "trajectory over without touchdown")
             elif end[2] <= self.cfg.landed_height:
-                self._check_landed(est, now, force=True)
+                self._check_landed(self._last_est or est, now, force=True)
             else:
                 self._event(Event.TRAJECTORY_DONE, est, now, "trajectory complete")
         elif mode in (Mode.LANDING, Mode.TRACKING):
-            self._check_landed(est, now)
+            self._check_landed(self._last_est or est, now)   # touchdown: the state now
+        if ahead > 0.0:
+            self._ref_p = None   # the record holds the reference at `now`
         return tube
 
     def _check_landed(self, est: Estimate, now: float, force: bool = False) -> None:

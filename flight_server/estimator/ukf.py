@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -410,6 +410,26 @@ class Ukf:
         # a = [p, q, v, omega, tau_ext, f_ext]; the fields are views
         return _estimate(float(now), a[0:3], a[7:10], a[3:7], a[10:13], a[13:16], a[16:19],
                          self.P.diagonal().copy(), self._healthy(age), age)
+
+    def estimate_ahead(self, now: float, ahead: float,
+                       pending: Iterable[tuple[float, np.ndarray]]) -> Estimate:
+        """The mean at now + ahead (s): `estimate` carried on under the logged inputs and then
+        `pending`, the wrenches already sent and not yet acting ((time from which it acts,
+        wrench (3,)) in time order; those at or before `now` are ignored, the log has them).
+        The input log is left as it was."""
+        inputs = self._inputs
+        n0 = len(inputs)
+        last = inputs[-1][0] if inputs else -math.inf
+        for t, w in pending:
+            if t > now and t > last:
+                f, tx, ty = w.tolist()
+                inputs.append((float(t), (f, tx, ty)))
+                last = t
+        try:
+            return self.estimate(now + ahead)
+        finally:
+            while len(inputs) > n0:
+                inputs.pop()
 
     def health(self, now: float) -> UkfHealth:
         """Health figures at `now` (s)."""

@@ -613,3 +613,55 @@ def test_every_accepted_pose_and_every_command_sent_is_handed_to_the_log(high_ri
     # the wrench it came from: the controller's command, thrust near the weight
     f = np.array([c["wrench"][0] for c in cmds])
     assert np.all(f > 0.5 * r.core.robot.weight) and np.all(f < 2.0 * r.core.robot.weight)
+
+
+def test_predict_ahead_controls_the_state_the_command_will_meet(tmp_path: Path) -> None:
+    """[core] predict_ahead_ms: the controller acts on the UKF's mean carried `ahead` past the
+    tick under the wrenches sent and not yet acting, and on the reference there; the flight
+    log and the flight's events keep the tick's own time and estimate. The rig is
+    latency_plus_10ms's (actuator delay 12.5 ms, nominal's 2.5 ms + 10): the settings a
+    bring-up gives it."""
+    from hil.runconfig import write_run_config
+
+    ahead = 0.010
+    files = write_run_config(tmp_path, core={"predict_ahead_ms": 10.0,
+                                             "actuation_delay_ms": 13.0})
+    core = build_core(files.config)
+    assert core.cfg.predict_ahead == pytest.approx(ahead)
+    assert core.cfg.actuation_delay == pytest.approx(0.013)
+    seen: list[tuple[float, float, float, float]] = []
+    durations: set[float] = set()
+    track = core.geo.track
+
+    def spy(est: Any, x_ref: np.ndarray, u_ref: np.ndarray, dt: float) -> np.ndarray:
+        now = float(core._last_tick or 0.0)
+        want = core.ukf.estimate_ahead(now, ahead, core.sender.applied)
+        np.testing.assert_array_equal(est.p, want.p)
+        np.testing.assert_array_equal(est.omega, want.omega)
+        fl = core.flight
+        assert fl.track is not None
+        np.testing.assert_array_equal(x_ref[0:3], fl.track.sample(now + ahead - fl.t0)[0][0:3])
+        if core.modes.mode is Mode.TAKEOFF:
+            durations.add(fl.track.duration)
+        assert core._last_est is not None and core._last_est.t == now
+        seen.append((now, float(est.t), float(est.p[2]), float(core._last_est.p[2])))
+        return track(est, x_ref, u_ref, dt)
+
+    core.geo.track = spy   # type: ignore[method-assign]
+    c, plant = make_pair("latency_plus_10ms", seed=3, core=core)
+    res = run_lockstep(c, plant, [Step(0.5, "arm"), Step(0.6, "takeoff")], 2.5)
+    assert len(seen) > 300
+    assert all(t_est == pytest.approx(now + ahead, abs=1e-12) for now, t_est, _, _ in seen)
+    # while it climbs, the predicted height leads the tick's own estimate
+    climb = [z_c - z for _now, _t, z_c, z in seen if 0.02 < z < 0.15]
+    assert len(climb) > 50 and float(np.mean(climb)) > 0.0
+    # the log holds the tick's estimate, not the prediction
+    i = int(np.searchsorted(res.t, seen[-1][0]))
+    assert res.column("est_p")[i, 2] == seen[-1][3]
+    # the takeoff ends when its reference does on the tick's clock, not `ahead` earlier
+    ev = _ev(res)
+    start = next(e for e in ev if e[1] == "takeoff")[0]
+    done = next(e for e in ev if e[1] == "takeoff_done")[0]
+    (duration,) = durations
+    assert duration <= done - start < duration + 0.002
+    assert res.modes()[-1] == "HOVER"

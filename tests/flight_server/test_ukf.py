@@ -978,3 +978,49 @@ def test_external_force_config_keys(tmp_path: Path) -> None:
     bad = tmp_path / "estimator.toml"
     bad.write_text(text[:start])
     assert load_ukf_config(bad).force_gain == 0.0
+
+
+def _hovering(cls: type[Ukf] = Ukf) -> Ukf:
+    """A filter that has seen a robot hovering at rest 20 cm up at 400 Hz for 0.2 s, told
+    the weight acts (last tick at 0.199 s)."""
+    f = cls(CFG_NF, ROBOT)
+    for k in range(200):
+        if k % 5 in (0, 3):
+            f.add_measurement(np.array([0.1, 0.2, 0.2]), quat_exp(np.zeros(3)), k * 1e-3)
+        f.step(np.array([ROBOT.weight, 0.0, 0.0]), k * 1e-3)
+    assert f.estimate(0.199).healthy
+    return f
+
+
+def test_estimate_ahead_carries_the_pending_wrenches() -> None:
+    """The mean at now + ahead meets the wrenches sent and not yet acting from their times
+    on: 20 % more thrust from 4 ms on adds 0.2 g x 6 ms of climb rate by 10 ms ahead, a roll
+    torque tau / Ixx x 6 ms of rate; a wrench already in the log (at or before now) is not
+    taken again, and the input log is left as it was."""
+    f = _hovering()
+    now, ahead = 0.199, 0.010
+    log_before = list(f._inputs)
+    w = ROBOT.weight
+    tau = 2e-7   # N m
+    pending = [(now - 0.001, np.array([3.0 * w, 0.0, 0.0])),    # acting already: ignored
+               (now + 0.004, np.array([1.2 * w, tau, 0.0]))]
+    plain = f.estimate(now + ahead)
+    pred = f.estimate_ahead(now, ahead, pending)
+    assert list(f._inputs) == log_before
+    assert pred.t == pytest.approx(now + ahead) and pred.healthy
+    dv = float(pred.v[2] - plain.v[2])
+    assert dv == pytest.approx(0.2 * ROBOT.gravity * 0.006, rel=0.02)
+    dw = float(pred.omega[0] - plain.omega[0])
+    assert dw == pytest.approx(tau / float(ROBOT.inertia[0]) * 0.006, rel=0.02)
+    np.testing.assert_array_equal(f.estimate_ahead(now, ahead, []).v, plain.v)
+
+
+def test_estimate_ahead_compiled_matches_the_reference() -> None:
+    from flight_server.estimator import CompiledUkf
+
+    pending = [(0.203, np.array([1.1 * ROBOT.weight, 1e-7, -5e-8])),
+               (0.206, np.array([0.9 * ROBOT.weight, -1e-7, 5e-8]))]
+    ref = _hovering().estimate_ahead(0.199, 0.0135, pending)
+    comp = _hovering(CompiledUkf).estimate_ahead(0.199, 0.0135, pending)
+    for a, b in ((ref.p, comp.p), (ref.v, comp.v), (ref.q, comp.q), (ref.omega, comp.omega)):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
