@@ -12,7 +12,9 @@ The lab's loop, on one held-out member of a scenario's rig family (hil.seeds; `n
    asked for (the recipe NAME ships with, as `make policies RIG=` retrains; the identified
    file, never the true rig, enters training);
 4. the shipped policy, the retrained one and the baseline fly the true rig on the same
-   --seeds held-out emulator seeds (as deployed: tube monitor and fallback on).
+   --seeds held-out emulator seeds (as deployed: tube monitor and fallback on); for a rig
+   whose identified actuator delay asks for it, the shipped policy and the baseline also fly
+   with the server's prediction over the excess delay (`rtmpc identify`'s [core] settings).
 
 The benchmark alone reads the rig's truth, to print it beside the fit.
 
@@ -46,6 +48,7 @@ from plant_emulator import load_scenario
 from protocol import REPO, load_policy
 from robot_model import load_robot_params
 from rtmpc.evaluation.heldout import HeldoutJob, fly_job
+from rtmpc.identify import server_core_for
 
 SYSID_SEEDS = (4000, 4500)
 """Indices into HELDOUT_SEEDS of the two sysid flights (apart from the evaluation seeds)."""
@@ -54,6 +57,10 @@ EVAL_FIRST = 3000
 DOC = REPO / "docs" / "results" / "retrain.md"
 BRINGUP = "baseline, bring-up gains"
 """Label of the baseline flown with --bringup-scale's gains."""
+PREDICTED = ("shipped, delay predicted", "baseline, delay predicted")
+"""Labels of the shipped policy and the baseline flown with the identified rig's server
+settings (`rtmpc identify`'s [core] predict_ahead_ms and actuation_delay_ms)."""
+LABELS = ("shipped", "retrained", "baseline", BRINGUP, *PREDICTED)
 
 
 def _say(msg: str) -> None:
@@ -66,6 +73,17 @@ def bringup_config(out: Path, scale: float) -> Path:
     files = write_run_config(out / f"bringup-{scale:g}",
                              controller={"geometric": {"bandwidth_scale": float(scale)}})
     return files.config
+
+
+def predicted_config(out: Path, toml: Path) -> Path | None:
+    """The server config with the identified rig's [core] delay keys
+    (rtmpc.identify.server_core_for its actuator delay), None when it needs none."""
+    fit = json.loads(toml.with_suffix(".json").read_text())
+    act = fit["scenario"]["actuator"]
+    core = server_core_for(float(act["delay"]), float(act["cutoff_hz"]))
+    if not core:
+        return None
+    return write_run_config(out / "predicted", core=core).config
 
 
 def sysid_logs(rig: int, out: Path, scenario: str = "nominal",
@@ -116,10 +134,11 @@ def retrain(name: str, toml: Path, out: Path) -> Path:
 
 
 def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Path,
-             scenario: str = "nominal", bringup: float = 1.0
+             scenario: str = "nominal", bringup: float = 1.0, predicted: Path | None = None
              ) -> dict[str, list[dict[str, Any]]]:
     """Each labelled policy and the baseline (also with its bring-up gains, when they are
-    not 1) on the rig's evaluation seeds: the records."""
+    not 1; and both the shipped policy and the baseline with the `predicted` server config,
+    when given) on the rig's evaluation seeds: the records."""
     ref = REPO / "references" / f"{name}.npz"
     recs: dict[str, list[dict[str, Any]]] = {}
     flights = out / "flights"
@@ -127,7 +146,13 @@ def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Pa
     configs = {"baseline": DEFAULT_CONFIG}
     if bringup != 1.0:
         configs[BRINGUP] = bringup_config(out, bringup)
-    for label, pol in [*policies.items(), *((b, policies["shipped"]) for b in configs)]:
+    runs = [*((k, p, DEFAULT_CONFIG) for k, p in policies.items()),
+            *((b, policies["shipped"], c) for b, c in configs.items())]
+    if predicted is not None:
+        runs += [(PREDICTED[0], policies["shipped"], predicted),
+                 (PREDICTED[1], policies["shipped"], predicted)]
+    for label, pol, config in runs:
+        baseline = label in configs or label == PREDICTED[1]
         rows = []
         for i in range(seeds):
             seed = HELDOUT_SEEDS[EVAL_FIRST + i]
@@ -136,9 +161,8 @@ def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Pa
             if path.exists():
                 rows.append(json.loads(path.read_text()))
                 continue
-            job = HeldoutJob(name, name, scenario, "baseline" if label in configs else "nn",
-                             rig, seed, str(ref), str(pol),
-                             str(configs.get(label, DEFAULT_CONFIG)))
+            job = HeldoutJob(name, name, scenario, "baseline" if baseline else "nn",
+                             rig, seed, str(ref), str(pol), str(config))
             rec = fly_job(job)
             path.write_text(json.dumps(rec, indent=1))
             m = rec["metrics"]
@@ -168,6 +192,8 @@ def render(rig: int, toml: Path, results: dict[str, dict[str, dict[str, Any]]],
     sc = load_scenario(scenario, rig_seed=rig)
     fit = json.loads(toml.with_suffix(".json").read_text())
     vals = fit.get("values", {})
+    act = fit["scenario"]["actuator"]
+    settings = server_core_for(float(act["delay"]), float(act["cutoff_hz"]))
     lines = [
         "# Retraining for an identified rig",
         "",
@@ -175,7 +201,11 @@ def render(rig: int, toml: Path, results: dict[str, dict[str, dict[str, Any]]],
         "flights by the baseline, `rtmpc identify` on their logs, `rtmpc train NAME --rig "
         f"{toml.name} --budget shipped` (the recipe NAME ships with), then the shipped "
         "policy, the retrained one and the baseline on the same held-out emulator seeds of "
-        "the true rig (tube monitor and fallback on, as deployed). A success is a flight the "
+        "the true rig (tube monitor and fallback on, as deployed). Where the identified "
+        "actuator lag exceeds nominal's by 3 ms or more, the shipped policy and the "
+        "baseline fly once more with the server settings `rtmpc identify` prints for it "
+        "(\"delay predicted\": [core] predict_ahead_ms and actuation_delay_ms, docs/"
+        "bringup.md step 4). A success is a flight the "
         "controller completed and landed itself; RMS position error in cm over the successes.",
         "",
         "## The rig: fit and truth",
@@ -194,11 +224,14 @@ def render(rig: int, toml: Path, results: dict[str, dict[str, dict[str, Any]]],
         "",
         "## Before and after",
         "",
+        *(["Server settings for the identified rig: "
+           + ", ".join(f"`{k} = {v:g}`" for k, v in settings.items()) + ".", ""]
+          if settings else []),
         "| trajectory | controller | success | RMS mean | RMS p90 | tube exits |",
         "|---|---|---|---|---|---|",
     ]
     for name, by in results.items():
-        for label in ("shipped", "retrained", "baseline", BRINGUP):
+        for label in LABELS:
             if label not in by:
                 continue
             f = by[label]
@@ -249,7 +282,7 @@ def main() -> int:
         if toml is not None:
             pols["retrained"] = retrain(name, toml, out)
         recs = evaluate(name, ns.rig_seed, ns.seeds, pols, out, ns.scenario,
-                        ns.bringup_scale)
+                        ns.bringup_scale, None if toml is None else predicted_config(out, toml))
         results[name] = {k: _figures(v) for k, v in recs.items()}
         for label, f in results[name].items():
             _say(f"{name} {label}: {f['success']}/{f['flights']}, rms mean "

@@ -3,7 +3,8 @@
 Reads only the server flight logs (their /mocap and /dac channels, docs/protocol.md) and the
 lab's own configuration (robot, actuator calibration, the estimator's Vicon latency, the
 library reference flown). Writes RIG.toml (a scenario extending nominal) and RIG.json (the
-95 % interval of every parameter), and prints the fit and its residuals.
+95 % interval of every parameter), and prints the fit and its residuals, and the server's
+[core] delay keys when the rig's actuator delay is beyond nominal's.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from robot_model import (
     load_actuators,
     load_robot_params,
 )
-from rtmpc.identify import IdentifyError, fit, load_flight, table, write
+from rtmpc.identify import IdentifyError, fit, load_flight, server_core, table, write
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
@@ -64,5 +65,9 @@ def run(ns: argparse.Namespace) -> int:
     logs = [str(p) for p in ns.logs]
     toml_path, json_path = write(result, robot, latency, ns.out, logs)
     print(table(result))
+    core = server_core(result, robot, latency)
+    if core:
+        print("the actuator delay is beyond nominal's: set in the server config's [core] "
+              "(docs/bringup.md, step 4)\n" + "\n".join(f"  {k} = {v:g}" for k, v in core.items()))
     print(f"scenario: {toml_path}\nintervals: {json_path}")
     return 0

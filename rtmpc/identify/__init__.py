@@ -12,6 +12,8 @@ from rtmpc.identify.report import (
     companion,
     rig_values,
     scenario_toml,
+    server_core,
+    server_core_for,
     table,
     write,
 )
@@ -28,6 +30,8 @@ __all__ = [
     "load_flight",
     "rig_values",
     "scenario_toml",
+    "server_core",
+    "server_core_for",
     "table",
     "write",
 ]

@@ -87,6 +87,53 @@ def rig_values(fit: Fit, robot: RobotParams, vicon_latency: float) -> dict[str, 
     }
 
 
+NOMINAL_ACTUATOR_DELAY = 0.0025
+"""s: the nominal rig's actuator delay (configs/scenarios/nominal.toml [actuator] delay, behind
+its 100 Hz cutoff), the one the controllers were tuned on and the policies trained around."""
+NOMINAL_ACTUATION_DELAY = 0.003
+"""s: the server's configured cycle-start-to-force delay for that rig ([core]
+actuation_delay_ms, 3 ms)."""
+PREDICT_MIN_EXCESS = 0.003
+"""s: an identified actuator lag (delay plus the filter's low-frequency lag) this far beyond
+nominal's asks for the controllers' prediction. Less is inside what the policies were trained
+over (nominal's family: +-0.75 ms of delay, 80-120 Hz) plus what the fit resolves (on ten
+held-out nominal rigs the identified excess reached 2.7 ms, the effective delay's error 1.8 ms
+at most, docs/results/identify.md); a loop 10 ms slower is far beyond it."""
+
+
+def server_core(fit: Fit, robot: RobotParams, vicon_latency: float) -> dict[str, float]:
+    """[core] keys of the server config for the identified rig (`server_core_for` its
+    scenario's actuator delay and cutoff)."""
+    act = rig_values(fit, robot, vicon_latency)["actuator"]
+    return server_core_for(act["delay"], act["cutoff_hz"])
+
+
+def server_core_for(actuator_delay: float, cutoff_hz: float = ASSUMED_CUTOFF_HZ
+                    ) -> dict[str, float]:
+    """[core] keys of the server config for a rig whose actuator has `actuator_delay` (s)
+    behind a `cutoff_hz` filter (an identified scenario's [actuator] delay and cutoff_hz):
+    where its lag (delay + butterworth_lag) exceeds nominal's by PREDICT_MIN_EXCESS or more,
+    the controllers predict the state over the excess (predict_ahead_ms) and the UKF is told
+    the commands act that much later (actuation_delay_ms raised by as much); {} otherwise.
+    ms, rounded to 0.1 ms."""
+    excess = (float(actuator_delay) + butterworth_lag(cutoff_hz)
+              - NOMINAL_ACTUATOR_DELAY - butterworth_lag(ASSUMED_CUTOFF_HZ))
+    if excess < PREDICT_MIN_EXCESS:
+        return {}
+    return {"actuation_delay_ms": round(1e3 * (NOMINAL_ACTUATION_DELAY + excess), 1),
+            "predict_ahead_ms": round(1e3 * excess, 1)}
+
+
+def _server_lines(fit: Fit, robot: RobotParams, vicon_latency: float) -> list[str]:
+    keys = server_core(fit, robot, vicon_latency)
+    if not keys:
+        return []
+    return ["# The flight server for this rig (its config's [core], docs/bringup.md step 4): the",
+            "# actuator delay is beyond the one the controllers were tuned and trained for, so",
+            "# they act on the state predicted over the excess:",
+            *[f"#   {k} = {v:g}" for k, v in keys.items()], ""]
+
+
 def _fmt(x: float) -> str:
     return f"{x:.6g}"
 
@@ -120,6 +167,7 @@ def scenario_toml(fit: Fit, robot: RobotParams, vicon_latency: float, name: str,
         *[f"#   {p}" for p in logs],
         "# 95 % intervals in the companion .json; what a flight cannot identify is held at",
         "# nominal's values (docs/bringup.md, \"What the fit cannot tell apart\").",
+        *_server_lines(fit, robot, vicon_latency),
         'extends = "nominal"',
         f'name = "{name}"',
         'description = "identified from sysid flights (rtmpc identify)"',
@@ -171,6 +219,7 @@ def companion(fit: Fit, robot: RobotParams, vicon_latency: float, logs: list[str
             "f_ext_N": [float(x) for x in fit.f_ext], "residual_rms": fit.rms,
             "rows": fit.n_rows, "optimizer": fit.message,
             "scenario": rig_values(fit, robot, vicon_latency),
+            "server_core": server_core(fit, robot, vicon_latency),
             "not_identifiable": NOT_IDENTIFIABLE}
 
 

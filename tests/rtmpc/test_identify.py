@@ -178,3 +178,37 @@ def test_a_cutoff_the_flight_cannot_pin_is_written_as_assumed_with_its_lag_in_th
     assert w["actuator"]["delay"] + 0.003 + lag(100.0) == pytest.approx(total + lag(55.0))
     text = report.scenario_toml(loose, ROBOT, 0.003, "loose", ["x.mcap"])
     assert "cutoff_hz = 100   # assumed: not identified (55 +-162 Hz)" in text
+
+
+def test_a_slow_rig_gets_the_server_prediction_a_nominal_one_does_not(log: Path) -> None:
+    """server_core: an identified actuator lag 3 ms or more beyond nominal's asks the server
+    to predict over the excess (and tell the UKF the commands act that much later); the
+    synthetic flight's nominal-like delay asks for nothing, in the TOML and the JSON."""
+    import dataclasses
+
+    from plant_emulator import load_scenario
+    from rtmpc.identify import companion, report, scenario_toml, server_core, server_core_for
+
+    assert report.NOMINAL_ACTUATOR_DELAY == load_scenario("nominal").actuator.delay
+    from flight_server.core import CoreConfig
+    assert report.NOMINAL_ACTUATION_DELAY == CoreConfig().actuation_delay
+    assert server_core_for(0.0025) == {} and server_core_for(0.0054) == {}
+    assert server_core_for(0.0056) == {"actuation_delay_ms": 6.1, "predict_ahead_ms": 3.1}
+    assert server_core_for(0.0133) == {"actuation_delay_ms": 13.8, "predict_ahead_ms": 10.8}
+    # a slower filter is lag too: 50 Hz adds 2.25 ms to nominal's 100 Hz
+    assert server_core_for(0.0025, 50.0) == {}
+    assert server_core_for(0.0040, 50.0) == {"actuation_delay_ms": 6.8, "predict_ahead_ms": 3.8}
+    r = fit([load_flight(log)], ROBOT, BANK)
+    assert server_core(r, ROBOT, 0.003) == {}
+    assert "predict_ahead_ms" not in scenario_toml(r, ROBOT, 0.003, "rig", ["x.mcap"])
+    slow = dataclasses.replace(r, values={**r.values, "total_delay_ms":
+                                          r.values["total_delay_ms"] + 10.0})
+    keys = server_core(slow, ROBOT, 0.003)
+    act = report.rig_values(slow, ROBOT, 0.003)["actuator"]
+    lag = report.butterworth_lag
+    excess = act["delay"] + lag(act["cutoff_hz"]) - 0.0025 - lag(100.0)
+    assert keys["predict_ahead_ms"] == pytest.approx(1e3 * excess, abs=0.05)
+    assert keys["actuation_delay_ms"] == pytest.approx(3.0 + 1e3 * excess, abs=0.05)
+    text = scenario_toml(slow, ROBOT, 0.003, "slow", ["x.mcap"])
+    assert f"#   predict_ahead_ms = {keys['predict_ahead_ms']:g}" in text.splitlines()
+    assert companion(slow, ROBOT, 0.003, ["x.mcap"])["server_core"] == keys
