@@ -60,7 +60,12 @@ BRINGUP = "baseline, bring-up gains"
 PREDICTED = ("shipped, delay predicted", "baseline, delay predicted")
 """Labels of the shipped policy and the baseline flown with the identified rig's server
 settings (`rtmpc identify`'s [core] predict_ahead_ms and actuation_delay_ms)."""
-LABELS = ("shipped", "retrained", "baseline", BRINGUP, *PREDICTED)
+RETRAINED_PREDICTED = "retrained, delay predicted"
+"""Label of the policy retrained for a rig that asks for the prediction: `rtmpc train --rig`
+then trains every flight with it, and it is flown with it."""
+POLICIES_PREDICTED = "policies-predicted"
+"""Where a rig's policies retrained with the prediction go (beside `policies`)."""
+LABELS = ("shipped", "retrained", RETRAINED_PREDICTED, "baseline", BRINGUP, *PREDICTED)
 
 
 def _say(msg: str) -> None:
@@ -121,10 +126,11 @@ def identify(rig: int, logs: list[Path], out: Path, scenario: str = "nominal") -
     return toml
 
 
-def retrain(name: str, toml: Path, out: Path) -> Path:
+def retrain(name: str, toml: Path, out: Path, folder: str = "policies") -> Path:
     """`rtmpc train NAME --rig TOML --budget shipped` (the recipe `make policies` ships NAME
-    with, as `make policies RIG=` retrains it): the policy artifact it exports."""
-    pol = out / "policies" / f"{name}.npz"
+    with, as `make policies RIG=` retrains it): the policy artifact it exports into
+    out/folder."""
+    pol = out / folder / f"{name}.npz"
     if not pol.exists():
         cmd = [sys.executable, "-m", "rtmpc.cli", "train", name, "--rig", str(toml),
                "--budget", "shipped", "--out", str(pol.parent)]
@@ -146,7 +152,8 @@ def evaluate(name: str, rig: int, seeds: int, policies: dict[str, Path], out: Pa
     configs = {"baseline": DEFAULT_CONFIG}
     if bringup != 1.0:
         configs[BRINGUP] = bringup_config(out, bringup)
-    runs = [*((k, p, DEFAULT_CONFIG) for k, p in policies.items()),
+    runs = [*((k, p, predicted if k == RETRAINED_PREDICTED and predicted else DEFAULT_CONFIG)
+              for k, p in policies.items()),
             *((b, policies["shipped"], c) for b, c in configs.items())]
     if predicted is not None:
         runs += [(PREDICTED[0], policies["shipped"], predicted),
@@ -244,7 +251,8 @@ def render(rig: int, toml: Path, results: dict[str, dict[str, dict[str, Any]]],
               "| trajectory | budget | selected | selection RMS on the identified rig (cm) |",
               "|---|---|---|---|"]
     for name in results:
-        pv = load_policy(toml.parent / "policies" / f"{name}.npz").provenance
+        folder = POLICIES_PREDICTED if settings else "policies"
+        pv = load_policy(toml.parent / folder / f"{name}.npz").provenance
         lines.append(f"| {name} | {pv.get('budget')} | {pv.get('stage')} | "
                      f"{float(pv.get('selection_rms_position_cm', math.nan)):.2f} |")
     return "\n".join(lines) + "\n"
@@ -277,12 +285,15 @@ def main() -> int:
     if not ns.before_only:
         toml = identify(ns.rig_seed, sysid_logs(ns.rig_seed, out, ns.scenario,
                                                 ns.bringup_scale), out, ns.scenario)
+    predicted = None if toml is None else predicted_config(out, toml)
     for name in ns.trajectories:
         pols = {"shipped": REPO / "policies" / f"{name}.npz"}
-        if toml is not None:
+        if toml is not None and predicted is None:
             pols["retrained"] = retrain(name, toml, out)
+        elif toml is not None:   # rtmpc train --rig trains it with the prediction
+            pols[RETRAINED_PREDICTED] = retrain(name, toml, out, POLICIES_PREDICTED)
         recs = evaluate(name, ns.rig_seed, ns.seeds, pols, out, ns.scenario,
-                        ns.bringup_scale, None if toml is None else predicted_config(out, toml))
+                        ns.bringup_scale, predicted)
         results[name] = {k: _figures(v) for k, v in recs.items()}
         for label, f in results[name].items():
             _say(f"{name} {label}: {f['success']}/{f['flights']}, rms mean "

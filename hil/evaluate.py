@@ -155,17 +155,19 @@ def evaluate_policy(ref: ReferenceArtifact, policy: PolicyArtifact, *, scenario:
                     progress: Callable[[int], None] | None = None,
                     controller: Callable[[FlightCore], Any] | None = None,
                     label: str = "nn",
-                    rig_seeds: list[int | None] | None = None) -> dict[str, Any]:
+                    rig_seeds: list[int | None] | None = None,
+                    config: Path = DEFAULT_CONFIG) -> dict[str, Any]:
     """metrics.json contents (hil.metrics.aggregate) of the policy over `seeds`. With
     `controller`, that controller flies in the policy's slot (with its tube monitor), named
-    `label` in the metrics. rig_seeds: the rig of each flight (None: the rig as written)."""
+    `label` in the metrics. rig_seeds: the rig of each flight (None: the rig as written).
+    config: the server's configuration."""
     rigs: list[int | None] = [None] * len(seeds) if rig_seeds is None else list(rig_seeds)
     if len(rigs) != len(seeds):
         raise ValueError(f"{len(rigs)} rig seeds for {len(seeds)} flights")
     runs = []
     for s, rig in zip(seeds, rigs, strict=True):
         runs.append(fly(ref, policy=policy, controller=controller, scenario=scenario, seed=s,
-                        tube=tube, rig_seed=rig).metrics)
+                        tube=tube, rig_seed=rig, config=config).metrics)
         if progress is not None:
             progress(s)
     return aggregate(runs, trajectory=ref.name, scenario=scenario, controller=label,

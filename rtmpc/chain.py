@@ -33,8 +33,10 @@ import numpy as np
 from tqdm import tqdm
 
 from hil import evaluate_policy
+from hil.lockstep import DEFAULT_CONFIG
+from hil.runconfig import write_run_config
 from hil.seeds import TRAINING_RIGS, check_training
-from plant_emulator import write_derived
+from plant_emulator import load_scenario, write_derived
 from protocol import REPO, PolicyArtifact, ReferenceArtifact, load_policy, residual_table
 from robot_model import load_robot_params
 from rtmpc.artifact import build_artifact, excursion_envelope, export_policy, unit_quaternions
@@ -55,6 +57,7 @@ from rtmpc.expert import (
     tube_settings,
 )
 from rtmpc.expert.family import RigFile, load_rig_file
+from rtmpc.identify import server_core_for
 from rtmpc.imitation import (
     AugmentConfig,
     BcConfig,
@@ -330,12 +333,34 @@ def score(metrics: dict[str, Any]) -> tuple[int, float]:
 def train_options(hidden: int, b: Budget, activation: str, seed: int,
                   duration: float | None, rig: RigFile | None = None) -> dict[str, Any]:
     """The options of the train run folder's configuration hash; the identified rig's
-    digest only when there is one, so the runs without it keep their hash."""
-    opts = {"hidden": hidden, "budget": budget_key(b), "activation": activation, "seed": seed,
-            "duration": duration, "attitude_draws": ATTITUDE_DRAWS}
+    digest only when there is one (and the server settings flown for it, when it asks for
+    any), so the runs without it keep their hash."""
+    opts: dict[str, Any] = {"hidden": hidden, "budget": budget_key(b),
+                            "activation": activation, "seed": seed, "duration": duration,
+                            "attitude_draws": ATTITUDE_DRAWS}
     if rig is not None:
         opts["rig"] = rig.digest
+        core = rig_server_core(rig)
+        if core:
+            opts["server_core"] = core
     return opts
+
+
+def rig_server_core(rig: RigFile) -> dict[str, float]:
+    """The server's [core] delay settings for the rig (rtmpc.identify.server_core_for its
+    [actuator] delay and cutoff): {} for a loop like nominal's."""
+    act = load_scenario(rig.path).actuator
+    return server_core_for(act.delay, act.cutoff_hz)
+
+
+def rig_server_config(rig: RigFile | None, rd: Path) -> Path:
+    """The server config every training flight flies: configs/emulator.toml's, or for a rig
+    that asks for them its copy with the rig's [core] delay settings (written into rd), as
+    the lab flies that rig (docs/bringup.md, step 4)."""
+    core = {} if rig is None else rig_server_core(rig)
+    if not core:
+        return DEFAULT_CONFIG
+    return write_run_config(rd / "server", core=core).config
 
 
 def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
@@ -384,6 +409,10 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     nmpc = Nmpc(cfg, params, u_set)
     digest = config_hash(ref, train_options(hidden, b, activation, seed, duration, rf))
     rd = run_dir(runs, "train", f"{ref.name}-h{hidden}", digest, seed)
+    server = rig_server_config(rf, rd)
+    if rf is not None and server != DEFAULT_CONFIG:
+        log(f"rig {rf.path}: every training flight flies the server with [core] "
+            f"{rig_server_core(rf)} (docs/bringup.md, step 4)")
     secs: dict[str, float] = {}
     t0 = time.monotonic()
 
@@ -460,6 +489,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                 "budget": b.name, **(extra or {})}
         if rf is not None:
             prov["rig"] = rf.provenance(robot)
+            if server != DEFAULT_CONFIG:   # fly it so: trained on the predicted state
+                prov["rig"]["server_core"] = rig_server_core(rf)
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
                               env, env_seeds, phase, aligned=not b.body_inputs,
                               k_mpc=k_anchor, envelope_rigs=env_rigs, excursions=exc)
@@ -485,7 +516,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
 
     if env_seeds:  # the expert's own excursions on the emulator widen the monitor's tube
         exc = expert_excursions(ref, artifact(res.weights), env_seeds, scenario=scenario,
-                                rig_seeds=env_rigs, params=params, log=log)
+                                rig_seeds=env_rigs, params=params, log=log, config=server)
         env = excursion_envelope(exc)
         log(f"expert envelope on the emulator ({len(env_seeds)} flights): "
             f"{np.array2string(env, precision=3)}, scaled by "
@@ -500,7 +531,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                         keep_initial=bool(b.ft_keep_initial), align=bool(b.dagger_align),
                         body_inputs=bool(b.body_inputs),
                         scenario=snag_scenario(scenario, b.dagger_snags, rd),
-                        rigs=tuple(r for r in training_rigs(b) if r is not None))
+                        rigs=tuple(r for r in training_rigs(b) if r is not None),
+                        config=None if server == DEFAULT_CONFIG else str(server))
 
     def keep(step: Any) -> None:
         candidates.append(step.weights)
@@ -520,7 +552,7 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     for i, w in enumerate(tqdm(candidates, desc="selection", unit="policy", leave=False,
                                disable=not progress)):
         m = evaluate_policy(ref, artifact(w), scenario=scenario, seeds=seeds,
-                            rig_seeds=_cycle(training_rigs(b), len(seeds)))
+                            rig_seeds=_cycle(training_rigs(b), len(seeds)), config=server)
         roll = dres.steps[i].rollout_metrics if i < len(dres.steps) else {}
         rows.append({"index": i, "stage": "bc" if i == 0 else f"dagger {i}",
                      "expert_solves": solves[i], "success": m["success"],

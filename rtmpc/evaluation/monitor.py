@@ -13,6 +13,7 @@ from tqdm import tqdm
 from flight_server.control import COMPONENTS, TubeConfig, align, tube_coordinates
 from flight_server.control.monitor import exit_ticks
 from hil.evaluate import Flight, fly
+from hil.lockstep import DEFAULT_CONFIG
 from hil.seeds import check_training
 from protocol import PolicyArtifact, load_policy, save_policy
 from robot_model import RobotParams, load_robot_params
@@ -45,7 +46,8 @@ def expert_excursions(ref: Any, art: PolicyArtifact, seeds: list[int],
                       scenario: str = "nominal",
                       rig_seeds: list[int | None] | None = None,
                       params: RobotParams | None = None,
-                      log: Callable[[str], None] | None = None) -> np.ndarray:
+                      log: Callable[[str], None] | None = None,
+                      config: Path | None = None) -> np.ndarray:
     """max_t |x'_est - x'_mpc(t)| (N, 12), one row per seed, over lockstep flights of the
     NMPC expert in the policy's slot (rtmpc.evaluate, tube monitor off), while the tube
     centre of `art` is airborne: what the monitor would see of the expert itself on the
@@ -53,7 +55,8 @@ def expert_excursions(ref: Any, art: PolicyArtifact, seeds: list[int],
 
     rig_seeds: the rig of each flight (training rigs of the scenario's family, hil.seeds),
     None or absent for the rig as written. params: the expert's model (default:
-    configs/robot.toml; an identified rig's, rtmpc train --rig).
+    configs/robot.toml; an identified rig's, rtmpc train --rig). config: the server's
+    configuration (None: configs/emulator.toml's).
 
     A flight the expert itself does not complete and land upright (hil.metrics success), or
     that never tracks while airborne, has a row of NaN: its excursions are a failure's, not
@@ -72,7 +75,7 @@ def expert_excursions(ref: Any, art: PolicyArtifact, seeds: list[int],
                                       leave=False, disable=len(seeds) < 2)):
         f = fly(ref, policy=placeholder_policy(ref),
                 controller=lambda _c: NmpcController(nmpc, ref), scenario=scenario, seed=s,
-                tube=False, rig_seed=rig)
+                tube=False, rig_seed=rig, config=DEFAULT_CONFIG if config is None else config)
         where = f"seed {s}" + ("" if rig is None else f", rig {rig}")
         if not f.metrics.get("success"):
             if log is not None:

@@ -14,12 +14,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from hil.evaluate import fly
+from hil.lockstep import DEFAULT_CONFIG
 from hil.seeds import check_training
 from protocol import PhaseMap, PolicyArtifact, ReferenceArtifact
 from rtmpc.expert import SensitivityError
@@ -77,6 +79,8 @@ class DaggerConfig:
     gate_release: float = 0.5
     keep_initial: bool = False
     rigs: tuple[int, ...] = ()
+    config: str | None = None
+    """The server configuration the rollouts fly (None: configs/emulator.toml's)."""
     align: bool = False
     body_inputs: bool = False
 
@@ -200,7 +204,8 @@ def dagger(ref: ReferenceArtifact, nmpc: Any, init: Weights,
             make = (Gate(nmpc, ref, art, cfg.gate, release=cfg.gate_release)
                     if cfg.gate > 0 else None)
             f = fly(ref, policy=art, controller=make, scenario=cfg.scenario, seed=seed,
-                    tube=cfg.tube_in_rollouts, rig_seed=rig)
+                    tube=cfg.tube_in_rollouts, rig_seed=rig,
+                    config=DEFAULT_CONFIG if cfg.config is None else Path(cfg.config))
             gate_note = ""
             if make is not None and make.made:
                 g = make.made[-1]

@@ -212,6 +212,33 @@ def test_without_a_rig_the_run_hashes_are_unchanged(tmp_path: Path) -> None:
     assert load_rig_file(other).digest != rig.digest
 
 
+def test_a_slow_rig_trains_with_the_servers_prediction(tmp_path: Path) -> None:
+    """A rig whose actuator delay asks for step 4's prediction (docs/bringup.md): every
+    training flight flies a server config with its [core] settings, and they enter the run
+    hash; a rig like nominal's flies the server as configured."""
+    from hil.lockstep import DEFAULT_CONFIG
+    from protocol import load_toml
+    from rtmpc.chain import rig_server_config, rig_server_core, train_options
+    from rtmpc.expert.family import load_rig_file
+
+    nominal_like = load_rig_file(write_rig(tmp_path))
+    assert rig_server_core(nominal_like) == {}
+    assert rig_server_config(nominal_like, tmp_path / "a") == DEFAULT_CONFIG
+    assert rig_server_config(None, tmp_path / "a") == DEFAULT_CONFIG
+    slow_path = tmp_path / "rig" / "slow_rig.toml"
+    slow_path.write_text(RIG_TOML.replace("[actuator]\n", "[actuator]\ndelay = 0.0133\n"))
+    slow = load_rig_file(slow_path)
+    core = rig_server_core(slow)
+    assert core == {"actuation_delay_ms": 13.8, "predict_ahead_ms": 10.8}
+    cfg = rig_server_config(slow, tmp_path / "b")
+    assert cfg != DEFAULT_CONFIG and load_toml(cfg)["core"]["predict_ahead_ms"] == 10.8
+    from flight_server.core import build_core
+    assert build_core(cfg).cfg.predict_ahead == pytest.approx(0.0108)
+    b = BUDGETS["full"]
+    assert train_options(128, b, "tanh", 0, None, slow)["server_core"] == core
+    assert "server_core" not in train_options(128, b, "tanh", 0, None, nominal_like)
+
+
 def test_the_tube_plant_of_an_identified_rig(tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     """The rollouts' model plant: the rig's lift errors (a calibration corner added to them),
@@ -276,6 +303,7 @@ def test_the_quick_chain_trains_for_an_identified_rig(tmp_path: Path,
     experts: list[object] = []
     rollouts: list[object] = []
     flown: list[tuple[str, str]] = []
+    configs: list[object] = []
     real_nmpc, real_for, real_fly, real_eval = (chain.Nmpc, mc._nmpc_for, dagger_mod.fly,
                                                 chain.evaluate_policy)
 
@@ -289,16 +317,19 @@ def test_the_quick_chain_trains_for_an_identified_rig(tmp_path: Path,
 
     def fly(*a: object, **k: object) -> object:
         flown.append(("dagger", str(k["scenario"])))
+        configs.append(k["config"])
         return real_fly(*a, **k)
 
     def evaluate(*a: object, **k: object) -> object:
         flown.append(("selection", str(k["scenario"])))
+        configs.append(k["config"])
         return real_eval(*a, **k)
 
     def envelope(ref: object, art: object, seeds: list[int], scenario: str = "nominal",
                  rig_seeds: object = None, params: object = None,
-                 log: object = None) -> np.ndarray:
+                 log: object = None, config: object = None) -> np.ndarray:
         flown.append(("envelope", scenario))
+        configs.append(config)
         assert getattr(params, "mass", None) == pytest.approx(1.03 * load_robot_params().mass)
         return np.zeros((len(seeds), 12))
 
@@ -326,6 +357,9 @@ def test_the_quick_chain_trains_for_an_identified_rig(tmp_path: Path,
     assert kinds == {"dagger", "selection", "envelope"}
     assert all(sc == rig.path for _, sc in flown) and Path(rig.path) == path.resolve()
     assert rep.scenario == rig.path
+    # a loop like nominal's (the rig's delay is nominal's): the server as configured
+    from hil.lockstep import DEFAULT_CONFIG
+    assert configs and all(c == DEFAULT_CONFIG for c in configs)
     # the provenance: the rig file's digest and the expert model it gave
     prov = load_policy(rep.policy_path).provenance
     assert prov["rig"]["sha256"] == rig.digest and prov["rig"]["file"] == rig.path
