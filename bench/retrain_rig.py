@@ -272,6 +272,9 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_retrain")
     ap.add_argument("--before-only", action="store_true",
                     help="fly the shipped policy and the baseline only (no identify, no train)")
+    ap.add_argument("--no-retrain", action="store_true",
+                    help="identify, then fly the shipped policy and the baseline (with the "
+                         "prediction where the rig asks for it); no training")
     ap.add_argument("--docs", action="store_true")
     ns = ap.parse_args()
     if ns.rig_seed not in HELDOUT_RIGS:
@@ -288,9 +291,11 @@ def main() -> int:
     predicted = None if toml is None else predicted_config(out, toml)
     for name in ns.trajectories:
         pols = {"shipped": REPO / "policies" / f"{name}.npz"}
-        if toml is not None and predicted is None:
+        if toml is None or ns.no_retrain:
+            pass
+        elif predicted is None:
             pols["retrained"] = retrain(name, toml, out)
-        elif toml is not None:   # rtmpc train --rig trains it with the prediction
+        else:   # rtmpc train --rig trains it with the prediction
             pols[RETRAINED_PREDICTED] = retrain(name, toml, out, POLICIES_PREDICTED)
         recs = evaluate(name, ns.rig_seed, ns.seeds, pols, out, ns.scenario,
                         ns.bringup_scale, predicted)
@@ -299,7 +304,7 @@ def main() -> int:
             _say(f"{name} {label}: {f['success']}/{f['flights']}, rms mean "
                  f"{f['rms_mean']:.2f} p90 {f['rms_p90']:.2f}, tube exits {f['exits']}")
     (out / "summary.json").write_text(json.dumps(results, indent=1) + "\n")
-    if ns.docs and toml is not None:
+    if ns.docs and toml is not None and not ns.no_retrain:
         sc_opt = "" if ns.scenario == "nominal" else f" --scenario {ns.scenario}"
         if ns.bringup_scale != 1.0:
             sc_opt += f" --bringup-scale {ns.bringup_scale:g}"

@@ -3,6 +3,7 @@
     hil run --trajectory NAME --scenario NAME --controller nn|baseline [--rate HZ]
             [--policy PATH] [--hidden N] [--repeat N] [--out DIR] [--seed N] [--rig-seed N]
             [--dac-target auto|HOST:PORT] [--c-policy PATH [--c-policy-variant f32|q15]]
+            [--core KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import argparse
 import datetime as _dt
 import shlex
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +50,27 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                         "instead of the NumPy runtime")
     r.add_argument("--c-policy-variant", choices=C_POLICY_VARIANTS,
                    help="the C policy's variant (default f32)")
+    r.add_argument("--core", action="append", default=[], metavar="KEY=VALUE",
+                   help="a [core] key of the server's config for this run, a TOML value "
+                        "(e.g. predict_ahead_ms=10.8 actuation_delay_ms=13.8, the settings "
+                        "`rtmpc identify` prints for a slow rig); repeatable")
     r.set_defaults(func=run)
     return r
+
+
+def core_keys(items: list[str]) -> tuple[tuple[str, Any], ...]:
+    """--core KEY=VALUE items as (key, TOML value) pairs; ValueError for a malformed one."""
+    out = []
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise ValueError(f"--core {item!r}: expected KEY=VALUE")
+        try:
+            out.append((key.strip(), tomllib.loads(f"v = {value.strip()}")["v"]))
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"--core {item!r}: {value.strip()!r} is not a TOML value "
+                             f"({exc})") from exc
+    return tuple(out)
 
 
 def run(ns: argparse.Namespace) -> int:
@@ -62,10 +83,15 @@ def run(ns: argparse.Namespace) -> int:
     if ns.c_policy_variant and not ns.c_policy:
         print("hil run: --c-policy-variant needs --c-policy", file=sys.stderr)
         return 2
+    try:
+        core = core_keys(ns.core)
+    except ValueError as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return 2
     c_policy = ns.c_policy.resolve() if ns.c_policy else None
     exp = Experiment(ns.trajectory, ns.scenario, ns.controller, ns.rate, ns.policy, ns.hidden,
                      ns.repeat, ns.seed, ns.rt_priority, ns.rig_seed, ns.dac_target,
-                     c_policy, ns.c_policy_variant)
+                     c_policy, ns.c_policy_variant, core)
     out = ns.out
     if out is None:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -80,7 +106,8 @@ def run(ns: argparse.Namespace) -> int:
                          + (["--dac-target", ns.dac_target] if ns.dac_target else [])
                          + (["--c-policy", str(ns.c_policy)] if ns.c_policy else [])
                          + (["--c-policy-variant", ns.c_policy_variant]
-                            if ns.c_policy_variant else []))
+                            if ns.c_policy_variant else [])
+                         + [a for item in ns.core for a in ("--core", item)])
     try:
         metrics = run_experiment(exp, out, stderr_progress, command)
     except (FileNotFoundError, FlightError) as exc:

@@ -4,7 +4,9 @@ Reads only the server flight logs (their /mocap and /dac channels, docs/protocol
 lab's own configuration (robot, actuator calibration, the estimator's Vicon latency, the
 library reference flown). Writes RIG.toml (a scenario extending nominal) and RIG.json (the
 95 % interval of every parameter), and prints the fit and its residuals, and the server's
-[core] delay keys when the rig's actuator delay is beyond nominal's.
+[core] delay keys when the rig's actuator delay is beyond nominal's. A fit whose intervals
+say the flights did not identify the rig (rtmpc.identify.report.CI_LIMITS) is not written
+(exit status 3) unless --accept-wide.
 """
 
 from __future__ import annotations
@@ -21,7 +23,15 @@ from robot_model import (
     load_actuators,
     load_robot_params,
 )
-from rtmpc.identify import IdentifyError, fit, load_flight, server_core, table, write
+from rtmpc.identify import (
+    IdentifyError,
+    fit,
+    load_flight,
+    server_core,
+    table,
+    untrusted,
+    write,
+)
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
@@ -38,6 +48,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="its [ukf] latency_s is the lab's measured Vicon latency")
     p.add_argument("--references", type=Path, default=REPO / "references",
                    help="directory of the library references flown")
+    p.add_argument("--accept-wide", action="store_true",
+                   help="write the rig even when its intervals say the flights did not "
+                        "identify it (rtmpc.identify.report.CI_LIMITS)")
     p.set_defaults(func=run)
     return p
 
@@ -63,8 +76,14 @@ def run(ns: argparse.Namespace) -> int:
         print(f"rtmpc identify: {exc}", file=sys.stderr)
         return 2
     logs = [str(p) for p in ns.logs]
-    toml_path, json_path = write(result, robot, latency, ns.out, logs)
     print(table(result))
+    wide = untrusted(result)
+    if wide and not ns.accept_wide:
+        print("rtmpc identify: these flights do not identify the rig: " + "; ".join(wide)
+              + ". Fly sysid again (docs/bringup.md, step 1: bring-up gains for a slow loop), "
+              f"or --accept-wide to write it anyway. {ns.out} not written.", file=sys.stderr)
+        return 3
+    toml_path, json_path = write(result, robot, latency, ns.out, logs)
     core = server_core(result, robot, latency)
     if core:
         print("the actuator delay is beyond nominal's: set in the server config's [core] "

@@ -15,6 +15,7 @@ from rtmpc.identify.report import (
     server_core,
     server_core_for,
     table,
+    untrusted,
     write,
 )
 
@@ -33,5 +34,6 @@ __all__ = [
     "server_core",
     "server_core_for",
     "table",
+    "untrusted",
     "write",
 ]

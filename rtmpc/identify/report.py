@@ -124,6 +124,27 @@ def server_core_for(actuator_delay: float, cutoff_hz: float = ASSUMED_CUTOFF_HZ
             "predict_ahead_ms": round(1e3 * excess, 1)}
 
 
+CI_LIMITS = {"mapping_error": 0.15, "inertia_scale": 0.25}
+"""95 % half-widths beyond which a fit says nothing about the parameter: three times what the
+fit gives on held-out rigs' sysid flights flown well (calibration 0.05, inertia 0.06,
+docs/results/identify.md). A fit past them comes from flights that did not excite the robot
+as `sysid` means to (a loop too slow for the gains flown, a robot that drifted off its
+reference): fly them again."""
+
+
+def untrusted(fit: Fit) -> list[str]:
+    """Why the fit cannot be used (CI_LIMITS), [] when it can."""
+    out = []
+    cal = max(fit.ci95[f"mapping_error_{i}"] for i in range(1, 5))
+    if cal > CI_LIMITS["mapping_error"]:
+        out.append(f"calibration errors +-{cal:.3g} (95 %), beyond "
+                   f"+-{CI_LIMITS['mapping_error']:g}")
+    if fit.ci95["inertia_scale"] > CI_LIMITS["inertia_scale"]:
+        out.append(f"inertia scale +-{fit.ci95['inertia_scale']:.3g} (95 %), beyond "
+                   f"+-{CI_LIMITS['inertia_scale']:g}")
+    return out
+
+
 def _server_lines(fit: Fit, robot: RobotParams, vicon_latency: float) -> list[str]:
     keys = server_core(fit, robot, vicon_latency)
     if not keys:

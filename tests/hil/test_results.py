@@ -525,3 +525,24 @@ def test_results_keep_what_a_partial_sweep_did_not_fly(tmp_path: Path) -> None:
     assert "lib_saccade_nn," not in text.split("Not flown by the last sweep")[1].split("\n")[0]
     assert "(results/lib_saccade_baseline_flight.png)" in text  # archived plots still shown
     assert "| 50 | 5.00 |" in text
+
+
+def test_hil_run_core_keys_reach_the_servers_config(tmp_path: Path) -> None:
+    """hil run --core KEY=VALUE: TOML values, a clear error for a malformed one, and the keys
+    in the run's server config, which the core reads."""
+    from flight_server.core import build_core
+    from hil.commands.run import core_keys
+    from hil.runconfig import write_run_config
+    from protocol import load_toml
+
+    keys = core_keys(["predict_ahead_ms=10.8", "actuation_delay_ms = 13.8",
+                      "body=\"robot\""])
+    assert keys == (("predict_ahead_ms", 10.8), ("actuation_delay_ms", 13.8), ("body", "robot"))
+    for bad in ("predict_ahead_ms", "=3", "predict_ahead_ms=", "body=robot"):
+        with pytest.raises(ValueError, match="--core"):
+            core_keys([bad])
+    files = write_run_config(tmp_path, core=dict(keys))
+    assert load_toml(files.config)["core"]["predict_ahead_ms"] == 10.8
+    cfg = build_core(files.config).cfg
+    assert cfg.predict_ahead == pytest.approx(0.0108)
+    assert cfg.actuation_delay == pytest.approx(0.0138)

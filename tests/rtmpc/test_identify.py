@@ -130,7 +130,8 @@ def test_identify_writes_a_scenario_and_reads_no_truth(log: Path, tmp_path: Path
     ns = argparse.Namespace(
         logs=[log], out=out, mass=None, robot_config=REPO / "configs" / "robot.toml",
         actuators_config=REPO / "configs" / "actuators.toml",
-        estimator_config=REPO / "configs" / "estimator.toml", references=REPO / "references")
+        estimator_config=REPO / "configs" / "estimator.toml", references=REPO / "references",
+        accept_wide=False)
     assert identify_cmd.run(ns) == 0
     monkeypatch.undo()
     scenarios = str(REPO / "configs" / "scenarios")
@@ -212,3 +213,31 @@ def test_a_slow_rig_gets_the_server_prediction_a_nominal_one_does_not(log: Path)
     text = scenario_toml(slow, ROBOT, 0.003, "slow", ["x.mcap"])
     assert f"#   predict_ahead_ms = {keys['predict_ahead_ms']:g}" in text.splitlines()
     assert companion(slow, ROBOT, 0.003, ["x.mcap"])["server_core"] == keys
+
+
+def test_a_fit_the_flights_do_not_pin_is_refused(log: Path, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """Intervals of +-10 on the calibration (a held-out slow rig's sysid flights flown at
+    8-10 cm): nothing is written and the exit status says so, unless --accept-wide."""
+    import dataclasses
+
+    from rtmpc.identify import untrusted
+
+    r = fit([load_flight(log)], ROBOT, BANK)
+    assert untrusted(r) == []
+    wide = dataclasses.replace(r, ci95={**r.ci95, "mapping_error_3": 10.5,
+                                        "inertia_scale": 10.8})
+    why = untrusted(wide)
+    assert len(why) == 2 and "calibration errors +-10.5" in why[0]
+    monkeypatch.setattr(identify_cmd, "fit", lambda *a, **k: wide)
+    out = tmp_path / "rig.toml"
+    ns = argparse.Namespace(
+        logs=[log], out=out, mass=None, robot_config=REPO / "configs" / "robot.toml",
+        actuators_config=REPO / "configs" / "actuators.toml",
+        estimator_config=REPO / "configs" / "estimator.toml", references=REPO / "references",
+        accept_wide=False)
+    assert identify_cmd.run(ns) == 3
+    assert not out.exists() and "do not identify the rig" in capsys.readouterr().err
+    ns.accept_wide = True
+    assert identify_cmd.run(ns) == 0 and out.exists()
