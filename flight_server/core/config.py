@@ -17,6 +17,10 @@ from protocol import (
 CONTROLLERS = ("nn", "baseline")
 
 
+PREDICT_POLICY = ("translation", "all")
+"""[core] predict_policy: what of the prediction the policy sees (CoreConfig.predict_policy)."""
+
+
 @dataclass(frozen=True)
 class CoreConfig:
     """Settings of the core ([core] and [watchdogs] of the server config; times in s).
@@ -28,8 +32,12 @@ class CoreConfig:
     and the reference act on the estimate carried from `now` to now + predict_ahead under the
     wrenches already sent and not yet acting (0: off, the default); a bring-up sets it to the
     identified actuator delay's excess over nominal's and raises actuation_delay by as much
-    (docs/bringup.md). send_every_tick: send a command for the upcoming cycle on every tick (the DAC
-    keeps the newest per cycle), else once per cycle at the last tick before its deadline.
+    (docs/bringup.md). predict_policy: what of the prediction the MLP policy sees,
+    "translation" (position and velocity predicted, attitude and body rate at the tick, the
+    default: measured better, docs/bringup.md step 4) or "all"; the geometric controller
+    always sees all of it. send_every_tick: send a command for the upcoming cycle on every
+    tick (the DAC keeps the newest per cycle), else once per cycle at the last tick before
+    its deadline.
     mocap_timeout: no accepted pose this long while flying -> RECOVERY; mocap_land_after:
     still none -> blind descent (earlier if the UKF stops coasting first, past its
     max_coast_s); mocap_kill_after: still none -> KILLED.
@@ -69,6 +77,7 @@ class CoreConfig:
     body: str = "robot"
     actuation_delay: float = 0.003
     predict_ahead: float = 0.0
+    predict_policy: str = "translation"
     send_every_tick: bool = True
     mocap_timeout: float = 0.1
     mocap_land_after: float = 0.5
@@ -141,7 +150,8 @@ def core_config_from(root: Section, feedback_rate_hz: int,
     """[core] and [watchdogs] of a server config file (base: its folder, for relative
     paths; None: the working directory)."""
     core = root.sub("core", default_empty=True)
-    core.unknown_keys(["body", "actuation_delay_ms", "predict_ahead_ms", "send_every_tick",
+    core.unknown_keys(["body", "actuation_delay_ms", "predict_ahead_ms", "predict_policy",
+                       "send_every_tick",
                        "start_tolerance_m",
                        "landed_height_m", "landed_speed_ms", "landed_hold_s",
                        "default_controller", "mocap_kill_after_ms", "recovery_timeout_s",
@@ -163,6 +173,8 @@ def core_config_from(root: Section, feedback_rate_hz: int,
         body=core.str("body", "robot"),
         actuation_delay=core.float("actuation_delay_ms", 3.0, lo=0.0, hi=100.0) * 1e-3,
         predict_ahead=core.float("predict_ahead_ms", 0.0, lo=0.0, hi=50.0) * 1e-3,
+        predict_policy=core.str("predict_policy", "translation",
+                                choices=PREDICT_POLICY),
         send_every_tick=core.bool("send_every_tick", True),
         mocap_timeout=wd.float("mocap_timeout_ms", 100.0, lo=1.0) * 1e-3,
         mocap_land_after=wd.float("mocap_land_after_ms", 500.0, lo=1.0) * 1e-3,

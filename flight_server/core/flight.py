@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -606,7 +606,9 @@ class FlightCore:
         return TickOutput(dac, self._record(now, est, tube), tuple(logs))
 
     def _control(self, est: Estimate, now: float, dt: float) -> TubeStatus | None:
-        """Compute self.u for the current flying mode; may raise mode events."""
+        """Compute self.u for the current flying mode; may raise mode events. est: what the
+        geometric controller acts on (predicted with cfg.predict_ahead); the policy sees
+        `_policy_view(est)`."""
         mode = self.modes.mode
         fl = self.flight
         dt_ctrl = dt * self.rate.base_hz / self.rate.rate_hz
@@ -635,6 +637,7 @@ class FlightCore:
         t_traj = now + ahead - fl.t0   # the reference where the estimate is (predict_ahead)
         tube: TubeStatus | None = None
         if mode is Mode.TRACKING and fl.policy is not None:
+            est_g, est = est, self._policy_view(est)   # est_g: the fallback's, on a tube exit
             comp = self.comp
             q_in = est.q
             p_in, v_in = est.p, est.v
@@ -664,7 +667,7 @@ class FlightCore:
                     self.counters["tube_exits"] += 1
                     self._event(Event.TUBE_EXIT, est, now,
                                 "outside the tube: " + ",".join(tube.violated))
-                    self.u[:] = self.geo.recover(est, dt_ctrl)
+                    self.u[:] = self.geo.recover(est_g, dt_ctrl)
                     return tube
         else:
             x_ref, u_ref, _ = track.sample(t_traj)
@@ -691,6 +694,17 @@ class FlightCore:
         if ahead > 0.0:
             self._ref_p = None   # the record holds the reference at `now`
         return tube
+
+    def _policy_view(self, est: Estimate) -> Estimate:
+        """What the policy acts on: `est` itself, or with predict_policy "translation" a
+        prediction (est.t past the tick) with the tick's attitude and body rate put back.
+        Against the reference at est.t, the tick's attitude previews the attitude reference
+        by the prediction's span: the feedforward lead the slower actuation needs, without
+        the torque model's errors that a predicted rate carries."""
+        now_est = self._last_est
+        if (now_est is None or est is now_est or self.cfg.predict_policy != "translation"):
+            return est
+        return replace(est, q=now_est.q, omega=now_est.omega)
 
     def _check_landed(self, est: Estimate, now: float, force: bool = False) -> None:
         """Touchdown (TRACKING only near its end): low and no longer sinking, and either the

@@ -27,6 +27,7 @@ from protocol import (
     FLAG_KILL,
     FLAG_LAND,
     MOCAP_TOPIC,
+    ConfigError,
     DacSync,
     ViconObject,
     ViconPacket,
@@ -665,3 +666,32 @@ def test_predict_ahead_controls_the_state_the_command_will_meet(tmp_path: Path) 
     (duration,) = durations
     assert duration <= done - start < duration + 0.002
     assert res.modes()[-1] == "HOVER"
+
+
+def test_the_policy_sees_the_predicted_translation_and_the_ticks_attitude(
+        tmp_path: Path) -> None:
+    """[core] predict_policy: "translation" (the default) hands the policy the predicted
+    position and velocity with the tick's attitude and body rate; "all" the whole
+    prediction; without a prediction the tick's estimate."""
+    from hil.runconfig import write_run_config
+
+    for policy, keys in (("translation", {}), ("all", {"predict_policy": "all"})):
+        files = write_run_config(tmp_path / policy, core={"predict_ahead_ms": 10.0,
+                                                          "actuation_delay_ms": 13.0, **keys})
+        core = build_core(files.config)
+        assert core.cfg.predict_policy == policy
+        c, plant = make_pair("latency_plus_10ms", seed=3, core=core)
+        run_lockstep(c, plant, [Step(0.5, "arm"), Step(0.6, "takeoff")], 1.4)
+        now = core._last_tick
+        assert now is not None and core._last_est is not None
+        pred = core.ukf.estimate_ahead(now, 0.010, core.sender.applied)
+        seen = core._policy_view(pred)
+        np.testing.assert_array_equal(seen.p, pred.p)
+        np.testing.assert_array_equal(seen.v, pred.v)
+        want = core._last_est if policy == "translation" else pred
+        np.testing.assert_array_equal(seen.q, want.q)
+        np.testing.assert_array_equal(seen.omega, want.omega)
+        assert float(np.abs(pred.omega - core._last_est.omega).max()) > 0.0
+        assert core._policy_view(core._last_est) is core._last_est
+    with pytest.raises(ConfigError, match="predict_policy"):
+        build_core(write_run_config(tmp_path / "bad", core={"predict_policy": "rates"}).config)
