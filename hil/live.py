@@ -60,7 +60,7 @@ class FlightSpec:
     --c-policy-variant (the exported C policy in place of the NumPy runtime; None: the
     config's). base_config: the config the run's is written from (None: configs/
     emulator.toml; e.g. one with a [dac_link] key). core: (key, value) pairs set in its
-    [core]."""
+    [core]. actuators: the server's actuator calibration (None: the config's)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -77,6 +77,7 @@ class FlightSpec:
     c_policy_variant: str | None = None
     base_config: Path | None = None
     core: tuple[tuple[str, Any], ...] = ()
+    actuators: Path | None = None
 
 
 def _rig_args(rig_seed: int | None) -> list[str]:
@@ -196,7 +197,8 @@ def fly(spec: FlightSpec, run_dir: Path, duration_s: float,
                              rate_hz=spec.rate_hz, policy=spec.policy,
                              trajectory=spec.trajectory if spec.policy else None,
                              seed=spec.seed, rt_priority=spec.rt_priority,
-                             server_cpus=[1] if two else None, core=dict(spec.core))
+                             server_cpus=[1] if two else None, core=dict(spec.core),
+                             actuators=spec.actuators)
     for f in (files.flight_log, files.truth, files.summary):
         f.unlink(missing_ok=True)
     ctl = ControlConfig.load(files.config)

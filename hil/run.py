@@ -48,7 +48,8 @@ class Experiment:
     dac_target: the emulator's --dac-target ("auto" or HOST:PORT; None: its own DAC).
     c_policy, c_policy_variant: the server flies the exported C policy (the server's
     --c-policy, --c-policy-variant; None: the config's). core: (key, value) pairs set in
-    the server config's [core] (hil run --core)."""
+    the server config's [core] (hil run --core). actuators: the server's actuator
+    calibration (hil run --actuators; None: the config's)."""
 
     trajectory: str
     scenario: str = "nominal"
@@ -64,6 +65,7 @@ class Experiment:
     c_policy: Path | None = None
     c_policy_variant: str | None = None
     core: tuple[tuple[str, Any], ...] = ()
+    actuators: Path | None = None
 
 
 def default_rate_hz() -> int:
@@ -212,7 +214,8 @@ def run_experiment(exp: Experiment, out_dir: Path, progress: Progress | None = N
         spec = FlightSpec(exp.trajectory, exp.scenario, exp.controller, exp.rate_hz, policy,
                           seed, rig_seed=rig_seed, rt_priority=exp.rt_priority,
                           dac_target=exp.dac_target, c_policy=exp.c_policy,
-                          c_policy_variant=exp.c_policy_variant, core=exp.core)
+                          c_policy_variant=exp.c_policy_variant, core=exp.core,
+                          actuators=exp.actuators)
         outcome = fly(spec, out_dir / f"run{k + 1}", ref.duration, tell)
         m, fr, diag = evaluate(outcome, ref)
         diag["seed"] = seed

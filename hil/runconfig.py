@@ -182,7 +182,8 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
                      ports: list[int] | None = None, seed: int | None = None,
                      rt_priority: int = 0, server_cpus: list[int] | None = None,
                      controller: dict[str, dict[str, Any]] | None = None,
-                     core: dict[str, Any] | None = None) -> RunFiles:
+                     core: dict[str, Any] | None = None,
+                     actuators: Path | None = None) -> RunFiles:
     """Write run_dir/config.toml (and controller.toml / policies/ when needed).
 
     rate_hz: feedback rate written into a copy of the controller config. controller: more
@@ -192,6 +193,8 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
     rt_priority: SCHED_FIFO priority of the server's tick thread (0: the config's).
     server_cpus: CPU affinity of the server (None: the config's).
     core: keys set in the config's [core] (e.g. {"predict_ahead_ms": 11.0}).
+    actuators: the server's actuator calibration ([paths] actuators; None: the config's),
+    e.g. one `hil balance` measured.
     """
     run_dir = run_dir.resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -203,6 +206,13 @@ def write_run_config(run_dir: Path, *, base: Path = BASE_CONFIG, rate_hz: int | 
     for k, v in paths.items():
         p = Path(v)
         paths[k] = str(p if p.is_absolute() else (base.parent / p).resolve())
+    if actuators is not None:
+        if not Path(actuators).is_file():
+            raise FileNotFoundError(f"actuator calibration {actuators} not found")
+        # the emulator keeps building its robot from the configured calibration
+        paths.setdefault("plant_actuators", paths.get(
+            "actuators", str((base.parent / "actuators.toml").resolve())))
+        paths["actuators"] = str(Path(actuators).resolve())
     over = {sec: dict(keys) for sec, keys in (controller or {}).items()}
     if rate_hz is not None:
         over.setdefault("feedback", {})["rate_hz"] = int(rate_hz)

@@ -32,7 +32,9 @@ class ShellConfig:
 
 @dataclass(frozen=True)
 class EmulatorConfig:
-    """Everything the shell reads from the config file (paths resolved against it)."""
+    """Everything the shell reads from the config file (paths resolved against it).
+    actuators: the calibration the plant's true maps are built from ([paths] plant_actuators,
+    else [paths] actuators)."""
 
     robot: Path
     actuators: Path
@@ -71,9 +73,12 @@ def load_emulator_config(path: str | Path) -> EmulatorConfig:
         p = Path(paths.str(key))
         return p if p.is_absolute() else base / p
 
+    # the robot's own modules: [paths] plant_actuators where the server flies another
+    # calibration of them (hil run --actuators), else the server's [paths] actuators
+    plant_actuators = "plant_actuators" if paths.has("plant_actuators") else "actuators"
     return EmulatorConfig(
         robot=rel("robot"),
-        actuators=rel("actuators"),
+        actuators=rel(plant_actuators),
         scenarios=rel("scenarios"),
         mocap=parse_endpoint(net.str("mocap"), f"{path}:network.mocap"),
         dac_command=parse_endpoint(net.str("dac_command"), f"{path}:network.dac_command"),

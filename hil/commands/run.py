@@ -3,7 +3,7 @@
     hil run --trajectory NAME --scenario NAME --controller nn|baseline [--rate HZ]
             [--policy PATH] [--hidden N] [--repeat N] [--out DIR] [--seed N] [--rig-seed N]
             [--dac-target auto|HOST:PORT] [--c-policy PATH [--c-policy-variant f32|q15]]
-            [--core KEY=VALUE ...]
+            [--core KEY=VALUE ...] [--actuators ACTUATORS.toml]
 """
 
 from __future__ import annotations
@@ -54,6 +54,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="a [core] key of the server's config for this run, a TOML value "
                         "(e.g. predict_ahead_ms=10.8 actuation_delay_ms=13.8, the settings "
                         "`rtmpc identify` prints for a slow rig); repeatable")
+    r.add_argument("--actuators", type=Path, metavar="TOML",
+                   help="the server's actuator calibration (its [paths] actuators), e.g. "
+                        "one `hil balance` measured on the scenario's robot")
     r.set_defaults(func=run)
     return r
 
@@ -91,7 +94,8 @@ def run(ns: argparse.Namespace) -> int:
     c_policy = ns.c_policy.resolve() if ns.c_policy else None
     exp = Experiment(ns.trajectory, ns.scenario, ns.controller, ns.rate, ns.policy, ns.hidden,
                      ns.repeat, ns.seed, ns.rt_priority, ns.rig_seed, ns.dac_target,
-                     c_policy, ns.c_policy_variant, core)
+                     c_policy, ns.c_policy_variant, core,
+                     ns.actuators.resolve() if ns.actuators else None)
     out = ns.out
     if out is None:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -107,7 +111,8 @@ def run(ns: argparse.Namespace) -> int:
                          + (["--c-policy", str(ns.c_policy)] if ns.c_policy else [])
                          + (["--c-policy-variant", ns.c_policy_variant]
                             if ns.c_policy_variant else [])
-                         + [a for item in ns.core for a in ("--core", item)])
+                         + [a for item in ns.core for a in ("--core", item)]
+                         + (["--actuators", str(ns.actuators)] if ns.actuators else []))
     try:
         metrics = run_experiment(exp, out, stderr_progress, command)
     except (FileNotFoundError, FlightError) as exc:

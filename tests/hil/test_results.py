@@ -546,3 +546,26 @@ def test_hil_run_core_keys_reach_the_servers_config(tmp_path: Path) -> None:
     cfg = build_core(files.config).cfg
     assert cfg.predict_ahead == pytest.approx(0.0108)
     assert cfg.actuation_delay == pytest.approx(0.0138)
+
+
+def test_a_run_with_another_calibration_keeps_the_plants_modules(tmp_path: Path) -> None:
+    """hil run --actuators: the server flies the given calibration, the emulator still builds
+    its robot from the configured one (the truth never follows the server's maps)."""
+    from flight_server.core import build_core
+    from hil.runconfig import write_run_config
+    from plant_emulator.config import load_emulator_config
+    from protocol import REPO
+    from robot_model import load_actuators
+
+    src = (REPO / "configs" / "actuators.toml").read_text()
+    other = tmp_path / "balance.toml"
+    other.write_text(src.replace("gain = 2.30e-9", "gain = 2.10e-9"))
+    files = write_run_config(tmp_path / "run", actuators=other)
+    core = build_core(files.config)
+    assert core.bank.maps[0].gain == 2.10e-9
+    assert load_emulator_config(files.config).actuators == REPO / "configs" / "actuators.toml"
+    assert load_actuators(load_emulator_config(files.config).actuators)[0].maps[0].gain == 2.30e-9
+    plain = write_run_config(tmp_path / "plain")
+    assert load_emulator_config(plain.config).actuators == REPO / "configs" / "actuators.toml"
+    with pytest.raises(FileNotFoundError, match="not found"):
+        write_run_config(tmp_path / "bad", actuators=tmp_path / "missing.toml")
