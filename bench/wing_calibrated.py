@@ -1,9 +1,7 @@
 """The library on the wing-resolved plant with the shipped policies, the server's f2v maps as
 configured and as a force balance measures them on that robot (`hil balance`).
 
-    .venv/bin/python bench/wing_calibrated.py --mode lockstep [--seeds 5] [--docs]
-    .venv/bin/python bench/wing_calibrated.py --mode real [--maps configured|balance]
-        [--seeds 10] [--docs]
+    .venv/bin/python bench/wing_calibrated.py [--seeds 5] [--docs]
 
 A lab calibrates each module on a force balance before it flies a new robot (the paper's
 f2v maps were measured so); the wing-resolved plant's lift curve differs from the configured
@@ -11,10 +9,9 @@ maps (docs/results/wing_balance.png). `configs/actuators_wing_resolved.toml` is 
 calibration (`hil balance --scenario wing_resolved --out configs/actuators_wing_resolved.toml`).
 No policy is retrained. Lockstep (hil.evaluate.fly, tube monitor on): both calibrations on the
 same held-out emulator seeds, on the wing-resolved rig as written (the robot the balance
-measured; the policies never flew the wing-resolved plant in training). Real (`hil run`, the
-real processes, SCHED_FIFO): --maps' calibration, --seeds flights per trajectory.
-Flights already in --out are not flown again. With --docs: docs/results/wing_calibrated.md
-(both modes, each from its own record).
+measured; the policies never flew the wing-resolved plant in training). Through the real
+processes: `hil sweep --only wing` (docs/RESULTS.md). Flights already in --out are not flown
+again. With --docs: docs/results/wing_calibrated.md.
 """
 
 from __future__ import annotations
@@ -76,32 +73,6 @@ def lockstep(seeds: int, out: Path) -> dict[str, dict[str, list[dict[str, Any]]]
     return res
 
 
-def real(seeds: int, out: Path, maps: str) -> dict[str, dict[str, Any]]:
-    """{trajectory: the runs of `hil run`} through the real processes with `maps`."""
-    from hil.run import Experiment, run_experiment, stderr_progress
-
-    act = MAPS[maps]
-    res = {}
-    for k, name in enumerate(TRAJECTORIES):
-        run = out / f"real-{maps}" / name
-        done = run / "metrics.json"
-        if not done.exists():
-            seed = FIRST_SEED + 1000 * (k + 1)
-            exp = Experiment(name, SCENARIO, "nn", repeats=seeds, seed=seed, actuators=act)
-            cmd = (f"hil run --trajectory {name} --scenario {SCENARIO} --controller nn "
-                   f"--repeat {seeds} --seed {seed}"
-                   + ("" if act is None else f" --actuators {act.relative_to(REPO)}"))
-            run_experiment(exp, run, stderr_progress, cmd)
-        m = json.loads(done.read_text())
-        runs = m["runs"]
-        print(f"real {name:16s}: success {sum(map(_ok, runs))} of {len(runs)}, rms "
-              f"{_rms(runs)}", flush=True)
-        res[name] = {"runs": [{k2: r.get(k2) for k2 in ("success", "fallback_engaged",
-                                                       "rms_position_cm", "tube_exits")}
-                              for r in runs]}
-    return res
-
-
 def _ok(m: dict[str, Any]) -> bool:
     return bool(m.get("success")) and not m.get("fallback_engaged")
 
@@ -111,8 +82,7 @@ def _rms(rows: list[dict[str, Any]]) -> str:
     return f"{np.median(v):.2f}" if v else "-"
 
 
-def render(lock: dict[str, Any] | None, rl: dict[str, Any] | None, seeds: dict[str, int]
-           ) -> str:
+def render(lock: dict[str, Any], n: int) -> str:
     lines = ["# The library on the wing-resolved plant, with the force balance's calibration",
              "",
              "The shipped policies, no retraining. The server's f2v maps as configured "
@@ -123,12 +93,10 @@ def render(lock: dict[str, Any] | None, rl: dict[str, Any] | None, seeds: dict[s
              f"{FIRST_SEED}. A success is a flight the policy completed and landed itself "
              "(no fallback); RMS position over the tracking segment, the median of the "
              "successes.", ""]
-    if lock is not None:
-        n = seeds["lockstep"]
+    if lock:
         lines += [f"## Lockstep, {n} seeds each",
                   "",
-                  f"    .venv/bin/python bench/wing_calibrated.py --mode lockstep --seeds {n} "
-                  "--docs", "",
+                  f"    .venv/bin/python bench/wing_calibrated.py --seeds {n} --docs", "",
                   "| trajectory | configured maps: success | RMS (cm) | balance's maps: "
                   "success | RMS (cm) |", "|---|---|---|---|---|"]
         for name in TRAJECTORIES:
@@ -136,51 +104,20 @@ def render(lock: dict[str, Any] | None, rl: dict[str, Any] | None, seeds: dict[s
             lines.append(f"| {name} | {sum(map(_ok, a))}/{len(a)} | {_rms(a)} | "
                          f"{sum(map(_ok, b))}/{len(b)} | {_rms(b)} |")
         lines.append("")
-    for maps, by in (rl or {}).items():
-        n = seeds[f"real-{maps}"]
-        what = ("configured (configs/actuators.toml)" if maps == "configured"
-                else "the balance's")
-        lines += [f"## Through the real processes, {what} maps, {n} flights each", "",
-                  f"    .venv/bin/python bench/wing_calibrated.py --mode real --maps {maps} "
-                  f"--seeds {n} --docs", "",
-                  "`hil run` (SCHED_FIFO, each process on its own core), each trajectory's "
-                  "command in its run folder's experiment.json.", "",
-                  "| trajectory | success | RMS position, median (cm) | flights with a tube "
-                  "exit |", "|---|---|---|---|"]
-        for name in TRAJECTORIES:
-            if name not in by:
-                continue
-            runs = by[name]["runs"]
-            exits = sum(1 for r in runs if (r.get("tube_exits") or 0) > 0)
-            lines.append(f"| {name} | {sum(map(_ok, runs))}/{len(runs)} | {_rms(runs)} | "
-                         f"{exits} |")
-        lines.append("")
     return "\n".join(lines)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mode", choices=("lockstep", "real"), required=True)
     ap.add_argument("--seeds", type=int, default=5)
-    ap.add_argument("--maps", choices=tuple(MAPS), default="configured",
-                    help="--mode real: the server's f2v maps (configs/actuators.toml, or the "
-                         "balance's calibration)")
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_wing_calibrated")
     ap.add_argument("--docs", action="store_true")
     ns = ap.parse_args()
     ns.out.mkdir(parents=True, exist_ok=True)
-    store = ns.out / "record.json"
-    rec = json.loads(store.read_text()) if store.exists() else {}
-    if ns.mode == "lockstep":
-        rec["lockstep"] = lockstep(ns.seeds, ns.out)
-        rec.setdefault("seeds", {})["lockstep"] = ns.seeds
-    else:
-        rec.setdefault("real", {})[ns.maps] = real(ns.seeds, ns.out, ns.maps)
-        rec.setdefault("seeds", {})[f"real-{ns.maps}"] = ns.seeds
-    store.write_text(json.dumps(rec, indent=1, default=str) + "\n")
+    lock = lockstep(ns.seeds, ns.out)
     if ns.docs:
-        DOC.write_text(render(rec.get("lockstep"), rec.get("real"), rec["seeds"]))
+        DOC.write_text(render(lock, ns.seeds))
         print(f"wrote {DOC}")
     return 0
 

@@ -17,7 +17,15 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from hil.sweep import DELAY_SCENARIO, HIDDEN, LIBRARY, RATES, ROBUST_SCENARIOS
+from hil.sweep import (
+    DELAY_SCENARIO,
+    HIDDEN,
+    LIBRARY,
+    RATES,
+    ROBUST_SCENARIOS,
+    WING_LIBRARY,
+    WING_SCENARIO,
+)
 from protocol import REPO
 
 REGENERATE = "hil sweep --repeats 5 --controllers nn,baseline"
@@ -381,6 +389,7 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
                  "max body angle (deg)", "max body rate (deg/s)", "tick late p99 (us)",
                  "DAC missed"], rows)
     L += [""]
+    L += wing_section(entries)
     # ---- provenance
     L += ["## When and with which code each experiment was flown", ""]
     rows = []
@@ -415,6 +424,33 @@ def render_results(entries: dict[str, dict[str, Any]], plots_dir: Path | None = 
                 L += [f"![{eid} {n}]({plots_dir.name}/{n})" for n in names]
                 L += [""]
     return "\n".join(L).rstrip() + "\n"
+
+
+def wing_section(entries: dict[str, dict[str, Any]]) -> list[str]:
+    """The library on the wing-resolved plant (the sweep's wing group) beside nominal's NN."""
+    wing = [t for t in WING_LIBRARY if f"wing_{t}_nn" in entries]
+    if not wing:
+        return []
+    L = ["## Trajectory library, wing-resolved plant: the shipped NN, no retraining", "",
+         f"`hil sweep --only wing`: the `{WING_SCENARIO}` scenario (the second, independently "
+         "formulated plant: DAC waveform, stroke dynamics, blade elements through every "
+         "wingbeat; docs/emulator.md), the shipped policies and the server's f2v maps as "
+         "configured, held-out emulator seeds; beside it the same NN on the averaged plant "
+         "(`lib_*_nn` above).", ""]
+    keys = ("rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_body_angle_deg",
+            "tick_late_p99_us", "dac_missed")
+    rows = []
+    for traj in wing:
+        eid = f"wing_{traj}_nn"
+        rows.append([traj, _succ(entries, eid)]
+                    + [_f(_metric(entries, eid, k), 0 if k.startswith(("tick", "dac")) else 2)
+                       for k in keys]
+                    + [_succ(entries, f"lib_{traj}_nn") if traj in LIBRARY else "–",
+                       _f(_metric(entries, f"lib_{traj}_nn", "rms_position_cm"))])
+    L += _table(["trajectory", "success", "lateral (cm)", "altitude (cm)", "position (cm)",
+                 "max body angle (deg)", "tick late p99 (us)", "DAC missed",
+                 "averaged plant: success", "averaged plant: position (cm)"], rows)
+    return [*L, ""]
 
 
 HELDOUT_LOCKSTEP = "heldout.md"

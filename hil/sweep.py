@@ -7,6 +7,9 @@ Experiments (ids are the folder names under the sweep directory):
 - hidden_<n>: the saccade with 8/16/32/64/128 hidden neurons (nn only);
 - robust_<scenario>_<ctrl>: the repeated saccade under mapping_error_33 and wind_160;
 - lib_<trajectory>_<ctrl>: every trajectory of the paper under nominal, nn and baseline;
+- wing_<trajectory>_nn: every library trajectory with a shipped policy (hover too) on the
+  wing-resolved plant (WING_SCENARIO), WING_REPEATS flights on held-out emulator seeds, the
+  shipped policies and the server's maps as configured (no retraining, no recalibration);
 - heldout_<experiment>_<ctrl>: HELDOUT_EXPERIMENTS on HELDOUT_REPEATS held-out rigs, one rig
   and one emulator seed per repeat from hil.seeds (rigs no training step saw). The breadth of
   the held-out evaluation (every experiment, the expert beside) is `rtmpc heldout`, in lockstep.
@@ -24,7 +27,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hil.run import Experiment, run_experiment
-from hil.seeds import heldout_flights
+from hil.seeds import HELDOUT_SEEDS, heldout_flights
 from protocol import REPO
 
 Progress = Callable[[str], None]
@@ -41,7 +44,7 @@ LIBRARY = ("saccade", "repeated_saccade", "x_shape", "plus_shape", "figure8", "c
 
 @dataclass(frozen=True)
 class SweepItem:
-    """id: folder name; group: rate | delay_rate | hidden | robust | library | heldout;
+    """id: folder name; group: rate | delay_rate | hidden | robust | library | heldout | wing;
     exp: what to fly."""
 
     id: str
@@ -74,7 +77,23 @@ def sweep_items(repeats: int = 5, controllers: Sequence[str] = ("nn",),
             items.append(SweepItem(f"lib_{traj}_{c}", "library",
                                    Experiment(traj, "nominal", c)))
     items = [replace(it, exp=replace(it.exp, repeats=repeats, seed=seed)) for it in items]
-    return items + heldout_items(controllers)
+    return items + heldout_items(controllers) + wing_items()
+
+
+WING_SCENARIO = "wing_resolved"
+WING_LIBRARY = ("hover", *LIBRARY)
+"""The wing group's trajectories: the library and the hover (each has a shipped policy)."""
+WING_REPEATS = 10
+WING_SEED = 152_000
+"""First emulator seed of the wing group (held out: hil.seeds.HELDOUT_SEEDS)."""
+
+
+def wing_items(repeats: int = WING_REPEATS) -> list[SweepItem]:
+    """The wing group: the shipped NN on the wing-resolved plant, repeat k seed WING_SEED + k."""
+    check_heldout_seeds(range(WING_SEED, WING_SEED + repeats))
+    return [SweepItem(f"wing_{traj}_nn", "wing",
+                      Experiment(traj, WING_SCENARIO, "nn", repeats=repeats, seed=WING_SEED))
+            for traj in WING_LIBRARY]
 
 
 HELDOUT_EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
@@ -95,6 +114,12 @@ def heldout_items(controllers: Sequence[str] = ("nn",),
                       Experiment(traj, sc, c, repeats=repeats, seed=first.seed,
                                  rig_seed=first.rig_seed))
             for eid, traj, sc in HELDOUT_EXPERIMENTS for c in controllers]
+
+
+def check_heldout_seeds(seeds: range) -> None:
+    """ValueError unless every emulator seed is a held-out one."""
+    if seeds.start not in HELDOUT_SEEDS or seeds.stop - 1 not in HELDOUT_SEEDS:
+        raise ValueError(f"emulator seeds {seeds.start}-{seeds.stop - 1} are not held out")
 
 
 def select(items: list[SweepItem], only: Sequence[str] | None) -> list[SweepItem]:

@@ -403,7 +403,14 @@ def test_sweep_items_select_and_resume(tmp_path: Path, monkeypatch: pytest.Monke
     assert not any(it.group == "delay_rate" for it in select(items, ["rate"]))
     assert {f"hidden_{n}" for n in (8, 16, 32, 64, 128)} <= set(ids)
     assert {"robust_mapping_error_33_nn", "robust_wind_160_baseline"} <= set(ids)
-    assert all(it.exp.repeats == 5 for it in items if it.group != "heldout")
+    assert all(it.exp.repeats == 5 for it in items if it.group not in ("heldout", "wing"))
+    wing = [it for it in items if it.group == "wing"]
+    assert [it.id for it in wing] == [f"wing_{t}_nn" for t in ("hover", *sweep_mod.LIBRARY)]
+    assert all(it.exp.scenario == "wing_resolved" and it.exp.repeats == 10
+               and it.exp.controller == "nn" and it.exp.actuators is None for it in wing)
+    from hil.seeds import HELDOUT_SEEDS
+    assert all(it.exp.seed + k in HELDOUT_SEEDS for it in wing for k in range(10))
+    assert [it.id for it in select(items, ["wing"])] == [it.id for it in wing]
     held = [it for it in items if it.group == "heldout"]
     assert held and all(it.exp.repeats == sweep_mod.HELDOUT_REPEATS for it in held)
     assert [it.id for it in select(items, ["hidden"])] == [f"hidden_{n}" for n in
@@ -569,3 +576,24 @@ def test_a_run_with_another_calibration_keeps_the_plants_modules(tmp_path: Path)
     assert load_emulator_config(plain.config).actuators == REPO / "configs" / "actuators.toml"
     with pytest.raises(FileNotFoundError, match="not found"):
         write_run_config(tmp_path / "bad", actuators=tmp_path / "missing.toml")
+
+
+def test_the_wing_group_gets_its_table_beside_the_averaged_plants(tmp_path: Path) -> None:
+    root = tmp_path / "sweep"
+    for eid, traj, sc, rms in (("wing_saccade_nn", "saccade", "wing_resolved", 1.5),
+                               ("wing_hover_nn", "hover", "wing_resolved", 0.4),
+                               ("lib_saccade_nn", "saccade", "nominal", 0.7)):
+        d = root / eid
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps(_metrics(traj, "nn", rms=rms, n=10,
+                                                            scenario=sc)))
+    text = render_results(load_sweep(root))
+    head = "## Trajectory library, wing-resolved plant: the shipped NN, no retraining"
+    assert head in text
+    rows = [ln for ln in text[text.index(head):].splitlines() if ln.startswith("| ")]
+    sac = next(r for r in rows if r.startswith("| saccade |"))
+    assert sac.split("|")[2].strip() == "10/10" and "| 1.50 |" in sac and sac.endswith(
+        "| 10/10 | 0.70 |")
+    assert next(r for r in rows if r.startswith("| hover |")).endswith("| – | – |")
+    without = {k: v for k, v in load_sweep(root).items() if not k.startswith("wing_")}
+    assert head not in render_results(without)
