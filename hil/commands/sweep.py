@@ -20,7 +20,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         "sweep", help="the paper's experiments, then docs/RESULTS.md")
     s.add_argument("--repeats", type=int, default=5)
     s.add_argument("--only", nargs="+", metavar="ID", help="experiment ids, groups (rate, "
-                   "delay_rate, hidden, robust, library) or fnmatch patterns, e.g. "
+                   "delay_rate, hidden, robust, library, heldout, wing) or fnmatch patterns, e.g. "
                    "lib_*_baseline")
     s.add_argument("--force", action="store_true", help="fly experiments already done")
     s.add_argument("--controllers", default="nn",

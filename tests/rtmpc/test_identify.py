@@ -91,6 +91,15 @@ def synthetic_log(path: Path, seconds: float = 8.0, rate_hz: float = 400.0) -> P
     return path
 
 
+def _identify_args(log: Path, out: Path) -> argparse.Namespace:
+    """`rtmpc identify LOG --out OUT` with the shipped configuration."""
+    return argparse.Namespace(
+        logs=[log], out=out, mass=None, robot_config=REPO / "configs" / "robot.toml",
+        actuators_config=REPO / "configs" / "actuators.toml",
+        estimator_config=REPO / "configs" / "estimator.toml", references=REPO / "references",
+        accept_wide=False)
+
+
 @pytest.fixture(scope="module")
 def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return synthetic_log(tmp_path_factory.mktemp("identify") / "flight.mcap")
@@ -127,11 +136,7 @@ def test_identify_writes_a_scenario_and_reads_no_truth(log: Path, tmp_path: Path
     (log.parent / "truth.mcap").write_bytes(b"not to be read")
     opened = record_opens(monkeypatch)
     out = tmp_path / "rig.toml"
-    ns = argparse.Namespace(
-        logs=[log], out=out, mass=None, robot_config=REPO / "configs" / "robot.toml",
-        actuators_config=REPO / "configs" / "actuators.toml",
-        estimator_config=REPO / "configs" / "estimator.toml", references=REPO / "references",
-        accept_wide=False)
+    ns = _identify_args(log, out)
     assert identify_cmd.run(ns) == 0
     monkeypatch.undo()
     scenarios = str(REPO / "configs" / "scenarios")
@@ -232,11 +237,7 @@ def test_a_fit_the_flights_do_not_pin_is_refused(log: Path, tmp_path: Path,
     assert len(why) == 2 and "calibration errors +-10.5" in why[0]
     monkeypatch.setattr(identify_cmd, "fit", lambda *a, **k: wide)
     out = tmp_path / "rig.toml"
-    ns = argparse.Namespace(
-        logs=[log], out=out, mass=None, robot_config=REPO / "configs" / "robot.toml",
-        actuators_config=REPO / "configs" / "actuators.toml",
-        estimator_config=REPO / "configs" / "estimator.toml", references=REPO / "references",
-        accept_wide=False)
+    ns = _identify_args(log, out)
     assert identify_cmd.run(ns) == 3
     assert not out.exists() and "do not identify the rig" in capsys.readouterr().err
     ns.accept_wide = True
