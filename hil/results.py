@@ -24,6 +24,7 @@ from hil.sweep import (
     RATES,
     ROBUST_SCENARIOS,
     WING_LIBRARY,
+    WING_REPEATS,
     WING_SCENARIO,
 )
 from protocol import REPO
@@ -435,7 +436,8 @@ def wing_section(entries: dict[str, dict[str, Any]]) -> list[str]:
          f"`hil sweep --only wing`: the `{WING_SCENARIO}` scenario (the second, independently "
          "formulated plant: DAC waveform, stroke dynamics, blade elements through every "
          "wingbeat; docs/emulator.md), the shipped policies and the server's f2v maps as "
-         "configured, held-out emulator seeds; beside it the same NN on the averaged plant "
+         f"configured, {WING_REPEATS} flights each on held-out emulator seeds (the group's "
+         "own count, whatever `--repeats` says); beside it the same NN on the averaged plant "
          "(`lib_*_nn` above).", ""]
     keys = ("rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_body_angle_deg",
             "tick_late_p99_us", "dac_missed")
