@@ -36,7 +36,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("flight_server.core", "plant_emulator.config", "plant_emulator.faults", "plant_emulator.rig",
      "plant_emulator.truth"),
     ("flight_server.shell", "plant_emulator.scenario"),
-    ("flight_server.client", "plant_emulator.core"),
+    ("flight_server.client", "plant_emulator.core", "plant_emulator.balance"),
     ("plant_emulator.shell", "flight_server.console"),
     ("flight_server", "plant_emulator.cli", "plant_emulator"),
     ("hil",),

@@ -63,9 +63,9 @@ def run(ns: argparse.Namespace) -> int:
 
 def _plot(path: Path, volts: list[float], lifts: np.ndarray, old: np.ndarray,
           what: str) -> None:
-    import matplotlib
+    import matplotlib  # matplotlib: loaded only when a plot is drawn
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: likewise
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for i in range(4):
