@@ -47,8 +47,9 @@ from hil.seeds import HELDOUT_RIGS, HELDOUT_SEEDS, check_heldout
 from plant_emulator import load_scenario
 from protocol import REPO, load_policy
 from robot_model import load_robot_params
+from rtmpc.chain import rig_server_config, rig_server_core
 from rtmpc.evaluation.heldout import HeldoutJob, fly_job
-from rtmpc.identify import server_core_for
+from rtmpc.expert.family import load_rig_file
 
 SYSID_SEEDS = (4000, 4500)
 """Indices into HELDOUT_SEEDS of the two sysid flights (apart from the evaluation seeds)."""
@@ -81,14 +82,10 @@ def bringup_config(out: Path, scale: float) -> Path:
 
 
 def predicted_config(out: Path, toml: Path) -> Path | None:
-    """The server config with the identified rig's [core] delay keys
-    (rtmpc.identify.server_core_for its actuator delay), None when it needs none."""
-    fit = json.loads(toml.with_suffix(".json").read_text())
-    act = fit["scenario"]["actuator"]
-    core = server_core_for(float(act["delay"]), float(act["cutoff_hz"]))
-    if not core:
-        return None
-    return write_run_config(out / "predicted", core=core).config
+    """The server config with the identified rig's [core] delay keys (the ones `rtmpc train
+    --rig` trains with: rtmpc.chain.rig_server_core), None when it needs none."""
+    core = rig_server_core(load_rig_file(toml))
+    return rig_server_config(core, out / "predicted") if core else None
 
 
 def sysid_logs(rig: int, out: Path, scenario: str = "nominal",
@@ -199,8 +196,7 @@ def render(rig: int, toml: Path, results: dict[str, dict[str, dict[str, Any]]],
     sc = load_scenario(scenario, rig_seed=rig)
     fit = json.loads(toml.with_suffix(".json").read_text())
     vals = fit.get("values", {})
-    act = fit["scenario"]["actuator"]
-    settings = server_core_for(float(act["delay"]), float(act["cutoff_hz"]))
+    settings = rig_server_core(load_rig_file(toml))
     lines = [
         "# Retraining for an identified rig",
         "",

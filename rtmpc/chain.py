@@ -353,11 +353,10 @@ def rig_server_core(rig: RigFile) -> dict[str, float]:
     return server_core_for(act.delay, act.cutoff_hz)
 
 
-def rig_server_config(rig: RigFile | None, rd: Path) -> Path:
-    """The server config every training flight flies: configs/emulator.toml's, or for a rig
-    that asks for them its copy with the rig's [core] delay settings (written into rd), as
-    the lab flies that rig (docs/bringup.md, step 4)."""
-    core = {} if rig is None else rig_server_core(rig)
+def rig_server_config(core: dict[str, float], rd: Path) -> Path:
+    """The server config every training flight flies: configs/emulator.toml's, or with a
+    rig's [core] delay settings (rig_server_core) its copy written into rd, as the lab flies
+    that rig (docs/bringup.md, step 4)."""
     if not core:
         return DEFAULT_CONFIG
     return write_run_config(rd / "server", core=core).config
@@ -409,10 +408,11 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
     nmpc = Nmpc(cfg, params, u_set)
     digest = config_hash(ref, train_options(hidden, b, activation, seed, duration, rf))
     rd = run_dir(runs, "train", f"{ref.name}-h{hidden}", digest, seed)
-    server = rig_server_config(rf, rd)
-    if rf is not None and server != DEFAULT_CONFIG:
+    server_core = {} if rf is None else rig_server_core(rf)
+    server = rig_server_config(server_core, rd)
+    if rf is not None and server_core:
         log(f"rig {rf.path}: every training flight flies the server with [core] "
-            f"{rig_server_core(rf)} (docs/bringup.md, step 4)")
+            f"{server_core} (docs/bringup.md, step 4)")
     secs: dict[str, float] = {}
     t0 = time.monotonic()
 
@@ -489,8 +489,8 @@ def train(traj: str | ReferenceArtifact, *, hidden: int = SHIPPED_HIDDEN,
                 "budget": b.name, **(extra or {})}
         if rf is not None:
             prov["rig"] = rf.provenance(robot)
-            if server != DEFAULT_CONFIG:   # fly it so: trained on the predicted state
-                prov["rig"]["server_core"] = rig_server_core(rf)
+            if server_core:   # fly it so: trained on the predicted state
+                prov["rig"]["server_core"] = server_core
         return build_artifact(ref.name, w, demo.dt, x_nom, demo.u_mpc, tube["dxp"], prov,
                               env, env_seeds, phase, aligned=not b.body_inputs,
                               k_mpc=k_anchor, envelope_rigs=env_rigs, excursions=exc)

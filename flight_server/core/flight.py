@@ -588,7 +588,7 @@ class FlightCore:
         self._ref_p = None
         if mode in FLYING:
             if self.rate.tick():
-                tube = self._control(est_c, now, dt)
+                tube = self._control(est_c, now, dt, est)
             else:
                 tube = self._tube_status
         else:
@@ -605,10 +605,12 @@ class FlightCore:
         self._logs = []
         return TickOutput(dac, self._record(now, est, tube), tuple(logs))
 
-    def _control(self, est: Estimate, now: float, dt: float) -> TubeStatus | None:
+    def _control(self, est: Estimate, now: float, dt: float,
+                 est_now: Estimate) -> TubeStatus | None:
         """Compute self.u for the current flying mode; may raise mode events. est: what the
-        geometric controller acts on (predicted with cfg.predict_ahead); the policy sees
-        `_policy_view(est)`."""
+        geometric controller acts on (est_now, the tick's estimate, or its prediction with
+        cfg.predict_ahead); the policy sees `_policy_view(est, est_now)`; touchdown is judged
+        on est_now."""
         mode = self.modes.mode
         fl = self.flight
         dt_ctrl = dt * self.rate.base_hz / self.rate.rate_hz
@@ -637,7 +639,7 @@ class FlightCore:
         t_traj = now + ahead - fl.t0   # the reference where the estimate is (predict_ahead)
         tube: TubeStatus | None = None
         if mode is Mode.TRACKING and fl.policy is not None:
-            est_g, est = est, self._policy_view(est)   # est_g: the fallback's, on a tube exit
+            est_g, est = est, self._policy_view(est, est_now)   # est_g: the fallback's
             comp = self.comp
             q_in = est.q
             p_in, v_in = est.p, est.v
@@ -686,25 +688,25 @@ class FlightCore:
             if t_now >= track.duration + self.cfg.settle_timeout:
                 self._event(Event.LAND, est, now, "trajectory over without touchdown")
             elif end[2] <= self.cfg.landed_height:
-                self._check_landed(self._last_est or est, now, force=True)
+                self._check_landed(est_now, now, force=True)
             else:
                 self._event(Event.TRAJECTORY_DONE, est, now, "trajectory complete")
         elif mode in (Mode.LANDING, Mode.TRACKING):
-            self._check_landed(self._last_est or est, now)   # touchdown: the state now
+            self._check_landed(est_now, now)
         if ahead > 0.0:
             self._ref_p = None   # the record holds the reference at `now`
         return tube
 
-    def _policy_view(self, est: Estimate) -> Estimate:
+    def _policy_view(self, est: Estimate, est_now: Estimate) -> Estimate:
         """What the policy acts on: `est` itself, or with predict_policy "translation" a
-        prediction (est.t past the tick) with the tick's attitude and body rate put back.
+        prediction (est.t past the tick) with the tick's attitude and body rate (est_now's)
+        put back.
         Against the reference at est.t, the tick's attitude previews the attitude reference
         by the prediction's span: the feedforward lead the slower actuation needs, without
         the torque model's errors that a predicted rate carries."""
-        now_est = self._last_est
-        if (now_est is None or est is now_est or self.cfg.predict_policy != "translation"):
+        if est is est_now or self.cfg.predict_policy != "translation":
             return est
-        return replace(est, q=now_est.q, omega=now_est.omega)
+        return replace(est, q=est_now.q, omega=est_now.omega)
 
     def _check_landed(self, est: Estimate, now: float, force: bool = False) -> None:
         """Touchdown (TRACKING only near its end): low and no longer sinking, and either the

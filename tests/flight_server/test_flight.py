@@ -685,13 +685,13 @@ def test_the_policy_sees_the_predicted_translation_and_the_ticks_attitude(
         now = core._last_tick
         assert now is not None and core._last_est is not None
         pred = core.ukf.estimate_ahead(now, 0.010, core.sender.applied)
-        seen = core._policy_view(pred)
+        seen = core._policy_view(pred, core._last_est)
         np.testing.assert_array_equal(seen.p, pred.p)
         np.testing.assert_array_equal(seen.v, pred.v)
         want = core._last_est if policy == "translation" else pred
         np.testing.assert_array_equal(seen.q, want.q)
         np.testing.assert_array_equal(seen.omega, want.omega)
         assert float(np.abs(pred.omega - core._last_est.omega).max()) > 0.0
-        assert core._policy_view(core._last_est) is core._last_est
+        assert core._policy_view(core._last_est, core._last_est) is core._last_est
     with pytest.raises(ConfigError, match="predict_policy"):
         build_core(write_run_config(tmp_path / "bad", core={"predict_policy": "rates"}).config)

@@ -223,14 +223,13 @@ def test_a_slow_rig_trains_with_the_servers_prediction(tmp_path: Path) -> None:
 
     nominal_like = load_rig_file(write_rig(tmp_path))
     assert rig_server_core(nominal_like) == {}
-    assert rig_server_config(nominal_like, tmp_path / "a") == DEFAULT_CONFIG
-    assert rig_server_config(None, tmp_path / "a") == DEFAULT_CONFIG
+    assert rig_server_config(rig_server_core(nominal_like), tmp_path / "a") == DEFAULT_CONFIG
     slow_path = tmp_path / "rig" / "slow_rig.toml"
     slow_path.write_text(RIG_TOML.replace("[actuator]\n", "[actuator]\ndelay = 0.0133\n"))
     slow = load_rig_file(slow_path)
     core = rig_server_core(slow)
     assert core == {"actuation_delay_ms": 13.8, "predict_ahead_ms": 10.8}
-    cfg = rig_server_config(slow, tmp_path / "b")
+    cfg = rig_server_config(core, tmp_path / "b")
     assert cfg != DEFAULT_CONFIG and load_toml(cfg)["core"]["predict_ahead_ms"] == 10.8
     from flight_server.core import build_core
     assert build_core(cfg).cfg.predict_ahead == pytest.approx(0.0108)
