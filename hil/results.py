@@ -437,8 +437,10 @@ def wing_section(entries: dict[str, dict[str, Any]]) -> list[str]:
          "formulated plant: DAC waveform, stroke dynamics, blade elements through every "
          "wingbeat; docs/emulator.md), the shipped policies and the server's f2v maps as "
          f"configured, {WING_REPEATS} flights each on held-out emulator seeds (the group's "
-         "own count, whatever `--repeats` says); beside it the same NN on the averaged plant "
-         "(`lib_*_nn` above).", ""]
+         "own count, whatever `--repeats` says) of the scenario's rig as written, whose body is "
+         "nominal's rig as written (a training rig of the policies, never flown on this "
+         "plant); beside it the same NN on the averaged plant (`lib_*_nn` above). On held-out "
+         "rigs of the family the wing plant is harder: docs/results/wing_calibrated.md.", ""]
     keys = ("rms_lateral_cm", "rms_altitude_cm", "rms_position_cm", "max_body_angle_deg",
             "tick_late_p99_us", "dac_missed")
     rows = []
