@@ -95,8 +95,8 @@ def flight(exp: tuple[str, str, str], variant: str, rig: int, seed: int) -> dict
     etas: list[float] = []
     orig = core._control
 
-    def control(est: Any, now: float, dt: float) -> Any:
-        out = orig(est, now, dt)
+    def control(est: Any, now: float, dt: float, est_now: Any) -> Any:
+        out = orig(est, now, dt, est_now)
         g = core.thrust_gain
         if g is not None and core.modes.mode.name == "TRACKING":
             etas.append(g.learnt if isinstance(g, _ResidualOnly) else g.eta)

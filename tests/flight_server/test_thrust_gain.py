@@ -117,8 +117,8 @@ def _learnt(tmp_path: Path, mass_scale: float) -> tuple[float, int, list[float]]
     status: dict[str, Any] = {}
     orig = core._control
 
-    def control(est: Any, now: float, dt: float) -> Any:
-        tube = orig(est, now, dt)
+    def control(est: Any, now: float, dt: float, est_now: Any) -> Any:
+        tube = orig(est, now, dt, est_now)
         if core.modes.mode.name == "TRACKING" and core.thrust_gain is not None:
             seen.append(core.thrust_gain.eta)
             if len(seen) == 3000:
